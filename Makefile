@@ -1,0 +1,24 @@
+# The two commands of a fresh machine: `make run` (set up, start on the synthetic rig) and
+# `make test` (set up, run the whole suite). Everything installs into .venv from pyproject.toml.
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+
+$(BIN)/armcapd: pyproject.toml
+	$(PY) -m venv $(VENV)
+	$(BIN)/pip install -q -e '.[test]'
+	touch $@
+
+setup: $(BIN)/armcapd
+
+run: setup
+	$(BIN)/armcapd run
+
+test: setup
+	$(BIN)/python -m pytest -q
+
+bench: setup
+	$(BIN)/pip install -q -e '.[bench]'
+	for s in scripts/bench_*.py; do $(BIN)/python $$s || exit 1; done
+
+.PHONY: setup run test bench

@@ -1,0 +1,3 @@
+from armcapd.cli import main
+
+raise SystemExit(main())

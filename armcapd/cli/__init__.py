@@ -1,0 +1,45 @@
+"""The ``armcapd`` command: one entry point, one module per subcommand; wiring only.
+
+Each module in ``COMMANDS`` has ``register(subparsers)``, which adds its parser and sets
+``func`` to the function that runs it. A user error (:class:`armcapd.errors.ArmcapError`)
+prints its message, without a traceback, and exits 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+
+from armcapd import __version__
+from armcapd.errors import ArmcapError
+
+#: subcommand modules, in the order ``armcapd --help`` lists them.
+COMMANDS = [
+    "armcapd.cli.config_cmd",
+    "armcapd.cli.devices",
+]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="armcapd", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"armcapd {__version__}")
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug log lines")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for name in COMMANDS:
+        importlib.import_module(name).register(sub)
+    return parser
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+    try:
+        return args.func(args) or 0
+    except ArmcapError as e:
+        print(f"armcapd: error: {e}", file=sys.stderr)
+        return e.exit_code
+    except KeyboardInterrupt:
+        return 130

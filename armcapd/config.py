@@ -1,0 +1,388 @@
+"""The TOML config: load, validate against a schema, and expose typed sections.
+
+Every problem in a file is collected and reported at once, each with its key path
+(``sensors.forearm.gyro_low.channels``); unknown keys are named as they were written.
+Units: volts, g (accelerometers), deg/s (gyroscopes), metres, seconds, hertz.
+"""
+
+from __future__ import annotations
+
+import re
+import tomllib
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .errors import ConfigError
+
+SENSORS = ("upper_arm", "forearm")
+PARTS = ("acc_low", "acc_high", "gyro_low", "gyro_high")
+PART_UNIT = {"acc": "g", "gyro": "deg/s"}
+AXES = "xyz"
+
+
+# --- schema --------------------------------------------------------------------------
+
+class Field:
+    """One key: ``check(value, path, problems)`` returns the normalised value."""
+
+    def __init__(self, default=None, required=False, doc=""):
+        self.default = default
+        self.required = required
+        self.doc = doc
+
+    def check(self, value, path, problems):  # pragma: no cover - overridden
+        raise NotImplementedError
+
+
+def _is_num(v):
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+class Num(Field):
+    def __init__(self, *, integer=False, positive=False, minimum=None, maximum=None, **kw):
+        super().__init__(**kw)
+        self.integer, self.positive, self.minimum, self.maximum = integer, positive, minimum, maximum
+
+    def check(self, value, path, problems):
+        kind = "an integer" if self.integer else "a number"
+        if not _is_num(value) or (self.integer and not isinstance(value, int)):
+            problems.append(f"{path}: expected {kind}, got {_show(value)}")
+            return None
+        if self.positive and value <= 0:
+            problems.append(f"{path}: must be positive, got {value}")
+            return None
+        if self.minimum is not None and value < self.minimum:
+            problems.append(f"{path}: must be >= {self.minimum}, got {value}")
+            return None
+        if self.maximum is not None and value > self.maximum:
+            problems.append(f"{path}: must be <= {self.maximum}, got {value}")
+            return None
+        return int(value) if self.integer else float(value)
+
+
+class Vec3(Field):
+    """A number for all three axes, or one per axis ``[x, y, z]``."""
+
+    def __init__(self, *, positive=False, **kw):
+        super().__init__(**kw)
+        self.positive = positive
+
+    def check(self, value, path, problems):
+        vals = value if isinstance(value, list) else [value] * 3
+        if isinstance(value, list) and len(value) != 3:
+            problems.append(f"{path}: expected a number or 3 numbers [x, y, z], got {len(value)}")
+            return None
+        if not all(_is_num(v) for v in vals):
+            problems.append(f"{path}: expected a number or 3 numbers [x, y, z], got {_show(value)}")
+            return None
+        if self.positive:
+            bad = [f"{AXES[i]}={v}" for i, v in enumerate(vals) if v <= 0]
+            if bad:
+                problems.append(f"{path}: must be positive, got {', '.join(bad)}")
+                return None
+        return [float(v) for v in vals]
+
+
+class Channels(Field):
+    """The ADC channels of the x, y and z axes."""
+
+    def check(self, value, path, problems):
+        if not isinstance(value, list) or not all(isinstance(v, int) and not isinstance(v, bool) for v in value):
+            problems.append(f"{path}: expected a list of 3 channel numbers [x, y, z], got {_show(value)}")
+            return None
+        if len(value) != 3:
+            missing = ", ".join(AXES[len(value):]) if len(value) < 3 else None
+            what = f"missing axis {missing}" if missing else f"{len(value)} channels given"
+            problems.append(f"{path}: expected 3 channels [x, y, z] ({what})")
+            return None
+        if any(v < 0 for v in value):
+            problems.append(f"{path}: channel numbers must be >= 0, got {value}")
+            return None
+        return list(value)
+
+
+class Pair(Field):
+    def check(self, value, path, problems):
+        if not isinstance(value, list) or len(value) != 2 or not all(_is_num(v) for v in value):
+            problems.append(f"{path}: expected 2 numbers [low, high], got {_show(value)}")
+            return None
+        if not value[0] < value[1]:
+            problems.append(f"{path}: low must be below high, got {value}")
+            return None
+        return [float(v) for v in value]
+
+
+class Str(Field):
+    def __init__(self, *, choices=None, pattern=None, **kw):
+        super().__init__(**kw)
+        self.choices, self.pattern = choices, pattern
+
+    def check(self, value, path, problems):
+        if not isinstance(value, str):
+            problems.append(f"{path}: expected a string, got {_show(value)}")
+            return None
+        if self.choices and value not in self.choices:
+            problems.append(f"{path}: expected one of {', '.join(self.choices)}, got {value!r}")
+            return None
+        if self.pattern and not re.fullmatch(self.pattern, value):
+            problems.append(f"{path}: {value!r} is not of the form {self.pattern}")
+            return None
+        return value
+
+
+class Bool(Field):
+    def check(self, value, path, problems):
+        if not isinstance(value, bool):
+            problems.append(f"{path}: expected true or false, got {_show(value)}")
+            return None
+        return value
+
+
+class FreeTable(Field):
+    """A table whose keys belong to someone else (a driver's options); checked there."""
+
+    def check(self, value, path, problems):
+        if not isinstance(value, dict):
+            problems.append(f"{path}: expected a table, got {_show(value)}")
+            return None
+        return dict(value)
+
+
+def _show(v):
+    name = {bool: "a boolean", int: "an integer", float: "a number", str: "a string",
+            list: "a list", dict: "a table"}.get(type(v), type(v).__name__)
+    return f"{name} ({v!r})" if not isinstance(v, dict) else name
+
+
+PART_SCHEMA = {
+    "channels": Channels(required=True, doc="ADC channel of the x, y, z axis"),
+    "zero_v": Vec3(required=True, doc="output at zero input, V"),
+    "v_per_unit": Vec3(required=True, positive=True, doc="sensitivity, V per g or per deg/s"),
+    "range": Num(required=True, positive=True, doc="the part saturates beyond +-range"),
+}
+
+SENSOR_SCHEMA = {
+    "link_length_m": Num(required=True, positive=True),
+    "sensor_distance_m": Num(required=True, minimum=0.0),
+    **{p: dict(PART_SCHEMA) for p in PARTS},
+}
+
+SCHEMA: dict[str, Any] = {
+    "adc": {
+        "channels": Num(required=True, integer=True, positive=True, maximum=1024),
+        "bits": Num(required=True, integer=True, minimum=8, maximum=24),
+        "volts": Pair(required=True),
+        "rate_hz": Num(required=True, positive=True),
+    },
+    "sensors": {s: SENSOR_SCHEMA for s in SENSORS},
+    "driver": {
+        "name": Str(default="sim", doc="a built-in driver or one from the armcapd.drivers entry points"),
+        "options": FreeTable(default={}, doc="keyword options of the driver"),
+    },
+    "fusion": {
+        "margin": Num(default=0.85, positive=True, maximum=1.0,
+                      doc="the low part is trusted up to margin*range"),
+        "blend": Num(default=0.10, positive=True, maximum=0.5,
+                     doc="width of the low-to-high blend, as a fraction of the low part's range"),
+        "match": Bool(default=True, doc="match the high parts' offset and gain to the low parts"),
+    },
+    "still": {
+        "gyro_dps": Num(default=6.0, positive=True, doc="|w| below this is still, deg/s"),
+        "acc_g": Num(default=0.05, positive=True, doc="||a| - 1 g| below this is still, g"),
+        "window_s": Num(default=0.1, positive=True, doc="averaging window of the still test, s"),
+        "min_s": Num(default=1.0, positive=True, doc="a still this long after motion re-tares, s"),
+        "tare_s": Num(default=0.5, positive=True, doc="the tare averages this long, s"),
+        "retare": Bool(default=True, doc="re-tare tilt and zero velocity in stills after motion"),
+    },
+    "stream": {
+        "pub": Str(default="tcp://127.0.0.1:5555", pattern=r"(tcp|ipc|inproc)://.+"),
+        "ctl": Str(default="tcp://127.0.0.1:5556", pattern=r"(tcp|ipc|inproc)://.+"),
+        "hwm": Num(default=10000, integer=True, positive=True, doc="messages queued per subscriber"),
+    },
+    "record": {
+        "rotate_mb": Num(default=0.0, minimum=0.0, doc="start a new file past this size, MB (0: never)"),
+        "rotate_s": Num(default=0.0, minimum=0.0, doc="start a new file past this duration, s (0: never)"),
+    },
+}
+
+
+def _validate(schema, data, prefix, problems):
+    out = {}
+    if not isinstance(data, dict):
+        problems.append(f"{prefix or 'top level'}: expected a table, got {_show(data)}")
+        return out
+    for key in data:
+        if key not in schema:
+            where = f"{prefix}.{key}" if prefix else key
+            known = ", ".join(schema)
+            problems.append(f"{where}: unknown key (known here: {known})")
+    for key, spec in schema.items():
+        path = f"{prefix}.{key}" if prefix else key
+        if isinstance(spec, dict):
+            if key in data:
+                out[key] = _validate(spec, data[key], path, problems)
+            elif any(isinstance(s, dict) or s.required for s in spec.values()):
+                problems.append(f"{path}: missing table")
+                out[key] = _validate(spec, {}, path, [])
+            else:
+                out[key] = _validate(spec, {}, path, problems)
+        elif key in data:
+            out[key] = spec.check(data[key], path, problems)
+        elif spec.required:
+            problems.append(f"{path}: missing key")
+            out[key] = None
+        else:
+            out[key] = spec.default
+    return out
+
+
+def _cross_check(v, problems):
+    nch = v["adc"].get("channels")
+    volts = v["adc"].get("volts")
+    used: dict[int, str] = {}
+    for s in SENSORS:
+        for p in PARTS:
+            part = v["sensors"].get(s, {}).get(p, {})
+            path = f"sensors.{s}.{p}"
+            chans = part.get("channels")
+            if chans:
+                for axis, ch in zip(AXES, chans):
+                    if nch and ch >= nch:
+                        problems.append(f"{path}.channels: channel {ch} ({axis}) is beyond the card's "
+                                        f"{nch} channels (0..{nch - 1})")
+                    if ch in used:
+                        problems.append(f"{path}.channels: channel {ch} ({axis}) is already used by {used[ch]}")
+                    else:
+                        used[ch] = f"{path}.channels ({axis})"
+            zero = part.get("zero_v")
+            if zero and volts and not all(volts[0] < z < volts[1] for z in zero):
+                problems.append(f"{path}.zero_v: {zero} lies outside adc.volts {volts}")
+
+
+# --- typed view ----------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Part:
+    """One analog part: counts -> volts -> unit (g or deg/s) by (V - zero_v) / v_per_unit."""
+
+    name: str
+    kind: str               # "acc" or "gyro"
+    channels: np.ndarray    # (3,) int
+    zero_v: np.ndarray      # (3,) V
+    v_per_unit: np.ndarray  # (3,) V per g or per deg/s
+    range: float            # g or deg/s
+
+    @property
+    def unit(self):
+        return PART_UNIT[self.kind]
+
+
+@dataclass(frozen=True)
+class Sensor:
+    name: str
+    link_length_m: float
+    sensor_distance_m: float
+    parts: dict[str, Part]
+
+
+@dataclass(frozen=True)
+class Config:
+    """A validated config; ``raw`` is the normalised dict (defaults filled) as written to dumps."""
+
+    path: str
+    raw: dict
+    sensors: dict[str, Sensor] = field(repr=False)
+
+    @property
+    def adc(self):
+        return self.raw["adc"]
+
+    @property
+    def rate_hz(self) -> float:
+        return self.raw["adc"]["rate_hz"]
+
+    @property
+    def n_channels(self) -> int:
+        return self.raw["adc"]["channels"]
+
+    def section(self, name) -> dict:
+        return self.raw[name]
+
+
+def from_dict(data: dict, path="<config>") -> Config:
+    """Validate a parsed TOML dict; raises ConfigError listing every problem."""
+    problems: list[str] = []
+    v = _validate(SCHEMA, data, "", problems)
+    _cross_check(v, problems)
+    if problems:
+        raise ConfigError(path, problems)
+    sensors = {}
+    for s in SENSORS:
+        sv = v["sensors"][s]
+        parts = {p: Part(p, p.split("_")[0], np.array(sv[p]["channels"], dtype=np.int64),
+                         np.array(sv[p]["zero_v"]), np.array(sv[p]["v_per_unit"]), sv[p]["range"])
+                 for p in PARTS}
+        sensors[s] = Sensor(s, sv["link_length_m"], sv["sensor_distance_m"], parts)
+    return Config(str(path), v, sensors)
+
+
+def load(path) -> Config:
+    """Read and validate a TOML config file."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as e:
+        raise ConfigError(path, [f"cannot read: {e.strerror}"]) from None
+    return loads(text, path)
+
+
+def loads(text: str, path="<config>") -> Config:
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(path, [f"not valid TOML: {e}"]) from None
+    return from_dict(data, path)
+
+
+def default_path() -> Path:
+    """The shipped config of the synthetic rig (installed with the package)."""
+    return Path(str(resources.files("armcapd.configs") / "default.toml"))
+
+
+def load_default() -> Config:
+    return load(default_path())
+
+
+# --- writing -------------------------------------------------------------------------
+
+def _toml_value(v):
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, np.integer)):
+        return str(int(v))
+    if isinstance(v, (float, np.floating)):
+        return repr(float(v))
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, (list, tuple, np.ndarray)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {type(v).__name__} to TOML")
+
+
+def dumps(data: dict, _prefix="") -> str:
+    """Write a dict of tables, scalars and lists as TOML (what ``loads`` reads back)."""
+    scalars = [f"{k} = {_toml_value(v)}" for k, v in data.items() if not isinstance(v, dict)]
+    tables = [(k, v) for k, v in data.items() if isinstance(v, dict)]
+    out = []
+    if _prefix and (scalars or not tables):
+        out.append(f"[{_prefix}]")
+    out.extend(scalars)
+    if out:
+        out.append("")
+    for k, v in tables:
+        out.append(dumps(v, f"{_prefix}.{k}" if _prefix else k))
+    return "\n".join(out)

@@ -1,0 +1,21 @@
+"""Errors a user can act on: the CLI prints them without a traceback and exits 2."""
+
+
+class ArmcapError(Exception):
+    """A problem with the user's input (a file, a key, a flag); the message says where."""
+
+    exit_code = 2
+
+
+class ConfigError(ArmcapError):
+    """A config file that does not validate; ``problems`` lists every one, each with its key path."""
+
+    def __init__(self, path, problems):
+        self.path = str(path)
+        self.problems = list(problems)
+        lines = "\n".join(f"  {self.path}: {p}" for p in self.problems)
+        super().__init__(f"{self.path}: {len(self.problems)} problem(s) in the config\n{lines}")
+
+
+class DataError(ArmcapError):
+    """A dump or data file that cannot be read as it stands (names the file and the line or block)."""

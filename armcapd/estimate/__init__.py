@@ -1,0 +1,1 @@
+"""Estimation: calibration, tare, and the numba kernels shared by ``run`` and ``process``."""

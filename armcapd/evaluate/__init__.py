@@ -1,0 +1,1 @@
+"""Comparison with optical motion capture (Vicon): import, time sync, alignment, metrics, figures."""

@@ -1,0 +1,1 @@
+"""The synthetic rig: a kinematic two-link arm, a sensor model and the 16-bit converter."""

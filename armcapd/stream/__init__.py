@@ -1,0 +1,1 @@
+"""Publishing poses over ZeroMQ (msgpack), the control socket, and the client."""

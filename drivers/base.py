@@ -1,0 +1,212 @@
+"""The driver contract and the driver registry.
+
+A driver knows bytes and devices, nothing of physics. It yields :class:`Block` s of raw ADC
+counts; the public :meth:`Driver.recv` wraps the driver's private ``_recv_internal`` and does the
+bookkeeping every driver shares (sequence gaps, counters), so a gap is reported, never hidden.
+
+Drivers are found in a small table of built-ins plus the entry-point group ``armcapd.drivers``
+and imported only when asked for: a driver whose dependency is missing fails alone, with
+:class:`DriverImportError` naming what is missing; a name nobody provides is
+:class:`UnknownDriverError`.
+"""
+
+from __future__ import annotations
+
+import importlib
+import logging
+import time
+from dataclasses import dataclass, field
+from importlib.metadata import entry_points
+
+import numpy as np
+
+from armcapd.errors import ArmcapError
+
+log = logging.getLogger("armcapd.drivers")
+
+ENTRY_POINT_GROUP = "armcapd.drivers"
+
+#: name -> (module, class) of the built-in drivers, imported lazily.
+BUILTIN = {
+    "sim": ("armcapd.drivers.sim", "SimDriver"),
+}
+
+
+@dataclass(frozen=True)
+class Block:
+    """Consecutive samples as they arrived from the converter.
+
+    seq0: sequence number of the first sample (sample k of the block is seq0 + k).
+    t_mono_ns: host CLOCK_MONOTONIC (ns) when the block arrived.
+    counts: (n, channels) uint16 raw ADC counts.
+    """
+
+    seq0: int
+    t_mono_ns: int
+    counts: np.ndarray
+
+    def __len__(self):
+        return len(self.counts)
+
+
+@dataclass
+class DriverStats:
+    """Counters every driver keeps; published in the daemon's status."""
+
+    samples: int = 0
+    blocks: int = 0
+    gaps: int = 0            # discontinuities in the sequence
+    lost: int = 0            # samples missing in those gaps
+    checksum_errors: int = 0
+    reconnects: int = 0      # each one invalidates the tare
+    state: str = "closed"    # closed | connected | disconnected | ended
+    extra: dict = field(default_factory=dict)
+
+
+class EndOfStream(Exception):
+    """The source has no more samples (a replayed file reached its end)."""
+
+
+class DriverError(ArmcapError):
+    """A driver could not open or talk to its device; the message says which and why."""
+
+
+class UnknownDriverError(DriverError):
+    def __init__(self, name, known):
+        super().__init__(f"unknown driver {name!r} (known: {', '.join(sorted(known))})")
+        self.name = name
+
+
+class DriverImportError(DriverError):
+    def __init__(self, name, exc):
+        missing = getattr(exc, "name", None) or str(exc)
+        super().__init__(f"driver {name!r} is installed but failed to import: {exc}"
+                         f" (missing: {missing})")
+        self.name = name
+        self.missing = missing
+
+
+class Driver:
+    """Base class: subclasses implement ``_recv_internal`` and, where they can, ``_open``,
+    ``_close`` and ``list_devices``.
+
+    ``config`` is the validated :class:`armcapd.config.Config`; ``options`` come from the
+    config's ``[driver.options]`` and the command line (a driver rejects unknown ones).
+    """
+
+    name = "base"
+
+    def __init__(self, config, **options):
+        self.config = config
+        self.options = options
+        self.stats = DriverStats()
+        self._next_seq: int | None = None
+
+    @property
+    def rate_hz(self) -> float:
+        return self.config.rate_hz
+
+    @property
+    def n_channels(self) -> int:
+        return self.config.n_channels
+
+    # -- lifecycle --------------------------------------------------------------------
+    def open(self):
+        self._open()
+        self.stats.state = "connected"
+        return self
+
+    def close(self):
+        if self.stats.state != "closed":
+            self._close()
+            self.stats.state = "closed"
+
+    def __enter__(self):
+        return self.open()
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def _open(self):
+        """Open the device; raise DriverError with a clear message when it cannot."""
+
+    def _close(self):
+        """Release the device."""
+
+    # -- data ---------------------------------------------------------------------------
+    def recv(self, timeout: float | None = None) -> Block | None:
+        """The next block, or None when none arrived within ``timeout`` seconds.
+
+        Raises EndOfStream when the source is exhausted.
+        """
+        block = self._recv_internal(timeout)
+        if block is None:
+            return None
+        n = len(block.counts)
+        if self._next_seq is not None and block.seq0 != self._next_seq:
+            self.stats.gaps += 1
+            missing = block.seq0 - self._next_seq
+            if missing > 0:
+                self.stats.lost += missing
+            log.warning("%s: sequence gap: expected %d, got %d (%+d samples)",
+                        self.name, self._next_seq, block.seq0, missing)
+        self._next_seq = block.seq0 + n
+        self.stats.samples += n
+        self.stats.blocks += 1
+        return block
+
+    def _recv_internal(self, timeout: float | None) -> Block | None:
+        raise NotImplementedError
+
+    def mark_reconnected(self):
+        """Called by a driver after it reopened its device: the tare is no longer valid."""
+        self.stats.reconnects += 1
+        self.stats.state = "connected"
+        self._next_seq = None
+
+    @classmethod
+    def list_devices(cls) -> list[dict]:
+        """What this driver can see on this machine: one dict per device."""
+        return []
+
+
+def now_ns() -> int:
+    """Host CLOCK_MONOTONIC, ns (what every Block's t_mono_ns is)."""
+    return time.monotonic_ns()
+
+
+# --- registry ----------------------------------------------------------------------------
+
+def _entry_points() -> dict:
+    return {ep.name: ep for ep in entry_points(group=ENTRY_POINT_GROUP)}
+
+
+def known_drivers() -> list[str]:
+    return sorted(set(BUILTIN) | set(_entry_points()))
+
+
+def get_driver_class(name: str) -> type[Driver]:
+    """The driver class called ``name``, imported now."""
+    if name in BUILTIN:
+        module, cls = BUILTIN[name]
+        try:
+            return getattr(importlib.import_module(module), cls)
+        except ImportError as e:
+            raise DriverImportError(name, e) from e
+    eps = _entry_points()
+    if name in eps:
+        try:
+            return eps[name].load()
+        except ImportError as e:
+            raise DriverImportError(name, e) from e
+    raise UnknownDriverError(name, known_drivers())
+
+
+def open_driver(config, name: str | None = None, **overrides) -> Driver:
+    """Make and open the driver the config names (or ``name``), options from the config
+    overridden by ``overrides``."""
+    section = config.section("driver")
+    name = name or section["name"]
+    options = dict(section["options"]) if name == section["name"] else {}
+    options.update({k: v for k, v in overrides.items() if v is not None})
+    return get_driver_class(name)(config, **options).open()
