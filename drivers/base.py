@@ -101,6 +101,10 @@ class Driver:
         self.options = options
         self.stats = DriverStats()
         self._next_seq: int | None = None
+        #: time base: t(seq) = t0 + (seq - seq_origin) / rate_hz. A live driver leaves t0 = 0 and
+        #: seq_origin to the first block; a replay sets both so that t is the file's own t.
+        self.t0 = 0.0
+        self.seq_origin: int | None = None
 
     @property
     def rate_hz(self) -> float:
@@ -143,6 +147,8 @@ class Driver:
         if block is None:
             return None
         n = len(block.counts)
+        if self.seq_origin is None:
+            self.seq_origin = block.seq0
         if self._next_seq is not None and block.seq0 != self._next_seq:
             self.stats.gaps += 1
             missing = block.seq0 - self._next_seq
@@ -157,6 +163,10 @@ class Driver:
 
     def _recv_internal(self, timeout: float | None) -> Block | None:
         raise NotImplementedError
+
+    def t_of(self, seq):
+        """The time (s) of sample ``seq`` (int or array) on the stream's clock."""
+        return self.t0 + (seq - self.seq_origin) / self.rate_hz
 
     def mark_reconnected(self):
         """Called by a driver after it reopened its device: the tare is no longer valid."""

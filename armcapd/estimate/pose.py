@@ -1,0 +1,31 @@
+"""The pose row: one float64 row per sample, shared by the kernel, POSE.csv and the stream.
+
+Columns (world frame of the tare: z up, x where the hand moves when the elbow flexes; m, deg):
+the POSE.csv contract first, then the frame matrices E1, E2 (sensor to world, row-major).
+"""
+
+CSV_COLUMNS = [
+    "t", "elbow_deg",
+    "upper_x", "upper_y", "upper_z",        # unit vector shoulder -> elbow
+    "fore_x", "fore_y", "fore_z",           # unit vector elbow -> wrist
+    "sensor1_x", "sensor1_y", "sensor1_z",  # upper-arm sensor position, m
+    "shoulder_x", "shoulder_y", "shoulder_z",
+    "elbow_x", "elbow_y", "elbow_z",
+    "wrist_x", "wrist_y", "wrist_z",
+    "flags",                                # armcapd.flags bit mask (integer)
+]
+E_COLUMNS = [f"E{s}_{r}{c}" for s in (1, 2) for r in range(3) for c in range(3)]
+COLUMNS = CSV_COLUMNS + E_COLUMNS
+WIDTH = len(COLUMNS)
+COL = {name: i for i, name in enumerate(COLUMNS)}
+
+# slices of the vectors the stream publishes
+T, ELBOW, FLAGS = COL["t"], COL["elbow_deg"], COL["flags"]
+UPPER = slice(COL["upper_x"], COL["upper_x"] + 3)
+FORE = slice(COL["fore_x"], COL["fore_x"] + 3)
+SENSOR1 = slice(COL["sensor1_x"], COL["sensor1_x"] + 3)
+SHOULDER = slice(COL["shoulder_x"], COL["shoulder_x"] + 3)
+ELBOW_POS = slice(COL["elbow_x"], COL["elbow_x"] + 3)
+WRIST = slice(COL["wrist_x"], COL["wrist_x"] + 3)
+E1 = slice(COL["E1_00"], COL["E1_00"] + 9)
+E2 = slice(COL["E2_00"], COL["E2_00"] + 9)
