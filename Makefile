@@ -6,6 +6,7 @@ BIN := $(VENV)/bin
 
 $(BIN)/armcapd: pyproject.toml
 	$(PY) -m venv $(VENV)
+	$(BIN)/pip install -q -U pip setuptools wheel
 	$(BIN)/pip install -q -e '.[test]'
 	touch $@
 

@@ -1,0 +1,1 @@
+"""The shipped configs (TOML), installed with the package as ``armcapd.configs``."""

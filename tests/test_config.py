@@ -1,0 +1,161 @@
+"""Config validation: every problem reported with file and key path; the contract form accepted."""
+
+import subprocess
+import sys
+import tomllib
+
+import pytest
+
+from armcapd import config
+from armcapd.errors import ConfigError
+
+CONTRACT = """
+[adc]
+channels = 32
+bits = 16
+volts = [0.0, 5.0]
+rate_hz = 1000
+
+[sensors.upper_arm]
+link_length_m = 0.60
+sensor_distance_m = 0.30
+
+[sensors.upper_arm.acc_low]
+channels = [0, 1, 2]
+zero_v = 1.50
+v_per_unit = 0.174
+range = 5.0
+
+[sensors.upper_arm.acc_high]
+channels = [3, 4, 5]
+zero_v = 2.50
+v_per_unit = 0.008
+range = 120.0
+
+[sensors.upper_arm.gyro_low]
+channels = [6, 7, 8]
+zero_v = 1.35
+v_per_unit = 0.00067
+range = 300.0
+
+[sensors.upper_arm.gyro_high]
+channels = [9, 10, 11]
+zero_v = 2.50
+v_per_unit = 0.0005
+range = 4000.0
+
+[sensors.forearm]
+link_length_m = 0.60
+sensor_distance_m = 0.30
+
+[sensors.forearm.acc_low]
+channels = [12, 13, 14]
+zero_v = [1.50, 1.51, 1.49]
+v_per_unit = [0.174, 0.175, 0.173]
+range = 5.0
+
+[sensors.forearm.acc_high]
+channels = [15, 16, 17]
+zero_v = 2.50
+v_per_unit = 0.008
+range = 120.0
+
+[sensors.forearm.gyro_low]
+channels = [18, 19, 20]
+zero_v = 1.35
+v_per_unit = 0.00067
+range = 300.0
+
+[sensors.forearm.gyro_high]
+channels = [21, 22, 23]
+zero_v = 2.50
+v_per_unit = 0.0005
+range = 4000.0
+"""
+
+
+def problems_of(text, tmp_path):
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    with pytest.raises(ConfigError) as info:
+        config.load(path)
+    assert info.value.path == str(path)
+    return info.value.problems
+
+
+def test_contract_form_is_accepted_as_it_stands():
+    cfg = config.loads(CONTRACT, "contract.toml")
+    fa = cfg.sensors["forearm"].parts["acc_low"]
+    assert list(fa.channels) == [12, 13, 14]
+    assert list(fa.zero_v) == [1.50, 1.51, 1.49]      # one per axis
+    ug = cfg.sensors["upper_arm"].parts["gyro_low"]
+    assert list(ug.zero_v) == [1.35] * 3               # a number for all axes
+    assert ug.unit == "deg/s" and fa.unit == "g"
+    assert cfg.rate_hz == 1000 and cfg.n_channels == 32
+    # defaults filled in for sections the contract leaves out
+    assert cfg.section("driver")["name"] == "sim"
+    assert cfg.section("stream")["pub"] == "tcp://127.0.0.1:5555"
+
+
+def test_shipped_config_is_valid_and_installed_as_package_data():
+    cfg = config.load_default()
+    assert config.default_path().name == "default.toml"
+    used = sorted(int(c) for s in cfg.sensors.values() for p in s.parts.values() for c in p.channels)
+    assert used == list(range(24))
+
+
+def test_every_problem_is_reported_with_its_key_path(tmp_path):
+    text = (CONTRACT
+            .replace("channels = [6, 7, 8]", "channels = [6, 7, 2]")            # 2 used twice
+            .replace("channels = [21, 22, 23]", "channels = [21, 22, 40]")      # beyond the card
+            .replace("channels = [18, 19, 20]", "channels = [18, 19]")          # missing axis z
+            .replace("v_per_unit = 0.008\nrange = 120.0\n\n[sensors.upper_arm.gyro_low]",
+                     "v_per_unit = -0.008\nrange = 120.0\n\n[sensors.upper_arm.gyro_low]")
+            .replace("rate_hz = 1000", "rate_hz = \"fast\"\nrate_hx = 1000"))   # wrong type + misspelt
+    probs = problems_of(text, tmp_path)
+    joined = "\n".join(probs)
+    assert "sensors.upper_arm.gyro_low.channels: channel 2 (z) is already used by sensors.upper_arm.acc_low.channels (z)" in joined
+    assert "sensors.forearm.gyro_high.channels: channel 40 (z) is beyond the card's 32 channels" in joined
+    assert "sensors.forearm.gyro_low.channels: expected 3 channels [x, y, z] (missing axis z)" in joined
+    assert "sensors.upper_arm.acc_high.v_per_unit: must be positive" in joined
+    assert "adc.rate_hz: expected a number, got a string ('fast')" in joined
+    assert any(p.startswith("adc.rate_hx: unknown key") for p in probs)   # named as itself
+    assert len(probs) == 6
+
+
+def test_missing_tables_and_keys(tmp_path):
+    text = CONTRACT.split("[sensors.forearm]")[0].replace("range = 300.0\n", "")
+    probs = problems_of(text, tmp_path)
+    assert "sensors.forearm: missing table" in probs
+    assert "sensors.upper_arm.gyro_low.range: missing key" in probs
+
+
+def test_unknown_key_deep_inside_a_part(tmp_path):
+    probs = problems_of(CONTRACT.replace("range = 5.0\n", "range = 5.0\nrnage = 5.0\n", 1), tmp_path)
+    assert len(probs) == 1 and probs[0].startswith("sensors.upper_arm.acc_low.rnage: unknown key")
+
+
+def test_not_toml_names_the_line(tmp_path):
+    probs = problems_of("[adc]\nchannels = = 3\n", tmp_path)
+    assert len(probs) == 1 and "line 2" in probs[0]
+
+
+def test_dumps_round_trips():
+    raw = config.loads(CONTRACT).raw
+    again = config.from_dict(tomllib.loads(config.dumps(raw)))
+    assert again.raw == raw
+
+
+def run_cli(*args):
+    return subprocess.run([sys.executable, "-m", "armcapd", *args], capture_output=True, text=True, timeout=60)
+
+
+def test_cli_check_ok_and_errors(tmp_path):
+    ok = run_cli("config", "check", str(config.default_path()))
+    assert ok.returncode == 0, ok.stderr
+    bad = tmp_path / "bad.toml"
+    bad.write_text(CONTRACT.replace("rate_hz = 1000", "rate_hz = 0"))
+    res = run_cli("config", "check", str(bad))
+    assert res.returncode == 2
+    assert f"{bad}: adc.rate_hz: must be positive, got 0" in res.stderr
+    assert "Traceback" not in res.stderr
