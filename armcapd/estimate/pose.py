@@ -29,3 +29,22 @@ ELBOW_POS = slice(COL["elbow_x"], COL["elbow_x"] + 3)
 WRIST = slice(COL["wrist_x"], COL["wrist_x"] + 3)
 E1 = slice(COL["E1_00"], COL["E1_00"] + 9)
 E2 = slice(COL["E2_00"], COL["E2_00"] + 9)
+
+# POSE.csv: the one formatting of a pose row, shared by `armcapd process` and `armcapd tail`
+CSV_HEADER = ",".join(CSV_COLUMNS)
+_CSV_ROW = ",".join("%d" if c == "flags" else "%.6f" for c in CSV_COLUMNS)
+_N_CSV = len(CSV_COLUMNS)
+
+
+def format_csv_row(row) -> str:
+    """One POSE.csv line (no newline) of a pose row (its first ``len(CSV_COLUMNS)`` values):
+    every cell ``%.6f`` (undefined ones ``nan``), ``flags`` an integer."""
+    return _CSV_ROW % tuple(row[:_N_CSV])
+
+
+def write_csv(f, rows, header: bool = True):
+    """Write pose rows ((n, >= len(CSV_COLUMNS)) array or iterable of rows) to the text file ``f``."""
+    if header:
+        f.write(CSV_HEADER + "\n")
+    for r in rows:
+        f.write(format_csv_row(r) + "\n")

@@ -1,0 +1,141 @@
+"""The stream's message schema: topics, map keys, the schema version, packing and unpacking.
+
+Every message has two frames, ``[topic, msgpack map]``; every map carries ``v`` (the schema
+version). Topics: ``pose`` (one per sample), ``imu`` (one per driver block), ``status``
+(once a second), ``meta`` (the last-value cache a new subscriber gets at once).
+
+The ``pose`` map (world frame of the tare: z up, x where the hand moves when the elbow flexes;
+m, deg, s): ``seq``, ``t`` (s, the stream's clock), ``t_mono_ns`` (host CLOCK_MONOTONIC when the
+sample's block arrived), ``elbow_deg``, ``upper``, ``fore`` (unit link vectors), ``sensor1``,
+``shoulder``, ``elbow``, ``wrist`` (positions, m; 3 floats each), ``E1``, ``E2`` (sensor to world,
+9 floats row-major) and ``flags`` (:mod:`armcapd.flags` bits). Undefined values are nan.
+"""
+
+from __future__ import annotations
+
+import msgpack
+import numpy as np
+
+from armcapd import flags
+from armcapd.config import AXES, SENSORS
+from armcapd.estimate import pose
+
+SCHEMA_VERSION = 1
+
+POSE = b"pose"
+IMU = b"imu"
+STATUS = b"status"
+META = b"meta"
+TOPICS = (POSE, IMU, STATUS, META)
+assert not any(a != b and b.startswith(a) for a in TOPICS for b in TOPICS), "a topic prefixes another"
+
+#: pose-map key -> the pose row's column(s) (armcapd.estimate.pose layout)
+POSE_VECTORS = {
+    "upper": pose.UPPER, "fore": pose.FORE, "sensor1": pose.SENSOR1, "shoulder": pose.SHOULDER,
+    "elbow": pose.ELBOW_POS, "wrist": pose.WRIST, "E1": pose.E1, "E2": pose.E2,
+}
+POSE_KEYS = ("v", "seq", "t", "t_mono_ns", "elbow_deg", *POSE_VECTORS, "flags")
+
+_packer = msgpack.Packer(use_bin_type=True)
+packb = _packer.pack
+
+
+def unpackb(data: bytes) -> dict:
+    """A message body back into its map (raises ValueError on anything but a msgpack map)."""
+    try:
+        obj = msgpack.unpackb(data, raw=False, strict_map_key=False)
+    except Exception as e:  # msgpack raises several unrelated types on bad input
+        raise ValueError(f"not a msgpack message: {e}") from None
+    if not isinstance(obj, dict):
+        raise ValueError(f"expected a msgpack map, got {type(obj).__name__}")
+    return obj
+
+
+_SL = [(k, s.start, s.stop) for k, s in POSE_VECTORS.items()]
+_ELBOW, _FLAGS = pose.ELBOW, pose.FLAGS
+
+
+def pack_poses(seq0: int, t, t_mono_ns: int, rows: np.ndarray) -> list[bytes]:
+    """The packed pose maps of a block: sample k is ``seq0 + k`` at time ``t[k]`` (s).
+
+    ``rows``: (n, pose.WIDTH) float64 in the pose.py layout (its ``t`` column is not used:
+    ``t`` is the stream's clock, the driver's ``t_of(seq)``).
+    """
+    out = []
+    tl = t.tolist()
+    for k, r in enumerate(rows.tolist()):
+        m = {"v": SCHEMA_VERSION, "seq": seq0 + k, "t": tl[k], "t_mono_ns": t_mono_ns,
+             "elbow_deg": r[_ELBOW]}
+        for key, a, b in _SL:
+            m[key] = r[a:b]
+        m["flags"] = int(r[_FLAGS])
+        out.append(packb(m))
+    return out
+
+
+def pose_row(m: dict) -> np.ndarray:
+    """A pose map back into a float64 row of the pose.py layout (``pose.WIDTH``)."""
+    row = np.empty(pose.WIDTH)
+    row[pose.T] = m["t"]
+    row[pose.ELBOW] = m["elbow_deg"]
+    for key, sl in POSE_VECTORS.items():
+        row[sl] = m[key]
+    row[pose.FLAGS] = m["flags"]
+    return row
+
+
+def imu_map(seq0: int, t, t_mono_ns: int, acc: np.ndarray, gyro: np.ndarray, part_flags) -> dict:
+    """A block's fused samples: ``acc`` (m/s^2, specific force) and ``gyro`` (rad/s) as
+    [sample][sensor][axis] in each sensor's own frame, ``flags`` as [sample][sensor]."""
+    return {"v": SCHEMA_VERSION, "seq": seq0, "n": len(acc), "t": t.tolist(), "t_mono_ns": t_mono_ns,
+            "acc": acc.tolist(), "gyro": gyro.tolist(), "flags": np.asarray(part_flags).tolist()}
+
+
+FRAME_CONVENTION = (
+    "world: z up; x the horizontal direction the hand moves when the elbow flexes from the tare "
+    "pose; y = z x x; origin the upper-arm sensor at the tare. E = [i j k]: columns are the sensor "
+    "axes in the world (w_world = E @ w_sensor), sent row-major. Sensor 0 upper_arm, 1 forearm.")
+
+_POS = [("sensor1", "upper_arm sensor"), ("shoulder", "shoulder"), ("elbow", "elbow"), ("wrist", "wrist")]
+
+
+def _channels() -> list[dict]:
+    """The pose channels in the XDF MoCap metadata vocabulary (label, marker, type, unit)."""
+    ch = [{"label": "elbow_deg", "marker": "elbow", "type": "JointAngle", "unit": "degrees"}]
+    for key, what in (("upper", "upper_arm"), ("fore", "forearm")):
+        ch += [{"label": f"{key}_{a}", "marker": what, "type": f"Direction{a.upper()}",
+                "unit": "normalized"} for a in AXES]
+    for key, marker in _POS:
+        ch += [{"label": f"{key}_{a}", "marker": marker, "type": f"Position{a.upper()}",
+                "unit": "meters"} for a in AXES]
+    for s, name in ((1, "upper_arm sensor"), (2, "forearm sensor")):
+        ch += [{"label": f"E{s}_{r}{c}", "marker": name, "type": "OrientationMatrix",
+                "unit": "normalized"} for r in range(3) for c in range(3)]
+    ch.append({"label": "flags", "marker": "", "type": "Flags", "unit": "bitmask"})
+    return ch
+
+
+def meta_map(config, calibration: dict | None, *, source_id: str, driver: str, extra=None) -> dict:
+    """The ``meta`` map: stream description (LSL/XDF style), channels, frames, config and
+    calibration in force (``calibration`` as plain lists, with its ``source``)."""
+    return {
+        "v": SCHEMA_VERSION,
+        "name": "armcapd", "type": "MoCap", "source_id": source_id,
+        "nominal_srate": config.rate_hz, "channel_format": "float64",
+        "topics": [t.decode() for t in TOPICS],
+        "pose_keys": list(POSE_KEYS),
+        "channels": _channels(), "channel_count": len(_channels()),
+        "csv_columns": list(pose.CSV_COLUMNS),
+        "imu": {"sensors": list(SENSORS), "axes": list(AXES), "acc_unit": "m/s^2", "gyro_unit": "rad/s",
+                "frame": "sensor (its low-range gyroscope's axes)"},
+        "flags": {name: bit for bit, name in sorted(flags.NAMES.items())},
+        "frame_convention": FRAME_CONVENTION,
+        "setup": {"markers": [{"label": m} for _, m in _POS],
+                  "links": {s: {"length_m": config.sensors[s].link_length_m,
+                                "sensor_distance_m": config.sensors[s].sensor_distance_m}
+                            for s in SENSORS}},
+        "acquisition": {"driver": driver, "rate_hz": config.rate_hz},
+        "config": config.raw,
+        "calibration": calibration,
+        **(extra or {}),
+    }

@@ -1,0 +1,92 @@
+"""The publisher: an XPUB socket with a last-value cache of ``meta``.
+
+Messages are ``[topic, msgpack map]``. Every subscription message that covers ``meta`` (a
+subscription to ``meta`` or to everything) is answered at once with the cached ``meta``, so a
+late subscriber has it before its first pose, with no sleeps. Send queues are bounded (SNDHWM):
+a subscriber that stops reading loses messages (it sees the gap in ``seq``); publishing never
+blocks. Connected subscribers are counted from the socket's monitor events.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import zmq
+from zmq.utils.monitor import parse_monitor_message
+
+from armcapd.errors import ArmcapError
+
+from . import messages
+
+log = logging.getLogger("armcapd.stream")
+
+
+class StreamError(ArmcapError):
+    """A socket could not be bound (address in use, bad endpoint); names the endpoint."""
+
+
+def bind(sock, endpoint: str, what: str):
+    try:
+        sock.bind(endpoint)
+    except zmq.ZMQError as e:
+        sock.close(linger=0)
+        raise StreamError(f"cannot bind the {what} socket to {endpoint}: {e}") from None
+
+
+class Publisher:
+    """XPUB bound to ``endpoint`` (tcp or ipc); ``hwm``: messages queued per subscriber."""
+
+    def __init__(self, endpoint: str, hwm: int = 10000, meta: dict | None = None, context=None):
+        self.context = context or zmq.Context.instance()
+        self.endpoint = endpoint
+        sock = self.context.socket(zmq.XPUB)
+        sock.setsockopt(zmq.SNDHWM, hwm)
+        sock.setsockopt(zmq.XPUB_VERBOSE, 1)   # every subscription message, repeats too
+        sock.setsockopt(zmq.LINGER, 0)
+        self._monitor = sock.get_monitor_socket(zmq.EVENT_ACCEPTED | zmq.EVENT_DISCONNECTED)
+        bind(sock, endpoint, "stream")
+        self.sock = sock
+        self.subscribers = 0
+        self._meta: bytes | None = None
+        if meta is not None:
+            self.set_meta(meta)
+
+    @property
+    def last_endpoint(self) -> str:
+        """The bound address (with the port chosen when bound to ``tcp://host:*``)."""
+        return self.sock.getsockopt_string(zmq.LAST_ENDPOINT)
+
+    def set_meta(self, meta: dict):
+        """Replace the cached ``meta`` and send it to everyone subscribed now."""
+        self._meta = messages.packb(meta)
+        self.send(messages.META, self._meta)
+
+    def send(self, topic: bytes, body: bytes):
+        """One message; never blocks (XPUB drops it for a subscriber whose queue is full)."""
+        self.sock.send_multipart((topic, body), zmq.NOBLOCK)
+
+    def send_many(self, topic: bytes, bodies):
+        """Messages of one topic, in order."""
+        send, more, last = self.sock.send, zmq.NOBLOCK | zmq.SNDMORE, zmq.NOBLOCK
+        for body in bodies:
+            send(topic, more)
+            send(body, last)
+
+    def poll(self):
+        """Serve subscription messages and monitor events that are waiting; never blocks."""
+        sock = self.sock
+        while sock.poll(0):
+            msg = sock.recv()
+            if msg[:1] == b"\x01" and messages.META.startswith(msg[1:]) and self._meta is not None:
+                self.send(messages.META, self._meta)
+        while self._monitor.poll(0):
+            ev = parse_monitor_message(self._monitor.recv_multipart())["event"]
+            if ev == zmq.EVENT_ACCEPTED:
+                self.subscribers += 1
+            elif ev == zmq.EVENT_DISCONNECTED:
+                self.subscribers = max(0, self.subscribers - 1)
+
+    def close(self):
+        self.sock.disable_monitor()
+        self._monitor.close(linger=0)
+        self.sock.close(linger=0)

@@ -1,0 +1,280 @@
+"""The stream layer on real ZeroMQ sockets (loopback, random ports, linger 0, timed receives):
+the message schema, the meta last-value cache, bounded queues, drop counting, control."""
+
+import re
+import threading
+import time
+
+import msgpack
+import numpy as np
+import pytest
+import zmq
+
+from armcapd import flags
+from armcapd.errors import ArmcapError
+from armcapd.estimate import pose
+from armcapd.stream import control, messages
+from armcapd.stream.client import Subscriber
+from armcapd.stream.publish import Publisher, StreamError
+
+ANY = "tcp://127.0.0.1:*"
+META = {"v": messages.SCHEMA_VERSION, "name": "armcapd", "type": "MoCap", "marker": "meta-1"}
+
+
+@pytest.fixture
+def ctx():
+    c = zmq.Context()
+    yield c
+    c.destroy(linger=0)
+
+
+@pytest.fixture
+def pub(ctx):
+    p = Publisher(ANY, hwm=1000, meta=META, context=ctx)
+    yield p
+    p.close()
+
+
+def pump(pub, until, timeout=2.0, subs=()):
+    """Serve the publisher and read the subscribers until ``until()`` or the timeout."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        pub.poll()
+        for s in subs:
+            s.recv(timeout=0.005)
+        if until():
+            return True
+    return False
+
+
+def rows(n, seed=0):
+    r = np.random.default_rng(seed).normal(size=(n, pose.WIDTH))
+    r[:, pose.FLAGS] = flags.STILL
+    return r
+
+
+def test_topics_none_a_prefix_of_another():
+    names = [t.decode() for t in messages.TOPICS]
+    assert sorted(names) == ["imu", "meta", "pose", "status"]
+    assert not any(a != b and b.startswith(a) for a in names for b in names)
+
+
+def test_pose_map_keys_and_round_trip():
+    r = rows(3)
+    r[1, pose.SENSOR1] = np.nan
+    r[1, pose.FLAGS] = flags.NO_TARE
+    t = np.array([10.0, 10.001, 10.002])
+    packed = messages.pack_poses(41, t, 123456789, r)
+    maps = [msgpack.unpackb(b) for b in packed]
+    assert set(maps[0]) == {"v", "seq", "t", "t_mono_ns", "elbow_deg", "upper", "fore", "sensor1",
+                            "shoulder", "elbow", "wrist", "E1", "E2", "flags"}
+    assert [m["seq"] for m in maps] == [41, 42, 43]
+    assert [m["t"] for m in maps] == t.tolist()
+    assert all(m["t_mono_ns"] == 123456789 and m["v"] == messages.SCHEMA_VERSION for m in maps)
+    assert maps[1]["flags"] == flags.NO_TARE and isinstance(maps[1]["flags"], int)
+    assert len(maps[0]["E1"]) == 9 and len(maps[0]["wrist"]) == 3
+    assert maps[0]["E2"] == r[0, pose.E2].tolist()     # row-major, as the row holds it
+    back = np.array([messages.pose_row(m) for m in maps])
+    expect = r.copy()
+    expect[:, pose.T] = t
+    np.testing.assert_array_equal(back, expect)       # nan compares equal here
+
+
+def test_csv_row_format():
+    r = rows(1)[0]
+    r[pose.T] = 1.25
+    r[pose.WRIST] = np.nan
+    r[pose.FLAGS] = flags.NO_TARE | flags.GAP
+    line = pose.format_csv_row(r)
+    cells = line.split(",")
+    assert pose.CSV_HEADER.split(",") == pose.CSV_COLUMNS
+    assert len(cells) == len(pose.CSV_COLUMNS)
+    assert cells[-1] == str(flags.NO_TARE | flags.GAP)
+    for name, cell in zip(pose.CSV_COLUMNS[:-1], cells[:-1]):
+        assert re.fullmatch(r"-?\d+\.\d{6}|nan", cell), (name, cell)
+        v = r[pose.COL[name]]
+        assert (cell == "nan") == np.isnan(v)
+        if cell != "nan":
+            assert abs(float(cell) - v) <= 5e-7
+
+
+def test_late_subscriber_gets_meta_at_once(ctx, pub):
+    ep = pub.last_endpoint
+    for k in range(2):   # a second late subscriber too (its subscription repeats the first's)
+        with Subscriber(ep, topics=("pose",), context=ctx) as sub:
+            t0 = time.monotonic()
+            assert pump(pub, lambda: sub.meta is not None, timeout=1.0, subs=[sub]), f"subscriber {k}"
+            assert time.monotonic() - t0 < 1.0
+            assert sub.meta == META
+
+
+def test_meta_replaced_reaches_current_subscribers(ctx, pub):
+    with Subscriber(pub.last_endpoint, context=ctx) as sub:
+        assert pump(pub, lambda: sub.meta is not None, subs=[sub])
+        new = dict(META, marker="meta-2")
+        pub.set_meta(new)
+        assert pump(pub, lambda: sub.meta == new, subs=[sub])
+
+
+def test_subscriber_count(ctx, pub):
+    a = Subscriber(pub.last_endpoint, context=ctx)
+    b = Subscriber(pub.last_endpoint, context=ctx)
+    assert pump(pub, lambda: pub.subscribers == 2)
+    a.close()
+    assert pump(pub, lambda: pub.subscribers == 1)
+    b.close()
+    assert pump(pub, lambda: pub.subscribers == 0)
+
+
+def test_ipc_endpoint(ctx, tmp_path):
+    p = Publisher(f"ipc://{tmp_path}/pose.sock", meta=META, context=ctx)
+    try:
+        with Subscriber(p.endpoint, context=ctx) as sub:
+            assert pump(p, lambda: sub.meta is not None, subs=[sub])
+            p.send_many(messages.POSE, messages.pack_poses(0, np.zeros(5), 1, rows(5)))
+            got = [m["seq"] for m in sub.poses(timeout=1.0)]
+            assert got == [0, 1, 2, 3, 4]
+    finally:
+        p.close()
+
+
+def test_bind_failure_names_endpoint(ctx, pub):
+    with pytest.raises(StreamError, match=re.escape(pub.last_endpoint)):
+        Publisher(pub.last_endpoint, context=ctx)
+
+
+def test_stalled_subscriber_never_slows_publishing(ctx):
+    """A subscriber that stops reading loses messages (and counts them from seq); the
+    publisher never blocks and a reading subscriber loses nothing."""
+    p = Publisher(ANY, hwm=1000, meta=META, context=ctx)
+    stalled = Subscriber(p.last_endpoint, rcvhwm=10, context=ctx)
+    active = Subscriber(p.last_endpoint, context=ctx)
+    try:
+        assert pump(p, lambda: stalled.meta is not None and active.meta is not None,
+                    subs=[stalled, active])
+        stalled.meta = None
+        batch, batches = 500, 100
+        r = rows(batch)
+        for k in range(batches):      # each batch is below the HWM; the active side drains it
+            seq0 = k * batch
+            p.send_many(messages.POSE, messages.pack_poses(seq0, np.zeros(batch), 0, r))
+            while active.last_seq != seq0 + batch - 1:
+                assert active.recv(timeout=2.0) is not None, "the active subscriber starved"
+        n = batch * batches
+        assert active.received == n and active.lost == 0
+        got = [m["seq"] for m in stalled.poses(timeout=0.3)]
+        assert 0 < len(got) < n
+        assert got == sorted(got)
+        assert stalled.lost == got[-1] - got[0] + 1 - len(got) > 0
+    finally:
+        stalled.close()
+        active.close()
+        p.close()
+
+
+def test_client_counts_drops_and_restarts(ctx, pub):
+    with Subscriber(pub.last_endpoint, context=ctx) as sub:
+        assert pump(pub, lambda: sub.meta is not None, subs=[sub])
+        for seq0, n in ((100, 50), (160, 40), (0, 10)):   # 10 lost, then a restarted daemon
+            pub.send_many(messages.POSE, messages.pack_poses(seq0, np.zeros(n), 0, rows(n)))
+        arrays = list(sub.poses(timeout=0.5, as_array=True))
+        assert len(arrays) == 100 and arrays[0].shape == (pose.WIDTH,)
+        assert sub.received == 100 and sub.lost == 10 and sub.restarts == 1
+
+
+# --- control -------------------------------------------------------------------------------
+
+class Served:
+    """A ControlServer polled by a thread until stopped; records the commands it ran."""
+
+    def __init__(self, ctx):
+        self.calls = []
+        self.server = control.ControlServer(ANY, self.handle, context=ctx)
+        self.endpoint = self.server.last_endpoint
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self.loop, daemon=True)
+        self.thread.start()
+
+    def handle(self, cmd, **args):
+        self.calls.append((cmd, args))
+        if cmd == "load_calibration" and args["path"] == "missing.json":
+            raise ArmcapError("missing.json: cannot read")
+        if cmd == "marker" and args["label"] == "bug":
+            raise RuntimeError("boom")
+        return {"echo": cmd}
+
+    def loop(self):
+        while not self.stop.is_set():
+            if self.server.sock.poll(10):
+                self.server.poll()
+
+    def close(self):
+        self.stop.set()
+        self.thread.join(2)
+        self.server.close()
+
+
+@pytest.fixture
+def served(ctx):
+    s = Served(ctx)
+    yield s
+    s.close()
+
+
+def raw_request(ctx, endpoint, frames):
+    s = ctx.socket(zmq.REQ)
+    s.setsockopt(zmq.LINGER, 0)
+    s.connect(endpoint)
+    try:
+        s.send_multipart(frames)
+        assert s.poll(2000), "no reply"
+        return msgpack.unpackb(s.recv())
+    finally:
+        s.close()
+
+
+def test_control_commands(ctx, served):
+    ep = served.endpoint
+    assert control.request(ep, "status", context=ctx) == {"ok": True, "echo": "status"}
+    control.request(ep, "load_calibration", path="cal.json", context=ctx)
+    control.request(ep, "record_start", file="x.armcap", context=ctx)
+    control.request(ep, "marker", label="throw 1", context=ctx)
+    assert served.calls[1:] == [("load_calibration", {"path": "cal.json"}),
+                                ("record_start", {"file": "x.armcap"}),
+                                ("marker", {"label": "throw 1"})]
+
+
+@pytest.mark.parametrize("frames, match", [
+    ([b"\xc1not msgpack"], "not a msgpack"),
+    ([msgpack.packb([1, 2])], "expected a msgpack map"),
+    ([msgpack.packb({"command": "status"})], "without a \"cmd\""),
+    ([msgpack.packb({"cmd": "launch"})], "unknown command 'launch'"),
+    ([msgpack.packb({"cmd": "load_calibration"})], "needs 'path'"),
+    ([msgpack.packb({"cmd": "marker", "label": 3})], "needs 'label'"),
+    ([msgpack.packb({"cmd": "tare", "now": True})], "unknown argument"),
+    ([msgpack.packb({"cmd": "status"}), b"x"], "one frame"),
+])
+def test_malformed_request_gets_error_reply(ctx, served, frames, match):
+    reply = raw_request(ctx, served.endpoint, frames)
+    assert reply["ok"] is False and match in reply["error"]
+    assert served.calls == []
+    assert control.request(served.endpoint, "status", context=ctx)["ok"]   # still serving
+
+
+def test_handler_errors_are_replies(ctx, served):
+    with pytest.raises(control.ControlError, match="missing.json: cannot read"):
+        control.request(served.endpoint, "load_calibration", path="missing.json", context=ctx)
+    with pytest.raises(control.ControlError, match="internal error: RuntimeError: boom"):
+        control.request(served.endpoint, "marker", label="bug", context=ctx)
+    assert control.request(served.endpoint, "status", context=ctx)["ok"]
+
+
+def test_request_times_out_without_daemon(ctx):
+    s = ctx.socket(zmq.REP)          # bound, never answers
+    s.setsockopt(zmq.LINGER, 0)
+    port = s.bind_to_random_port("tcp://127.0.0.1")
+    try:
+        with pytest.raises(control.ControlError, match="no reply from the daemon"):
+            control.request(f"tcp://127.0.0.1:{port}", "status", timeout=0.2, context=ctx)
+    finally:
+        s.close()
