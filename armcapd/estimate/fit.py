@@ -1,0 +1,299 @@
+"""The paper's calibration procedures, as fits over whole windows of fused SI data.
+
+Inputs are (n, 3) arrays in one sensor's frame (its low-range gyroscope's axes): gyro rad/s,
+acc (specific force) m/s^2; ``rate_hz`` the sample rate. Results are in the same frames.
+
+- :func:`fit_pivot`: the sensor's gyro gain and accelerometer gain and bias from motions about
+  a fixed pivot (the shoulder with the elbow locked, the elbow with the upper arm still) and
+  stills: ``f = dw/dt x r + w x (w x r) + g0 u`` with ``u`` (up, in the sensor frame)
+  following from integrating the corrected gyro; the accelerometer onto the gyro's axes.
+- :func:`fit_e12`: E12 over SO(3) (Kabsch), ``w1 = E12 w2``, with residual and excitation.
+- :func:`fit_elbow_axis`: e2 as the principal axis of the forearm's rate relative to the upper
+  arm, sign by the first movement (flexion), e1 = E12 e2.
+- :func:`fit_link`: L = -g/|g| over the hanging still (17, 18).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numba import njit
+
+from armcapd.errors import ArmcapError
+from armcapd.units import DEG, G
+
+from .windows import _moving_mean
+
+#: E12 is refused when the second-strongest rotation direction has less rms rate than this
+#: (deg/s) or than this fraction of the strongest.
+MIN_EXCITATION_DPS = 5.0
+MIN_EXCITATION_RATIO = 0.1
+#: samples slower than this (deg/s) are left out of the E12 and elbow-axis fits.
+MIN_RATE_DPS = 5.0
+
+
+class CalibrationError(ArmcapError):
+    """A calibration window that cannot give its estimate (names the window and why)."""
+
+
+# --- rotations ---------------------------------------------------------------------------
+
+@njit(cache=True, nogil=True)
+def integrate_rotation(w, dt):
+    """R[k] (n, 3, 3): the sensor's attitude at sample k relative to sample 0, from rates
+    w (n, 3) rad/s in the sensor frame, each held over dt s (exact exponential map)."""
+    n = w.shape[0]
+    R = np.empty((n, 3, 3))
+    C = np.eye(3)
+    D = np.empty((3, 3))
+    N = np.empty((3, 3))
+    for k in range(n):
+        R[k] = C
+        x, y, z = w[k, 0] * dt, w[k, 1] * dt, w[k, 2] * dt
+        th2 = x * x + y * y + z * z
+        if th2 < 1e-12:
+            a, b = 1.0 - th2 / 6.0, 0.5 - th2 / 24.0
+        else:
+            th = np.sqrt(th2)
+            a, b = np.sin(th) / th, (1.0 - np.cos(th)) / th2
+        # D = I + a K + b K^2, K = [w dt]x; K^2 = v v^T - th2 I
+        v = (x, y, z)
+        for i in range(3):
+            for j in range(3):
+                D[i, j] = b * v[i] * v[j] + ((1.0 - b * th2) if i == j else 0.0)
+        D[0, 1] -= a * z
+        D[1, 0] += a * z
+        D[0, 2] += a * y
+        D[2, 0] -= a * y
+        D[1, 2] -= a * x
+        D[2, 1] += a * x
+        for i in range(3):
+            for j in range(3):
+                N[i, j] = C[i, 0] * D[0, j] + C[i, 1] * D[1, j] + C[i, 2] * D[2, j]
+        # keep C orthonormal: Gram-Schmidt on its columns
+        for j in range(3):
+            for m in range(j):
+                d = N[0, j] * N[0, m] + N[1, j] * N[1, m] + N[2, j] * N[2, m]
+                for i in range(3):
+                    N[i, j] -= d * N[i, m]
+            s = np.sqrt(N[0, j] ** 2 + N[1, j] ** 2 + N[2, j] ** 2)
+            for i in range(3):
+                N[i, j] /= s
+        C[:, :] = N
+    return R
+
+
+def angle_deg(a, b) -> float:
+    """Angle between two vectors, deg."""
+    c = np.dot(a, b) / (np.linalg.norm(a) * np.linalg.norm(b))
+    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+
+
+def rotation_angle_deg(R) -> float:
+    """Angle of a rotation matrix, deg."""
+    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
+
+
+def _unit(v):
+    return v / np.linalg.norm(v)
+
+
+# --- sensor errors from motions about a fixed pivot ---------------------------------------
+
+@dataclass
+class PivotFit:
+    """One sensor's corrections, ``w = gyro_gain @ (w_m - gyro_bias)`` and
+    ``f = acc_gain @ (a_m - acc_bias)`` (SI), and the fit's figures."""
+
+    gyro_gain: np.ndarray
+    gyro_bias: np.ndarray
+    acc_gain: np.ndarray
+    acc_bias: np.ndarray
+    quality: dict = field(default_factory=dict)
+
+
+def _sym(p):
+    return np.array([[p[0], p[3], p[4]], [p[3], p[1], p[5]], [p[4], p[5], p[2]]])
+
+
+class _PivotProblem:
+    """Residuals of the pivot model over decimated samples; parameters
+    [gyro gain sym (6), acc gain (9), acc bias (3), then per segment lever r (3), up u0 (3)]."""
+
+    def __init__(self, gyro, acc, rate_hz, bias, segments, stills, smooth_s, step):
+        self.dt = 1.0 / rate_hz
+        self.width = max(int(round(smooth_s * rate_hz)), 1)
+        self.seg = []
+        for sl in segments:
+            wm = gyro[sl] - bias
+            idx = np.arange(self.width, len(wm) - self.width, step)
+            self.seg.append((wm, _moving_mean(acc[sl], self.width)[idx], idx))
+        self.stills = [(acc[sl].mean(axis=0), np.sqrt((sl.stop - sl.start) / step)) for sl in stills]
+        self._cache = (None, None)
+
+    def _rotations(self, Gc):
+        key = Gc.tobytes()
+        if self._cache[0] != key:
+            self._cache = (key, [integrate_rotation(np.ascontiguousarray(wm @ Gc.T), self.dt)
+                                 for wm, _, _ in self.seg])
+        return self._cache[1]
+
+    def unpack(self, p):
+        Gc = np.eye(3) + _sym(p[0:6])
+        A = np.eye(3) + p[6:15].reshape(3, 3)
+        b = p[15:18]
+        return Gc, A, b
+
+    def residual(self, p):
+        Gc, A, b = self.unpack(p)
+        Rs = self._rotations(Gc)
+        out = []
+        for j, ((wm, am, idx), R) in enumerate(zip(self.seg, Rs)):
+            r = p[18 + 6 * j: 21 + 6 * j]
+            u0 = _unit(p[21 + 6 * j: 24 + 6 * j])
+            w = wm @ Gc.T
+            al = np.gradient(w, self.dt, axis=0)
+            model = (np.cross(al, r) + np.cross(w, np.cross(w, r))
+                     + G * np.einsum("kji,j->ki", R, u0))
+            # model and measurement smoothed alike (the rate's derivative is noisy)
+            out.append(((am - b) @ A.T - _moving_mean(model, self.width)[idx]).ravel())
+        for mean, wgt in self.stills:
+            out.append([wgt * (np.linalg.norm(A @ (mean - b)) - G)])
+        return np.concatenate(out)
+
+    def start(self):
+        p = np.zeros(18 + 6 * len(self.seg))
+        for j, (_, am, _) in enumerate(self.seg):
+            p[21 + 6 * j: 24 + 6 * j] = _unit(am[0])
+        return p
+
+
+def _levenberg_marquardt(fun, p, iters=40, tol=1e-10):
+    """Minimise |fun(p)|^2 (numeric Jacobian); returns p and the final residual vector."""
+    r = fun(p)
+    cost = r @ r
+    lam = 1e-3
+    for _ in range(iters):
+        J = np.empty((len(r), len(p)))
+        for i in range(len(p)):
+            h = 1e-6 * max(1.0, abs(p[i]))
+            q = p.copy()
+            q[i] += h
+            J[:, i] = (fun(q) - r) / h
+        JtJ, Jtr = J.T @ J, J.T @ r
+        improved = False
+        while lam < 1e8:
+            step = np.linalg.solve(JtJ + lam * np.diag(np.diag(JtJ) + 1e-12), -Jtr)
+            rn = fun(p + step)
+            cn = rn @ rn
+            if cn < cost:
+                done = cost - cn < tol * cost
+                p, r, cost, lam, improved = p + step, rn, cn, max(lam / 10, 1e-9), True
+                break
+            lam *= 10
+        if not improved or done:
+            break
+    return p, r
+
+
+def fit_pivot(gyro, acc, rate_hz, segments, stills, smooth_s=0.05, step=10) -> PivotFit:
+    """One sensor's gyro gain (symmetric: scale and cross-axis; its rotation is the frame's
+    definition), accelerometer gain (3x3, onto the gyro's axes) and bias, gyro bias.
+
+    gyro, acc (n, 3) fused SI in the sensor frame; ``segments``: slices over which the sensor
+    turns about a fixed pivot (each with its own lever and starting tilt); ``stills``: slices
+    where it is still (gyro bias, and |f| = g there).
+    """
+    bias = np.mean(np.concatenate([gyro[sl] for sl in stills]), axis=0)
+    prob = _PivotProblem(gyro, acc, rate_hz, bias, segments, stills, smooth_s, step)
+    p, r = _levenberg_marquardt(prob.residual, prob.start())
+    Gc, A, b = prob.unpack(p)
+    nseg = sum(len(s[2]) for s in prob.seg) * 3
+    q = {
+        "residual_ms2": float(np.sqrt(np.mean(r[:nseg] ** 2))) if nseg else None,
+        "still_g_error_ms2": [float(x / w) for x, (_, w) in zip(r[nseg:], prob.stills)],
+        "levers_m": [p[18 + 6 * j: 21 + 6 * j].tolist() for j in range(len(segments))],
+        "gyro_scale": np.linalg.eigvalsh(Gc).tolist(),
+        "acc_axes_rotation_deg": rotation_angle_deg(_polar(A)),
+        "segments": len(segments), "stills": len(stills),
+    }
+    return PivotFit(Gc, bias, A, b, q)
+
+
+def _polar(A):
+    u, _, vt = np.linalg.svd(A)
+    return u @ vt
+
+
+# --- E12, the elbow axis, the links ------------------------------------------------------
+
+def fit_e12(w1, w2, what="locked-elbow window"):
+    """E12 (w1 = E12 w2) over SO(3) from rates (n, 3) rad/s of both sensors turning together.
+
+    Returns E12 and its quality: residual (rms |w1 - E12 w2|, deg/s), excitation (rms rate
+    along the three principal directions, deg/s). Raises CalibrationError when the motion
+    excites fewer than two axes.
+    """
+    fast = np.linalg.norm(w2, axis=1) > MIN_RATE_DPS * DEG
+    w1, w2 = w1[fast], w2[fast]
+    if len(w2) < 10:
+        raise CalibrationError(f"{what}: the arm hardly turns (fewer than 10 samples above "
+                               f"{MIN_RATE_DPS:g} deg/s): rotate the arm about the shoulder")
+    exc = np.linalg.svd(w2, compute_uv=False) / np.sqrt(len(w2)) / DEG
+    if exc[1] < MIN_EXCITATION_DPS or exc[1] < MIN_EXCITATION_RATIO * exc[0]:
+        raise CalibrationError(
+            f"{what}: the rotation excites fewer than two axes (rms rate along its principal "
+            f"directions {exc[0]:.1f}, {exc[1]:.1f}, {exc[2]:.1f} deg/s; the second must be at "
+            f"least {MIN_EXCITATION_DPS:g} deg/s and {MIN_EXCITATION_RATIO:.0%} of the first), "
+            f"so E12 is undetermined: turn the arm about the shoulder in two directions")
+    u, _, vt = np.linalg.svd(w1.T @ w2)
+    E12 = u @ np.diag([1.0, 1.0, np.linalg.det(u @ vt)]) @ vt
+    res = np.sqrt(np.mean(np.sum((w1 - w2 @ E12.T) ** 2, axis=1))) / DEG
+    return E12, {"residual_dps": float(res), "excitation_dps": exc.tolist(), "samples": int(len(w2))}
+
+
+def fit_elbow_axis(w1, w2, E12, rate_hz, what="elbow-flexion window"):
+    """e1, e2 (unit, in each sensor's frame) from rates (n, 3) rad/s over a flexion.
+
+    The principal axis of the forearm's rate relative to the upper arm (in sensor 2's frame),
+    signed so that the first movement (flexion) is a positive rotation about it.
+    Quality: axis spread (deg, atan of the second over the first singular value), excursion
+    (deg, the range of the flexion angle), samples.
+    """
+    rel = w2 - w1 @ E12          # E12^T w1, row-wise
+    fast = np.linalg.norm(rel, axis=1) > MIN_RATE_DPS * DEG
+    if fast.sum() < 10:
+        raise CalibrationError(f"{what}: the elbow hardly moves (fewer than 10 samples above "
+                               f"{MIN_RATE_DPS:g} deg/s): flex and extend the elbow")
+    _, s, vt = np.linalg.svd(rel[fast], full_matrices=False)
+    e2 = vt[0]
+    theta = np.cumsum(rel @ e2) / rate_hz
+    big = np.abs(theta) > 0.5 * np.abs(theta).max()
+    if theta[np.argmax(big)] < 0:
+        e2, theta = -e2, -theta
+    e1 = E12 @ e2
+    q = {"spread_deg": float(np.degrees(np.arctan2(s[1], s[0]))),
+         "excursion_deg": float(np.degrees(theta.max() - theta.min())),
+         "samples": int(fast.sum())}
+    return e1, e2, q
+
+
+def fit_link(acc, gyro):
+    """L = -mean(f)/|mean(f)| over the hanging still (acc, gyro (n, 3) SI, corrected).
+
+    Quality: stillness (rms |w| deg/s, rms deviation of f from its mean, m/s^2), |g| seen (m/s^2).
+    """
+    m = acc.mean(axis=0)
+    q = {"stillness_dps": float(np.sqrt(np.mean(np.sum(gyro ** 2, axis=1))) / DEG),
+         "acc_rms_ms2": float(np.sqrt(np.mean(np.sum((acc - m) ** 2, axis=1)))),
+         "g_ms2": float(np.linalg.norm(m)), "samples": int(len(acc))}
+    return -_unit(m), q
+
+
+def mount_angle_deg(L, e) -> float:
+    """The angle (deg) of the rotation from the sensor's axes to the link frame
+    [L, e_perp, L x e_perp] (e's sign taken to make it the smaller): 0 for a sensor whose
+    x axis lies along the link and y along the elbow axis; 20 on the paper's rig."""
+    ep = _unit(e - np.dot(e, L) * L)
+    return min(rotation_angle_deg(np.column_stack([L, s * ep, np.cross(L, s * ep)])) for s in (1, -1))
