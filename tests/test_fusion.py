@@ -1,0 +1,319 @@
+"""Fusion against ground truth: counts made here from known physical signals through the
+config's nominal converter (the exact inverse, then quantisation), and the simulator's truth."""
+
+import json
+import tomllib
+
+import numpy as np
+import pytest
+
+from armcapd import config as C
+from armcapd import flags as F
+from armcapd.errors import ConfigError, DataError
+from armcapd.fusion import SAT_FRAC, Corrections, Fusion, Matching
+from armcapd.units import DEG, G
+
+SI = {"acc": G, "gyro": DEG}
+PARTS = ("acc_low", "acc_high", "gyro_low", "gyro_high")
+
+
+def make_config(edit=None):
+    data = tomllib.loads(C.default_path().read_text())
+    if edit:
+        edit(data)
+    return C.from_dict(data)
+
+
+CFG = make_config()
+
+
+def lsb(cfg, part, s=0):
+    """One count, in the part's unit (g or deg/s), per axis."""
+    v0, v1 = cfg.adc["volts"]
+    return (v1 - v0) / ((1 << cfg.adc["bits"]) - 1) / cfg.sensors[C.SENSORS[s]].parts[part].v_per_unit
+
+
+def encode(cfg, values, n=None):
+    """Counts (n, channels) from physical values {part: (n, 2, 3) in g or deg/s, each part in
+    its own axes}: clipped at the part's range, then the nominal converter, rounded, clipped to
+    the ADC's rails. Parts left out read zero."""
+    n = n or len(next(iter(values.values())))
+    v0, v1 = cfg.adc["volts"]
+    cmax = (1 << cfg.adc["bits"]) - 1
+    counts = np.zeros((n, cfg.n_channels), dtype=np.uint16)
+    for si, s in enumerate(C.SENSORS):
+        for p in PARTS:
+            part = cfg.sensors[s].parts[p]
+            x = values.get(p, np.zeros((n, 2, 3)))[:, si]
+            volts = part.zero_v + np.clip(x, -part.range, part.range) * part.v_per_unit
+            counts[:, part.channels] = np.clip(np.round((volts - v0) / (v1 - v0) * cmax), 0, cmax)
+    return counts
+
+
+def both(x):
+    """The same (n, 3) signal on both sensors: (n, 2, 3)."""
+    return np.repeat(x[:, None, :], 2, axis=1)
+
+
+def rotation(axis, deg):
+    axis = np.asarray(axis, float) / np.linalg.norm(axis)
+    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    t = np.radians(deg)
+    return np.eye(3) + np.sin(t) * K + (1 - np.cos(t)) * K @ K
+
+
+# --- conversion -------------------------------------------------------------------------
+
+def test_parts_invert_the_nominal_converter_per_axis():
+    def per_axis(d):
+        d["sensors"]["forearm"]["gyro_low"]["zero_v"] = [1.30, 1.35, 1.40]
+        d["sensors"]["forearm"]["gyro_low"]["v_per_unit"] = [0.0006, 0.00067, 0.0008]
+        d["adc"]["volts"] = [-5.0, 5.0]
+    cfg = make_config(per_axis)
+    rng = np.random.default_rng(1)
+    truth = {p: rng.uniform(-0.9, 0.9, (500, 2, 3)) * cfg.sensors["upper_arm"].parts[p].range
+             for p in PARTS}
+    parts = Fusion(cfg).parts(encode(cfg, truth))
+    for p in PARTS:
+        k = p.split("_")[0]
+        for si, s in enumerate(C.SENSORS):
+            err = np.abs(parts[p][:, si] / SI[k] - truth[p][:, si])
+            assert np.all(err <= 0.5 * lsb(cfg, p, si) * 1.001), (p, s)
+
+
+def test_volts_formula_at_the_rails():
+    counts = np.zeros((2, CFG.n_channels), dtype=np.uint16)
+    counts[1] = 65535
+    parts = Fusion(CFG).parts(counts)
+    g = CFG.sensors["forearm"].parts["gyro_high"]
+    assert np.allclose(parts["gyro_high"][0, 1], (0.0 - g.zero_v) / g.v_per_unit * DEG)
+    assert np.allclose(parts["gyro_high"][1, 1], (5.0 - g.zero_v) / g.v_per_unit * DEG)
+
+
+def test_low_range_motion_is_the_low_part_in_si():
+    rng = np.random.default_rng(2)
+    n = 2000
+    acc = rng.uniform(-3.5, 3.5, (n, 2, 3))          # inside (margin - blend) * 5 g
+    gyro = rng.uniform(-220, 220, (n, 2, 3))         # inside 0.75 * 300 deg/s
+    out = Fusion(CFG).convert(encode(CFG, {"acc_low": acc, "acc_high": acc + 7.0,
+                                           "gyro_low": gyro, "gyro_high": gyro + 40.0}))
+    assert np.all(np.abs(out.acc / G - acc) <= 0.5 * lsb(CFG, "acc_low") * 1.001)
+    assert np.all(np.abs(out.gyro / DEG - gyro) <= 0.5 * lsb(CFG, "gyro_low") * 1.001)
+    assert not out.flags.any()
+
+
+# --- blending, saturation, flags --------------------------------------------------------
+
+def test_blend_band_weights_and_no_step_at_the_switch():
+    fu = Fusion(CFG)
+    r = 300.0
+    truth = np.linspace(-2 * r, 2 * r, 120001)        # 0.01 deg/s per sample
+    d = 5.0                                            # the high part reads 5 deg/s high
+    z = np.zeros((len(truth), 3))
+    lo, hi = z.copy(), z.copy()
+    lo[:, 0] = truth
+    hi[:, 0] = truth + d
+    out = fu.convert(encode(CFG, {"gyro_low": both(lo), "gyro_high": both(hi)}))
+    a_lo, a_hi = fu.lo_frac * r, fu.hi_frac * r
+    w = np.clip((a_hi - np.abs(truth)) / (a_hi - a_lo), 0.0, 1.0)
+    expect = truth + (1 - w) * d
+    tol = 0.5 * max(lsb(CFG, "gyro_low")[0], lsb(CFG, "gyro_high")[0]) + d / (a_hi - a_lo) * 0.1
+    for s in range(2):
+        assert np.max(np.abs(out.gyro[:, s, 0] / DEG - expect)) < tol
+        jump = np.max(np.abs(np.diff(out.gyro[:, s, 0] / DEG)))
+        assert jump < 0.5, f"a step of {jump} deg/s at the switch (the parts differ by {d})"
+    # the low bit exactly where the high part contributes
+    used = np.abs(truth) > a_lo + 0.2
+    inside = np.abs(truth) < a_lo - 0.2
+    assert np.all(out.flags[used] & F.GYRO_LOW_SAT)
+    assert not np.any(out.flags[inside])
+    assert not np.any(out.flags & (F.ACC_LOW_SAT | F.ACC_HIGH_SAT | F.GYRO_HIGH_SAT))
+
+
+def test_saturated_low_part_hands_over_to_high_part_and_high_saturation_flags():
+    n = 4000
+    t = np.linspace(0, 1, n)
+    gyro = np.zeros((n, 2, 3))
+    acc = np.zeros((n, 2, 3))
+    gyro[:, 1, 2] = 5000 * np.sin(2 * np.pi * t)      # forearm z past both gyro ranges
+    acc[:, 1, 1] = 150 * np.sin(2 * np.pi * t)        # forearm y past both acc ranges
+    acc[:, 0, 2] = 1.0                                # upper arm at rest, 1 g
+    out = Fusion(CFG).convert(encode(CFG, {"acc_low": acc, "acc_high": acc,
+                                           "gyro_low": gyro, "gyro_high": gyro}))
+    tg, ta = np.abs(gyro[:, 1, 2]), np.abs(acc[:, 1, 1])
+    valid = tg < 0.9 * SAT_FRAC * 4000
+    err = np.abs(out.gyro[valid, 1, 2] / DEG - gyro[valid, 1, 2])
+    assert err.max() <= 0.5 * lsb(CFG, "gyro_high", 1)[2] * 1.001
+    valid_a = ta < 0.9 * SAT_FRAC * 120
+    assert np.abs(out.acc[valid_a, 1, 1] / G - acc[valid_a, 1, 1]).max() <= 0.5 * lsb(CFG, "acc_high", 1)[1] * 1.001
+    f1 = out.flags[:, 1]
+    sel = np.abs(tg - 225) > 0.5
+    assert np.array_equal(((f1 & F.GYRO_LOW_SAT) > 0)[sel], (tg > 225)[sel])
+    sel = np.abs(tg - SAT_FRAC * 4000) > 1
+    assert np.array_equal(((f1 & F.GYRO_HIGH_SAT) > 0)[sel], (tg >= SAT_FRAC * 4000)[sel])
+    sel = np.abs(ta - SAT_FRAC * 120) > 0.05
+    assert np.array_equal(((f1 & F.ACC_HIGH_SAT) > 0)[sel], (ta >= SAT_FRAC * 120)[sel])
+    assert not out.flags[:, 0].any()                  # the upper arm is untouched
+
+
+def test_low_channel_on_an_adc_rail_inside_its_range_uses_the_high_part():
+    def narrow(d):                                     # acc_low's rail at -1.5/0.5 = -3 g
+        d["sensors"]["upper_arm"]["acc_low"]["v_per_unit"] = 0.5
+    cfg = make_config(narrow)
+    acc = np.zeros((3, 2, 3))
+    acc[:, 0, 0] = [-2.0, -3.2, -4.0]                 # inside 0.75 * 5 g, but past the rail
+    out = Fusion(cfg).convert(encode(cfg, {"acc_low": acc, "acc_high": acc}))
+    assert np.abs(out.acc[1:, 0, 0] / G - acc[1:, 0, 0]).max() < 0.5 * lsb(cfg, "acc_high")[0] * 1.001
+    assert np.array_equal(out.flags[:, 0] & F.ACC_LOW_SAT, [0, F.ACC_LOW_SAT, F.ACC_LOW_SAT])
+
+
+# --- matching ---------------------------------------------------------------------------
+
+def _matching_rig(kind, axes=3, seed=0):
+    """Truth in the low part's axes, high = A @ truth + c + noise; a still, a slow motion
+    inside the low range (all axes, or only x), then a fast one far past it."""
+    rng = np.random.default_rng(seed)
+    r_lo = CFG.sensors["upper_arm"].parts[f"{kind}_low"].range
+    r_hi = CFG.sensors["upper_arm"].parts[f"{kind}_high"].range
+    n_still, n_slow, n_fast = 1500, 20000, 5000
+    t = np.arange(n_slow) / 1000.0
+    slow = np.column_stack([np.sin(2 * np.pi * f * t + ph) for f, ph in ((0.7, 0), (1.1, 1), (1.7, 2))])
+    slow *= 0.2 * r_lo
+    if axes == 1:
+        slow[:, 1:] = 0
+    tf = np.arange(n_fast) / 1000.0
+    fast = np.column_stack([np.sin(2 * np.pi * f * tf + ph) for f, ph in ((1.3, 0), (0.9, 2), (2.1, 4))])
+    fast *= 0.5 * r_hi
+    rest = np.zeros(3) if kind == "gyro" else np.array([0.0, 0.0, 1.0])
+    truth = np.vstack([np.tile(rest, (n_still, 1)), slow + rest, fast])
+    A = np.diag([1.01, 0.985, 1.02]) @ rotation([1, 2, 3], 1.5)
+    A[0, 1] += 0.004                                   # and a little non-orthogonality
+    c = np.array([3.0, -2.0, 1.0]) * (1.0 if kind == "gyro" else 0.02)
+    sig_lo, sig_hi = (0.1, 0.5) if kind == "gyro" else (0.002, 0.03)
+    low = truth + rng.normal(0, sig_lo, truth.shape)
+    high = truth @ A.T + c + rng.normal(0, sig_hi, truth.shape)
+    vals = {f"{kind}_low": both(low), f"{kind}_high": both(high)}
+    other = "acc" if kind == "gyro" else "gyro"
+    if other == "acc":
+        vals["acc_low"] = vals["acc_high"] = both(np.tile([0, 0, 1.0], (len(truth), 1)))
+    still = np.zeros(len(truth), bool)
+    still[:n_still] = True
+    return encode(CFG, vals), truth, A, c, still, slice(n_still + n_slow, None), sig_hi / np.sqrt(n_still)
+
+
+@pytest.mark.parametrize("kind", ["gyro", "acc"])
+def test_matching_recovers_a_known_misalignment_and_offset(kind):
+    counts, truth, A, c, still, fast, b_sigma = _matching_rig(kind)
+    m = Matching.fit(CFG, counts, still_mask=still)
+    ki = 0 if kind == "acc" else 1
+    M_true = np.linalg.inv(A)
+    b_true = -M_true @ c * SI[kind]
+    q = m.quality["upper_arm"][kind]
+    assert q["gain_fitted"] and q["offset_from"] == "still" and q["samples"] > 10000
+    assert q["gain_se"] < 1e-3
+    r_hi = CFG.sensors["upper_arm"].parts[f"{kind}_high"].range
+    for s in range(2):
+        assert np.abs(m.M[s, ki] - M_true).max() < 5 * q["gain_se"]
+        # the offset, seen at the still operating point, within the noise of the still's mean
+        err_b = (m.b[s, ki] - b_true) + (m.M[s, ki] - M_true) @ (A @ truth[0] + c) * SI[kind]
+        assert np.abs(err_b).max() < 5 * b_sigma * SI[kind]
+    err_id = np.abs(getattr(Fusion(CFG).convert(counts), kind)[fast] / SI[kind] - both(truth[fast]))
+    err_m = np.abs(getattr(Fusion(CFG, matching=m).convert(counts), kind)[fast] / SI[kind] - both(truth[fast]))
+    # 1.5 deg and 2 % off is ~3 % of a signal at half the range unmatched; matched, noise remains
+    assert err_id.max() > 0.015 * r_hi
+    assert np.sqrt(np.mean(err_m ** 2)) < 5e-4 * r_hi
+    assert err_m.max() < 2e-3 * r_hi
+
+
+def test_matching_refuses_the_gain_without_excitation_and_still_matches_the_offset():
+    counts, truth, A, c, still, fast, b_sigma = _matching_rig("gyro", axes=1)
+    m = Matching.fit(CFG, counts, still_mask=still)
+    q = m.quality["forearm"]["gyro"]
+    assert not q["gain_fitted"] and "excitation" in q["reason"]
+    assert np.array_equal(m.M[1, 1], np.eye(3))
+    assert np.abs(m.b[1, 1] - (-c * DEG)).max() < 0.1 * DEG       # low - high in the still
+
+
+def test_matching_finds_the_stills_itself():
+    counts, truth, A, c, still, fast, b_sigma = _matching_rig("gyro")
+    m = Matching.fit(CFG, counts)
+    q = m.quality["upper_arm"]["gyro"]
+    assert 1000 <= q["still_samples"] <= 1600 and q["offset_from"] == "still"
+    assert np.abs(m.b[0, 1] + np.linalg.inv(A) @ c * DEG).max() < 5 * b_sigma * DEG
+
+
+def test_match_false_in_the_config_ignores_the_matching():
+    counts, *_ = _matching_rig("gyro")
+    m = Matching(b=np.full((2, 2, 3), 1.0))
+    cfg = make_config(lambda d: d.setdefault("fusion", {}).update(match=False))
+    assert np.array_equal(Fusion(cfg, matching=m).convert(counts).gyro, Fusion(CFG).convert(counts).gyro)
+
+
+# --- corrections, serialisation ---------------------------------------------------------
+
+def test_corrections_apply_gain_after_bias_per_sensor():
+    rng = np.random.default_rng(3)
+    gyro = rng.uniform(-200, 200, (300, 2, 3))
+    acc = rng.uniform(-3, 3, (300, 2, 3))
+    gain = np.tile(np.eye(3), (2, 2, 1, 1))
+    gain[1, 1] = rotation([0, 0, 1], 10) * 1.05        # forearm gyro
+    gain[0, 0] = rotation([1, 0, 0], -4)               # upper-arm acc onto the gyro's axes
+    bias = np.zeros((2, 2, 3))
+    bias[1, 1] = [0.01, -0.02, 0.03]
+    bias[0, 0] = [0.1, 0.2, -0.3]
+    out = Fusion(CFG, corrections=Corrections(gain, bias)).convert(
+        encode(CFG, {"acc_low": acc, "acc_high": acc, "gyro_low": gyro, "gyro_high": gyro}))
+    want_g = (gyro[:, 1] * DEG - bias[1, 1]) @ gain[1, 1].T
+    want_a = (acc[:, 0] * G - bias[0, 0]) @ gain[0, 0].T
+    assert np.abs(out.gyro[:, 1] - want_g).max() < 0.6 * lsb(CFG, "gyro_low").max() * DEG * 1.05
+    assert np.abs(out.acc[:, 0] - want_a).max() < 0.6 * lsb(CFG, "acc_low").max() * G
+    assert np.abs(out.gyro[:, 0] / DEG - gyro[:, 0]).max() <= 0.5 * lsb(CFG, "gyro_low").max() * 1.001
+
+
+def test_matching_and_corrections_round_trip_through_json():
+    counts, *_ = _matching_rig("gyro")
+    m = Matching.fit(CFG, counts)
+    m2 = Matching.from_dict(json.loads(json.dumps(m.to_dict())))
+    assert np.array_equal(m.M, m2.M) and np.array_equal(m.b, m2.b) and m2.quality == m.quality
+    cor = Corrections(np.random.default_rng(4).normal(size=(2, 2, 3, 3)), np.ones((2, 2, 3)))
+    cor2 = Corrections.from_dict(json.loads(json.dumps(cor.to_dict())))
+    assert np.array_equal(cor.gain, cor2.gain) and np.array_equal(cor.bias, cor2.bias)
+    ident = Matching.from_dict(Matching().to_dict())
+    assert np.array_equal(ident.M, np.tile(np.eye(3), (2, 2, 1, 1))) and not ident.b.any()
+
+
+def test_bad_dicts_name_their_key():
+    d = Corrections().to_dict()
+    d["forearm"]["gyro_gain"] = [[1, 0], [0, 1]]
+    with pytest.raises(DataError, match=r"CAL.json: corrections.forearm.gyro_gain"):
+        Corrections.from_dict(d, source="CAL.json")
+    d = Matching().to_dict()
+    del d["upper_arm"]["acc"]["b"]
+    with pytest.raises(DataError, match=r"matching.upper_arm.acc.b: missing"):
+        Matching.from_dict(d)
+
+
+def test_bad_counts_and_fusion_settings_are_clear_errors():
+    fu = Fusion(CFG)
+    with pytest.raises(DataError, match="channels"):
+        fu.convert(np.zeros((4, 20), dtype=np.uint16))
+    with pytest.raises(DataError, match="integers"):
+        fu.convert(np.zeros((4, 32)))
+    with pytest.raises(DataError, match="integers"):
+        fu.convert(np.full((4, 32), 70000))
+    with pytest.raises(ConfigError, match="fusion.blend"):
+        Fusion(make_config(lambda d: d.setdefault("fusion", {}).update(margin=0.3, blend=0.4)))
+
+
+def test_small_blocks_into_preallocated_arrays_match_truth():
+    rng = np.random.default_rng(5)
+    gyro = rng.uniform(-3000, 3000, (200, 2, 3))
+    counts = encode(CFG, {"gyro_low": gyro, "gyro_high": gyro})
+    fu = Fusion(CFG)
+    acc_o, gyro_o, fl_o = np.empty((10, 2, 3)), np.empty((10, 2, 3)), np.empty((10, 2), np.uint16)
+    whole = fu.convert(counts)
+    for i in range(0, 200, 10):
+        fu.convert_into(counts[i:i + 10], acc_o, gyro_o, fl_o)
+        assert np.array_equal(gyro_o, whole.gyro[i:i + 10]) and np.array_equal(fl_o, whole.flags[i:i + 10])
+    tol = 0.5 * lsb(CFG, "gyro_high").max() * 1.001 + 0.5 * lsb(CFG, "gyro_low").max()
+    assert np.abs(whole.gyro / DEG - gyro).max() < tol
