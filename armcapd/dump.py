@@ -129,13 +129,13 @@ def write(path, header, seq, counts, t=None) -> None:
         if len(seq):
             header["seq_first"] = int(seq[0])
         with NativeWriter(path, header) as w:
-            for a, b in _block_bounds(seq, CSV_BLOCK):
+            for a, b in block_bounds(seq, CSV_BLOCK):
                 w.write_block(int(seq[a]), 0, counts[a:b], None if t is None else t[a:b])
     else:
         _write_csv(path, header, seq, counts, t)
 
 
-def _block_bounds(seq, size):
+def block_bounds(seq, size):
     """(start, stop) index pairs of runs of consecutive seq, each at most ``size`` long."""
     breaks = np.flatnonzero(np.diff(seq) != 1) + 1
     edges = np.concatenate([[0], breaks, [len(seq)]])
@@ -377,7 +377,6 @@ def _write_csv(path, header, seq, counts, t):
     if t is None:
         t = canonical_t(dict(header, seq_first=int(seq[0]) if n else 0), seq)
     head = dict(header)
-    head.pop("start_mono_ns", None)
     if n:
         head["seq_first"] = int(seq[0])
         head["t0"] = float(t[0])

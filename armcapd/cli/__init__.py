@@ -19,6 +19,9 @@ from armcapd.errors import ArmcapError
 COMMANDS = [
     "armcapd.cli.config_cmd",
     "armcapd.cli.devices",
+    "armcapd.cli.evaluate",
+    "armcapd.cli.record",
+    "armcapd.cli.convert",
 ]
 
 

@@ -1,0 +1,32 @@
+"""``armcapd convert IN OUT``: native (.armcap) <-> CSV (.csv), told by extension; bit-exact
+(counts, seq, t and the header with its config, carried in CSV by a ``#`` comment)."""
+
+from pathlib import Path
+
+from armcapd import dump
+from armcapd.errors import ArmcapError
+
+
+def register(sub):
+    p = sub.add_parser("convert", help="convert a dump between native .armcap and .csv")
+    p.add_argument("input")
+    p.add_argument("output", help="never overwritten")
+    p.set_defaults(func=run)
+
+
+def convert(src, dst):
+    """Convert one dump; returns the Dump read (its warnings say what a damaged input lost)."""
+    if Path(dst).exists():
+        raise ArmcapError(f"{dst}: exists (convert never overwrites)")
+    d = dump.read(src)
+    canonical = dump.canonical_t(d.header, d.seq)
+    t = None if (d.t == canonical).all() else d.t
+    dump.write(dst, d.header, d.seq, d.counts, t)
+    return d
+
+
+def run(args):
+    d = convert(args.input, args.output)
+    for w in d.warnings:
+        print(f"warning: {w}")
+    print(f"{args.output}: {len(d)} samples x {d.n_channels} channels from {args.input}")
