@@ -297,3 +297,97 @@ def mount_angle_deg(L, e) -> float:
     x axis lies along the link and y along the elbow axis; 20 on the paper's rig."""
     ep = _unit(e - np.dot(e, L) * L)
     return min(rotation_angle_deg(np.column_stack([L, s * ep, np.cross(L, s * ep)])) for s in (1, -1))
+
+
+# --- the whole calibration from a dump ----------------------------------------------------
+
+WINDOW_KINDS = ("static_hanging", "locked_elbow", "elbow_flexion")
+
+
+@dataclass
+class Result:
+    """What :func:`calibrate` found: the estimates (sensor frames), the fusion's matching and
+    corrections, the quality figures, and the windows used (kind -> (start, stop) samples)."""
+
+    E12: np.ndarray
+    e1: np.ndarray
+    e2: np.ndarray
+    L1: np.ndarray
+    L2: np.ndarray
+    matching: object
+    corrections: object
+    quality: dict
+    windows: dict
+    found: list
+
+
+def calibrate(config, counts, given=None, t0=0.0) -> Result:
+    """Calibrate from a dump's counts (n, ch). ``given``: kind -> (start, stop) samples for any
+    of ``WINDOW_KINDS``; the others are found in the data (:func:`windows.find`). ``t0`` (s):
+    the time of sample 0, for the messages and the report."""
+    from armcapd.fusion import Corrections, Fusion, Matching
+
+    from . import windows as W
+
+    rate = config.rate_hz
+    st = config.section("still")
+    fu0 = Fusion(config).convert(counts)
+    found = W.find(fu0.gyro, fu0.acc, rate, st["gyro_dps"], st["acc_g"], st["window_s"], st["min_s"])
+    use = {}
+    for kind in WINDOW_KINDS:
+        if given and given.get(kind) is not None:
+            use[kind] = tuple(given[kind])
+        else:
+            w = W.first(found, kind)
+            if w is None:
+                raise CalibrationError(f"no {kind.replace('_', '-')} window given and none found in "
+                                       f"the data (found: {describe(found, rate, t0) or 'nothing'}); "
+                                       f"give it as --{kind.replace('_', '-')} A:B")
+            use[kind] = (w.start, w.stop)
+    still_runs = [(w.start, w.stop) for w in found if w.kind in ("still", "static_hanging")]
+    if not still_runs:
+        raise CalibrationError("no still of at least "
+                               f"{st['min_s']:g} s in the data: the gyro biases need one")
+    mask = np.zeros(len(counts), bool)
+    for a, b in still_runs:
+        mask[a:b] = True
+    matching = Matching.fit(config, counts, still_mask=mask)
+    fu1 = Fusion(config, matching).convert(counts)
+
+    # each sensor's gains and biases: both turn about the shoulder in the locked-elbow motion,
+    # the forearm about the elbow in the flexion
+    lock, flex, hang = (slice(*use[k]) for k in WINDOW_KINDS)
+    stills = [slice(a, b) for a, b in still_runs]
+    gain, bias, qs = np.tile(np.eye(3), (2, 2, 1, 1)), np.zeros((2, 2, 3)), {}
+    for s, segs in ((0, [lock]), (1, [lock, flex])):
+        pf = fit_pivot(fu1.gyro[:, s], fu1.acc[:, s], rate, segs, stills)
+        gain[s, 0], bias[s, 0], gain[s, 1], bias[s, 1] = pf.acc_gain, pf.acc_bias, pf.gyro_gain, pf.gyro_bias
+        qs[("upper_arm", "forearm")[s]] = pf.quality
+    corrections = Corrections(gain, bias)
+    fu = Fusion(config, matching, corrections).convert(counts)
+
+    E12, q12 = fit_e12(fu.gyro[lock, 0], fu.gyro[lock, 1], _what("locked-elbow", use, rate, t0))
+    e1, e2, qe = fit_elbow_axis(fu.gyro[flex, 0], fu.gyro[flex, 1], E12, rate,
+                                _what("elbow-flexion", use, rate, t0))
+    L1, q1 = fit_link(fu.acc[hang, 0], fu.gyro[hang, 0])
+    L2, q2 = fit_link(fu.acc[hang, 1], fu.gyro[hang, 1])
+    quality = {
+        "E12": {**q12, "angle_deg": rotation_angle_deg(E12)},
+        "elbow_axis": qe,
+        "L1": q1, "L2": q2,
+        "mount_angle_deg": {"upper_arm": mount_angle_deg(L1, e1), "forearm": mount_angle_deg(L2, e2)},
+        "link_vs_axis_deg": {"upper_arm": angle_deg(L1, e1), "forearm": angle_deg(L2, e2)},
+        "sensor_errors": qs,
+        "windows_s": {k: [t0 + a / rate, t0 + b / rate] for k, (a, b) in use.items()},
+    }
+    return Result(E12, e1, e2, L1, L2, matching, corrections, quality, use, found)
+
+
+def _what(name, use, rate, t0):
+    a, b = use[name.replace("-", "_")]
+    return f"{name} window {t0 + a / rate:.2f}:{t0 + b / rate:.2f} s"
+
+
+def describe(found, rate, t0=0.0) -> str:
+    """The windows as ``kind A:B s, ...``."""
+    return ", ".join(f"{w.kind} {t0 + w.start / rate:.2f}:{t0 + w.stop / rate:.2f} s" for w in found)

@@ -1,0 +1,42 @@
+"""``armcapd process DUMP -c CFG --calibration CAL.json [--start S] [--end S]
+[--final-position X Y Z] -o POSE.csv``: a dump to poses, orientation causal as live,
+positions with look-ahead (:mod:`armcapd.estimate.offline`)."""
+
+from __future__ import annotations
+
+from armcapd import config as _config
+from armcapd import dump as _dump
+from armcapd.errors import ArmcapError
+
+
+def register(sub):
+    p = sub.add_parser("process", help="estimate the arm's poses over a dump into POSE.csv")
+    p.add_argument("dump", help="the dump (.armcap or .csv)")
+    p.add_argument("-c", "--config", help="config TOML (default: the one in the dump's header)")
+    p.add_argument("--calibration", required=True, metavar="CAL.json")
+    p.add_argument("--start", type=float, metavar="S", help="trial start, s on the dump's clock")
+    p.add_argument("--end", type=float, metavar="S", help="trial end, s on the dump's clock")
+    p.add_argument("--final-position", type=float, nargs=3, metavar=("X", "Y", "Z"),
+                   help="the upper-arm sensor's measured displacement from the tare at the end, "
+                        "world frame, m")
+    p.add_argument("-o", "--output", required=True, metavar="POSE.csv")
+    p.set_defaults(func=run)
+
+
+def run(args):
+    from armcapd.estimate import offline, pose
+    from armcapd.estimate.calibration import Calibration
+
+    if args.start is not None and args.end is not None and args.end <= args.start:
+        raise ArmcapError(f"--end ({args.end:g}) must be after --start ({args.start:g})")
+    cfg = _config.load(args.config) if args.config else None
+    d = _dump.read(args.dump, config=cfg)
+    cfg = cfg or d.config
+    if cfg is None:
+        raise ArmcapError(f"{args.dump}: no config in the dump: give one with -c CFG")
+    cal = Calibration.load(args.calibration)
+    res = offline.process(d, cfg, cal, args.start, args.end, args.final_position)
+    with open(args.output, "w", encoding="utf-8") as f:
+        pose.write_csv(f, res.rows)
+    print(f"{args.dump}: {len(res.rows)} rows from the tare at {res.info['tare_start_s']:.3f} s "
+          f"to {args.output}")
