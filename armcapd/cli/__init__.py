@@ -22,6 +22,8 @@ COMMANDS = [
     "armcapd.cli.evaluate",
     "armcapd.cli.record",
     "armcapd.cli.convert",
+    "armcapd.cli.calibrate",
+    "armcapd.cli.process",
 ]
 
 
