@@ -466,7 +466,7 @@ def _read_csv(path, config=None) -> Dump:
     elif config is not None:
         rate = float(config.rate_hz)
     elif len(t) > 1:
-        rate = float(1.0 / np.median(np.diff(t)))
+        rate = _rate_of(t)
     else:
         raise DataError(f"{path}: cannot tell the sampling rate (one row, no armcapd header, no config)")
     if header.get("channels", nch) != nch:
@@ -475,7 +475,7 @@ def _read_csv(path, config=None) -> Dump:
     seq = int(header.get("seq_first", 0)) + np.round((t - t0) * rate).astype(np.int64)
     if len(seq) > 1 and np.any(np.diff(seq) <= 0):
         r = int(np.flatnonzero(np.diff(seq) <= 0)[0]) + 1
-        raise DataError(f"{path}: line {lineno(r)}: t={t[r]!r} is less than one sample period "
+        raise DataError(f"{path}: line {lineno(r)}: t={float(t[r])!r} is less than one sample period "
                         f"(1/{rate:g} s) after the row before")
     if not header:
         header = {"type": "header", "format": FORMAT, "version": VERSION, "rate_hz": rate,
@@ -585,6 +585,16 @@ def _parse_body(buf, n_rows, nch, top, t_out, c_out, slow):
             return r
         pos += 1
     return -1
+
+
+def _rate_of(t) -> float:
+    """Sampling rate (Hz) from a t column: the mean step when no step exceeds 1.5 times the
+    median step (jittered stamps), else the median step (a file with gaps)."""
+    dt = np.diff(t)
+    med = float(np.median(dt))
+    if np.all(dt < 1.5 * med):
+        return float((len(t) - 1) / (t[-1] - t[0]))
+    return 1.0 / med
 
 
 def _parse_rows(path, body: bytes, nch: int, bits: int, lineno):

@@ -1,0 +1,257 @@
+"""Native .armcap and CSV dumps: round trips, cut tails, damaged blocks, CSV errors with lines.
+
+Ground truth is the data each test builds itself (random counts, its own seq and t).
+"""
+
+import json
+import subprocess
+import sys
+
+import msgpack
+import numpy as np
+import pytest
+
+from armcapd import config, dump
+from armcapd.errors import DataError
+
+CFG = config.load_default()
+NCH = CFG.n_channels
+RATE = CFG.rate_hz
+
+
+def _data(n=2500, seed=0, gap_at=None, gap=0, seq0=1000):
+    rng = np.random.default_rng(seed)
+    counts = rng.integers(0, 65536, (n, NCH), dtype=np.uint16)
+    seq = seq0 + np.arange(n, dtype=np.int64)
+    if gap_at is not None:
+        seq[gap_at:] += gap
+    return seq, counts
+
+
+def _native(path, seq, counts, block=10, t0=0.0, markers=()):
+    header = dump.make_header(CFG, "test", t0, seq_first=int(seq[0]))
+    with dump.NativeWriter(path, header) as w:
+        for a, b in dump.block_bounds(seq, block):
+            w.write_block(int(seq[a]), 5_000_000 + a, counts[a:b])
+        for m in markers:
+            w.write_marker(*m)
+    return header
+
+
+def _record_offsets(path):
+    """(start, end) byte offsets of every record, read independently with msgpack."""
+    data = path.read_bytes()
+    unp = msgpack.Unpacker(raw=False)
+    unp.feed(data)
+    out, pos = [], 0
+    for _ in unp:
+        out.append((pos, unp.tell()))
+        pos = unp.tell()
+    return out
+
+
+def test_native_round_trip_with_gap_and_markers(tmp_path):
+    seq, counts = _data(gap_at=1234, gap=17)
+    p = tmp_path / "a.armcap"
+    _native(p, seq, counts, t0=12.5, markers=[(1500, "throw"), (2000, "still")])
+    d = dump.read(p)
+    assert d.warnings == [] and d.dropped_tail_bytes == 0
+    np.testing.assert_array_equal(d.seq, seq)
+    np.testing.assert_array_equal(d.counts, counts)
+    assert d.counts.dtype == np.uint16
+    np.testing.assert_array_equal(d.t, 12.5 + (seq - seq[0]) / RATE)
+    assert d.t_mono_ns[0] == 5_000_000 and np.all(np.diff(d.t_mono_ns) >= 0)
+    assert d.markers == [(1500, "throw"), (2000, "still")]
+    assert d.rate_hz == RATE and d.header["channels"] == NCH
+    assert d.config is not None and d.config.raw == CFG.raw
+    assert d.header["start_time"].endswith("+00:00")
+
+
+def test_native_cut_anywhere_keeps_complete_blocks(tmp_path):
+    seq, counts = _data(n=300)
+    p = tmp_path / "full.armcap"
+    _native(p, seq, counts)
+    data = p.read_bytes()
+    recs = _record_offsets(p)
+    rng = np.random.default_rng(1)
+    cuts = sorted(set(rng.integers(recs[1][0] + 1, len(data), 25).tolist()))
+    for cut in cuts:
+        q = tmp_path / f"cut{cut}.armcap"
+        q.write_bytes(data[:cut])
+        d = dump.read(q)
+        complete = [r for r in recs[1:] if r[1] <= cut]
+        n_ok = 10 * len(complete)
+        np.testing.assert_array_equal(d.counts, counts[:n_ok])
+        np.testing.assert_array_equal(d.seq, seq[:n_ok])
+        last_end = complete[-1][1] if complete else recs[0][1]
+        assert d.dropped_tail_bytes == cut - last_end
+        if cut > last_end:
+            assert any("truncated tail" in w and str(cut - last_end) in w for w in d.warnings)
+
+
+def test_native_bad_checksum_in_the_middle_is_skipped_and_named(tmp_path):
+    seq, counts = _data(n=200)
+    p = tmp_path / "a.armcap"
+    _native(p, seq, counts)
+    recs = _record_offsets(p)
+    start, end = recs[1 + 7]             # block 7: samples 70..79
+    data = bytearray(p.read_bytes())
+    data[end - 30] ^= 0xFF               # a byte inside its counts
+    p.write_bytes(bytes(data))
+    d = dump.read(p)
+    keep = np.r_[0:70, 80:200]
+    np.testing.assert_array_equal(d.seq, seq[keep])
+    np.testing.assert_array_equal(d.counts, counts[keep])
+    assert len(d.warnings) == 1 and f"byte {start}" in d.warnings[0] and "checksum" in d.warnings[0]
+
+
+def test_native_damaged_record_structure_resynchronises(tmp_path):
+    seq, counts = _data(n=200)
+    p = tmp_path / "a.armcap"
+    _native(p, seq, counts)
+    recs = _record_offsets(p)
+    start, end = recs[1 + 3]             # block 3: samples 30..39
+    data = bytearray(p.read_bytes())
+    data[start:start + 12] = b"\xc1" * 12   # 0xc1 is never used in msgpack
+    p.write_bytes(bytes(data))
+    d = dump.read(p)
+    keep = np.r_[0:30, 40:200]
+    np.testing.assert_array_equal(d.seq, seq[keep])
+    np.testing.assert_array_equal(d.counts, counts[keep])
+    assert any(f"byte {start}" in w for w in d.warnings)
+
+
+def test_not_a_dump_names_the_file(tmp_path):
+    p = tmp_path / "x.armcap"
+    p.write_bytes(b"hello world")
+    with pytest.raises(DataError, match=r"x\.armcap.*byte 0"):
+        dump.read(p)
+    with pytest.raises(DataError, match="unknown dump format"):
+        dump.read(tmp_path / "x.bin")
+
+
+def test_native_csv_native_is_bit_exact(tmp_path):
+    seq, counts = _data(gap_at=900, gap=3, seq0=77)
+    a = tmp_path / "a.armcap"
+    _native(a, seq, counts, t0=3.25)
+    d1 = dump.read(a)
+    c = tmp_path / "a.csv"
+    dump.write(c, d1.header, d1.seq, d1.counts)
+    d2 = dump.read(c)
+    np.testing.assert_array_equal(d2.seq, seq)
+    np.testing.assert_array_equal(d2.counts, counts)
+    np.testing.assert_array_equal(d2.t, d1.t)
+    b = tmp_path / "b.armcap"
+    dump.write(b, d2.header, d2.seq, d2.counts)
+    d3 = dump.read(b)
+    np.testing.assert_array_equal(d3.seq, seq)
+    np.testing.assert_array_equal(d3.counts, counts)
+    np.testing.assert_array_equal(d3.t, d1.t)
+    assert d3.header == d1.header
+    assert d3.config.raw == CFG.raw
+
+
+def test_csv_native_csv_is_bit_exact_with_its_own_t(tmp_path):
+    """A foreign CSV (jittered t, no header comment): through native and back, same bytes."""
+    n, ch = 500, 4
+    rng = np.random.default_rng(3)
+    t = 100.0 + np.arange(n) / 1000 + rng.uniform(-2e-4, 2e-4, n)   # jittered time stamps
+    counts = rng.integers(0, 65536, (n, ch))
+    lines = ["# a comment", "t," + ",".join(f"ch{i}" for i in range(ch))]
+    lines += [repr(float(ti)) + "," + ",".join(str(v) for v in row) for ti, row in zip(t, counts)]
+    src = tmp_path / "foreign.csv"
+    src.write_text("\n".join(lines) + "\n")
+    d = dump.read(src)
+    np.testing.assert_array_equal(d.t, t)
+    np.testing.assert_array_equal(d.seq, np.round((t - t[0]) * d.rate_hz).astype(np.int64))
+    assert d.t_mono_ns is None
+    for cmd in (["foreign.csv", "mid.armcap"], ["mid.armcap", "back.csv"], ["back.csv", "mid2.armcap"],
+                ["mid2.armcap", "back2.csv"]):
+        r = subprocess.run([sys.executable, "-m", "armcapd", "convert", *cmd], cwd=tmp_path,
+                           capture_output=True, text=True)
+        assert r.returncode == 0, r.stderr
+    back = dump.read(tmp_path / "back.csv")
+    np.testing.assert_array_equal(back.t, t)
+    np.testing.assert_array_equal(back.counts, counts)
+    np.testing.assert_array_equal(back.seq, d.seq)
+    assert (tmp_path / "back.csv").read_bytes() == (tmp_path / "back2.csv").read_bytes()
+
+
+def test_convert_cli_csv_to_native_and_back_same_bytes(tmp_path):
+    seq, counts = _data(n=1200, gap_at=600, gap=5)
+    a = tmp_path / "a.armcap"
+    _native(a, seq, counts, t0=1.0)
+    run = lambda *a: subprocess.run([sys.executable, "-m", "armcapd", "convert", *a],  # noqa: E731
+                                    cwd=tmp_path, capture_output=True, text=True)
+    assert run("a.armcap", "a.csv").returncode == 0
+    assert run("a.csv", "b.armcap").returncode == 0
+    assert run("b.armcap", "b.csv").returncode == 0
+    assert (tmp_path / "a.csv").read_bytes() == (tmp_path / "b.csv").read_bytes()
+    text = (tmp_path / "a.csv").read_text().splitlines()
+    assert text[0].startswith("# armcapd-header: ")
+    assert json.loads(text[0][len("# armcapd-header: "):])["config"] == CFG.raw
+    assert text[1] == "t," + ",".join(f"ch{i}" for i in range(NCH))
+    assert text[2].split(",")[1:] == [str(v) for v in counts[0]]
+    r = run("a.csv", "b.armcap")
+    assert r.returncode == 2 and "exists" in r.stderr and "Traceback" not in r.stderr
+
+
+def _csv(tmp_path, rows, comments=("# made by a test",), name="x.csv", end="\n"):
+    head = list(comments) + ["t,ch0,ch1,ch2"]
+    p = tmp_path / name
+    p.write_text("\n".join(head + rows) + end)
+    return p, len(head)
+
+
+GOOD = [f"{k / 1000!r},{k},{2 * k},{65535 - k}" for k in range(10)]
+
+
+@pytest.mark.parametrize("bad,what", [
+    ("0.0045,1,2", "expected 4 fields"),
+    ("0.0045,1,x,3", "ch1 is not an integer"),
+    ("abc,1,2,3", "t is not a number"),
+    ("0.0045,1,65536,3", "out of range 0..65535"),
+    ("0.0045,1,-1,3", "ch1 is not an integer"),
+    ("0.0045,1,2.5,3", "ch1 is not an integer"),
+    ("0.0001,1,2,3", "does not increase"),
+    ("0.0045,1,,3", "ch1 is not an integer"),
+])
+def test_csv_bad_row_names_its_physical_line(tmp_path, bad, what):
+    rows = GOOD[:5] + [bad] + GOOD[6:]
+    p, nhead = _csv(tmp_path, rows, comments=("# one", "# two"))
+    with pytest.raises(DataError) as e:
+        dump.read(p, CFG)
+    msg = str(e.value)
+    assert f"{p}: line {nhead + 6}:" in msg and what in msg, msg
+
+
+def test_csv_comment_between_rows_counts_as_a_line(tmp_path):
+    rows = GOOD[:3] + ["# note"] + GOOD[3:6] + ["0.0061,1,2,99999"]
+    p, nhead = _csv(tmp_path, rows)
+    with pytest.raises(DataError, match=rf"line {nhead + 8}:.*out of range"):
+        dump.read(p, CFG)
+
+
+def test_csv_truncated_tail_is_a_warning(tmp_path):
+    p, nhead = _csv(tmp_path, GOOD + ["0.010,1,2"], end="")
+    d = dump.read(p, CFG)
+    assert len(d) == 10
+    np.testing.assert_array_equal(d.counts[:, 0], np.arange(10))
+    assert len(d.warnings) == 1 and "truncated tail" in d.warnings[0]
+    assert f"line {nhead + 11}" in d.warnings[0] and d.dropped_tail_bytes == len("0.010,1,2")
+
+
+def test_csv_rate_from_config_or_from_t(tmp_path):
+    p, _ = _csv(tmp_path, [f"{k / 500!r},1,2,3" for k in range(20)])
+    assert dump.read(p).rate_hz == pytest.approx(500.0)
+    d = dump.read(p, CFG)
+    assert d.rate_hz == RATE
+    np.testing.assert_array_equal(d.seq, 2 * np.arange(20))   # 500 Hz rows on a 1 kHz clock
+
+
+def test_csv_cli_error_has_no_traceback(tmp_path):
+    p, nhead = _csv(tmp_path, GOOD[:2] + ["0.005,1,2,3,4"] + GOOD[3:])
+    r = subprocess.run([sys.executable, "-m", "armcapd", "convert", str(p), str(tmp_path / "o.armcap")],
+                       capture_output=True, text=True)
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert f"line {nhead + 3}" in r.stderr and "expected 4 fields" in r.stderr
