@@ -1,0 +1,127 @@
+"""The driver contract, run against every built-in driver.
+
+To add a driver: write one factory ``make(tmp_path, hole) -> Driver`` (not yet opened) and
+append it to ``FACTORIES`` under a name. With ``hole == 0`` the driver's source must be clean
+(contiguous seq); with ``hole > 0`` it must deliver one sequence hole of exactly ``hole``
+samples after at least 50 samples (e.g. the serial emulator drops that many samples' frames, the
+virtual USB backend skips that many), or call ``pytest.skip`` when it cannot. A factory should
+run its source fast (speed max or a fast emulator) and end or keep producing for >= 2000 samples.
+
+Contract: open/close and the context manager; ``recv(timeout)`` returns a Block or None within
+the timeout (plus slack); counts are uint16 (n, config channels); seq is contiguous for a clean
+source; t_mono_ns is non-decreasing and close to time.monotonic_ns(); a hole is reported in the
+stats (gaps == 1, lost == its size); ``list_devices()`` returns a list of dicts.
+"""
+
+import time
+
+import numpy as np
+import pytest
+
+from armcapd import config, dump
+from armcapd.drivers.base import Block, EndOfStream, get_driver_class
+
+CFG = config.load_default()
+SLACK_S = 0.25
+
+
+def _sim_synthetic(tmp_path, hole):
+    from armcapd import sim
+    if not hasattr(sim, "synthesize"):
+        pytest.skip("armcapd.sim.synthesize is not there yet")
+    if hole:
+        pytest.skip("the synthetic rig has no holes")
+    return get_driver_class("sim")(CFG, source="synthetic", scenario="paper", seed=0, speed="max")
+
+
+def _replay_file(tmp_path, hole, ext):
+    rng = np.random.default_rng(11)
+    counts = rng.integers(0, 65536, (2500, CFG.n_channels), dtype=np.uint16)
+    seq = np.arange(2500, dtype=np.int64)
+    if hole:
+        seq[100:] += hole
+    p = tmp_path / f"contract-hole{hole}{ext}"
+    if not p.exists():
+        dump.write(p, dump.make_header(CFG, "test"), seq, counts)
+    return get_driver_class("sim")(CFG, source=str(p), speed="max")
+
+
+FACTORIES = {
+    "sim-synthetic": _sim_synthetic,
+    "sim-replay-native": lambda tmp_path, hole: _replay_file(tmp_path, hole, ".armcap"),
+    "sim-replay-csv": lambda tmp_path, hole: _replay_file(tmp_path, hole, ".csv"),
+}
+
+
+@pytest.fixture(params=sorted(FACTORIES))
+def make(request, tmp_path):
+    return lambda hole=0: FACTORIES[request.param](tmp_path, hole)
+
+
+def _take(drv, n_samples, timeout=1.0):
+    blocks = []
+    while sum(len(b) for b in blocks) < n_samples:
+        try:
+            b = drv.recv(timeout)
+        except EndOfStream:
+            break
+        if b is not None:
+            blocks.append(b)
+    return blocks
+
+
+def test_open_close_and_context_manager(make):
+    drv = make()
+    assert drv.open() is drv and drv.stats.state == "connected"
+    drv.close()
+    assert drv.stats.state == "closed"
+    drv.close()                                    # closing twice is harmless
+    with make() as drv2:
+        assert drv2.stats.state == "connected"
+        assert isinstance(drv2.recv(1.0), Block)
+    assert drv2.stats.state == "closed"
+
+
+def test_blocks_are_well_formed_and_contiguous(make):
+    with make() as drv:
+        blocks = _take(drv, 2000)
+        after = time.monotonic_ns()
+    assert sum(len(b) for b in blocks) >= 2000
+    nch = CFG.n_channels
+    for b in blocks:
+        assert b.counts.dtype == np.uint16 and b.counts.ndim == 2 and b.counts.shape[1] == nch
+        assert len(b) >= 1
+    seq0 = np.array([b.seq0 for b in blocks])
+    lens = np.array([len(b) for b in blocks])
+    np.testing.assert_array_equal(seq0[1:], seq0[:-1] + lens[:-1])
+    mono = np.array([b.t_mono_ns for b in blocks])
+    assert np.all(np.diff(mono) >= 0)
+    assert after - 10e9 < mono[0] <= mono[-1] <= after
+    assert drv.stats.gaps == 0 and drv.stats.lost == 0
+    assert drv.stats.samples == lens.sum() and drv.stats.blocks == len(blocks)
+
+
+def test_recv_honours_its_timeout(make):
+    with make() as drv:
+        for timeout in (0.0, 0.01, 0.1):
+            t = time.monotonic()
+            b = drv.recv(timeout)
+            assert time.monotonic() - t <= timeout + SLACK_S
+            assert b is None or isinstance(b, Block)
+
+
+def test_a_hole_is_reported(make):
+    drv = make(hole=37)
+    with drv:
+        blocks = _take(drv, 2000)
+    assert drv.stats.gaps == 1 and drv.stats.lost == 37
+    seq0 = np.array([b.seq0 for b in blocks])
+    lens = np.array([len(b) for b in blocks])
+    jumps = seq0[1:] - (seq0[:-1] + lens[:-1])
+    assert sorted(jumps[jumps != 0]) == [37]
+
+
+def test_list_devices_returns_dicts(make):
+    drv = make()
+    devices = type(drv).list_devices()
+    assert isinstance(devices, list) and devices and all(isinstance(d, dict) for d in devices)

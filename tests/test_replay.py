@@ -1,0 +1,165 @@
+"""Replay by the sim driver: pacing against absolute deadlines, speed, start/end, loop, t_of.
+
+Ground truth: the dump each test writes (its seq, t and counts) and the deadlines
+start + (t_k - t_first) / speed. Timing bounds are loose (a shared 2-core machine); the
+figures are measured by scripts/bench_replay.py.
+"""
+
+import time
+
+import numpy as np
+import pytest
+
+from armcapd import config, dump
+from armcapd.drivers.base import DriverError, EndOfStream, get_driver_class
+
+CFG = config.load_default()
+NCH = CFG.n_channels
+SimDriver = get_driver_class("sim")
+
+
+@pytest.fixture(scope="module")
+def native(tmp_path_factory):
+    """3 s at 1 kHz, t0 = 2.0 s, seq from 500."""
+    p = tmp_path_factory.mktemp("replay") / "three.armcap"
+    rng = np.random.default_rng(7)
+    counts = rng.integers(0, 65536, (3000, NCH), dtype=np.uint16)
+    dump.write(p, dump.make_header(CFG, "test", 2.0), 500, counts)
+    return p, dump.read(p)
+
+
+def drain(drv, timeout=1.0):
+    """All blocks until EndOfStream, each with its arrival time (monotonic ns)."""
+    out = []
+    while True:
+        try:
+            b = drv.recv(timeout)
+        except EndOfStream:
+            return out
+        if b is not None:
+            out.append(b)
+
+
+@pytest.mark.parametrize("speed", [1.0, 4.0])
+def test_blocks_arrive_on_their_deadlines(native, speed):
+    p, d = native
+    with SimDriver(CFG, source=str(p), speed=speed, end=2.0 + 2.0) as drv:
+        t_start = time.monotonic_ns()
+        blocks = drain(drv)
+        elapsed = (time.monotonic_ns() - t_start) / 1e9
+    n = sum(len(b) for b in blocks)
+    assert n == 2000
+    late = []
+    for b in blocks:
+        k = b.seq0 - 500 + len(b) - 1                     # index of the block's last sample
+        deadline = t_start + (d.t[k] - d.t[0]) / speed * 1e9
+        late.append((b.t_mono_ns - deadline) / 1e6)      # ms
+    late = np.array(late)
+    assert np.all(late > -1.0), late.min()               # never early (1 ms for the start stamp)
+    assert np.mean(late) < 5.0
+    # no cumulative drift: the last second is not later than the first
+    tenth = len(late) // 10
+    assert np.median(late[-tenth:]) - np.median(late[:tenth]) < 5.0
+    assert elapsed == pytest.approx(2.0 / speed, abs=0.15)
+
+
+def test_speed_max_is_fast_and_complete(native):
+    p, d = native
+    with SimDriver(CFG, source=str(p), speed="max") as drv:
+        t = time.monotonic()
+        blocks = drain(drv)
+        assert time.monotonic() - t < 1.0
+    np.testing.assert_array_equal(np.concatenate([b.counts for b in blocks]), d.counts)
+    np.testing.assert_array_equal(np.concatenate([b.seq0 + np.arange(len(b)) for b in blocks]), d.seq)
+    assert drv.stats.state == "closed"
+
+
+def test_start_end_select_on_the_files_clock(native):
+    p, d = native
+    with SimDriver(CFG, source=str(p), speed="max", start=2.5, end=3.25, block=7) as drv:
+        blocks = drain(drv)
+        seq = np.concatenate([b.seq0 + np.arange(len(b)) for b in blocks])
+        t = drv.t_of(seq)
+    sel = (d.t >= 2.5) & (d.t < 3.25)
+    np.testing.assert_array_equal(seq, d.seq[sel])
+    np.testing.assert_array_equal(np.concatenate([b.counts for b in blocks]), d.counts[sel])
+    np.testing.assert_array_equal(t, d.t[sel])            # t_of is the file's own t, bit for bit
+    assert max(len(b) for b in blocks) == 7
+
+
+def test_loop_continues_seq_and_repeats_counts(native):
+    p, d = native
+    with SimDriver(CFG, source=str(p), speed="max", start=2.0, end=2.1, loop=True) as drv:
+        got = []
+        while sum(len(b) for b in got) < 350:
+            got.append(drv.recv(1.0))
+    seq = np.concatenate([b.seq0 + np.arange(len(b)) for b in got])
+    counts = np.concatenate([b.counts for b in got])
+    np.testing.assert_array_equal(seq, 500 + np.arange(len(seq)))   # no reset, no gap
+    np.testing.assert_array_equal(counts, d.counts[np.arange(len(seq)) % 100])
+    assert drv.stats.gaps == 0
+
+
+def test_loop_pacing_continues_across_the_wrap(native):
+    p, _ = native
+    with SimDriver(CFG, source=str(p), speed=1.0, start=2.0, end=2.2, loop=True) as drv:
+        t0 = time.monotonic()
+        n = 0
+        while n < 500:
+            b = drv.recv(1.0)
+            n += len(b) if b is not None else 0
+        assert time.monotonic() - t0 == pytest.approx(0.5, abs=0.1)
+
+
+def test_csv_replay_with_jittered_t_gives_the_files_t(tmp_path):
+    rng = np.random.default_rng(2)
+    n = 400
+    t = 10.0 + np.arange(n) / 1000 + rng.uniform(-2e-4, 2e-4, n)
+    counts = rng.integers(0, 65536, (n, NCH), dtype=np.uint16)
+    p = tmp_path / "j.csv"
+    dump.write(p, dump.make_header(CFG, "test", t[0]), 0, counts, t)
+    with SimDriver(CFG, source=str(p), speed="max") as drv:
+        blocks = drain(drv)
+        seq = np.concatenate([b.seq0 + np.arange(len(b)) for b in blocks])
+        np.testing.assert_array_equal(drv.t_of(seq), t)
+        assert drv.t_of(int(seq[5])) == t[5]
+    np.testing.assert_array_equal(np.concatenate([b.counts for b in blocks]), counts)
+
+
+def test_recv_timeout_returns_none_in_time(native):
+    p, _ = native
+    with SimDriver(CFG, source=str(p), speed=0.01) as drv:
+        drv.recv(1.0)                                   # first block is due at once (10 ms late at 0.01)
+        t = time.monotonic()
+        assert drv.recv(0.05) is None
+        assert time.monotonic() - t < 0.5
+
+
+@pytest.mark.parametrize("opts,match", [
+    ({"sped": 2}, "unknown option.*sped"),
+    ({"speed": "fast"}, "speed: expected a number"),
+    ({"speed": 0}, "speed: must be positive"),
+    ({"block": 0}, "block: expected a positive integer"),
+    ({"start": 3, "end": 2}, "end .* must be after start"),
+    ({"loop": "yes"}, "loop: expected true or false"),
+])
+def test_bad_options_are_named(opts, match):
+    with pytest.raises(DriverError, match=match):
+        SimDriver(CFG, source="x.armcap", **opts)
+
+
+def test_empty_selection_and_mismatched_config_are_errors(native, tmp_path):
+    p, _ = native
+    with pytest.raises(DriverError, match="no samples between"):
+        SimDriver(CFG, source=str(p), start=100.0).open()
+    raw = dict(CFG.raw, adc=dict(CFG.raw["adc"], rate_hz=500))
+    other = config.from_dict(raw, "other.toml")
+    with pytest.raises(DriverError, match="1000 Hz.*500 Hz"):
+        SimDriver(other, source=str(p)).open()
+
+
+def test_replay_without_a_config_uses_the_dumps(native):
+    p, d = native
+    with SimDriver(None, source=str(p), speed="max", end=2.05) as drv:
+        assert drv.config.raw == CFG.raw and drv.rate_hz == 1000.0
+        assert sum(len(b) for b in drain(drv)) == 50
