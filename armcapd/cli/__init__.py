@@ -24,6 +24,9 @@ COMMANDS = [
     "armcapd.cli.convert",
     "armcapd.cli.calibrate",
     "armcapd.cli.process",
+    "armcapd.cli.run",
+    "armcapd.cli.tail",
+    "armcapd.cli.ctl",
 ]
 
 

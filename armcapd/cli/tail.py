@@ -1,0 +1,68 @@
+"""``armcapd tail``: print the daemon's stream (POSE.csv rows, or one JSON map a line)."""
+
+import json
+import logging
+import math
+import sys
+
+from armcapd.errors import ArmcapError
+from armcapd.estimate import pose
+from armcapd.stream import messages
+from armcapd.stream.client import DEFAULT_PUB, Subscriber
+
+log = logging.getLogger("armcapd.tail")
+
+TOPICS = [t.decode() for t in messages.TOPICS]
+WAIT_WARN_S = 3.0
+
+
+def register(sub):
+    p = sub.add_parser("tail", help="print the live stream (pose as POSE.csv rows, or JSON)")
+    p.add_argument("--topic", default="pose", choices=TOPICS, help="default: pose")
+    p.add_argument("--count", type=int, metavar="N", help="stop after N messages")
+    p.add_argument("--format", default="csv", choices=("csv", "json"),
+                   help="csv: the columns and number format of `armcapd process` (pose only)")
+    p.add_argument("--endpoint", default=DEFAULT_PUB, metavar="E", help=f"default: {DEFAULT_PUB}")
+    p.set_defaults(func=run)
+
+
+def _json_safe(v):
+    if isinstance(v, float):
+        return None if math.isnan(v) or math.isinf(v) else v
+    if isinstance(v, list):
+        return [_json_safe(x) for x in v]
+    if isinstance(v, dict):
+        return {k: _json_safe(x) for k, x in v.items()}
+    return v
+
+
+def run(args):
+    if args.format == "csv" and args.topic != "pose":
+        raise ArmcapError(f"--format csv is the POSE.csv format, for --topic pose only (got {args.topic})")
+    if args.count is not None and args.count < 1:
+        raise ArmcapError(f"--count must be at least 1, got {args.count}")
+    out = sys.stdout
+    n = 0
+    warned = False
+    with Subscriber(args.endpoint, topics=(args.topic,)) as sub:
+        if args.format == "csv":
+            out.write(pose.CSV_HEADER + "\n")
+            out.flush()
+        while args.count is None or n < args.count:
+            got = sub.recv(timeout=WAIT_WARN_S)
+            if got is None:
+                if not warned:
+                    log.warning("nothing on %s yet (is `armcapd run` running?)", args.endpoint)
+                    warned = True
+                continue
+            topic, m = got
+            if topic != args.topic:
+                continue
+            if args.format == "csv":
+                out.write(pose.format_csv_row(messages.pose_row(m)) + "\n")
+            else:
+                out.write(json.dumps(_json_safe(m), separators=(",", ":")) + "\n")
+            out.flush()
+            n += 1
+        if sub.lost:
+            log.warning("%d samples lost (from seq)", sub.lost)

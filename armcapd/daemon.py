@@ -1,0 +1,322 @@
+"""The acquisition loop: driver -> fusion -> estimator -> stream, for every sample.
+
+Per driver block: fuse the counts, run the estimator, publish one ``pose`` per sample and one
+``imu`` for the block, and hand the block to the recorder. Between blocks (never blocking):
+subscription messages (the ``meta`` cache), control requests, the recorder's flush, and a
+``status`` once a second. SIGINT and SIGTERM stop the loop; the recording is closed on the way
+out. Times: ``t`` of a sample is the driver's ``t_of(seq)`` (s); ``t_mono_ns`` the block's arrival.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import time
+
+import numpy as np
+
+from armcapd import flags as F
+from armcapd.drivers.base import EndOfStream
+from armcapd.errors import ArmcapError
+from armcapd.estimate import pose
+from armcapd.stream import messages
+from armcapd.stream.control import ControlError, ControlServer
+from armcapd.stream.publish import Publisher
+
+log = logging.getLogger("armcapd.daemon")
+
+SATURATED = F.ACC_LOW_SAT | F.ACC_HIGH_SAT | F.GYRO_LOW_SAT | F.GYRO_HIGH_SAT
+STATUS_S = 1.0      # status period, s
+LOG_S = 10.0        # a status log line this often, s
+RECV_TIMEOUT_S = 0.05
+
+
+class Daemon:
+    """One acquisition run.
+
+    ``driver``: an open driver; ``fusion``, ``estimator``: built for the calibration described by
+    ``calibration`` (a plain dict for ``meta`` and ``status``, with its ``source``);
+    ``load_calibration(path) -> (calibration dict, Calibration, Fusion)``: what the control
+    command uses; ``recorder_factory(path) -> Recorder``.
+    """
+
+    def __init__(self, config, driver, fusion, estimator, calibration: dict | None, *,
+                 load_calibration, recorder_factory, record: str | None = None, context=None):
+        self.config = config
+        self.driver = driver
+        self.fusion = fusion
+        self.est = estimator
+        self.calibration = calibration
+        self._load_calibration = load_calibration
+        self._recorder_factory = recorder_factory
+        stream = config.section("stream")
+        self.pub = Publisher(stream["pub"], stream["hwm"], context=context)
+        try:
+            self.ctl = ControlServer(stream["ctl"], self.handle, context=context)
+        except ArmcapError:
+            self.pub.close()
+            raise
+        self.pub.set_meta(self._meta())
+        self.recorder = None
+        self.record_path = None
+        if record:
+            self._record_start(record)
+        self.stopping = False
+        self.last_seq: int | None = None
+        self.last_flags = F.NO_TARE
+        self.saturations = 0
+        self.markers = 0
+        self.started = time.monotonic()
+        self._reconnects = driver.stats.reconnects
+        self._cpu0 = time.process_time()
+        self._status_at = self._log_at = self.started
+        self._samples_at = 0
+        self.rate = 0.0
+        self.cpu = 0.0
+
+    # -- the loop ---------------------------------------------------------------------------
+    def run(self) -> int:
+        """Acquire until stopped (signal, ``shutdown``) or the end of a replay; returns 0."""
+        old = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        log.info("streaming on %s, control on %s, %s driver at %g Hz",
+                 self.pub.last_endpoint, self.ctl.last_endpoint, self.driver.name, self.config.rate_hz)
+        recv, pub, ctl = self.driver.recv, self.pub, self.ctl
+        try:
+            while not self.stopping:
+                try:
+                    block = recv(RECV_TIMEOUT_S)
+                except EndOfStream:
+                    log.info("end of the replay")
+                    break
+                if block is not None:
+                    self.process(block)
+                pub.poll()
+                ctl.poll()
+                now = time.monotonic()
+                if now >= self._status_at + STATUS_S:
+                    self._status(now)
+                if self.recorder is not None:
+                    self.recorder.poll()
+        finally:
+            for s, h in old.items():
+                signal.signal(s, h)
+            self.close()
+        return 0
+
+    def _on_signal(self, signum, frame):
+        log.info("%s: stopping", signal.Signals(signum).name)
+        self.stopping = True
+
+    def process(self, block):
+        """Fuse, estimate, publish and record one driver block."""
+        n = len(block)
+        seq0 = block.seq0
+        seqs = np.arange(seq0, seq0 + n)
+        t = self.driver.t_of(seqs)
+        if self.driver.stats.reconnects != self._reconnects:
+            self._reconnects = self.driver.stats.reconnects
+            self.est.notify_reconnect()
+            log.warning("%s reconnected: tare lost", self.driver.name)
+        dseq = np.ones(n, dtype=np.int64)
+        if self.last_seq is not None:
+            dseq[0] = seq0 - self.last_seq
+        f = self.fusion.convert(block.counts)
+        rows = self.est.update(t, dseq, f.gyro, f.acc, f.flags)
+        self.pub.send_many(messages.POSE, messages.pack_poses(seq0, t, block.t_mono_ns, rows))
+        self.pub.send(messages.IMU, messages.packb(
+            messages.imu_map(seq0, t, block.t_mono_ns, f.acc, f.gyro, f.flags)))
+        if self.recorder is not None:
+            self.recorder.write(block)
+        sat = f.flags & SATURATED
+        if sat.any():
+            self.saturations += int(np.count_nonzero(sat.any(axis=1)))
+        flags = int(rows[-1, pose.FLAGS])
+        if (flags ^ self.last_flags) & F.NO_TARE or self.last_seq is None:
+            log.info("seq %d: %s", seqs[-1], "no tare yet" if flags & F.NO_TARE else "tared")
+        self.last_flags = flags
+        self.last_seq = int(seqs[-1])
+
+    # -- status and meta --------------------------------------------------------------------
+    def _meta(self) -> dict:
+        return messages.meta_map(self.config, self.calibration, driver=self.driver.name,
+                                 source_id=f"armcapd-{os.uname().nodename}-{self.driver.name}")
+
+    def tare_state(self) -> str:
+        f = self.last_flags
+        return "in_progress" if f & F.IN_TARE else "none" if f & F.NO_TARE else "tared"
+
+    def status(self) -> dict:
+        st = self.driver.stats
+        return {
+            "v": messages.SCHEMA_VERSION, "t_mono_ns": time.monotonic_ns(),
+            "uptime_s": time.monotonic() - self.started, "seq": self.last_seq,
+            "rate_hz": self.rate, "nominal_rate_hz": self.config.rate_hz,
+            "samples": st.samples, "gaps": st.gaps, "lost": st.lost,
+            "checksum_errors": st.checksum_errors, "reconnects": st.reconnects,
+            "driver": self.driver.name, "driver_state": st.state,
+            "saturations": self.saturations, "subscribers": self.pub.subscribers,
+            "cpu_percent": self.cpu,
+            "calibration": {"loaded": self.calibration is not None,
+                            "source": (self.calibration or {}).get("source")},
+            "tare": self.tare_state(), "flags": self.last_flags,
+            "recording": self.record_path, "markers": self.markers,
+        }
+
+    def _status(self, now):
+        dt = now - self._status_at
+        cpu = time.process_time()
+        samples = self.driver.stats.samples
+        self.rate = (samples - self._samples_at) / dt
+        self.cpu = 100.0 * (cpu - self._cpu0) / dt
+        self._status_at, self._cpu0, self._samples_at = now, cpu, samples
+        st = self.status()
+        self.pub.send(messages.STATUS, messages.packb(st))
+        if now >= self._log_at + LOG_S:
+            self._log_at = now
+            log.info("%d samples, %.1f Hz, %d gaps (%d lost), %d checksum errors, %d saturated, "
+                     "%d subscribers, CPU %.1f %%, tare %s%s", st["samples"], st["rate_hz"],
+                     st["gaps"], st["lost"], st["checksum_errors"], st["saturations"],
+                     st["subscribers"], st["cpu_percent"], st["tare"],
+                     f", recording {self.record_path}" if self.record_path else "")
+
+    # -- control ----------------------------------------------------------------------------
+    def handle(self, cmd, **args) -> dict:
+        """Run one checked control request (see armcapd.stream.control)."""
+        if cmd == "status":
+            return self.status()
+        if cmd == "tare":
+            self.est.request_tare()
+            log.info("tare requested")
+            return {}
+        if cmd == "reset_position":
+            self.est.reset_position()
+            log.info("position reset")
+            return {}
+        if cmd == "load_calibration":
+            self.calibration, cal, self.fusion = self._load_calibration(args["path"])
+            self.est.load_calibration(cal)
+            self.pub.set_meta(self._meta())
+            log.info("calibration loaded from %s", args["path"])
+            return {"calibration": self.calibration}
+        if cmd == "record_start":
+            return {"file": self._record_start(args["file"])}
+        if cmd == "record_stop":
+            if self.recorder is None:
+                raise ControlError("record_stop: not recording")
+            return {"file": self._record_stop()}
+        if cmd == "marker":
+            seq = self.last_seq
+            recorded = self.recorder is not None and seq is not None
+            if recorded:
+                self.recorder.marker(seq, args["label"])
+            self.markers += 1
+            log.info("marker %r at seq %s%s", args["label"], seq, "" if recorded else " (not recording)")
+            return {"seq": seq, "recorded": recorded}
+        if cmd == "shutdown":
+            log.info("shutdown requested")
+            self.stopping = True
+            return {"stopping": True}
+        raise ControlError(f"unknown command {cmd!r}")
+
+    def _record_start(self, path: str) -> str:
+        if self.recorder is not None:
+            raise ControlError(f"record_start: already recording to {self.record_path}")
+        self.recorder = self._recorder_factory(path)
+        self.record_path = str(path)
+        log.info("recording to %s", path)
+        return self.record_path
+
+    def _record_stop(self) -> str:
+        path, rec = self.record_path, self.recorder
+        self.recorder = self.record_path = None
+        rec.close()
+        log.info("recording closed: %s", path)
+        return path
+
+    def close(self):
+        """Close the recording (flushed), the sockets and the driver."""
+        try:
+            if self.recorder is not None:
+                self._record_stop()
+        finally:
+            self.ctl.close()
+            self.pub.close()
+            self.driver.close()
+            log.info("stopped after %d samples", self.driver.stats.samples)
+
+
+# --- building a run ----------------------------------------------------------------------------
+
+def true_calibration(driver):
+    """The synthetic rig's own calibration (the driver's scenario and seed)."""
+    from armcapd import sim
+    from armcapd.estimate.calibration import Calibration
+
+    truth = sim.synthesize(driver.scenario, driver.seed).info["calibration"]
+    return Calibration.from_dict({k: np.asarray(v).tolist() for k, v in truth.items()},
+                                 f"the synthetic rig's {driver.scenario!r} (seed {driver.seed})")
+
+
+def make_fusion(config, cal):
+    from armcapd.fusion import Corrections, Fusion, Matching
+
+    return Fusion(config, Matching.from_dict(cal.matching) if cal.matching else None,
+                  Corrections.from_dict(cal.corrections) if cal.corrections else None)
+
+
+def open_daemon(config_path=None, calibration_path=None, replay=None, speed=None, start=None,
+                end=None, loop=False, record=None, context=None) -> Daemon:
+    """Warm the kernels, open the driver (or the replay), and make the :class:`Daemon`.
+
+    Config: ``config_path``, else for a replay the dump's own, else the shipped one. Calibration:
+    ``calibration_path``, else the synthetic rig's true one (a replay needs ``calibration_path``).
+    """
+    from armcapd import config as _config
+    from armcapd.drivers import base
+    from armcapd.estimate import kernels
+    from armcapd.estimate.calibration import Calibration
+    from armcapd.estimate.estimator import Estimator
+    from armcapd.record import Recorder
+
+    t0 = time.monotonic()
+    cfg = _config.load(config_path) if config_path else None
+    cal = Calibration.load(calibration_path) if calibration_path else None
+    kernels.warm()
+    if replay:
+        if cal is None:
+            raise ArmcapError(f"--replay {replay}: give the calibration with --calibration CAL.json")
+        opts = {"source": str(replay), "speed": speed, "start": start, "end": end, "loop": loop}
+        driver = base.get_driver_class("sim")(cfg, **{k: v for k, v in opts.items() if v is not None})
+        driver.open()
+    else:
+        driver = base.open_driver(cfg or _config.load_default())
+    try:
+        cfg = driver.config
+        if cal is None:
+            if not getattr(driver, "synthetic", False):
+                raise ArmcapError(f"the {driver.name} driver needs a calibration: --calibration CAL.json "
+                                  f"(`armcapd calibrate` makes one)")
+            cal = true_calibration(driver)
+            source = f"synthetic rig {driver.scenario!r} (seed {driver.seed}), true calibration"
+        else:
+            source = str(calibration_path)
+        fusion = make_fusion(cfg, cal)
+        fusion.convert(np.zeros((1, cfg.n_channels), np.uint16))   # compile or load the kernel now
+        est = Estimator(cfg, cal)
+        log.info("driver %s open, kernels warm in %.1f s; calibration: %s",
+                 driver.name, time.monotonic() - t0, source)
+
+        def load_calibration(path):
+            c = Calibration.load(path)
+            return {**c.to_dict(), "source": str(path)}, c, make_fusion(cfg, c)
+
+        def recorder(path):
+            return Recorder(path, cfg, driver.name, t_of=driver.t_of)
+
+        return Daemon(cfg, driver, fusion, est, {**cal.to_dict(), "source": source},
+                      load_calibration=load_calibration, recorder_factory=recorder, record=record,
+                      context=context)
+    except BaseException:
+        driver.close()
+        raise
