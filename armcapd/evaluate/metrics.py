@@ -2,9 +2,8 @@
 
 All over the pose rows that have both a pose and the markers needed (occlusions left out):
 position R per axis and RMS distance of the upper-arm sensor; RMS angle between estimated and
-measured upper-arm and forearm directions, each split into inclination (the polar angle from +z)
-and heading (the azimuth difference as an arc: times the sine of the mean polar angle, so that
-inclination^2 + heading^2 ~ total^2); elbow angle RMS difference (the paper's J) and R. Degrees,
+measured upper-arm and forearm directions, each split into inclination (the difference of the
+polar angles from +z) and heading (the rest: inclination^2 + heading^2 = angle^2); elbow angle RMS difference (the paper's J) and R. Degrees,
 metres.
 """
 
@@ -31,10 +30,16 @@ def angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def split_deg(est: np.ndarray, ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(inclination, heading) parts of the error of unit vectors ``est`` against ``ref`` (n, 3), deg."""
-    pol_e, pol_r = np.arccos(np.clip(est[:, 2], -1, 1)), np.arccos(np.clip(ref[:, 2], -1, 1))
-    daz = np.angle(np.exp(1j * (np.arctan2(est[:, 1], est[:, 0]) - np.arctan2(ref[:, 1], ref[:, 0]))))
-    return np.degrees(pol_e - pol_r), np.degrees(daz * np.sin((pol_e + pol_r) / 2))
+    """(inclination, heading) parts of the angle between unit vectors ``est`` and ``ref`` (n, 3), deg.
+
+    Inclination: the difference of the polar angles from +z (never more than the angle); heading:
+    the rest, ``sqrt(angle^2 - inclination^2)``, signed as the azimuth difference (+: est turned
+    counter-clockwise seen from above)."""
+    incl = np.degrees(np.arccos(np.clip(est[:, 2], -1, 1)) - np.arccos(np.clip(ref[:, 2], -1, 1)))
+    total = angle_deg(est, ref)
+    daz = np.arctan2(est[:, 1], est[:, 0]) - np.arctan2(ref[:, 1], ref[:, 0])
+    sign = np.where(np.sin(daz) < 0, -1.0, 1.0)
+    return incl, sign * np.sqrt(np.maximum(total ** 2 - incl ** 2, 0.0))
 
 
 def segment_dirs(m: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:

@@ -1,0 +1,322 @@
+"""armcapd evaluate: Vicon import, resampling, time sync, frame alignment, metrics, figures, CLI.
+
+Ground truth: an analytic two-link arm (shoulder moving, upper arm swinging in elevation and
+heading, elbow flexing); the pose file is that truth with known perturbations, the take the
+truth seen from a lab frame turned and shifted, late by a known offset, with marker noise.
+"""
+
+import json
+import subprocess
+import sys
+
+import ezc3d
+import numpy as np
+import pytest
+from matplotlib.image import imread
+
+from armcapd import flags as F
+from armcapd.errors import DataError
+from armcapd.estimate import pose as P
+from armcapd.evaluate import metrics, posefile, resample, run, vicon
+
+RATE = 1000.0
+VICON_RATE = 120.0
+
+
+def rodrigues(v, k, ang):
+    k = k / np.linalg.norm(k, axis=-1, keepdims=True)
+    c, s = np.cos(ang)[:, None], np.sin(ang)[:, None]
+    return v * c + np.cross(k, v) * s + k * np.einsum("ij,ij->i", k, v)[:, None] * (1 - c)
+
+
+def arm(T=8.0, l1=0.6, l2=0.6, d1=0.3):
+    """Truth: times (s) and the markers, directions (world frame, z up) and elbow angle (deg)."""
+    t = np.arange(int(T * RATE)) / RATE
+
+    def w(f, ph=0.0):
+        return np.sin(2 * np.pi * f * t + ph)
+
+    a = 0.7 + 0.5 * w(0.4) + 0.3 * w(1.1, 0.5)          # upper arm's polar angle from straight down
+    b = 0.5 * w(0.3) + 0.2 * w(0.9, 1.0)                # its heading
+    phi = 1.0 + 0.7 * w(0.7, 1.0)                       # elbow flexion
+    u = np.stack([np.sin(a) * np.cos(b), np.sin(a) * np.sin(b), -np.cos(a)], 1)
+    axis = np.stack([-np.sin(b), np.cos(b), 0 * b], 1)  # horizontal, normal to u
+    f = rodrigues(u, axis, phi)
+    S = np.stack([0.05 * w(0.5), 0.03 * w(0.35, 2), 0.6 + 0.02 * w(0.6, 1)], 1)
+    truth = dict(shoulder=S, elbow=S + l1 * u, wrist=S + l1 * u + l2 * f, sensor1=S + d1 * u,
+                 upper=u, fore=f, elbow_deg=np.degrees(phi))
+    return t, truth
+
+
+def write_pose(path, t, est, flags=None):
+    rows = np.zeros((len(t), len(P.CSV_COLUMNS)))
+    rows[:, 0], rows[:, 1] = t, est["elbow_deg"]
+    for k, v in enumerate(posefile.VECTORS):
+        rows[:, 2 + 3 * k:5 + 3 * k] = est[v]
+    rows[:, -1] = 0 if flags is None else flags
+    with open(path, "w") as f:
+        P.write_csv(f, rows)
+
+
+def turned(truth, yaw_deg, shift=(0.0, 0.0, 0.0)):
+    """The truth seen in a world frame whose heading differs by yaw_deg."""
+    R = vicon.rot_z(yaw_deg)
+    out = {k: (v @ R.T + (shift if k in run.KEYS else 0.0)) for k, v in truth.items() if k != "elbow_deg"}
+    out["elbow_deg"] = truth["elbow_deg"].copy()
+    return out
+
+
+def evaluate_files(tmp_path, t, est, take, **kw):
+    write_pose(tmp_path / "pose.csv", t, est)
+    vicon.write_csv(tmp_path / "vicon.csv", take, VICON_RATE)
+    return run.evaluate(posefile.read(tmp_path / "pose.csv"), vicon.read(tmp_path / "vicon.csv"), **kw)
+
+
+# --- Vicon files -----------------------------------------------------------------------
+
+NEXUS = """Devices
+1000
+,,Force Plate
+Frame,Sub Frame,Fx
+,,N
+1,0,0.5
+
+Trajectories
+100
+,,Arm:SHO,,,Arm:ELB,,
+Frame,Sub Frame,X,Y,Z,X,Y,Z
+,,mm,mm,mm,mm,mm,mm
+100,0,1.5,2.5,1000,10,20,400
+101,0,1.6,2.6,1001,,,
+103,0,1.8,2.8,1003,12,22,402
+
+Model Outputs
+"""
+
+
+def test_nexus_csv_section_frames_units_and_occlusions(tmp_path):
+    path = tmp_path / "take.csv"
+    path.write_text(NEXUS)
+    take = vicon.read(path)
+    assert take.rate_hz == 100.0 and take.n_frames == 4          # frames 100..103, 102 missing
+    sho, elb = take.marker("SHO"), take.marker("Arm:ELB")
+    np.testing.assert_allclose(sho[0], [0.0015, 0.0025, 1.0])
+    np.testing.assert_allclose(sho[3], [0.0018, 0.0028, 1.003])
+    assert np.isnan(sho[2]).all() and np.isnan(elb[1]).all() and np.isnan(elb[2]).all()
+    np.testing.assert_allclose(elb[3], [0.012, 0.022, 0.402])
+
+
+@pytest.mark.parametrize("edit, words", [
+    (lambda s: s.replace(",,mm,mm,mm,mm,mm,mm", ",,mm,mm,mm,in,in,in"), ["line 12", "unit", "in"]),
+    (lambda s: s.replace("103,0,1.8", "103,0,x1.8"), ["line 15", "SHO"]),
+    (lambda s: s.replace("103,0", "101,0"), ["line 15", "frame 101"]),
+    (lambda s: s.replace("Trajectories", "Nothing"), ["no 'Trajectories' section"]),
+])
+def test_nexus_csv_errors_name_file_and_line(tmp_path, edit, words):
+    path = tmp_path / "bad.csv"
+    path.write_text(edit(NEXUS))
+    with pytest.raises(DataError) as e:
+        vicon.read(path)
+    assert str(path) in str(e.value)
+    for w in words:
+        assert w in str(e.value)
+
+
+def test_csv_writer_round_trip_and_marker_names(tmp_path):
+    rng = np.random.default_rng(3)
+    m = {"SHO": rng.normal(size=(50, 3)), "ELB": rng.normal(size=(50, 3))}
+    m["ELB"][10:14] = np.nan
+    vicon.write_csv(tmp_path / "v.csv", m, 120.0, subject="Arm")
+    take = vicon.read(tmp_path / "v.csv")
+    assert take.rate_hz == 120.0 and set(take.markers) == {"Arm:SHO", "Arm:ELB"}
+    np.testing.assert_allclose(take.marker("ELB"), m["ELB"], atol=1e-6)   # 1 um: the file's 0.001 mm
+    np.testing.assert_allclose(take.marker("Arm:SHO"), m["SHO"], atol=1e-6)
+    with pytest.raises(DataError, match="no marker 'WRI'.*Arm:SHO"):
+        take.marker("WRI")
+    both = vicon.Take("x.csv", 120.0, {"A:SHO": m["SHO"], "B:SHO": m["SHO"]})
+    with pytest.raises(DataError, match="ambiguous"):
+        both.marker("SHO")
+
+
+def test_c3d_points_with_occlusions(tmp_path):
+    c = ezc3d.c3d()
+    c["parameters"]["POINT"]["RATE"]["value"] = [120.0]
+    c["parameters"]["POINT"]["LABELS"]["value"] = ("Arm:SHO", "Arm:ELB")
+    xyz = np.random.default_rng(1).normal(0, 500.0, (3, 2, 30))   # mm
+    pts = np.ones((4, 2, 30))
+    pts[:3] = xyz
+    pts[:3, 1, 5:9] = np.nan
+    c["data"]["points"] = pts
+    c.write(str(tmp_path / "t.c3d"))
+    take = vicon.read(tmp_path / "t.c3d")
+    assert take.rate_hz == 120.0
+    np.testing.assert_allclose(take.marker("SHO"), xyz[:, 0].T / 1000, atol=1e-7)
+    elb = take.marker("ELB")
+    assert np.isnan(elb[5:9]).all() and np.isfinite(np.delete(elb, range(5, 9), axis=0)).all()
+
+
+# --- resampling ------------------------------------------------------------------------
+
+def test_resampling_is_cubic_and_leaves_long_gaps_out():
+    f, h = 1.3, 1 / VICON_RATE
+    k = np.arange(240)
+    p = np.sin(2 * np.pi * f * k * h)[:, None]
+    p[50:55] = np.nan           # 5 frames: 50 ms between the valid frames either side: bridged
+    p[100:120] = np.nan         # 175 ms: left out
+    t = np.arange(-0.1, 2.1, 0.001)
+    q = resample.at_times(p, VICON_RATE, t, max_gap_s=0.05)[:, 0]
+    true = np.sin(2 * np.pi * f * t)
+    long_gap = (t > 99 * h) & (t < 120 * h)
+    outside = (t < 0) | (t > 239 * h)
+    assert np.isnan(q[long_gap | outside]).all()
+    assert np.isfinite(q[~(long_gap | outside)]).all()
+    short = (t > 49 * h) & (t < 55 * h)
+    err = np.abs(q - true)
+    wh = 2 * np.pi * f * h
+    assert err[~short & np.isfinite(q)].max() < 2 * wh ** 3      # cubic: error ~ (w h)^3
+    assert err[short].max() < (2 * np.pi * f * 0.05) ** 2 / 8   # the bridging line's sagitta
+
+
+# --- sync, alignment, metrics ------------------------------------------------------------
+
+@pytest.mark.parametrize("offset_s, start_s, span", [(0.0237, 0.0, None), (-0.3512, 1.0, (1.5, 7.0)),
+                                                     (0.6104, 2.0, (2.5, 6.5))])
+def test_sync_recovers_the_offset_to_sub_millisecond(tmp_path, offset_s, start_s, span):
+    """The take covers the whole session; the pose file may be only part of it."""
+    t, truth = arm()
+    take = vicon.synthesize(truth, RATE, offset_s=start_s + offset_s, noise_m=0.0005, occlusions=3, seed=2)
+    if span:
+        keep = (t >= span[0]) & (t < span[1])
+        t, truth = t[keep], {k: v[keep] for k, v in truth.items()}
+    ev = evaluate_files(tmp_path, t, truth, take, vicon_start_s=start_s)
+    assert abs(ev.metrics["offset_s"] - offset_s) < 0.5e-3
+    assert abs(ev.metrics["yaw_deg"] - 30.0) < 0.05
+
+
+def test_recovers_heading_angle_errors_and_position_noise(tmp_path):
+    t, truth = arm()
+    yaw_est, yaw_lab, tilt, sigma = -50.0, 30.0, 3.0, 0.005
+    rng = np.random.default_rng(5)
+    est = turned(truth, yaw_est, shift=(0.1, -0.2, 0.0))
+    # the forearm tilted by `tilt` deg in its own vertical plane: inclination error only
+    horiz = np.cross(est["fore"], [0.0, 0.0, 1.0])
+    est["fore"] = rodrigues(est["fore"], horiz, np.full(len(t), np.radians(tilt)))
+    est["sensor1"] = est["sensor1"] + rng.normal(0, sigma, est["sensor1"].shape)
+    elbow_err = 2.0 + 1.5 * np.sin(2 * np.pi * 0.25 * t)
+    est["elbow_deg"] = truth["elbow_deg"] + elbow_err
+    take = vicon.synthesize(truth, RATE, yaw_deg=yaw_lab, offset_s=0.0411, noise_m=1e-4, occlusions=0)
+    m = evaluate_files(tmp_path, t, est, take).metrics
+
+    assert abs(m["yaw_deg"] - (yaw_lab - yaw_est)) < 0.05
+    assert abs(m["offset_s"] - 0.0411) < 0.5e-3
+    assert abs(m["fore_rms_deg"] - tilt) < 0.05
+    assert abs(m["fore_incl_rms_deg"] - tilt) < 0.05 and m["fore_head_rms_deg"] < 0.1
+    assert m["upper_rms_deg"] < 0.05
+    assert abs(m["pos_rms_m"] - sigma * np.sqrt(3)) < 0.05 * sigma * np.sqrt(3)
+    sd = turned(truth, yaw_est)["sensor1"].std(axis=0)
+    np.testing.assert_allclose(m["pos_r"], sd / np.sqrt(sd ** 2 + sigma ** 2), atol=2e-3)
+    assert abs(m["elbow_rms_deg"] - np.sqrt(np.mean(elbow_err ** 2))) < 0.02
+    assert abs(m["elbow_r"] - np.corrcoef(truth["elbow_deg"] + elbow_err, truth["elbow_deg"])[0, 1]) < 1e-4
+
+
+def test_error_split_into_inclination_and_heading():
+    rng = np.random.default_rng(0)
+    v = rng.normal(size=(200, 3))
+    v /= np.linalg.norm(v, axis=1, keepdims=True)
+    polar = np.arccos(v[:, 2])
+    d = np.radians(4.0)
+    about_z = rodrigues(v, np.tile([0.0, 0.0, 1.0], (200, 1)), np.full(200, d))
+    incl, head = metrics.split_deg(about_z, v)
+    np.testing.assert_allclose(incl, 0.0, atol=1e-9)
+    np.testing.assert_allclose(head, np.degrees(2 * np.arcsin(np.sin(polar) * np.sin(d / 2))), rtol=1e-6)
+    np.testing.assert_allclose(metrics.split_deg(v, about_z)[1], -head)
+    tilted = rodrigues(v, np.cross(v, [0.0, 0.0, 1.0]), np.full(200, d))   # towards +z
+    incl, head = metrics.split_deg(tilted, v)
+    keep = (polar > 2 * d) & (polar < np.pi - 2 * d)
+    np.testing.assert_allclose(incl[keep], -4.0, atol=1e-9)
+    np.testing.assert_allclose(head[keep], 0.0, atol=1e-5)
+    w = rng.normal(size=(200, 3))
+    w /= np.linalg.norm(w, axis=1, keepdims=True)
+    incl, head = metrics.split_deg(w, v)           # any pair: the polar difference never exceeds the angle
+    assert np.all(np.abs(incl) <= metrics.angle_deg(w, v) + 1e-9)
+
+
+def test_occlusions_left_out_short_ones_bridged(tmp_path):
+    t, truth = arm()
+    est = {k: v.copy() for k, v in truth.items()}
+    bad = (t >= 3.0) & (t < 3.6)
+    est["fore"][bad] = rodrigues(est["fore"][bad], np.cross(est["fore"][bad], [0.0, 0.0, 1.0]),
+                                 np.full(bad.sum(), np.radians(40.0)))
+    offset = 0.0173
+    gaps = [("WRI", 2.95 - offset, 0.7), ("ELB", 5.0, 0.03)]     # take time; 0.03 s < 50 ms
+    take = vicon.synthesize(truth, RATE, offset_s=offset, noise_m=1e-4, occlusions=gaps)
+    m = evaluate_files(tmp_path, t, est, take).metrics
+    assert m["fore_rms_deg"] < 0.1                              # the wrong rows had no wrist marker
+    wrist_gone = (t > 2.95 - 1 / VICON_RATE) & (t < 3.65 + 1 / VICON_RATE)
+    assert abs(m["n_fore"] - (len(t) - wrist_gone.sum())) <= 2 * RATE / VICON_RATE
+    in_take = (t >= offset) & (t <= offset + (len(take["SHO"]) - 1) / VICON_RATE)
+    assert m["n_upper"] == in_take.sum()                        # the elbow's short gap was bridged
+    assert m["upper_rms_deg"] < 0.05
+
+
+def test_rows_without_a_pose_are_left_out(tmp_path):
+    t, truth = arm(T=6.0)
+    est = {k: v.copy() for k, v in truth.items()}
+    flags = np.zeros(len(t), dtype=np.int64)
+    flags[:1500] = F.NO_TARE
+    flags[1500:2000] = F.IN_TARE
+    for k in posefile.VECTORS:
+        est[k][:1500] = np.nan
+        est[k][1500:2000] += 0.3                                # rubbish while taring
+    take = vicon.synthesize(truth, RATE, offset_s=0.0, noise_m=1e-4, occlusions=0)
+    write_pose(tmp_path / "pose.csv", t, est, flags)
+    vicon.write_csv(tmp_path / "vicon.csv", take, VICON_RATE)
+    m = run.evaluate(posefile.read(tmp_path / "pose.csv"), vicon.read(tmp_path / "vicon.csv")).metrics
+    assert m["n_pose_rows"] == len(t) - 2000
+    assert m["upper_rms_deg"] < 0.05 and m["pos_rms_m"] < 1e-3
+
+
+# --- the command -----------------------------------------------------------------------
+
+def cli(*args):
+    return subprocess.run([sys.executable, "-m", "armcapd", *map(str, args)], capture_output=True, text=True)
+
+
+def test_cli_writes_metrics_figures_and_report(tmp_path):
+    t, truth = arm()
+    est = turned(truth, 20.0)
+    write_pose(tmp_path / "pose.csv", t, est)
+    names = {"shoulder": "Sh", "elbow": "El", "wrist": "Wr", "sensor1": "Sens"}
+    take = vicon.synthesize(truth, RATE, yaw_deg=-35.0, offset_s=0.0829, names=names, seed=4)
+    vicon.write_csv(tmp_path / "take.csv", take, VICON_RATE, subject="Rig")
+    r = cli("evaluate", tmp_path / "pose.csv", "--vicon", tmp_path / "take.csv", "-o", tmp_path / "out",
+            "--markers", "shoulder=Sh,elbow=Rig:El,wrist=Wr,sensor1=Sens", "--vicon-start", 0)
+    assert r.returncode == 0, r.stderr
+    assert "paper, mean" in r.stdout and "this take" in r.stdout
+    m = json.loads((tmp_path / "out" / "metrics.json").read_text())
+    for key in ("elbow_rms_deg", "elbow_r", "upper_rms_deg", "fore_rms_deg", "pos_r", "pos_rms_m",
+                "yaw_deg", "offset_s"):
+        assert key in m
+    assert abs(m["yaw_deg"] - (-35.0 - 20.0)) < 0.05 and abs(m["offset_s"] - 0.0829) < 0.5e-3
+    assert len(m["pos_r"]) == 3 and min(m["pos_r"]) > 0.99 and m["elbow_r"] > 0.999
+    page = (tmp_path / "out" / "report.md").read_text()
+    for png in ("trajectory_3d.png", "sensor1_xyz.png", "angles.png"):
+        img = imread(tmp_path / "out" / png)
+        assert img.shape[0] >= 500 and img.shape[1] >= 800 and img.std() > 0.05
+        assert f"({png})" in page
+
+
+def test_cli_errors_are_clear(tmp_path):
+    t, truth = arm(T=3.0)
+    write_pose(tmp_path / "pose.csv", t, truth)
+    vicon.write_csv(tmp_path / "take.csv", vicon.synthesize(truth, RATE, occlusions=0), VICON_RATE)
+    r = cli("evaluate", tmp_path / "pose.csv", "--vicon", tmp_path / "take.csv", "-o", tmp_path / "o",
+            "--markers", "wrist=HAND")
+    assert r.returncode == 2 and "take.csv" in r.stderr and "'HAND'" in r.stderr
+    assert "Traceback" not in r.stderr
+    r = cli("evaluate", tmp_path / "pose.csv", "--vicon", tmp_path / "take.csv", "-o", tmp_path / "o",
+            "--markers", "knee=K")
+    assert r.returncode == 2 and "knee" in r.stderr and "Traceback" not in r.stderr
+    (tmp_path / "short.csv").write_text(",".join(P.CSV_COLUMNS[:-1]) + "\n")
+    r = cli("evaluate", tmp_path / "short.csv", "--vicon", tmp_path / "take.csv", "-o", tmp_path / "o")
+    assert r.returncode == 2 and "short.csv" in r.stderr and "flags" in r.stderr
