@@ -368,12 +368,12 @@ class VirtualUsbBackend(usb.backend.IBackend):
     def _check(self, handle):
         if not self.plugged or handle[1] != self.generation:
             raise usb.core.USBError("No such device (it may have been disconnected)",
-                                    errno.ENODEV, -4)
+                                    -4, errno.ENODEV)
 
     def open_device(self, dev):
         if not self.plugged or dev[1] != self.generation:
             raise usb.core.USBError("No such device (it may have been disconnected)",
-                                    errno.ENODEV, -4)
+                                    -4, errno.ENODEV)
         return dev
 
     def close_device(self, dev_handle):
@@ -398,7 +398,7 @@ class VirtualUsbBackend(usb.backend.IBackend):
     def ctrl_transfer(self, dev_handle, bmRequestType, bRequest, wValue, wIndex, data, timeout):
         self._check(dev_handle)
         if bmRequestType != 0x80 or bRequest != 0x06 or wValue >> 8 != 3:
-            raise usb.core.USBError("Pipe error (request not supported)", errno.EPIPE, -9)
+            raise usb.core.USBError("Pipe error (request not supported)", -9, errno.EPIPE)
         index = wValue & 0xFF
         if index == 0:
             desc = bytes([4, 3]) + (0x0409).to_bytes(2, "little")
@@ -406,7 +406,7 @@ class VirtualUsbBackend(usb.backend.IBackend):
             text = self.strings[index].encode("utf-16-le")
             desc = bytes([2 + len(text), 3]) + text
         else:
-            raise usb.core.USBError("Pipe error (no such string)", errno.EPIPE, -9)
+            raise usb.core.USBError("Pipe error (no such string)", -9, errno.EPIPE)
         n = min(len(desc), len(data))
         data[:n] = array.array("B", desc[:n])
         return n
@@ -418,7 +418,7 @@ class VirtualUsbBackend(usb.backend.IBackend):
             self._pump()
             self._check(dev_handle)
             if ep != self.endpoint:
-                raise usb.core.USBError("Pipe error (no such endpoint)", errno.EPIPE, -9)
+                raise usb.core.USBError("Pipe error (no such endpoint)", -9, errno.EPIPE)
             now = time.monotonic_ns()
             if self._out and now >= self._stall_until:
                 with self._lock:
@@ -427,7 +427,7 @@ class VirtualUsbBackend(usb.backend.IBackend):
                     del self._out[:n]
                 return n
             if now >= end:
-                raise usb.core.USBTimeoutError("Operation timed out", errno.ETIMEDOUT, -7)
+                raise usb.core.USBTimeoutError("Operation timed out", -7, errno.ETIMEDOUT)
             wake = min(end, max(self.source.deadline_ns(self.source.next_seq), self._stall_until))
             time.sleep(max(0.0, min(wake - now, 5_000_000)) * 1e-9)
 
