@@ -29,6 +29,8 @@ ENTRY_POINT_GROUP = "armcapd.drivers"
 #: name -> (module, class) of the built-in drivers, imported lazily.
 BUILTIN = {
     "sim": ("armcapd.drivers.sim", "SimDriver"),
+    "serial": ("armcapd.drivers.serialport", "SerialDriver"),
+    "usb": ("armcapd.drivers.usbbulk", "UsbDriver"),
 }
 
 
