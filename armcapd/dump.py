@@ -145,9 +145,14 @@ def block_bounds(seq, size):
 
 
 def canonical_t(header, seq) -> np.ndarray:
-    """t (s) of the samples ``seq`` on the dump's clock: t0 + (seq - seq_first) / rate_hz."""
+    """t (s) of the samples ``seq`` on the dump's clock: ``origin_t + (seq - origin_seq) /
+    rate_hz`` when the header has the stream's time base (a recording), else
+    ``t0 + (seq - seq_first) / rate_hz``."""
+    rate = float(header["rate_hz"])
+    if "origin_seq" in header:
+        return float(header["origin_t"]) + (seq - int(header["origin_seq"])) / rate
     seq_first = header.get("seq_first", int(seq[0]) if len(seq) else 0)
-    return float(header.get("t0", 0.0)) + (seq - seq_first) / float(header["rate_hz"])
+    return float(header.get("t0", 0.0)) + (seq - seq_first) / rate
 
 
 # --- native ----------------------------------------------------------------------------

@@ -3,7 +3,8 @@
 The first file is ``FILE`` itself; after a rotation (``rotate_mb`` of data, or ``rotate_s`` of
 samples) the next files are ``STEM-001.armcap``, ``STEM-002.armcap``, ... beside it, each a
 complete dump with its own header (``t0`` = time of its first sample on the stream's clock,
-``seq_first``, ``part`` = 0, 1, 2, ...). A file is created, and its header written, when the
+``seq_first``, ``part`` = 0, 1, 2, ..., and the stream's time base ``origin_t``, ``origin_seq``,
+so that every part's t is bit for bit the stream's). A file is created, and its header written, when the
 first block arrives; the writer flushes every 100 ms and fsyncs every second.
 """
 
@@ -23,10 +24,12 @@ def part_path(path: Path, part: int) -> Path:
 class Recorder:
     """Write driver blocks to ``path`` (``.armcap``), rotating by size (MB) or duration (s of
     samples); ``rotate_mb``/``rotate_s`` default to the config's ``[record]`` (0: never).
-    ``t_of(seq)`` (the driver's) gives the header's ``t0``; without it the first sample is t = 0.
+    ``clock`` (the driver: its ``t0`` and ``seq_origin``, read at the first block) is the
+    stream's time base ``t = t0 + (seq - seq_origin) / rate_hz``; without it the first sample
+    recorded is t = 0.
     """
 
-    def __init__(self, path, config, driver_name: str, rotate_mb=None, rotate_s=None, t_of=None):
+    def __init__(self, path, config, driver_name: str, rotate_mb=None, rotate_s=None, clock=None):
         self.path = Path(path)
         if self.path.suffix != dump.NATIVE_EXT:
             raise ArmcapError(f"{self.path}: a recording must end in {dump.NATIVE_EXT}")
@@ -39,22 +42,23 @@ class Recorder:
             raise ArmcapError("rotate_mb and rotate_s must be >= 0 (0: never rotate)")
         self.config = config
         self.driver_name = driver_name
-        self.t_of = t_of
+        self.clock = clock
         self.files: list[Path] = []
         self.samples = self.gaps = self.lost = 0
         self._writer: dump.NativeWriter | None = None
         self._pending_markers: list[tuple[int, str]] = []
-        self._seq_first = self._file_seq_first = self._next_seq = None
-        self._t0 = 0.0
+        self._origin = None  # (t0, seq_origin)
+        self._file_seq_first = self._next_seq = None
 
     def _open_part(self, seq0: int):
-        if self._seq_first is None:
-            self._seq_first = seq0
-            self._t0 = float(self.t_of(seq0)) if self.t_of else 0.0
-        t0 = self._t0 + (seq0 - self._seq_first) / self.config.rate_hz
+        if self._origin is None:
+            origin = getattr(self.clock, "seq_origin", None)
+            self._origin = ((float(self.clock.t0), int(origin)) if origin is not None else (0.0, int(seq0)))
+        origin_t, origin_seq = self._origin
+        t0 = origin_t + (seq0 - origin_seq) / self.config.rate_hz
         path = part_path(self.path, len(self.files))
         header = dump.make_header(self.config, self.driver_name, t0, seq_first=int(seq0),
-                                  part=len(self.files))
+                                  part=len(self.files), origin_t=origin_t, origin_seq=origin_seq)
         self._writer = dump.NativeWriter(path, header)
         self.files.append(path)
         self._file_seq_first = seq0

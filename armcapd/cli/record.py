@@ -27,7 +27,7 @@ def run(args):
     driver_name = cfg.section("driver")["name"]
     rec = Recorder(args.file, cfg, driver_name, args.rotate_mb, args.rotate_s)
     drv = base.open_driver(cfg)
-    rec.t_of = drv.t_of
+    rec.clock = drv
     limit = None if args.duration is None else round(args.duration * cfg.rate_hz)
     try:
         while not stop and (limit is None or rec.samples < limit):

@@ -1,0 +1,178 @@
+"""The recorder: rotation, gaps, markers; a real ``armcapd record`` killed with SIGKILL or
+stopped with SIGTERM. Ground truth: the blocks the test feeds, the replayed source file, or
+what the synthetic rig produces for the recovered sequence numbers."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import msgpack
+import numpy as np
+import pytest
+
+from armcapd import config, dump
+from armcapd.drivers.base import Block
+from armcapd.errors import ArmcapError
+from armcapd.record import Recorder, part_path
+
+CFG = config.load_default()
+NCH = CFG.n_channels
+RATE = CFG.rate_hz
+
+
+def _blocks(n_samples, block=10, seed=0, hole_at=None, hole=0):
+    rng = np.random.default_rng(seed)
+    counts = rng.integers(0, 65536, (n_samples, NCH), dtype=np.uint16)
+    seq = np.arange(n_samples, dtype=np.int64) + 40
+    if hole_at is not None:
+        seq[hole_at:] += hole
+    out = [Block(int(seq[a]), 1_000_000 * a, counts[a:a + block]) for a in range(0, n_samples, block)]
+    return out, seq, counts
+
+
+def test_rotation_by_duration_names_and_contents(tmp_path):
+    blocks, seq, counts = _blocks(2000)
+    path = tmp_path / "run.armcap"
+    clock = type("Clock", (), {"t0": 7.0, "seq_origin": 30})   # the stream began at seq 30
+    with Recorder(path, CFG, "test", rotate_s=0.5, clock=clock) as rec:
+        rec.marker(45, "before the first block")
+        for b in blocks:
+            rec.write(b)
+    names = [p.name for p in rec.files]
+    assert names == ["run.armcap", "run-001.armcap", "run-002.armcap", "run-003.armcap"]
+    parts = [dump.read(p) for p in rec.files]
+    assert all(len(d) == 500 and d.warnings == [] for d in parts)
+    np.testing.assert_array_equal(np.concatenate([d.seq for d in parts]), seq)
+    np.testing.assert_array_equal(np.concatenate([d.counts for d in parts]), counts)
+    np.testing.assert_array_equal(np.concatenate([d.t for d in parts]), 7.0 + (seq - 30) / RATE)
+    assert [d.header["part"] for d in parts] == [0, 1, 2, 3]
+    assert parts[0].markers == [(45, "before the first block")]
+    assert rec.samples == 2000 and rec.gaps == 0
+
+
+def test_rotation_by_size_and_gap_count(tmp_path):
+    blocks, seq, counts = _blocks(3000, hole_at=1200, hole=25)
+    path = tmp_path / "big.armcap"
+    with Recorder(path, CFG, "test", rotate_mb=0.05) as rec:
+        for b in blocks:
+            rec.write(b)
+    assert len(rec.files) > 2
+    assert all(p.stat().st_size < 0.05e6 + 2000 for p in rec.files)
+    assert rec.files[1] == part_path(path, 1) == tmp_path / "big-001.armcap"
+    parts = [dump.read(p) for p in rec.files]
+    np.testing.assert_array_equal(np.concatenate([d.seq for d in parts]), seq)
+    np.testing.assert_array_equal(np.concatenate([d.counts for d in parts]), counts)
+    assert rec.gaps == 1 and rec.lost == 25
+    assert "1 gap(s) (25 samples lost)" in rec.summary()
+
+
+def test_recorder_refuses_to_overwrite_and_wrong_suffix(tmp_path):
+    p = tmp_path / "a.armcap"
+    p.write_bytes(b"")
+    with pytest.raises(ArmcapError, match="exists"):
+        Recorder(p, CFG, "test")
+    with pytest.raises(ArmcapError, match=r"must end in \.armcap"):
+        Recorder(tmp_path / "a.csv", CFG, "test")
+
+
+def _record_ends(data):
+    unp = msgpack.Unpacker(raw=False)
+    unp.feed(data)
+    ends = []
+    try:
+        while True:
+            unp.unpack()
+            ends.append(unp.tell())
+    except msgpack.OutOfData:
+        return ends
+
+
+@pytest.fixture
+def replay_config(tmp_path):
+    """A config whose driver replays a 20 s file in real time; returns (config path, source dump)."""
+    rng = np.random.default_rng(5)
+    src = tmp_path / "source.armcap"
+    dump.write(src, dump.make_header(CFG, "test"), 0,
+               rng.integers(0, 65536, (20_000, NCH), dtype=np.uint16))
+    raw = dict(CFG.raw, driver={"name": "sim", "options": {"source": str(src), "speed": 1.0}})
+    cfg = tmp_path / "replay.toml"
+    cfg.write_text(config.dumps(raw))
+    return cfg, dump.read(src)
+
+
+def _truth_synthetic():
+    from armcapd import sim
+    if not hasattr(sim, "synthesize"):
+        pytest.skip("armcapd.sim.synthesize is not there yet")
+    s = sim.synthesize(scenario=CFG.section("driver")["options"].get("scenario", "paper"), seed=0)
+    return lambda seq: s.counts[seq % len(s.counts)]
+
+
+def _start(tmp_path, args):
+    out = tmp_path / "rec.armcap"
+    proc = subprocess.Popen([sys.executable, "-m", "armcapd", "record", str(out), *args],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 30
+    while not out.exists():
+        assert proc.poll() is None, proc.communicate()
+        assert time.monotonic() < deadline, "no file after 30 s"
+        time.sleep(0.01)
+    return proc, out
+
+
+@pytest.mark.parametrize("source", ["replay", "synthetic"])
+def test_sigkill_mid_run_replays_to_the_last_complete_block(tmp_path, request, source):
+    if source == "replay":
+        cfg, src = request.getfixturevalue("replay_config")
+        args, truth = ["-c", str(cfg)], (lambda seq: src.counts[seq])
+    else:
+        args, truth = [], _truth_synthetic()
+    proc, out = _start(tmp_path, args)
+    time.sleep(2.6)
+    proc.send_signal(signal.SIGKILL)
+    killed_ns = time.monotonic_ns()
+    proc.wait()
+    d = dump.read(out)
+    data = out.read_bytes()
+    ends = _record_ends(data)
+    assert d.dropped_tail_bytes == len(data) - ends[-1]
+    if d.dropped_tail_bytes:
+        assert any("truncated tail" in w for w in d.warnings)
+    else:
+        assert d.warnings == []
+    elapsed = (killed_ns - d.header["start_mono_ns"]) / 1e9
+    got = len(d) / RATE
+    assert elapsed - 1.0 <= got <= elapsed + 0.05, (got, elapsed)
+    np.testing.assert_array_equal(d.seq, d.seq[0] + np.arange(len(d)))
+    np.testing.assert_array_equal(d.counts, truth(d.seq))
+
+
+def test_sigterm_stops_cleanly_with_a_summary(tmp_path, replay_config):
+    cfg, src = replay_config
+    proc, out = _start(tmp_path, ["-c", str(cfg)])
+    time.sleep(0.8)
+    proc.send_signal(signal.SIGTERM)
+    stdout, stderr = proc.communicate(timeout=10)
+    assert proc.returncode == 0, stderr
+    d = dump.read(out)
+    assert d.warnings == [] and d.dropped_tail_bytes == 0
+    assert f"{len(d)} samples" in stdout and "0 gap(s)" in stdout and "1 file(s)" in stdout
+    np.testing.assert_array_equal(d.counts, src.counts[d.seq])
+
+
+def test_duration_and_rotation_flags(tmp_path, replay_config):
+    cfg, src = replay_config
+    out = tmp_path / "d.armcap"
+    r = subprocess.run([sys.executable, "-m", "armcapd", "record", str(out), "-c", str(cfg),
+                        "--duration", "0.6", "--rotate-s", "0.25"], capture_output=True, text=True,
+                       timeout=30)
+    assert r.returncode == 0, r.stderr
+    files = [out, tmp_path / "d-001.armcap", tmp_path / "d-002.armcap"]
+    assert all(os.path.exists(f) for f in files) and "3 file(s)" in r.stdout
+    parts = [dump.read(f) for f in files]
+    seq = np.concatenate([p.seq for p in parts])
+    assert len(seq) == 600
+    np.testing.assert_array_equal(seq, np.arange(600))
+    np.testing.assert_array_equal(np.concatenate([p.counts for p in parts]), src.counts[:600])
