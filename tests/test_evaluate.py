@@ -320,3 +320,35 @@ def test_cli_errors_are_clear(tmp_path):
     (tmp_path / "short.csv").write_text(",".join(P.CSV_COLUMNS[:-1]) + "\n")
     r = cli("evaluate", tmp_path / "short.csv", "--vicon", tmp_path / "take.csv", "-o", tmp_path / "o")
     assert r.returncode == 2 and "short.csv" in r.stderr and "flags" in r.stderr
+
+
+def test_simulated_paper_session(tmp_path):
+    """The simulator's truth (the paper's protocol and throws) through a perturbed estimate and a lab take."""
+    from armcapd.sim import synthesize
+
+    s = synthesize("paper", seed=0)
+    t, truth = s.t, s.truth
+    tare_end = s.info["windows"]["static_hanging"][1]
+    flags = np.where(t < tare_end - 0.5, F.NO_TARE, np.where(t < tare_end, F.IN_TARE, 0))
+    est = turned({k: truth[k] for k in (*posefile.VECTORS, "elbow_deg")}, -20.0)
+    tilt = 2.0
+    horiz = np.cross(est["upper"], [0.0, 0.0, 1.0])
+    horiz[np.linalg.norm(horiz, axis=1) < 1e-9] = [1.0, 0.0, 0.0]    # hanging straight down
+    est["upper"] = rodrigues(est["upper"], horiz, np.full(len(t), np.radians(tilt)))
+    drift = np.outer((t / t[-1]) ** 2, [0.03, -0.02, 0.01])          # m, as double integration drifts
+    for k in run.KEYS:
+        est[k] = est[k] + drift
+    take = vicon.synthesize(truth, s.rate_hz, yaw_deg=12.5, offset_s=0.0371, noise_m=2e-4, occlusions=4, seed=7)
+    write_pose(tmp_path / "pose.csv", t, est, flags)
+    vicon.write_csv(tmp_path / "vicon.csv", take, VICON_RATE)
+    ev = run.evaluate(posefile.read(tmp_path / "pose.csv"), vicon.read(tmp_path / "vicon.csv"))
+    m = ev.metrics
+    assert abs(m["yaw_deg"] - 32.5) < 0.05 and abs(m["offset_s"] - 0.0371) < 0.5e-3
+    assert abs(m["upper_rms_deg"] - tilt) < 0.05 and abs(m["upper_incl_rms_deg"] - tilt) < 0.05
+    assert m["fore_rms_deg"] < 0.1 and m["elbow_rms_deg"] < 0.1 and m["elbow_r"] > 0.9999
+    used = np.isfinite(ev.ref["sensor1"]).all(axis=1) & (flags == 0)
+    d = drift[used] - drift[used].mean(axis=0)
+    assert abs(m["pos_rms_m"] - np.sqrt(np.mean(np.sum(d ** 2, axis=1)))) < 0.5e-3
+    world = turned(truth, -20.0)["sensor1"][used]
+    expect_r = [np.corrcoef(world[:, i] + drift[used, i], world[:, i])[0, 1] for i in range(3)]
+    np.testing.assert_allclose(m["pos_r"], expect_r, atol=2e-3)
