@@ -1,7 +1,8 @@
 """The simulated driver: stands in for the CONTEC card, with two sources.
 
-- ``source="synthetic"`` (default): the synthetic rig (:func:`armcapd.sim.synthesize`), its
-  session repeated until stopped, seq continuing across repeats.
+- ``source="synthetic"`` (default): the synthetic rig (:func:`armcapd.sim.synthesize` of
+  ``scenario``, ``seed``, with the driver's config as its channel map), its session repeated
+  until stopped, seq continuing across repeats, paced like a replay (``speed``).
 - ``source=PATH``: replay of a native (``.armcap``) or CSV dump, paced against absolute
   deadlines: the block ending with sample k is released at
   ``start_mono + (t_k - t_first) / speed`` (no per-block sleeps to accumulate drift).
@@ -106,9 +107,9 @@ class SimDriver(Driver):
     def _open_synthetic(self):
         from armcapd import sim  # the synthetic rig: imported only when played
         try:
-            s = sim.synthesize(scenario=self.scenario, seed=self.seed)
-        except (KeyError, ValueError) as e:
-            raise DriverError(f"sim: scenario {self.scenario!r}: {e}") from None
+            s = sim.synthesize(scenario=self.scenario, seed=self.seed, config=self.config)
+        except sim.UnknownScenario as e:
+            raise DriverError(f"sim: {e}") from None
         counts = np.ascontiguousarray(s.counts, dtype=np.uint16)
         self._adopt(s.config, s.rate_hz, counts.shape[1], f"scenario {self.scenario!r}")
         self._counts = counts
@@ -189,14 +190,9 @@ class SimDriver(Driver):
 
     @classmethod
     def list_devices(cls) -> list[dict]:
-        devices = []
-        try:
-            from armcapd import sim
-            scenarios = getattr(sim, "SCENARIOS", None)
-            devices.append({"device": "synthetic", "source": "synthetic",
-                            "scenarios": ",".join(scenarios) if scenarios else "see armcapd simulate"})
-        except ImportError as e:
-            devices.append({"device": "synthetic", "source": "synthetic", "unavailable": str(e)})
+        from armcapd import sim
+        devices = [{"device": f"synthetic:{name}", "source": "synthetic", "scenario": name,
+                    "about": about} for name, about in sim.SCENARIOS.items()]
         devices.append({"device": "replay", "source": "PATH (.armcap or .csv)",
-                        "note": "replays a dump: speed, start, end, loop"})
+                        "about": "replays a dump; options speed, start, end, loop"})
         return devices

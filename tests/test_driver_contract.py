@@ -26,9 +26,6 @@ SLACK_S = 0.25
 
 
 def _sim_synthetic(tmp_path, hole):
-    from armcapd import sim
-    if not hasattr(sim, "synthesize"):
-        pytest.skip("armcapd.sim.synthesize is not there yet")
     if hole:
         pytest.skip("the synthetic rig has no holes")
     return get_driver_class("sim")(CFG, source="synthetic", scenario="paper", seed=0, speed="max")

@@ -104,8 +104,6 @@ def replay_config(tmp_path):
 
 def _truth_synthetic():
     from armcapd import sim
-    if not hasattr(sim, "synthesize"):
-        pytest.skip("armcapd.sim.synthesize is not there yet")
     s = sim.synthesize(scenario=CFG.section("driver")["options"].get("scenario", "paper"), seed=0)
     return lambda seq: s.counts[seq % len(s.counts)]
 

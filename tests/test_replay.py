@@ -163,3 +163,38 @@ def test_replay_without_a_config_uses_the_dumps(native):
     with SimDriver(None, source=str(p), speed="max", end=2.05) as drv:
         assert drv.config.raw == CFG.raw and drv.rate_hz == 1000.0
         assert sum(len(b) for b in drain(drv)) == 50
+
+
+# --- the synthetic source (same driver, same pacing) -------------------------------------
+
+def test_synthetic_repeats_its_session_with_seq_continuing():
+    from armcapd import sim
+    s = sim.synthesize(scenario="paper", seed=3, config=CFG)
+    n = len(s.counts)
+    with SimDriver(CFG, scenario="paper", seed=3, speed="max", block=1000) as drv:
+        got, total = [], 0
+        while total < n + 2500:
+            b = drv.recv(1.0)
+            got.append(b)
+            total += len(b)
+        assert drv.stats.gaps == 0
+        assert drv.t_of(n) == n / s.rate_hz
+    seq = np.concatenate([b.seq0 + np.arange(len(b)) for b in got])
+    np.testing.assert_array_equal(seq, np.arange(len(seq)))
+    np.testing.assert_array_equal(np.concatenate([b.counts for b in got]), s.counts[seq % n])
+
+
+def test_synthetic_is_paced_in_real_time():
+    with SimDriver(CFG, scenario="paper", seed=0) as drv:
+        drv.recv(1.0)
+        t = time.monotonic()
+        n = 0
+        while n < 500:
+            b = drv.recv(1.0)
+            n += len(b) if b is not None else 0
+        assert time.monotonic() - t == pytest.approx(0.5, abs=0.1)
+
+
+def test_unknown_scenario_is_a_driver_error():
+    with pytest.raises(DriverError, match="unknown scenario 'nope'"):
+        SimDriver(CFG, scenario="nope").open()
