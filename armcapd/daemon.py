@@ -51,6 +51,8 @@ class Daemon:
         self._load_calibration = load_calibration
         self._recorder_factory = recorder_factory
         stream = config.section("stream")
+        self.recorder = None
+        self.record_path = None
         self.pub = Publisher(stream["pub"], stream["hwm"], context=context)
         try:
             self.ctl = ControlServer(stream["ctl"], self.handle, context=context)
@@ -58,10 +60,13 @@ class Daemon:
             self.pub.close()
             raise
         self.pub.set_meta(self._meta())
-        self.recorder = None
-        self.record_path = None
         if record:
-            self._record_start(record)
+            try:
+                self._record_start(record)
+            except BaseException:
+                self.ctl.close()
+                self.pub.close()
+                raise
         self.stopping = False
         self.last_seq: int | None = None
         self.last_flags = F.NO_TARE
@@ -312,7 +317,7 @@ def open_daemon(config_path=None, calibration_path=None, replay=None, speed=None
             return {**c.to_dict(), "source": str(path)}, c, make_fusion(cfg, c)
 
         def recorder(path):
-            return Recorder(path, cfg, driver.name, t_of=driver.t_of)
+            return Recorder(path, cfg, driver.name, clock=driver)
 
         return Daemon(cfg, driver, fusion, est, {**cal.to_dict(), "source": source},
                       load_calibration=load_calibration, recorder_factory=recorder, record=record,

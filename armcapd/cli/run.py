@@ -33,7 +33,7 @@ def run(args):
     if args.loop:
         replay_only.append("loop")
     if replay_only and not args.replay:
-        raise ArmcapError(f"--{', --'.join(replay_only)} need --replay FILE")
+        raise ArmcapError(f"--{', --'.join(replay_only)}: only with --replay FILE")
     d = daemon.open_daemon(config_path=args.config, calibration_path=args.calibration,
                            replay=args.replay, speed=args.speed, start=args.start, end=args.end,
                            loop=args.loop, record=args.record)

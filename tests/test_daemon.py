@@ -1,0 +1,260 @@
+"""The daemon end to end: a replayed dump of a still, straight, hanging arm (analytic truth:
+elbow 0 deg, both links straight down, the wrist 1.2 m below the shoulder) through the real
+driver, fusion, estimator, sockets and subprocesses."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import zmq
+
+from armcapd import config as C
+from armcapd import dump, flags
+from armcapd.estimate import pose
+from armcapd.estimate.calibration import Calibration
+from armcapd.stream import control
+from armcapd.stream.client import Subscriber
+
+PY = sys.executable
+RATE = 1000.0
+
+
+def still_counts(cfg, n):
+    """Counts of both sensors at rest with their z axes up (+1 g on z, no rotation)."""
+    adc = cfg.adc
+    v0, v1 = adc["volts"]
+    cmax = (1 << adc["bits"]) - 1
+    counts = np.zeros((n, cfg.n_channels), np.uint16)
+    for s in cfg.sensors.values():
+        for p in s.parts.values():
+            reading = np.array([0.0, 0.0, 1.0]) if p.kind == "acc" else np.zeros(3)
+            volts = p.zero_v + reading * p.v_per_unit
+            counts[:, p.channels] = np.round((volts - v0) / (v1 - v0) * cmax).astype(np.uint16)
+    return counts
+
+
+@pytest.fixture(scope="module")
+def rig(tmp_path_factory):
+    """(config raw dict, dump path, CAL.json path) of 3 s of the still arm."""
+    d = tmp_path_factory.mktemp("rig")
+    cfg = C.load_default()
+    n = int(3 * RATE)
+    path = d / "still.armcap"
+    dump.write(path, dump.make_header(cfg, "sim", t0=5.0), 100, still_counts(cfg, n))
+    cal = Calibration(E12=np.eye(3), e1=[0, 1, 0], e2=[0, 1, 0], L1=[0, 0, -1], L2=[0, 0, -1])
+    cal_path = d / "cal.json"
+    cal.save(cal_path)
+    return cfg.raw, path, cal_path
+
+
+def config_file(tmp_path, raw, pub, ctl):
+    raw = {**raw, "stream": {**raw["stream"], "pub": pub, "ctl": ctl}}
+    path = tmp_path / "rig.toml"
+    path.write_text(C.dumps(raw))
+    return path
+
+
+def check_truth(m):
+    """A pose map of the tared still arm against the analytic truth (to within the counts'
+    rounding: half a count on a 1.5 V zero is 2e-4 g, a 2e-4 rad tilt)."""
+    assert abs(m["elbow_deg"]) < 0.01
+    np.testing.assert_allclose(m["upper"], [0, 0, -1], atol=1e-3)
+    np.testing.assert_allclose(m["fore"], [0, 0, -1], atol=1e-3)
+    np.testing.assert_allclose(m["sensor1"], [0, 0, 0], atol=1e-3)
+    np.testing.assert_allclose(m["shoulder"], [0, 0, 0.3], atol=1e-3)
+    np.testing.assert_allclose(m["elbow"], [0, 0, -0.3], atol=1e-3)
+    np.testing.assert_allclose(m["wrist"], [0, 0, -0.9], atol=1e-3)
+    E1 = np.array(m["E1"]).reshape(3, 3)
+    np.testing.assert_allclose(E1 @ [0, 0, 1], [0, 0, 1], atol=1e-3)   # sensor z is up
+    np.testing.assert_allclose(E1 @ E1.T, np.eye(3), atol=1e-9)
+
+
+def test_replay_in_process_publishes_every_sample(tmp_path, rig):
+    """Joined before the replay starts, a subscriber gets every sample's pose: seq and t
+    exactly the dump's, nan and NO_TARE until the tare, then the truth; meta, imu, status."""
+    from armcapd.daemon import open_daemon
+
+    raw, path, cal_path = rig
+    cfg_path = config_file(tmp_path, raw, "tcp://127.0.0.1:*", "tcp://127.0.0.1:*")
+    ctx = zmq.Context()
+    d = open_daemon(config_path=cfg_path, calibration_path=cal_path, replay=path, speed="max",
+                    record=str(tmp_path / "rec.armcap"), context=ctx)
+    sub = Subscriber(d.pub.last_endpoint, topics=("pose", "imu", "status"), context=ctx)
+    try:
+        deadline = time.monotonic() + 2
+        while sub.meta is None and time.monotonic() < deadline:
+            d.pub.poll()
+            sub.recv(timeout=0.01)
+        assert sub.meta is not None and sub.meta["type"] == "MoCap"
+        assert sub.meta["calibration"]["source"] == str(cal_path)
+        assert {c["label"] for c in sub.meta["channels"]} == set(pose.COLUMNS) - {"t"}
+        assert d.run() == 0
+        got = {"pose": [], "imu": [], "status": []}
+        for topic, m in sub.messages(timeout=0.5):
+            got.setdefault(topic, []).append(m)
+    finally:
+        sub.close()
+        ctx.destroy(linger=0)
+    src = dump.read(path)
+    poses = got["pose"]
+    assert [m["seq"] for m in poses] == src.seq.tolist()
+    assert [m["t"] for m in poses] == src.t.tolist()          # exactly the dump's t
+    assert sub.lost == 0
+    fl = np.array([m["flags"] for m in poses])
+    untared = (fl & (flags.NO_TARE | flags.IN_TARE)) != 0
+    assert untared[0] and not untared[-1]
+    k = int(np.argmin(untared))                               # the first tared sample
+    assert untared[:k].all() and not untared[k:].any()
+    assert all(np.isnan(m["elbow_deg"]) and np.isnan(m["wrist"]).all() for m in poses[:k])
+    for m in poses[k::250]:
+        check_truth(m)
+    imu = got["imu"]
+    assert sum(m["n"] for m in imu) == len(src.seq)
+    np.testing.assert_allclose(np.array(imu[0]["acc"])[:, :, 2], 9.80665, rtol=2e-3)
+    rec = dump.read(tmp_path / "rec.armcap")                  # closed and readable
+    np.testing.assert_array_equal(rec.seq, src.seq)
+    np.testing.assert_array_equal(rec.counts, src.counts)
+
+
+def start(args, tmp_path, **kw):
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    return subprocess.Popen([PY, "-m", "armcapd", *args], cwd=tmp_path, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
+
+
+def ipc(tmp_path, name):
+    return f"ipc://{tmp_path}/{name}"
+
+
+def test_run_replay_exits_zero_at_the_end(tmp_path, rig):
+    """``armcapd run --replay`` in a subprocess; ``armcapd tail --format csv`` and a
+    client in other processes catch its poses; it exits 0 at the end of the file."""
+    raw, path, cal_path = rig
+    pub, ctl = ipc(tmp_path, "pub"), ipc(tmp_path, "ctl")
+    cfg_path = config_file(tmp_path, raw, pub, ctl)
+    ctx = zmq.Context()
+    sub = Subscriber(pub, context=ctx)            # connects before the daemon binds
+    tail = start(["tail", "--count", "20", "--format", "csv", "--endpoint", pub], tmp_path)
+    proc = start(["run", "-c", str(cfg_path), "--calibration", str(cal_path), "--replay", str(path)],
+                 tmp_path)
+    try:
+        poses = []
+        for m in sub.poses(timeout=10.0):
+            poses.append(m)
+            if m["seq"] == 100 + 3000 - 1:
+                break
+        rc = proc.wait(timeout=20)
+        out, err = tail.communicate(timeout=10)
+    finally:
+        for p in (proc, tail):
+            if p.poll() is None:
+                p.kill()
+        sub.close()
+        ctx.destroy(linger=0)
+    log = proc.stderr.read()
+    assert rc == 0, log
+    assert "end of the replay" in log
+    assert poses and poses[-1]["seq"] == 100 + 3000 - 1 and sub.lost == 0
+    seqs = [m["seq"] for m in poses]
+    assert seqs == list(range(seqs[0], seqs[-1] + 1))
+    check_truth(poses[-1])
+    assert tail.returncode == 0, err
+    lines = out.splitlines()
+    assert lines[0] == pose.CSV_HEADER and len(lines) == 21
+    for line in lines[1:]:
+        cells = line.split(",")
+        assert len(cells) == len(pose.CSV_COLUMNS)
+        assert all(c == "nan" or len(c.split(".")[1]) == 6 for c in cells[:-1])
+        assert int(cells[-1]) >= 0
+
+
+def test_sigint_stops_cleanly_with_recording_and_control(tmp_path, rig):
+    """A looping replay recorded to a file: control commands from another process work, a
+    marker lands in the recording, a malformed request is answered, and SIGINT stops the
+    daemon with exit 0 and the recording closed and readable."""
+    raw, path, cal_path = rig
+    pub, ctl = ipc(tmp_path, "pub"), ipc(tmp_path, "ctl")
+    cfg_path = config_file(tmp_path, raw, pub, ctl)
+    rec = tmp_path / "session.armcap"
+    ctx = zmq.Context()
+    sub = Subscriber(pub, topics=("pose", "status"), context=ctx)
+    proc = start(["run", "-c", str(cfg_path), "--calibration", str(cal_path), "--replay", str(path),
+                  "--loop", "--record", str(rec)], tmp_path)
+    try:
+        st = None
+        for topic, m in sub.messages(timeout=15.0):
+            if topic == "status":
+                st = m
+                break
+        assert st is not None, proc.stderr.read() if proc.poll() is not None else "no status"
+        assert st["recording"] == str(rec) and st["calibration"]["loaded"]
+        assert {"rate_hz", "samples", "gaps", "checksum_errors", "saturations", "subscribers",
+                "cpu_percent", "tare"} <= set(st)
+        assert st["subscribers"] >= 1
+        reply = control.request(ctl, "marker", label="throw 1", context=ctx)
+        assert reply["recorded"] and reply["seq"] >= 100
+        bad = ctx.socket(zmq.REQ)
+        bad.setsockopt(zmq.LINGER, 0)
+        bad.connect(ctl)
+        bad.send(b"\xc1garbage")
+        assert bad.poll(5000)
+        assert b"not a msgpack" in bad.recv()
+        bad.close()
+        out = subprocess.run([PY, "-m", "armcapd", "ctl", "--endpoint", ctl, "status"],
+                             capture_output=True, text=True, timeout=20)
+        assert out.returncode == 0 and "samples:" in out.stdout, out.stderr
+        proc.send_signal(signal.SIGINT)
+        rc = proc.wait(timeout=15)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        sub.close()
+        ctx.destroy(linger=0)
+    log = proc.stderr.read()
+    assert rc == 0, log
+    assert "SIGINT: stopping" in log and "recording closed" in log
+    d = dump.read(rec)
+    assert len(d.seq) > 0 and not d.warnings
+    np.testing.assert_array_equal(np.diff(d.seq), 1)          # seq never resets across loops
+    assert [label for _, label in d.markers] == ["throw 1"]
+    assert d.seq[0] <= d.markers[0][0] <= d.seq[-1]
+
+
+def test_ctl_shutdown_and_errors(tmp_path, rig):
+    """``armcapd ctl shutdown`` stops the daemon (exit 0); a bad calibration path is a clear
+    error from ``ctl`` (exit 2); ``ctl`` without a daemon times out with a clear error."""
+    raw, path, cal_path = rig
+    pub, ctl = ipc(tmp_path, "pub"), ipc(tmp_path, "ctl")
+    cfg_path = config_file(tmp_path, raw, pub, ctl)
+    ctx = zmq.Context()
+    sub = Subscriber(pub, context=ctx)
+    proc = start(["run", "-c", str(cfg_path), "--calibration", str(cal_path), "--replay", str(path),
+                  "--loop"], tmp_path)
+    try:
+        assert sub.recv(timeout=15.0) is not None
+        bad = subprocess.run([PY, "-m", "armcapd", "ctl", "--endpoint", ctl, "load-calibration",
+                              "missing.json"], capture_output=True, text=True, timeout=20, cwd=tmp_path)
+        assert bad.returncode == 2 and "missing.json" in bad.stderr and "Traceback" not in bad.stderr
+        ok = subprocess.run([PY, "-m", "armcapd", "ctl", "--endpoint", ctl, "shutdown"],
+                            capture_output=True, text=True, timeout=20)
+        assert ok.returncode == 0, ok.stderr
+        rc = proc.wait(timeout=15)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        sub.close()
+        ctx.destroy(linger=0)
+    assert rc == 0, proc.stderr.read()
+    gone = subprocess.run([PY, "-m", "armcapd", "ctl", "--endpoint", ctl, "--timeout", "0.3", "status"],
+                          capture_output=True, text=True, timeout=20)
+    assert gone.returncode == 2 and "no reply from the daemon" in gone.stderr
+
+
+def test_run_rejects_replay_options_without_replay(tmp_path):
+    out = subprocess.run([PY, "-m", "armcapd", "run", "--speed", "2"], capture_output=True,
+                         text=True, timeout=20)
+    assert out.returncode == 2 and "--speed: only with --replay" in out.stderr
