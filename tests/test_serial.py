@@ -1,0 +1,219 @@
+"""The serial driver through a real pseudo-terminal against the emulator (a subprocess), and
+through a pyserial socket:// URL against a real TCP server. Ground truth: the emulator's ramp
+(counts are a known function of the sample number) and its own log of the faults it injected."""
+
+import json
+import queue
+import socket
+import subprocess
+import sys
+import threading
+import time
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from armcapd import config, wire
+from armcapd.drivers import base
+
+ROOT = Path(__file__).resolve().parents[1]
+EMULATOR = ROOT / "scripts" / "emulator.py"
+WRAP_START = wire.SEQ_MODULUS - 700          # the 32-bit counter wraps 0.7 s into each run
+
+
+def ramp(seq0, n, n_channels=32):
+    """The emulator's counts, restated: channel c of sample s reads (s (c + 1) + 977 c) mod 2^16."""
+    s = np.arange(seq0, seq0 + n, dtype=np.uint64)[:, None]
+    c = np.arange(n_channels, dtype=np.uint64)[None, :]
+    return ((s * (c + 1) + 977 * c) % 65536).astype(np.uint16)
+
+
+def make_config(**options):
+    raw = tomllib.loads(config.default_path().read_text())
+    raw["driver"] = {"name": "serial", "options": options}
+    return config.from_dict(raw, "<test>")
+
+
+class Emulator:
+    """scripts/emulator.py as a subprocess: its pty path, its events, commands on stdin."""
+
+    def __init__(self, link, *args):
+        self.proc = subprocess.Popen(
+            [sys.executable, str(EMULATOR), "--link", str(link), "--start-seq", str(WRAP_START), *args],
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, bufsize=1)
+        self.path = self.proc.stdout.readline().strip()
+        self.events: queue.Queue = queue.Queue()
+        threading.Thread(target=self._read, daemon=True).start()
+
+    def _read(self):
+        for line in self.proc.stdout:
+            self.events.put(json.loads(line))
+
+    def send(self, command):
+        self.proc.stdin.write(command + "\n")
+        self.proc.stdin.flush()
+
+    def wait_event(self, kind, timeout=5.0):
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            try:
+                ev = self.events.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            if ev["event"] == kind:
+                return ev
+        raise AssertionError(f"no {kind!r} event from the emulator")
+
+    def close(self):
+        self.proc.stdin.close()
+        self.proc.wait(10)
+
+
+@pytest.fixture
+def emu(tmp_path):
+    e = Emulator(tmp_path / "ttyEMU")
+    yield e
+    e.close()
+
+
+def collect(drv, seconds, blocks, states=None):
+    """recv() for ``seconds``; every block is appended, and the driver state after each call."""
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        b = drv.recv(timeout=0.05)
+        if b is not None:
+            blocks.append(b)
+        if states is not None:
+            states.append(drv.stats.state)
+    return blocks
+
+
+def check_exact(blocks):
+    """Every sample is the ramp's value for its (extended) sequence number."""
+    for b in blocks:
+        assert b.counts.dtype == np.uint16 and b.counts.shape[1] == 32
+        np.testing.assert_array_equal(b.counts, ramp(b.seq0, len(b)))
+
+
+def seqs(blocks):
+    return np.concatenate([np.arange(b.seq0, b.seq0 + len(b)) for b in blocks])
+
+
+def test_clean_stream_is_exact_and_contiguous_across_the_wrap(emu):
+    drv = base.open_driver(make_config(port=emu.path))
+    try:
+        t_before = time.monotonic_ns()
+        blocks = collect(drv, 1.5, [])
+        t_after = time.monotonic_ns()
+    finally:
+        drv.close()
+    check_exact(blocks)
+    s = seqs(blocks)
+    assert np.all(np.diff(s) == 1), "a clean stream has no gaps"
+    assert s[0] < wire.SEQ_MODULUS < s[-1], "the 32-bit counter wrapped and was extended"
+    assert len(s) > 1000
+    assert drv.stats.gaps == 0 and drv.stats.lost == 0 and drv.stats.checksum_errors == 0
+    t = np.array([b.t_mono_ns for b in blocks])
+    assert np.all(np.diff(t) >= 0) and t_before <= t[0] and t[-1] <= t_after
+
+
+@pytest.mark.parametrize("fault", ["garbage", "drop", "flip"])
+def test_byte_fault_costs_exactly_the_damaged_frame(emu, fault):
+    drv = base.open_driver(make_config(port=emu.path))
+    try:
+        blocks = collect(drv, 0.3, [])
+        emu.send(f"{fault} {3 if fault == 'flip' else ''}")
+        ev = emu.wait_event("fault")
+        collect(drv, 0.5, blocks)
+    finally:
+        drv.close()
+    check_exact(blocks)
+    s = seqs(blocks)
+    assert ev["kind"] == fault
+    assert ev["seq"] not in s, "the damaged frame must not be passed on"
+    assert ev["seq"] + 1 in s, "recovered at the next intact frame"
+    assert np.all(np.diff(s[s < ev["seq"]]) == 1) and np.all(np.diff(s[s > ev["seq"]]) == 1)
+    assert drv.stats.gaps == 1 and drv.stats.lost == 1
+    assert drv.stats.checksum_errors >= 1
+
+
+def test_stall_loses_nothing_and_bursts(emu):
+    drv = base.open_driver(make_config(port=emu.path))
+    try:
+        blocks = collect(drv, 0.3, [])
+        emu.send("stall 0.4")
+        collect(drv, 1.0, blocks)
+    finally:
+        drv.close()
+    check_exact(blocks)
+    assert np.all(np.diff(seqs(blocks)) == 1)
+    assert drv.stats.gaps == 0 and drv.stats.checksum_errors == 0
+    t = np.array([b.t_mono_ns for b in blocks])
+    assert np.diff(t).max() >= 0.35e9, "the stall shows as a hole in the arrival times"
+    assert max(len(b) for b in blocks) > 10, "the backlog arrives as a burst"
+
+
+def test_hangup_disconnects_reconnects_with_backoff_and_keeps_numbering(emu):
+    drv = base.open_driver(make_config(port=emu.path, backoff_s=0.05, backoff_max_s=0.2))
+    states = []
+    try:
+        blocks = collect(drv, 0.3, [])
+        n_before = len(blocks)
+        emu.send("hangup 1.0")
+        collect(drv, 2.5, blocks, states)       # no exception escapes recv
+    finally:
+        drv.close()
+    check_exact(blocks)                          # numbering after the reconnect is the device's
+    assert "disconnected" in states and states[-1] == "connected"
+    assert drv.stats.reconnects == 1
+    assert "No such file" in drv.stats.extra["last_error"], "reopen attempts failed while unplugged"
+    after = blocks[n_before:]
+    assert seqs(after)[-1] - seqs(blocks[:n_before])[-1] > 2000, "samples flow again after re-plug"
+    assert drv.stats.extra["lost_while_disconnected"] >= 900   # ~1 s at 1000 Hz was unplugged
+
+
+def test_open_missing_port_is_a_clear_error(tmp_path):
+    missing = tmp_path / "ttyNONE"
+    with pytest.raises(base.DriverError, match="ttyNONE"):
+        base.open_driver(make_config(port=str(missing)))
+
+
+def test_bad_options_are_named():
+    with pytest.raises(base.DriverError, match="unknown option.*speed"):
+        base.open_driver(make_config(port="loop://", speed=9600))
+    with pytest.raises(base.DriverError, match="port is required"):
+        base.open_driver(make_config())
+    with pytest.raises(base.DriverError, match="baudrate"):
+        base.open_driver(make_config(port="loop://", baudrate="fast"))
+
+
+def test_socket_url_and_peer_closing():
+    """A pyserial URL (socket://) works the same; the peer closing is a disconnect."""
+    server = socket.create_server(("127.0.0.1", 0))
+    port = server.getsockname()[1]
+    n = 300
+
+    def serve():
+        conn, _ = server.accept()
+        with conn:
+            conn.sendall(b"".join(wire.encode_frame(s, ramp(s, 1)) for s in range(n)))
+            time.sleep(0.3)
+
+    threading.Thread(target=serve, daemon=True).start()
+    drv = base.open_driver(make_config(port=f"socket://127.0.0.1:{port}", backoff_s=5.0))
+    states = []
+    try:
+        blocks = collect(drv, 1.0, [], states)
+    finally:
+        drv.close()
+        server.close()
+    check_exact(blocks)
+    assert seqs(blocks).tolist() == list(range(n))
+    assert states[-1] == "disconnected"
+
+
+def test_list_devices_shape():
+    for d in base.get_driver_class("serial").list_devices():
+        assert d["port"]
