@@ -1,0 +1,127 @@
+"""The calibration of a rig: CAL.json, a contract.
+
+Keys: ``E12`` (3x3, nested lists row by row: maps sensor-2 vectors into sensor 1's frame at the
+locked elbow angle, w1 = E12 w2), ``e1``, ``e2`` (the elbow axis, unit, each in its own sensor's
+frame; a positive rotation about it flexes the elbow), ``L1``, ``L2`` (link directions shoulder to
+elbow and elbow to wrist, unit, each in its own sensor's frame), ``quality`` (a figure for each
+estimate), and optionally ``matching`` and ``corrections`` (tables for fusion: high-to-low part
+matching; gyro biases, accelerometer bias and gain, gyro scale). Frames: each sensor's low-range
+gyroscope's axes.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from armcapd.errors import ArmcapError
+
+UNIT_TOL = 1e-3      # |v| of a unit vector within this of 1
+ROTATION_TOL = 1e-3  # |E12^T E12 - I| and |det - 1| within this
+
+
+class CalibrationError(ArmcapError):
+    """A CAL.json that cannot be used; the message names the file and the key."""
+
+
+@dataclass
+class Calibration:
+    """E12 (3, 3); e1, e2, L1, L2 (3,) unit vectors in their sensors' frames; optional fusion
+    tables ``matching`` and ``corrections``; ``quality``: figures of merit (JSON-able)."""
+
+    E12: np.ndarray
+    e1: np.ndarray
+    e2: np.ndarray
+    L1: np.ndarray
+    L2: np.ndarray
+    quality: dict = field(default_factory=dict)
+    matching: dict | None = None
+    corrections: dict | None = None
+
+    def __post_init__(self):
+        self.E12 = np.asarray(self.E12, dtype=float).reshape(3, 3)
+        for name in ("e1", "e2", "L1", "L2"):
+            setattr(self, name, np.asarray(getattr(self, name), dtype=float).reshape(3))
+
+    def to_dict(self) -> dict:
+        d = {"E12": self.E12.tolist(), "e1": self.e1.tolist(), "e2": self.e2.tolist(),
+             "L1": self.L1.tolist(), "L2": self.L2.tolist(), "quality": self.quality}
+        if self.matching is not None:
+            d["matching"] = self.matching
+        if self.corrections is not None:
+            d["corrections"] = self.corrections
+        return d
+
+    def save(self, path) -> None:
+        """Write CAL.json (indented, keys in contract order)."""
+        Path(path).write_text(json.dumps(self.to_dict(), indent=2) + "\n", encoding="utf-8")
+
+    @classmethod
+    def from_dict(cls, data, path="<calibration>") -> Calibration:
+        """Validate a parsed CAL.json; raises CalibrationError naming ``path`` and the key."""
+        if not isinstance(data, dict):
+            raise CalibrationError(f"{path}: expected a JSON object at the top level")
+        missing = [k for k in ("E12", "e1", "e2", "L1", "L2") if k not in data]
+        if missing:
+            raise CalibrationError(f"{path}: missing key(s) {', '.join(missing)}")
+        E12 = _matrix(data["E12"], path)
+        vecs = {k: _unit(data[k], path, k) for k in ("e1", "e2", "L1", "L2")}
+        tables = {}
+        for k in ("quality", "matching", "corrections"):
+            v = data.get(k, {} if k == "quality" else None)
+            if v is not None and not isinstance(v, dict):
+                raise CalibrationError(f"{path}: {k}: expected an object, got {type(v).__name__}")
+            tables[k] = v
+        return cls(E12=E12, **vecs, **tables)
+
+    @classmethod
+    def load(cls, path) -> Calibration:
+        """Read and validate CAL.json."""
+        path = Path(path)
+        try:
+            text = path.read_text(encoding="utf-8")
+        except OSError as e:
+            raise CalibrationError(f"{path}: cannot read: {e.strerror}") from None
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as e:
+            raise CalibrationError(f"{path}: not valid JSON: line {e.lineno}: {e.msg}") from None
+        return cls.from_dict(data, path)
+
+
+def _numbers(value, path, key, n):
+    if (not isinstance(value, list) or len(value) != n
+            or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)):
+        raise CalibrationError(f"{path}: {key}: expected {n} numbers, got {json.dumps(value)}")
+    if not all(math.isfinite(v) for v in value):
+        raise CalibrationError(f"{path}: {key}: values must be finite, got {value}")
+    return np.array(value, dtype=float)
+
+
+def _unit(value, path, key):
+    v = _numbers(value, path, key, 3)
+    norm = float(np.linalg.norm(v))
+    if abs(norm - 1.0) > UNIT_TOL:
+        raise CalibrationError(f"{path}: {key}: expected a unit vector, |{key}| = {norm:.6g}")
+    return v / norm
+
+
+def _matrix(value, path):
+    if not isinstance(value, list) or len(value) != 3:
+        raise CalibrationError(f"{path}: E12: expected 3 rows of 3 numbers, got {json.dumps(value)}")
+    M = np.array([_numbers(row, path, f"E12[{i}]", 3) for i, row in enumerate(value)])
+    err = float(np.abs(M.T @ M - np.eye(3)).max())
+    det = float(np.linalg.det(M))
+    if err > ROTATION_TOL or abs(det - 1.0) > ROTATION_TOL:
+        raise CalibrationError(f"{path}: E12: not a rotation (max |E12^T E12 - I| = {err:.3g}, "
+                               f"det = {det:.6g})")
+    return M
+
+
+def load(path) -> Calibration:
+    """Read and validate CAL.json (``Calibration.load``)."""
+    return Calibration.load(path)

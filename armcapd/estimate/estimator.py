@@ -1,0 +1,113 @@
+"""The estimator: the one causal path from fused samples to poses, live (``run``) and offline
+(``process``) alike.
+
+Holds the kernel's params and state (:mod:`armcapd.estimate.kernels`) and feeds it blocks; the
+result does not depend on how the stream is cut into blocks. Inputs SI in each sensor's frame
+(sensor 0 upper arm): gyro rad/s, acc (specific force) m/s^2; output rows per
+:mod:`armcapd.estimate.pose` in the world frame of the tare.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+
+from armcapd import flags as F
+from armcapd.errors import ArmcapError
+
+from . import kernels as K
+from .calibration import Calibration
+from .pose import WIDTH
+
+log = logging.getLogger("armcapd.estimate")
+
+TARE_STATES = {K.TARE_NONE: "none", K.TARE_RUNNING: "in_tare", K.TARE_DONE: "tared"}
+
+
+class EstimatorInputError(ArmcapError):
+    """Arrays handed to :meth:`Estimator.update` that do not fit together."""
+
+
+class Estimator:
+    """``Estimator(config, calibration)``: config an :class:`armcapd.config.Config` (rate, link
+    geometry, ``[still]``), calibration a :class:`Calibration`."""
+
+    def __init__(self, config, calibration: Calibration):
+        self.config = config
+        self._cal = calibration
+        self.params = self._params(calibration)
+        self.state = K.new_state(self.params)
+
+    def _params(self, cal: Calibration) -> np.ndarray:
+        c = self.config
+        up, fore = c.sensors["upper_arm"], c.sensors["forearm"]
+        st = c.section("still")
+        return K.make_params(c.rate_hz, cal.e1, cal.e2, cal.L1, cal.L2, up.link_length_m,
+                             fore.link_length_m, up.sensor_distance_m, st["gyro_dps"], st["acc_g"],
+                             st["window_s"], st["min_s"], st["tare_s"], st["retare"])
+
+    @property
+    def calibration(self) -> Calibration:
+        return self._cal
+
+    def update(self, t, dseq, gyro, acc, part_flags) -> np.ndarray:
+        """Poses of one block: t (n,) s, dseq (n,) samples since the previous one (>= 1), gyro
+        (n, 2, 3) rad/s, acc (n, 2, 3) m/s^2, part_flags (n, 2) armcapd.flags bits ->
+        (n, pose.WIDTH) float64 rows."""
+        t = np.ascontiguousarray(t, dtype=np.float64)
+        n = t.shape[0] if t.ndim == 1 else -1
+        dseq = np.ascontiguousarray(dseq, dtype=np.int64)
+        gyro = np.ascontiguousarray(gyro, dtype=np.float64)
+        acc = np.ascontiguousarray(acc, dtype=np.float64)
+        part_flags = np.ascontiguousarray(part_flags, dtype=np.uint16)
+        for name, a, shape in (("t", t, (n,)), ("dseq", dseq, (n,)), ("gyro", gyro, (n, 2, 3)),
+                               ("acc", acc, (n, 2, 3)), ("part_flags", part_flags, (n, 2))):
+            if n < 0 or a.shape != shape:
+                raise EstimatorInputError(f"estimator: {name} has shape {a.shape}, expected "
+                                          f"{shape if n >= 0 else '(n,)'}")
+        if n and dseq.min() < 1:
+            raise EstimatorInputError(f"estimator: dseq must be >= 1, got {int(dseq.min())}")
+        tares = self.state[K.S_NTARES]
+        out = np.empty((n, WIDTH))
+        K.integrate(t, dseq, gyro, acc, part_flags, self.params, self.state, out)
+        if self.state[K.S_NTARES] != tares:
+            if self.summary()["heading_fallback"]:
+                log.warning("tare: the elbow axis is within 10 deg of vertical; heading from the "
+                            "sensors' i axes (the paper's rule)")
+            else:
+                log.info("tare done")
+        return out
+
+    def request_tare(self):
+        """Start a new tare at the next still (the pose is nan until it is done)."""
+        self.state[K.S_TARE] = K.TARE_NONE
+
+    def reset_position(self):
+        """Make the upper-arm sensor's current position the origin, velocity zero."""
+        self.state[K.S_POS:K.S_POS + 3] = 0.0
+        self.state[K.S_VEL:K.S_VEL + 3] = 0.0
+
+    def load_calibration(self, cal: Calibration):
+        """Use ``cal`` from now on; its elbow axis defines the heading, so a new tare follows."""
+        self._cal = cal
+        self.params = self._params(cal)
+        self.request_tare()
+
+    def notify_reconnect(self):
+        """The device was reopened: drop the history and the tare (RECONNECTED until re-tared)."""
+        s = self.state
+        for i in (K.S_NHIST, K.S_CALM, K.S_STILLN, K.S_RI, K.S_RN, K.S_PEND):
+            s[i] = 0.0
+        s[K.S_RSUM:K.S_RSUM + 12] = 0.0
+        s[K.S_TARE] = K.TARE_NONE
+        s[K.S_PERSIST] = float(int(s[K.S_PERSIST]) | F.RECONNECTED)
+
+    def summary(self) -> dict:
+        """JSON-able: tare state ("none" | "in_tare" | "tared"), samples, stills, retares,
+        heading_fallback."""
+        s = self.state
+        return {"tare": TARE_STATES[int(s[K.S_TARE])], "tares": int(s[K.S_NTARES]),
+                "samples": int(s[K.S_NSAMP]),
+                "stills": int(s[K.S_NSTILL]), "retares": int(s[K.S_NRETARE]),
+                "heading_fallback": bool(int(s[K.S_PERSIST]) & F.HEADING_FALLBACK)}

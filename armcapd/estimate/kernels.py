@@ -1,0 +1,551 @@
+"""The causal estimator kernel (numba): frame matrices, tare, stills, re-tares, position.
+
+One pure function, :func:`integrate`, runs over a block of samples with the state in and out; the
+pose of sample k uses samples up to k only and the output does not depend on how the stream is cut
+into blocks. ``run`` and ``process`` call it the same way (through
+:class:`armcapd.estimate.estimator.Estimator`).
+
+Units SI: rad/s, m/s^2 (specific force, +g up at rest), m, s. Frames: a sensor's frame is its
+low-range gyroscope's axes; ``E = [i j k]`` (columns: the sensor axes in the world) maps sensor
+vectors into the world, ``w_world = E @ w_sensor``. World (the tare's): z up, x the horizontal
+direction the hand moves when the elbow flexes from the tare pose, y = z x x; origin the upper-arm
+sensor at the tare. Sensor 0 is the upper arm, 1 the forearm.
+
+Orientation: per step, the body rates are interpolated by the quadratic through the last three
+samples (the line through the last two right after a start), and the step's rotation vector is its
+Magnus expansion to second order, ``theta = int w + 1/2 int alpha x w`` (alpha the running
+integral of w), applied with the exact exponential map and re-orthonormalised. A gap of k-1
+missing samples (``dseq = k``) is one step of k sample periods on the same interpolation.
+
+Position: the upper-arm sensor's specific force rotated into the world plus ``(0, 0, -g)``,
+integrated twice by the trapezoid rule; the velocity is held at zero in stills.
+
+Stills: a sample is still when, over the trailing ``window`` samples, every bias-corrected rate of
+both sensors is below the gyro threshold and each sensor's mean specific force is within the
+accelerometer threshold of g. A still is taken to begin ``window - 1`` samples before it is
+detected. The tare is the first still met while waiting for one (at the start, after
+:func:`request <armcapd.estimate.estimator.Estimator.request_tare>`, after a reconnect); it averages
+the rates (gyro bias) and specific forces (tilt) over the still's first ``n_tare`` samples, and the
+rows up to its last sample are nan. A still that reaches ``n_min`` samples after motion re-tares
+each sensor's tilt (heading kept) from its mean specific force over the still's last ``n_tare``
+samples (the whole still when it is shorter than ``n_tare + window``), flag RETARE.
+
+Layouts: ``params`` (float64, :func:`make_params`) and ``state`` (float64, :func:`new_state`) are
+indexed by the ``P_*`` and ``S_*`` offsets below; frame matrices are stored row-major.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from armcapd import flags as _flags
+from armcapd.estimate import pose as _pose
+
+G = 9.80665  # m/s^2, standard gravity
+
+# --- params layout -------------------------------------------------------------------------
+P_RATE = 0      # sample rate, Hz
+P_E1 = 1        # elbow axis in sensor 1's frame (3), unit
+P_E2 = 4        # elbow axis in sensor 2's frame (3), unit
+P_L1 = 7        # upper-arm link direction (shoulder -> elbow) in sensor 1's frame (3), unit
+P_L2 = 10       # forearm link direction (elbow -> wrist) in sensor 2's frame (3), unit
+P_LEN1 = 13     # upper-arm link length l1, m
+P_LEN2 = 14     # forearm link length l2, m
+P_D1 = 15       # distance of the upper-arm sensor from the shoulder, m
+P_GYRO = 16     # still threshold on |w|, rad/s
+P_ACC = 17      # still threshold on ||mean f| - g|, m/s^2
+P_NWIN = 18     # still window, samples
+P_NMIN = 19     # a still this long (samples) after motion re-tares
+P_NTARE = 20    # the tare averages this many samples
+P_RETARE = 21   # 1: re-tare in stills after motion, 0: never
+P_SIZE = 22
+
+# --- state layout --------------------------------------------------------------------------
+S_E1 = 0        # E1, row-major (9)
+S_E2 = 9        # E2, row-major (9)
+S_W1 = 18       # raw rates of the previous sample, both sensors (6)
+S_W2 = 24       # raw rates of the sample before that (6)
+S_HP = 30       # length of the previous step, s
+S_NHIST = 31    # previous samples available to the interpolation (0, 1, 2)
+S_BIAS = 32     # gyro biases from the tare, both sensors (6), rad/s
+S_POS = 38      # upper-arm sensor position (3), m
+S_VEL = 41      # its velocity (3), m/s
+S_ACC = 44      # its acceleration at the previous sample (3), m/s^2
+S_TARE = 47     # 0: waiting for a still, 1: tare under way, 2: tared
+S_TAREN = 48    # samples averaged so far in the tare
+S_TSUM = 49     # tare sums: raw rates (6), specific forces (6)
+S_CALM = 61     # consecutive samples whose rates are below the threshold
+S_STILLN = 62   # samples in the current still, counted from its beginning (0: not still)
+S_MOVED = 63    # 1: motion since the last tare or re-tare
+S_SSUM = 64     # sums of the specific forces over the re-tare's part of the current still (6)
+S_PERSIST = 70  # flags set on every row until the next tare (RECONNECTED, HEADING_FALLBACK)
+S_PEND = 71     # sample periods of skipped (non-finite) samples not yet integrated
+S_RI = 72       # next write index of the ring
+S_RN = 73       # samples in the ring
+S_NSAMP = 74    # samples seen
+S_NSTILL = 75   # stills begun
+S_NRETARE = 76  # re-tares applied
+S_NTARES = 77   # tares done
+S_SCOUNT = 78   # samples in those sums
+S_RSUM = 79     # sums over the ring: raw rates (6), specific forces (6)
+S_RING = 91     # ring of the last ``window`` samples: raw rates (6), specific forces (6) each
+
+TARE_NONE, TARE_RUNNING, TARE_DONE = 0, 1, 2
+FALLBACK_SIN = math.sin(math.radians(10.0))  # elbow axis within 10 deg of vertical
+
+# flag bits and pose columns as compile-time constants
+NO_TARE = _flags.NO_TARE
+IN_TARE = _flags.IN_TARE
+STILL = _flags.STILL
+RETARE = _flags.RETARE
+GAP = _flags.GAP
+HEADING_FALLBACK = _flags.HEADING_FALLBACK
+INVALID = _flags.INVALID
+RECONNECTED = _flags.RECONNECTED
+SATURATION_INVALID = _flags.SATURATION_INVALID
+WIDTH = _pose.WIDTH
+C_T = _pose.T
+C_ELBOW = _pose.ELBOW
+C_FLAGS = _pose.FLAGS
+C_UPPER = _pose.UPPER.start
+C_FORE = _pose.FORE.start
+C_SENSOR1 = _pose.SENSOR1.start
+C_SHOULDER = _pose.SHOULDER.start
+C_ELBOW_POS = _pose.ELBOW_POS.start
+C_WRIST = _pose.WRIST.start
+C_E1 = _pose.E1.start
+C_E2 = _pose.E2.start
+
+
+def make_params(rate, e1, e2, L1, L2, l1, l2, d1, gyro_dps, acc_g, window_s, min_s, tare_s,
+                retare) -> np.ndarray:
+    """The params array: rate Hz; e1, e2, L1, L2 unit vectors in their sensors' frames; l1, l2, d1
+    m; still thresholds deg/s and g, durations s (rounded to samples; the tare and the re-tare
+    still last at least the window); retare bool."""
+    p = np.zeros(P_SIZE)
+    p[P_RATE] = rate
+    for off, v in ((P_E1, e1), (P_E2, e2), (P_L1, L1), (P_L2, L2)):
+        v = np.asarray(v, dtype=float)
+        p[off:off + 3] = v / np.linalg.norm(v)
+    p[P_LEN1], p[P_LEN2], p[P_D1] = l1, l2, d1
+    p[P_GYRO] = math.radians(gyro_dps)
+    p[P_ACC] = acc_g * G
+    nwin = max(1, round(window_s * rate))
+    p[P_NWIN] = nwin
+    p[P_NMIN] = max(nwin, round(min_s * rate))
+    p[P_NTARE] = max(nwin, round(tare_s * rate))
+    p[P_RETARE] = 1.0 if retare else 0.0
+    return p
+
+
+def new_state(params) -> np.ndarray:
+    """A fresh state for ``params``: no tare, no history."""
+    return np.zeros(S_RING + 12 * int(params[P_NWIN]))
+
+
+@njit(cache=True, nogil=True)
+def _rotvec(wa, wb, wc, h, ih, ihp, iden, quadratic):
+    """Rotation vector (rad, body frame) of the step from t_b to t_c = t_b + h, from the rates
+    wa at t_b - hp, wb at t_b and wc at t_c (rad/s): the second-order Magnus expansion of the
+    quadratic through the three (``quadratic``) or of the line through the last two.
+    ih = 1/h, ihp = 1/hp, iden = 1/(h + hp)."""
+    a0, a1, a2 = wb[0], wb[1], wb[2]
+    f0 = (wc[0] - a0) * ih
+    f1 = (wc[1] - a1) * ih
+    f2 = (wc[2] - a2) * ih
+    if quadratic:
+        c0 = (f0 - (a0 - wa[0]) * ihp) * iden
+        c1 = (f1 - (a1 - wa[1]) * ihp) * iden
+        c2 = (f2 - (a2 - wa[2]) * ihp) * iden
+    else:
+        c0 = c1 = c2 = 0.0
+    b0, b1, b2 = f0 - c0 * h, f1 - c1 * h, f2 - c2 * h
+    # w(tau) = a + b tau + c tau^2 on [0, h]
+    h2 = h * h
+    i1, i2, i3 = h, h2 * 0.5, h2 * h / 3.0
+    k3, k4, k5 = h2 * h / 12.0, h2 * h2 / 12.0, h2 * h2 * h / 60.0
+    r0 = a0 * i1 + b0 * i2 + c0 * i3
+    r1 = a1 * i1 + b1 * i2 + c1 * i3
+    r2 = a2 * i1 + b2 * i2 + c2 * i3
+    # 1/2 int alpha x w = (a x b) h^3/12 + (a x c) h^4/12 + (b x c) h^5/60
+    r0 += (a1 * b2 - a2 * b1) * k3 + (a1 * c2 - a2 * c1) * k4 + (b1 * c2 - b2 * c1) * k5
+    r1 += (a2 * b0 - a0 * b2) * k3 + (a2 * c0 - a0 * c2) * k4 + (b2 * c0 - b0 * c2) * k5
+    r2 += (a0 * b1 - a1 * b0) * k3 + (a0 * c1 - a1 * c0) * k4 + (b0 * c1 - b1 * c0) * k5
+    return r0, r1, r2
+
+
+@njit(cache=True, nogil=True)
+def _rotate_body(E, r0, r1, r2, tmp):
+    """E <- E exp([r]x) (Rodrigues), then one symmetric re-orthonormalisation step
+    E <- E (3 I - E^T E) / 2. E row-major (9); tmp scratch (9)."""
+    th2 = r0 * r0 + r1 * r1 + r2 * r2
+    if th2 < 0.0625:  # |r| < 0.25 rad: the series, truncation below 1e-17
+        s = 1.0 + th2 * (-1.0 / 6.0 + th2 * (1.0 / 120.0 + th2 * (-1.0 / 5040.0 + th2 * (
+            1.0 / 362880.0 - th2 / 39916800.0))))
+        c = 0.5 + th2 * (-1.0 / 24.0 + th2 * (1.0 / 720.0 + th2 * (-1.0 / 40320.0 + th2 * (
+            1.0 / 3628800.0 - th2 / 479001600.0))))
+    else:
+        th = math.sqrt(th2)
+        s = math.sin(th) / th
+        c = (1.0 - math.cos(th)) / th2
+    # R = I + s K + c K^2, K = [r]x
+    R00 = 1.0 - c * (r1 * r1 + r2 * r2)
+    R11 = 1.0 - c * (r0 * r0 + r2 * r2)
+    R22 = 1.0 - c * (r0 * r0 + r1 * r1)
+    R01 = c * r0 * r1 - s * r2
+    R10 = c * r0 * r1 + s * r2
+    R02 = c * r0 * r2 + s * r1
+    R20 = c * r0 * r2 - s * r1
+    R12 = c * r1 * r2 - s * r0
+    R21 = c * r1 * r2 + s * r0
+    for i in range(3):
+        x, y, z = E[3 * i], E[3 * i + 1], E[3 * i + 2]
+        tmp[3 * i] = x * R00 + y * R10 + z * R20
+        tmp[3 * i + 1] = x * R01 + y * R11 + z * R21
+        tmp[3 * i + 2] = x * R02 + y * R12 + z * R22
+    # M = E^T E (symmetric), E <- E (1.5 I - 0.5 M)
+    m00 = tmp[0] * tmp[0] + tmp[3] * tmp[3] + tmp[6] * tmp[6]
+    m11 = tmp[1] * tmp[1] + tmp[4] * tmp[4] + tmp[7] * tmp[7]
+    m22 = tmp[2] * tmp[2] + tmp[5] * tmp[5] + tmp[8] * tmp[8]
+    m01 = tmp[0] * tmp[1] + tmp[3] * tmp[4] + tmp[6] * tmp[7]
+    m02 = tmp[0] * tmp[2] + tmp[3] * tmp[5] + tmp[6] * tmp[8]
+    m12 = tmp[1] * tmp[2] + tmp[4] * tmp[5] + tmp[7] * tmp[8]
+    n00, n11, n22 = 1.5 - 0.5 * m00, 1.5 - 0.5 * m11, 1.5 - 0.5 * m22
+    n01, n02, n12 = -0.5 * m01, -0.5 * m02, -0.5 * m12
+    for i in range(3):
+        x, y, z = tmp[3 * i], tmp[3 * i + 1], tmp[3 * i + 2]
+        E[3 * i] = x * n00 + y * n01 + z * n02
+        E[3 * i + 1] = x * n01 + y * n11 + z * n12
+        E[3 * i + 2] = x * n02 + y * n12 + z * n22
+
+
+@njit(cache=True, nogil=True)
+def _tare_frame(E, f, e, fallback):
+    """E (row-major, 9) from the mean specific force f (sensor frame) and the elbow axis e
+    (sensor frame, unit): rows x', y', z' = the world axes in sensor coordinates, z' = f/|f|;
+    x' along z' x (horizontal part of e), or with ``fallback`` along the horizontal part of the
+    sensor's i axis (its j axis if i is vertical)."""
+    nf = math.sqrt(f[0] * f[0] + f[1] * f[1] + f[2] * f[2])
+    z0, z1, z2 = f[0] / nf, f[1] / nf, f[2] / nf
+    if fallback:
+        if abs(z0) < 0.999:
+            x0, x1, x2 = 1.0 - z0 * z0, -z0 * z1, -z0 * z2
+        else:
+            x0, x1, x2 = -z1 * z0, 1.0 - z1 * z1, -z1 * z2
+    else:
+        d = e[0] * z0 + e[1] * z1 + e[2] * z2
+        u0, u1, u2 = e[0] - d * z0, e[1] - d * z1, e[2] - d * z2
+        x0, x1, x2 = z1 * u2 - z2 * u1, z2 * u0 - z0 * u2, z0 * u1 - z1 * u0
+    nx = math.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
+    x0, x1, x2 = x0 / nx, x1 / nx, x2 / nx
+    E[0], E[1], E[2] = x0, x1, x2
+    E[3], E[4], E[5] = z1 * x2 - z2 * x1, z2 * x0 - z0 * x2, z0 * x1 - z1 * x0
+    E[6], E[7], E[8] = z0, z1, z2
+
+
+@njit(cache=True, nogil=True)
+def _horizontal_sin(f, e):
+    """|horizontal part| of the unit axis e, vertical along f (both in the sensor frame)."""
+    nf = math.sqrt(f[0] * f[0] + f[1] * f[1] + f[2] * f[2])
+    d = (e[0] * f[0] + e[1] * f[1] + e[2] * f[2]) / nf
+    return math.sqrt(max(0.0, 1.0 - d * d))
+
+
+@njit(cache=True, nogil=True)
+def _level(E, f):
+    """Re-tare tilt, heading kept: E <- R E, R the smallest rotation taking E f / |E f| onto +z."""
+    u0 = E[0] * f[0] + E[1] * f[1] + E[2] * f[2]
+    u1 = E[3] * f[0] + E[4] * f[1] + E[5] * f[2]
+    u2 = E[6] * f[0] + E[7] * f[1] + E[8] * f[2]
+    nu = math.sqrt(u0 * u0 + u1 * u1 + u2 * u2)
+    u0, u1, u2 = u0 / nu, u1 / nu, u2 / nu
+    if u2 <= -0.999999:
+        return
+    # a = u x z, R = I + [a]x + [a]x^2 / (1 + u.z)
+    a0, a1 = u1, -u0
+    q = 1.0 / (1.0 + u2)
+    R00, R01, R02 = 1.0 - q * a1 * a1, q * a0 * a1, a1
+    R10, R11, R12 = q * a0 * a1, 1.0 - q * a0 * a0, -a0
+    R20, R21, R22 = -a1, a0, 1.0 - q * (a0 * a0 + a1 * a1)
+    for j in range(3):
+        x, y, z = E[j], E[3 + j], E[6 + j]
+        E[j] = R00 * x + R01 * y + R02 * z
+        E[3 + j] = R10 * x + R11 * y + R12 * z
+        E[6 + j] = R20 * x + R21 * y + R22 * z
+
+
+@njit(cache=True, nogil=True)
+def _ring_resum(state, nwin):
+    for j in range(12):
+        s = 0.0
+        for i in range(nwin):
+            s += state[S_RING + 12 * i + j]
+        state[S_RSUM + j] = s
+
+
+@njit(cache=True, nogil=True)
+def integrate(t, dseq, gyro, acc, part_flags, params, state, out):
+    """Run the estimator over one block, in place on ``state``, writing ``out``.
+
+    t (n,) s; dseq (n,) int64 samples since the previous one (1; k after k-1 missing); gyro (n, 2, 3)
+    rad/s and acc (n, 2, 3) m/s^2 in each sensor's frame; part_flags (n, 2) uint16 (armcapd.flags);
+    params, state as documented above; out (n, pose.WIDTH) float64 pose rows (nan before the tare).
+    A sample with a non-finite value is skipped like a missing one (INVALID; its period joins the
+    next step) and restarts the still detection.
+    """
+    n = t.shape[0]
+    rate = params[P_RATE]
+    gthr2 = params[P_GYRO] * params[P_GYRO]
+    athr = params[P_ACC]
+    nwin = int(params[P_NWIN])
+    nmin = params[P_NMIN]
+    ntare = params[P_NTARE]
+    retare_on = params[P_RETARE] != 0.0
+    l1, l2, d1 = params[P_LEN1], params[P_LEN2], params[P_D1]
+    e1 = params[P_E1:P_E1 + 3]
+    e2 = params[P_E2:P_E2 + 3]
+    L1 = params[P_L1:P_L1 + 3]
+    L2 = params[P_L2:P_L2 + 3]
+    E1 = state[S_E1:S_E1 + 9]
+    E2 = state[S_E2:S_E2 + 9]
+    wa = np.empty(3)
+    wb = np.empty(3)
+    wc = np.empty(3)
+    tmp = np.empty(9)
+    fm = np.empty(3)
+    for k in range(n):
+        fl = np.int64(part_flags[k, 0]) | np.int64(part_flags[k, 1])
+        if fl & SATURATION_INVALID:
+            fl |= INVALID
+        ds = dseq[k]
+        if ds > 1:
+            fl |= GAP
+        state[S_NSAMP] += 1.0
+        finite = True
+        for s in range(2):
+            for j in range(3):
+                if not (math.isfinite(gyro[k, s, j]) and math.isfinite(acc[k, s, j])):
+                    finite = False
+        tare = int(state[S_TARE])
+        still = False
+        tared_now = False
+        h = (ds + state[S_PEND]) / rate
+        if not finite:
+            fl |= INVALID
+            state[S_PEND] += ds
+            state[S_CALM] = 0.0
+            state[S_RN] = 0.0
+            state[S_RI] = 0.0
+            for o in range(12):
+                state[S_RSUM + o] = 0.0
+            state[S_STILLN] = 0.0
+            state[S_MOVED] = 1.0
+            if tare == TARE_RUNNING:
+                tare = TARE_NONE
+        else:
+            state[S_PEND] = 0.0
+            # ring of the last nwin samples and its sums
+            ri = int(state[S_RI])
+            base = S_RING + 12 * ri
+            full = state[S_RN] >= nwin
+            for s in range(2):
+                for j in range(3):
+                    o = 3 * s + j
+                    if full:
+                        state[S_RSUM + o] -= state[base + o]
+                        state[S_RSUM + 6 + o] -= state[base + 6 + o]
+                    state[base + o] = gyro[k, s, j]
+                    state[base + 6 + o] = acc[k, s, j]
+                    state[S_RSUM + o] += gyro[k, s, j]
+                    state[S_RSUM + 6 + o] += acc[k, s, j]
+            ri += 1
+            if ri == nwin:
+                ri = 0
+            state[S_RI] = ri
+            if not full:
+                state[S_RN] += 1.0
+            if ri == 0 and state[S_RN] >= nwin:
+                _ring_resum(state, nwin)
+            # still test
+            calm = True
+            for s in range(2):
+                q = 0.0
+                for j in range(3):
+                    v = gyro[k, s, j] - state[S_BIAS + 3 * s + j]
+                    q += v * v
+                if q >= gthr2:
+                    calm = False
+            state[S_CALM] = state[S_CALM] + 1.0 if calm else 0.0
+            if state[S_CALM] >= nwin and state[S_RN] >= nwin:
+                still = True
+                for s in range(2):
+                    q = 0.0
+                    for j in range(3):
+                        v = state[S_RSUM + 6 + 3 * s + j] / nwin
+                        q += v * v
+                    if abs(math.sqrt(q) - G) >= athr:
+                        still = False
+            # orientation
+            if tare == TARE_DONE and state[S_NHIST] >= 1:
+                quadratic = state[S_NHIST] >= 2
+                ih = 1.0 / h
+                ihp = 1.0 / state[S_HP] if quadratic else 0.0
+                iden = 1.0 / (h + state[S_HP]) if quadratic else 0.0
+                for s in range(2):
+                    for j in range(3):
+                        bj = state[S_BIAS + 3 * s + j]
+                        wa[j] = state[S_W2 + 3 * s + j] - bj
+                        wb[j] = state[S_W1 + 3 * s + j] - bj
+                        wc[j] = gyro[k, s, j] - bj
+                    r0, r1, r2 = _rotvec(wa, wb, wc, h, ih, ihp, iden, quadratic)
+                    _rotate_body(E1 if s == 0 else E2, r0, r1, r2, tmp)
+            for o in range(6):
+                state[S_W2 + o] = state[S_W1 + o]
+                state[S_W1 + o] = gyro[k, o // 3, o % 3]
+            state[S_HP] = h
+            if state[S_NHIST] < 2:
+                state[S_NHIST] += 1.0
+            # the current still
+            if still:
+                if state[S_STILLN] == 0.0:
+                    state[S_STILLN] = nwin
+                    state[S_NSTILL] += 1.0
+                    state[S_SCOUNT] = nwin
+                    for o in range(6):
+                        state[S_SSUM + o] = state[S_RSUM + 6 + o]
+                else:
+                    state[S_STILLN] += 1.0
+                    if state[S_STILLN] == nmin - ntare + 1:  # the re-tare's part begins
+                        state[S_SCOUNT] = 0.0
+                        for o in range(6):
+                            state[S_SSUM + o] = 0.0
+                    state[S_SCOUNT] += 1.0
+                    for o in range(6):
+                        state[S_SSUM + o] += acc[k, o // 3, o % 3]
+            else:
+                state[S_STILLN] = 0.0
+                state[S_MOVED] = 1.0
+            # tare
+            if tare == TARE_NONE and still:
+                tare = TARE_RUNNING
+                state[S_TAREN] = nwin
+                for o in range(12):
+                    state[S_TSUM + o] = state[S_RSUM + o]
+            elif tare == TARE_RUNNING:
+                if still:
+                    state[S_TAREN] += 1.0
+                    for o in range(6):
+                        state[S_TSUM + o] += gyro[k, o // 3, o % 3]
+                        state[S_TSUM + 6 + o] += acc[k, o // 3, o % 3]
+                else:
+                    tare = TARE_NONE
+            if tare == TARE_RUNNING and state[S_TAREN] >= ntare:
+                nt = state[S_TAREN]
+                for o in range(6):
+                    state[S_BIAS + o] = state[S_TSUM + o] / nt
+                f1 = state[S_TSUM + 6:S_TSUM + 9] / nt
+                f2 = state[S_TSUM + 9:S_TSUM + 12] / nt
+                fallback = _horizontal_sin(f1, e1) < FALLBACK_SIN or _horizontal_sin(f2, e2) < FALLBACK_SIN
+                _tare_frame(E1, f1, e1, fallback)
+                _tare_frame(E2, f2, e2, fallback)
+                state[S_PERSIST] = HEADING_FALLBACK if fallback else 0.0
+                tare = TARE_DONE
+                tared_now = True
+                state[S_NTARES] += 1.0
+                state[S_MOVED] = 0.0
+        state[S_TARE] = tare
+        persist = int(state[S_PERSIST])
+        fl |= persist
+        if still:
+            fl |= STILL
+        if tare == TARE_NONE:
+            fl |= NO_TARE
+        elif tare == TARE_RUNNING:
+            fl |= IN_TARE
+        row = out[k]
+        row[C_T] = t[k]
+        if tare != TARE_DONE:
+            for c in range(WIDTH):
+                row[c] = np.nan
+            row[C_T] = t[k]
+            row[C_FLAGS] = fl
+            continue
+        # re-tare and position
+        if finite:
+            if still and retare_on and state[S_MOVED] != 0.0 and state[S_STILLN] >= nmin:
+                sn = state[S_SCOUNT]
+                for j in range(3):
+                    fm[j] = state[S_SSUM + j] / sn
+                _level(E1, fm)
+                for j in range(3):
+                    fm[j] = state[S_SSUM + 3 + j] / sn
+                _level(E2, fm)
+                state[S_MOVED] = 0.0
+                state[S_NRETARE] += 1.0
+                fl |= RETARE
+            fx, fy, fz = acc[k, 0, 0], acc[k, 0, 1], acc[k, 0, 2]
+            ax = E1[0] * fx + E1[1] * fy + E1[2] * fz
+            ay = E1[3] * fx + E1[4] * fy + E1[5] * fz
+            az = E1[6] * fx + E1[7] * fy + E1[8] * fz - G
+            if tared_now:
+                for j in range(3):
+                    state[S_POS + j] = 0.0
+                    state[S_VEL + j] = 0.0
+            else:
+                hh = 0.5 * h
+                fm[0], fm[1], fm[2] = ax, ay, az
+                for j in range(3):
+                    v0 = state[S_VEL + j]
+                    v1 = 0.0 if still else v0 + hh * (state[S_ACC + j] + fm[j])
+                    state[S_POS + j] += hh * (v0 + v1)
+                    state[S_VEL + j] = v1
+            state[S_ACC] = ax
+            state[S_ACC + 1] = ay
+            state[S_ACC + 2] = az
+        _write_pose(row, E1, E2, L1, L2, e1, state[S_POS:S_POS + 3], l1, l2, d1)
+        row[C_FLAGS] = fl
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _write_pose(row, E1, E2, L1, L2, e1, p, l1, l2, d1):
+    """Vectors, positions, elbow angle and frame matrices of one pose row."""
+    u0 = E1[0] * L1[0] + E1[1] * L1[1] + E1[2] * L1[2]
+    u1 = E1[3] * L1[0] + E1[4] * L1[1] + E1[5] * L1[2]
+    u2 = E1[6] * L1[0] + E1[7] * L1[1] + E1[8] * L1[2]
+    f0 = E2[0] * L2[0] + E2[1] * L2[1] + E2[2] * L2[2]
+    f1 = E2[3] * L2[0] + E2[4] * L2[1] + E2[5] * L2[2]
+    f2 = E2[6] * L2[0] + E2[7] * L2[1] + E2[8] * L2[2]
+    x0 = E1[0] * e1[0] + E1[1] * e1[1] + E1[2] * e1[2]
+    x1 = E1[3] * e1[0] + E1[4] * e1[1] + E1[5] * e1[2]
+    x2 = E1[6] * e1[0] + E1[7] * e1[1] + E1[8] * e1[2]
+    c0, c1, c2 = u1 * f2 - u2 * f1, u2 * f0 - u0 * f2, u0 * f1 - u1 * f0
+    ang = math.degrees(math.atan2(math.sqrt(c0 * c0 + c1 * c1 + c2 * c2), u0 * f0 + u1 * f1 + u2 * f2))
+    row[C_ELBOW] = ang if c0 * x0 + c1 * x1 + c2 * x2 >= 0.0 else -ang
+    row[C_UPPER], row[C_UPPER + 1], row[C_UPPER + 2] = u0, u1, u2
+    row[C_FORE], row[C_FORE + 1], row[C_FORE + 2] = f0, f1, f2
+    for j in range(3):
+        uj = row[C_UPPER + j]
+        row[C_SENSOR1 + j] = p[j]
+        sh = p[j] - d1 * uj
+        row[C_SHOULDER + j] = sh
+        row[C_ELBOW_POS + j] = sh + l1 * uj
+        row[C_WRIST + j] = sh + l1 * uj + l2 * row[C_FORE + j]
+    for c in range(9):
+        row[C_E1 + c] = E1[c]
+        row[C_E2 + c] = E2[c]
+
+
+def warm():
+    """Compile (or load from the on-disk cache) and run the kernel once on a tiny input."""
+    params = make_params(1000.0, (0, -1, 0), (0, -1, 0), (0, 0, -1), (0, 0, -1), 0.6, 0.6, 0.3,
+                         6.0, 0.05, 0.002, 0.003, 0.003, True)
+    n = 8
+    acc = np.zeros((n, 2, 3))
+    acc[:, :, 2] = G
+    state = new_state(params)
+    integrate(np.arange(n) / 1000.0, np.ones(n, np.int64), np.zeros((n, 2, 3)), acc,
+              np.zeros((n, 2), np.uint16), params, state, np.empty((n, WIDTH)))

@@ -1,0 +1,391 @@
+"""The estimator kernel against analytic motion (tests/analytic_arm.py): the orientation scheme,
+orthonormality, block-size independence, gaps, the tare and the world-frame contract, the
+heading fallback, stills and re-tares, position, the elbow angle, flags."""
+
+import numpy as np
+import pytest
+
+from armcapd import flags as F
+from armcapd.estimate import kernels as K
+from armcapd.estimate import pose as P
+
+import analytic_arm as A
+
+RATE = 1000.0
+
+
+def params_for(arm, retare=True, gyro_dps=6.0, acc_g=0.05, window_s=0.1, min_s=1.0, tare_s=0.5):
+    return K.make_params(arm.rate, arm.e1, arm.e2, arm.L1, arm.L2, arm.l1, arm.l2, arm.d1,
+                         gyro_dps, acc_g, window_s, min_s, tare_s, retare)
+
+
+def run(params, t, gyro, acc, dseq=None, pflags=None, state=None, blocks=None):
+    n = len(t)
+    dseq = np.ones(n, np.int64) if dseq is None else dseq
+    pflags = np.zeros((n, 2), np.uint16) if pflags is None else pflags
+    state = K.new_state(params) if state is None else state
+    out = np.empty((n, P.WIDTH))
+    edges = [0, n] if blocks is None else blocks
+    for a, b in zip(edges[:-1], edges[1:]):
+        K.integrate(t[a:b], dseq[a:b], gyro[a:b], acc[a:b], pflags[a:b], params, state, out[a:b])
+    return out, state
+
+
+def E_of(rows, which):
+    return rows[:, P.E1 if which == 1 else P.E2].reshape(-1, 3, 3)
+
+
+def fl(rows):
+    return rows[:, P.FLAGS].astype(np.int64)
+
+
+# --- the orientation scheme ------------------------------------------------------------------
+
+def _first_order(E0, w, h):
+    E = E0.copy()
+    for k in range(1, len(w)):
+        E = E @ A.expm(h * w[k])
+    return E
+
+
+def _trapezoid_coning(E0, w, h):
+    E = E0.copy()
+    for k in range(1, len(w)):
+        th = 0.5 * h * (w[k - 1] + w[k]) + h * h / 12 * np.cross(w[k - 1], w[k])
+        E = E @ A.expm(th)
+    return E
+
+
+def _kernel_orientation(E10, E20, gyro, t, dseq=None):
+    """Run the kernel from a given orientation (the state set as a finished tare)."""
+    params = K.make_params(RATE, (0, -1, 0), (0, -1, 0), (0, 0, -1), (0, 0, -1), 0.6, 0.6, 0.3,
+                           6.0, 0.05, 0.1, 1.0, 0.5, False)
+    state = K.new_state(params)
+    state[K.S_TARE] = K.TARE_DONE
+    state[K.S_E1:K.S_E1 + 9] = E10.ravel()
+    state[K.S_E2:K.S_E2 + 9] = E20.ravel()
+    acc = np.zeros_like(gyro)
+    acc[:, :, 2] = A.G
+    rows, _ = run(params, t, gyro, acc, dseq=dseq, state=state)
+    return rows
+
+
+def test_scheme_error_at_3000dps_is_below_0_01_deg_where_first_order_is_near_1_deg():
+    rng = np.random.default_rng(2)
+    t = np.arange(1001) / RATE
+    motions = [A.random_sines(rng, 3000.0, fmax=8.0), A.random_sines(rng, 3000.0, fmax=8.0)]
+    truth, gyro = [], []
+    for m in motions:
+        phi, phidot = m(t)
+        truth.append(A.expm(phi))
+        gyro.append(A.body_rate(phi, phidot))
+    gyro = np.stack(gyro, 1)
+    assert np.degrees(np.linalg.norm(gyro, axis=2).max()) == pytest.approx(3000, rel=0.02)
+    rows = _kernel_orientation(truth[0][0], truth[1][0], gyro, t)
+    h = 1 / RATE
+    for s in (0, 1):
+        ours = A.angle_deg(E_of(rows, s + 1)[-1], truth[s][-1])
+        first = A.angle_deg(_first_order(truth[s][0], gyro[:, s], h), truth[s][-1])
+        trap = A.angle_deg(_trapezoid_coning(truth[s][0], gyro[:, s], h), truth[s][-1])
+        worst = A.angle_deg(E_of(rows, s + 1), truth[s]).max()
+        print(f"sensor {s}: after 1 s first-order {first:.4f} deg, trapezoid+coning {trap:.5f} deg, "
+              f"kernel {ours:.6f} deg (worst over the second {worst:.6f})")
+        assert worst <= 0.01
+        assert first >= 0.3
+        assert ours < trap / 5
+
+
+def test_frames_stay_orthonormal_over_a_minute_of_fast_motion():
+    rng = np.random.default_rng(2)
+    t = np.arange(60001) / RATE
+    m = A.random_sines(rng, 2000.0, duration=60.0)
+    phi, phidot = m(t)
+    w = A.body_rate(phi, phidot)
+    R0 = A.expm(phi[:1])[0]
+    rows = _kernel_orientation(R0, R0, np.stack([w, -w], 1), t)
+    for s in (1, 2):
+        E = E_of(rows, s)
+        err = np.abs(np.swapaxes(E, 1, 2) @ E - np.eye(3)).max()
+        assert err < 1e-12
+        assert np.allclose(np.linalg.det(E), 1.0, atol=1e-12)
+
+
+def test_a_gap_is_integrated_over_its_real_duration():
+    """The rates are constant over a gap: leaving its samples out (dseq = 31) must give the same
+    orientation as integrating every sample; counting it as one period must not."""
+    rng = np.random.default_rng(3)
+    t = np.arange(1201) / RATE
+    m = A.random_sines(rng, 1000.0)
+    phi, phidot = m(t)
+    w = A.body_rate(phi, phidot)
+    hold = (t >= 0.5) & (t <= 0.6)           # rates constant over [0.5, 0.6] s
+    w[hold] = w[np.argmax(hold)]
+    gyro = np.stack([w, 0.5 * w[:, [1, 2, 0]]], 1)
+    R0 = A.expm(phi[:1])[0]
+    full = _kernel_orientation(R0, R0, gyro, t)
+    keep = ~((t > 0.52) & (t < 0.551))       # 30 samples missing
+    idx = np.flatnonzero(keep)
+    dseq = np.diff(np.concatenate([[-1], idx])).astype(np.int64)
+    assert dseq.max() == 31
+    gap = _kernel_orientation(R0, R0, gyro[idx], t[idx], dseq)
+    one = _kernel_orientation(R0, R0, gyro[idx], t[idx])
+    for s in (1, 2):
+        assert A.angle_deg(E_of(gap, s)[-1], E_of(full, s)[-1]) < 1e-9
+        assert A.angle_deg(E_of(one, s)[-1], E_of(full, s)[-1]) > 1.0
+    after = np.flatnonzero(dseq > 1)
+    assert (fl(gap)[after] & F.GAP).all()
+    assert not (np.delete(fl(gap), after) & F.GAP).any()
+
+
+# --- an arm: tare, world frame, elbow ----------------------------------------------------------
+
+def flexing_arm(rng, axis_tilt_deg=0.0, theta_max=np.radians(90), hyper=np.radians(-10)):
+    """Hanging still 1 s, the elbow flexes to theta_max over [1, 2] s, back through straight to
+    ``hyper`` (hyperextension) over [2, 3] s, still after; the upper arm still throughout."""
+    b = np.radians(axis_tilt_deg)
+    axis = np.array([0.0, -np.cos(b), np.sin(b)])
+
+    def elbow(t):
+        s1, d1 = A.smoothstep(t, 1.0, 2.0)
+        s2, d2 = A.smoothstep(t, 2.0, 3.0)
+        return theta_max * s1 + (hyper - theta_max) * s2, theta_max * d1 + (hyper - theta_max) * d2
+
+    return A.Arm(A.still_upper, elbow, A.random_rotation(rng), A.random_rotation(rng), axis)
+
+
+def test_tare_world_frame_contract_and_elbow_sign():
+    rng = np.random.default_rng(4)
+    arm = flexing_arm(rng)
+    t = np.arange(4000) / RATE
+    gyro, acc = arm.signals(t)
+    rows, state = run(params_for(arm), t, gyro, acc)
+    f = fl(rows)
+    nwin, ntare = 100, 500
+    # before the still is detected: NO_TARE; then IN_TARE until the tare's last sample
+    assert (f[:nwin - 1] & F.NO_TARE).all() and not (f[:nwin - 1] & F.IN_TARE).any()
+    assert (f[nwin - 1:ntare - 1] & F.IN_TARE).all()
+    assert np.isnan(rows[:ntare - 1, 1:P.FLAGS]).all() and np.isnan(rows[:ntare - 1, P.E1]).all()
+    assert not (f[ntare - 1:] & (F.NO_TARE | F.IN_TARE)).any()
+    assert np.isfinite(rows[ntare - 1:]).all()
+    assert rows[ntare - 1, P.T] == t[ntare - 1]
+    # the world is the arm's (contract) frame: frames, vectors, positions match the truth
+    Ru, Rf, E1, E2 = arm.frames(t)
+    k = slice(ntare - 1, None)
+    assert A.angle_deg(E_of(rows, 1)[k], E1[k]).max() < 1e-6
+    assert A.angle_deg(E_of(rows, 2)[k], E2[k]).max() < 1e-3
+    s1, _, el, wr = arm.positions(t)
+    assert np.abs(rows[k, P.WRIST] - (wr[k] - s1[ntare - 1])).max() < 1e-4
+    assert np.abs(rows[k, P.ELBOW_POS] - (el[k] - s1[ntare - 1])).max() < 1e-6
+    assert np.abs(rows[k, P.SHOULDER] - (0 - s1[ntare - 1])).max() < 1e-6
+    # flexing from the tare pose moves the hand toward +x
+    i = np.searchsorted(t, 1.3)
+    dw = rows[i, P.WRIST] - rows[ntare - 1, P.WRIST]
+    assert dw[0] > 0.05 and abs(dw[1]) < 1e-4
+    # elbow: positive in flexion, negative in hyperextension, the truth's angle
+    el_deg = rows[k, P.ELBOW]
+    assert np.abs(el_deg - arm.elbow_deg(t)[k]).max() < 1e-3
+    assert el_deg.max() == pytest.approx(90, abs=0.01) and el_deg.min() == pytest.approx(-10, abs=0.01)
+
+
+def test_tilted_elbow_axis_keeps_the_contract():
+    """Elbow axis 25 deg out of horizontal: x must still be z x e_h (the direction the hand
+    starts to move when the elbow flexes from the hanging pose)."""
+    rng = np.random.default_rng(5)
+    arm = flexing_arm(rng, axis_tilt_deg=25.0)
+    t = np.arange(1500) / RATE
+    gyro, acc = arm.signals(t)
+    rows, _ = run(params_for(arm), t, gyro, acc)
+    assert not (fl(rows)[-1] & F.HEADING_FALLBACK)
+    _, _, E1, E2 = arm.frames(t)
+    assert A.angle_deg(E_of(rows, 1)[-1], E1[-1]) < 1e-6
+    i = np.searchsorted(t, 1.02)
+    dw = rows[i, P.WRIST] - rows[499, P.WRIST]
+    assert dw[0] > 0 and abs(dw[1]) < 1e-3 * dw[0]
+
+
+def test_heading_fallback_when_the_elbow_axis_is_vertical():
+    """The arm held out horizontally with the elbow axis vertical (5 deg off): HEADING_FALLBACK,
+    and each sensor's i axis has its horizontal part along world x."""
+    rng = np.random.default_rng(6)
+    axis = A.rot([1, 0, 0], np.radians(5)) @ np.array([0.0, 1, 0])
+    # the upper arm turned 90 deg about x: its link (-z) along +y, the axis (y) near vertical
+    arm = A.Arm(lambda t: (np.tile([np.pi / 2, 0, 0], (len(t), 1)), np.zeros((len(t), 3))),
+                A.still_elbow, A.random_rotation(rng), A.random_rotation(rng), axis)
+    t = np.arange(700) / RATE
+    gyro, acc = arm.signals(t)
+    rows, _ = run(params_for(arm), t, gyro, acc)
+    f = fl(rows)
+    assert (f[499:] & F.HEADING_FALLBACK).all() and not (f[:499] & F.HEADING_FALLBACK).any()
+    _, _, E1, E2 = arm.frames(t)
+    for s, E in ((1, E1), (2, E2)):
+        Ee = E_of(rows, s)[-1]
+        assert abs(Ee[1, 0]) < 1e-9 and Ee[0, 0] > 0          # i axis: horizontal part along +x
+        assert np.allclose(Ee[2], E[-1][2], atol=1e-9)          # tilt from gravity
+    # a near-vertical axis beyond 10 deg does not fall back
+    arm.axis = A.rot([1, 0, 0], np.radians(12)) @ np.array([0.0, 1, 0])
+    rows, _ = run(params_for(arm), t, *arm.signals(t))
+    assert not (fl(rows) & F.HEADING_FALLBACK).any()
+
+
+# --- stills, re-tares, position ----------------------------------------------------------------
+
+def swinging_arm(rng, still_after=2.0):
+    """Still 1 s, the upper arm swings (3D) over [1, 2] s to a new pose, still after; elbow
+    locked at 30 deg."""
+    v = np.array([0.6, -0.3, 0.4])
+    wv = np.array([0.2, 0.5, -0.3])
+
+    def upper(t):
+        s, ds = A.smoothstep(t, 1.0, 2.0)
+        b, db = A.bump(t, 1.0, 2.0)
+        return s[:, None] * v + b[:, None] * wv, ds[:, None] * v + db[:, None] * wv
+
+    def elbow(t):
+        return np.full(len(t), np.radians(30)), np.zeros(len(t))
+
+    return A.Arm(upper, elbow, A.random_rotation(rng), A.random_rotation(rng),
+                 np.array([0.0, -1, 0]))
+
+
+def expected_still(gyro, acc, nwin, thr_rad, thr_acc):
+    """The documented still rule, restated with numpy: every rate in the trailing window below the
+    threshold and each sensor's mean specific force within the threshold of g."""
+    calm = (np.linalg.norm(gyro, axis=2) < thr_rad).all(1)
+    n = len(calm)
+    still = np.zeros(n, bool)
+    for k in range(nwin - 1, n):
+        if calm[k - nwin + 1:k + 1].all():
+            m = acc[k - nwin + 1:k + 1].mean(0)
+            still[k] = (np.abs(np.linalg.norm(m, axis=1) - A.G) < thr_acc).all()
+    return still
+
+
+def test_still_flags_retare_levels_tilt_keeps_heading_and_holds_velocity():
+    rng = np.random.default_rng(7)
+    arm = swinging_arm(rng)
+    # the start with the wrong rotation interpretation: elbow locked with the tare at 30 deg
+    t = np.arange(4000) / RATE
+    gyro, acc = arm.signals(t)
+    bad = gyro.copy()
+    bad[:, 0] *= 1.02                                   # 2 % scale error on the upper arm
+    bad[:, 1] *= 0.98
+    params = params_for(arm)
+    rows, state = run(params, t, bad, acc)
+    f = fl(rows)
+    still = expected_still(bad, acc, 100, np.radians(6.0), 0.05 * A.G)
+    assert np.array_equal((f & F.STILL) != 0, still)
+    start = np.flatnonzero(~still[:-1] & still[1:])[-1] + 1 - 99   # the last still's beginning
+    assert 1.8 < t[start] < 2.05
+    retare = np.flatnonzero(f & F.RETARE)
+    assert list(retare) == [start + 1000 - 1]
+    _, _, E1, E2 = arm.frames(t)
+    k = retare[0]
+    for s, E in ((1, E1), (2, E2)):
+        Ee = E_of(rows, s)
+        up = lambda M: M[..., 2, :]  # world z in sensor coordinates: the tilt
+        tilt = lambda i: np.degrees(np.arccos(np.clip(np.dot(up(Ee[i]), up(E[i])), -1, 1)))
+        assert tilt(k - 1) > 0.3
+        assert tilt(k) < 1e-4
+        R = Ee[k] @ Ee[k - 1].T                         # the correction: about a horizontal axis
+        assert abs(R[0, 1] - R[1, 0]) < 1e-12
+    # velocity held at zero in stills: the position stops changing
+    s1 = rows[:, P.SENSOR1]
+    still_rows = np.flatnonzero(still)
+    later = still_rows[still_rows > start + 1]
+    assert np.abs(np.diff(s1[later], axis=0)).max() == 0.0
+    # retare off: no re-tare, and the tilt error stays
+    rows_off, _ = run(params_for(arm, retare=False), t, bad, acc)
+    assert not (fl(rows_off) & F.RETARE).any()
+    assert np.array_equal(fl(rows_off) & F.STILL, f & F.STILL)
+
+
+def test_position_double_integration_on_an_analytic_swing():
+    """The exact rates and specific forces of a 3D swing: the upper-arm sensor's position, its
+    shoulder, elbow and wrist follow the truth (trapezoid error only). The gyro threshold is
+    tight here so that the still ends where the swing begins (the default 6 deg/s holds the
+    velocity at zero through the swing's first 50 ms)."""
+    rng = np.random.default_rng(8)
+    arm = swinging_arm(rng)
+    t = np.arange(3000) / RATE
+    gyro, acc = arm.signals(t)
+    rows, _ = run(params_for(arm, gyro_dps=0.02), t, gyro, acc)
+    s1, _, el, wr = arm.positions(t)
+    k = slice(499, None)
+    o = s1[499]
+    err = np.abs(rows[k, P.SENSOR1] - (s1[k] - o)).max()
+    moved = np.abs(s1[k] - o).max()
+    print(f"sensor 1 moved {moved:.3f} m, max position error {err * 1e6:.1f} um")
+    assert moved > 0.1 and err < 2e-4
+    assert np.abs(rows[k, P.SHOULDER] + o).max() < 2e-4
+    assert np.abs(rows[k, P.ELBOW_POS] - (el[k] - o)).max() < 2e-4
+    assert np.abs(rows[k, P.WRIST] - (wr[k] - o)).max() < 2e-4
+    assert np.abs(rows[k, P.ELBOW] - 30.0).max() < 1e-3
+
+
+# --- block independence, flags ------------------------------------------------------------------
+
+def test_output_does_not_depend_on_how_the_stream_is_cut():
+    rng = np.random.default_rng(9)
+    arm = swinging_arm(rng)
+    t = np.arange(3500) / RATE
+    gyro, acc = arm.signals(t)
+    gyro = gyro + rng.normal(0, 0.01, gyro.shape)
+    acc = acc + rng.normal(0, 0.05, acc.shape)
+    keep = np.ones(len(t), bool)
+    keep[1500:1507] = False
+    idx = np.flatnonzero(keep)
+    dseq = np.diff(np.concatenate([[-1], idx])).astype(np.int64)
+    pf = np.zeros((len(idx), 2), np.uint16)
+    pf[1700:1710, 1] = F.GYRO_LOW_SAT
+    args = (t[idx], gyro[idx], acc[idx])
+    params = params_for(arm, min_s=0.6)
+    whole, sw = run(params, *args, dseq=dseq, pflags=pf)
+    assert (fl(whole) & F.RETARE).any() and (fl(whole) & F.GAP).any()
+    ones, s1 = run(params, *args, dseq=dseq, pflags=pf, blocks=list(range(len(idx) + 1)))
+    cuts = np.unique(np.concatenate([[0, len(idx)], rng.integers(0, len(idx), 60)]))
+    rand, sr = run(params, *args, dseq=dseq, pflags=pf, blocks=list(cuts))
+    np.testing.assert_array_equal(ones, whole)
+    np.testing.assert_array_equal(rand, whole)
+    np.testing.assert_array_equal(s1, sw)
+    np.testing.assert_array_equal(sr, sw)
+
+
+def test_causal_a_later_sample_never_changes_an_earlier_row():
+    rng = np.random.default_rng(10)
+    arm = swinging_arm(rng)
+    t = np.arange(2500) / RATE
+    gyro, acc = arm.signals(t)
+    params = params_for(arm)
+    a, _ = run(params, t, gyro, acc)
+    gyro2 = gyro.copy()
+    gyro2[1500:] += 1.0
+    b, _ = run(params, t, gyro2, acc)
+    np.testing.assert_array_equal(a[:1500], b[:1500])
+    assert not np.allclose(a[1500:, P.E1], b[1500:, P.E1])
+
+
+def test_part_flags_saturation_and_non_finite_samples():
+    rng = np.random.default_rng(11)
+    arm = swinging_arm(rng)
+    t = np.arange(2200) / RATE
+    gyro, acc = arm.signals(t)
+    pf = np.zeros((len(t), 2), np.uint16)
+    pf[1200, 1] = F.GYRO_LOW_SAT
+    pf[1300, 0] = F.ACC_HIGH_SAT
+    pf[1400, 1] = F.GYRO_HIGH_SAT | F.ACC_LOW_SAT
+    gyro_nan = gyro.copy()
+    gyro_nan[1600, 1, 2] = np.nan
+    rows, _ = run(params_for(arm), t, gyro_nan, acc, pflags=pf)
+    f = fl(rows)
+    assert f[1200] & F.GYRO_LOW_SAT and not f[1200] & F.INVALID
+    assert f[1300] & F.ACC_HIGH_SAT and f[1300] & F.INVALID
+    assert f[1400] & (F.GYRO_HIGH_SAT | F.ACC_LOW_SAT) == F.GYRO_HIGH_SAT | F.ACC_LOW_SAT
+    assert f[1400] & F.INVALID
+    assert f[1600] & F.INVALID
+    bad = {1300, 1400, 1600}
+    assert not any(f[k] & F.INVALID for k in range(len(t)) if k not in bad)
+    # the non-finite sample is skipped and its period joins the next step: the pose stays finite
+    # and close to the truth
+    assert np.isfinite(rows[499:, :P.FLAGS]).all()
+    _, _, E1, E2 = arm.frames(t)
+    assert A.angle_deg(E_of(rows, 2)[-1], E2[-1]) < 0.05
