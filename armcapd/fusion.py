@@ -32,13 +32,13 @@ BITS = {"acc": (F.ACC_LOW_SAT, F.ACC_HIGH_SAT), "gyro": (F.GYRO_LOW_SAT, F.GYRO_
 
 #: a high-range axis reading beyond this fraction of its range counts as saturated (a clipped
 #: part reads its clip level times its scale error, so the flag comes a little early).
-SAT_FRAC = 0.98
+SAT_FRAC = 0.95
 
 # Matching.fit: the gain fit needs this many samples, this excitation (the weakest direction's
 # standard deviation, as a fraction of the low part's range) and this standard error of M.
 FIT_MIN_SAMPLES = 1000
 FIT_MIN_EXCITATION = 0.02
-FIT_MAX_GAIN_SE = 1e-3
+FIT_MAX_GAIN_SE = 5e-3
 FIT_MIN_STILL = 200
 
 
@@ -145,7 +145,8 @@ class Matching:
                 ok = (np.all(np.abs(low) <= lo_frac * r_lo, axis=1)
                       & np.all(np.abs(high) < SAT_FRAC * r_hi, axis=1)
                       & ~rails[f"{k}_low"][:, si] & ~rails[f"{k}_high"][:, si])
-                M[si, ki], b[si, ki], q = _fit_one(low[ok], high[ok], still[ok, si], r_lo)
+                M[si, ki], b[si, ki], q = _fit_one(low[ok], high[ok], still[ok, si],
+                                                   _noise_cov(low, still[:, si]), r_lo)
                 q = {"unit": SI_UNIT[k], **q}
                 if not q["gain_fitted"]:
                     log.warning("matching %s %s: gain not fitted (%s)", s, k, q["reason"])
@@ -153,13 +154,13 @@ class Matching:
         return cls(M, b, quality)
 
 
-def _fit_one(low, high, still, r_lo):
-    """M, b and the report for one part pair; low, high (n, 3) SI in range, still (n,) bool."""
+def _fit_one(low, high, still, noise_cov, r_lo):
+    """M, b and the report for one part pair: low, high (n, 3) SI where both are in range,
+    still (n,) bool, noise_cov (3, 3) the low part's noise covariance (removed from the normal
+    equations, so the low part's own noise does not shrink the fitted gain)."""
     n = len(low)
     q = {"samples": int(n), "still_samples": int(still.sum())}
-    exc = 0.0
-    if n >= 4:
-        exc = float(np.sqrt(max(np.linalg.eigvalsh(np.cov(low.T)).min(), 0.0)))
+    exc = float(np.sqrt(max(np.linalg.eigvalsh(np.cov(low.T) - noise_cov).min(), 0.0))) if n >= 4 else 0.0
     q["excitation"] = exc
     M = np.eye(3)
     reason = ""
@@ -169,16 +170,18 @@ def _fit_one(low, high, still, r_lo):
         reason = (f"excitation {exc:.4g} (weakest direction's std) below "
                   f"{FIT_MIN_EXCITATION * r_lo:.4g}: move about every axis")
     else:
-        X = np.column_stack([low, np.ones(n)])
-        A, *_ = np.linalg.lstsq(X, high, rcond=None)          # high ~= X @ A
-        res_hi = high - X @ A
-        se = float(np.sqrt(np.mean(res_hi ** 2, axis=0)).max() / (np.sqrt(n) * exc))
+        mu_lo, mu_hi = low.mean(axis=0), high.mean(axis=0)
+        X, Y = low - mu_lo, high - mu_hi
+        H = np.linalg.solve(X.T @ X / n - noise_cov, X.T @ Y / n).T     # high ~= H @ low + c
+        c = mu_hi - H @ mu_lo
+        res = Y - X @ H.T
+        se = float(np.sqrt(np.mean(res ** 2, axis=0)).max() / (np.sqrt(n) * exc))
         q["gain_se"] = se
         if se > FIT_MAX_GAIN_SE:
             reason = f"gain standard error {se:.2g} above {FIT_MAX_GAIN_SE:g}: too little excitation"
         else:
-            M = np.linalg.inv(A[:3].T)
-            b_int = -M @ A[3]
+            M = np.linalg.inv(H)
+            b_int = -M @ c
     q["gain_fitted"] = not reason
     if reason:
         q["reason"] = reason
@@ -199,6 +202,16 @@ def _fit_one(low, high, still, r_lo):
     return M, b, q
 
 
+def _noise_cov(x, still):
+    """(3, 3) white-noise covariance of x (n, 3) from consecutive still samples (half the
+    covariance of their differences); zero with fewer than FIT_MIN_STILL pairs."""
+    pair = still[1:] & still[:-1]
+    if pair.sum() < FIT_MIN_STILL:
+        return np.zeros((3, 3))
+    d = np.diff(x, axis=0)[pair]
+    return d.T @ d / (2 * len(d))
+
+
 def _rails(config, counts):
     """{part: (n, 2, 3) bool} where a channel sits on an ADC rail."""
     cmax = (1 << config.adc["bits"]) - 1
@@ -211,15 +224,28 @@ def _rails(config, counts):
 
 
 def _still(config, parts):
-    """(n, 2) bool: each sensor's low parts show |w| and ||a| - 1 g| below the [still]
-    thresholds, averaged over ``still.window_s``."""
+    """(n, 2) bool: each sensor still by its low parts, over ``still.window_s``: the gyroscope's
+    spread and its mean (less its bias: the median over the quiet samples) below
+    ``still.gyro_dps``, and ||a| - 1 g| below ``still.acc_g``."""
     st = config.section("still")
     win = max(1, int(round(st["window_s"] * config.rate_hz)))
-    w = np.linalg.norm(parts["gyro_low"], axis=2)
-    a = np.abs(np.linalg.norm(parts["acc_low"], axis=2) - G)
-    kernel = np.ones(win) / win
-    mean = lambda x: np.column_stack([np.convolve(x[:, i], kernel, mode="same") for i in range(2)])
-    return (mean(w) < st["gyro_dps"] * DEG) & (mean(a) < st["acc_g"] * G)
+    box = np.ones(win) / win
+
+    def mean(x):                                   # (n, 2, ...) moving mean along axis 0
+        flat = x.reshape(len(x), -1)
+        return np.column_stack([np.convolve(c, box, mode="same") for c in flat.T]).reshape(x.shape)
+
+    w = parts["gyro_low"]
+    spread = np.sqrt(np.maximum(mean(w ** 2) - mean(w) ** 2, 0.0).sum(axis=2))
+    quiet = ((spread < 0.5 * st["gyro_dps"] * DEG)
+             & (mean(np.abs(np.linalg.norm(parts["acc_low"], axis=2) - G)) < st["acc_g"] * G))
+    still = np.zeros_like(quiet)
+    for i in range(2):
+        if quiet[:, i].any():
+            bias = np.median(w[quiet[:, i], i], axis=0)
+            still[:, i] = quiet[:, i] & (np.linalg.norm(mean(w[:, i] - bias), axis=1)
+                                         < st["gyro_dps"] * DEG)
+    return still
 
 
 # --- corrections -------------------------------------------------------------------------
