@@ -88,12 +88,14 @@ class FramedDriver(Driver):
     # -- data -------------------------------------------------------------------------------
     def _recv_internal(self, timeout):
         deadline = None if timeout is None else time.monotonic() + timeout
+        first = True                        # even recv(0) reads what is already there
         while True:
             if self._queue:
                 return self._take_block()
-            left = None if deadline is None else deadline - time.monotonic()
-            if left is not None and left <= 0:
+            left = None if deadline is None else max(0.0, deadline - time.monotonic())
+            if left == 0.0 and not first:
                 return None
+            first = False
             if not self._connected:
                 self._try_reconnect(left)
                 continue

@@ -10,7 +10,7 @@ Two transports share one frame source (paced at the rate on CLOCK_MONOTONIC, fau
 
 Faults (``inject(kind, arg)``): ``garbage`` (``arg`` random bytes inside the next frame),
 ``drop`` (``arg`` bytes of the next frame lost), ``flip`` (``arg`` bits of the next frame
-flipped), ``stall`` (nothing sent for ``arg`` s; the frames queue and follow in a burst),
+flipped), ``skip`` (``arg`` samples never sent: a device FIFO overflow, a gap in seq), ``stall`` (nothing sent for ``arg`` s; the frames queue and follow in a burst),
 ``hangup`` (the device goes away for ``arg`` s; what it samples meanwhile is lost).
 
 Counts: by default a ramp that the receiver can check exactly (:func:`ramp`); or the synthetic
@@ -44,10 +44,10 @@ import usb.core
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from armcapd import wire  # noqa: E402
 
-BYTE_FAULTS = ("garbage", "drop", "flip")
+BYTE_FAULTS = ("garbage", "drop", "flip", "skip")
 LINK_FAULTS = ("stall", "hangup")
 FAULTS = BYTE_FAULTS + LINK_FAULTS
-DEFAULT_ARG = {"garbage": 64, "drop": 1, "flip": 1, "stall": 0.2, "hangup": 0.5}
+DEFAULT_ARG = {"garbage": 64, "drop": 1, "flip": 1, "skip": 1, "stall": 0.2, "hangup": 0.5}
 
 
 def ramp(seq0: int, n: int, n_channels: int) -> np.ndarray:
@@ -93,11 +93,12 @@ class FrameSource:
         """When the frame starting at ``seq`` is due (its last sample taken)."""
         return self.t0_ns + round((seq - self.start_seq + self.k) * 1e9 / self.rate_hz)
 
-    def inject(self, kind, arg=None):
+    def inject(self, kind, arg=None, at_seq=None):
+        """Damage the next frame (or the first at or after ``at_seq``)."""
         if kind not in BYTE_FAULTS:
             raise ValueError(f"not a byte fault: {kind!r} (one of {', '.join(BYTE_FAULTS)})")
         with self._lock:
-            self._faults.append((kind, DEFAULT_ARG[kind] if arg is None else arg))
+            self._faults.append((kind, DEFAULT_ARG[kind] if arg is None else arg, at_seq or 0))
 
     def event(self, **ev):
         ev.setdefault("t_mono_ns", time.monotonic_ns())
@@ -110,11 +111,15 @@ class FrameSource:
         out = []
         while self.deadline_ns(self.next_seq) <= t_ns:
             seq = self.next_seq
-            data = wire.encode_frame(seq, self.counts_fn(seq, self.k, self.n_channels))
             with self._lock:
-                fault = self._faults.popleft() if self._faults else None
+                fault = self._faults.popleft() if self._faults and self._faults[0][2] <= seq else None
+            if fault and fault[0] == "skip":
+                self.event(event="fault", kind="skip", arg=fault[1], seq=seq)
+                self.next_seq += int(fault[1])
+                continue
+            data = wire.encode_frame(seq, self.counts_fn(seq, self.k, self.n_channels))
             if fault:
-                data = self._damage(data, *fault)
+                data = self._damage(data, fault[0], fault[1])
                 self.event(event="fault", kind=fault[0], arg=fault[1], seq=seq)
             out.append((seq, data))
             self.next_seq += self.k
@@ -199,10 +204,10 @@ class PtyEmulator:
     def __exit__(self, *exc):
         self.stop()
 
-    def inject(self, kind, arg=None):
-        """Apply a fault (module doc) at the next frame."""
+    def inject(self, kind, arg=None, at_seq=None):
+        """Apply a fault (module doc) at the next frame (a byte fault: or at ``at_seq``)."""
         if kind in BYTE_FAULTS:
-            self.source.inject(kind, arg)
+            self.source.inject(kind, arg, at_seq)
         elif kind in LINK_FAULTS:
             self._commands.append((kind, DEFAULT_ARG[kind] if arg is None else arg))
         else:
@@ -298,10 +303,11 @@ class VirtualUsbBackend(usb.backend.IBackend):
         self._lock = threading.Lock()
         source.start()
 
-    def inject(self, kind, arg=None):
+    def inject(self, kind, arg=None, at_seq=None):
+        """Apply a fault (module doc) now (a byte fault: at the next frame, or at ``at_seq``)."""
         arg = DEFAULT_ARG.get(kind) if arg is None else arg
         if kind in BYTE_FAULTS:
-            self.source.inject(kind, arg)
+            self.source.inject(kind, arg, at_seq)
         elif kind == "stall":
             self.source.event(event="fault", kind=kind, arg=arg, seq=self.source.next_seq)
             self._stall_until = time.monotonic_ns() + int(arg * 1e9)

@@ -1,0 +1,191 @@
+"""The USB driver through a virtual pyusb backend (scripts/emulator.py's VirtualUsbBackend, a real
+usb.backend.IBackend modelling the device), with VID/PID/serial number from the config; and the
+clear error on a machine without libusb. Ground truth: the emulator's ramp and its fault log."""
+
+import importlib.util
+import subprocess
+import sys
+import time
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+import usb.backend.libusb0
+import usb.backend.libusb1
+import usb.backend.openusb
+
+from armcapd import config
+from armcapd.drivers import base
+
+ROOT = Path(__file__).resolve().parents[1]
+_spec = importlib.util.spec_from_file_location("emulator", ROOT / "scripts" / "emulator.py")
+emulator = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(emulator)
+
+VID, PID, SN = 0x1209, 0x0001, "ARM0042"
+HAVE_LIBUSB = any(m.get_backend() is not None
+                  for m in (usb.backend.libusb1, usb.backend.libusb0, usb.backend.openusb))
+
+
+def ramp(seq0, n, n_channels=32):
+    """The emulator's counts, restated: channel c of sample s reads (s (c + 1) + 977 c) mod 2^16."""
+    s = np.arange(seq0, seq0 + n, dtype=np.uint64)[:, None]
+    c = np.arange(n_channels, dtype=np.uint64)[None, :]
+    return ((s * (c + 1) + 977 * c) % 65536).astype(np.uint16)
+
+
+def make_config(**options):
+    raw = tomllib.loads(config.default_path().read_text())
+    raw["driver"] = {"name": "usb", "options": options}
+    return config.from_dict(raw, "<test>")
+
+
+def device(samples_per_frame=1, **kw):
+    src = emulator.FrameSource(n_channels=32, start_seq=100, samples_per_frame=samples_per_frame)
+    return emulator.VirtualUsbBackend(src, vid=VID, pid=PID, serial_number=SN, **kw)
+
+
+def open_usb(backend, **options):
+    opts = {"vid": VID, "pid": PID, "serial_number": SN, "endpoint": 0x81, **options}
+    return base.open_driver(make_config(**opts), backend=backend)
+
+
+def collect(drv, seconds, blocks, states=None):
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        b = drv.recv(timeout=0.05)
+        if b is not None:
+            blocks.append(b)
+        if states is not None:
+            states.append(drv.stats.state)
+    return blocks
+
+
+def check_exact(blocks):
+    for b in blocks:
+        assert b.counts.dtype == np.uint16 and b.counts.shape[1] == 32
+        np.testing.assert_array_equal(b.counts, ramp(b.seq0, len(b)))
+
+
+def seqs(blocks):
+    return np.concatenate([np.arange(b.seq0, b.seq0 + len(b)) for b in blocks])
+
+
+@pytest.mark.parametrize("k", [1, 8])
+def test_stream_is_exact_and_contiguous(k):
+    be = device(samples_per_frame=k)
+    drv = open_usb(be)
+    try:
+        blocks = collect(drv, 1.0, [])
+    finally:
+        drv.close()
+    check_exact(blocks)
+    s = seqs(blocks)
+    assert np.all(np.diff(s) == 1) and s[0] == 100 and len(s) > 800
+    assert drv.stats.gaps == 0 and drv.stats.checksum_errors == 0 and drv.stats.state == "closed"
+
+
+def test_device_is_chosen_by_vid_pid_and_serial_number():
+    be = device()
+    with pytest.raises(base.DriverError, match="serial number 'OTHER'"):
+        open_usb(be, serial_number="OTHER")
+    with pytest.raises(base.DriverError, match="no USB device 1209:0002"):
+        open_usb(be, pid=0x0002)
+    with pytest.raises(base.DriverError, match="no endpoint 0x82"):
+        open_usb(be, endpoint=0x82)
+    open_usb(be, vid="1209", pid="0x0001").close()      # hex strings as lsusb shows them
+
+
+def test_bad_options_are_named():
+    with pytest.raises(base.DriverError, match="unknown option.*product"):
+        open_usb(device(), product=1)
+    with pytest.raises(base.DriverError, match="vid"):
+        open_usb(device(), vid="zz")
+    with pytest.raises(base.DriverError, match="endpoint"):
+        open_usb(device(), endpoint=0x01)
+
+
+@pytest.mark.parametrize("fault", ["garbage", "drop", "flip"])
+def test_byte_fault_costs_exactly_the_damaged_frame(fault):
+    be = device()
+    drv = open_usb(be)
+    try:
+        blocks = collect(drv, 0.2, [])
+        be.inject(fault)
+        collect(drv, 0.3, blocks)
+    finally:
+        drv.close()
+    ev = [e for e in be.source.events if e["event"] == "fault"]
+    assert len(ev) == 1 and ev[0]["kind"] == fault
+    check_exact(blocks)
+    s = seqs(blocks)
+    assert ev[0]["seq"] not in s and ev[0]["seq"] + 1 in s
+    assert drv.stats.gaps == 1 and drv.stats.lost == 1 and drv.stats.checksum_errors >= 1
+
+
+def test_device_fifo_overflow_is_a_reported_gap():
+    be = device()
+    drv = open_usb(be)
+    try:
+        blocks = collect(drv, 0.2, [])
+        be.inject("skip", 37)
+        collect(drv, 0.3, blocks)
+    finally:
+        drv.close()
+    check_exact(blocks)
+    assert drv.stats.gaps == 1 and drv.stats.lost == 37 and drv.stats.checksum_errors == 0
+
+
+def test_stall_loses_nothing():
+    be = device()
+    drv = open_usb(be)
+    try:
+        blocks = collect(drv, 0.2, [])
+        be.inject("stall", 0.3)
+        collect(drv, 0.6, blocks)
+    finally:
+        drv.close()
+    check_exact(blocks)
+    assert np.all(np.diff(seqs(blocks)) == 1) and drv.stats.gaps == 0
+    assert np.diff([b.t_mono_ns for b in blocks]).max() >= 0.25e9
+
+
+def test_unplug_and_replug():
+    be = device()
+    drv = open_usb(be, backoff_s=0.02, backoff_max_s=0.1)
+    states = []
+    try:
+        blocks = collect(drv, 0.2, [])
+        n_before = len(blocks)
+        be.unplug()
+        collect(drv, 0.4, blocks, states)
+        assert states[-1] == "disconnected" and drv.stats.reconnects == 0
+        assert "no USB device" in drv.stats.extra["last_error"]
+        be.replug()
+        collect(drv, 0.4, blocks, states)
+        be.inject("hangup", 0.3)                   # a second unplug, timed by the model
+        collect(drv, 0.8, blocks, states)
+    finally:
+        drv.close()
+    check_exact(blocks)                            # the device's numbering is kept across
+    assert states[-1] == "connected" and drv.stats.reconnects == 2
+    assert len(blocks) > n_before
+    assert drv.stats.extra["lost_while_disconnected"] >= be.unsent * 0.9
+
+
+@pytest.mark.skipif(HAVE_LIBUSB, reason="libusb is installed here")
+def test_no_libusb_is_a_clear_error():
+    with pytest.raises(base.DriverError, match="libusb"):
+        base.open_driver(make_config(vid=VID, pid=PID))
+    r = subprocess.run([sys.executable, "-m", "armcapd", "devices"], capture_output=True, text=True)
+    assert r.returncode == 0 and "Traceback" not in r.stderr
+    assert "usb: unavailable" in r.stdout and "libusb" in r.stdout
+
+
+def test_list_devices_on_the_virtual_bus():
+    be = device()
+    found = base.get_driver_class("usb").list_devices(backend=be)
+    assert found == [{"vid": "0x1209", "pid": "0x0001", "serial_number": SN, "bus": 1, "address": 2}]
+    be.unplug()
+    assert base.get_driver_class("usb").list_devices(backend=be) == []
