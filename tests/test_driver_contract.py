@@ -50,6 +50,59 @@ FACTORIES = {
 }
 
 
+def _emulator():
+    """scripts/emulator.py as a module (the pty emulator and the virtual USB backend)."""
+    import importlib.util
+    from pathlib import Path
+    path = Path(__file__).resolve().parents[1] / "scripts" / "emulator.py"
+    spec = importlib.util.spec_from_file_location("armcapd_emulator", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _fast_source(emu, hole):
+    """10 kHz in frames of 10 samples (fast); a hole = samples the device never sends."""
+    src = emu.FrameSource(n_channels=CFG.n_channels, rate_hz=10_000, samples_per_frame=10)
+    if hole:
+        src.inject("skip", hole, at_seq=1000)
+    return src
+
+
+def _serial_pty(tmp_path, hole):
+    """The serial driver on a real pty, the emulator running in a thread from open to close."""
+    emu = _emulator()
+    pty = emu.PtyEmulator(_fast_source(emu, hole), tmp_path / f"tty{len(list(tmp_path.iterdir()))}")
+
+    class SerialOnPty(get_driver_class("serial")):
+        def _open(self):
+            pty.start()
+            super()._open()
+
+        def _close(self):
+            super()._close()
+            pty.stop()
+
+    return SerialOnPty(CFG, port=pty.path)
+
+
+def _usb_virtual(tmp_path, hole):
+    """The USB driver on scripts/emulator.py's virtual pyusb backend (a modelled device)."""
+    emu = _emulator()
+    bus = emu.VirtualUsbBackend(_fast_source(emu, hole))
+
+    class UsbOnVirtualBus(get_driver_class("usb")):
+        @classmethod
+        def list_devices(cls):
+            return super().list_devices(backend=bus)
+
+    return UsbOnVirtualBus(CFG, backend=bus)
+
+
+FACTORIES["serial-pty"] = _serial_pty
+FACTORIES["usb-virtual"] = _usb_virtual
+
+
 @pytest.fixture(params=sorted(FACTORIES))
 def make(request, tmp_path):
     return lambda hole=0: FACTORIES[request.param](tmp_path, hole)
