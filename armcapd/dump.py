@@ -14,6 +14,7 @@ the host CLOCK_MONOTONIC (ns) when its block arrived.
 from __future__ import annotations
 
 import datetime as _dt
+import functools
 import json
 import os
 import struct
@@ -117,22 +118,26 @@ def read(path, config=None) -> Dump:
 
 def write(path, header, seq, counts, t=None) -> None:
     """Write a whole dump, native or CSV by extension. ``seq``: (n,) int64, or the first seq
-    (consecutive); ``t``: (n,) s, only when it is not ``t0 + (seq - seq[0]) / rate_hz``."""
+    (consecutive); ``t``: (n,) s, default the header's clock (:func:`canonical_t`). The header
+    gets ``seq_first`` and ``t0`` of the first sample; a native file stores t per block only
+    where it is off that clock."""
     counts = np.ascontiguousarray(counts, dtype=np.uint16)
     if np.isscalar(seq):
         seq = int(seq) + np.arange(len(counts), dtype=np.int64)
     seq = np.asarray(seq, dtype=np.int64)
-    if seq.shape != (len(counts),):
-        raise ValueError("seq and counts differ in length")
-    if _kind(path) == "native":
-        header = dict(header)
-        if len(seq):
-            header["seq_first"] = int(seq[0])
-        with NativeWriter(path, header) as w:
-            for a, b in block_bounds(seq, CSV_BLOCK):
-                w.write_block(int(seq[a]), 0, counts[a:b], None if t is None else t[a:b])
-    else:
-        _write_csv(path, header, seq, counts, t)
+    if seq.shape != (len(counts),) or (t is not None and np.shape(t) != seq.shape):
+        raise ValueError("seq, counts and t differ in length")
+    t = canonical_t(header, seq) if t is None else np.asarray(t, dtype=np.float64)
+    header = dict(header)
+    if len(seq):
+        header["seq_first"], header["t0"] = int(seq[0]), float(t[0])
+    if _kind(path) == "csv":
+        _write_csv(path, header, counts, t)
+        return
+    own_t = None if np.array_equal(canonical_t(header, seq), t) else t
+    with NativeWriter(path, header) as w:
+        for a, b in block_bounds(seq, CSV_BLOCK):
+            w.write_block(int(seq[a]), 0, counts[a:b], None if own_t is None else own_t[a:b])
 
 
 def block_bounds(seq, size):
@@ -373,32 +378,27 @@ def _check_record(rec, nch) -> str | None:
 
 # --- CSV -------------------------------------------------------------------------------
 
-def _fmt_t(t) -> list[bytes]:
-    return [repr(float(x)).encode() for x in t]
-
-
-def _write_csv(path, header, seq, counts, t):
-    n, ch = counts.shape
-    if t is None:
-        t = canonical_t(dict(header, seq_first=int(seq[0]) if n else 0), seq)
-    head = dict(header)
-    if n:
-        head["seq_first"] = int(seq[0])
-        head["t0"] = float(t[0])
-    # integer cells: a table of every count's digits, gathered and masked (vectorised)
+@functools.cache
+def _count_cells():
+    """Every uint16 count's CSV cell ``digits,`` as (65536, 6) bytes and its length."""
     digits = np.array([str(v).encode() + b"," for v in range(65536)], dtype="S6")
-    table = digits.view(np.uint8).reshape(65536, 6)
-    lens = np.char.str_len(digits).astype(np.int64)
+    return digits.view(np.uint8).reshape(65536, 6), np.char.str_len(digits).astype(np.int64)
+
+
+def _write_csv(path, header, counts, t):
+    """Rows gathered from byte tables and masked to their lengths (vectorised)."""
+    n, ch = counts.shape
+    table, lens = _count_cells()
     try:
         f = open(path, "wb")
     except OSError as e:
         raise ArmcapError(f"{path}: cannot create: {e.strerror}") from None
     with f:
-        f.write((CSV_HEADER_TAG + json.dumps(head, separators=(",", ":")) + "\n").encode())
+        f.write((CSV_HEADER_TAG + json.dumps(header, separators=(",", ":")) + "\n").encode())
         f.write(("t," + ",".join(f"ch{i}" for i in range(ch)) + "\n").encode())
         for a in range(0, n, 100_000):
             b = min(n, a + 100_000)
-            ts = np.array([s + b"," for s in _fmt_t(t[a:b])], dtype="S32")
+            ts = np.array([repr(float(x)).encode() + b"," for x in t[a:b]], dtype="S32")  # shortest exact
             tcell = ts.view(np.uint8).reshape(b - a, 32)
             tmask = np.arange(32) < np.char.str_len(ts)[:, None]
             c = counts[a:b]

@@ -255,3 +255,23 @@ def test_csv_cli_error_has_no_traceback(tmp_path):
                        capture_output=True, text=True)
     assert r.returncode == 2 and "Traceback" not in r.stderr
     assert f"line {nhead + 3}" in r.stderr and "expected 4 fields" in r.stderr
+
+
+def test_lost_first_block_keeps_the_clock_through_conversion(tmp_path):
+    seq, counts = _data(n=100)
+    p = tmp_path / "a.armcap"
+    _native(p, seq, counts, t0=4.0)
+    start, end = _record_offsets(p)[1]              # block 0
+    data = bytearray(p.read_bytes())
+    data[end - 20] ^= 0x55
+    p.write_bytes(bytes(data))
+    d = dump.read(p)
+    np.testing.assert_array_equal(d.t, 4.0 + (seq[10:] - seq[0]) / RATE)
+    dump.write(tmp_path / "a.csv", d.header, d.seq, d.counts, d.t)
+    c = dump.read(tmp_path / "a.csv")
+    dump.write(tmp_path / "b.armcap", c.header, c.seq, c.counts, c.t)
+    b = dump.read(tmp_path / "b.armcap")
+    for x in (c, b):
+        np.testing.assert_array_equal(x.seq, seq[10:])
+        np.testing.assert_array_equal(x.t, d.t)
+        np.testing.assert_array_equal(x.counts, counts[10:])

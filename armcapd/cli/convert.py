@@ -19,9 +19,7 @@ def convert(src, dst):
     if Path(dst).exists():
         raise ArmcapError(f"{dst}: exists (convert never overwrites)")
     d = dump.read(src)
-    canonical = dump.canonical_t(d.header, d.seq)
-    t = None if (d.t == canonical).all() else d.t
-    dump.write(dst, d.header, d.seq, d.counts, t)
+    dump.write(dst, d.header, d.seq, d.counts, d.t)
     return d
 
 
