@@ -247,16 +247,22 @@ def swinging_arm(rng, still_after=2.0):
                  np.array([0.0, -1, 0]))
 
 
-def expected_still(gyro, acc, nwin, thr_rad, thr_acc):
+def expected_still(gyro, acc, E1, tared, nwin, thr_rad, thr_acc):
     """The documented still rule, restated with numpy: every rate in the trailing window below the
-    threshold and each sensor's mean specific force within the threshold of g."""
+    threshold, each sensor's mean specific force within the threshold of g and, once tared, the
+    upper-arm sensor's mean world acceleration (rotated by the previous sample's E1) below it."""
     calm = (np.linalg.norm(gyro, axis=2) < thr_rad).all(1)
+    aw = np.zeros((len(calm), 3))
+    aw[1:] = np.einsum("nij,nj->ni", E1[:-1], acc[1:, 0]) - A.UP
+    aw[~np.roll(tared, 1)] = 0.0
     n = len(calm)
     still = np.zeros(n, bool)
     for k in range(nwin - 1, n):
         if calm[k - nwin + 1:k + 1].all():
             m = acc[k - nwin + 1:k + 1].mean(0)
             still[k] = (np.abs(np.linalg.norm(m, axis=1) - A.G) < thr_acc).all()
+            if tared[k - 1]:
+                still[k] &= np.linalg.norm(aw[k - nwin + 1:k + 1].mean(0)) < thr_acc
     return still
 
 
@@ -272,7 +278,8 @@ def test_still_flags_retare_levels_tilt_keeps_heading_and_holds_velocity():
     params = params_for(arm)
     rows, state = run(params, t, bad, acc)
     f = fl(rows)
-    still = expected_still(bad, acc, 100, np.radians(6.0), 0.05 * A.G)
+    tared = ~np.isnan(rows[:, P.ELBOW])
+    still = expected_still(bad, acc, E_of(rows, 1), tared, 100, np.radians(6.0), 0.05 * A.G)
     assert np.array_equal((f & F.STILL) != 0, still)
     start = np.flatnonzero(~still[:-1] & still[1:])[-1] + 1 - 99   # the last still's beginning
     assert 1.8 < t[start] < 2.05
@@ -301,25 +308,28 @@ def test_still_flags_retare_levels_tilt_keeps_heading_and_holds_velocity():
 
 def test_position_double_integration_on_an_analytic_swing():
     """The exact rates and specific forces of a 3D swing: the upper-arm sensor's position, its
-    shoulder, elbow and wrist follow the truth (trapezoid error only). The gyro threshold is
-    tight here so that the still ends where the swing begins (the default 6 deg/s holds the
-    velocity at zero through the swing's first 50 ms)."""
+    shoulder, elbow and wrist follow the truth. With a tight gyro threshold the still ends where
+    the swing begins (trapezoid error only); with the default 6 deg/s the swing's first ~50 ms
+    fall inside the still, and the velocity restarts from the window's integral."""
     rng = np.random.default_rng(8)
     arm = swinging_arm(rng)
     t = np.arange(3000) / RATE
     gyro, acc = arm.signals(t)
-    rows, _ = run(params_for(arm, gyro_dps=0.02), t, gyro, acc)
     s1, _, el, wr = arm.positions(t)
     k = slice(499, None)
     o = s1[499]
-    err = np.abs(rows[k, P.SENSOR1] - (s1[k] - o)).max()
     moved = np.abs(s1[k] - o).max()
-    print(f"sensor 1 moved {moved:.3f} m, max position error {err * 1e6:.1f} um")
-    assert moved > 0.1 and err < 2e-4
-    assert np.abs(rows[k, P.SHOULDER] + o).max() < 2e-4
-    assert np.abs(rows[k, P.ELBOW_POS] - (el[k] - o)).max() < 2e-4
-    assert np.abs(rows[k, P.WRIST] - (wr[k] - o)).max() < 2e-4
-    assert np.abs(rows[k, P.ELBOW] - 30.0).max() < 1e-3
+    assert moved > 0.1
+    for gyro_dps, tol in ((0.02, 1e-4), (6.0, 1e-3)):
+        rows, _ = run(params_for(arm, gyro_dps=gyro_dps), t, gyro, acc)
+        err = np.abs(rows[k, P.SENSOR1] - (s1[k] - o)).max()
+        print(f"gyro threshold {gyro_dps} deg/s: sensor 1 moved {moved:.3f} m, max position "
+              f"error {err * 1e6:.1f} um")
+        assert err < tol
+        assert np.abs(rows[k, P.SHOULDER] + o).max() < tol
+        assert np.abs(rows[k, P.ELBOW_POS] - (el[k] - o)).max() < tol
+        assert np.abs(rows[k, P.WRIST] - (wr[k] - o)).max() < tol
+        assert np.abs(rows[k, P.ELBOW] - 30.0).max() < 1e-3
 
 
 # --- block independence, flags ------------------------------------------------------------------

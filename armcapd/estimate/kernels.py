@@ -18,11 +18,15 @@ integral of w), applied with the exact exponential map and re-orthonormalised. A
 missing samples (``dseq = k``) is one step of k sample periods on the same interpolation.
 
 Position: the upper-arm sensor's specific force rotated into the world plus ``(0, 0, -g)``,
-integrated twice by the trapezoid rule; the velocity is held at zero in stills.
+integrated twice by the trapezoid rule; the velocity is held at zero in stills, and when a still
+ends it restarts from the integral of the acceleration over the window (the motion may have begun
+there, below the thresholds).
 
 Stills: a sample is still when, over the trailing ``window`` samples, every bias-corrected rate of
-both sensors is below the gyro threshold and each sensor's mean specific force is within the
-accelerometer threshold of g. A still is taken to begin ``window - 1`` samples before it is
+both sensors is below the gyro threshold, each sensor's mean specific force is within the
+accelerometer threshold of g in magnitude and, once tared, the upper-arm sensor's mean
+acceleration in the world (its specific force rotated by the previous sample's E1, minus g) is
+below the accelerometer threshold. A still is taken to begin ``window - 1`` samples before it is
 detected. The tare is the first still met while waiting for one (at the start, after
 :func:`request <armcapd.estimate.estimator.Estimator.request_tare>`, after a reconnect); it averages
 the rates (gyro bias) and specific forces (tilt) over the still's first ``n_tare`` samples, and the
@@ -90,8 +94,11 @@ S_NSTILL = 75   # stills begun
 S_NRETARE = 76  # re-tares applied
 S_NTARES = 77   # tares done
 S_SCOUNT = 78   # samples in those sums
-S_RSUM = 79     # sums over the ring: raw rates (6), specific forces (6)
-S_RING = 91     # ring of the last ``window`` samples: raw rates (6), specific forces (6) each
+S_RSUM = 79     # sums over the ring (RING_STRIDE)
+S_RING = 94     # ring of the last ``window`` samples, RING_STRIDE values each: raw rates (6),
+                # specific forces (6), the upper-arm sensor's acceleration in the world (3; 0
+                # before the tare)
+RING_STRIDE = 15
 
 TARE_NONE, TARE_RUNNING, TARE_DONE = 0, 1, 2
 FALLBACK_SIN = math.sin(math.radians(10.0))  # elbow axis within 10 deg of vertical
@@ -143,7 +150,7 @@ def make_params(rate, e1, e2, L1, L2, l1, l2, d1, gyro_dps, acc_g, window_s, min
 
 def new_state(params) -> np.ndarray:
     """A fresh state for ``params``: no tare, no history."""
-    return np.zeros(S_RING + 12 * int(params[P_NWIN]))
+    return np.zeros(S_RING + RING_STRIDE * int(params[P_NWIN]))
 
 
 @njit(cache=True, nogil=True)
@@ -279,10 +286,10 @@ def _level(E, f):
 
 @njit(cache=True, nogil=True)
 def _ring_resum(state, nwin):
-    for j in range(12):
+    for j in range(RING_STRIDE):
         s = 0.0
         for i in range(nwin):
-            s += state[S_RING + 12 * i + j]
+            s += state[S_RING + RING_STRIDE * i + j]
         state[S_RSUM + j] = s
 
 
@@ -315,6 +322,7 @@ def integrate(t, dseq, gyro, acc, part_flags, params, state, out):
     wb = np.empty(3)
     wc = np.empty(3)
     tmp = np.empty(9)
+    was_still = False
     fm = np.empty(3)
     for k in range(n):
         fl = np.int64(part_flags[k, 0]) | np.int64(part_flags[k, 1])
@@ -339,7 +347,7 @@ def integrate(t, dseq, gyro, acc, part_flags, params, state, out):
             state[S_CALM] = 0.0
             state[S_RN] = 0.0
             state[S_RI] = 0.0
-            for o in range(12):
+            for o in range(RING_STRIDE):
                 state[S_RSUM + o] = 0.0
             state[S_STILLN] = 0.0
             state[S_MOVED] = 1.0
@@ -349,18 +357,24 @@ def integrate(t, dseq, gyro, acc, part_flags, params, state, out):
             state[S_PEND] = 0.0
             # ring of the last nwin samples and its sums
             ri = int(state[S_RI])
-            base = S_RING + 12 * ri
+            base = S_RING + RING_STRIDE * ri
             full = state[S_RN] >= nwin
+            if full:
+                for o in range(RING_STRIDE):
+                    state[S_RSUM + o] -= state[base + o]
             for s in range(2):
                 for j in range(3):
                     o = 3 * s + j
-                    if full:
-                        state[S_RSUM + o] -= state[base + o]
-                        state[S_RSUM + 6 + o] -= state[base + 6 + o]
                     state[base + o] = gyro[k, s, j]
                     state[base + 6 + o] = acc[k, s, j]
-                    state[S_RSUM + o] += gyro[k, s, j]
-                    state[S_RSUM + 6 + o] += acc[k, s, j]
+            for j in range(3):
+                state[base + 12 + j] = 0.0
+                if tare == TARE_DONE:
+                    state[base + 12 + j] = (E1[3 * j] * acc[k, 0, 0] + E1[3 * j + 1] * acc[k, 0, 1]
+                                            + E1[3 * j + 2] * acc[k, 0, 2])
+            state[base + 14] -= G if tare == TARE_DONE else 0.0
+            for o in range(RING_STRIDE):
+                state[S_RSUM + o] += state[base + o]
             ri += 1
             if ri == nwin:
                 ri = 0
@@ -388,6 +402,13 @@ def integrate(t, dseq, gyro, acc, part_flags, params, state, out):
                         q += v * v
                     if abs(math.sqrt(q) - G) >= athr:
                         still = False
+                if tare == TARE_DONE:
+                    q = 0.0
+                    for j in range(3):
+                        v = state[S_RSUM + 12 + j] / nwin
+                        q += v * v
+                    if q >= athr * athr:
+                        still = False
             # orientation
             if tare == TARE_DONE and state[S_NHIST] >= 1:
                 quadratic = state[S_NHIST] >= 2
@@ -409,6 +430,7 @@ def integrate(t, dseq, gyro, acc, part_flags, params, state, out):
             if state[S_NHIST] < 2:
                 state[S_NHIST] += 1.0
             # the current still
+            was_still = state[S_STILLN] > 0.0
             if still:
                 if state[S_STILLN] == 0.0:
                     state[S_STILLN] = nwin
@@ -497,6 +519,11 @@ def integrate(t, dseq, gyro, acc, part_flags, params, state, out):
             else:
                 hh = 0.5 * h
                 fm[0], fm[1], fm[2] = ax, ay, az
+                if was_still and not still:
+                    # leaving a still: the motion may have begun within the window
+                    rb = S_RING + RING_STRIDE * ((int(state[S_RI]) + nwin - 1) % nwin) + 12
+                    for j in range(3):
+                        state[S_VEL + j] = h * (state[S_RSUM + 12 + j] - state[rb + j])
                 for j in range(3):
                     v0 = state[S_VEL + j]
                     v1 = 0.0 if still else v0 + hh * (state[S_ACC + j] + fm[j])
