@@ -128,9 +128,13 @@ class _PivotProblem:
         for sl in segments:
             wm = gyro[sl] - bias
             idx = np.arange(self.width, len(wm) - self.width, step)
-            self.seg.append((wm, _moving_mean(acc[sl], self.width)[idx], idx))
+            self.seg.append((wm, self._smooth(acc[sl])[idx], idx))
         self.stills = [(acc[sl].mean(axis=0), np.sqrt((sl.stop - sl.start) / step)) for sl in stills]
         self._cache = (None, None)
+
+    def _smooth(self, x):
+        """A triangular low-pass (two moving means), alike on model and measurement."""
+        return _moving_mean(_moving_mean(x, self.width), self.width)
 
     def _rotations(self, Gc):
         key = Gc.tobytes()
@@ -156,8 +160,8 @@ class _PivotProblem:
             al = np.gradient(w, self.dt, axis=0)
             model = (np.cross(al, r) + np.cross(w, np.cross(w, r))
                      + G * np.einsum("kji,j->ki", R, u0))
-            # model and measurement smoothed alike (the rate's derivative is noisy)
-            out.append(((am - b) @ A.T - _moving_mean(model, self.width)[idx]).ravel())
+            # model and measurement smoothed alike: the rate's derivative is noisy
+            out.append(((am - b) @ A.T - self._smooth(model)[idx]).ravel())
         for mean, wgt in self.stills:
             out.append([wgt * (np.linalg.norm(A @ (mean - b)) - G)])
         return np.concatenate(out)
@@ -356,7 +360,7 @@ def calibrate(config, counts, given=None, t0=0.0) -> Result:
 
     # each sensor's gains and biases: both turn about the shoulder in the locked-elbow motion,
     # the forearm about the elbow in the flexion
-    lock, flex, hang = (slice(*use[k]) for k in WINDOW_KINDS)
+    hang, lock, flex = (slice(*use[k]) for k in WINDOW_KINDS)
     stills = [slice(a, b) for a, b in still_runs]
     gain, bias, qs = np.tile(np.eye(3), (2, 2, 1, 1)), np.zeros((2, 2, 3)), {}
     for s, segs in ((0, [lock]), (1, [lock, flex])):

@@ -47,65 +47,62 @@ def _trapezoid(x, dt):
     return out
 
 
-def positions(t, E1, f1, w1, still, retare, final_displacement=None):
+def positions(t, E1, f1, w1, still, retare, final_displacement=None, min_still_s=0.5):
     """Look-ahead positions (n, 3) of the upper-arm sensor, and a report.
 
     t (n,) s; E1 (n, 3, 3) sensor-to-world frame matrices (nan where undefined); f1 (n, 3)
     specific force, w1 (n, 3) rate (rad/s), both in sensor 1's frame; still, retare (n,) bool
-    (the estimator's STILL and RETARE flags). The first still is the tare's; rows where E1 is nan
-    get nan. ``final_displacement`` (3,) m: the sensor's measured displacement at the end.
+    (the estimator's STILL and RETARE flags); stills shorter than ``min_still_s`` (a pause
+    mid-motion) count as motion. The first still is the tare's; rows where E1 is nan get nan.
+    ``final_displacement`` (3,) m: the sensor's measured displacement at the end.
     """
     n = len(t)
     ok = np.all(np.isfinite(E1.reshape(n, 9)), axis=1)
     acc = np.einsum("kij,kj->ki", E1, f1) - np.array([0.0, 0.0, G])
     acc[~ok] = 0.0
     still = still & ok
-    st = runs(still)
+    st = [(a, b) for a, b in runs(still) if t[b - 1] - t[a] >= min_still_s]
+    still = np.zeros(n, bool)
+    for a, b in st:
+        still[a:b] = True
     rot = np.linalg.norm(w1, axis=1)
     dt = np.diff(t)
-    corr = np.zeros((n, 3))
     info = {"stretches": []}
-
-    def before_retare(a, b):
+    # each still's anchor: where its re-tare turns E1 (else its middle); between two anchors the
+    # frame matrices are continuous and the velocity is zero at both
+    anchor = []
+    for a, b in st:
         k = np.flatnonzero(retare[a:b])
-        stop = a + k[0] if len(k) else b
-        return acc[a:max(stop, a + 1)].mean(axis=0)
-
-    def after_retare(a, b):
-        k = np.flatnonzero(retare[a:b])
-        begin = a + k[-1] if len(k) else a
-        return acc[begin:b].mean(axis=0)
-
+        anchor.append(a + int(k[0]) if len(k) else (a + b) // 2)
+    v = np.zeros((n, 3))
     weights = np.zeros(n)
     for i, (a, b) in enumerate(st):
-        if i + 1 == len(st):
-            if b < n:   # moving to the end: only the error already known can be removed
-                corr[b:] = after_retare(a, b)
-            break
-        c, d = b, st[i + 1][0]                 # the moving stretch [c, d)
-        e0, e1 = after_retare(a, b), before_retare(*st[i + 1])
-        s = np.cumsum(rot[c:d])
-        s = s / s[-1] if s[-1] > 0 else np.linspace(0.0, 1.0, d - c)
-        corr[c:d] = e0 + (e1 - e0) * s[:, None]
-        tau = (t[c:d] - t[c - 1]) / (t[d] - t[c - 1])
-        weights[c:d] = np.sin(np.pi * tau) ** 2 * (t[d] - t[c - 1])
-        info["stretches"].append({"start_s": float(t[c]), "stop_s": float(t[d]),
-                                  "tilt_error_deg": float(np.degrees(np.hypot(*e1[:2]) / G)),
-                                  "acc_error_end_ms2": e1.tolist()})
-    a_c = acc - corr
-    a_c[still] = 0.0
-    v = _trapezoid(a_c, dt)
-    # velocity zero in every still: remove each stretch's end velocity as a constant acceleration
-    for i, (a, b) in enumerate(st):
-        v[a:b] = 0.0
-        if i + 1 < len(st):
-            c, d = b, st[i + 1][0]
-            v[c:d] -= v[c - 1]
-            end = v[d - 1] + 0.5 * a_c[d - 1] * (t[d] - t[d - 1])
-            v[c:d] -= end[None, :] * ((t[c:d] - t[c - 1]) / (t[d] - t[c - 1]))[:, None]
-            info["stretches"][i]["velocity_drift_ms"] = end.tolist()
-    if st and st[0][0] > 0:
-        v[:st[0][0]] = 0.0
+        c = anchor[i]
+        last = i + 1 == len(st)
+        d = n - 1 if last else anchor[i + 1]
+        if d <= c:
+            continue
+        e0 = acc[c:max(b, c + 1)].mean(axis=0)          # after this still's re-tare
+        if last:
+            corr = np.broadcast_to(e0, (d + 1 - c, 3))
+        else:
+            a2 = st[i + 1][0]
+            e1 = acc[a2:max(d, a2 + 1)].mean(axis=0)     # the next still, before its re-tare
+            s = np.cumsum(rot[c:d + 1])
+            s = s / s[-1] if s[-1] > 0 else np.linspace(0.0, 1.0, d + 1 - c)
+            corr = e0 + (e1 - e0) * s[:, None]
+        seg = _trapezoid(acc[c:d + 1] - corr, dt[c:d])
+        if not last:
+            drift = seg[-1].copy()
+            seg -= drift[None, :] * ((t[c:d + 1] - t[c]) / (t[d] - t[c]))[:, None]
+            m0, m1 = b, st[i + 1][0]                     # the motion between the stills
+            tau = (t[m0:m1] - t[m0 - 1]) / (t[m1] - t[m0 - 1])
+            weights[m0:m1] = np.sin(np.pi * tau) ** 2 * (t[m1] - t[m0 - 1])
+            info["stretches"].append({
+                "start_s": float(t[m0]), "stop_s": float(t[m1]),
+                "tilt_error_deg": float(np.degrees(np.hypot(e1[0], e1[1]) / G)),
+                "acc_error_end_ms2": e1.tolist(), "velocity_drift_ms": drift.tolist()})
+        v[c:d + 1] = seg
     p = _trapezoid(v, dt)
     if final_displacement is not None:
         if weights.sum() == 0:
@@ -119,12 +116,17 @@ def positions(t, E1, f1, w1, still, retare, final_displacement=None):
     return p, info
 
 
-def _index(t, s, what):
-    if s is None:
-        return None
-    if not (t[0] <= s <= t[-1]):
-        raise ArmcapError(f"{what} {s:g} s is outside the dump ({t[0]:g} .. {t[-1]:g} s)")
-    return int(np.searchsorted(t, s))
+def _range(t, start, end):
+    """Sample indices [i0, i1) of start .. end (s; None: the dump's ends)."""
+    if start is not None and start > t[-1]:
+        raise ArmcapError(f"--start {start:g} s is after the dump's end ({t[-1]:g} s)")
+    if end is not None and end < t[0]:
+        raise ArmcapError(f"--end {end:g} s is before the dump's start ({t[0]:g} s)")
+    i0 = 0 if start is None else int(np.searchsorted(t, start - 1e-9))
+    i1 = len(t) if end is None else int(np.searchsorted(t, end + 1e-9))
+    if i1 - i0 < 2:
+        raise ArmcapError(f"--start .. --end holds {max(i1 - i0, 0)} samples")
+    return i0, i1
 
 
 def process(dump, config, cal, start=None, end=None, final_position=None) -> Result:
@@ -136,11 +138,7 @@ def process(dump, config, cal, start=None, end=None, final_position=None) -> Res
     fusion = Fusion(config, Matching.from_dict(cal.matching) if cal.matching else None,
                     Corrections.from_dict(cal.corrections) if cal.corrections else None)
     t = np.asarray(dump.t, dtype=np.float64)
-    i0 = _index(t, start, "--start") or 0
-    i1 = _index(t, end, "--end")
-    i1 = len(t) if i1 is None else i1 + 1
-    if i1 - i0 < 2:
-        raise ArmcapError(f"--start .. --end holds {i1 - i0} samples")
+    i0, i1 = _range(t, start, end)
     fu = fusion.convert(dump.counts[i0:i1])
     seq = np.asarray(dump.seq[i0:i1], dtype=np.int64)
     dseq = np.concatenate([[1], np.diff(seq)]).astype(np.int64)
@@ -149,11 +147,11 @@ def process(dump, config, cal, start=None, end=None, final_position=None) -> Res
     fl = rows[:, P.FLAGS].astype(np.int64)
     tared = np.flatnonzero(fl & F.IN_TARE)
     if len(tared) == 0:
-        tared = np.flatnonzero(~fl & F.NO_TARE)
-    if len(tared) == 0:
         raise ArmcapError(f"no still for the tare from {t[i0]:g} s on: the arm never rests "
                           f"for {config.section('still')['tare_s']:g} s")
-    k0 = int(tared[0])
+    # the still (and so the tare) began a still window before it was detected
+    nwin = max(int(round(config.section("still")["window_s"] * config.rate_hz)), 1)
+    k0 = max(int(tared[0]) - (nwin - 1), 0)
     rows, fl = rows[k0:], fl[k0:]
     E1 = rows[:, P.E1].reshape(-1, 3, 3)
     p, info = positions(rows[:, P.T], E1, fu.acc[k0:, 0], fu.gyro[k0:, 0],

@@ -9,11 +9,11 @@ the elbow flexed and extended with the upper arm still; throws; stills between t
 moving stretch between two stills is classified by what the two gyroscopes saw:
 
 - ``elbow_flexion``: the upper arm (nearly) still, the forearm turning about one axis;
-- ``locked_elbow``: both sensors turning at the same rate (|w1| = |w2| when E12 is fixed);
+- ``locked_elbow``: both sensors turning at the same rate (|w1| = |w2| when E12 is fixed)
+  for several seconds (the part of the stretch where they do);
 - ``throw``: anything else.
 
-The ``static_hanging`` still is the one the flexion starts from (the extended, hanging pose),
-else the first still.
+The ``static_hanging`` still is the first still (the protocol starts hanging).
 """
 
 from __future__ import annotations
@@ -25,6 +25,9 @@ import numpy as np
 G0 = 9.80665  # m/s^2
 
 KINDS = ("static_hanging", "locked_elbow", "elbow_flexion", "throw", "still")
+LOCK_DPS = 10.0    # |w1| and |w2| within this (deg/s): the elbow is locked
+MOVING_DPS = 20.0  # a locked-elbow rotation turns the arm faster than this, rms (deg/s)
+LOCK_TRIM_S = 0.5  # left out at both ends of a locked-elbow run, s
 
 
 @dataclass(frozen=True)
@@ -55,14 +58,35 @@ def _moving_mean(x: np.ndarray, width: int) -> np.ndarray:
     return (c[hi] - c[lo]) / (hi - lo).reshape((-1,) + (1,) * (x.ndim - 1))
 
 
-def still_mask(gyro, acc, rate_hz, gyro_dps=6.0, acc_g=0.05, window_s=0.1, gyro_bias=None):
+def still_mask(gyro, acc, rate_hz, gyro_dps=6.0, acc_g=0.05, window_s=0.1, gyro_bias=None,
+               g_ref=G0):
     """True where both sensors are still: over a centred window of ``window_s`` the mean |w|
-    stays below ``gyro_dps`` and the mean ||a| - g| below ``acc_g`` (gyro rad/s, acc m/s^2)."""
+    stays below ``gyro_dps`` and the mean ||a| - g_ref| below ``acc_g`` (gyro rad/s, acc m/s^2;
+    ``gyro_bias`` (2, 3) and ``g_ref`` (scalar or (2,)) what a still sensor reads)."""
     g = gyro if gyro_bias is None else gyro - gyro_bias
     w = int(round(window_s * rate_hz))
     wn = _moving_mean(np.linalg.norm(g, axis=2), w)
-    an = _moving_mean(np.abs(np.linalg.norm(acc, axis=2) - G0), w)
+    an = _moving_mean(np.abs(np.linalg.norm(acc, axis=2) - g_ref), w)
     return np.all(wn < np.radians(gyro_dps), axis=1) & np.all(an < acc_g * G0, axis=1)
+
+
+def rest_levels(gyro, acc, rate_hz, window_s=0.1):
+    """What the sensors read at rest, before any calibration: the gyro bias (2, 3) rad/s and
+    |f| (2,) m/s^2, as medians over the samples whose signals barely vary (each gyro axis'
+    and |f|'s moving standard deviation within twice its 10th percentile)."""
+    w = max(int(round(window_s * rate_hz)), 2)
+
+    def mstd(x):
+        return np.sqrt(np.maximum(_moving_mean(x * x, w) - _moving_mean(x, w) ** 2, 0.0))
+
+    an = np.linalg.norm(acc, axis=2)
+    sg = mstd(gyro).max(axis=2)             # (n, 2)
+    sa = mstd(an)
+    calm = np.all(sg <= 2 * np.percentile(sg, 10, axis=0), axis=1) & np.all(
+        sa <= 2 * np.percentile(sa, 10, axis=0), axis=1)
+    if calm.sum() < w:
+        return np.zeros((2, 3)), np.full(2, G0)
+    return np.median(gyro[calm], axis=0), np.median(an[calm], axis=0)
 
 
 def runs(mask: np.ndarray) -> list[tuple[int, int]]:
@@ -76,45 +100,60 @@ def stills(mask, rate_hz, min_s=1.0) -> list[tuple[int, int]]:
     return [(a, b) for a, b in runs(mask) if (b - a) >= min_s * rate_hz]
 
 
-def classify(gyro) -> str:
-    """The kind of one moving stretch from its gyro data (n, 2, 3), rad/s, biases removed."""
+def _locked_run(gyro, rate_hz, min_s):
+    """The longest run ``(a, b)`` (indices into ``gyro``) over which both sensors turn at the
+    same rate (their |w| within ``LOCK_DPS`` of each other, smoothed over 0.2 s) and the arm
+    turns; None if shorter than ``min_s``."""
+    w = max(int(0.2 * rate_hz), 1)
+    n1 = _moving_mean(np.linalg.norm(gyro[:, 0], axis=1), w)
+    n2 = _moving_mean(np.linalg.norm(gyro[:, 1], axis=1), w)
+    best = None
+    for a, b in runs(np.abs(n1 - n2) < np.radians(LOCK_DPS)):
+        if b - a >= min_s * rate_hz and (best is None or b - a > best[1] - best[0]):
+            best = (a, b)
+    if best is None or np.sqrt(np.mean(n1[best[0]:best[1]] ** 2)) < np.radians(MOVING_DPS):
+        return None
+    trim = int(LOCK_TRIM_S * rate_hz)    # the elbow may still be settling at the ends
+    return best[0] + trim, best[1] - trim
+
+
+def classify(gyro, rate_hz, lock_min_s=4.0) -> list[tuple[str, int, int]]:
+    """The kind of one moving stretch, from its gyro data (n, 2, 3) rad/s, biases removed:
+    ``[(kind, a, b)]`` with indices into the stretch. A locked-elbow rotation is the stretch's
+    longest run with both sensors at the same rate, at least ``lock_min_s`` long (the elbow
+    may move into and out of its locked angle around it)."""
     n1 = np.linalg.norm(gyro[:, 0], axis=1)
     n2 = np.linalg.norm(gyro[:, 1], axis=1)
     r1, r2 = np.sqrt(np.mean(n1 ** 2)), np.sqrt(np.mean(n2 ** 2))
     if r2 > 0 and r1 < 0.15 * r2:
         s = np.linalg.svd(gyro[:, 1], compute_uv=False)
         if s[1] < 0.2 * s[0]:
-            return "elbow_flexion"
-    if r1 > 0 and np.sqrt(np.mean((n1 - n2) ** 2)) < 0.1 * max(r1, r2):
-        return "locked_elbow"
-    return "throw"
+            return [("elbow_flexion", 0, len(gyro))]
+    lock = _locked_run(gyro, rate_hz, lock_min_s)
+    if lock is not None:
+        return [("locked_elbow", *lock)]
+    return [("throw", 0, len(gyro))]
 
 
 def find(gyro, acc, rate_hz, gyro_dps=6.0, acc_g=0.05, window_s=0.1, min_s=1.0,
          min_motion_s=0.3) -> list[Window]:
-    """Every still and every moving stretch between stills, classified, in time order.
+    """Every still and every moving stretch between stills, classified, in time order; the
+    first still is the hanging one (the protocol starts with it).
 
-    Gyro biases are taken as the median over the still samples before classifying. A
-    moving stretch shorter than ``min_motion_s`` is left out (a twitch, not a motion).
+    The sensors' rest levels (:func:`rest_levels`) are taken out first, so the thresholds
+    apply to uncalibrated data. A moving stretch shorter than ``min_motion_s`` is left out (a twitch, not a motion).
     """
-    mask = still_mask(gyro, acc, rate_hz, gyro_dps, acc_g, window_s)
+    bias, g_ref = rest_levels(gyro, acc, rate_hz, window_s)
+    mask = still_mask(gyro, acc, rate_hz, gyro_dps, acc_g, window_s, bias, g_ref)
     st = stills(mask, rate_hz, min_s)
     if not st:
         return []
-    sel = np.zeros(len(gyro), bool)
-    for a, b in st:
-        sel[a:b] = True
-    bias = np.median(gyro[sel], axis=0)
     out: list[Window] = []
     for i, (a, b) in enumerate(st):
-        out.append(Window("still", a, b))
-        stop = st[i + 1][0] if i + 1 < len(st) else len(gyro)
-        if stop - b >= min_motion_s * rate_hz and (i + 1 < len(st)):
-            out.append(Window(classify(gyro[b:stop] - bias), b, stop))
-    # the hanging still: the one a flexion starts from, else the first still
-    hang = next((j - 1 for j, w in enumerate(out) if w.kind == "elbow_flexion"
-                 and j > 0 and out[j - 1].kind == "still"), 0)
-    out[hang] = Window("static_hanging", out[hang].start, out[hang].stop)
+        out.append(Window("static_hanging" if i == 0 else "still", a, b))
+        if i + 1 < len(st) and st[i + 1][0] - b >= min_motion_s * rate_hz:
+            stop = st[i + 1][0]
+            out.extend(Window(k, b + c, b + d) for k, c, d in classify(gyro[b:stop] - bias, rate_hz))
     return out
 
 
