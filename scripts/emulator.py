@@ -16,8 +16,9 @@ flipped), ``skip`` (``arg`` samples never sent: a device FIFO overflow, a gap in
 Counts: by default a ramp that the receiver can check exactly (:func:`ramp`); or the synthetic
 rig (``--scenario``) or a recorded dump (``--dump``), looped.
 
-As a script: prints the pty path on the first line, then one JSON line per event; reads
-commands from stdin, one a line: ``garbage N``, ``drop N``, ``flip N``, ``stall S``,
+As a script: prints the pty path on the first line, then one JSON line per event (the first:
+``started``, with the CLOCK_MONOTONIC time the first frame's period began); reads
+commands from stdin, one a line: ``garbage N``, ``drop N``, ``flip N``, ``skip N``, ``stall S``,
 ``hangup S``, ``pause`` (stop sampling, send the backlog, print the totals); EOF quits.
 """
 
@@ -477,6 +478,8 @@ def main(argv=None):
     src = FrameSource(fn, nch, rate, args.start_seq, args.samples_per_frame, on_event=emit)
     emu = PtyEmulator(src, args.link).start()
     print(emu.path, flush=True)
+    emit({"event": "started", "t0_ns": src.t0_ns, "rate_hz": rate, "channels": nch,
+          "start_seq": args.start_seq, "samples_per_frame": args.samples_per_frame})
     done = threading.Event()
 
     def commands():
