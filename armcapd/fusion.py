@@ -40,6 +40,7 @@ FIT_MIN_SAMPLES = 1000
 FIT_MIN_EXCITATION = 0.02
 FIT_MAX_GAIN_SE = 5e-3
 FIT_MIN_STILL = 200
+FIT_DRIFT_KNOT_S = 10.0
 
 
 @dataclass(frozen=True)
@@ -135,6 +136,7 @@ class Matching:
             raise ValueError(f"still_mask must be ({n},) or ({n}, 2), got {still.shape}")
         rails = _rails(config, counts)
         lo_frac = fu.lo_frac
+        t = np.arange(n) / config.rate_hz
         M, b, quality = np.tile(np.eye(3), (2, 2, 1, 1)), np.zeros((2, 2, 3)), {}
         for si, s in enumerate(SENSORS):
             for ki, k in enumerate(KINDS):
@@ -145,7 +147,7 @@ class Matching:
                 ok = (np.all(np.abs(low) <= lo_frac * r_lo, axis=1)
                       & np.all(np.abs(high) < SAT_FRAC * r_hi, axis=1)
                       & ~rails[f"{k}_low"][:, si] & ~rails[f"{k}_high"][:, si])
-                M[si, ki], b[si, ki], q = _fit_one(low[ok], high[ok], still[ok, si],
+                M[si, ki], b[si, ki], q = _fit_one(low[ok], high[ok], t[ok], still[ok, si],
                                                    _noise_cov(low, still[:, si]), r_lo)
                 q = {"unit": SI_UNIT[k], **q}
                 if not q["gain_fitted"]:
@@ -154,10 +156,9 @@ class Matching:
         return cls(M, b, quality)
 
 
-def _fit_one(low, high, still, noise_cov, r_lo):
+def _fit_one(low, high, t, still, noise_cov, r_lo):
     """M, b and the report for one part pair: low, high (n, 3) SI where both are in range,
-    still (n,) bool, noise_cov (3, 3) the low part's noise covariance (removed from the normal
-    equations, so the low part's own noise does not shrink the fitted gain)."""
+    t (n,) their times (s), still (n,) bool, noise_cov (3, 3) the low part's noise covariance."""
     n = len(low)
     q = {"samples": int(n), "still_samples": int(still.sum())}
     exc = float(np.sqrt(max(np.linalg.eigvalsh(np.cov(low.T) - noise_cov).min(), 0.0))) if n >= 4 else 0.0
@@ -170,11 +171,7 @@ def _fit_one(low, high, still, noise_cov, r_lo):
         reason = (f"excitation {exc:.4g} (weakest direction's std) below "
                   f"{FIT_MIN_EXCITATION * r_lo:.4g}: move about every axis")
     else:
-        mu_lo, mu_hi = low.mean(axis=0), high.mean(axis=0)
-        X, Y = low - mu_lo, high - mu_hi
-        H = np.linalg.solve(X.T @ X / n - noise_cov, X.T @ Y / n).T     # high ~= H @ low + c
-        c = mu_hi - H @ mu_lo
-        res = Y - X @ H.T
+        H, c, res = _gain_fit(low, high, t, noise_cov)
         se = float(np.sqrt(np.mean(res ** 2, axis=0)).max() / (np.sqrt(n) * exc))
         q["gain_se"] = se
         if se > FIT_MAX_GAIN_SE:
@@ -200,6 +197,34 @@ def _fit_one(low, high, still, noise_cov, r_lo):
     if n:
         q["residual_rms"] = np.sqrt(np.mean((low - high @ M.T - b) ** 2, axis=0)).tolist()
     return M, b, q
+
+
+def _gain_fit(low, high, t, noise_cov):
+    """Least squares of high ~= H @ low + c(t), c piecewise linear in t with knots every
+    FIT_DRIFT_KNOT_S (it absorbs both parts' bias drift, which would otherwise leak into H), the
+    low part's noise covariance taken out of the normal equations (so that noise does not shrink
+    H). Returns H (3, 3), the mean offset c (3,) and the residuals (n, 3)."""
+    n = len(low)
+    u = (t - t[0]) / FIT_DRIFT_KNOT_S
+    j = np.floor(u).astype(np.int64)
+    f = u - j
+    K = int(j[-1]) + 2
+    w0, w1 = 1.0 - f, f
+
+    def onto_knots(x):                              # (n, m) -> (K, m): basis^T @ x
+        return np.stack([np.bincount(j, x[:, a] * w0, K) + np.bincount(j + 1, x[:, a] * w1, K)
+                         for a in range(x.shape[1])], axis=1)
+
+    BB = np.diag(np.bincount(j, w0 * w0, K) + np.bincount(j + 1, w1 * w1, K))
+    off = np.bincount(j, w0 * w1, K)[:-1]
+    BB += np.diag(off, 1) + np.diag(off, -1)
+    LB = onto_knots(low).T
+    N = np.block([[low.T @ low - n * noise_cov, LB], [LB.T, BB]])
+    R = np.vstack([low.T @ high, onto_knots(high)])
+    sol = np.linalg.lstsq(N, R, rcond=None)[0]
+    H, ck = sol[:3].T, sol[3:]
+    c_t = w0[:, None] * ck[j] + w1[:, None] * ck[j + 1]
+    return H, c_t.mean(axis=0), high - low @ H.T - c_t
 
 
 def _noise_cov(x, still):

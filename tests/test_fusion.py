@@ -10,7 +10,7 @@ import pytest
 from armcapd import config as C
 from armcapd import flags as F
 from armcapd.errors import ConfigError, DataError
-from armcapd.fusion import SAT_FRAC, Corrections, Fusion, Matching
+from armcapd.fusion import KINDS, SAT_FRAC, Corrections, Fusion, Matching
 from armcapd.units import DEG, G
 
 SI = {"acc": G, "gyro": DEG}
@@ -317,3 +317,113 @@ def test_small_blocks_into_preallocated_arrays_match_truth():
         assert np.array_equal(gyro_o, whole.gyro[i:i + 10]) and np.array_equal(fl_o, whole.flags[i:i + 10])
     tol = 0.5 * lsb(CFG, "gyro_high").max() * 1.001 + 0.5 * lsb(CFG, "gyro_low").max()
     assert np.abs(whole.gyro / DEG - gyro).max() < tol
+
+
+# --- against the simulator's truth ------------------------------------------------------
+
+sim = pytest.importorskip("armcapd.sim")
+
+
+@pytest.fixture(scope="module")
+def sessions():
+    return {}
+
+
+def session(sessions, scenario, config=None, key=None):
+    key = key or scenario
+    if key not in sessions:
+        s = sim.synthesize(scenario, seed=0, config=config)
+        sessions[key] = (s, Matching.fit(s.config, s.counts))
+    return sessions[key]
+
+
+def reading(s, part, i):
+    """What ``part`` of sensor i reads without noise (its unit, its own axes): bias, drift,
+    scale and axes from the simulator's part model applied to the true input."""
+    m = s.parts[C.SENSORS[i]][part]
+    k = part.split("_")[0]
+    x = s.truth[k][:, i] / SI[k]
+    return m.bias + m.drift_path + (1 + m.scale) * (x @ m.A.T)
+
+
+def quantum(s, part):
+    v0, v1 = s.config.adc["volts"]
+    return (v1 - v0) / ((1 << s.config.adc["bits"]) - 1) / s.config.sensors["upper_arm"].parts[part].v_per_unit
+
+
+@pytest.mark.parametrize("scenario", ["paper", "fast"])
+@pytest.mark.parametrize("kind", ["gyro", "acc"])
+def test_sim_fused_is_the_low_part_reading_within_its_noise_before_and_after_matching(sessions, scenario, kind):
+    s, m = session(sessions, scenario)
+    bit = F.GYRO_LOW_SAT if kind == "gyro" else F.ACC_LOW_SAT
+    for fu in (Fusion(s.config), Fusion(s.config, matching=m)):
+        out = fu.convert(s.counts)
+        for i in range(2):
+            low = ~(out.flags[:, i] & bit).astype(bool)
+            err = getattr(out, kind)[low, i] / SI[kind] - reading(s, f"{kind}_low", i)[low]
+            sigma = np.hypot(s.info["parts"][C.SENSORS[i]][f"{kind}_low"]["noise"], quantum(s, f"{kind}_low") / np.sqrt(12))
+            rms = np.sqrt(np.mean(err ** 2, axis=0))
+            assert np.all(rms < 1.1 * sigma) and np.all(rms > 0.9 * sigma), (i, rms, sigma)
+            assert np.abs(err).max() < 6 * sigma.max()
+
+
+@pytest.mark.parametrize("kind", ["gyro", "acc"])
+def test_sim_fast_matching_brings_the_high_parts_onto_the_low_parts(sessions, kind):
+    s, m = session(sessions, "fast")
+    bit = F.GYRO_LOW_SAT if kind == "gyro" else F.ACC_LOW_SAT
+    before, after = Fusion(s.config).convert(s.counts), Fusion(s.config, matching=m).convert(s.counts)
+    for i, sname in enumerate(C.SENSORS):
+        q = m.quality[sname][kind]
+        assert q["gain_fitted"] and q["offset_from"] == "still", q
+        # M against the true one, low = D_lo A_lo (D_hi A_hi)^-1 (high - bias_hi) + bias_lo
+        lo, hi = s.parts[sname][f"{kind}_low"], s.parts[sname][f"{kind}_high"]
+        M_true = np.diag(1 + lo.scale) @ lo.A @ np.linalg.inv(np.diag(1 + hi.scale) @ hi.A)
+        assert np.abs(m.M[i, KINDS.index(kind)] - M_true).max() < 4 * q["gain_se"]
+        used = (after.flags[:, i] & bit).astype(bool)
+        assert used.sum() > 100                                   # the high part carries the throws
+        want = reading(s, f"{kind}_low", i)[used]
+        e_before = getattr(before, kind)[used, i] / SI[kind] - want
+        e_after = getattr(after, kind)[used, i] / SI[kind] - want
+        rms_b, rms_a = np.sqrt(np.mean(e_before ** 2)), np.sqrt(np.mean(e_after ** 2))
+        # after: the high part's noise, and the gain's fit error on the signal there
+        sig_hi = s.info["parts"][sname][f"{kind}_high"]["noise"][0]
+        x = np.sqrt(np.mean(np.sum(want ** 2, axis=1)))
+        bound = 1.5 * sig_hi + 3 * q["gain_se"] * x
+        assert rms_a < bound, (sname, rms_a, bound)
+        assert rms_a < rms_b / 2.5, (sname, rms_b, rms_a)
+        # and the same against the truth: what is left is the low part's modelled error
+        # (bias, drift, scale error, and axes off by their angle, on the largest axis) + noise
+        truth = s.truth[kind][used, i] / SI[kind]
+        lp = s.info["parts"][sname][f"{kind}_low"]
+        model = (np.abs(lp["bias"]) + np.abs(s.parts[sname][f"{kind}_low"].drift_path).max(axis=0)
+                 + (np.abs(lp["scale"]) + 2 * np.radians(np.max(lp["misalignment_deg"])))
+                 * 1.05 * np.abs(truth).max(axis=1, keepdims=True))
+        assert np.all(np.abs(getattr(after, kind)[used, i] / SI[kind] - truth) < model + 5 * sig_hi)
+
+
+def test_sim_flags_where_the_truth_leaves_the_low_and_high_ranges(sessions):
+    def narrow(d):                                   # high parts that the fast throws saturate
+        for sname in C.SENSORS:
+            d["sensors"][sname]["gyro_high"]["range"] = 1200.0
+            d["sensors"][sname]["acc_high"]["range"] = 40.0
+    s, m = session(sessions, "fast", config=make_config(narrow), key="fast-narrow")
+    out = Fusion(s.config, matching=m).convert(s.counts)
+    fu = Fusion(s.config)
+    for kind, b_lo, b_hi in (("gyro", F.GYRO_LOW_SAT, F.GYRO_HIGH_SAT), ("acc", F.ACC_LOW_SAT, F.ACC_HIGH_SAT)):
+        for i, sname in enumerate(C.SENSORS):
+            fl = out.flags[:, i]
+            r_lo = s.config.sensors[sname].parts[f"{kind}_low"].range
+            r_hi = s.config.sensors[sname].parts[f"{kind}_high"].range
+            sig_lo = s.info["parts"][sname][f"{kind}_low"]["noise"][0]
+            lo = np.abs(reading(s, f"{kind}_low", i)).max(axis=1)
+            hi = np.abs(reading(s, f"{kind}_high", i)).max(axis=1)
+            past = lo > r_lo
+            assert past.sum() > 50
+            assert np.all(fl[past] & b_lo)
+            assert not np.any(fl[lo < fu.lo_frac * r_lo - 5 * sig_lo] & b_lo)
+            sat = hi > r_hi
+            clear = hi < SAT_FRAC * r_hi * 0.97
+            if kind == "gyro" or i == 1:
+                assert sat.sum() > 10, (kind, sname)
+            assert np.all(fl[sat] & b_hi)
+            assert not np.any(fl[clear] & b_hi)
