@@ -270,8 +270,11 @@ def _read_native(path) -> Dump:
         raise DataError(f"{path}: byte 0: not an armcapd native dump (no msgpack header)") from None
     if not isinstance(header, dict) or header.get("format") != FORMAT or header.get("type") != "header":
         raise DataError(f"{path}: byte 0: not an armcapd native dump (no {FORMAT} header)")
-    if header.get("version", 0) > VERSION:
-        raise DataError(f"{path}: format version {header.get('version')} is newer than this "
+    missing = [k for k in ("version", "rate_hz", "channels", "bits") if not isinstance(header.get(k), (int, float))]
+    if missing:
+        raise DataError(f"{path}: byte 0: header without {', '.join(missing)}")
+    if header["version"] > VERSION:
+        raise DataError(f"{path}: format version {header['version']} is newer than this "
                         f"armcapd reads ({VERSION})")
     nch = int(header["channels"])
     warn: list[str] = []

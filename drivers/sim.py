@@ -49,7 +49,10 @@ class SimDriver(Driver):
         super().__init__(config, **options)
         self.source = str(options.get("source", "synthetic"))
         self.scenario = str(options.get("scenario", "paper"))
-        self.seed = int(options.get("seed", 0))
+        seed = options.get("seed", 0)
+        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
+            raise DriverError(f"sim: option seed: expected an integer, got {seed!r}")
+        self.seed = int(seed)
         speed = options.get("speed", 1.0)
         self.speed = None if str(speed).lower() == "max" else _number("speed", speed, positive=True)
         self.start = _number("start", options.get("start"))

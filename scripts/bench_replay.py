@@ -53,7 +53,8 @@ def pacing(cfg, path, speed):
 
 def row(name, late_ms):
     return (f"{name:<28} {len(late_ms):>7} {late_ms.mean():>9.3f} {np.percentile(late_ms, 99):>9.3f} "
-            f"{late_ms.max():>9.3f} {late_ms[-50:].mean() - late_ms[:50].mean():>+10.3f}")
+            f"{late_ms.max():>9.3f} {late_ms[-50:].mean() - late_ms[:50].mean():>+10.3f} "
+            f"{late_ms[-1]:>+9.3f}")
 
 
 def main():
@@ -69,7 +70,7 @@ def main():
         tmp = Path(tmp)
         base = sleep_baseline()
         print(f"{'replay (block = 10 samples)':<28} {'blocks':>7} {'mean ms':>9} {'p99 ms':>9} "
-              f"{'max ms':>9} {'drift ms':>10}")
+              f"{'max ms':>9} {'drift ms':>10} {'end ms':>9}")
         print(row("baseline: sleep(1 ms)", base))
         for seconds, speed in runs:
             n = int(seconds * cfg.rate_hz)
@@ -77,7 +78,8 @@ def main():
             dump.write(p, dump.make_header(cfg, "bench"), 0, rng.integers(0, 65536, (n, nch), dtype=np.uint16))
             late = pacing(cfg, p, speed)
             print(row(f"{seconds:g} s file at speed {speed:g}", late))
-        print("(drift: mean lateness of the last 50 blocks minus that of the first 50)")
+        print("(drift: mean lateness of the last 50 blocks minus that of the first 50; "
+              "end: lateness of the last block, i.e. end-to-end)")
 
         n = int(args.read_minutes * 60 * cfg.rate_hz)
         counts = rng.integers(0, 4096, (n, nch), dtype=np.uint16) + 30000

@@ -142,6 +142,7 @@ def test_recv_timeout_returns_none_in_time(native):
     ({"block": 0}, "block: expected a positive integer"),
     ({"start": 3, "end": 2}, "end .* must be after start"),
     ({"loop": "yes"}, "loop: expected true or false"),
+    ({"seed": "1"}, "seed: expected an integer"),
 ])
 def test_bad_options_are_named(opts, match):
     with pytest.raises(DriverError, match=match):
