@@ -14,7 +14,8 @@ flipped), ``skip`` (``arg`` samples never sent: a device FIFO overflow, a gap in
 ``hangup`` (the device goes away for ``arg`` s; what it samples meanwhile is lost).
 
 Counts: by default a ramp that the receiver can check exactly (:func:`ramp`); or the synthetic
-rig (``--scenario``) or a recorded dump (``--dump``), looped.
+rig (``--scenario``) or a recorded dump (``--dump``), looped and numbered contiguously (a dump's
+own gaps are not replayed; the ``skip`` fault makes gaps).
 
 As a script: prints the pty path on the first line, then one JSON line per event (the first:
 ``started``, with the CLOCK_MONOTONIC time the first frame's period began); reads
@@ -446,12 +447,11 @@ def counts_source(args):
     if args.dump:
         from armcapd import dump
         d = dump.read(args.dump)
-        rate = getattr(d, "rate_hz", None) or args.rate
-        return looped(d.counts, args.start_seq), d.counts.shape[1], rate
+        return looped(d.counts, args.start_seq), d.counts.shape[1], float(d.header.get("rate_hz", args.rate))
     if args.scenario:
         from armcapd.sim import synthesize
         s = synthesize(args.scenario, args.seed)
-        return looped(s.counts, args.start_seq), s.counts.shape[1], args.rate
+        return looped(s.counts, args.start_seq), s.counts.shape[1], float(s.rate_hz)
     return ramp, args.channels, args.rate
 
 
@@ -459,7 +459,7 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--link", help="the symlink to the pty to create (default: in a temp folder)")
     p.add_argument("--channels", type=int, default=32, help="channels of the ramp source")
-    p.add_argument("--rate", type=float, default=1000.0, help="samples per second")
+    p.add_argument("--rate", type=float, default=1000.0, help="samples per second (ramp source)")
     p.add_argument("--scenario", help="play the synthetic rig's scenario NAME")
     p.add_argument("--seed", type=int, default=0, help="the synthetic rig's seed")
     p.add_argument("--dump", help="play a recorded dump (.armcap or .csv), looped")

@@ -217,3 +217,29 @@ def test_socket_url_and_peer_closing():
 def test_list_devices_shape():
     for d in base.get_driver_class("serial").list_devices():
         assert d["port"]
+
+
+@pytest.mark.parametrize("source", ["scenario", "dump"])
+def test_emulator_plays_the_synthetic_rig_or_a_dump(tmp_path, source):
+    from armcapd import dump
+    from armcapd.sim import synthesize
+    if source == "scenario":
+        truth = synthesize("paper", 0).counts
+        args = ["--scenario", "paper", "--seed", "0"]
+    else:
+        cfg = config.load_default()
+        truth = np.random.default_rng(5).integers(0, 65536, (700, cfg.n_channels), dtype=np.uint16)
+        path = tmp_path / "played.armcap"
+        dump.write(path, dump.make_header(cfg, "test"), np.arange(len(truth)), truth)
+        args = ["--dump", str(path)]
+    emu = Emulator(tmp_path / "ttySRC", *args)
+    try:
+        drv = base.open_driver(make_config(port=emu.path))
+        blocks = collect(drv, 1.0, [])
+        drv.close()
+    finally:
+        emu.close()
+    assert sum(len(b) for b in blocks) > 500
+    for b in blocks:           # sample seq is row (seq - start) of the source, looped
+        rows = (np.arange(b.seq0, b.seq0 + len(b)) - WRAP_START) % len(truth)
+        np.testing.assert_array_equal(b.counts, truth[rows])
