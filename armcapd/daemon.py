@@ -147,12 +147,9 @@ class Daemon:
         return messages.meta_map(self.config, self.calibration, driver=self.driver.name,
                                  source_id=f"armcapd-{os.uname().nodename}-{self.driver.name}")
 
-    def tare_state(self) -> str:
-        f = self.last_flags
-        return "in_progress" if f & F.IN_TARE else "none" if f & F.NO_TARE else "tared"
-
     def status(self) -> dict:
         st = self.driver.stats
+        est = self.est.summary()
         return {
             "v": messages.SCHEMA_VERSION, "t_mono_ns": time.monotonic_ns(),
             "uptime_s": time.monotonic() - self.started, "seq": self.last_seq,
@@ -164,7 +161,7 @@ class Daemon:
             "cpu_percent": self.cpu,
             "calibration": {"loaded": self.calibration is not None,
                             "source": (self.calibration or {}).get("source")},
-            "tare": self.tare_state(), "flags": self.last_flags,
+            "tare": est["tare"], "estimator": est, "flags": self.last_flags,
             "recording": self.record_path, "markers": self.markers,
         }
 
@@ -259,7 +256,7 @@ def true_calibration(driver):
     from armcapd.estimate.calibration import Calibration
 
     truth = sim.synthesize(driver.scenario, driver.seed).info["calibration"]
-    return Calibration.from_dict({k: np.asarray(v).tolist() for k, v in truth.items()},
+    return Calibration.from_dict({k: np.asarray(truth[k]).tolist() for k in ("E12", "e1", "e2", "L1", "L2")},
                                  f"the synthetic rig's {driver.scenario!r} (seed {driver.seed})")
 
 

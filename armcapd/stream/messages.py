@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import msgpack
 import numpy as np
+from numba import njit
 
 from armcapd import flags
 from armcapd.config import AXES, SENSORS
@@ -51,26 +52,83 @@ def unpackb(data: bytes) -> dict:
     return obj
 
 
-_SL = [(k, s.start, s.stop) for k, s in POSE_VECTORS.items()]
-_ELBOW, _FLAGS = pose.ELBOW, pose.FLAGS
+def _fixstr(key: str) -> bytes:
+    b = key.encode()
+    assert len(b) < 32
+    return bytes([0xA0 | len(b)]) + b
+
+
+class _PoseTemplate:
+    """The pose map as fixed msgpack bytes (keys in POSE_KEYS order; integers as uint64 0xcf,
+    floats as float64 0xcb, vectors as fixarrays), filled for a whole block with numpy."""
+
+    def __init__(self):
+        out = bytearray([0x80 | len(POSE_KEYS)])
+        floats = []                # (byte offset, row column)
+        ints = {}                  # key -> byte offset
+        for key in POSE_KEYS:
+            out += _fixstr(key)
+            if key == "v":
+                out.append(SCHEMA_VERSION)
+            elif key in ("seq", "t_mono_ns", "flags"):
+                out.append(0xCF)
+                ints[key] = len(out)
+                out += bytes(8)
+            elif key in ("t", "elbow_deg"):
+                out.append(0xCB)
+                floats.append((len(out), pose.T if key == "t" else pose.ELBOW))
+                out += bytes(8)
+            else:
+                sl = POSE_VECTORS[key]
+                out.append(0x90 | (sl.stop - sl.start))
+                for c in range(sl.start, sl.stop):
+                    out.append(0xCB)
+                    floats.append((len(out), c))
+                    out += bytes(8)
+        self.template = np.frombuffer(bytes(out), np.uint8).copy()
+        self.float_off, self.cols = (np.array(x, np.int64) for x in zip(*floats))
+        self.int_off = np.array([ints["seq"], ints["t_mono_ns"], ints["flags"]], np.int64)
+
+    def pack(self, seq0, t, t_mono_ns, rows) -> list[bytes]:
+        n = len(rows)
+        vals = rows[:, self.cols].astype(">f8", order="C")
+        vals[:, 0] = t                                          # the stream's clock, not the row's
+        ints = np.empty((n, 3), ">u8")
+        ints[:, 0] = seq0 + np.arange(n)
+        ints[:, 1] = t_mono_ns
+        ints[:, 2] = rows[:, pose.FLAGS]
+        buf = np.empty((n, len(self.template)), np.uint8)
+        _fill(self.template, self.float_off, vals.view(np.uint8), self.int_off, ints.view(np.uint8), buf)
+        return [r.tobytes() for r in buf]
+
+
+@njit(cache=True, nogil=True)
+def _fill(template, float_off, float_bytes, int_off, int_bytes, out):
+    """out[k] = template with the k-th row's big-endian values (8 bytes each) at their offsets."""
+    for k in range(out.shape[0]):
+        out[k, :] = template
+        for j in range(float_off.shape[0]):
+            o = float_off[j]
+            for b in range(8):
+                out[k, o + b] = float_bytes[k, 8 * j + b]
+        for j in range(int_off.shape[0]):
+            o = int_off[j]
+            for b in range(8):
+                out[k, o + b] = int_bytes[k, 8 * j + b]
+
+
+_POSE_TEMPLATE = _PoseTemplate()
+assert _POSE_TEMPLATE.cols[0] == pose.T
 
 
 def pack_poses(seq0: int, t, t_mono_ns: int, rows: np.ndarray) -> list[bytes]:
     """The packed pose maps of a block: sample k is ``seq0 + k`` at time ``t[k]`` (s).
 
     ``rows``: (n, pose.WIDTH) float64 in the pose.py layout (its ``t`` column is not used:
-    ``t`` is the stream's clock, the driver's ``t_of(seq)``).
+    ``t`` is the stream's clock, the driver's ``t_of(seq)``). Standard msgpack, built for the
+    whole block at once (no per-sample Python work but the final bytes).
     """
-    out = []
-    tl = t.tolist()
-    for k, r in enumerate(rows.tolist()):
-        m = {"v": SCHEMA_VERSION, "seq": seq0 + k, "t": tl[k], "t_mono_ns": t_mono_ns,
-             "elbow_deg": r[_ELBOW]}
-        for key, a, b in _SL:
-            m[key] = r[a:b]
-        m["flags"] = int(r[_FLAGS])
-        out.append(packb(m))
-    return out
+    return _POSE_TEMPLATE.pack(int(seq0), t, int(t_mono_ns), rows)
 
 
 def pose_row(m: dict) -> np.ndarray:

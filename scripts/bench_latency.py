@@ -1,0 +1,204 @@
+"""Latency, CPU and loss of the live pose stream at 1000 Hz.
+
+Runs ``armcapd run`` (the synthetic rig, real time) in its own process and subscribes from
+this one. Latency: host CLOCK_MONOTONIC at receipt minus the pose's ``t_mono_ns`` (its block's
+arrival from the driver), as p50/p99/p99.9/max per window. CPU: the daemon's user+system time
+over the run, as a percentage of one core. Loss: samples missing from ``seq`` over the whole run.
+Baseline, measured first in the same run: a bare ZeroMQ publisher process sending one small
+message per millisecond to the same kind of subscriber.
+
+Required (issue 4): median over the windows of p99 <= 1 ms and of p99.9 <= 3 ms, CPU <= 10 %
+of one core, nothing lost.
+
+    .venv/bin/python scripts/bench_latency.py                 # 3 x 20 s windows, 10 min in all
+    .venv/bin/python scripts/bench_latency.py --minutes 1     # a quick look
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import psutil
+import zmq
+
+from armcapd import config as C
+
+REQ_P99_MS, REQ_P999_MS, REQ_CPU = 1.0, 3.0, 10.0
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def bare_publisher(endpoint: str, seconds: float):
+    """The baseline: one message of ``[pose, {seq, t_mono_ns}]`` per millisecond."""
+    ctx = zmq.Context()
+    pub = ctx.socket(zmq.PUB)
+    pub.setsockopt(zmq.LINGER, 0)
+    pub.bind(endpoint)
+    t0 = time.monotonic_ns()
+    n = int(seconds * 1000)
+    for seq in range(n):
+        deadline = t0 + seq * 1_000_000
+        wait = deadline - time.monotonic_ns()
+        if wait > 0:
+            time.sleep(wait / 1e9)
+        pub.send_multipart([b"pose", msgpack.packb({"seq": seq, "t_mono_ns": time.monotonic_ns()})])
+    pub.close()
+    ctx.term()
+
+
+def figures(lat_ns: np.ndarray) -> dict:
+    ms = lat_ns / 1e6
+    return {"n": len(ms), "p50": np.percentile(ms, 50), "p99": np.percentile(ms, 99),
+            "p99.9": np.percentile(ms, 99.9), "max": ms.max()}
+
+
+def show(label, f):
+    print(f"  {label:<12} n={f['n']:6d}  p50 {f['p50']:.3f} ms  p99 {f['p99']:.3f} ms  "
+          f"p99.9 {f['p99.9']:.3f} ms  max {f['max']:.3f} ms", flush=True)
+
+
+def collect(sub, seconds, on_msg=None):
+    """Latencies (ns) of the pose messages received over ``seconds``; (lat, seqs)."""
+    lat = np.empty(int(seconds * 1200) + 1000, np.int64)
+    seqs = np.empty_like(lat)
+    k = 0
+    end = time.monotonic() + seconds
+    recv, now = sub.recv_multipart, time.monotonic_ns
+    while time.monotonic() < end:
+        if not sub.poll(100):
+            continue
+        topic, body = recv()
+        t = now()
+        if topic != b"pose":
+            continue
+        m = msgpack.unpackb(body)
+        if k == len(lat):
+            lat, seqs = np.resize(lat, 2 * k), np.resize(seqs, 2 * k)
+        lat[k], seqs[k] = t - m["t_mono_ns"], m["seq"]
+        k += 1
+    return lat[:k], seqs[:k]
+
+
+def subscriber(ctx, endpoint):
+    s = ctx.socket(zmq.SUB)
+    s.setsockopt(zmq.LINGER, 0)
+    s.setsockopt(zmq.RCVHWM, 100000)
+    s.setsockopt(zmq.SUBSCRIBE, b"pose")
+    s.setsockopt(zmq.SUBSCRIBE, b"meta")
+    s.connect(endpoint)
+    return s
+
+
+def baseline(ctx, seconds):
+    ep = f"tcp://127.0.0.1:{free_port()}"
+    sub = subscriber(ctx, ep)
+    proc = subprocess.Popen([sys.executable, __file__, "--bare-publisher", ep, str(seconds + 1)])
+    try:
+        lat, _ = collect(sub, seconds + 1.5)
+    finally:
+        proc.wait(timeout=30)
+        sub.close()
+    return figures(lat[200:])   # the first 0.2 s: connection set-up
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--minutes", type=float, default=10.0, help="whole run, for the loss count")
+    ap.add_argument("--window", type=float, default=20.0, help="latency window, s")
+    ap.add_argument("--windows", type=int, default=3)
+    ap.add_argument("--baseline", type=float, default=20.0, help="bare ZeroMQ baseline, s")
+    ap.add_argument("--bare-publisher", nargs=2, metavar=("ENDPOINT", "SECONDS"), help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.bare_publisher:
+        bare_publisher(args.bare_publisher[0], float(args.bare_publisher[1]))
+        return 0
+
+    ctx = zmq.Context()
+    print(f"bench_latency: {os.cpu_count()} CPUs, load {os.getloadavg()[0]:.2f}", flush=True)
+    print(f"baseline: bare ZeroMQ PUB -> SUB, tcp loopback, 1000 msg/s, {args.baseline:g} s", flush=True)
+    base = baseline(ctx, args.baseline)
+    show("zmq alone", base)
+
+    raw = C.load_default().raw
+    pub_ep, ctl_ep = f"tcp://127.0.0.1:{free_port()}", f"tcp://127.0.0.1:{free_port()}"
+    raw = {**raw, "stream": {**raw["stream"], "pub": pub_ep, "ctl": ctl_ep}}
+    tmp = Path(tempfile.mkdtemp(prefix="bench_latency_"))
+    cfg = tmp / "bench.toml"
+    cfg.write_text(C.dumps(raw))
+    sub = subscriber(ctx, pub_ep)
+    t_spawn = time.monotonic()
+    daemon = subprocess.Popen([sys.executable, "-m", "armcapd", "run", "-c", str(cfg)],
+                              stderr=open(tmp / "daemon.log", "w"))
+    proc = psutil.Process(daemon.pid)
+    total = args.minutes * 60.0
+    try:
+        first = None
+        while first is None and time.monotonic() - t_spawn < 60:
+            if sub.poll(100) and sub.recv_multipart()[0] == b"pose":
+                first = time.monotonic() - t_spawn
+        if first is None:
+            raise SystemExit(f"no pose within 60 s; see {tmp / 'daemon.log'}")
+        print(f"daemon: `armcapd run` (synthetic rig, 1000 Hz, blocks of 10), first pose "
+              f"{first:.2f} s after start", flush=True)
+        cpu0, wall0 = sum(proc.cpu_times()[:2]), time.monotonic()
+        rows, all_seqs = [], []
+        for w in range(args.windows):
+            c0, t0 = sum(proc.cpu_times()[:2]), time.monotonic()
+            lat, seqs = collect(sub, args.window)
+            cpu = 100.0 * (sum(proc.cpu_times()[:2]) - c0) / (time.monotonic() - t0)
+            f = figures(lat)
+            f["cpu"] = cpu
+            rows.append(f)
+            all_seqs.append(seqs)
+            show(f"window {w + 1}", f)
+            print(f"  {'':<12} daemon CPU {cpu:.1f} % of one core", flush=True)
+        rest = total - (time.monotonic() - wall0)
+        if rest > 0:
+            print(f"loss run: {rest:.0f} s more", flush=True)
+            _, seqs = collect(sub, rest)
+            all_seqs.append(seqs)
+        cpu_all = 100.0 * (sum(proc.cpu_times()[:2]) - cpu0) / (time.monotonic() - wall0)
+        wall = time.monotonic() - wall0
+    finally:
+        daemon.send_signal(signal.SIGINT)
+        rc = daemon.wait(timeout=30)
+        sub.close()
+        ctx.term()
+    seqs = np.concatenate(all_seqs)
+    d = np.diff(seqs)
+    lost = int(np.sum(d[d > 1] - 1))
+    back = int(np.sum(d < 1))
+    med_p99 = float(np.median([r["p99"] for r in rows]))
+    med_p999 = float(np.median([r["p99.9"] for r in rows]))
+    worst = max(r["max"] for r in rows)
+    print(f"\nsummary over {wall:.0f} s ({len(seqs)} poses, seq {seqs[0]}..{seqs[-1]}):")
+    print(f"  median p99   {med_p99:.3f} ms (required <= {REQ_P99_MS} ms; "
+          f"{med_p99 / base['p99']:.1f}x zmq alone)")
+    print(f"  median p99.9 {med_p999:.3f} ms (required <= {REQ_P999_MS} ms; "
+          f"{med_p999 / base['p99.9']:.1f}x zmq alone)")
+    print(f"  max          {worst:.3f} ms")
+    print(f"  daemon CPU   {cpu_all:.1f} % of one core (required <= {REQ_CPU} %)")
+    print(f"  lost         {lost} samples, seq going back {back} times (required: 0)")
+    print(f"  daemon exit  {rc} (SIGINT)")
+    ok = med_p99 <= REQ_P99_MS and med_p999 <= REQ_P999_MS and cpu_all <= REQ_CPU and lost == 0 \
+        and back == 0 and rc == 0
+    print("PASS" if ok else "FAIL")
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
