@@ -184,7 +184,7 @@ def test_resampling_is_cubic_and_leaves_long_gaps_out():
 def test_sync_recovers_the_offset_to_sub_millisecond(tmp_path, offset_s, start_s, span):
     """The take covers the whole session; the pose file may be only part of it."""
     t, truth = arm()
-    take = vicon.synthesize(truth, RATE, offset_s=start_s + offset_s, noise_m=0.0005, occlusions=3, seed=2)
+    take, _ = vicon.synthesize(truth, RATE, offset_s=start_s + offset_s, noise_m=0.0005, occlusions=3, seed=2)
     if span:
         keep = (t >= span[0]) & (t < span[1])
         t, truth = t[keep], {k: v[keep] for k, v in truth.items()}
@@ -204,7 +204,7 @@ def test_recovers_heading_angle_errors_and_position_noise(tmp_path):
     est["sensor1"] = est["sensor1"] + rng.normal(0, sigma, est["sensor1"].shape)
     elbow_err = 2.0 + 1.5 * np.sin(2 * np.pi * 0.25 * t)
     est["elbow_deg"] = truth["elbow_deg"] + elbow_err
-    take = vicon.synthesize(truth, RATE, yaw_deg=yaw_lab, offset_s=0.0411, noise_m=1e-4, occlusions=0)
+    take, _ = vicon.synthesize(truth, RATE, yaw_deg=yaw_lab, offset_s=0.0411, noise_m=1e-4, occlusions=0)
     m = evaluate_files(tmp_path, t, est, take).metrics
 
     assert abs(m["yaw_deg"] - (yaw_lab - yaw_est)) < 0.05
@@ -249,7 +249,7 @@ def test_occlusions_left_out_short_ones_bridged(tmp_path):
                                  np.full(bad.sum(), np.radians(40.0)))
     offset = 0.0173
     gaps = [("WRI", 2.95 - offset, 0.7), ("ELB", 5.0, 0.03)]     # take time; 0.03 s < 50 ms
-    take = vicon.synthesize(truth, RATE, offset_s=offset, noise_m=1e-4, occlusions=gaps)
+    take, _ = vicon.synthesize(truth, RATE, offset_s=offset, noise_m=1e-4, occlusions=gaps)
     m = evaluate_files(tmp_path, t, est, take).metrics
     assert m["fore_rms_deg"] < 0.1                              # the wrong rows had no wrist marker
     wrist_gone = (t > 2.95 - 1 / VICON_RATE) & (t < 3.65 + 1 / VICON_RATE)
@@ -268,7 +268,7 @@ def test_rows_without_a_pose_are_left_out(tmp_path):
     for k in posefile.VECTORS:
         est[k][:1500] = np.nan
         est[k][1500:2000] += 0.3                                # rubbish while taring
-    take = vicon.synthesize(truth, RATE, offset_s=0.0, noise_m=1e-4, occlusions=0)
+    take, _ = vicon.synthesize(truth, RATE, offset_s=0.0, noise_m=1e-4, occlusions=0)
     write_pose(tmp_path / "pose.csv", t, est, flags)
     vicon.write_csv(tmp_path / "vicon.csv", take, VICON_RATE)
     m = run.evaluate(posefile.read(tmp_path / "pose.csv"), vicon.read(tmp_path / "vicon.csv")).metrics
@@ -287,7 +287,7 @@ def test_cli_writes_metrics_figures_and_report(tmp_path):
     est = turned(truth, 20.0)
     write_pose(tmp_path / "pose.csv", t, est)
     names = {"shoulder": "Sh", "elbow": "El", "wrist": "Wr", "sensor1": "Sens"}
-    take = vicon.synthesize(truth, RATE, yaw_deg=-35.0, offset_s=0.0829, names=names, seed=4)
+    take, _ = vicon.synthesize(truth, RATE, yaw_deg=-35.0, offset_s=0.0829, names=names, seed=4)
     vicon.write_csv(tmp_path / "take.csv", take, VICON_RATE, subject="Rig")
     r = cli("evaluate", tmp_path / "pose.csv", "--vicon", tmp_path / "take.csv", "-o", tmp_path / "out",
             "--markers", "shoulder=Sh,elbow=Rig:El,wrist=Wr,sensor1=Sens", "--vicon-start", 0)
@@ -306,20 +306,25 @@ def test_cli_writes_metrics_figures_and_report(tmp_path):
         assert f"({png})" in page
 
 
-def test_cli_errors_are_clear(tmp_path):
+def test_errors_are_clear(tmp_path, capsys):
+    """In-process through armcapd.cli.main: exit 2, the message names the file or the flag."""
+    from armcapd.cli import main
+
     t, truth = arm(T=3.0)
     write_pose(tmp_path / "pose.csv", t, truth)
-    vicon.write_csv(tmp_path / "take.csv", vicon.synthesize(truth, RATE, occlusions=0), VICON_RATE)
-    r = cli("evaluate", tmp_path / "pose.csv", "--vicon", tmp_path / "take.csv", "-o", tmp_path / "o",
-            "--markers", "wrist=HAND")
-    assert r.returncode == 2 and "take.csv" in r.stderr and "'HAND'" in r.stderr
-    assert "Traceback" not in r.stderr
-    r = cli("evaluate", tmp_path / "pose.csv", "--vicon", tmp_path / "take.csv", "-o", tmp_path / "o",
-            "--markers", "knee=K")
-    assert r.returncode == 2 and "knee" in r.stderr and "Traceback" not in r.stderr
+    vicon.write_csv(tmp_path / "take.csv", vicon.synthesize(truth, RATE, occlusions=0)[0], VICON_RATE)
+    base = ["evaluate", str(tmp_path / "pose.csv"), "--vicon", str(tmp_path / "take.csv"), "-o", str(tmp_path / "o")]
+    assert main(base + ["--markers", "wrist=HAND"]) == 2
+    err = capsys.readouterr().err
+    assert "take.csv" in err and "'HAND'" in err and "Arm:WRI" in err
+    assert main(base + ["--markers", "knee=K"]) == 2
+    assert "knee" in capsys.readouterr().err
+    assert main(base + ["--vicon-start", "100"]) == 2
+    assert "does not overlap" in capsys.readouterr().err
     (tmp_path / "short.csv").write_text(",".join(P.CSV_COLUMNS[:-1]) + "\n")
-    r = cli("evaluate", tmp_path / "short.csv", "--vicon", tmp_path / "take.csv", "-o", tmp_path / "o")
-    assert r.returncode == 2 and "short.csv" in r.stderr and "flags" in r.stderr
+    assert main(["evaluate", str(tmp_path / "short.csv")] + base[2:]) == 2
+    err = capsys.readouterr().err
+    assert "short.csv" in err and "flags" in err
 
 
 def test_simulated_paper_session(tmp_path):
@@ -338,7 +343,7 @@ def test_simulated_paper_session(tmp_path):
     drift = np.outer((t / t[-1]) ** 2, [0.03, -0.02, 0.01])          # m, as double integration drifts
     for k in run.KEYS:
         est[k] = est[k] + drift
-    take = vicon.synthesize(truth, s.rate_hz, yaw_deg=12.5, offset_s=0.0371, noise_m=2e-4, occlusions=4, seed=7)
+    take, _ = vicon.synthesize(truth, s.rate_hz, yaw_deg=12.5, offset_s=0.0371, noise_m=2e-4, occlusions=4, seed=7)
     write_pose(tmp_path / "pose.csv", t, est, flags)
     vicon.write_csv(tmp_path / "vicon.csv", take, VICON_RATE)
     ev = run.evaluate(posefile.read(tmp_path / "pose.csv"), vicon.read(tmp_path / "vicon.csv"))
@@ -352,3 +357,30 @@ def test_simulated_paper_session(tmp_path):
     world = turned(truth, -20.0)["sensor1"][used]
     expect_r = [np.corrcoef(world[:, i] + drift[used, i], world[:, i])[0, 1] for i in range(3)]
     np.testing.assert_allclose(m["pos_r"], expect_r, atol=2e-3)
+
+
+def test_simulate_writes_a_lab_take_of_its_truth(tmp_path):
+    from armcapd.cli import main
+
+    assert main(["simulate", str(tmp_path / "s"), "--scenario", "paper", "--seed", "3"]) == 0
+    z = np.load(tmp_path / "s" / "truth.npz")
+    info = json.loads((tmp_path / "s" / "vicon.json").read_text())
+    take = vicon.read(tmp_path / "s" / "vicon.csv")
+    assert take.rate_hz == info["rate_hz"] == VICON_RATE
+    tk = info["offset_s"] + np.arange(take.n_frames) / take.rate_hz
+    assert tk[0] >= 0 and tk[-1] <= z["t"][-1] + 1 / take.rate_hz
+    R = vicon.rot_z(info["yaw_deg"])
+    for key, name in info["markers"].items():
+        expect = np.stack([np.interp(tk, z["t"], z[key][:, i]) for i in range(3)], 1) @ R.T + info["shift_m"]
+        got = take.marker(name)
+        seen = np.isfinite(got).all(axis=1)
+        assert np.abs(got[seen] - expect[seen]).max() < 6 * info["noise_m"]
+    hidden = sum(int((~np.isfinite(take.marker(n)).all(axis=1)).sum()) for n in info["markers"].values())
+    assert info["occlusions"] and hidden == sum(max(1, round(d * VICON_RATE)) for _, _, d in info["occlusions"])
+    # the truth as a pose file, evaluated against the take: the take's yaw and offset come back
+    rows = (z["t"] > 5.0)
+    write_pose(tmp_path / "pose.csv", z["t"][rows], {k: z[k][rows] for k in (*posefile.VECTORS, "elbow_deg")})
+    assert main(["evaluate", str(tmp_path / "pose.csv"), "--vicon", str(tmp_path / "s" / "vicon.csv"),
+                 "-c", str(tmp_path / "s" / "config.toml"), "-o", str(tmp_path / "ev")]) == 0
+    m = json.loads((tmp_path / "ev" / "metrics.json").read_text())
+    assert abs(m["yaw_deg"] - info["yaw_deg"]) < 0.05 and abs(m["offset_s"] - info["offset_s"]) < 0.5e-3

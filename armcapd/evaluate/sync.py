@@ -19,7 +19,6 @@ from .resample import at_times, fill_short_gaps
 
 COARSE_S = 0.002
 TOL_S = 1e-5
-COARSE_RATE_HZ = 250.0   # the pose rows are thinned to about this rate for the coarse search
 MIN_OVERLAP = 0.5   # of the pose rows: a lag seeing less of them is not a candidate
 
 
@@ -72,6 +71,48 @@ def _corr(a: np.ndarray, b: np.ndarray, min_n: int) -> float:
     return float(np.mean(rs)) if rs else np.nan
 
 
+def _xcorr(a: np.ndarray, b: np.ndarray, n_lags: int) -> np.ndarray:
+    """``sum_i a[i] * b[i + k]`` for k = 0 .. n_lags - 1 (len(b) = len(a) + n_lags - 1), by FFT."""
+    size = 1 << int(np.ceil(np.log2(len(a) + len(b))))
+    return np.fft.irfft(np.conj(np.fft.rfft(a, size)) * np.fft.rfft(b, size), size)[:n_lags]
+
+
+def _coarse(t, pose_sig, take_sig, rate_hz, start_s, search_s):
+    """Mean Pearson r over the signals at every COARSE_S step of the offset in +-search_s: the pose
+    rows put on a COARSE_S grid, the take evaluated once on the same grid, the sums over the
+    overlap (nan cells left out) by FFT cross-correlation."""
+    h = COARSE_S
+    m = int(round(search_s / h))
+    idx = np.round((t - t[0]) / h).astype(np.int64)
+    n = idx[-1] + 1
+    tau = t[0] - start_s - search_s + np.arange(n + 2 * m) * h     # take time of grid cell j
+    take_grid = at_times(take_sig, rate_hz, tau, 0.0)
+    rs = []
+    for j in range(pose_sig.shape[1]):
+        x = np.full(n, np.nan)
+        x[idx] = pose_sig[:, j]
+        y = take_grid[:, j]
+        a, b = np.isfinite(x), np.isfinite(y)
+        if not b.any():
+            rs.append(np.full(2 * m + 1, np.nan))
+            continue
+        x = np.where(a, (x - np.nanmean(x)) / (np.nanstd(x) or 1.0), 0.0)
+        y = np.where(b, (y - np.nanmean(y)) / (np.nanstd(y) or 1.0), 0.0)
+        a, b = a.astype(float), b.astype(float)
+        cnt, sx, sy = _xcorr(a, b, 2 * m + 1), _xcorr(x, b, 2 * m + 1), _xcorr(a, y, 2 * m + 1)
+        sxx, syy, sxy = _xcorr(x * x, b, 2 * m + 1), _xcorr(a, y * y, 2 * m + 1), _xcorr(x, y, 2 * m + 1)
+        var = (cnt * sxx - sx * sx) * (cnt * syy - sy * sy)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            r = (cnt * sxy - sx * sy) / np.sqrt(var)
+        r[(np.round(cnt) < MIN_OVERLAP * a.sum()) | ~(var > 1e-9 * cnt ** 4)] = np.nan
+        rs.append(r)
+    rs = np.array(rs)
+    seen = np.isfinite(rs).sum(axis=0)
+    mean_r = np.where(seen > 0, np.nansum(rs, axis=0) / np.maximum(seen, 1), np.nan)
+    # grid cell i + k of the take meets pose cell i at offset search_s - k h
+    return search_s - np.arange(2 * m + 1) * h, mean_r
+
+
 def find_offset(t: np.ndarray, pose_sig: np.ndarray, take_sig: np.ndarray, rate_hz: float,
                 start_s=0.0, search_s=1.0) -> Sync:
     """The offset (s) maximising the correlation of ``pose_sig`` (n, c) at pose times ``t`` with
@@ -82,13 +123,10 @@ def find_offset(t: np.ndarray, pose_sig: np.ndarray, take_sig: np.ndarray, rate_
     t, pose_sig = t[rows], pose_sig[rows]
     min_n = int(MIN_OVERLAP * len(t))
 
-    def r_at(offset, step=1):
-        return _corr(pose_sig[::step], at_times(take_sig, rate_hz, t[::step] - start_s - offset, 0.0),
-                     max(min_n // step, 10))
+    def r_at(offset):
+        return _corr(pose_sig, at_times(take_sig, rate_hz, t - start_s - offset, 0.0), min_n)
 
-    step = max(1, int(round(1.0 / (np.median(np.diff(t)) * COARSE_RATE_HZ))))
-    grid = np.arange(-search_s, search_s + COARSE_S / 2, COARSE_S)
-    coarse = np.array([r_at(o, step) for o in grid])
+    grid, coarse = _coarse(t, pose_sig, take_sig, rate_hz, start_s, search_s)
     if not np.isfinite(coarse).any():
         raise DataError("time sync: the take does not overlap the pose rows within "
                         f"+-{search_s:g} s of --vicon-start {start_s:g} s")

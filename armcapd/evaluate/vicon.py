@@ -12,6 +12,7 @@ The Nexus CSV 'Trajectories' section: the section name, the rate, the ``Subject:
 from __future__ import annotations
 
 import csv
+import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -194,7 +195,8 @@ def synthesize(truth: dict, truth_rate_hz: float, *, rate_hz=120.0, seed=0, yaw_
     frame k is the truth at ``offset_s + k / rate_hz`` (held before 0), up to the truth's end;
     Gaussian noise of ``noise_m`` per coordinate; ``occlusions``: that many gaps of 20-400 ms on
     random markers, or a list of ``(marker, start_s, duration_s)`` (start in take time).
-    Returns marker name (``names``: key -> name, default DEFAULT_MARKERS) -> (frames, 3) m.
+    Returns (marker name (``names``: key -> name, default DEFAULT_MARKERS) -> (frames, 3) m,
+    a JSON-able dict of the take's truth: these parameters and the occlusions made).
     """
     names = names or DEFAULT_MARKERS
     rng = np.random.default_rng(seed)
@@ -214,4 +216,22 @@ def synthesize(truth: dict, truth_rate_hz: float, *, rate_hz=120.0, seed=0, yaw_
     for name, start, duration in gaps:
         k0 = int(round(start * rate_hz))
         out[name][k0:k0 + max(1, int(round(duration * rate_hz)))] = np.nan
-    return out
+    info = {"rate_hz": float(rate_hz), "yaw_deg": float(yaw_deg), "shift_m": [float(v) for v in shift_m],
+            "offset_s": float(offset_s), "noise_m": float(noise_m), "markers": dict(names),
+            "occlusions": [[str(n), float(a), float(d)] for n, a, d in gaps],
+            "frames": "p_lab = Rz(yaw_deg) p_world + shift_m; frame k at offset_s + k / rate_hz on "
+                      "the dump's clock; occlusions: marker, start (s, take time), duration (s)"}
+    return out, info
+
+
+def write_simulated(session, outdir, args=None) -> dict:
+    """``armcapd simulate``'s extra output: ``vicon.csv``, a take of the session's truth from a lab
+    frame (see :func:`synthesize`, defaults), and ``vicon.json``, that take's truth."""
+    import json
+
+    seed = session.info["seed"]
+    markers, info = synthesize(session.truth, session.rate_hz, seed=seed)
+    paths = {"vicon": Path(outdir) / "vicon.csv", "vicon_truth": Path(outdir) / "vicon.json"}
+    write_csv(paths["vicon"], markers, info["rate_hz"])
+    paths["vicon_truth"].write_text(json.dumps(info, indent=1) + "\n", encoding="utf-8")
+    return paths
