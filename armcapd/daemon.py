@@ -20,6 +20,7 @@ from armcapd import flags as F
 from armcapd.drivers.base import EndOfStream
 from armcapd.errors import ArmcapError
 from armcapd.estimate import pose
+from armcapd.sdnotify import Notifier
 from armcapd.stream import messages
 from armcapd.stream.control import ControlError, ControlServer
 from armcapd.stream.publish import Publisher
@@ -67,6 +68,7 @@ class Daemon:
                 self.ctl.close()
                 self.pub.close()
                 raise
+        self.notifier = Notifier()
         self.stopping = False
         self.last_seq: int | None = None
         self.last_flags = F.NO_TARE
@@ -86,6 +88,7 @@ class Daemon:
         old = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
         log.info("streaming on %s, control on %s, %s driver at %g Hz",
                  self.pub.last_endpoint, self.ctl.last_endpoint, self.driver.name, self.config.rate_hz)
+        self.notifier.notify(ready=1, status=f"streaming on {self.pub.last_endpoint}")
         recv, pub, ctl = self.driver.recv, self.pub, self.ctl
         try:
             while not self.stopping:
@@ -174,6 +177,11 @@ class Daemon:
         self._status_at, self._cpu0, self._samples_at = now, cpu, samples
         st = self.status()
         self.pub.send(messages.STATUS, messages.packb(st))
+        if self.rate > 0:   # the watchdog is fed only while samples flow
+            self.notifier.notify(watchdog=1, status=f"{self.rate:.0f} Hz, {st['subscribers']} "
+                                 f"subscribers, tare {st['tare']}")
+        else:
+            self.notifier.notify(status=f"no samples from the {self.driver.name} driver")
         if now >= self._log_at + LOG_S:
             self._log_at = now
             log.info("%d samples, %.1f Hz, %d gaps (%d lost), %d checksum errors, %d saturated, "
@@ -238,6 +246,7 @@ class Daemon:
 
     def close(self):
         """Close the recording (flushed), the sockets and the driver."""
+        self.notifier.notify(stopping=1)
         try:
             if self.recorder is not None:
                 self._record_stop()
@@ -245,6 +254,7 @@ class Daemon:
             self.ctl.close()
             self.pub.close()
             self.driver.close()
+            self.notifier.close()
             log.info("stopped after %d samples", self.driver.stats.samples)
 
 

@@ -258,3 +258,71 @@ def test_run_rejects_replay_options_without_replay(tmp_path):
     out = subprocess.run([PY, "-m", "armcapd", "run", "--speed", "2"], capture_output=True,
                          text=True, timeout=20)
     assert out.returncode == 2 and "--speed: only with --replay" in out.stderr
+
+
+# --- systemd ---------------------------------------------------------------------------------
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ARMCAPD = os.path.join(os.path.dirname(PY), "armcapd")
+
+
+@pytest.mark.parametrize("unit, prefix, user", [
+    ("armcapd.service", "/opt/armcapd/.venv/bin/armcapd", False),
+    ("armcapd-user.service", "%h/armcapd/.venv/bin/armcapd", True),
+])
+def test_systemd_units_verify(tmp_path, unit, prefix, user):
+    """``systemd-analyze verify`` accepts the units (with ExecStart pointed at this venv's
+    armcapd, since verify checks that the command exists), without a warning about them."""
+    import shutil
+
+    if shutil.which("systemd-analyze") is None:
+        pytest.skip("systemd-analyze is not installed (no systemd on this machine)")
+    if not os.path.exists(ARMCAPD):
+        pytest.skip(f"{ARMCAPD} is missing (armcapd not installed in this venv)")
+    text = open(os.path.join(ROOT, "systemd", unit)).read()
+    assert "Type=notify" in text and "WatchdogSec=" in text
+    assert "MemoryDenyWriteExecute=yes" not in text and "PrivateDevices=yes" not in text
+    assert prefix in text
+    path = tmp_path / unit
+    path.write_text(text.replace(prefix, ARMCAPD))
+    env = dict(os.environ)
+    cmd = ["systemd-analyze", "verify", str(path)]
+    if user:
+        run_dir = tmp_path / "run"
+        run_dir.mkdir(mode=0o700)
+        env["XDG_RUNTIME_DIR"] = str(run_dir)
+        cmd.insert(1, "--user")
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=60, env=env)
+    assert out.returncode == 0, out.stderr
+    assert unit not in out.stdout + out.stderr, out.stderr
+
+
+def test_sd_notify_ready_watchdog_stopping(tmp_path, rig):
+    """Under a real datagram socket as $NOTIFY_SOCKET, the daemon sends READY=1 (once the
+    driver is open and the kernels warm), WATCHDOG=1 while samples flow, and STOPPING=1."""
+    import socket
+
+    raw, path, cal_path = rig
+    pub, ctl = ipc(tmp_path, "pub"), ipc(tmp_path, "ctl")
+    cfg_path = config_file(tmp_path, raw, pub, ctl)
+    ns = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    ns.bind(str(tmp_path / "notify"))
+    ns.settimeout(20)
+    env = {**os.environ, "NOTIFY_SOCKET": str(tmp_path / "notify"), "WATCHDOG_USEC": "3000000"}
+    proc = subprocess.Popen([PY, "-m", "armcapd", "run", "-c", str(cfg_path), "--calibration",
+                             str(cal_path), "--replay", str(path), "--loop"], cwd=tmp_path, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        got = []
+        while not any("WATCHDOG=1" in g for g in got):
+            got.append(ns.recv(4096).decode())
+        assert got[0].splitlines()[0] == "READY=1" and "STATUS=streaming on " + pub in got[0]
+        proc.send_signal(signal.SIGTERM)
+        while "STOPPING=1" not in got[-1]:
+            got.append(ns.recv(4096).decode())
+        assert proc.wait(timeout=15) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        ns.close()
+    assert "SIGTERM: stopping" in proc.stderr.read()

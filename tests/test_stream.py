@@ -278,3 +278,27 @@ def test_request_times_out_without_daemon(ctx):
             control.request(f"tcp://127.0.0.1:{port}", "status", timeout=0.2, context=ctx)
     finally:
         s.close()
+
+
+def test_sd_notifier_abstract_socket_and_absent():
+    import os
+    import socket
+
+    from armcapd.sdnotify import Notifier
+
+    name = f"armcapd-test-{os.getpid()}"
+    s = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    s.bind("\0" + name)
+    s.settimeout(2)
+    try:
+        n = Notifier({"NOTIFY_SOCKET": "@" + name, "WATCHDOG_USEC": "5000000",
+                      "WATCHDOG_PID": str(os.getpid())})
+        assert n.enabled and n.watchdog_s == 5.0
+        n.notify(ready=1, status="up")
+        assert s.recv(100) == b"READY=1\nSTATUS=up"
+        n.close()
+    finally:
+        s.close()
+    off = Notifier({"WATCHDOG_USEC": "5000000", "WATCHDOG_PID": "1"})
+    assert not off.enabled and off.watchdog_s is None
+    off.notify(ready=1)      # no socket: nothing to do, no error
