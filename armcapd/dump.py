@@ -343,9 +343,7 @@ class _OffsetUnpacker:
         self._u = msgpack.Unpacker(raw=False, strict_map_key=False, max_buffer_size=0)
         self._u.feed(memoryview(data)[base:])
         self._base = base
-
-    def unpack(self):
-        return self._u.unpack()
+        self.unpack = self._u.unpack
 
     def tell(self):
         return self._base + self._u.tell()
@@ -358,15 +356,13 @@ def _check_record(rec, nch) -> str | None:
     kind = rec.get("type")
     if kind == "block":
         try:
-            seq0, mono, n, ch, cb = rec["seq0"], rec["t_mono_ns"], rec["n"], rec["ch"], rec["counts"]
-            tb, crc = rec.get("t"), rec["crc"]
-            ok = (all(isinstance(v, int) for v in (seq0, mono, n, ch, crc))
-                  and isinstance(cb, bytes) and (tb is None or isinstance(tb, bytes)))
+            cb, tb, n, ch = rec["counts"], rec.get("t"), rec["n"], rec["ch"]
+            crc = _block_crc(rec["seq0"], rec["t_mono_ns"], n, ch, cb, tb)
         except KeyError as e:
             return f"block without field {e}"
-        if not ok:
+        except (TypeError, struct.error):
             return "block with a field of the wrong type"
-        if _block_crc(seq0, mono, n, ch, cb, tb) != crc:
+        if crc != rec.get("crc"):
             return "block checksum mismatch"
         if ch != nch or len(cb) != 2 * n * ch or (tb is not None and len(tb) != 8 * n):
             return f"block of {n}x{ch} samples does not match its data or the header's {nch} channels"

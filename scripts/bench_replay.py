@@ -1,9 +1,10 @@
 """Replay pacing and dump reading speed.
 
 Pacing: a dump replayed by the sim driver; each block's arrival (its t_mono_ns) against its
-deadline start + (t_last_sample - t_first) / speed. Prints mean, p99 and max lateness and the
-end-to-end drift (last block's lateness minus the first's), next to the baseline of this
-machine in this run: how late time.sleep(1 ms) wakes up.
+deadline start + (t_last_sample - t_first) / speed. Prints mean, p99 and max lateness, the
+drift (mean lateness of the last 50 blocks minus the first 50) and the end-to-end lateness (the
+last block's), next to the baseline of this machine in this run: how late time.sleep(1 ms)
+wakes up.
 
 Reading: native (10-sample blocks, as recorded) and CSV dumps of N minutes x 32 channels at
 1 kHz, written and read back (s, MB/s, and the read time scaled to one hour).

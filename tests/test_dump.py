@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from armcapd import config, dump
+from armcapd.cli.convert import convert
 from armcapd.errors import DataError
 
 CFG = config.load_default()
@@ -165,11 +166,9 @@ def test_csv_native_csv_is_bit_exact_with_its_own_t(tmp_path):
     np.testing.assert_array_equal(d.t, t)
     np.testing.assert_array_equal(d.seq, np.round((t - t[0]) * d.rate_hz).astype(np.int64))
     assert d.t_mono_ns is None
-    for cmd in (["foreign.csv", "mid.armcap"], ["mid.armcap", "back.csv"], ["back.csv", "mid2.armcap"],
-                ["mid2.armcap", "back2.csv"]):
-        r = subprocess.run([sys.executable, "-m", "armcapd", "convert", *cmd], cwd=tmp_path,
-                           capture_output=True, text=True)
-        assert r.returncode == 0, r.stderr
+    for a, b in (("foreign.csv", "mid.armcap"), ("mid.armcap", "back.csv"), ("back.csv", "mid2.armcap"),
+                 ("mid2.armcap", "back2.csv")):
+        convert(tmp_path / a, tmp_path / b)
     back = dump.read(tmp_path / "back.csv")
     np.testing.assert_array_equal(back.t, t)
     np.testing.assert_array_equal(back.counts, counts)
