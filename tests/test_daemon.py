@@ -195,6 +195,12 @@ def test_sigint_stops_cleanly_with_recording_and_control(tmp_path, rig):
         assert {"rate_hz", "samples", "gaps", "checksum_errors", "saturations", "subscribers",
                 "cpu_percent", "tare"} <= set(st)
         assert st["subscribers"] >= 1
+        late = Subscriber(pub, topics=("pose",), context=ctx)    # joins a running daemon
+        t0 = time.monotonic()
+        meta = late.wait_meta(timeout=1.0)
+        waited = time.monotonic() - t0
+        late.close()
+        assert meta is not None and waited < 1.0 and meta["calibration"]["source"] == str(cal_path)
         reply = control.request(ctl, "marker", label="throw 1", context=ctx)
         assert reply["recorded"] and reply["seq"] >= 100
         bad = ctx.socket(zmq.REQ)

@@ -302,3 +302,17 @@ def test_sd_notifier_abstract_socket_and_absent():
     off = Notifier({"WATCHDOG_USEC": "5000000", "WATCHDOG_PID": "1"})
     assert not off.enabled and off.watchdog_s is None
     off.notify(ready=1)      # no socket: nothing to do, no error
+
+
+def test_wait_meta_gives_up_while_poses_flow(ctx):
+    p = Publisher(ANY, context=ctx)          # no meta to give
+    try:
+        with Subscriber(p.last_endpoint, context=ctx) as sub:
+            assert pump(p, lambda: p.subscribers == 1)
+            for k in range(20):
+                p.send_many(messages.POSE, messages.pack_poses(100 * k, np.zeros(100), 0, rows(100)))
+            t0 = time.monotonic()
+            assert sub.wait_meta(timeout=0.2) is None
+            assert time.monotonic() - t0 < 2.0 and sub.received > 0
+    finally:
+        p.close()

@@ -12,6 +12,8 @@ sequence gap); a ``seq`` that goes back means the daemon was restarted (``restar
 
 from __future__ import annotations
 
+import time
+
 import zmq
 
 from armcapd.config import SCHEMA
@@ -81,10 +83,9 @@ class Subscriber:
 
     def wait_meta(self, timeout: float = 1.0) -> dict | None:
         """The stream's ``meta`` (sent to every new subscriber at once), or None."""
-        if self.meta is not None:
-            return self.meta
-        for _ in self.messages("meta", timeout):
-            break
+        deadline = time.monotonic() + timeout
+        while self.meta is None and (left := deadline - time.monotonic()) > 0:
+            self.recv(left)
         return self.meta
 
     def close(self):
