@@ -38,54 +38,48 @@ def fuse(counts, ints, par, lo_frac, hi_frac, sat_frac, cmax, acc, gyro, flags):
     saturated high part contributes. Outputs are written in place.
     """
     n = counts.shape[0]
-    low = np.empty(3)
-    hm = np.empty(3)
     f = np.empty(3)
     for i in range(n):
         for s in range(2):
             fl = 0
             for k in range(2):
-                p = par[s, k]
-                q = ints[s, k]
-                r_lo = p[RNG_LO]
-                lim_hi = sat_frac * p[RNG_HI]
-                high_sat = False
-                rail_lo = 0
-                for j in range(3):
-                    c = counts[i, q[CH_LO + j]]
-                    low[j] = c * p[SC_LO + j] + p[OF_LO + j]
-                    if c == 0 or c == cmax:
-                        rail_lo |= 1 << j
-                    c = counts[i, q[CH_HI + j]]
-                    h = c * p[SC_HI + j] + p[OF_HI + j]
-                    f[j] = h
-                    if c == 0 or c == cmax or abs(h) >= lim_hi:
-                        high_sat = True
-                for j in range(3):
-                    m = MAT_M + 3 * j
-                    hm[j] = p[m] * f[0] + p[m + 1] * f[1] + p[m + 2] * f[2] + p[VEC_B + j]
-                used = False
+                r_lo = par[s, k, RNG_LO]
                 a_lo = lo_frac * r_lo
                 a_hi = hi_frac * r_lo
+                inv_band = 1.0 / (a_hi - a_lo)
+                lim_hi = sat_frac * par[s, k, RNG_HI]
+                c0 = counts[i, ints[s, k, CH_HI]]
+                c1 = counts[i, ints[s, k, CH_HI + 1]]
+                c2 = counts[i, ints[s, k, CH_HI + 2]]
+                h0 = c0 * par[s, k, SC_HI] + par[s, k, OF_HI]
+                h1 = c1 * par[s, k, SC_HI + 1] + par[s, k, OF_HI + 1]
+                h2 = c2 * par[s, k, SC_HI + 2] + par[s, k, OF_HI + 2]
+                high_sat = (c0 == 0 or c0 == cmax or c1 == 0 or c1 == cmax or c2 == 0 or c2 == cmax
+                            or abs(h0) >= lim_hi or abs(h1) >= lim_hi or abs(h2) >= lim_hi)
+                used = False
                 for j in range(3):
-                    a = abs(low[j])
-                    if (rail_lo >> j) & 1 or a >= a_hi:
-                        f[j] = hm[j]
+                    c = counts[i, ints[s, k, CH_LO + j]]
+                    low = c * par[s, k, SC_LO + j] + par[s, k, OF_LO + j]
+                    m = MAT_M + 3 * j
+                    hm = (par[s, k, m] * h0 + par[s, k, m + 1] * h1 + par[s, k, m + 2] * h2
+                          + par[s, k, VEC_B + j])
+                    a = abs(low)
+                    if c == 0 or c == cmax or a >= a_hi:
+                        v = hm
                         used = True
                     elif a <= a_lo:
-                        f[j] = low[j]
+                        v = low
                     else:
-                        w = (a_hi - a) / (a_hi - a_lo)
-                        f[j] = w * low[j] + (1.0 - w) * hm[j]
+                        w = (a_hi - a) * inv_band
+                        v = w * low + (1.0 - w) * hm
                         used = True
+                    f[j] = v - par[s, k, VEC_BIAS + j]
                 out = acc if k == 0 else gyro
                 for j in range(3):
-                    f[j] -= p[VEC_BIAS + j]
-                for j in range(3):
                     g = MAT_G + 3 * j
-                    out[i, s, j] = p[g] * f[0] + p[g + 1] * f[1] + p[g + 2] * f[2]
+                    out[i, s, j] = par[s, k, g] * f[0] + par[s, k, g + 1] * f[1] + par[s, k, g + 2] * f[2]
                 if used:
-                    fl |= q[BIT_LO]
+                    fl |= ints[s, k, BIT_LO]
                     if high_sat:
-                        fl |= q[BIT_HI]
+                        fl |= ints[s, k, BIT_HI]
             flags[i, s] = fl

@@ -3,10 +3,13 @@
 One hour of 24-channel counts at 1000 Hz (slow motion with excursions past the low ranges)
 through ``Fusion.convert`` (the numba kernel), against a plain numpy implementation of the same
 arithmetic measured in the same run; then the per-call cost of 1- and 10-sample blocks, the
-live daemon's case. Run: ``.venv/bin/python scripts/bench_fusion.py [--hours H]``.
+live daemon's case, and how soon a fresh process (warm numba cache) has converted its first
+block. Run: ``.venv/bin/python scripts/bench_fusion.py [--hours H]``.
 """
 
 import argparse
+import subprocess
+import sys
 import time
 import timeit
 
@@ -93,14 +96,20 @@ def main():
     fu.convert(counts[:10])                               # compile or load the cache
 
     t_nb, out = best(lambda: fu.convert(counts), args.repeat)
+    pre = (np.empty((n, 2, 3)), np.empty((n, 2, 3)), np.empty((n, 2), dtype=np.uint16))
+    fu.convert_into(counts, *pre)                         # touch the pages once
+    t_into, _ = best(lambda: fu.convert_into(counts, *pre), args.repeat)
+    del pre
     t_np, (acc, gyro, fl) = best(lambda: numpy_fuse(fu, counts), max(1, args.repeat - 1))
     agree = (np.allclose(out.acc, acc, atol=1e-9) and np.allclose(out.gyro, gyro, atol=1e-12)
              and np.array_equal(out.flags, fl))
     share = np.mean(out.flags > 0)
     print(f"fusion of {n:,} samples x 24 channels ({args.hours:g} h at {cfg.rate_hz:g} Hz; "
-          f"a high part in use in {share:.0%} of them)")
+          f"some high part in use in {share:.0%} of them)")
     print(f"  numba  Fusion.convert : {t_nb:8.3f} s  {n / t_nb / 1e6:8.2f} M samples/s"
           f"  ({'under' if t_nb < args.hours else 'OVER'} 1 s per hour)")
+    print(f"  numba  convert_into   : {t_into:8.3f} s  {n / t_into / 1e6:8.2f} M samples/s"
+          "  (into arrays already in memory: the kernel alone)")
     print(f"  plain numpy           : {t_np:8.3f} s  {n / t_np / 1e6:8.2f} M samples/s")
     print(f"  speed-up {t_np / t_nb:.1f}x; results agree: {agree}")
 
@@ -113,6 +122,14 @@ def main():
             t = min(timeit.repeat(fn, number=20000, repeat=5)) / 20000
             print(f"  {m:2d}-sample block, {name}: {t * 1e6:6.2f} us per call "
                   f"({t * 1e6 / m:5.2f} us per sample)")
+
+    code = ("import time; t0 = time.perf_counter(); import numpy as np; from armcapd import config;"
+            "from armcapd.fusion import Fusion; c = config.load_default();"
+            "Fusion(c).convert(np.zeros((1, c.n_channels), np.uint16));"
+            "print(time.perf_counter() - t0)")
+    ready = min(float(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                                     check=True).stdout) for _ in range(3))
+    print(f"fresh process, import to first converted block (warm cache): {ready * 1e3:.0f} ms")
 
 
 if __name__ == "__main__":
