@@ -189,6 +189,9 @@ SCHEMA: dict[str, Any] = {
         "blend": Num(default=0.10, positive=True, maximum=0.5,
                      doc="width of the low-to-high blend, as a fraction of the low part's range"),
         "match": Bool(default=True, doc="match the high parts' offset and gain to the low parts"),
+        "saturation": Num(default=0.95, positive=True, maximum=1.0,
+                          doc="a high-range axis past this fraction of its range is saturated "
+                              "(its clip level moves with its scale and bias error)"),
     },
     "still": {
         "gyro_dps": Num(default=6.0, positive=True, doc="|w| below this is still, deg/s"),
