@@ -5,6 +5,7 @@ Per driver block: fuse the counts, run the estimator, publish one ``pose`` per s
 subscription messages (the ``meta`` cache), control requests, the recorder's flush, and a
 ``status`` once a second. SIGINT and SIGTERM stop the loop; the recording is closed on the way
 out. Times: ``t`` of a sample is the driver's ``t_of(seq)`` (s); ``t_mono_ns`` the block's arrival.
+The published ``seq`` is the driver's, continued (never reset) if a device restarts its count.
 """
 
 from __future__ import annotations
@@ -70,7 +71,8 @@ class Daemon:
                 raise
         self.notifier = Notifier()
         self.stopping = False
-        self.last_seq: int | None = None
+        self.last_seq: int | None = None   # the last published seq
+        self.seq_offset = 0                # published seq - driver seq
         self.last_flags = F.NO_TARE
         self.saturations = 0
         self.markers = 0
@@ -119,16 +121,20 @@ class Daemon:
     def process(self, block):
         """Fuse, estimate, publish and record one driver block."""
         n = len(block)
-        seq0 = block.seq0
-        seqs = np.arange(seq0, seq0 + n)
-        t = self.driver.t_of(seqs)
         if self.driver.stats.reconnects != self._reconnects:
             self._reconnects = self.driver.stats.reconnects
             self.est.notify_reconnect()
             log.warning("%s reconnected: tare lost", self.driver.name)
+        seq0 = block.seq0 + self.seq_offset
         dseq = np.ones(n, dtype=np.int64)
         if self.last_seq is not None:
+            if seq0 <= self.last_seq:   # the device restarted its count: the stream's seq goes on
+                self.seq_offset += self.last_seq + 1 - seq0
+                log.warning("%s: seq went back from %d to %d; published seq continues",
+                            self.driver.name, self.last_seq, seq0)
+                seq0 = self.last_seq + 1
             dseq[0] = seq0 - self.last_seq
+        t = self.driver.t_of(np.arange(seq0, seq0 + n))
         f = self.fusion.convert(block.counts)
         rows = self.est.update(t, dseq, f.gyro, f.acc, f.flags)
         self.pub.send_many(messages.POSE, messages.pack_poses(seq0, t, block.t_mono_ns, rows))
@@ -140,10 +146,11 @@ class Daemon:
         if sat.any():
             self.saturations += int(np.count_nonzero(sat.any(axis=1)))
         flags = int(rows[-1, pose.FLAGS])
+        last = seq0 + n - 1
         if (flags ^ self.last_flags) & F.NO_TARE or self.last_seq is None:
-            log.info("seq %d: %s", seqs[-1], "no tare yet" if flags & F.NO_TARE else "tared")
+            log.info("seq %d: %s", last, "no tare yet" if flags & F.NO_TARE else "tared")
         self.last_flags = flags
-        self.last_seq = int(seqs[-1])
+        self.last_seq = last
 
     # -- status and meta --------------------------------------------------------------------
     def _meta(self) -> dict:
@@ -219,7 +226,7 @@ class Daemon:
             seq = self.last_seq
             recorded = self.recorder is not None and seq is not None
             if recorded:
-                self.recorder.marker(seq, args["label"])
+                self.recorder.marker(seq - self.seq_offset, args["label"])
             self.markers += 1
             log.info("marker %r at seq %s%s", args["label"], seq, "" if recorded else " (not recording)")
             return {"seq": seq, "recorded": recorded}

@@ -332,3 +332,52 @@ def test_sd_notify_ready_watchdog_stopping(tmp_path, rig):
             proc.kill()
         ns.close()
     assert "SIGTERM: stopping" in proc.stderr.read()
+
+
+def test_seq_never_resets_when_a_device_restarts_its_count(tmp_path, rig):
+    """A driver (a real Driver subclass) whose device comes back counting from 0 again: the
+    published seq and t go on by one sample, the estimator is told (RECONNECTED, re-tare)."""
+    from armcapd.daemon import Daemon, make_fusion
+    from armcapd.drivers.base import Block, Driver, EndOfStream, now_ns
+    from armcapd.estimate.estimator import Estimator
+
+    raw, _, cal_path = rig
+    cfg = C.from_dict({**raw, "stream": {**raw["stream"], "pub": "tcp://127.0.0.1:*",
+                                         "ctl": "tcp://127.0.0.1:*"}})
+    counts = still_counts(cfg, 1000)
+
+    class Restarting(Driver):
+        name = "restarting"
+
+        def __init__(self, config):
+            super().__init__(config)
+            self.todo = [(0, counts[:500]), (500, counts[500:]), (0, counts)]
+
+        def _recv_internal(self, timeout):
+            if not self.todo:
+                raise EndOfStream("done")
+            seq0, c = self.todo.pop(0)
+            if seq0 == 0 and self.stats.blocks:
+                self.mark_reconnected()
+            return Block(seq0, now_ns(), c)
+
+    cal = Calibration.load(cal_path)
+    drv = Restarting(cfg).open()
+    ctx = zmq.Context()
+    d = Daemon(cfg, drv, make_fusion(cfg, cal), Estimator(cfg, cal), {"source": str(cal_path)},
+               load_calibration=None, recorder_factory=None, context=ctx)
+    sub = Subscriber(d.pub.last_endpoint, context=ctx)
+    try:
+        deadline = time.monotonic() + 2
+        while sub.meta is None and time.monotonic() < deadline:
+            d.pub.poll()
+            sub.recv(timeout=0.01)
+        assert d.run() == 0
+        poses = list(sub.poses(timeout=0.5))
+    finally:
+        sub.close()
+        ctx.destroy(linger=0)
+    assert [m["seq"] for m in poses] == list(range(2000))
+    np.testing.assert_allclose(np.diff([m["t"] for m in poses]), 1 / RATE, rtol=1e-9)
+    fl = np.array([m["flags"] for m in poses])
+    assert not fl[999] & flags.NO_TARE and fl[1000] & (flags.NO_TARE | flags.RECONNECTED)

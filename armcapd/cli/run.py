@@ -9,7 +9,7 @@ from armcapd import daemon
 from armcapd.errors import ArmcapError
 
 
-def _speed(text):
+def speed(text):
     return "max" if text == "max" else float(text)
 
 
@@ -20,7 +20,7 @@ def register(sub):
     p.add_argument("--calibration", metavar="CAL.json", help="calibration to use (default: the synthetic "
                    "rig's true one; none for a live device until `armcapd ctl load-calibration`)")
     p.add_argument("--replay", metavar="FILE", help="replay a dump (.armcap or .csv) instead of the driver")
-    p.add_argument("--speed", type=_speed, metavar="X|max", help="replay speed (default 1: real time)")
+    p.add_argument("--speed", type=speed, metavar="X|max", help="replay speed (default 1: real time)")
     p.add_argument("--start", type=float, metavar="S", help="replay from t = S (s, the file's clock)")
     p.add_argument("--end", type=float, metavar="S", help="replay up to t = S")
     p.add_argument("--loop", action="store_true", help="replay the file over and over")
