@@ -30,10 +30,6 @@ SI = {"acc": G, "gyro": DEG}                   # SI per g, per deg/s
 SI_UNIT = {"acc": "m/s^2", "gyro": "rad/s"}
 BITS = {"acc": (F.ACC_LOW_SAT, F.ACC_HIGH_SAT), "gyro": (F.GYRO_LOW_SAT, F.GYRO_HIGH_SAT)}
 
-#: a high-range axis reading beyond this fraction of its range counts as saturated (a clipped
-#: part reads its clip level times its scale error, so the flag comes a little early).
-SAT_FRAC = 0.95
-
 # Matching.fit: the gain fit needs this many samples, this excitation (the weakest direction's
 # standard deviation, as a fraction of the low part's range) and this standard error of M.
 FIT_MIN_SAMPLES = 1000
@@ -145,7 +141,7 @@ class Matching:
                 r_lo = sens[f"{k}_low"].range * SI[k]
                 r_hi = sens[f"{k}_high"].range * SI[k]
                 ok = (np.all(np.abs(low) <= lo_frac * r_lo, axis=1)
-                      & np.all(np.abs(high) < SAT_FRAC * r_hi, axis=1)
+                      & np.all(np.abs(high) < fu.sat_frac * r_hi, axis=1)
                       & ~rails[f"{k}_low"][:, si] & ~rails[f"{k}_high"][:, si])
                 M[si, ki], b[si, ki], q = _fit_one(low[ok], high[ok], t[ok], still[ok, si],
                                                    _noise_cov(low, still[:, si]), r_lo)
@@ -333,6 +329,7 @@ class Fusion:
         self.corrections = corrections or Corrections()
         self.lo_frac = fu["margin"] - fu["blend"]
         self.hi_frac = fu["margin"]
+        self.sat_frac = fu["saturation"]
         adc = config.adc
         self.cmax = (1 << adc["bits"]) - 1
         v0, v1 = adc["volts"]
@@ -387,14 +384,14 @@ class Fusion:
         counts = self._check(counts)
         n = len(counts)
         out = Fused(np.empty((n, 2, 3)), np.empty((n, 2, 3)), np.empty((n, 2), dtype=np.uint16))
-        fuse(counts, self.ints, self.par, self.lo_frac, self.hi_frac, SAT_FRAC, self.cmax,
+        fuse(counts, self.ints, self.par, self.lo_frac, self.hi_frac, self.sat_frac, self.cmax,
              out.acc, out.gyro, out.flags)
         return out
 
     def convert_into(self, counts, acc, gyro, flags):
         """Fuse counts (n, ch) uint16 C-contiguous into preallocated acc, gyro (>= n, 2, 3)
         float64 and flags (>= n, 2) uint16, without checks or allocation (the live path)."""
-        fuse(counts, self.ints, self.par, self.lo_frac, self.hi_frac, SAT_FRAC, self.cmax,
+        fuse(counts, self.ints, self.par, self.lo_frac, self.hi_frac, self.sat_frac, self.cmax,
              acc, gyro, flags)
 
     def parts(self, counts) -> dict:

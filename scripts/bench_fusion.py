@@ -16,7 +16,7 @@ import timeit
 import numpy as np
 
 from armcapd import config as C
-from armcapd.fusion import SAT_FRAC, Corrections, Fusion, Matching
+from armcapd.fusion import Corrections, Fusion, Matching
 from armcapd.fusion_kernels import BIT_HI, BIT_LO, RNG_HI, RNG_LO
 
 PARTS = ("acc_low", "acc_high", "gyro_low", "gyro_high")
@@ -57,7 +57,7 @@ def numpy_fuse(fu, counts):
         r_lo = fu.par[:, ki, RNG_LO][:, None]
         r_hi = fu.par[:, ki, RNG_HI][:, None]
         rail_lo = (c_lo == 0) | (c_lo == cmax)
-        high_sat = np.any((c_hi == 0) | (c_hi == cmax) | (np.abs(high) >= SAT_FRAC * r_hi), axis=2)
+        high_sat = np.any((c_hi == 0) | (c_hi == cmax) | (np.abs(high) >= fu.sat_frac * r_hi), axis=2)
         hm = np.einsum("sij,nsj->nsi", fu.matching.M[:, ki], high) + fu.matching.b[:, ki]
         a_lo, a_hi = fu.lo_frac * r_lo, fu.hi_frac * r_lo
         w = np.clip((a_hi - np.abs(low)) / (a_hi - a_lo), 0.0, 1.0)

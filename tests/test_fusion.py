@@ -10,7 +10,7 @@ import pytest
 from armcapd import config as C
 from armcapd import flags as F
 from armcapd.errors import ConfigError, DataError
-from armcapd.fusion import KINDS, SAT_FRAC, Corrections, Fusion, Matching
+from armcapd.fusion import KINDS, Corrections, Fusion, Matching
 from armcapd.units import DEG, G
 
 SI = {"acc": G, "gyro": DEG}
@@ -130,7 +130,9 @@ def test_blend_band_weights_and_no_step_at_the_switch():
     assert not np.any(out.flags & (F.ACC_LOW_SAT | F.ACC_HIGH_SAT | F.GYRO_HIGH_SAT))
 
 
-def test_saturated_low_part_hands_over_to_high_part_and_high_saturation_flags():
+@pytest.mark.parametrize("sat", [0.95, 0.9])
+def test_saturated_low_part_hands_over_to_high_part_and_high_saturation_flags(sat):
+    cfg = make_config(lambda d: d.setdefault("fusion", {}).update(saturation=sat))
     n = 4000
     t = np.linspace(0, 1, n)
     gyro = np.zeros((n, 2, 3))
@@ -138,21 +140,21 @@ def test_saturated_low_part_hands_over_to_high_part_and_high_saturation_flags():
     gyro[:, 1, 2] = 5000 * np.sin(2 * np.pi * t)      # forearm z past both gyro ranges
     acc[:, 1, 1] = 150 * np.sin(2 * np.pi * t)        # forearm y past both acc ranges
     acc[:, 0, 2] = 1.0                                # upper arm at rest, 1 g
-    out = Fusion(CFG).convert(encode(CFG, {"acc_low": acc, "acc_high": acc,
+    out = Fusion(cfg).convert(encode(cfg, {"acc_low": acc, "acc_high": acc,
                                            "gyro_low": gyro, "gyro_high": gyro}))
     tg, ta = np.abs(gyro[:, 1, 2]), np.abs(acc[:, 1, 1])
-    valid = tg < 0.9 * SAT_FRAC * 4000
+    valid = tg < 4000                                  # the high part tracks up to its range
     err = np.abs(out.gyro[valid, 1, 2] / DEG - gyro[valid, 1, 2])
-    assert err.max() <= 0.5 * lsb(CFG, "gyro_high", 1)[2] * 1.001
-    valid_a = ta < 0.9 * SAT_FRAC * 120
-    assert np.abs(out.acc[valid_a, 1, 1] / G - acc[valid_a, 1, 1]).max() <= 0.5 * lsb(CFG, "acc_high", 1)[1] * 1.001
+    assert err.max() <= 0.5 * lsb(cfg, "gyro_high", 1)[2] * 1.001
+    valid_a = ta < 120
+    assert np.abs(out.acc[valid_a, 1, 1] / G - acc[valid_a, 1, 1]).max() <= 0.5 * lsb(cfg, "acc_high", 1)[1] * 1.001
     f1 = out.flags[:, 1]
     sel = np.abs(tg - 225) > 0.5
     assert np.array_equal(((f1 & F.GYRO_LOW_SAT) > 0)[sel], (tg > 225)[sel])
-    sel = np.abs(tg - SAT_FRAC * 4000) > 1
-    assert np.array_equal(((f1 & F.GYRO_HIGH_SAT) > 0)[sel], (tg >= SAT_FRAC * 4000)[sel])
-    sel = np.abs(ta - SAT_FRAC * 120) > 0.05
-    assert np.array_equal(((f1 & F.ACC_HIGH_SAT) > 0)[sel], (ta >= SAT_FRAC * 120)[sel])
+    sel = np.abs(tg - sat * 4000) > 1
+    assert np.array_equal(((f1 & F.GYRO_HIGH_SAT) > 0)[sel], (tg >= sat * 4000)[sel])
+    sel = np.abs(ta - sat * 120) > 0.05
+    assert np.array_equal(((f1 & F.ACC_HIGH_SAT) > 0)[sel], (ta >= sat * 120)[sel])
     assert not out.flags[:, 0].any()                  # the upper arm is untouched
 
 
@@ -422,7 +424,7 @@ def test_sim_flags_where_the_truth_leaves_the_low_and_high_ranges(sessions):
             assert np.all(fl[past] & b_lo)
             assert not np.any(fl[lo < fu.lo_frac * r_lo - 5 * sig_lo] & b_lo)
             sat = hi > r_hi
-            clear = hi < SAT_FRAC * r_hi * 0.97
+            clear = hi < fu.sat_frac * r_hi * 0.97
             if kind == "gyro" or i == 1:
                 assert sat.sum() > 10, (kind, sname)
             assert np.all(fl[sat] & b_hi)
