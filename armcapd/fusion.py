@@ -6,6 +6,9 @@ axes. Each high-range part is brought onto its low-range partner's axes by a :cl
 (low ~= M @ high + b); per axis the low part is used up to ``(margin - blend) * range``, the
 matched high part from ``margin * range`` on, linearly blended in between. :class:`Corrections`
 from calibration (biases, gains, the accelerometer onto the gyroscope's axes) are applied last.
+Flags per sample and sensor: ``*_LOW_SAT`` where the high part contributes to an axis (a low
+axis past the band's start, or on an ADC rail), ``*_HIGH_SAT`` where it does while one of its
+axes is past ``fusion.saturation * range`` or on a rail (data invalid).
 Nothing here knows of the arm. Sensor index 0 is the upper arm, 1 the forearm.
 """
 
@@ -31,7 +34,9 @@ SI_UNIT = {"acc": "m/s^2", "gyro": "rad/s"}
 BITS = {"acc": (F.ACC_LOW_SAT, F.ACC_HIGH_SAT), "gyro": (F.GYRO_LOW_SAT, F.GYRO_HIGH_SAT)}
 
 # Matching.fit: the gain fit needs this many samples, this excitation (the weakest direction's
-# standard deviation, as a fraction of the low part's range) and this standard error of M.
+# standard deviation, as a fraction of the low part's range) and this standard error of M;
+# the offset is taken from at least FIT_MIN_STILL still samples, and modelled as piecewise
+# linear in time (knots FIT_DRIFT_KNOT_S apart) while M is fitted.
 FIT_MIN_SAMPLES = 1000
 FIT_MIN_EXCITATION = 0.02
 FIT_MAX_GAIN_SE = 5e-3

@@ -422,6 +422,7 @@ def test_sim_flags_where_the_truth_leaves_the_low_and_high_ranges(sessions):
             past = lo > r_lo
             assert past.sum() > 50
             assert np.all(fl[past] & b_lo)
+            assert np.all(fl[np.abs(s.truth[kind][:, i] / SI[kind]).max(axis=1) > 1.05 * r_lo] & b_lo)
             assert not np.any(fl[lo < fu.lo_frac * r_lo - 5 * sig_lo] & b_lo)
             sat = hi > r_hi
             clear = hi < fu.sat_frac * r_hi * 0.97
