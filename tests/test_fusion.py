@@ -6,6 +6,8 @@ import tomllib
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from armcapd import config as C
 from armcapd import flags as F
@@ -430,3 +432,20 @@ def test_sim_flags_where_the_truth_leaves_the_low_and_high_ranges(sessions):
                 assert sat.sum() > 10, (kind, sname)
             assert np.all(fl[sat] & b_hi)
             assert not np.any(fl[clear] & b_hi)
+
+
+@settings(max_examples=15, deadline=None)
+@given(margin=st.floats(0.5, 1.0), blend=st.floats(0.02, 0.45), d=st.floats(-30.0, 30.0))
+def test_blend_is_continuous_for_any_margin_and_band(margin, blend, d):
+    if blend >= margin - 0.01:
+        blend = margin / 2
+    cfg = make_config(lambda c: c.setdefault("fusion", {}).update(margin=margin, blend=blend))
+    truth = np.linspace(0, 1.2 * 300, 36001)          # 0.01 deg/s per sample
+    lo, hi = np.zeros((len(truth), 3)), np.zeros((len(truth), 3))
+    lo[:, 1], hi[:, 1] = truth, truth + d
+    out = Fusion(cfg).convert(encode(cfg, {"gyro_low": both(lo), "gyro_high": both(hi)}))
+    y = out.gyro[:, 0, 1] / DEG
+    # the switch spreads the parts' difference d over the band: per step at most |d| / band
+    band_steps = blend * 300 / 0.01
+    assert np.max(np.abs(np.diff(y))) < 0.4 + abs(d) / band_steps * 1.5
+    assert abs(y[0] - truth[0]) < 0.2 and abs(y[-1] - truth[-1] - d) < 0.2
