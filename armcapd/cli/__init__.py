@@ -19,6 +19,7 @@ from armcapd.errors import ArmcapError
 COMMANDS = [
     "armcapd.cli.config_cmd",
     "armcapd.cli.devices",
+    "armcapd.cli.simulate",
     "armcapd.cli.evaluate",
     "armcapd.cli.record",
     "armcapd.cli.convert",
