@@ -66,9 +66,9 @@ class SimDriver(Driver):
         if isinstance(block, bool) or not isinstance(block, (int, np.integer)) or block < 1:
             raise DriverError(f"sim: option block: expected a positive integer, got {block!r}")
         self.block = int(block)
-        self._t = None         # (n,) the file's own t (replay only)
-        self._seq = None       # (n,) the file's seq (replay only)
-        self._counts = None
+        self._t = None         # (n,) the replayed samples' own t, s (replay only)
+        self._seq = None       # (n,) their seq (replay only)
+        self._counts = None    # (n, ch) uint16: the samples played
         self._rate = None
 
     @property
@@ -101,7 +101,7 @@ class SimDriver(Driver):
             self.config = src_config
         if self.config.n_channels != nch:
             raise DriverError(f"sim: {what} has {nch} channels, the config {self.config.path} "
-                              f"{self.config.n_channels}")
+                              f"has {self.config.n_channels}")
         if abs(self.config.rate_hz - rate) > 1e-9 * rate:
             raise DriverError(f"sim: {what} is sampled at {rate:g} Hz, the config {self.config.path} "
                               f"says {self.config.rate_hz:g} Hz")
