@@ -24,7 +24,8 @@ DEFAULT_PUB = SCHEMA["stream"]["pub"].default
 
 
 class Subscriber:
-    """A SUB socket on ``endpoint`` for ``topics`` (names or bytes); always takes ``meta`` too.
+    """A SUB socket on ``endpoint`` for ``topics`` (names or bytes); always takes ``meta`` too,
+    subscribed last, so that every message of ``topics`` sent after ``meta`` arrived is delivered.
 
     ``rcvhwm``: messages queued on this side before ZeroMQ drops (and ``lost`` rises).
     """
@@ -36,10 +37,12 @@ class Subscriber:
         sock = self.context.socket(zmq.SUB)
         sock.setsockopt(zmq.LINGER, 0)
         sock.setsockopt(zmq.RCVHWM, rcvhwm)
-        wanted = {t.encode() if isinstance(t, str) else bytes(t) for t in topics} | {messages.META}
-        for t in sorted(wanted):
-            sock.setsockopt(zmq.SUBSCRIBE, t)
         sock.connect(self.endpoint)
+        # after connect, subscriptions go out in this order (before it, in the trie's): meta
+        # last, so the publisher has the others when it answers meta
+        wanted = {t.encode() if isinstance(t, str) else bytes(t) for t in topics} - {messages.META}
+        for t in sorted(wanted) + [messages.META]:
+            sock.setsockopt(zmq.SUBSCRIBE, t)
         self.sock = sock
         self.meta: dict | None = None
         self.last_seq: int | None = None
