@@ -118,11 +118,20 @@ def _sym(p):
 
 
 class _PivotProblem:
-    """Residuals of the pivot model over decimated samples; parameters
+    """Residuals of the pivot model over decimated samples, of |f| = g in the stills, and of
+    the gravity direction carried by the gyro from each still to the next; parameters
     [gyro gain sym (6), acc gain (9), acc bias (3), then per segment lever r (3), up u0 (3)]."""
 
     def __init__(self, gyro, acc, rate_hz, bias, segments, stills, smooth_s, step):
         self.dt = 1.0 / rate_hz
+        # still to still: the rates in between (bias: the two stills' mean), both stills' mean f
+        self.transits = []
+        for sa, sb in zip(stills[:-1], stills[1:]):
+            a, b = (sa.start + sa.stop) // 2, (sb.start + sb.stop) // 2
+            wb = 0.5 * (gyro[sa].mean(axis=0) + gyro[sb].mean(axis=0))
+            wm = np.concatenate([gyro[a:b] - wb, np.zeros((1, 3))])
+            wgt = G * np.sqrt(min(sa.stop - sa.start, sb.stop - sb.start) / step)
+            self.transits.append((wm, acc[sa].mean(axis=0), acc[sb].mean(axis=0), wgt))
         self.width = max(int(round(smooth_s * rate_hz)), 1)
         self.seg = []
         for sl in segments:
@@ -137,10 +146,14 @@ class _PivotProblem:
         return _moving_mean(_moving_mean(x, self.width), self.width)
 
     def _rotations(self, Gc):
+        """Each segment's attitudes (n, 3, 3) and each transit's whole rotation (3, 3)."""
         key = Gc.tobytes()
         if self._cache[0] != key:
-            self._cache = (key, [integrate_rotation(np.ascontiguousarray(wm @ Gc.T), self.dt)
-                                 for wm, _, _ in self.seg])
+            segs = [integrate_rotation(np.ascontiguousarray(wm @ Gc.T), self.dt)
+                    for wm, _, _ in self.seg]
+            trans = [integrate_rotation(np.ascontiguousarray(wm @ Gc.T), self.dt)[-1]
+                     for wm, _, _, _ in self.transits]
+            self._cache = (key, (segs, trans))
         return self._cache[1]
 
     def unpack(self, p):
@@ -151,7 +164,7 @@ class _PivotProblem:
 
     def residual(self, p):
         Gc, A, b = self.unpack(p)
-        Rs = self._rotations(Gc)
+        Rs, Rt = self._rotations(Gc)
         out = []
         for j, ((wm, am, idx), R) in enumerate(zip(self.seg, Rs)):
             r = p[18 + 6 * j: 21 + 6 * j]
@@ -164,6 +177,9 @@ class _PivotProblem:
             out.append(((am - b) @ A.T - self._smooth(model)[idx]).ravel())
         for mean, wgt in self.stills:
             out.append([wgt * (np.linalg.norm(A @ (mean - b)) - G)])
+        for (_, fa, fb, wgt), R in zip(self.transits, Rt):
+            ua, ub = _unit(A @ (fa - b)), _unit(A @ (fb - b))
+            out.append(wgt * (R.T @ ua - ub))
         return np.concatenate(out)
 
     def start(self):
@@ -217,6 +233,9 @@ def fit_pivot(gyro, acc, rate_hz, segments, stills, smooth_s=0.05, step=10) -> P
     q = {
         "residual_ms2": float(np.sqrt(np.mean(r[:nseg] ** 2))) if nseg else None,
         "still_g_error_ms2": [float(x / w) for x, (_, w) in zip(r[nseg:], prob.stills)],
+        "still_to_still_tilt_deg": [
+            float(np.degrees(np.linalg.norm(r[k:k + 3]) / w)) for k, (_, _, _, w) in
+            zip(range(nseg + len(prob.stills), len(r), 3), prob.transits)],
         "levers_m": [p[18 + 6 * j: 21 + 6 * j].tolist() for j in range(len(segments))],
         "gyro_scale": np.linalg.eigvalsh(Gc).tolist(),
         "acc_axes_rotation_deg": rotation_angle_deg(_polar(A)),

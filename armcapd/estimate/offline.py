@@ -47,13 +47,15 @@ def _trapezoid(x, dt):
     return out
 
 
-def positions(t, E1, f1, w1, still, retare, final_displacement=None, min_still_s=0.5):
+def positions(t, E1, f1, w1, still, retare, final_displacement=None, min_still_s=0.5,
+              edge_s=0.25):
     """Look-ahead positions (n, 3) of the upper-arm sensor, and a report.
 
     t (n,) s; E1 (n, 3, 3) sensor-to-world frame matrices (nan where undefined); f1 (n, 3)
     specific force, w1 (n, 3) rate (rad/s), both in sensor 1's frame; still, retare (n,) bool
     (the estimator's STILL and RETARE flags); stills shorter than ``min_still_s`` (a pause
-    mid-motion) count as motion. The first still is the tare's; rows where E1 is nan get nan.
+    mid-motion) count as motion; the acceleration error a still shows is taken ``edge_s`` away
+    from its ends. The first still is the tare's; rows where E1 is nan get nan.
     ``final_displacement`` (3,) m: the sensor's measured displacement at the end.
     """
     n = len(t)
@@ -82,15 +84,23 @@ def positions(t, E1, f1, w1, still, retare, final_displacement=None, min_still_s
         d = n - 1 if last else anchor[i + 1]
         if d <= c:
             continue
-        e0 = acc[c:max(b, c + 1)].mean(axis=0)          # after this still's re-tare
+        # what a still shows of the acceleration error, away from its ends (the still test
+        # lags the motion's first and last, slowest, part)
+        m = int(np.searchsorted(t, t[0] + edge_s))
+        e0 = acc[c:max(b - m, c + 1)].mean(axis=0)      # after this still's re-tare
         if last:
             corr = np.broadcast_to(e0, (d + 1 - c, 3))
         else:
             a2 = st[i + 1][0]
-            e1 = acc[a2:max(d, a2 + 1)].mean(axis=0)     # the next still, before its re-tare
+            e1 = acc[min(a2 + m, d - 1):d].mean(axis=0)  # the next still, before its re-tare
             s = np.cumsum(rot[c:d + 1])
-            s = s / s[-1] if s[-1] > 0 else np.linspace(0.0, 1.0, d + 1 - c)
-            corr = e0 + (e1 - e0) * s[:, None]
+            s = (s / s[-1] if s[-1] > 0 else np.linspace(0.0, 1.0, d + 1 - c))[:, None]
+            # the tilt error the next still shows, grown with the rotation, acts on gravity
+            # and on the motion's own acceleration alike; what is left of the error there
+            # (vertical: scale, bias) grows the same way
+            tilt = np.array([-(e1 - e0)[1], (e1 - e0)[0], 0.0]) / G
+            rest = e1 - e0 - np.cross(tilt, [0.0, 0.0, G])
+            corr = np.cross(s * tilt, acc[c:d + 1] + [0.0, 0.0, G]) + e0 + rest * s
         seg = _trapezoid(acc[c:d + 1] - corr, dt[c:d])
         if not last:
             drift = seg[-1].copy()

@@ -1,0 +1,127 @@
+"""Calibration against the synthetic rig's truth: E12, e1, e2, L1, L2 and the corrections;
+the protocol's windows; the refusal of a motion that excites one axis; the CLI."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from armcapd.estimate import fit
+from armcapd.estimate import windows as W
+from armcapd.fusion import Fusion
+from armcapd.sim import synthesize, write_session
+from armcapd.units import DEG
+
+
+def angle(a, b):
+    return np.degrees(np.arccos(np.clip(np.dot(a, b) / np.linalg.norm(a) / np.linalg.norm(b), -1, 1)))
+
+
+def rot_angle(A, B):
+    return np.degrees(np.arccos(np.clip((np.trace(A.T @ B) - 1) / 2, -1, 1)))
+
+
+@pytest.fixture(scope="module", params=["paper", "arbitrary"])
+def session(request):
+    s = synthesize(request.param, seed=0)
+    return s, fit.calibrate(s.config, s.counts)
+
+
+def test_recovers_the_calibration(session):
+    s, res = session
+    truth = s.info["calibration"]
+    assert rot_angle(res.E12, np.asarray(truth["E12"])) <= 0.5
+    assert angle(res.e1, truth["e1"]) <= 0.5
+    assert angle(res.e2, truth["e2"]) <= 0.5
+    assert angle(res.L1, truth["L1"]) <= 2.0
+    assert angle(res.L2, truth["L2"]) <= 2.0
+    for k in ("e1", "e2", "L1", "L2"):
+        assert abs(np.linalg.norm(getattr(res, k)) - 1) < 1e-9
+    assert np.allclose(res.E12.T @ res.E12, np.eye(3), atol=1e-9) and np.linalg.det(res.E12) > 0
+
+
+def test_corrected_gyro_and_acc_match_the_truth(session):
+    """With the fitted corrections the fused signals are closer to the true SI signals than
+    without, in the slow calibration motions (where only the low-range parts are used)."""
+    s, res = session
+    a, b = (int(x * s.rate_hz) for x in s.info["windows"]["locked_elbow"])
+    raw = Fusion(s.config, res.matching).convert(s.counts[a:b])
+    cor = Fusion(s.config, res.matching, res.corrections).convert(s.counts[a:b])
+    for key, kind in (("gyro", "gyro"), ("acc", "acc")):
+        true = s.truth[key][a:b]
+        e_raw = np.sqrt(np.mean((getattr(raw, kind) - true) ** 2))
+        e_cor = np.sqrt(np.mean((getattr(cor, kind) - true) ** 2))
+        assert e_cor < 0.5 * e_raw, (key, e_raw, e_cor)
+
+
+def test_finds_the_protocol_windows(session):
+    s, _ = session
+    fu = Fusion(s.config).convert(s.counts)
+    st = s.config.section("still")
+    found = W.find(fu.gyro, fu.acc, s.rate_hz, st["gyro_dps"], st["acc_g"], st["window_s"], st["min_s"])
+    truth = s.info["windows"]
+    for kind in ("static_hanging", "locked_elbow", "elbow_flexion"):
+        w = W.first(found, kind)
+        assert w is not None, kind
+        t0, t1 = w.seconds(s.rate_hz)
+        a, b = truth[kind]
+        # the found window lies within the truth's (give or take the still detector's window)
+        assert t0 >= a - 0.3 and t1 <= b + 0.3, (kind, (t0, t1), (a, b))
+        assert (min(t1, b) - max(t0, a)) >= 0.6 * (b - a), (kind, (t0, t1), (a, b))
+    throws = [w for w in found if w.kind == "throw"]
+    assert len(throws) == len(truth["throws"])
+
+
+def test_one_axis_motion_is_refused():
+    """The elbow flexion excites one axis only: as the locked-elbow window it is refused."""
+    s = synthesize("paper", seed=0)
+    a, b = (int(x * s.rate_hz) for x in s.info["windows"]["elbow_flexion"])
+    with pytest.raises(fit.CalibrationError, match="fewer than two axes"):
+        fit.calibrate(s.config, s.counts, {"locked_elbow": (a, b)})
+    rng = np.random.default_rng(0)
+    w = np.outer(np.sin(np.linspace(0, 6, 2000)), [0.3, 0.5, 0.81]) + rng.normal(0, 0.2 * DEG, (2000, 3))
+    with pytest.raises(fit.CalibrationError, match="fewer than two axes"):
+        fit.fit_e12(w, w)
+
+
+def test_kabsch_recovers_a_rotation_exactly():
+    rng = np.random.default_rng(1)
+    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    R = q * np.sign(np.linalg.det(q))
+    w2 = rng.normal(size=(500, 3))
+    E12, qual = fit.fit_e12(w2 @ R.T, w2)
+    assert np.abs(E12 - R).max() < 1e-9 and qual["residual_dps"] < 1e-6
+
+
+def test_cli_writes_the_contract(tmp_path):
+    s = synthesize("paper", seed=0)
+    write_session(s, tmp_path)
+    cal = tmp_path / "cal.json"
+    r = subprocess.run([sys.executable, "-m", "armcapd", "calibrate", str(tmp_path / "dump.armcap"),
+                        "-c", str(tmp_path / "config.toml"), "-o", str(cal)],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    for kind in ("static-hanging", "locked-elbow", "elbow-flexion"):
+        assert f"used {kind}" in r.stdout
+    d = json.loads(cal.read_text())
+    E12 = np.array(d["E12"])
+    assert E12.shape == (3, 3) and all(len(row) == 3 for row in d["E12"])
+    assert rot_angle(E12, np.asarray(s.info["calibration"]["E12"])) <= 0.5
+    for k in ("e1", "e2", "L1", "L2"):
+        assert len(d[k]) == 3 and abs(np.linalg.norm(d[k]) - 1) < 1e-9
+    for k in ("E12", "elbow_axis", "L1", "L2", "mount_angle_deg"):
+        assert k in d["quality"]
+    assert "matching" in d and "corrections" in d
+
+
+def test_cli_bad_window_exits_2(tmp_path):
+    s = synthesize("paper", seed=0)
+    write_session(s, tmp_path)
+    r = subprocess.run([sys.executable, "-m", "armcapd", "calibrate", str(tmp_path / "dump.armcap"),
+                        "-c", str(tmp_path / "config.toml"), "--locked-elbow", "5-8",
+                        "-o", str(tmp_path / "cal.json")], capture_output=True, text=True)
+    assert r.returncode == 2 and "--locked-elbow" in r.stderr and "Traceback" not in r.stderr
