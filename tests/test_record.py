@@ -174,3 +174,22 @@ def test_duration_and_rotation_flags(tmp_path, replay_config):
     assert len(seq) == 600
     np.testing.assert_array_equal(seq, np.arange(600))
     np.testing.assert_array_equal(np.concatenate([p.counts for p in parts]), src.counts[:600])
+
+
+def test_blocks_reach_the_file_within_100_ms_of_poll(tmp_path):
+    blocks, seq, counts = _blocks(200)
+    path = tmp_path / "live.armcap"
+    with Recorder(path, CFG, "test") as rec:
+        for b in blocks[:5]:
+            rec.write(b)
+        time.sleep(0.11)
+        rec.poll()
+        d = dump.read(path)                       # what another process would see now
+        np.testing.assert_array_equal(d.counts, counts[:50])
+        assert d.warnings == []
+        rec.marker(60, "m")
+        for b in blocks[5:]:
+            rec.write(b)
+    d = dump.read(path)
+    np.testing.assert_array_equal(d.counts, counts)
+    assert d.markers == [(60, "m")]
