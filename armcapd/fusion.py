@@ -255,11 +255,12 @@ def _still(config, parts):
     ``still.gyro_dps``, and ||a| - 1 g| below ``still.acc_g``."""
     st = config.section("still")
     win = max(1, int(round(st["window_s"] * config.rate_hz)))
-    box = np.ones(win) / win
 
-    def mean(x):                                   # (n, 2, ...) moving mean along axis 0
-        flat = x.reshape(len(x), -1)
-        return np.column_stack([np.convolve(c, box, mode="same") for c in flat.T]).reshape(x.shape)
+    def mean(x):                                   # centred moving mean along axis 0
+        c = np.concatenate([np.zeros((1,) + x.shape[1:]), np.cumsum(x, axis=0)])
+        i = np.arange(len(x))
+        lo, hi = np.maximum(i - win // 2, 0), np.minimum(i - win // 2 + win, len(x))
+        return (c[hi] - c[lo]) / (hi - lo).reshape((-1,) + (1,) * (x.ndim - 1))
 
     w = parts["gyro_low"]
     spread = np.sqrt(np.maximum(mean(w ** 2) - mean(w) ** 2, 0.0).sum(axis=2))

@@ -445,7 +445,9 @@ def test_blend_is_continuous_for_any_margin_and_band(margin, blend, d):
     lo[:, 1], hi[:, 1] = truth, truth + d
     out = Fusion(cfg).convert(encode(cfg, {"gyro_low": both(lo), "gyro_high": both(hi)}))
     y = out.gyro[:, 0, 1] / DEG
-    # the switch spreads the parts' difference d over the band: per step at most |d| / band
-    band_steps = blend * 300 / 0.01
-    assert np.max(np.abs(np.diff(y))) < 0.4 + abs(d) / band_steps * 1.5
+    # per step: a count of each part, and the weight's step (the low part's count over the band)
+    # times the parts' difference d
+    q_lo, q_hi = lsb(cfg, "gyro_low")[1], lsb(cfg, "gyro_high")[1]
+    bound = q_lo + q_hi + 0.01 + abs(d) * (q_lo + 0.01) / (blend * 300)
+    assert np.max(np.abs(np.diff(y))) < 1.05 * bound
     assert abs(y[0] - truth[0]) < 0.2 and abs(y[-1] - truth[-1] - d) < 0.2
