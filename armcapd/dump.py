@@ -57,14 +57,16 @@ def make_header(config, driver: str, t0: float = 0.0, **extra) -> dict:
     return header
 
 
-def _config_of(header, path):
+def _config_of(header, path, warn: list):
+    """The header's config as a Config, or None (with a warning when it does not validate)."""
     from armcapd import config as _config
     raw = header.get("config")
     if not raw:
         return None
     try:
         return _config.from_dict(raw, f"{path} (header config)")
-    except ArmcapError:
+    except ArmcapError as e:
+        warn.append(f"{path}: the header's config does not validate, Dump.config is None: {e}")
         return None
 
 
@@ -327,7 +329,8 @@ def _read_native(path) -> Dump:
     if total and np.any(np.diff(seq) <= 0):
         i = int(np.flatnonzero(np.diff(seq) <= 0)[0]) + 1
         raise DataError(f"{path}: sample {i}: seq {seq[i]} does not increase (after {seq[i - 1]})")
-    return Dump(str(path), header, seq, counts, t, mono, markers, warn, dropped, _config_of(header, path))
+    cfg = _config_of(header, path, warn)
+    return Dump(str(path), header, seq, counts, t, mono, markers, warn, dropped, cfg)
 
 
 def _next_block(data, start) -> int | None:
@@ -487,7 +490,7 @@ def _read_csv(path, config=None) -> Dump:
                   "volts": list(config.raw["adc"]["volts"]) if config is not None else None,
                   "config": config.raw if config is not None else None, "driver": "csv"}
     header = dict(header, rate_hz=rate, t0=t0, seq_first=int(seq[0]) if len(seq) else 0)
-    cfg = _config_of(header, path) if header.get("config") else None
+    cfg = _config_of(header, path, warn)
     return Dump(str(path), header, seq, counts, t, None, [], warn, dropped, cfg)
 
 

@@ -274,3 +274,12 @@ def test_lost_first_block_keeps_the_clock_through_conversion(tmp_path):
         np.testing.assert_array_equal(x.seq, seq[10:])
         np.testing.assert_array_equal(x.t, d.t)
         np.testing.assert_array_equal(x.counts, counts[10:])
+
+
+def test_invalid_header_config_is_a_warning_not_a_crash(tmp_path):
+    seq, counts = _data(n=20)
+    header = dict(dump.make_header(CFG, "test"), config=dict(CFG.raw, bogus_key=1))
+    dump.write(tmp_path / "a.armcap", header, seq, counts)
+    d = dump.read(tmp_path / "a.armcap")
+    assert d.config is None and len(d) == 20
+    assert len(d.warnings) == 1 and "bogus_key" in d.warnings[0]
