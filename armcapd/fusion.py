@@ -23,7 +23,8 @@ from . import flags as F
 from .config import SENSORS
 from .errors import ConfigError, DataError
 from .fusion_kernels import (BIT_HI, BIT_LO, CH_HI, CH_LO, MAT_G, MAT_M, N_INT, N_PAR, OF_HI,
-                             OF_LO, RNG_HI, RNG_LO, SC_HI, SC_LO, VEC_B, VEC_BIAS, fuse)
+                             OF_LO, RNG_HI, RNG_LO, SC_HI, SC_LO, VEC_B, VEC_BIAS, convert_parts,
+                             fuse)
 from .units import DEG, G
 
 log = logging.getLogger("armcapd.fusion")
@@ -256,11 +257,16 @@ def _still(config, parts):
     st = config.section("still")
     win = max(1, int(round(st["window_s"] * config.rate_hz)))
 
-    def mean(x):                                   # centred moving mean along axis 0
+    def mean(x):                                   # centred moving mean along axis 0, edges held
+        n, h = len(x), win // 2
+        if n < win:
+            return np.broadcast_to(x.mean(axis=0), x.shape)
         c = np.concatenate([np.zeros((1,) + x.shape[1:]), np.cumsum(x, axis=0)])
-        i = np.arange(len(x))
-        lo, hi = np.maximum(i - win // 2, 0), np.minimum(i - win // 2 + win, len(x))
-        return (c[hi] - c[lo]) / (hi - lo).reshape((-1,) + (1,) * (x.ndim - 1))
+        out = np.empty_like(x)
+        out[h:n - win + h + 1] = (c[win:] - c[:-win]) / win
+        out[:h] = out[h]
+        out[n - win + h + 1:] = out[n - win + h]
+        return out
 
     w = parts["gyro_low"]
     spread = np.sqrt(np.maximum(mean(w ** 2) - mean(w) ** 2, 0.0).sum(axis=2))
@@ -404,4 +410,7 @@ class Fusion:
         """Each part's physical values, SI, in its own axes (no matching, blending or
         corrections): {"acc_low", "acc_high": (n, 2, 3) m/s^2, "gyro_low", "gyro_high": rad/s}."""
         counts = self._check(counts)
-        return {p: counts[:, ch] * sc + of for p, (ch, sc, of) in self._lin.items()}
+        names = list(self._lin)
+        out = np.empty((len(names), len(counts), 2, 3))
+        convert_parts(counts, *(np.array([self._lin[p][a] for p in names]) for a in range(3)), out)
+        return dict(zip(names, out))

@@ -83,3 +83,15 @@ def fuse(counts, ints, par, lo_frac, hi_frac, sat_frac, cmax, acc, gyro, flags):
                     if high_sat:
                         fl |= ints[s, k, BIT_HI]
             flags[i, s] = fl
+
+
+@njit(cache=True, nogil=True)
+def convert_parts(counts, chans, scale, offset, out):
+    """Every part's values in its own axes: ``out[p, i, s, j] = counts[i, chans[p, s, j]] *
+    scale[p, s, j] + offset[p, s, j]`` (p a part, s a sensor, j an axis); out (P, n, 2, 3)."""
+    n = counts.shape[0]
+    for p in range(chans.shape[0]):
+        for i in range(n):
+            for s in range(2):
+                for j in range(3):
+                    out[p, i, s, j] = counts[i, chans[p, s, j]] * scale[p, s, j] + offset[p, s, j]
