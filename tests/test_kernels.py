@@ -295,11 +295,11 @@ def test_still_flags_retare_levels_tilt_keeps_heading_and_holds_velocity():
         assert tilt(k) < 1e-4
         R = Ee[k] @ Ee[k - 1].T                         # the correction: about a horizontal axis
         assert abs(R[0, 1] - R[1, 0]) < 1e-12
-    # velocity held at zero in stills: the position stops changing
+    # velocity held at zero once the still has lasted two windows: the position stops changing
     s1 = rows[:, P.SENSOR1]
     still_rows = np.flatnonzero(still)
-    later = still_rows[still_rows > start + 1]
-    assert np.abs(np.diff(s1[later], axis=0)).max() == 0.0
+    later = still_rows[still_rows > start + 200]
+    assert len(later) > 1000 and np.abs(np.diff(s1[later], axis=0)).max() == 0.0
     # retare off: no re-tare, and the tilt error stays
     rows_off, _ = run(params_for(arm, retare=False), t, bad, acc)
     assert not (fl(rows_off) & F.RETARE).any()

@@ -14,13 +14,15 @@ sensor at the tare. Sensor 0 is the upper arm, 1 the forearm.
 Orientation: per step, the body rates are interpolated by the quadratic through the last three
 samples (the line through the last two right after a start), and the step's rotation vector is its
 Magnus expansion to second order, ``theta = int w + 1/2 int alpha x w`` (alpha the running
-integral of w), applied with the exact exponential map and re-orthonormalised. A gap of k-1
+integral of w), applied with the exact exponential map; the frames are re-orthonormalised every ORTHO_EVERY
+samples (the rounding of a product of rotations drifts by ~1e-16 per step). A gap of k-1
 missing samples (``dseq = k``) is one step of k sample periods on the same interpolation.
 
 Position: the upper-arm sensor's specific force rotated into the world plus ``(0, 0, -g)``,
-integrated twice by the trapezoid rule; the velocity is held at zero in stills, and when a still
-ends it restarts from the integral of the acceleration over the window (the motion may have begun
-there, below the thresholds).
+integrated twice by the trapezoid rule. The velocity is held at zero in a still once it has
+lasted two windows (a pause of the arm while the body carries it at constant speed looks still
+for a moment), and when such a still ends it restarts from the integral of the acceleration over
+the window (the motion may have begun there, below the thresholds).
 
 Stills: a sample is still when, over the trailing ``window`` samples, every bias-corrected rate of
 both sensors is below the gyro threshold, each sensor's mean specific force is within the
@@ -65,7 +67,8 @@ P_NWIN = 18     # still window, samples
 P_NMIN = 19     # a still this long (samples) after motion re-tares
 P_NTARE = 20    # the tare averages this many samples
 P_RETARE = 21   # 1: re-tare in stills after motion, 0: never
-P_SIZE = 22
+P_NZUPT = 22    # the velocity is held at zero once a still has lasted this many samples
+P_SIZE = 23
 
 # --- state layout --------------------------------------------------------------------------
 S_E1 = 0        # E1, row-major (9)
@@ -101,6 +104,7 @@ S_RING = 94     # ring of the last ``window`` samples, RING_STRIDE values each: 
 RING_STRIDE = 15
 
 TARE_NONE, TARE_RUNNING, TARE_DONE = 0, 1, 2
+ORTHO_EVERY = 8  # samples between re-orthonormalisations of the frames
 FALLBACK_SIN = math.sin(math.radians(10.0))  # elbow axis within 10 deg of vertical
 
 # flag bits and pose columns as compile-time constants
@@ -145,6 +149,7 @@ def make_params(rate, e1, e2, L1, L2, l1, l2, d1, gyro_dps, acc_g, window_s, min
     p[P_NMIN] = max(nwin, round(min_s * rate))
     p[P_NTARE] = max(nwin, round(tare_s * rate))
     p[P_RETARE] = 1.0 if retare else 0.0
+    p[P_NZUPT] = 2 * nwin
     return p
 
 
@@ -153,7 +158,7 @@ def new_state(params) -> np.ndarray:
     return np.zeros(S_RING + RING_STRIDE * int(params[P_NWIN]))
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline='always')
 def _rotvec(wa, wb, wc, h, ih, ihp, iden, quadratic):
     """Rotation vector (rad, body frame) of the step from t_b to t_c = t_b + h, from the rates
     wa at t_b - hp, wb at t_b and wc at t_c (rad/s): the second-order Magnus expansion of the
@@ -184,10 +189,9 @@ def _rotvec(wa, wb, wc, h, ih, ihp, iden, quadratic):
     return r0, r1, r2
 
 
-@njit(cache=True, nogil=True)
-def _rotate_body(E, r0, r1, r2, tmp):
-    """E <- E exp([r]x) (Rodrigues), then one symmetric re-orthonormalisation step
-    E <- E (3 I - E^T E) / 2. E row-major (9); tmp scratch (9)."""
+@njit(cache=True, nogil=True, inline='always')
+def _rotate_body(E, r0, r1, r2):
+    """E <- E exp([r]x) (Rodrigues), E row-major (9), r the body-frame rotation vector, rad."""
     th2 = r0 * r0 + r1 * r1 + r2 * r2
     if th2 < 0.0625:  # |r| < 0.25 rad: the series, truncation below 1e-17
         s = 1.0 + th2 * (-1.0 / 6.0 + th2 * (1.0 / 120.0 + th2 * (-1.0 / 5040.0 + th2 * (
@@ -210,20 +214,25 @@ def _rotate_body(E, r0, r1, r2, tmp):
     R21 = c * r1 * r2 + s * r0
     for i in range(3):
         x, y, z = E[3 * i], E[3 * i + 1], E[3 * i + 2]
-        tmp[3 * i] = x * R00 + y * R10 + z * R20
-        tmp[3 * i + 1] = x * R01 + y * R11 + z * R21
-        tmp[3 * i + 2] = x * R02 + y * R12 + z * R22
-    # M = E^T E (symmetric), E <- E (1.5 I - 0.5 M)
-    m00 = tmp[0] * tmp[0] + tmp[3] * tmp[3] + tmp[6] * tmp[6]
-    m11 = tmp[1] * tmp[1] + tmp[4] * tmp[4] + tmp[7] * tmp[7]
-    m22 = tmp[2] * tmp[2] + tmp[5] * tmp[5] + tmp[8] * tmp[8]
-    m01 = tmp[0] * tmp[1] + tmp[3] * tmp[4] + tmp[6] * tmp[7]
-    m02 = tmp[0] * tmp[2] + tmp[3] * tmp[5] + tmp[6] * tmp[8]
-    m12 = tmp[1] * tmp[2] + tmp[4] * tmp[5] + tmp[7] * tmp[8]
+        E[3 * i] = x * R00 + y * R10 + z * R20
+        E[3 * i + 1] = x * R01 + y * R11 + z * R21
+        E[3 * i + 2] = x * R02 + y * R12 + z * R22
+
+
+@njit(cache=True, nogil=True)
+def _orthonormalize(E):
+    """One symmetric step E <- E (3 I - E^T E) / 2 (E row-major, 9): removes the rounding drift
+    of the products of rotations, keeping E closest to the rotation it drifted from."""
+    m00 = E[0] * E[0] + E[3] * E[3] + E[6] * E[6]
+    m11 = E[1] * E[1] + E[4] * E[4] + E[7] * E[7]
+    m22 = E[2] * E[2] + E[5] * E[5] + E[8] * E[8]
+    m01 = E[0] * E[1] + E[3] * E[4] + E[6] * E[7]
+    m02 = E[0] * E[2] + E[3] * E[5] + E[6] * E[8]
+    m12 = E[1] * E[2] + E[4] * E[5] + E[7] * E[8]
     n00, n11, n22 = 1.5 - 0.5 * m00, 1.5 - 0.5 * m11, 1.5 - 0.5 * m22
     n01, n02, n12 = -0.5 * m01, -0.5 * m02, -0.5 * m12
     for i in range(3):
-        x, y, z = tmp[3 * i], tmp[3 * i + 1], tmp[3 * i + 2]
+        x, y, z = E[3 * i], E[3 * i + 1], E[3 * i + 2]
         E[3 * i] = x * n00 + y * n01 + z * n02
         E[3 * i + 1] = x * n01 + y * n11 + z * n12
         E[3 * i + 2] = x * n02 + y * n12 + z * n22
@@ -309,6 +318,7 @@ def integrate(t, dseq, gyro, acc, part_flags, params, state, out):
     athr = params[P_ACC]
     nwin = int(params[P_NWIN])
     nmin = params[P_NMIN]
+    nzupt = params[P_NZUPT]
     ntare = params[P_NTARE]
     retare_on = params[P_RETARE] != 0.0
     l1, l2, d1 = params[P_LEN1], params[P_LEN2], params[P_D1]
@@ -321,8 +331,8 @@ def integrate(t, dseq, gyro, acc, part_flags, params, state, out):
     wa = np.empty(3)
     wb = np.empty(3)
     wc = np.empty(3)
-    tmp = np.empty(9)
-    was_still = False
+    was_zupt = False
+    zupt = False
     fm = np.empty(3)
     for k in range(n):
         fl = np.int64(part_flags[k, 0]) | np.int64(part_flags[k, 1])
@@ -422,7 +432,10 @@ def integrate(t, dseq, gyro, acc, part_flags, params, state, out):
                         wb[j] = state[S_W1 + 3 * s + j] - bj
                         wc[j] = gyro[k, s, j] - bj
                     r0, r1, r2 = _rotvec(wa, wb, wc, h, ih, ihp, iden, quadratic)
-                    _rotate_body(E1 if s == 0 else E2, r0, r1, r2, tmp)
+                    _rotate_body(E1 if s == 0 else E2, r0, r1, r2)
+                if int(state[S_NSAMP]) % ORTHO_EVERY == 0:
+                    _orthonormalize(E1)
+                    _orthonormalize(E2)
             for o in range(6):
                 state[S_W2 + o] = state[S_W1 + o]
                 state[S_W1 + o] = gyro[k, o // 3, o % 3]
@@ -430,7 +443,7 @@ def integrate(t, dseq, gyro, acc, part_flags, params, state, out):
             if state[S_NHIST] < 2:
                 state[S_NHIST] += 1.0
             # the current still
-            was_still = state[S_STILLN] > 0.0
+            was_zupt = state[S_STILLN] >= nzupt
             if still:
                 if state[S_STILLN] == 0.0:
                     state[S_STILLN] = nwin
@@ -450,6 +463,7 @@ def integrate(t, dseq, gyro, acc, part_flags, params, state, out):
             else:
                 state[S_STILLN] = 0.0
                 state[S_MOVED] = 1.0
+            zupt = state[S_STILLN] >= nzupt
             # tare
             if tare == TARE_NONE and still:
                 tare = TARE_RUNNING
@@ -519,14 +533,14 @@ def integrate(t, dseq, gyro, acc, part_flags, params, state, out):
             else:
                 hh = 0.5 * h
                 fm[0], fm[1], fm[2] = ax, ay, az
-                if was_still and not still:
+                if was_zupt and not zupt:
                     # leaving a still: the motion may have begun within the window
                     rb = S_RING + RING_STRIDE * ((int(state[S_RI]) + nwin - 1) % nwin) + 12
                     for j in range(3):
                         state[S_VEL + j] = h * (state[S_RSUM + 12 + j] - state[rb + j])
                 for j in range(3):
                     v0 = state[S_VEL + j]
-                    v1 = 0.0 if still else v0 + hh * (state[S_ACC + j] + fm[j])
+                    v1 = 0.0 if zupt else v0 + hh * (state[S_ACC + j] + fm[j])
                     state[S_POS + j] += hh * (v0 + v1)
                     state[S_VEL + j] = v1
             state[S_ACC] = ax
@@ -537,7 +551,7 @@ def integrate(t, dseq, gyro, acc, part_flags, params, state, out):
     return out
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline='always')
 def _write_pose(row, E1, E2, L1, L2, e1, p, l1, l2, d1):
     """Vectors, positions, elbow angle and frame matrices of one pose row."""
     u0 = E1[0] * L1[0] + E1[1] * L1[1] + E1[2] * L1[2]
