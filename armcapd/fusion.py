@@ -326,9 +326,10 @@ class Corrections:
 # --- fusion ------------------------------------------------------------------------------
 
 class Fusion:
-    """Converts counts (n, ch) uint16 into fused SI samples per the config's channel map.
+    """Converts counts (n, ch) into fused SI samples per the config's channel map.
 
-    ``matching`` is ignored (identity) when the config's ``fusion.match`` is false.
+    Counts are uint16 (uint32 for a converter of more than 16 bits); other integer arrays are
+    range-checked and converted. ``matching`` is ignored (identity) when the config's ``fusion.match`` is false.
     """
 
     def __init__(self, config, matching=None, corrections=None):
@@ -344,6 +345,7 @@ class Fusion:
         self.sat_frac = fu["saturation"]
         adc = config.adc
         self.cmax = (1 << adc["bits"]) - 1
+        self.count_dtype = np.uint16 if adc["bits"] <= 16 else np.uint32
         v0, v1 = adc["volts"]
         self.n_channels = int(max(p.channels.max() for s in SENSORS
                                   for p in config.sensors[s].parts.values())) + 1
@@ -379,13 +381,13 @@ class Fusion:
         return ints, par
 
     def _check(self, counts):
-        if not (isinstance(counts, np.ndarray) and counts.dtype == np.uint16 and counts.ndim == 2
-                and counts.flags.c_contiguous):
+        if not (isinstance(counts, np.ndarray) and counts.dtype == self.count_dtype
+                and counts.ndim == 2 and counts.flags.c_contiguous):
             a = np.asarray(counts)
             if a.ndim != 2 or a.dtype.kind not in "ui" or (a.size and (a.min() < 0 or a.max() > self.cmax)):
                 raise DataError(f"counts must be (n, channels) integers in 0..{self.cmax}, "
                                 f"got {a.dtype} of shape {a.shape}")
-            counts = np.ascontiguousarray(a, dtype=np.uint16)
+            counts = np.ascontiguousarray(a, dtype=self.count_dtype)
         if counts.shape[1] < self.n_channels:
             raise DataError(f"counts have {counts.shape[1]} channels, the config uses "
                             f"channels up to {self.n_channels - 1}")
@@ -401,7 +403,7 @@ class Fusion:
         return out
 
     def convert_into(self, counts, acc, gyro, flags):
-        """Fuse counts (n, ch) uint16 C-contiguous into preallocated acc, gyro (>= n, 2, 3)
+        """Fuse counts (n, ch) of ``count_dtype``, C-contiguous, into preallocated acc, gyro (>= n, 2, 3)
         float64 and flags (>= n, 2) uint16, without checks or allocation (the live path)."""
         fuse(counts, self.ints, self.par, self.lo_frac, self.hi_frac, self.sat_frac, self.cmax,
              acc, gyro, flags)

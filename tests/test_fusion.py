@@ -83,6 +83,20 @@ def test_parts_invert_the_nominal_converter_per_axis():
             assert np.all(err <= 0.5 * lsb(cfg, p, si) * 1.001), (p, s)
 
 
+def test_a_24_bit_converter_keeps_its_resolution():
+    cfg = make_config(lambda d: d["adc"].update(bits=24))
+    gyro = np.random.default_rng(6).uniform(-200, 200, (100, 2, 3))
+    v0, v1 = cfg.adc["volts"]
+    counts = np.zeros((100, cfg.n_channels), dtype=np.int64)      # unused channels on a rail
+    for si, s in enumerate(C.SENSORS):
+        for p in ("gyro_low", "gyro_high"):
+            q = cfg.sensors[s].parts[p]
+            counts[:, q.channels] = np.round((q.zero_v + gyro[:, si] * q.v_per_unit - v0) / (v1 - v0) * (2 ** 24 - 1))
+    out = Fusion(cfg).convert(counts)
+    v_per_unit = cfg.sensors["upper_arm"].parts["gyro_low"].v_per_unit.min()
+    assert np.abs(out.gyro / DEG - gyro).max() <= 0.5 * (v1 - v0) / (2 ** 24 - 1) / v_per_unit * 1.001
+
+
 def test_volts_formula_at_the_rails():
     counts = np.zeros((2, CFG.n_channels), dtype=np.uint16)
     counts[1] = 65535
