@@ -11,6 +11,7 @@ from hypothesis import strategies as st
 
 from armcapd import config as C
 from armcapd import flags as F
+from armcapd import sim
 from armcapd.errors import ConfigError, DataError
 from armcapd.fusion import KINDS, Corrections, Fusion, Matching
 from armcapd.units import DEG, G
@@ -338,9 +339,6 @@ def test_small_blocks_into_preallocated_arrays_match_truth():
 
 
 # --- against the simulator's truth ------------------------------------------------------
-
-sim = pytest.importorskip("armcapd.sim")
-
 
 @pytest.fixture(scope="module")
 def sessions():
