@@ -36,9 +36,9 @@ def arm(T=8.0, l1=0.6, l2=0.6, d1=0.3):
     def w(f, ph=0.0):
         return np.sin(2 * np.pi * f * t + ph)
 
-    a = 0.7 + 0.5 * w(0.4) + 0.3 * w(1.1, 0.5)          # upper arm's polar angle from straight down
+    a = 0.5 + 0.3 * w(0.4) + 0.15 * w(1.1, 0.5)         # upper arm's polar angle from straight down
     b = 0.5 * w(0.3) + 0.2 * w(0.9, 1.0)                # its heading
-    phi = 1.0 + 0.7 * w(0.7, 1.0)                       # elbow flexion
+    phi = 1.6 + 0.4 * w(0.7, 1.0)                       # elbow flexion: the forearm never vertical
     u = np.stack([np.sin(a) * np.cos(b), np.sin(a) * np.sin(b), -np.cos(a)], 1)
     axis = np.stack([-np.sin(b), np.cos(b), 0 * b], 1)  # horizontal, normal to u
     f = rodrigues(u, axis, phi)
@@ -336,10 +336,9 @@ def test_simulated_paper_session(tmp_path):
     tare_end = s.info["windows"]["static_hanging"][1]
     flags = np.where(t < tare_end - 0.5, F.NO_TARE, np.where(t < tare_end, F.IN_TARE, 0))
     est = turned({k: truth[k] for k in (*posefile.VECTORS, "elbow_deg")}, -20.0)
-    tilt = 2.0
-    horiz = np.cross(est["upper"], [0.0, 0.0, 1.0])
-    horiz[np.linalg.norm(horiz, axis=1) < 1e-9] = [1.0, 0.0, 0.0]    # hanging straight down
-    est["upper"] = rodrigues(est["upper"], horiz, np.full(len(t), np.radians(tilt)))
+    tilt = np.radians(2.0)     # the upper arm turned about the world's x axis: a calibration error
+    est["upper"] = rodrigues(est["upper"], np.tile([1.0, 0.0, 0.0], (len(t), 1)), np.full(len(t), tilt))
+    upper_err = np.degrees(2 * np.arcsin(np.sqrt(1 - est["upper"][:, 0] ** 2) * np.sin(tilt / 2)))
     drift = np.outer((t / t[-1]) ** 2, [0.03, -0.02, 0.01])          # m, as double integration drifts
     for k in run.KEYS:
         est[k] = est[k] + drift
@@ -349,7 +348,8 @@ def test_simulated_paper_session(tmp_path):
     ev = run.evaluate(posefile.read(tmp_path / "pose.csv"), vicon.read(tmp_path / "vicon.csv"))
     m = ev.metrics
     assert abs(m["yaw_deg"] - 32.5) < 0.05 and abs(m["offset_s"] - 0.0371) < 0.5e-3
-    assert abs(m["upper_rms_deg"] - tilt) < 0.05 and abs(m["upper_incl_rms_deg"] - tilt) < 0.05
+    seen = np.isfinite(ev.ref["upper"]).all(axis=1) & (flags == 0)
+    assert abs(m["upper_rms_deg"] - np.sqrt(np.mean(upper_err[seen] ** 2))) < 0.05
     assert m["fore_rms_deg"] < 0.1 and m["elbow_rms_deg"] < 0.1 and m["elbow_r"] > 0.9999
     used = np.isfinite(ev.ref["sensor1"]).all(axis=1) & (flags == 0)
     d = drift[used] - drift[used].mean(axis=0)

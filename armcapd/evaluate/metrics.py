@@ -3,15 +3,18 @@
 All over the pose rows that have both a pose and the markers needed (occlusions left out):
 position R per axis and RMS distance of the upper-arm sensor; RMS angle between estimated and
 measured upper-arm and forearm directions, each split into inclination (the difference of the
-polar angles from +z) and heading (the rest: inclination^2 + heading^2 = angle^2); elbow angle RMS difference (the paper's J) and R. Degrees,
-metres.
+polar angles from +z) and heading (the rest: inclination^2 + heading^2 = angle^2); the elbow
+angle's RMS difference (the paper's J) and R. Degrees, metres.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from .sync import elbow_deg, unit
+
+def unit(v: np.ndarray) -> np.ndarray:
+    """Vectors (..., 3) scaled to unit length."""
+    return v / np.linalg.norm(v, axis=-1, keepdims=True)
 
 
 def pearson(x: np.ndarray, y: np.ndarray) -> float:
@@ -25,7 +28,8 @@ def rms(x: np.ndarray) -> float:
 
 
 def angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Angle between direction vectors (n, 3), deg."""
+    """Angle between direction vectors (n, 3), deg (of the upper arm and forearm: the elbow
+    angle, 0 with the arm straight)."""
     return np.degrees(np.arctan2(np.linalg.norm(np.cross(a, b), axis=1), np.einsum("ij,ij->i", a, b)))
 
 
@@ -72,7 +76,7 @@ def compute(pose_elbow_deg: np.ndarray, est: dict[str, np.ndarray], ref: dict[st
         out[f"{name}_incl_rms_deg"] = rms(incl)
         out[f"{name}_head_rms_deg"] = rms(head)
     k = ok(pose_elbow_deg, up_ref, fore_ref)
-    ref_elbow = elbow_deg(up_ref[k], fore_ref[k])
+    ref_elbow = angle_deg(up_ref[k], fore_ref[k])
     out["n_elbow"] = int(k.sum())
     out["elbow_rms_deg"] = rms(pose_elbow_deg[k] - ref_elbow)
     out["elbow_r"] = pearson(pose_elbow_deg[k], ref_elbow)

@@ -41,7 +41,7 @@ def evaluate(pose: Pose, take: Take, markers=None, vicon_start_s=0.0, max_gap_s=
     est["elbow_deg"] = np.where(pose.has_pose, pose.elbow_deg, np.nan)
     rows = pose.has_pose & np.isfinite(est["upper"]).all(axis=1) & np.isfinite(est["fore"]).all(axis=1)
 
-    pose_sig = sync.motion_signals(sync.unit(est["upper"]), sync.unit(est["fore"]), t)
+    pose_sig = sync.motion_signals(metrics.unit(est["upper"]), metrics.unit(est["fore"]), t)
     take_sig = sync.marker_signals(lab_frames["shoulder"], lab_frames["elbow"], lab_frames["wrist"],
                                    take.rate_hz, max_gap_s)
     s = sync.find_offset(t, pose_sig, take_sig, take.rate_hz, vicon_start_s, search_s)
@@ -53,7 +53,7 @@ def evaluate(pose: Pose, take: Take, markers=None, vicon_start_s=0.0, max_gap_s=
                   [est[k] for k in KEYS], [lab[k] for k in KEYS])
     ref = {k: a.to_world(p) for k, p in lab.items()}
     ref["upper"], ref["fore"] = metrics.segment_dirs(ref)
-    ref["elbow_deg"] = sync.elbow_deg(ref["upper"], ref["fore"])
+    ref["elbow_deg"] = metrics.angle_deg(ref["upper"], ref["fore"])
 
     m = metrics.compute(est["elbow_deg"], est, ref, rows)
     m.update(yaw_deg=a.yaw_deg, shift_m=[float(x) for x in a.shift_m], align_rms_m=a.rms_m,

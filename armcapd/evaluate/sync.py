@@ -1,10 +1,16 @@
 """Time sync of a Vicon take with the pose rows, by cross-correlating motion both sides see.
 
-The signals do not depend on either side's frame: the elbow angle and the angular speed of the
-upper-arm and forearm directions (deg, deg/s), from the pose's unit vectors and from the markers.
+The signals: the squared angular speeds of the upper-arm and forearm directions, |d/dt u|^2
+((rad/s)^2), from the pose's unit vectors and from the markers. They depend on neither side's
+heading, nor on a constant error of a segment's direction (a calibration error), and marker noise
+only adds a constant to them (to a speed, |d/dt u|, it adds a bias that changes its shape).
+Signals of the elbow angle are not used: its estimate's errors grow with its rate, which looks
+like a time shift.
+
 The take's frame k is at ``start + offset + k / rate`` on the dump's clock; ``offset`` is searched
-within ``+-search_s`` of 0 over the pose rows' span: on a 2 ms grid first, then refined by a
-golden-section search on the exact correlation to 10 us.
+within ``+-search_s`` of 0 over the pose rows' span: on a 2 ms grid first (FFT), then refined to
+the vertex of a parabola fitted to the exact correlation over +-4 ms around the peak (the
+correlation is rough on the scale of the pose rows, where interpolation meets the frames).
 """
 
 from __future__ import annotations
@@ -15,10 +21,13 @@ import numpy as np
 
 from armcapd.errors import DataError
 
+from .metrics import unit
 from .resample import at_times, fill_short_gaps
 
 COARSE_S = 0.002
-TOL_S = 1e-5
+FINE_HALF_S = 0.004    # the parabola is fitted over +-this around the peak,
+FINE_STEP_S = 0.00025  # at this step
+SMOOTH_S = 0.01     # both sides' signals are smoothed alike (Gaussian, sigma in s)
 MIN_OVERLAP = 0.5   # of the pose rows: a lag seeing less of them is not a candidate
 
 
@@ -32,23 +41,25 @@ class Sync:
     n: int
 
 
-def unit(v: np.ndarray) -> np.ndarray:
-    return v / np.linalg.norm(v, axis=-1, keepdims=True)
-
-
-def elbow_deg(upper: np.ndarray, fore: np.ndarray) -> np.ndarray:
-    """The angle between the upper-arm and forearm directions (0: arm straight), deg."""
-    return np.degrees(np.arctan2(np.linalg.norm(np.cross(upper, fore), axis=-1),
-                                 np.einsum("ij,ij->i", upper, fore)))
+def smooth(x: np.ndarray, rate_hz: float, sigma_s=SMOOTH_S) -> np.ndarray:
+    """Gaussian smoothing (sigma in s) of the columns of ``x`` (n, c) sampled at ``rate_hz``;
+    nan cells are left out of the weights (and stay nan)."""
+    half = max(1, int(np.ceil(3 * sigma_s * rate_hz)))
+    k = np.exp(-0.5 * (np.arange(-half, half + 1) / (sigma_s * rate_hz)) ** 2)
+    ok = np.isfinite(x)
+    out = np.empty_like(x, dtype=float)
+    for j in range(x.shape[1]):
+        w = np.convolve(ok[:, j].astype(float), k, mode="same")
+        out[:, j] = np.convolve(np.where(ok[:, j], x[:, j], 0.0), k, mode="same") / np.where(w > 0, w, 1.0)
+    out[~ok] = np.nan
+    return out
 
 
 def motion_signals(upper: np.ndarray, fore: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """(n, 3): the elbow angle (deg) and the angular speed of the upper and fore directions (deg/s)."""
-    out = np.empty((len(t), 3))
-    out[:, 0] = elbow_deg(upper, fore)
-    for j, v in enumerate((upper, fore)):
-        out[:, j + 1] = np.degrees(np.linalg.norm(np.gradient(v, t, axis=0), axis=1))
-    return out
+    """(n, 2): the squared angular speed of the upper and fore directions (unit vectors (n, 3) at
+    times t (n,) s, about evenly spaced), (rad/s)^2, smoothed over SMOOTH_S."""
+    sq = np.column_stack([np.sum(np.gradient(v, t, axis=0) ** 2, axis=1) for v in (upper, fore)])
+    return smooth(sq, 1.0 / np.median(np.diff(t)))
 
 
 def marker_signals(shoulder, elbow, wrist, rate_hz, max_gap_s) -> np.ndarray:
@@ -130,19 +141,13 @@ def find_offset(t: np.ndarray, pose_sig: np.ndarray, take_sig: np.ndarray, rate_
     if not np.isfinite(coarse).any():
         raise DataError("time sync: the take does not overlap the pose rows within "
                         f"+-{search_s:g} s of --vicon-start {start_s:g} s")
-    best = grid[np.nanargmax(coarse)]
-    a, b = max(best - COARSE_S, -search_s), min(best + COARSE_S, search_s)
-    g = (np.sqrt(5) - 1) / 2
-    c, d = b - g * (b - a), a + g * (b - a)
-    rc, rd = r_at(c), r_at(d)
-    while b - a > TOL_S:
-        if np.nan_to_num(rc, nan=-2) > np.nan_to_num(rd, nan=-2):
-            b, d, rd = d, c, rc
-            c = b - g * (b - a)
-            rc = r_at(c)
-        else:
-            a, c, rc = c, d, rd
-            d = a + g * (b - a)
-            rd = r_at(d)
-    offset = (a + b) / 2
+    offset = grid[np.nanargmax(coarse)]
+    for _ in range(2):   # a parabola through r near the peak (r is rough on the scale of the rows)
+        fine = offset + np.arange(-FINE_HALF_S, FINE_HALF_S + FINE_STEP_S / 2, FINE_STEP_S)
+        fine = fine[np.abs(fine) <= search_s]
+        r = np.array([r_at(o) for o in fine])
+        ok = np.isfinite(r)
+        c2, c1, _ = np.polyfit(fine[ok] - offset, r[ok], 2) if ok.sum() >= 3 else (0.0, 0.0, 0.0)
+        vertex = -c1 / (2 * c2) if c2 < 0 else np.inf
+        offset = offset + vertex if abs(vertex) <= FINE_HALF_S else fine[ok][np.argmax(r[ok])]
     return Sync(float(offset), float(r_at(offset)), int(len(t)))
