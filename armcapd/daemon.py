@@ -16,6 +16,7 @@ import signal
 import time
 
 import numpy as np
+import zmq
 
 from armcapd import flags as F
 from armcapd.drivers.base import EndOfStream
@@ -32,6 +33,7 @@ SATURATED = F.ACC_LOW_SAT | F.ACC_HIGH_SAT | F.GYRO_LOW_SAT | F.GYRO_HIGH_SAT
 STATUS_S = 1.0      # status period, s
 LOG_S = 10.0        # a status log line this often, s
 RECV_TIMEOUT_S = 0.05
+CLOSE_LINGER_MS = 1000   # at the end, the last poses still queued get this long to go out
 
 
 class Daemon:
@@ -53,6 +55,7 @@ class Daemon:
         self._load_calibration = load_calibration
         self._recorder_factory = recorder_factory
         stream = config.section("stream")
+        self._own_context = context is None
         self.recorder = None
         self.record_path = None
         self.pub = Publisher(stream["pub"], stream["hwm"], context=context)
@@ -259,7 +262,9 @@ class Daemon:
                 self._record_stop()
         finally:
             self.ctl.close()
-            self.pub.close()
+            self.pub.close(CLOSE_LINGER_MS)
+            if self._own_context:
+                zmq.Context.instance().term()    # waits (up to the linger) for queued messages
             self.driver.close()
             self.notifier.close()
             log.info("stopped after %d samples", self.driver.stats.samples)

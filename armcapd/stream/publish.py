@@ -86,7 +86,8 @@ class Publisher:
             elif ev == zmq.EVENT_DISCONNECTED:
                 self.subscribers = max(0, self.subscribers - 1)
 
-    def close(self):
+    def close(self, linger_ms: int = 0):
+        """Close; messages still queued are sent for up to ``linger_ms`` (while the context lives)."""
         self.sock.disable_monitor()
         self._monitor.close(linger=0)
-        self.sock.close(linger=0)
+        self.sock.close(linger=linger_ms)
