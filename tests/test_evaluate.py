@@ -384,3 +384,17 @@ def test_simulate_writes_a_lab_take_of_its_truth(tmp_path):
                  "-c", str(tmp_path / "s" / "config.toml"), "-o", str(tmp_path / "ev")]) == 0
     m = json.loads((tmp_path / "ev" / "metrics.json").read_text())
     assert abs(m["yaw_deg"] - info["yaw_deg"]) < 0.05 and abs(m["offset_s"] - info["offset_s"]) < 0.5e-3
+
+
+def test_c3d_without_ezc3d_says_what_to_install(tmp_path):
+    """A Python where ezc3d cannot be imported (None in sys.modules makes the import fail)."""
+    code = ("import sys; sys.modules['ezc3d'] = None\n"
+            "from armcapd.cli import main\n"
+            f"sys.exit(main(['evaluate', {str(tmp_path / 'p.csv')!r}, '--vicon', {str(tmp_path / 't.c3d')!r},"
+            f" '-o', {str(tmp_path / 'o')!r}]))\n")
+    t, truth = arm(T=2.0)
+    write_pose(tmp_path / "p.csv", t, truth)
+    (tmp_path / "t.c3d").write_bytes(b"")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert r.returncode == 2 and "ezc3d" in r.stderr and "armcapd[c3d]" in r.stderr
+    assert "Traceback" not in r.stderr
