@@ -178,7 +178,7 @@ class FramedDriver(Driver):
                 return
         try:
             self._connect()
-        except (DriverError, OSError) as e:
+        except (DriverError, OSError, ValueError) as e:
             self._backoff = min(2 * self._backoff, self.opt["backoff_max_s"])
             self._retry_at = time.monotonic() + self._backoff
             self.stats.extra["last_error"] = str(e)

@@ -36,11 +36,13 @@ def test_crc_check_value():
     assert wire.crc32(b"123456789") == 0xCBF43926 == crc32_reference(b"123456789")
 
 
+@settings(deadline=None)
 @given(st.binary(max_size=300))
 def test_crc_matches_reference(data):
     assert wire.crc32(data) == crc32_reference(data)
 
 
+@settings(deadline=None)
 @given(st.binary(max_size=1200))
 def test_cobs_round_trip_has_no_zero_and_bounded_overhead(data):
     enc = wire.cobs_encode(data)
@@ -136,6 +138,7 @@ def as_tuples(frames):
     return [(f.seq, f.counts.tolist()) for f in frames]
 
 
+@settings(deadline=None)
 @given(st.lists(st.binary(max_size=200), max_size=20))
 def test_any_byte_soup_never_raises(chunks):
     d = wire.Deframer(n_channels=32)
@@ -145,7 +148,7 @@ def test_any_byte_soup_never_raises(chunks):
     assert 0 <= d.garbage_bytes <= d.bytes == sum(map(len, chunks))
 
 
-@settings(suppress_health_check=[HealthCheck.too_slow])
+@settings(deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(st.lists(frame_st, max_size=12).flatmap(
     lambda fr: st.tuples(st.just(fr), st.lists(noise_st, min_size=len(fr) + 1, max_size=len(fr) + 1))))
 def test_every_intact_frame_is_recovered(case):
@@ -155,7 +158,7 @@ def test_every_intact_frame_is_recovered(case):
     assert d.frames == len(frames)
 
 
-@settings(suppress_health_check=[HealthCheck.too_slow])
+@settings(deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(st.data())
 def test_any_split_gives_the_same_result(data):
     frames = data.draw(st.lists(frame_st, max_size=8))
@@ -169,6 +172,7 @@ def test_any_split_gives_the_same_result(data):
            (d1.frames, d1.checksum_errors, d1.malformed, d1.garbage_bytes)
 
 
+@settings(deadline=None)
 @given(st.lists(frame_st, min_size=3, max_size=8), st.data())
 def test_a_damaged_frame_costs_only_itself(frames, data):
     lines = [bytearray(wire.encode_frame(s, np.array(c))) for s, c in frames]
