@@ -14,9 +14,9 @@ sensor at the tare. Sensor 0 is the upper arm, 1 the forearm.
 Orientation: per step, the body rates are interpolated by the quadratic through the last three
 samples (the line through the last two right after a start), and the step's rotation vector is its
 Magnus expansion to second order, ``theta = int w + 1/2 int alpha x w`` (alpha the running
-integral of w), applied with the exact exponential map; the frames are re-orthonormalised every ORTHO_EVERY
-samples (the rounding of a product of rotations drifts by ~1e-16 per step). A gap of k-1
-missing samples (``dseq = k``) is one step of k sample periods on the same interpolation.
+integral of w), applied with the exact exponential map; the frames are re-orthonormalised
+every ORTHO_EVERY samples (a product of rotations drifts by ~1e-16 per step in rounding). A gap
+of k-1 missing samples (``dseq = k``) is one step of k sample periods on the same interpolation.
 
 Position: the upper-arm sensor's specific force rotated into the world plus ``(0, 0, -g)``,
 integrated twice by the trapezoid rule. The velocity is held at zero in a still once it has

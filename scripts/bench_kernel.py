@@ -1,0 +1,216 @@
+"""Estimator kernel throughput, per-call overhead and readiness, against baselines in the same run.
+
+Data: the simulator's ``paper`` session (tare, protocol, throws; 1000 Hz) tiled to ``--seconds``,
+its exact rates and specific forces in SI. Measured, best of ``--repeat``:
+
+- the kernel (``kernels.integrate``) over the whole array, a pose row (orientation, tare, stills,
+  re-tares, position, shoulder/elbow/wrist) written per sample; rows/s and samples/s per sensor
+  (each row is one sample of each of the two sensors);
+- ``Fusion.convert`` + the kernel together on the session's raw counts (the live path);
+- the per-call cost of 1- and 10-sample blocks through ``Estimator.update`` (the daemon's call);
+- a plain numpy per-sample loop doing the same orientation and position update (baseline);
+- vqf's ``VQF.updateBatch`` (the full 6D filter, C++) and imufusion's ``Ahrs`` (C, one Python
+  call per sample), one sensor per call, on the same data, where installed;
+- a fresh process with a warm numba cache: ``python -c "from armcapd.estimate import kernels;
+  kernels.warm()"``, wall time.
+
+Run: ``.venv/bin/python scripts/bench_kernel.py [--seconds S] [--repeat R]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+from armcapd.estimate import kernels as K
+from armcapd.estimate.calibration import Calibration
+from armcapd.estimate.estimator import Estimator
+from armcapd.estimate.pose import WIDTH
+from armcapd.sim import synthesize
+
+
+def best_of(fn, repeat):
+    best = math.inf
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def numpy_loop(t, gyro, acc, E0):
+    """Baseline: the per-sample update in plain numpy (first-order exponential map of the current
+    rate per sensor, re-orthonormalised; the upper-arm sensor's position by the trapezoid rule)."""
+    E = [E0.copy(), E0.copy()]
+    v = np.zeros(3)
+    p = np.zeros(3)
+    a_prev = np.zeros(3)
+    g = np.array([0.0, 0.0, K.G])
+    out = np.empty((len(t), WIDTH))
+    I3 = np.eye(3)
+    for k in range(1, len(t)):
+        h = t[k] - t[k - 1]
+        for s in range(2):
+            r = gyro[k, s] * h
+            th = np.linalg.norm(r)
+            Kx = np.array([[0, -r[2], r[1]], [r[2], 0, -r[0]], [-r[1], r[0], 0]])
+            R = I3 + (np.sin(th) / th) * Kx + ((1 - np.cos(th)) / th ** 2) * (Kx @ Kx) if th > 0 else I3
+            M = E[s] @ R
+            E[s] = 1.5 * M - 0.5 * M @ M.T @ M
+        a = E[0] @ acc[k, 0] - g
+        v_new = v + 0.5 * h * (a_prev + a)
+        p = p + 0.5 * h * (v + v_new)
+        v, a_prev = v_new, a
+        out[k, :3] = p
+        out[k, 3:12] = E[0].ravel()
+        out[k, 12:21] = E[1].ravel()
+    return out
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=300.0, help="data length, s (default 300)")
+    ap.add_argument("--repeat", type=int, default=5)
+    args = ap.parse_args(argv)
+
+    s = synthesize("paper", 0)
+    c = s.info["calibration"]
+    cal = Calibration(c["E12"], c["e1"], c["e2"], c["L1"], c["L2"])
+    reps = max(1, int(math.ceil(args.seconds / s.duration)))
+    gyro = np.ascontiguousarray(np.tile(s.truth["gyro"], (reps, 1, 1)))
+    acc = np.ascontiguousarray(np.tile(s.truth["acc"], (reps, 1, 1)))
+    counts = np.ascontiguousarray(np.tile(s.counts, (reps, 1)))
+    n = len(gyro)
+    t = np.arange(n) / s.rate_hz
+    dseq = np.ones(n, np.int64)
+    pf = np.zeros((n, 2), np.uint16)
+    print(f"data: the 'paper' session tiled to {n} samples ({n / s.rate_hz:.0f} s at "
+          f"{s.rate_hz:g} Hz), 2 sensors")
+
+    est = Estimator(s.config, cal)
+    K.warm()
+    out = np.empty((n, WIDTH))
+
+    def kernel():
+        K.integrate(t, dseq, gyro, acc, pf, est.params, K.new_state(est.params), out)
+
+    rows = []
+    dt = best_of(kernel, args.repeat)
+    k_rate = n / dt
+    rows.append(("armcapd kernel, whole array (pose per sample)", n / dt, 2 * n / dt))
+
+    fusion = None
+    try:
+        from armcapd.fusion import Fusion
+        fusion = Fusion(s.config)
+    except ImportError as e:  # pragma: no cover - fusion is part of the package
+        print(f"fusion not available: {e}")
+    if fusion is not None:
+        fusion.convert(counts[:10])
+
+        def fused():
+            f = fusion.convert(counts)
+            K.integrate(t, dseq, f.gyro, f.acc, f.flags, est.params, K.new_state(est.params), out)
+
+        dt = best_of(lambda: fusion.convert(counts), args.repeat)
+        rows.append(("Fusion.convert alone, whole array", n / dt, 2 * n / dt))
+        dt = best_of(fused, args.repeat)
+        fu_rate = n / dt
+        rows.append(("Fusion.convert + kernel, whole array", n / dt, 2 * n / dt))
+
+    m = 5000
+    E0 = np.eye(3)
+    dt = best_of(lambda: numpy_loop(t[:m], gyro[:m], acc[:m], E0), 1)
+    np_rate = m / dt
+    rows.append(("plain numpy per-sample loop (same update)", np_rate, 2 * np_rate))
+
+    vqf_rate = None
+    try:
+        from vqf import VQF
+        g0 = [np.ascontiguousarray(gyro[:, i]) for i in range(2)]
+        a0 = [np.ascontiguousarray(acc[:, i]) for i in range(2)]
+
+        def vqf_run():
+            for i in range(2):
+                VQF(1.0 / s.rate_hz).updateBatch(g0[i], a0[i])
+
+        dt = best_of(vqf_run, args.repeat)
+        vqf_rate = n / dt
+        rows.append(("vqf VQF.updateBatch (full 6D filter, C++), both sensors", n / dt, 2 * n / dt))
+    except ImportError:
+        print("vqf not installed: skipped")
+    try:
+        import imufusion
+        mi = 20000
+        gd = np.degrees(gyro[:mi])
+        ag = acc[:mi] / K.G
+
+        def imu_run():
+            for i in range(2):
+                ahrs = imufusion.Ahrs()
+                ahrs.set_sample_period(1.0 / s.rate_hz)
+                for k in range(mi):
+                    ahrs.update_no_magnetometer(gd[k, i], ag[k, i])
+
+        dt = best_of(imu_run, 1)
+        rows.append(("imufusion Ahrs (C, a Python call per sample), both sensors", mi / dt, 2 * mi / dt))
+    except ImportError:
+        print("imufusion not installed: skipped")
+
+    print()
+    print(f"{'':62s} {'rows/s':>12s} {'samples/s per sensor':>22s}")
+    for name, r, ps in rows:
+        print(f"{name:62s} {r:12.3e} {ps:22.3e}")
+
+    # per-call overhead, the daemon's way (Estimator.update on fresh small blocks)
+    print()
+    for b in (1, 10):
+        e = Estimator(s.config, cal)
+        calls = 20000 // b
+        ts, ds_, gs, as_, ps_ = t[:b], dseq[:b], gyro[:b], acc[:b], pf[:b]
+        e.update(ts, ds_, gs, as_, ps_)
+        t0 = time.perf_counter()
+        for _ in range(calls):
+            e.update(ts, ds_, gs, as_, ps_)
+        per = (time.perf_counter() - t0) / calls
+        st = K.new_state(e.params)
+        o = np.empty((b, WIDTH))
+        t0 = time.perf_counter()
+        for _ in range(calls):
+            K.integrate(ts, ds_, gs, as_, ps_, e.params, st, o)
+        raw = (time.perf_counter() - t0) / calls
+        print(f"{b:2d}-sample blocks: Estimator.update {per * 1e6:7.2f} us/call, kernels.integrate "
+              f"alone {raw * 1e6:7.2f} us/call ({b * 1e3 / s.rate_hz:g} ms of data per call)")
+
+    # a fresh process with the on-disk cache warm
+    cmd = [sys.executable, "-c", "from armcapd.estimate import kernels; kernels.warm()"]
+    subprocess.run(cmd, check=True)
+    walls = []
+    for _ in range(3):
+        t0 = time.perf_counter()
+        subprocess.run(cmd, check=True)
+        walls.append(time.perf_counter() - t0)
+    print(f"\nfresh process, warm cache, import + warm(): {min(walls):.3f} s best, "
+          f"{max(walls):.3f} s worst of 3 (python start and numpy/numba imports included)")
+
+    print("\nratios (samples/s per sensor):")
+    print(f"  kernel / numpy loop: {k_rate / np_rate:8.1f}x")
+    if vqf_rate:
+        print(f"  kernel / vqf updateBatch: {k_rate / vqf_rate:8.1f}x")
+        if fusion is not None:
+            print(f"  fusion + kernel / vqf updateBatch: {fu_rate / vqf_rate:8.1f}x")
+    need = 5e6
+    print(f"  kernel {2 * k_rate / 1e6:.2f} M samples/s per sensor "
+          f"({k_rate / 1e6:.2f} M rows/s); required >= {need / 1e6:g} M")
+    if fusion is not None:
+        print(f"  fusion + kernel {2 * fu_rate / 1e6:.2f} M samples/s per sensor "
+              f"({fu_rate / 1e6:.2f} M rows/s)")
+
+
+if __name__ == "__main__":
+    main()
