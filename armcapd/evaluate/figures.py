@@ -100,7 +100,7 @@ def angles(ev: Evaluation, path) -> None:
     top.set_ylabel("angle between vectors (deg)")
     top.set_title("Estimated vs measured segment directions", loc="left", fontsize=10)
     top.set_ylim(bottom=0)
-    top.legend(loc="upper right", fontsize=9)
+    top.legend(loc="best", fontsize=9)
     top.grid(alpha=0.3)
     bottom.plot(t, np.where(rows, ev.est["elbow_deg"], np.nan), color=EST, lw=1.2, label="3D sensors")
     bottom.plot(t, np.where(rows, ev.ref["elbow_deg"], np.nan), color=REF, lw=1.2, ls="--", label="Vicon")
