@@ -224,3 +224,19 @@ def test_calibration_file_errors(tmp_path):
     with pytest.raises(CalibrationError, match="top level"):
         load(p)
     assert issubclass(CalibrationError, ArmcapError)
+
+
+def test_heading_fallback_is_reported_and_warned(caplog):
+    """The elbow axis vertical at the tare (arm held out horizontally): summary and a warning."""
+    rng = np.random.default_rng(12)
+    axis = A.rot([1, 0, 0], np.radians(4)) @ np.array([0.0, 1, 0])
+    arm = A.Arm(lambda t: (np.tile([np.pi / 2, 0, 0], (len(t), 1)), np.zeros((len(t), 3))),
+                A.still_elbow, A.random_rotation(rng), A.random_rotation(rng), axis)
+    cal = Calibration(arm.M1.T @ arm.M2, arm.e1, arm.e2, arm.L1, arm.L2)
+    est = Estimator(C.load_default(), cal)
+    t = np.arange(800) / 1000.0
+    with caplog.at_level("WARNING", logger="armcapd.estimate"):
+        rows = feed(est, t, *arm.signals(t))
+    assert est.summary()["heading_fallback"] and est.summary()["tare"] == "tared"
+    assert (rows[-1, P.FLAGS].astype(int) & F.HEADING_FALLBACK)
+    assert any("within 10 deg of vertical" in r.getMessage() for r in caplog.records)
