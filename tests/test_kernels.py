@@ -347,10 +347,13 @@ def test_output_does_not_depend_on_how_the_stream_is_cut():
     dseq = np.diff(np.concatenate([[-1], idx])).astype(np.int64)
     pf = np.zeros((len(idx), 2), np.uint16)
     pf[1700:1710, 1] = F.GYRO_LOW_SAT
-    args = (t[idx], gyro[idx], acc[idx])
+    g = gyro[idx]
+    g[2000, 0, 1] = np.nan                    # a skipped sample
+    args = (t[idx], g, acc[idx])
     params = params_for(arm, min_s=0.6)
     whole, sw = run(params, *args, dseq=dseq, pflags=pf)
     assert (fl(whole) & F.RETARE).any() and (fl(whole) & F.GAP).any()
+    assert fl(whole)[2000] & F.INVALID
     ones, s1 = run(params, *args, dseq=dseq, pflags=pf, blocks=list(range(len(idx) + 1)))
     cuts = np.unique(np.concatenate([[0, len(idx)], rng.integers(0, len(idx), 60)]))
     rand, sr = run(params, *args, dseq=dseq, pflags=pf, blocks=list(cuts))

@@ -36,6 +36,11 @@ rows up to its last sample are nan. A still that reaches ``n_min`` samples after
 each sensor's tilt (heading kept) from its mean specific force over the still's last ``n_tare``
 samples (the whole still when it is shorter than ``n_tare + window``), flag RETARE.
 
+Flags (armcapd.flags), per row: both sensors' part bits ORed; INVALID where a high-range part
+saturated or a value was not finite; GAP after missing samples; STILL; RETARE; NO_TARE before a
+tare is under way, IN_TARE during it (both with nan values); HEADING_FALLBACK on every row of a
+tare that used the paper's heading rule; RECONNECTED (set by the estimator) until the next tare.
+
 Layouts: ``params`` (float64, :func:`make_params`) and ``state`` (float64, :func:`new_state`) are
 indexed by the ``P_*`` and ``S_*`` offsets below; frame matrices are stored row-major.
 """
