@@ -17,7 +17,7 @@ from matplotlib.image import imread
 from armcapd import flags as F
 from armcapd.errors import DataError
 from armcapd.estimate import pose as P
-from armcapd.evaluate import metrics, posefile, resample, run, vicon
+from armcapd.evaluate import metrics, posefile, report, resample, run, vicon
 
 RATE = 1000.0
 VICON_RATE = 120.0
@@ -398,3 +398,20 @@ def test_c3d_without_ezc3d_says_what_to_install(tmp_path):
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert r.returncode == 2 and "ezc3d" in r.stderr and "armcapd[c3d]" in r.stderr
     assert "Traceback" not in r.stderr
+
+
+def test_a_pose_without_positions_still_gets_its_angles(tmp_path):
+    t, truth = arm(T=5.0)
+    est = turned(truth, 10.0)
+    for k in run.KEYS:
+        est[k] = np.full_like(est[k], np.nan)
+    take, _ = vicon.synthesize(truth, RATE, yaw_deg=-5.0, offset_s=0.031, noise_m=1e-4, occlusions=0)
+    ev = evaluate_files(tmp_path, t, est, take)
+    m = ev.metrics
+    assert abs(m["yaw_deg"] - (-15.0)) < 0.05 and abs(m["offset_s"] - 0.031) < 0.5e-3
+    assert m["upper_rms_deg"] < 0.05 and m["fore_rms_deg"] < 0.05 and m["elbow_rms_deg"] < 0.05
+    assert m["n_pos"] == 0 and np.isnan(m["pos_rms_m"]) and all(np.isnan(m["pos_r"]))
+    paths = report.write(ev, tmp_path / "out")
+    j = json.loads(paths["metrics"].read_text())
+    assert j["pos_rms_m"] is None and j["pos_r"] == [None, None, None]
+    assert "n/a" in paths["report"].read_text() and imread(paths["sensor"]).shape[0] >= 500

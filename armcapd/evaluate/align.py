@@ -19,7 +19,8 @@ from .vicon import rot_z
 @dataclass(frozen=True)
 class Alignment:
     """yaw_deg: the lab frame's heading from the world's (deg); shift_m (3,) m; rms_m: the RMS
-    distance of the fitted positions to the markers (m)."""
+    distance of the fitted positions to the markers (m; nan, and shift_m zero, when the estimate
+    has no positions)."""
 
     yaw_deg: float
     shift_m: np.ndarray
@@ -52,8 +53,8 @@ def fit(dirs_world, dirs_lab, pts_world, pts_lab) -> Alignment:
         raise DataError("frame alignment: the segments stay vertical, their heading cannot be matched")
     yaw = float(np.degrees(np.arctan2(cross, dot)))
     p, q = _pairs(pts_world, pts_lab)
-    if len(p) < 1:
-        raise DataError("frame alignment: no position seen by both sides")
+    if len(p) < 1:   # no estimated positions: directions only, the shift unknown
+        return Alignment(yaw, np.zeros(3), float("nan"))
     turned = p @ rot_z(yaw).T
     shift = np.mean(q - turned, axis=0)
     rms = float(np.sqrt(np.mean(np.sum((turned + shift - q) ** 2, axis=1))))

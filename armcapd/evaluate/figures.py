@@ -32,10 +32,11 @@ def write_all(ev: Evaluation, outdir) -> dict[str, str]:
 
 def _equal_3d(ax, pts):
     pts = pts[np.isfinite(pts).all(axis=1)]
-    lo, hi = pts.min(axis=0), pts.max(axis=0)
-    mid, half = (lo + hi) / 2, max((hi - lo).max() / 2, 0.05)
-    for set_lim, c in zip((ax.set_xlim, ax.set_ylim, ax.set_zlim), mid):
-        set_lim(c - half, c + half)
+    if len(pts):
+        lo, hi = pts.min(axis=0), pts.max(axis=0)
+        mid, half = (lo + hi) / 2, max((hi - lo).max() / 2, 0.05)
+        for set_lim, c in zip((ax.set_xlim, ax.set_ylim, ax.set_zlim), mid):
+            set_lim(c - half, c + half)
     ax.set_box_aspect((1, 1, 1))
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")

@@ -18,6 +18,9 @@ def unit(v: np.ndarray) -> np.ndarray:
 
 
 def pearson(x: np.ndarray, y: np.ndarray) -> float:
+    """Pearson's r of two series (nan when empty or constant)."""
+    if len(x) < 2:
+        return float("nan")
     x, y = x - x.mean(), y - y.mean()
     den = np.sqrt(np.sum(x * x) * np.sum(y * y))
     return float(np.sum(x * y) / den) if den > 0 else float("nan")
