@@ -14,7 +14,10 @@ Nothing here knows of the arm. Sensor index 0 is the upper arm, 1 the forearm.
 
 from __future__ import annotations
 
+import functools
 import logging
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -325,6 +328,16 @@ class Corrections:
 
 # --- fusion ------------------------------------------------------------------------------
 
+#: Fusion.convert splits a block of at least this many samples over WORKERS threads.
+PARALLEL_MIN = 100_000
+WORKERS = max(1, min(4, os.cpu_count() or 1))
+
+
+@functools.cache
+def _pool():
+    return ThreadPoolExecutor(WORKERS, thread_name_prefix="fusion")
+
+
 class Fusion:
     """Converts counts (n, ch) into fused SI samples per the config's channel map.
 
@@ -394,12 +407,19 @@ class Fusion:
         return counts
 
     def convert(self, counts) -> Fused:
-        """Fuse counts (n, ch) into a :class:`Fused` (new arrays)."""
+        """Fuse counts (n, ch) into a :class:`Fused` (new arrays); a long recording is split
+        over a few threads (the kernel releases the GIL)."""
         counts = self._check(counts)
         n = len(counts)
         out = Fused(np.empty((n, 2, 3)), np.empty((n, 2, 3)), np.empty((n, 2), dtype=np.uint16))
-        fuse(counts, self.ints, self.par, self.lo_frac, self.hi_frac, self.sat_frac, self.cmax,
-             out.acc, out.gyro, out.flags)
+        if n < PARALLEL_MIN:
+            self.convert_into(counts, out.acc, out.gyro, out.flags)
+            return out
+        edges = np.linspace(0, n, WORKERS + 1).astype(np.int64)
+        jobs = [_pool().submit(self.convert_into, counts[a:b], out.acc[a:b], out.gyro[a:b],
+                               out.flags[a:b]) for a, b in zip(edges[:-1], edges[1:])]
+        for j in jobs:
+            j.result()
         return out
 
     def convert_into(self, counts, acc, gyro, flags):

@@ -1,7 +1,8 @@
 """Fusion throughput and per-call overhead.
 
 One hour of 24-channel counts at 1000 Hz (slow motion with excursions past the low ranges)
-through ``Fusion.convert`` (the numba kernel), against a plain numpy implementation of the same
+through ``Fusion.convert`` (the numba kernel, split over a few threads) and through the kernel
+alone on one thread, against a plain numpy implementation of the same
 arithmetic measured in the same run; then the per-call cost of 1- and 10-sample blocks, the
 live daemon's case, and how soon a fresh process (warm numba cache) has converted its first
 block. Run: ``.venv/bin/python scripts/bench_fusion.py [--hours H]``.
@@ -16,7 +17,7 @@ import timeit
 import numpy as np
 
 from armcapd import config as C
-from armcapd.fusion import Corrections, Fusion, Matching
+from armcapd.fusion import WORKERS, Corrections, Fusion, Matching
 from armcapd.fusion_kernels import BIT_HI, BIT_LO, RNG_HI, RNG_LO
 
 PARTS = ("acc_low", "acc_high", "gyro_low", "gyro_high")
@@ -107,9 +108,9 @@ def main():
     print(f"fusion of {n:,} samples x 24 channels ({args.hours:g} h at {cfg.rate_hz:g} Hz; "
           f"some high part in use in {share:.0%} of them)")
     print(f"  numba  Fusion.convert : {t_nb:8.3f} s  {n / t_nb / 1e6:8.2f} M samples/s"
-          f"  ({'under' if t_nb < args.hours else 'OVER'} 1 s per hour)")
+          f"  ({'under' if t_nb < args.hours else 'OVER'} 1 s per hour; {WORKERS} threads, new arrays)")
     print(f"  numba  convert_into   : {t_into:8.3f} s  {n / t_into / 1e6:8.2f} M samples/s"
-          "  (into arrays already in memory: the kernel alone)")
+          "  (one thread, into arrays already in memory: the kernel alone)")
     print(f"  plain numpy           : {t_np:8.3f} s  {n / t_np / 1e6:8.2f} M samples/s")
     print(f"  speed-up {t_np / t_nb:.1f}x; results agree: {agree}")
 
