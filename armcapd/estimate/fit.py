@@ -31,6 +31,8 @@ MIN_EXCITATION_DPS = 5.0
 MIN_EXCITATION_RATIO = 0.1
 #: samples slower than this (deg/s) are left out of the E12 and elbow-axis fits.
 MIN_RATE_DPS = 5.0
+#: left out at both ends of every still (s): the still test lags a motion's slow start and end.
+STILL_EDGE_S = 0.25
 
 
 class CalibrationError(ArmcapError):
@@ -367,7 +369,10 @@ def calibrate(config, counts, given=None, t0=0.0) -> Result:
                                        f"the data (found: {describe(found, rate, t0) or 'nothing'}); "
                                        f"give it as --{kind.replace('_', '-')} A:B")
             use[kind] = (w.start, w.stop)
-    still_runs = [(w.start, w.stop) for w in found if w.kind in ("still", "static_hanging")]
+    # the still test lags a motion's slow start and end: the stills' edges are left out
+    edge = int(STILL_EDGE_S * rate)
+    still_runs = [(w.start + edge, w.stop - edge) for w in found
+                  if w.kind in ("still", "static_hanging") and len(w) > 4 * edge]
     if not still_runs:
         raise CalibrationError("no still of at least "
                                f"{st['min_s']:g} s in the data: the gyro biases need one")
@@ -379,6 +384,9 @@ def calibrate(config, counts, given=None, t0=0.0) -> Result:
 
     # each sensor's gains and biases: both turn about the shoulder in the locked-elbow motion,
     # the forearm about the elbow in the flexion
+    if not (given and given.get("static_hanging") is not None):
+        a, b = use["static_hanging"]
+        use["static_hanging"] = (a + edge, b - edge) if b - a > 4 * edge else (a, b)
     hang, lock, flex = (slice(*use[k]) for k in WINDOW_KINDS)
     stills = [slice(a, b) for a, b in still_runs]
     gain, bias, qs = np.tile(np.eye(3), (2, 2, 1, 1)), np.zeros((2, 2, 3)), {}
