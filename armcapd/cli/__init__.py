@@ -32,7 +32,8 @@ COMMANDS = [
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="armcapd", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(
+        prog="armcapd", description="Real-time 3D arm motion from two body-mounted inertial sensors.")
     parser.add_argument("--version", action="version", version=f"armcapd {__version__}")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug log lines")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
