@@ -326,7 +326,8 @@ def open_daemon(config_path=None, calibration_path=None, replay=None, speed=None
         else:
             source = str(calibration_path)
         fusion = make_fusion(cfg, cal)
-        fusion.convert(np.zeros((1, cfg.n_channels), np.uint16))   # compile or load the kernel now
+        fusion.convert(np.zeros((1, cfg.n_channels), np.uint16))   # compile or load the kernels now
+        messages.pack_poses(0, np.zeros(1), 0, np.zeros((1, pose.WIDTH)))
         est = Estimator(cfg, cal)
         log.info("driver %s open, kernels warm in %.1f s; calibration: %s",
                  driver.name, time.monotonic() - t0, source)

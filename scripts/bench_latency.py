@@ -115,6 +115,36 @@ def baseline(ctx, seconds):
     return figures(lat[200:])   # the first 0.2 s: connection set-up
 
 
+def start_daemon(ctx, tmp: Path, env: dict):
+    """``armcapd run`` on the synthetic rig on free loopback ports: (process, SUB socket, seconds
+    from the spawn to the first pose)."""
+    raw = C.load_default().raw
+    pub_ep, ctl_ep = f"tcp://127.0.0.1:{free_port()}", f"tcp://127.0.0.1:{free_port()}"
+    raw = {**raw, "stream": {**raw["stream"], "pub": pub_ep, "ctl": ctl_ep}}
+    cfg = tmp / "bench.toml"
+    cfg.write_text(C.dumps(raw))
+    sub = subscriber(ctx, pub_ep)
+    t_spawn = time.monotonic()
+    log = tmp / "daemon.log"
+    daemon = subprocess.Popen([sys.executable, "-m", "armcapd", "run", "-c", str(cfg)],
+                              stderr=open(log, "a"), env={**os.environ, **env})
+    while time.monotonic() - t_spawn < 120:
+        if sub.poll(100) and sub.recv_multipart()[0] == b"pose":
+            return daemon, sub, time.monotonic() - t_spawn
+        if daemon.poll() is not None:
+            break
+    stop_daemon(daemon, sub)
+    raise SystemExit(f"no pose from the daemon; see {log}")
+
+
+def stop_daemon(daemon, sub) -> int:
+    if daemon.poll() is None:
+        daemon.send_signal(signal.SIGINT)
+    rc = daemon.wait(timeout=30)
+    sub.close()
+    return rc
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--minutes", type=float, default=10.0, help="whole run, for the loss count")
@@ -133,27 +163,19 @@ def main():
     base = baseline(ctx, args.baseline)
     show("zmq alone", base)
 
-    raw = C.load_default().raw
-    pub_ep, ctl_ep = f"tcp://127.0.0.1:{free_port()}", f"tcp://127.0.0.1:{free_port()}"
-    raw = {**raw, "stream": {**raw["stream"], "pub": pub_ep, "ctl": ctl_ep}}
     tmp = Path(tempfile.mkdtemp(prefix="bench_latency_"))
-    cfg = tmp / "bench.toml"
-    cfg.write_text(C.dumps(raw))
-    sub = subscriber(ctx, pub_ep)
-    t_spawn = time.monotonic()
-    daemon = subprocess.Popen([sys.executable, "-m", "armcapd", "run", "-c", str(cfg)],
-                              stderr=open(tmp / "daemon.log", "w"))
+    cold = tmp / "numba-cache"
+    cold.mkdir()
+    daemon, sub, cold_first = start_daemon(ctx, tmp, {"NUMBA_CACHE_DIR": str(cold)})
+    stop_daemon(daemon, sub)
+    print(f"cold start: first pose {cold_first:.2f} s after `armcapd run` started, with an empty "
+          f"NUMBA_CACHE_DIR (required <= 10 s)", flush=True)
+    daemon, sub, first = start_daemon(ctx, tmp, {})
+    print(f"daemon: `armcapd run` (synthetic rig, 1000 Hz, blocks of 10), first pose "
+          f"{first:.2f} s after start (warm cache)", flush=True)
     proc = psutil.Process(daemon.pid)
     total = args.minutes * 60.0
     try:
-        first = None
-        while first is None and time.monotonic() - t_spawn < 60:
-            if sub.poll(100) and sub.recv_multipart()[0] == b"pose":
-                first = time.monotonic() - t_spawn
-        if first is None:
-            raise SystemExit(f"no pose within 60 s; see {tmp / 'daemon.log'}")
-        print(f"daemon: `armcapd run` (synthetic rig, 1000 Hz, blocks of 10), first pose "
-              f"{first:.2f} s after start", flush=True)
         cpu0, wall0 = sum(proc.cpu_times()[:2]), time.monotonic()
         rows, all_seqs = [], []
         for w in range(args.windows):
@@ -174,9 +196,7 @@ def main():
         cpu_all = 100.0 * (sum(proc.cpu_times()[:2]) - cpu0) / (time.monotonic() - wall0)
         wall = time.monotonic() - wall0
     finally:
-        daemon.send_signal(signal.SIGINT)
-        rc = daemon.wait(timeout=30)
-        sub.close()
+        rc = stop_daemon(daemon, sub)
         ctx.term()
     seqs = np.concatenate(all_seqs)
     d = np.diff(seqs)
@@ -194,8 +214,9 @@ def main():
     print(f"  daemon CPU   {cpu_all:.1f} % of one core (required <= {REQ_CPU} %)")
     print(f"  lost         {lost} samples, seq going back {back} times (required: 0)")
     print(f"  daemon exit  {rc} (SIGINT)")
+    print(f"  cold start   {cold_first:.2f} s to the first pose (required <= 10 s)")
     ok = med_p99 <= REQ_P99_MS and med_p999 <= REQ_P999_MS and cpu_all <= REQ_CPU and lost == 0 \
-        and back == 0 and rc == 0
+        and back == 0 and rc == 0 and cold_first <= 10.0
     print("PASS" if ok else "FAIL")
     return 0 if ok else 1
 
