@@ -381,3 +381,39 @@ def test_seq_never_resets_when_a_device_restarts_its_count(tmp_path, rig):
     np.testing.assert_allclose(np.diff([m["t"] for m in poses]), 1 / RATE, rtol=1e-9)
     fl = np.array([m["flags"] for m in poses])
     assert not fl[999] & flags.NO_TARE and fl[1000] & (flags.NO_TARE | flags.RECONNECTED)
+
+
+def test_endpoint_in_use_is_a_clear_error(tmp_path, rig):
+    from armcapd.daemon import open_daemon
+    from armcapd.stream.publish import StreamError
+
+    raw, path, cal_path = rig
+    ctx = zmq.Context()
+    taken = ctx.socket(zmq.PUB)
+    taken.setsockopt(zmq.LINGER, 0)
+    port = taken.bind_to_random_port("tcp://127.0.0.1")
+    try:
+        for pub, ctl in ((f"tcp://127.0.0.1:{port}", "tcp://127.0.0.1:*"),
+                         ("tcp://127.0.0.1:*", f"tcp://127.0.0.1:{port}")):
+            cfg_path = config_file(tmp_path, raw, pub, ctl)
+            with pytest.raises(StreamError, match=f"127.0.0.1:{port}"):
+                open_daemon(config_path=cfg_path, calibration_path=cal_path, replay=path, context=ctx)
+        out = subprocess.run([PY, "-m", "armcapd", "run", "-c", str(cfg_path), "--calibration",
+                              str(cal_path), "--replay", str(path)], capture_output=True, text=True,
+                             timeout=60)
+        assert out.returncode == 2 and f"127.0.0.1:{port}" in out.stderr
+        assert "Traceback" not in out.stderr
+    finally:
+        taken.close()
+        ctx.destroy(linger=0)
+
+
+def test_replay_needs_a_calibration_and_a_readable_one(tmp_path, rig):
+    from armcapd.daemon import open_daemon
+    from armcapd.errors import ArmcapError
+
+    raw, path, _ = rig
+    with pytest.raises(ArmcapError, match="--calibration CAL.json"):
+        open_daemon(replay=path)
+    with pytest.raises(ArmcapError, match="nope.json: cannot read"):
+        open_daemon(replay=path, calibration_path=tmp_path / "nope.json")
