@@ -45,7 +45,7 @@ class Daemon:
     command uses; ``recorder_factory(path) -> Recorder``.
     """
 
-    def __init__(self, config, driver, fusion, estimator, calibration: dict | None, *,
+    def __init__(self, config, driver, fusion, estimator, calibration: dict, *,
                  load_calibration, recorder_factory, record: str | None = None, context=None):
         self.config = config
         self.driver = driver
@@ -172,8 +172,8 @@ class Daemon:
             "driver": self.driver.name, "driver_state": st.state,
             "saturations": self.saturations, "subscribers": self.pub.subscribers,
             "cpu_percent": self.cpu,
-            "calibration": {"loaded": self.calibration is not None,
-                            "source": (self.calibration or {}).get("source")},
+            "calibration": {"source": self.calibration["source"],
+                            "quality": self.calibration.get("quality", {})},
             "tare": est["tare"], "estimator": est, "flags": self.last_flags,
             "recording": self.record_path, "markers": self.markers,
         }

@@ -191,7 +191,7 @@ def test_sigint_stops_cleanly_with_recording_and_control(tmp_path, rig):
                 st = m
                 break
         assert st is not None, proc.stderr.read() if proc.poll() is not None else "no status"
-        assert st["recording"] == str(rec) and st["calibration"]["loaded"]
+        assert st["recording"] == str(rec) and st["calibration"]["source"] == str(cal_path)
         assert {"rate_hz", "samples", "gaps", "checksum_errors", "saturations", "subscribers",
                 "cpu_percent", "tare"} <= set(st)
         assert st["subscribers"] >= 1

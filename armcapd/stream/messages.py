@@ -173,7 +173,7 @@ def _channels() -> list[dict]:
     return ch
 
 
-def meta_map(config, calibration: dict | None, *, source_id: str, driver: str, extra=None) -> dict:
+def meta_map(config, calibration: dict, *, source_id: str, driver: str) -> dict:
     """The ``meta`` map: stream description (LSL/XDF style), channels, frames, config and
     calibration in force (``calibration`` as plain lists, with its ``source``)."""
     return {
@@ -195,5 +195,4 @@ def meta_map(config, calibration: dict | None, *, source_id: str, driver: str, e
         "acquisition": {"driver": driver, "rate_hz": config.rate_hz},
         "config": config.raw,
         "calibration": calibration,
-        **(extra or {}),
     }
