@@ -230,9 +230,11 @@ def test_sigint_stops_cleanly_with_recording_and_control(tmp_path, rig):
     assert d.seq[0] <= d.markers[0][0] <= d.seq[-1]
 
 
-def test_ctl_shutdown_and_errors(tmp_path, rig):
-    """``armcapd ctl shutdown`` stops the daemon (exit 0); a bad calibration path is a clear
-    error from ``ctl`` (exit 2); ``ctl`` without a daemon times out with a clear error."""
+def test_ctl_commands_shutdown_and_errors(tmp_path, rig):
+    """Control from other processes: load_calibration (a new meta reaches subscribers), tare
+    (the pose is re-tared: IN_TARE again), record_start/record_stop (a readable recording);
+    a bad calibration path is a clear error from ``ctl`` (exit 2); ``ctl shutdown`` stops the
+    daemon (exit 0); ``ctl`` without a daemon times out with a clear error."""
     raw, path, cal_path = rig
     pub, ctl = ipc(tmp_path, "pub"), ipc(tmp_path, "ctl")
     cfg_path = config_file(tmp_path, raw, pub, ctl)
@@ -241,7 +243,35 @@ def test_ctl_shutdown_and_errors(tmp_path, rig):
     proc = start(["run", "-c", str(cfg_path), "--calibration", str(cal_path), "--replay", str(path),
                   "--loop"], tmp_path)
     try:
-        assert sub.recv(timeout=15.0) is not None
+        assert sub.recv(timeout=15.0) is not None and sub.wait_meta(5.0) is not None
+        cal2 = tmp_path / "cal2.json"
+        cal2.write_text(cal_path.read_text())
+        reply = control.request(ctl, "load_calibration", path=str(cal2), context=ctx)
+        assert reply["calibration"]["source"] == str(cal2)
+        deadline = time.monotonic() + 5
+        while sub.meta["calibration"]["source"] != str(cal2) and time.monotonic() < deadline:
+            sub.recv(timeout=0.1)
+        assert sub.meta["calibration"]["source"] == str(cal2)
+        for m in sub.poses(timeout=5.0):          # tared again at the still after the load
+            if not m["flags"] & (flags.NO_TARE | flags.IN_TARE):
+                break
+        control.request(ctl, "tare", context=ctx)
+        retared = False
+        for m in sub.poses(timeout=5.0):
+            if m["flags"] & flags.IN_TARE:
+                retared = True
+                break
+        assert retared
+        part = tmp_path / "part.armcap"
+        assert control.request(ctl, "record_start", file=str(part), context=ctx)["file"] == str(part)
+        with pytest.raises(control.ControlError, match="already recording"):
+            control.request(ctl, "record_start", file=str(tmp_path / "other.armcap"), context=ctx)
+        for _ in zip(range(300), sub.poses(timeout=5.0)):
+            pass
+        assert control.request(ctl, "record_stop", context=ctx)["file"] == str(part)
+        d = dump.read(part)
+        assert len(d.seq) > 0 and not d.warnings
+        np.testing.assert_array_equal(np.diff(d.seq), 1)
         bad = subprocess.run([PY, "-m", "armcapd", "ctl", "--endpoint", ctl, "load-calibration",
                               "missing.json"], capture_output=True, text=True, timeout=20, cwd=tmp_path)
         assert bad.returncode == 2 and "missing.json" in bad.stderr and "Traceback" not in bad.stderr
