@@ -248,21 +248,29 @@ def swinging_arm(rng, still_after=2.0):
 
 
 def expected_still(gyro, acc, E1, tared, nwin, thr_rad, thr_acc):
-    """The documented still rule, restated with numpy: every rate in the trailing window below the
-    threshold, each sensor's mean specific force within the threshold of g and, once tared, the
-    upper-arm sensor's mean world acceleration (rotated by the previous sample's E1) below it."""
-    calm = (np.linalg.norm(gyro, axis=2) < thr_rad).all(1)
-    aw = np.zeros((len(calm), 3))
+    """The documented still rule, restated with numpy (the rates here have no bias): every rate in
+    the trailing window below the threshold (before the tare: within it of the trailing window's
+    mean), each sensor's mean specific force within the threshold of g and, once tared, the
+    upper-arm sensor's world acceleration (rotated by the previous sample's E1) changing by less
+    than the threshold between the window's older and newer halves."""
+    n = len(gyro)
+    was_tared = np.concatenate([[False], tared[:-1]])
+    calm = np.zeros(n, bool)
+    for k in range(n):
+        ref = 0.0 if was_tared[k] else gyro[max(0, k - nwin + 1):k + 1].mean(0)
+        calm[k] = (np.linalg.norm(gyro[k] - ref, axis=1) < thr_rad).all()
+    aw = np.zeros((n, 3))
     aw[1:] = np.einsum("nij,nj->ni", E1[:-1], acc[1:, 0]) - A.UP
-    aw[~np.roll(tared, 1)] = 0.0
-    n = len(calm)
+    aw[~was_tared] = 0.0
+    half = nwin // 2
     still = np.zeros(n, bool)
     for k in range(nwin - 1, n):
         if calm[k - nwin + 1:k + 1].all():
             m = acc[k - nwin + 1:k + 1].mean(0)
             still[k] = (np.abs(np.linalg.norm(m, axis=1) - A.G) < thr_acc).all()
-            if tared[k - 1]:
-                still[k] &= np.linalg.norm(aw[k - nwin + 1:k + 1].mean(0)) < thr_acc
+            if was_tared[k]:
+                w = aw[k - nwin + 1:k + 1]
+                still[k] &= np.linalg.norm(w[-half:].mean(0) - w[:-half].mean(0)) < thr_acc
     return still
 
 
@@ -295,11 +303,17 @@ def test_still_flags_retare_levels_tilt_keeps_heading_and_holds_velocity():
         assert tilt(k) < 1e-4
         R = Ee[k] @ Ee[k - 1].T                         # the correction: about a horizontal axis
         assert abs(R[0, 1] - R[1, 0]) < 1e-12
-    # velocity held at zero once the still has lasted two windows: the position stops changing
+    # velocity: held at zero once the still has lasted two windows if it is below V_ZUPT then,
+    # else from n_min on. The scale error leaves more than V_ZUPT here; the exact rates do not.
     s1 = rows[:, P.SENSOR1]
-    still_rows = np.flatnonzero(still)
-    later = still_rows[still_rows > start + 200]
-    assert len(later) > 1000 and np.abs(np.diff(s1[later], axis=0)).max() == 0.0
+    assert np.abs(np.diff(s1[k:], axis=0)).max() == 0.0
+    assert np.abs(s1[k] - s1[start + 200]).max() > 1e-3
+    good, _ = run(params, t, gyro, acc)
+    g_still = (fl(good) & F.STILL) != 0
+    g_start = np.flatnonzero(~g_still[:-1] & g_still[1:])[-1] + 1 - 99
+    s1 = good[:, P.SENSOR1]
+    assert np.abs(np.diff(s1[g_start + 199:], axis=0)).max() == 0.0
+    assert np.abs(s1[g_start + 150] - s1[g_start + 199]).max() > 0.0
     # retare off: no re-tare, and the tilt error stays
     rows_off, _ = run(params_for(arm, retare=False), t, bad, acc)
     assert not (fl(rows_off) & F.RETARE).any()

@@ -97,9 +97,10 @@ class Estimator:
     def notify_reconnect(self):
         """The device was reopened: drop the history and the tare (RECONNECTED until re-tared)."""
         s = self.state
-        for i in (K.S_NHIST, K.S_CALM, K.S_STILLN, K.S_RI, K.S_RN, K.S_PEND):
+        for i in (K.S_NHIST, K.S_CALM, K.S_STILLN, K.S_ZUPT, K.S_RI, K.S_RN, K.S_PEND):
             s[i] = 0.0
         s[K.S_RSUM:K.S_RSUM + K.RING_STRIDE] = 0.0
+        s[K.S_HSUM:K.S_HSUM + 3] = 0.0
         s[K.S_TARE] = K.TARE_NONE
         s[K.S_PERSIST] = float(int(s[K.S_PERSIST]) | F.RECONNECTED)
 

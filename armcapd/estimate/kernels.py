@@ -20,15 +20,18 @@ of k-1 missing samples (``dseq = k``) is one step of k sample periods on the sam
 
 Position: the upper-arm sensor's specific force rotated into the world plus ``(0, 0, -g)``,
 integrated twice by the trapezoid rule. The velocity is held at zero in a still once it has
-lasted two windows (a pause of the arm while the body carries it at constant speed looks still
-for a moment), and when such a still ends it restarts from the integral of the acceleration over
+lasted two windows, if the velocity is below V_ZUPT then, else once it has lasted ``n_min`` (a
+pause of the arm while the body carries it looks still for a moment), and when such a still ends it restarts from the integral of the acceleration over
 the window (the motion may have begun there, below the thresholds).
 
 Stills: a sample is still when, over the trailing ``window`` samples, every bias-corrected rate of
-both sensors is below the gyro threshold, each sensor's mean specific force is within the
-accelerometer threshold of g in magnitude and, once tared, the upper-arm sensor's mean
-acceleration in the world (its specific force rotated by the previous sample's E1, minus g) is
-below the accelerometer threshold. A still is taken to begin ``window - 1`` samples before it is
+both sensors is below the gyro threshold (before the tare, whose biases are not known yet: every
+rate within the threshold of the trailing window's mean rate, so a steady rotation at the very
+start would pass for a still), each sensor's mean specific force is within the
+accelerometer threshold of g in magnitude and, once tared, the upper-arm sensor's acceleration in
+the world (its specific force rotated by the previous sample's E1, minus g) changes by less than
+the accelerometer threshold across the window (mean of the newer half minus mean of the older
+half: a constant offset, gravity leaking through a tilt error, does not count). A still is taken to begin ``window - 1`` samples before it is
 detected. The tare is the first still met while waiting for one (at the start, after
 :func:`request <armcapd.estimate.estimator.Estimator.request_tare>`, after a reconnect); it averages
 the rates (gyro bias) and specific forces (tilt) over the still's first ``n_tare`` samples, and the
@@ -103,13 +106,16 @@ S_NRETARE = 76  # re-tares applied
 S_NTARES = 77   # tares done
 S_SCOUNT = 78   # samples in those sums
 S_RSUM = 79     # sums over the ring (RING_STRIDE)
-S_RING = 94     # ring of the last ``window`` samples, RING_STRIDE values each: raw rates (6),
+S_HSUM = 94     # sum of the world accelerations (ring values 12..14) over its newest half (3)
+S_ZUPT = 97     # 1: the velocity was held at zero at the previous sample
+S_RING = 98     # ring of the last ``window`` samples, RING_STRIDE values each: raw rates (6),
                 # specific forces (6), the upper-arm sensor's acceleration in the world (3; 0
                 # before the tare)
 RING_STRIDE = 15
 
 TARE_NONE, TARE_RUNNING, TARE_DONE = 0, 1, 2
 ORTHO_EVERY = 8  # samples between re-orthonormalisations of the frames
+V_ZUPT = 0.1     # m/s: a still younger than n_min holds the velocity at zero only from below this
 FALLBACK_SIN = math.sin(math.radians(10.0))  # elbow axis within 10 deg of vertical
 
 # flag bits and pose columns as compile-time constants
@@ -299,12 +305,18 @@ def _level(E, f):
 
 
 @njit(cache=True, nogil=True)
-def _ring_resum(state, nwin):
+def _ring_resum(state, nwin, ri):
+    """Recompute the ring's sums exactly (no rounding drift); ri the next write index."""
     for j in range(RING_STRIDE):
         s = 0.0
         for i in range(nwin):
             s += state[S_RING + RING_STRIDE * i + j]
         state[S_RSUM + j] = s
+    for j in range(3):
+        s = 0.0
+        for i in range(1, nwin // 2 + 1):
+            s += state[S_RING + RING_STRIDE * ((ri - i) % nwin) + 12 + j]
+        state[S_HSUM + j] = s
 
 
 @njit(cache=True, nogil=True)
@@ -322,6 +334,7 @@ def integrate(t, dseq, gyro, acc, part_flags, params, state, out):
     gthr2 = params[P_GYRO] * params[P_GYRO]
     athr = params[P_ACC]
     nwin = int(params[P_NWIN])
+    half = nwin // 2
     nmin = params[P_NMIN]
     nzupt = params[P_NZUPT]
     ntare = params[P_NTARE]
@@ -364,7 +377,10 @@ def integrate(t, dseq, gyro, acc, part_flags, params, state, out):
             state[S_RI] = 0.0
             for o in range(RING_STRIDE):
                 state[S_RSUM + o] = 0.0
+            for o in range(3):
+                state[S_HSUM + o] = 0.0
             state[S_STILLN] = 0.0
+            state[S_ZUPT] = 0.0
             state[S_MOVED] = 1.0
             if tare == TARE_RUNNING:
                 tare = TARE_NONE
@@ -390,6 +406,12 @@ def integrate(t, dseq, gyro, acc, part_flags, params, state, out):
             state[base + 14] -= G if tare == TARE_DONE else 0.0
             for o in range(RING_STRIDE):
                 state[S_RSUM + o] += state[base + o]
+            if half >= 1:
+                drop = S_RING + RING_STRIDE * ((ri - half) % nwin) + 12
+                for j in range(3):
+                    state[S_HSUM + j] += state[base + 12 + j]
+                    if state[S_RN] >= half:
+                        state[S_HSUM + j] -= state[drop + j]
             ri += 1
             if ri == nwin:
                 ri = 0
@@ -397,13 +419,17 @@ def integrate(t, dseq, gyro, acc, part_flags, params, state, out):
             if not full:
                 state[S_RN] += 1.0
             if ri == 0 and state[S_RN] >= nwin:
-                _ring_resum(state, nwin)
-            # still test
+                _ring_resum(state, nwin, ri)
+            # still test: rates against the tare's biases, before it against the window's mean
             calm = True
+            irn = 1.0 / state[S_RN]
             for s in range(2):
                 q = 0.0
                 for j in range(3):
-                    v = gyro[k, s, j] - state[S_BIAS + 3 * s + j]
+                    if tare == TARE_DONE:
+                        v = gyro[k, s, j] - state[S_BIAS + 3 * s + j]
+                    else:
+                        v = gyro[k, s, j] - state[S_RSUM + 3 * s + j] * irn
                     q += v * v
                 if q >= gthr2:
                     calm = False
@@ -417,10 +443,11 @@ def integrate(t, dseq, gyro, acc, part_flags, params, state, out):
                         q += v * v
                     if abs(math.sqrt(q) - G) >= athr:
                         still = False
-                if tare == TARE_DONE:
+                if tare == TARE_DONE and half >= 1:
                     q = 0.0
                     for j in range(3):
-                        v = state[S_RSUM + 12 + j] / nwin
+                        hs = state[S_HSUM + j]
+                        v = hs / half - (state[S_RSUM + 12 + j] - hs) / (nwin - half)
                         q += v * v
                     if q >= athr * athr:
                         still = False
@@ -448,7 +475,7 @@ def integrate(t, dseq, gyro, acc, part_flags, params, state, out):
             if state[S_NHIST] < 2:
                 state[S_NHIST] += 1.0
             # the current still
-            was_zupt = state[S_STILLN] >= nzupt
+            was_zupt = state[S_ZUPT] != 0.0
             if still:
                 if state[S_STILLN] == 0.0:
                     state[S_STILLN] = nwin
@@ -468,7 +495,15 @@ def integrate(t, dseq, gyro, acc, part_flags, params, state, out):
             else:
                 state[S_STILLN] = 0.0
                 state[S_MOVED] = 1.0
-            zupt = state[S_STILLN] >= nzupt
+            sn = state[S_STILLN]
+            if sn >= nzupt and not was_zupt and sn < nmin:
+                q = 0.0
+                for j in range(3):
+                    q += state[S_VEL + j] * state[S_VEL + j]
+                zupt = q < V_ZUPT * V_ZUPT
+            else:
+                zupt = sn >= nzupt
+            state[S_ZUPT] = 1.0 if zupt else 0.0
             # tare
             if tare == TARE_NONE and still:
                 tare = TARE_RUNNING
