@@ -86,6 +86,8 @@ class Daemon:
         self._samples_at = 0
         self.rate = 0.0
         self.cpu = 0.0
+        self._lag_sum = self._lag_n = self._lag_max = 0   # block arrival -> its poses sent, ns
+        self.lag_ms = {"mean": 0.0, "max": 0.0}
 
     # -- the loop ---------------------------------------------------------------------------
     def run(self) -> int:
@@ -141,6 +143,10 @@ class Daemon:
         f = self.fusion.convert(block.counts)
         rows = self.est.update(t, dseq, f.gyro, f.acc, f.flags)
         self.pub.send_many(messages.POSE, messages.pack_poses(seq0, t, block.t_mono_ns, rows))
+        lag = time.monotonic_ns() - block.t_mono_ns
+        self._lag_sum += lag
+        self._lag_n += 1
+        self._lag_max = max(self._lag_max, lag)
         self.pub.send(messages.IMU, messages.packb(
             messages.imu_map(seq0, t, block.t_mono_ns, f.acc, f.gyro, f.flags)))
         if self.recorder is not None:
@@ -161,6 +167,9 @@ class Daemon:
                                  source_id=f"armcapd-{os.uname().nodename}-{self.driver.name}")
 
     def status(self) -> dict:
+        """The ``status`` map: rates (Hz), driver counters, saturated samples, subscribers, CPU
+        (% of one core), ``publish_lag_ms`` (a block's arrival to its poses sent: mean and max
+        over the last period), calibration, tare and estimator state, recording, markers."""
         st = self.driver.stats
         est = self.est.summary()
         return {
@@ -171,7 +180,7 @@ class Daemon:
             "checksum_errors": st.checksum_errors, "reconnects": st.reconnects,
             "driver": self.driver.name, "driver_state": st.state,
             "saturations": self.saturations, "subscribers": self.pub.subscribers,
-            "cpu_percent": self.cpu,
+            "cpu_percent": self.cpu, "publish_lag_ms": self.lag_ms,
             "calibration": {"source": self.calibration["source"],
                             "quality": self.calibration.get("quality", {})},
             "tare": est["tare"], "estimator": est, "flags": self.last_flags,
@@ -185,6 +194,9 @@ class Daemon:
         self.rate = (samples - self._samples_at) / dt
         self.cpu = 100.0 * (cpu - self._cpu0) / dt
         self._status_at, self._cpu0, self._samples_at = now, cpu, samples
+        if self._lag_n:
+            self.lag_ms = {"mean": self._lag_sum / self._lag_n / 1e6, "max": self._lag_max / 1e6}
+        self._lag_sum = self._lag_n = self._lag_max = 0
         st = self.status()
         self.pub.send(messages.STATUS, messages.packb(st))
         if self.rate > 0:   # the watchdog is fed only while samples flow

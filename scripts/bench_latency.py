@@ -84,6 +84,8 @@ def collect(sub, seconds, on_msg=None):
         topic, body = recv()
         t = now()
         if topic != b"pose":
+            if topic == b"status" and on_msg is not None:
+                on_msg(msgpack.unpackb(body))
             continue
         m = msgpack.unpackb(body)
         if k == len(lat):
@@ -97,8 +99,8 @@ def subscriber(ctx, endpoint):
     s = ctx.socket(zmq.SUB)
     s.setsockopt(zmq.LINGER, 0)
     s.setsockopt(zmq.RCVHWM, 100000)
-    s.setsockopt(zmq.SUBSCRIBE, b"pose")
-    s.setsockopt(zmq.SUBSCRIBE, b"meta")
+    for topic in (b"pose", b"status", b"meta"):
+        s.setsockopt(zmq.SUBSCRIBE, topic)
     s.connect(endpoint)
     return s
 
@@ -180,14 +182,18 @@ def main():
         rows, all_seqs = [], []
         for w in range(args.windows):
             c0, t0 = sum(proc.cpu_times()[:2]), time.monotonic()
-            lat, seqs = collect(sub, args.window)
+            lags = []
+            lat, seqs = collect(sub, args.window, lambda st: lags.append(st["publish_lag_ms"]))
             cpu = 100.0 * (sum(proc.cpu_times()[:2]) - c0) / (time.monotonic() - t0)
             f = figures(lat)
             f["cpu"] = cpu
             rows.append(f)
             all_seqs.append(seqs)
             show(f"window {w + 1}", f)
-            print(f"  {'':<12} daemon CPU {cpu:.1f} % of one core", flush=True)
+            inside = (f"mean {np.mean([x['mean'] for x in lags]):.3f} ms, max "
+                      f"{max(x['max'] for x in lags):.3f} ms" if lags else "n/a")
+            print(f"  {'':<12} daemon CPU {cpu:.1f} % of one core; in the daemon (block arrival "
+                  f"-> poses sent): {inside}", flush=True)
         rest = total - (time.monotonic() - wall0)
         if rest > 0:
             print(f"loss run: {rest:.0f} s more", flush=True)
