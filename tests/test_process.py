@@ -15,7 +15,7 @@ from armcapd.errors import ArmcapError
 from armcapd.estimate import fit, offline
 from armcapd.estimate import pose as P
 from armcapd.estimate.calibration import Calibration
-from armcapd.sim import synthesize, write_session
+from armcapd.sim import synthesize
 
 
 def angle(a, b):

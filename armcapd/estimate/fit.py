@@ -6,11 +6,14 @@ acc (specific force) m/s^2; ``rate_hz`` the sample rate. Results are in the same
 - :func:`fit_pivot`: the sensor's gyro gain and accelerometer gain and bias from motions about
   a fixed pivot (the shoulder with the elbow locked, the elbow with the upper arm still) and
   stills: ``f = dw/dt x r + w x (w x r) + g0 u`` with ``u`` (up, in the sensor frame)
-  following from integrating the corrected gyro; the accelerometer onto the gyro's axes.
+  following from integrating the corrected gyro; the accelerometer onto the gyro's axes. Also
+  |f| = g in every still, and the gravity direction carried by the gyro from each still to
+  the next must be the one the next still shows (this pins the gyro's scale).
 - :func:`fit_e12`: E12 over SO(3) (Kabsch), ``w1 = E12 w2``, with residual and excitation.
 - :func:`fit_elbow_axis`: e2 as the principal axis of the forearm's rate relative to the upper
   arm, sign by the first movement (flexion), e1 = E12 e2.
 - :func:`fit_link`: L = -g/|g| over the hanging still (17, 18).
+- :func:`calibrate`: all of it from a dump's counts, windows found (:mod:`.windows`) or given.
 """
 
 from __future__ import annotations
@@ -23,7 +26,7 @@ from numba import njit
 from armcapd.errors import ArmcapError
 from armcapd.units import DEG, G
 
-from .windows import _moving_mean
+from .windows import moving_mean
 
 #: E12 is refused when the second-strongest rotation direction has less rms rate than this
 #: (deg/s) or than this fraction of the strongest.
@@ -145,7 +148,7 @@ class _PivotProblem:
 
     def _smooth(self, x):
         """A triangular low-pass (two moving means), alike on model and measurement."""
-        return _moving_mean(_moving_mean(x, self.width), self.width)
+        return moving_mean(moving_mean(x, self.width), self.width)
 
     def _rotations(self, Gc):
         """Each segment's attitudes (n, 3, 3) and each transit's whole rotation (3, 3)."""

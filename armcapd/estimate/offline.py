@@ -40,6 +40,22 @@ class Result:
     info: dict = field(default_factory=dict)
 
 
+def _velocity(t, spans, err):
+    """Velocity (n, 3) integrated over each span ``(c, d, closed)`` from rest at c, of the
+    acceleration ``err(c, d)`` ((d - c + 1, 3)); a closed span ends at rest too: what is left
+    there is removed as a constant acceleration. Returns v and the closed spans' drifts."""
+    v = np.zeros((len(t), 3))
+    drifts = []
+    for c, d, closed in spans:
+        seg = _trapezoid(err(c, d), np.diff(t[c:d + 1]))
+        if closed:
+            drift = seg[-1].copy()
+            seg -= drift[None, :] * ((t[c:d + 1] - t[c]) / (t[d] - t[c]))[:, None]
+            drifts.append(drift)
+        v[c:d + 1] = seg
+    return v, drifts
+
+
 def _trapezoid(x, dt):
     """Running trapezoid integral of x (n, 3) over steps dt (n-1,), starting at 0."""
     out = np.zeros_like(x)
@@ -64,9 +80,6 @@ def positions(t, E1, f1, w1, still, retare, final_displacement=None, min_still_s
     acc[~ok] = 0.0
     still = still & ok
     st = [(a, b) for a, b in runs(still) if t[b - 1] - t[a] >= min_still_s]
-    still = np.zeros(n, bool)
-    for a, b in st:
-        still[a:b] = True
     rot = np.linalg.norm(w1, axis=1)
     dt = np.diff(t)
     info = {"stretches": []}
@@ -76,20 +89,21 @@ def positions(t, E1, f1, w1, still, retare, final_displacement=None, min_still_s
     for a, b in st:
         k = np.flatnonzero(retare[a:b])
         anchor.append(a + int(k[0]) if len(k) else (a + b) // 2)
-    v = np.zeros((n, 3))
+    # what a still shows of the acceleration error is taken away from its ends (the still
+    # test lags the motion's first and last, slowest, part)
+    m = int(np.searchsorted(t, t[0] + edge_s))
     weights = np.zeros(n)
+    spans = []                 # (c, d, closed): anchor to anchor, or the last anchor to the end
+    corr = {}                  # per span: the acceleration error modelled over it
     for i, (a, b) in enumerate(st):
         c = anchor[i]
         last = i + 1 == len(st)
         d = n - 1 if last else anchor[i + 1]
         if d <= c:
             continue
-        # what a still shows of the acceleration error, away from its ends (the still test
-        # lags the motion's first and last, slowest, part)
-        m = int(np.searchsorted(t, t[0] + edge_s))
         e0 = acc[c:max(b - m, c + 1)].mean(axis=0)      # after this still's re-tare
         if last:
-            corr = np.broadcast_to(e0, (d + 1 - c, 3))
+            corr[c] = np.broadcast_to(e0, (d + 1 - c, 3))
         else:
             a2 = st[i + 1][0]
             e1 = acc[min(a2 + m, d - 1):d].mean(axis=0)  # the next still, before its re-tare
@@ -100,26 +114,25 @@ def positions(t, E1, f1, w1, still, retare, final_displacement=None, min_still_s
             # (vertical: scale, bias) grows the same way
             tilt = np.array([-(e1 - e0)[1], (e1 - e0)[0], 0.0]) / G
             rest = e1 - e0 - np.cross(tilt, [0.0, 0.0, G])
-            corr = np.cross(s * tilt, acc[c:d + 1] + [0.0, 0.0, G]) + e0 + rest * s
-        seg = _trapezoid(acc[c:d + 1] - corr, dt[c:d])
-        if not last:
-            drift = seg[-1].copy()
-            seg -= drift[None, :] * ((t[c:d + 1] - t[c]) / (t[d] - t[c]))[:, None]
-            m0, m1 = b, st[i + 1][0]                     # the motion between the stills
+            corr[c] = np.cross(s * tilt, acc[c:d + 1] + [0.0, 0.0, G]) + e0 + rest * s
+            m0, m1 = b, a2                                # the motion between the stills
             tau = (t[m0:m1] - t[m0 - 1]) / (t[m1] - t[m0 - 1])
             weights[m0:m1] = np.sin(np.pi * tau) ** 2 * (t[m1] - t[m0 - 1])
             info["stretches"].append({
                 "start_s": float(t[m0]), "stop_s": float(t[m1]),
                 "tilt_error_deg": float(np.degrees(np.hypot(e1[0], e1[1]) / G)),
-                "acc_error_end_ms2": e1.tolist(), "velocity_drift_ms": drift.tolist()})
-        v[c:d + 1] = seg
+                "acc_error_end_ms2": e1.tolist()})
+        spans.append((c, d, not last))
+    v, drifts = _velocity(t, spans, lambda c, d: acc[c:d + 1] - corr[c])
+    for st_info, drift in zip(info["stretches"], drifts):
+        st_info["velocity_drift_ms"] = drift.tolist()
     p = _trapezoid(v, dt)
     if final_displacement is not None:
         if weights.sum() == 0:
             raise ArmcapError("--final-position: the trial has no motion between two stills to "
                               "spread the correction over")
-        h = np.cumsum(weights) / weights.sum()
         delta = np.asarray(final_displacement, dtype=np.float64) - p[-1]
+        h = np.cumsum(weights) / weights.sum()
         p = p + h[:, None] * delta[None, :]
         info["final_position_correction_m"] = delta.tolist()
     p[~ok] = np.nan

@@ -48,7 +48,7 @@ class Window:
         return self.stop - self.start
 
 
-def _moving_mean(x: np.ndarray, width: int) -> np.ndarray:
+def moving_mean(x: np.ndarray, width: int) -> np.ndarray:
     """Centred moving mean along axis 0 (edges use the samples available)."""
     width = max(int(width), 1)
     c = np.cumsum(np.concatenate([np.zeros((1,) + x.shape[1:]), x], axis=0), axis=0)
@@ -65,8 +65,8 @@ def still_mask(gyro, acc, rate_hz, gyro_dps=6.0, acc_g=0.05, window_s=0.1, gyro_
     ``gyro_bias`` (2, 3) and ``g_ref`` (scalar or (2,)) what a still sensor reads)."""
     g = gyro if gyro_bias is None else gyro - gyro_bias
     w = int(round(window_s * rate_hz))
-    wn = _moving_mean(np.linalg.norm(g, axis=2), w)
-    an = _moving_mean(np.abs(np.linalg.norm(acc, axis=2) - g_ref), w)
+    wn = moving_mean(np.linalg.norm(g, axis=2), w)
+    an = moving_mean(np.abs(np.linalg.norm(acc, axis=2) - g_ref), w)
     return np.all(wn < np.radians(gyro_dps), axis=1) & np.all(an < acc_g * G0, axis=1)
 
 
@@ -77,7 +77,7 @@ def rest_levels(gyro, acc, rate_hz, window_s=0.1):
     w = max(int(round(window_s * rate_hz)), 2)
 
     def mstd(x):
-        return np.sqrt(np.maximum(_moving_mean(x * x, w) - _moving_mean(x, w) ** 2, 0.0))
+        return np.sqrt(np.maximum(moving_mean(x * x, w) - moving_mean(x, w) ** 2, 0.0))
 
     an = np.linalg.norm(acc, axis=2)
     sg = mstd(gyro).max(axis=2)             # (n, 2)
@@ -105,8 +105,8 @@ def _locked_run(gyro, rate_hz, min_s):
     same rate (their |w| within ``LOCK_DPS`` of each other, smoothed over 0.2 s) and the arm
     turns; None if shorter than ``min_s``."""
     w = max(int(0.2 * rate_hz), 1)
-    n1 = _moving_mean(np.linalg.norm(gyro[:, 0], axis=1), w)
-    n2 = _moving_mean(np.linalg.norm(gyro[:, 1], axis=1), w)
+    n1 = moving_mean(np.linalg.norm(gyro[:, 0], axis=1), w)
+    n2 = moving_mean(np.linalg.norm(gyro[:, 1], axis=1), w)
     best = None
     for a, b in runs(np.abs(n1 - n2) < np.radians(LOCK_DPS)):
         if b - a >= min_s * rate_hz and (best is None or b - a > best[1] - best[0]):
