@@ -447,3 +447,34 @@ def test_replay_needs_a_calibration_and_a_readable_one(tmp_path, rig):
         open_daemon(replay=path)
     with pytest.raises(ArmcapError, match="nope.json: cannot read"):
         open_daemon(replay=path, calibration_path=tmp_path / "nope.json")
+
+
+def test_killed_and_restarted_daemon(tmp_path, rig):
+    """A daemon killed outright (SIGKILL) and started again: the same subscriber reconnects on
+    its own, gets the new daemon's meta at once, and counts the restart (seq goes back)."""
+    raw, path, cal_path = rig
+    pub, ctl = ipc(tmp_path, "pub"), ipc(tmp_path, "ctl")
+    cfg_path = config_file(tmp_path, raw, pub, ctl)
+    args = ["run", "-c", str(cfg_path), "--calibration", str(cal_path), "--replay", str(path), "--loop"]
+    ctx = zmq.Context()
+    sub = Subscriber(pub, context=ctx)
+    procs = []
+    try:
+        for k in range(2):
+            procs.append(start(args, tmp_path))
+            sub.meta = None
+            got = [m["seq"] for _, m in zip(range(1500), sub.poses(timeout=15.0))]
+            assert len(got) == 1500 and sub.meta is not None
+            assert got == list(range(got[0], got[0] + 1500))
+            if k == 0:
+                procs[0].kill()
+                procs[0].wait(timeout=10)    # its ipc files stay behind; the new one binds anyway
+        assert sub.restarts == 1
+        assert control.request(ctl, "shutdown", context=ctx)["stopping"]
+        assert procs[1].wait(timeout=15) == 0
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+        sub.close()
+        ctx.destroy(linger=0)
