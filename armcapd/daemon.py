@@ -10,6 +10,7 @@ The published ``seq`` is the driver's, continued (never reset) if a device resta
 
 from __future__ import annotations
 
+import gc
 import logging
 import os
 import signal
@@ -93,6 +94,9 @@ class Daemon:
     def run(self) -> int:
         """Acquire until stopped (signal, ``shutdown``) or the end of a replay; returns 0."""
         old = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        gc.collect()
+        gc.freeze()   # what startup made (numba, llvmlite: ~1e5 objects) is never scanned again:
+        #               a full collection of it takes tens of ms, a stall of the stream
         log.info("streaming on %s, control on %s, %s driver at %g Hz",
                  self.pub.last_endpoint, self.ctl.last_endpoint, self.driver.name, self.config.rate_hz)
         self.notifier.notify(ready=1, status=f"streaming on {self.pub.last_endpoint}")
@@ -116,6 +120,7 @@ class Daemon:
         finally:
             for s, h in old.items():
                 signal.signal(s, h)
+            gc.unfreeze()
             self.close()
         return 0
 
