@@ -24,8 +24,11 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 ARMCAPD = [sys.executable, "-m", "armcapd"]
 
+# the paper's figures (METHOD.md): Table 1 and 2 means; its calibration check with both sensors
+# mounted 20 deg off (estimated e2, L1, L2 against the true ones, mount angles 23.1 and 23.0 deg)
 PAPER = {"R_x": 0.98, "R_y": 0.97, "R_z": 0.99, "upper_rms_deg": 6.8, "fore_rms_deg": 6.24,
-         "elbow_R": 1.00, "mount_err_deg": 3.0}
+         "elbow_R": 1.00, "e2_err_deg": 6.4, "L1_err_deg": 3.0, "L2_err_deg": 4.1,
+         "mount1_err_deg": 3.1, "mount2_err_deg": 3.0}
 LIMITS = {  # name: (limit, "<=" or ">=")
     "elbow_rms_deg": (0.5, "<="), "upper_rms_deg": (0.75, "<="), "fore_rms_deg": (0.75, "<="),
     "e1_err_deg": (0.5, "<="), "e2_err_deg": (0.5, "<="), "E12_err_deg": (0.5, "<="),
@@ -142,7 +145,10 @@ def run_one(scenario, seed, work):
     res["R_min_final"] = final["R_min"]
     res["pos_rms_cm_free"] = free["pos_rms_cm"]
     res["R_free"] = [free["R_x"], free["R_y"], free["R_z"]]
-    res["mount_angle_deg"] = cal["quality"].get("mount_angle_deg")
+    est = cal["quality"]["mount_angle_deg"]
+    true = info["calibration"]["mount_angle_deg"]
+    res["mount1_err_deg"] = abs(est["upper_arm"] - true[0])
+    res["mount2_err_deg"] = abs(est["forearm"] - true[1])
     return res
 
 
@@ -177,10 +183,12 @@ def main(argv=None):
             ("elbow RMS (deg)", "elbow_rms_deg", None, "elbow_rms_deg"),
             ("elbow R", "elbow_R", PAPER["elbow_R"], None),
             ("e1 error (deg)", "e1_err_deg", None, "e1_err_deg"),
-            ("e2 error (deg)", "e2_err_deg", PAPER["mount_err_deg"], "e2_err_deg"),
+            ("e2 error (deg)", "e2_err_deg", PAPER["e2_err_deg"], "e2_err_deg"),
             ("E12 error (deg)", "E12_err_deg", None, "E12_err_deg"),
-            ("L1 error (deg)", "L1_err_deg", PAPER["mount_err_deg"], "L1_err_deg"),
-            ("L2 error (deg)", "L2_err_deg", PAPER["mount_err_deg"], "L2_err_deg")]
+            ("L1 error (deg)", "L1_err_deg", PAPER["L1_err_deg"], "L1_err_deg"),
+            ("L2 error (deg)", "L2_err_deg", PAPER["L2_err_deg"], "L2_err_deg"),
+            ("upper-arm mount angle error (deg)", "mount1_err_deg", PAPER["mount1_err_deg"], None),
+            ("forearm mount angle error (deg)", "mount2_err_deg", PAPER["mount2_err_deg"], None)]
     keys = list(results)
     print("| figure | paper | " + " | ".join(keys) + " |")
     print("| --- | --- | " + " | ".join("---" for _ in keys) + " |")
