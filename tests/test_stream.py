@@ -316,3 +316,8 @@ def test_wait_meta_gives_up_while_poses_flow(ctx):
             assert time.monotonic() - t0 < 2.0 and sub.received > 0
     finally:
         p.close()
+
+
+def test_unknown_topic_is_a_clear_error(ctx):
+    with pytest.raises(ArmcapError, match="unknown topic.*poses.*known: pose, imu, status, meta"):
+        Subscriber("tcp://127.0.0.1:1", topics=("poses",), context=ctx)

@@ -17,6 +17,7 @@ import time
 import zmq
 
 from armcapd.config import SCHEMA
+from armcapd.errors import ArmcapError
 
 from . import messages
 
@@ -32,6 +33,11 @@ class Subscriber:
 
     def __init__(self, endpoint: str | None = None, topics=("pose",), rcvhwm: int = 100000,
                  context=None):
+        wanted = {t.encode() if isinstance(t, str) else bytes(t) for t in topics} - {messages.META}
+        unknown = wanted - set(messages.TOPICS)
+        if unknown:
+            raise ArmcapError(f"unknown topic(s) {', '.join(sorted(t.decode() for t in unknown))} "
+                              f"(known: {', '.join(t.decode() for t in messages.TOPICS)})")
         self.context = context or zmq.Context.instance()
         self.endpoint = endpoint or DEFAULT_PUB
         sock = self.context.socket(zmq.SUB)
@@ -40,7 +46,6 @@ class Subscriber:
         sock.connect(self.endpoint)
         # after connect, subscriptions go out in this order (before it, in the trie's): meta
         # last, so the publisher has the others when it answers meta
-        wanted = {t.encode() if isinstance(t, str) else bytes(t) for t in topics} - {messages.META}
         for t in sorted(wanted) + [messages.META]:
             sock.setsockopt(zmq.SUBSCRIBE, t)
         self.sock = sock
