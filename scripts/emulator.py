@@ -131,7 +131,7 @@ class FrameSource:
     def _damage(self, data: bytes, kind, arg) -> bytes:
         b = bytearray(data)
         if kind == "garbage":
-            at = int(self.rng.integers(1, len(b) - 1))
+            at = int(self.rng.integers(2, len(b) - 1))     # inside the COBS bytes
             b[at:at] = self.rng.integers(0, 256, int(arg), dtype=np.uint8).tobytes()
         elif kind == "drop":
             at = int(self.rng.integers(1, len(b) - int(arg)))

@@ -178,7 +178,9 @@ def test_a_damaged_frame_costs_only_itself(frames, data):
     lines = [bytearray(wire.encode_frame(s, np.array(c))) for s, c in frames]
     j = data.draw(st.integers(0, len(frames) - 1))
     kind = data.draw(st.sampled_from(["flip", "drop", "insert"]))
-    pos = data.draw(st.integers(1, len(lines[j]) - 2))
+    # a position inside the frame's COBS bytes (index 0 and -1 are its delimiters); an insert
+    # at index 1 would land before them, between two delimiters, leaving the frame intact
+    pos = data.draw(st.integers(1 if kind != "insert" else 2, len(lines[j]) - 2))
     if kind == "flip":
         lines[j][pos] ^= 1 << data.draw(st.integers(0, 7))
     elif kind == "drop":
