@@ -392,6 +392,8 @@ def calibrate(config, counts, given=None, t0=0.0) -> Result:
         use["static_hanging"] = (a + edge, b - edge) if b - a > 4 * edge else (a, b)
     hang, lock, flex = (slice(*use[k]) for k in WINDOW_KINDS)
     stills = [slice(a, b) for a, b in still_runs]
+    # a locked-elbow motion that cannot give E12 is refused before anything is fitted to it
+    fit_e12(fu1.gyro[lock, 0], fu1.gyro[lock, 1], _what("locked-elbow", use, rate, t0))
     gain, bias, qs = np.tile(np.eye(3), (2, 2, 1, 1)), np.zeros((2, 2, 3)), {}
     for s, segs in ((0, [lock]), (1, [lock, flex])):
         pf = fit_pivot(fu1.gyro[:, s], fu1.acc[:, s], rate, segs, stills)
