@@ -161,8 +161,9 @@ class Daemon:
             self.saturations += int(np.count_nonzero(sat.any(axis=1)))
         flags = int(rows[-1, pose.FLAGS])
         last = seq0 + n - 1
-        if (flags ^ self.last_flags) & F.NO_TARE or self.last_seq is None:
-            log.info("seq %d: %s", last, "no tare yet" if flags & F.NO_TARE else "tared")
+        if (flags ^ self.last_flags) & (F.NO_TARE | F.IN_TARE) or self.last_seq is None:
+            log.info("seq %d: %s", last, "no tare yet (waiting for a still)" if flags & F.NO_TARE
+                     else "tare under way" if flags & F.IN_TARE else "tared")
         self.last_flags = flags
         self.last_seq = last
 
