@@ -140,7 +140,7 @@ class _PivotProblem:
         self.width = max(int(round(smooth_s * rate_hz)), 1)
         self.seg = []
         for sl in segments:
-            wm = gyro[sl] - bias
+            wm = gyro[sl] - _segment_bias(gyro, sl, stills, bias)
             idx = np.arange(self.width, len(wm) - self.width, step)
             self.seg.append((wm, self._smooth(acc[sl])[idx], idx))
         self.stills = [(acc[sl].mean(axis=0), np.sqrt((sl.stop - sl.start) / step)) for sl in stills]
@@ -192,6 +192,20 @@ class _PivotProblem:
         for j, (_, am, _) in enumerate(self.seg):
             p[21 + 6 * j: 24 + 6 * j] = _unit(am[0])
         return p
+
+
+def _segment_bias(gyro, sl, stills, default):
+    """The gyro bias (n, 3) over the segment ``sl``: the line in time between the means of the
+    last still before it and the first still after it (the bias drifts), else ``default``."""
+    before = [s for s in stills if s.stop <= sl.start]
+    after = [s for s in stills if s.start >= sl.stop]
+    if not before or not after:
+        return default
+    sa, sb = before[-1], after[0]
+    ba, bb = gyro[sa].mean(axis=0), gyro[sb].mean(axis=0)
+    ca, cb = 0.5 * (sa.start + sa.stop - 1), 0.5 * (sb.start + sb.stop - 1)
+    tau = (np.arange(sl.start, sl.stop) - ca) / (cb - ca)
+    return ba + tau[:, None] * (bb - ba)
 
 
 def _levenberg_marquardt(fun, p, iters=40, tol=1e-10):
