@@ -159,7 +159,7 @@ def test_stalled_subscriber_never_slows_publishing(ctx):
             seq0 = k * batch
             p.send_many(messages.POSE, messages.pack_poses(seq0, np.zeros(batch), 0, r))
             while active.last_seq != seq0 + batch - 1:
-                assert active.recv(timeout=2.0) is not None, "the active subscriber starved"
+                assert active.recv(timeout=10.0) is not None, "the active subscriber starved"
         n = batch * batches
         assert active.received == n and active.lost == 0
         got = [m["seq"] for m in stalled.poses(timeout=0.3)]

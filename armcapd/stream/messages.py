@@ -13,6 +13,8 @@ sample's block arrived), ``elbow_deg``, ``upper``, ``fore`` (unit link vectors),
 
 from __future__ import annotations
 
+import sys
+
 import msgpack
 import numpy as np
 from numba import njit
@@ -90,31 +92,36 @@ class _PoseTemplate:
         self.int_off = np.array([ints["seq"], ints["t_mono_ns"], ints["flags"]], np.int64)
 
     def pack(self, seq0, t, t_mono_ns, rows) -> list[bytes]:
-        n = len(rows)
-        vals = rows[:, self.cols].astype(">f8", order="C")
-        vals[:, 0] = t                                          # the stream's clock, not the row's
-        ints = np.empty((n, 3), ">u8")
-        ints[:, 0] = seq0 + np.arange(n)
-        ints[:, 1] = t_mono_ns
-        ints[:, 2] = rows[:, pose.FLAGS]
-        buf = np.empty((n, len(self.template)), np.uint8)
-        _fill(self.template, self.float_off, vals.view(np.uint8), self.int_off, ints.view(np.uint8), buf)
+        buf = np.empty((len(rows), len(self.template)), np.uint8)
+        _fill(self.template, self.float_off, self.cols, self.int_off, rows, t, seq0, t_mono_ns,
+              pose.FLAGS, _SWAP, buf)
         return [r.tobytes() for r in buf]
 
 
+_SWAP = sys.byteorder == "little"   # msgpack numbers are big-endian
+
+
 @njit(cache=True, nogil=True)
-def _fill(template, float_off, float_bytes, int_off, int_bytes, out):
-    """out[k] = template with the k-th row's big-endian values (8 bytes each) at their offsets."""
+def _fill(template, float_off, cols, int_off, rows, t, seq0, t_mono_ns, flags_col, swap, out):
+    """out[k] = template with sample k's values written big-endian at their offsets: the
+    floats rows[k, cols] (t[k] in place of the first, the t column), then seq0 + k,
+    t_mono_ns and the integer flags."""
+    f = np.empty(1, np.float64)
+    fb = f.view(np.uint8)
+    u = np.empty(1, np.uint64)
+    ub = u.view(np.uint8)
     for k in range(out.shape[0]):
         out[k, :] = template
         for j in range(float_off.shape[0]):
+            f[0] = t[k] if j == 0 else rows[k, cols[j]]
             o = float_off[j]
             for b in range(8):
-                out[k, o + b] = float_bytes[k, 8 * j + b]
-        for j in range(int_off.shape[0]):
+                out[k, o + b] = fb[7 - b] if swap else fb[b]
+        for j in range(3):
+            u[0] = seq0 + k if j == 0 else t_mono_ns if j == 1 else np.uint64(rows[k, flags_col])
             o = int_off[j]
             for b in range(8):
-                out[k, o + b] = int_bytes[k, 8 * j + b]
+                out[k, o + b] = ub[7 - b] if swap else ub[b]
 
 
 _POSE_TEMPLATE = _PoseTemplate()
@@ -128,7 +135,7 @@ def pack_poses(seq0: int, t, t_mono_ns: int, rows: np.ndarray) -> list[bytes]:
     ``t`` is the stream's clock, the driver's ``t_of(seq)``). Standard msgpack, built for the
     whole block at once (no per-sample Python work but the final bytes).
     """
-    return _POSE_TEMPLATE.pack(int(seq0), t, int(t_mono_ns), rows)
+    return _POSE_TEMPLATE.pack(int(seq0), np.ascontiguousarray(t, np.float64), int(t_mono_ns), rows)
 
 
 def pose_row(m: dict) -> np.ndarray:
