@@ -40,14 +40,14 @@ class Result:
     info: dict = field(default_factory=dict)
 
 
-def _velocity(t, spans, err):
+def _velocity(t, spans, acc):
     """Velocity (n, 3) integrated over each span ``(c, d, closed)`` from rest at c, of the
-    acceleration ``err(c, d)`` ((d - c + 1, 3)); a closed span ends at rest too: what is left
-    there is removed as a constant acceleration. Returns v and the closed spans' drifts."""
+    acceleration acc (n, 3); a closed span ends at rest too: what is left there is removed as a
+    constant acceleration. Returns v and the closed spans' drifts."""
     v = np.zeros((len(t), 3))
     drifts = []
     for c, d, closed in spans:
-        seg = _trapezoid(err(c, d), np.diff(t[c:d + 1]))
+        seg = _trapezoid(acc[c:d + 1], np.diff(t[c:d + 1]))
         if closed:
             drift = seg[-1].copy()
             seg -= drift[None, :] * ((t[c:d + 1] - t[c]) / (t[d] - t[c]))[:, None]
@@ -57,10 +57,68 @@ def _velocity(t, spans, err):
 
 
 def _trapezoid(x, dt):
-    """Running trapezoid integral of x (n, 3) over steps dt (n-1,), starting at 0."""
+    """Running trapezoid integral of x (n, ...) over steps dt (n-1,), starting at 0."""
     out = np.zeros_like(x)
-    out[1:] = np.cumsum(0.5 * (x[1:] + x[:-1]) * dt[:, None], axis=0)
+    out[1:] = np.cumsum(0.5 * (x[1:] + x[:-1]) * dt.reshape((-1,) + (1,) * (x.ndim - 1)), axis=0)
     return out
+
+
+#: The error model's prior standard deviations (what calibration leaves, per sensor axis) and
+#: the observations' noise; SI (rad/s, m/s^2, rad, m/s, m), gains as fractions.
+PRIOR = {"gyro_gain": 3e-3, "gyro_bias": np.radians(0.05), "acc_bias": 2e-3 * G,
+         "acc_gain": 3e-3, "tilt": np.radians(0.5)}
+NOISE = {"still_acc": 1e-3 * G, "velocity": 0.005, "position": 0.002}
+_SYM = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
+
+
+def _basis(t, E1, f1, w1, fw, spans):
+    """The world acceleration error (K, n, 3) per unit of each parameter of the upper-arm
+    sensor's error model, and the parameters' prior standard deviations (K,).
+
+    Parameters: gyro gain (symmetric, 6) and bias (3), whose tilt error ``dtheta`` grows from
+    each span's anchor as the integral of E1 times the rate error and acts as
+    ``dtheta x f_world``; accelerometer bias (3) and gain (3x3), acting as ``E1 (b + A f)``;
+    per span a tilt at its anchor (about x and y)."""
+    n = len(t)
+    rates = []                                   # (n, 3) body-frame rate error per parameter
+    for i, j in _SYM:
+        r = np.zeros((n, 3))
+        r[:, i] += w1[:, j]
+        if i != j:
+            r[:, j] += w1[:, i]
+        rates.append(r)
+    rates += [np.broadcast_to(np.eye(3)[j], (n, 3)) for j in range(3)]
+    sigma = [PRIOR["gyro_gain"]] * 6 + [PRIOR["gyro_bias"]] * 3
+    dt = np.diff(t)
+    out = []
+    for r in rates:
+        rw = np.einsum("kij,kj->ki", E1, r)
+        th = np.zeros((n, 3))
+        for c, d, _ in spans:
+            th[c:d + 1] = _trapezoid(rw[c:d + 1], dt[c:d])
+        out.append(np.cross(th, fw))
+    for j in range(3):
+        out.append(E1[:, :, j].copy())
+    sigma += [PRIOR["acc_bias"]] * 3
+    for i in range(3):
+        for j in range(3):
+            out.append(E1[:, :, i] * f1[:, j:j + 1])
+    sigma += [PRIOR["acc_gain"]] * 9
+    for c, d, _ in spans:
+        for ax in range(2):
+            th = np.zeros((n, 3))
+            th[c:d + 1, ax] = 1.0
+            out.append(np.cross(th, fw))
+            sigma.append(PRIOR["tilt"])
+    return np.stack(out), np.array(sigma)
+
+
+def _fit_errors(B, sigma, obs):
+    """The error parameters' posterior mean (K,) given linear observations ``obs``: a list of
+    (H (m, K), y (m,), noise sd): a ridge (Gaussian prior) least squares."""
+    H = np.vstack([h / s for h, _, s in obs] + [np.diag(1.0 / sigma)])
+    y = np.concatenate([yy / s for _, yy, s in obs] + [np.zeros(len(sigma))])
+    return np.linalg.lstsq(H, y, rcond=None)[0]
 
 
 def positions(t, E1, f1, w1, still, retare, final_displacement=None, min_still_s=0.5,
@@ -73,57 +131,83 @@ def positions(t, E1, f1, w1, still, retare, final_displacement=None, min_still_s
     mid-motion) count as motion; the acceleration error a still shows is taken ``edge_s`` away
     from its ends. The first still is the tare's; rows where E1 is nan get nan.
     ``final_displacement`` (3,) m: the sensor's measured displacement at the end.
+
+    Between two still anchors (a still's re-tare, else its middle) the frame matrices are
+    continuous and the velocity is zero at both ends. Over those spans the sensor's error model
+    (:func:`_basis`: gyro gain and bias, accelerometer bias and gain, a tilt per span) is fitted
+    by least squares with its prior to what the data show of it: the world acceleration in
+    both stills of each span (zero in truth), the velocity at the span's end (zero), and,
+    given, the final displacement; the fitted error is taken out of the acceleration. What
+    velocity is then left at a span's end is removed as a constant acceleration over it, and
+    what is left of the final displacement is spread over the motions with a weight that is
+    zero at their ends (the paper's correction), so the velocity stays zero in the stills.
     """
     n = len(t)
     ok = np.all(np.isfinite(E1.reshape(n, 9)), axis=1)
-    acc = np.einsum("kij,kj->ki", E1, f1) - np.array([0.0, 0.0, G])
+    E1 = np.where(ok[:, None, None], E1, 0.0)
+    f1 = np.where(ok[:, None], f1, 0.0)
+    fw = np.einsum("kij,kj->ki", E1, f1)
+    acc = fw - np.array([0.0, 0.0, G])
     acc[~ok] = 0.0
     still = still & ok
     st = [(a, b) for a, b in runs(still) if t[b - 1] - t[a] >= min_still_s]
-    rot = np.linalg.norm(w1, axis=1)
+    if not st:
+        raise ArmcapError("no still in the trial to anchor the positions on")
+    w = w1 - w1[st[0][0]:st[0][1]].mean(axis=0)
+    w[~ok] = 0.0
     dt = np.diff(t)
     info = {"stretches": []}
-    # each still's anchor: where its re-tare turns E1 (else its middle); between two anchors the
-    # frame matrices are continuous and the velocity is zero at both
     anchor = []
     for a, b in st:
         k = np.flatnonzero(retare[a:b])
         anchor.append(a + int(k[0]) if len(k) else (a + b) // 2)
-    # what a still shows of the acceleration error is taken away from its ends (the still
-    # test lags the motion's first and last, slowest, part)
     m = int(np.searchsorted(t, t[0] + edge_s))
     weights = np.zeros(n)
-    spans = []                 # (c, d, closed): anchor to anchor, or the last anchor to the end
-    corr = {}                  # per span: the acceleration error modelled over it
+    spans, views, motions = [], [], []
+    # spans (c, d, closed): anchor to anchor (the tilt model restarts at each); per closed span
+    # the two stills' views of the acceleration error; motions (u, e, closed): where the
+    # velocity is integrated, from a margin into the still before to one into the still after
+    # (zero elsewhere: the arm is still there)
     for i, (a, b) in enumerate(st):
         c = anchor[i]
         last = i + 1 == len(st)
         d = n - 1 if last else anchor[i + 1]
         if d <= c:
             continue
-        e0 = acc[c:max(b - m, c + 1)].mean(axis=0)      # after this still's re-tare
+        u = min(max(c, b - m), d)
         if last:
-            corr[c] = np.broadcast_to(e0, (d + 1 - c, 3))
-        else:
-            a2 = st[i + 1][0]
-            e1 = acc[min(a2 + m, d - 1):d].mean(axis=0)  # the next still, before its re-tare
-            s = np.cumsum(rot[c:d + 1])
-            s = (s / s[-1] if s[-1] > 0 else np.linspace(0.0, 1.0, d + 1 - c))[:, None]
-            # the tilt error the next still shows, grown with the rotation, acts on gravity
-            # and on the motion's own acceleration alike; what is left of the error there
-            # (vertical: scale, bias) grows the same way
-            tilt = np.array([-(e1 - e0)[1], (e1 - e0)[0], 0.0]) / G
-            rest = e1 - e0 - np.cross(tilt, [0.0, 0.0, G])
-            corr[c] = np.cross(s * tilt, acc[c:d + 1] + [0.0, 0.0, G]) + e0 + rest * s
-            m0, m1 = b, a2                                # the motion between the stills
-            tau = (t[m0:m1] - t[m0 - 1]) / (t[m1] - t[m0 - 1])
-            weights[m0:m1] = np.sin(np.pi * tau) ** 2 * (t[m1] - t[m0 - 1])
-            info["stretches"].append({
-                "start_s": float(t[m0]), "stop_s": float(t[m1]),
-                "tilt_error_deg": float(np.degrees(np.hypot(e1[0], e1[1]) / G)),
-                "acc_error_end_ms2": e1.tolist()})
-        spans.append((c, d, not last))
-    v, drifts = _velocity(t, spans, lambda c, d: acc[c:d + 1] - corr[c])
+            if b < n:          # the trial ends moving
+                motions.append((u, n - 1, False))
+            continue
+        a2 = st[i + 1][0]
+        spans.append((c, d, True))
+        views.append(((c, max(b - m, c + 1)), (min(a2 + m, d - 1), d)))
+        motions.append((u, max(min(a2 + m, d), u + 1), True))
+        m0, m1 = b, a2                                # the motion between the stills
+        tau = (t[m0:m1] - t[m0 - 1]) / (t[m1] - t[m0 - 1])
+        weights[m0:m1] = np.sin(np.pi * tau) ** 2 * (t[m1] - t[m0 - 1])
+        info["stretches"].append({"start_s": float(t[m0]), "stop_s": float(t[m1])})
+    if spans:
+        B, sigma = _basis(t, E1, f1, w, fw, spans)
+        K = len(sigma)
+        obs = []
+        for ((p0, q0), (p1, q1)), (u, e, _) in zip(views, motions):
+            for p, q in ((p0, q0), (p1, q1)):
+                obs.append((B[:, p:q].mean(axis=1).T, acc[p:q].mean(axis=0), NOISE["still_acc"]))
+            vb = np.einsum("k,pkj->pj", np.r_[0.5 * dt[u:e], 0] + np.r_[0, 0.5 * dt[u:e]],
+                           B[:, u:e + 1])
+            obs.append((vb.T, np.trapezoid(acc[u:e + 1], t[u:e + 1], axis=0), NOISE["velocity"]))
+        if final_displacement is not None:
+            end = lambda a: _trapezoid(_velocity(t, motions, a)[0], dt)[-1]
+            Hp = np.stack([end(B[k]) for k in range(K)], axis=1)
+            obs.append((Hp, end(acc) - np.asarray(final_displacement, float), NOISE["position"]))
+        x = _fit_errors(B, sigma, obs)
+        acc = acc - np.einsum("k,kij->ij", x, B)
+        info["error_model"] = {
+            "gyro_gain": x[0:6].tolist(), "gyro_bias_dps": np.degrees(x[6:9]).tolist(),
+            "acc_bias_mg": (x[9:12] / G * 1e3).tolist(), "acc_gain": x[12:21].tolist(),
+            "tilt_deg": np.degrees(x[21:]).tolist()}
+    v, drifts = _velocity(t, motions, acc)
     for st_info, drift in zip(info["stretches"], drifts):
         st_info["velocity_drift_ms"] = drift.tolist()
     p = _trapezoid(v, dt)
