@@ -75,8 +75,8 @@ def _basis(t, E1, f1, w1, fw, spans):
     """The world acceleration error (K, n, 3) per unit of each parameter of the upper-arm
     sensor's error model, and the parameters' prior standard deviations (K,).
 
-    Parameters: gyro gain (symmetric, 6) and bias (3), whose tilt error ``dtheta`` grows from
-    each span's anchor as the integral of E1 times the rate error and acts as
+    Parameters: gyro gain (symmetric, 6) and, per span, bias (3), whose tilt error ``dtheta``
+    grows from each span's anchor as the integral of E1 times the rate error and acts as
     ``dtheta x f_world``; accelerometer bias (3) and gain (3x3), acting as ``E1 (b + A f)``;
     per span a tilt at its anchor (about x and y)."""
     n = len(t)
@@ -87,8 +87,6 @@ def _basis(t, E1, f1, w1, fw, spans):
         if i != j:
             r[:, j] += w1[:, i]
         rates.append(r)
-    rates += [np.broadcast_to(np.eye(3)[j], (n, 3)) for j in range(3)]
-    sigma = [PRIOR["gyro_gain"]] * 6 + [PRIOR["gyro_bias"]] * 3
     dt = np.diff(t)
     out = []
     for r in rates:
@@ -97,6 +95,13 @@ def _basis(t, E1, f1, w1, fw, spans):
         for c, d, _ in spans:
             th[c:d + 1] = _trapezoid(rw[c:d + 1], dt[c:d])
         out.append(np.cross(th, fw))
+    sigma = [PRIOR["gyro_gain"]] * 6
+    for c, d, _ in spans:            # the gyro bias drifts: one per span
+        for j in range(3):
+            th = np.zeros((n, 3))
+            th[c:d + 1] = _trapezoid(E1[c:d + 1, :, j], dt[c:d])
+            out.append(np.cross(th, fw))
+            sigma.append(PRIOR["gyro_bias"])
     for j in range(3):
         out.append(E1[:, :, j].copy())
     sigma += [PRIOR["acc_bias"]] * 3
@@ -203,10 +208,12 @@ def positions(t, E1, f1, w1, still, retare, final_displacement=None, min_still_s
             obs.append((Hp, end(acc) - np.asarray(final_displacement, float), NOISE["position"]))
         x = _fit_errors(B, sigma, obs)
         acc = acc - np.einsum("k,kij->ij", x, B)
+        ns = len(spans)
+        xb, xr = x[6:6 + 3 * ns], x[6 + 3 * ns:]
         info["error_model"] = {
-            "gyro_gain": x[0:6].tolist(), "gyro_bias_dps": np.degrees(x[6:9]).tolist(),
-            "acc_bias_mg": (x[9:12] / G * 1e3).tolist(), "acc_gain": x[12:21].tolist(),
-            "tilt_deg": np.degrees(x[21:]).tolist()}
+            "gyro_gain": x[0:6].tolist(), "gyro_bias_dps": np.degrees(xb).reshape(ns, 3).tolist(),
+            "acc_bias_mg": (xr[0:3] / G * 1e3).tolist(), "acc_gain": xr[3:12].tolist(),
+            "tilt_deg": np.degrees(xr[12:]).reshape(ns, 2).tolist()}
     v, drifts = _velocity(t, motions, acc)
     for st_info, drift in zip(info["stretches"], drifts):
         st_info["velocity_drift_ms"] = drift.tolist()
