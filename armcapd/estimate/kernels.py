@@ -319,6 +319,27 @@ def _ring_resum(state, nwin, ri):
         state[S_HSUM + j] = s
 
 
+@njit(cache=True, nogil=True, inline='always')
+def _tare_quiet(state, nwin, gthr2, athr):
+    """True while the tare's still stays quiet: each sensor's rates and specific force over the
+    trailing window within the still thresholds of their means since the tare began (a pause
+    of the rotation while the arm still accelerates, or a rotation still slowing, is no tare)."""
+    irn = 1.0 / nwin
+    itn = 1.0 / state[S_TAREN]
+    for s in range(2):
+        qg = 0.0
+        qa = 0.0
+        for j in range(3):
+            o = 3 * s + j
+            v = state[S_RSUM + o] * irn - state[S_TSUM + o] * itn
+            qg += v * v
+            v = state[S_RSUM + 6 + o] * irn - state[S_TSUM + 6 + o] * itn
+            qa += v * v
+        if qg >= gthr2 or qa >= athr * athr:
+            return False
+    return True
+
+
 @njit(cache=True, nogil=True)
 def integrate(t, dseq, gyro, acc, part_flags, params, state, out):
     """Run the estimator over one block, in place on ``state``, writing ``out``.
@@ -511,7 +532,7 @@ def integrate(t, dseq, gyro, acc, part_flags, params, state, out):
                 for o in range(12):
                     state[S_TSUM + o] = state[S_RSUM + o]
             elif tare == TARE_RUNNING:
-                if still:
+                if still and _tare_quiet(state, nwin, gthr2, athr):
                     state[S_TAREN] += 1.0
                     for o in range(6):
                         state[S_TSUM + o] += gyro[k, o // 3, o % 3]

@@ -64,57 +64,48 @@ def _trapezoid(x, dt):
 
 
 #: The error model's prior standard deviations (what calibration leaves, per sensor axis) and
-#: the observations' noise; SI (rad/s, m/s^2, rad, m/s, m), gains as fractions.
+#: the observations' noise; SI (rad/s, m/s^2, rad, m/s, m), gains as fractions. In the
+#: report (``info["error_model"]``, per span) biases are deg/s and mg, tilts deg.
 PRIOR = {"gyro_gain": 3e-3, "gyro_bias": np.radians(0.05), "acc_bias": 2e-3 * G,
          "acc_gain": 3e-3, "tilt": np.radians(0.5)}
 NOISE = {"still_acc": 1e-3 * G, "velocity": 0.005, "position": 0.002}
 _SYM = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
+#: the error model's parameters per span: (name, count)
+PARAMS = (("gyro_gain", 6), ("gyro_bias", 3), ("acc_bias", 3), ("acc_gain", 9), ("tilt", 2))
 
 
 def _basis(t, E1, f1, w1, fw, spans):
     """The world acceleration error (K, n, 3) per unit of each parameter of the upper-arm
     sensor's error model, and the parameters' prior standard deviations (K,).
 
-    Parameters: gyro gain (symmetric, 6) and, per span, bias (3), whose tilt error ``dtheta``
-    grows from each span's anchor as the integral of E1 times the rate error and acts as
-    ``dtheta x f_world``; accelerometer bias (3) and gain (3x3), acting as ``E1 (b + A f)``;
-    per span a tilt at its anchor (about x and y)."""
+    Per span (each its own: biases drift, and a span the model does not explain must not
+    distort the others), ``PARAMS`` in order: gyro gain (symmetric, 6) and bias (3), whose
+    tilt error ``dtheta`` grows from the span's anchor as the integral of E1 times the rate
+    error and acts as ``dtheta x f_world``; accelerometer bias (3) and gain (3x3), acting as
+    ``E1 (b + A f)``; a tilt at the anchor (about x and y)."""
     n = len(t)
-    rates = []                                   # (n, 3) body-frame rate error per parameter
-    for i, j in _SYM:
-        r = np.zeros((n, 3))
-        r[:, i] += w1[:, j]
-        if i != j:
-            r[:, j] += w1[:, i]
-        rates.append(r)
     dt = np.diff(t)
-    out = []
-    for r in rates:
-        rw = np.einsum("kij,kj->ki", E1, r)
-        th = np.zeros((n, 3))
-        for c, d, _ in spans:
-            th[c:d + 1] = _trapezoid(rw[c:d + 1], dt[c:d])
-        out.append(np.cross(th, fw))
-    sigma = [PRIOR["gyro_gain"]] * 6
-    for c, d, _ in spans:            # the gyro bias drifts: one per span
-        for j in range(3):
-            th = np.zeros((n, 3))
-            th[c:d + 1] = _trapezoid(E1[c:d + 1, :, j], dt[c:d])
-            out.append(np.cross(th, fw))
-            sigma.append(PRIOR["gyro_bias"])
-    for j in range(3):
-        out.append(E1[:, :, j].copy())
-    sigma += [PRIOR["acc_bias"]] * 3
-    for i in range(3):
-        for j in range(3):
-            out.append(E1[:, :, i] * f1[:, j:j + 1])
-    sigma += [PRIOR["acc_gain"]] * 9
+    out, sigma = [], []
     for c, d, _ in spans:
-        for ax in range(2):
-            th = np.zeros((n, 3))
-            th[c:d + 1, ax] = 1.0
-            out.append(np.cross(th, fw))
-            sigma.append(PRIOR["tilt"])
+        sl = slice(c, d + 1)
+        E, f, w, fs = E1[sl], f1[sl], w1[sl], fw[sl]
+        rates = []                               # body-frame rate error per parameter
+        for i, j in _SYM:
+            r = np.zeros_like(w)
+            r[:, i] += w[:, j]
+            if i != j:
+                r[:, j] += w[:, i]
+            rates.append(r)
+        rates += [np.broadcast_to(np.eye(3)[j], w.shape) for j in range(3)]
+        terms = [np.cross(_trapezoid(np.einsum("kij,kj->ki", E, r), dt[c:d]), fs) for r in rates]
+        terms += [E[:, :, j] for j in range(3)]
+        terms += [E[:, :, i] * f[:, j:j + 1] for i in range(3) for j in range(3)]
+        terms += [np.cross(np.eye(3)[ax], fs) for ax in range(2)]
+        for term in terms:
+            full = np.zeros((n, 3))
+            full[sl] = term
+            out.append(full)
+        sigma += [PRIOR[k] for k, m in PARAMS for _ in range(m)]
     return np.stack(out), np.array(sigma)
 
 
@@ -208,12 +199,13 @@ def positions(t, E1, f1, w1, still, retare, final_displacement=None, min_still_s
             obs.append((Hp, end(acc) - np.asarray(final_displacement, float), NOISE["position"]))
         x = _fit_errors(B, sigma, obs)
         acc = acc - np.einsum("k,kij->ij", x, B)
-        ns = len(spans)
-        xb, xr = x[6:6 + 3 * ns], x[6 + 3 * ns:]
-        info["error_model"] = {
-            "gyro_gain": x[0:6].tolist(), "gyro_bias_dps": np.degrees(xb).reshape(ns, 3).tolist(),
-            "acc_bias_mg": (xr[0:3] / G * 1e3).tolist(), "acc_gain": xr[3:12].tolist(),
-            "tilt_deg": np.degrees(xr[12:]).reshape(ns, 2).tolist()}
+        per = x.reshape(len(spans), -1)
+        scale = {"gyro_bias": np.degrees(1.0), "acc_bias": 1e3 / G, "tilt": np.degrees(1.0)}
+        info["error_model"] = []
+        for row in per:
+            split = np.split(row, np.cumsum([m for _, m in PARAMS])[:-1])
+            info["error_model"].append({k: (v * scale.get(k, 1.0)).tolist()
+                                        for (k, _), v in zip(PARAMS, split)})
     v, drifts = _velocity(t, motions, acc)
     for st_info, drift in zip(info["stretches"], drifts):
         st_info["velocity_drift_ms"] = drift.tolist()
@@ -259,13 +251,16 @@ def process(dump, config, cal, start=None, end=None, final_position=None) -> Res
     est = Estimator(config, cal)
     rows = est.update(t[i0:i1], dseq, fu.gyro, fu.acc, fu.flags)
     fl = rows[:, P.FLAGS].astype(np.int64)
-    tared = np.flatnonzero(fl & F.IN_TARE)
-    if len(tared) == 0:
+    done = np.flatnonzero((fl & (F.NO_TARE | F.IN_TARE)) == 0)
+    if len(done) == 0:
         raise ArmcapError(f"no still for the tare from {t[i0]:g} s on: the arm never rests "
                           f"for {config.section('still')['tare_s']:g} s")
-    # the still (and so the tare) began a still window before it was detected
+    # the tare: the run of IN_TARE rows that completed (earlier ones were broken off); its
+    # still began a still window before it was detected
+    waiting = np.flatnonzero((fl[:done[0]] & F.IN_TARE) == 0)
+    first = int(waiting[-1]) + 1 if len(waiting) else 0
     nwin = max(int(round(config.section("still")["window_s"] * config.rate_hz)), 1)
-    k0 = max(int(tared[0]) - (nwin - 1), 0)
+    k0 = max(first - (nwin - 1), 0)
     rows, fl = rows[k0:], fl[k0:]
     E1 = rows[:, P.E1].reshape(-1, 3, 3)
     p, info = positions(rows[:, P.T], E1, fu.acc[k0:, 0], fu.gyro[k0:, 0],
