@@ -416,3 +416,38 @@ def test_part_flags_saturation_and_non_finite_samples():
     assert np.isfinite(rows[499:, :P.FLAGS]).all()
     _, _, E1, E2 = arm.frames(t)
     assert A.angle_deg(E_of(rows, 2)[-1], E2[-1]) < 0.05
+
+
+@pytest.mark.parametrize("motion", ["steady_rotation", "pushed"])
+def test_tare_waits_for_a_still_that_is_quiet_throughout(motion):
+    """Before the tare the gyro biases are unknown, so a steady rotation passes the rate test,
+    and a push barely changes |f|: neither is a tare. The tare is the real still after."""
+    n_move, n = 800, 2000
+    t = np.arange(n) / RATE
+    gyro = np.zeros((n, 2, 3))
+    acc = np.zeros((n, 2, 3))
+    if motion == "steady_rotation":                   # 20 deg/s about x, then still
+        ang = np.radians(20.0) * np.minimum(t, t[n_move])
+        gyro[:n_move, :, 0] = np.radians(20.0)
+        f = np.stack([np.zeros(n), A.G * np.sin(ang), A.G * np.cos(ang)], axis=1)
+    else:                       # pushed along x: up to 0.25 g and back, smoothly, then still
+        a = 2.5 * np.where(np.arange(n) < n_move, np.sin(np.pi * t / t[n_move]) ** 2, 0.0)
+        f = np.stack([a, np.zeros(n), np.full(n, A.G)], axis=1)
+    acc[:] = f[:, None, :]
+    params = K.make_params(RATE, (0, -1, 0), (0, -1, 0), (0, 0, -1), (0, 0, -1), 0.6, 0.6, 0.3,
+                           6.0, 0.05, 0.1, 1.0, 0.5, True)
+    rows, _ = run(params, t, gyro, acc)
+    f_rows = fl(rows)
+    # the still test alone passes the motion: rates steady, ||f| - g| below its 0.05 g
+    assert np.abs(np.linalg.norm(f[:n_move], axis=1) - A.G).max() < 0.05 * A.G
+    # the tare that completed began within the motion's last window at the earliest
+    first_pose = np.flatnonzero(~np.isnan(rows[:, P.ELBOW]))[0]
+    assert f_rows[first_pose - 1] & F.IN_TARE
+    begun = np.flatnonzero((f_rows[:first_pose] & F.IN_TARE) == 0)[-1] + 1
+    assert begun >= n_move - 100, begun
+    # its tilt is the still's: world z along the still's specific force (after the push the
+    # still's first window may hold the push's last, slowest part, below the threshold)
+    E1 = E_of(rows, 1)[first_pose]
+    up = f[-1] / np.linalg.norm(f[-1])
+    tilt = np.degrees(np.arccos(np.clip(E1[2] @ up, -1, 1)))
+    assert tilt < (1e-6 if motion == "steady_rotation" else 1.0), tilt

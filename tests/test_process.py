@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from armcapd import dump as _dump
+from armcapd import flags as F
 from armcapd.errors import ArmcapError
 from armcapd.estimate import fit, offline
 from armcapd.estimate import pose as P
@@ -41,18 +42,36 @@ class _Dump:
 
 
 def trial(s):
+    """The whole session of throws: the still before the first to the final still's end."""
     w = s.info["windows"]
     throw0 = w["throws"][0][0]
     return max(a for a, b in w["stills"] if b <= throw0 + 1e-9), w["final_still"][1]
 
 
-@pytest.fixture(scope="module")
-def paper():
-    s = synthesize("paper", seed=0)
+def throws(s):
+    """Each throw's trial, as the paper evaluates and a lab processes it: the still before it
+    to the end of the still after it."""
+    w = s.info["windows"]
+    return [(max(x for x, y in w["stills"] if y <= a + 1e-9),
+             min(y for x, y in w["stills"] if x >= b - 1e-9)) for a, b in w["throws"]]
+
+
+def _calibrated(name):
+    s = synthesize(name, seed=0)
     r = fit.calibrate(s.config, s.counts)
     cal = Calibration(r.E12, r.e1, r.e2, r.L1, r.L2, r.quality, r.matching.to_dict(),
                       r.corrections.to_dict())
     return s, cal
+
+
+@pytest.fixture(scope="module")
+def paper():
+    return _calibrated("paper")
+
+
+@pytest.fixture(scope="module")
+def rough():
+    return _calibrated("rough")
 
 
 def errors(s, rows):
@@ -72,27 +91,44 @@ def errors(s, rows):
         "elbow": np.sqrt(np.mean((r[:, P.ELBOW] - s.truth["elbow_deg"][k]) ** 2)),
         "pos_cm": 100 * np.sqrt(np.mean(np.sum((pos - ref) ** 2, axis=1))),
         "R": [np.corrcoef(pos[:, i], ref[:, i])[0, 1] for i in range(3)],
+        "ptp": np.ptp(ref, axis=0),
         "final": ref[-1], "Rz": Rz,
     }
 
 
-def test_orientation_and_positions_match_the_truth(paper):
+@pytest.mark.parametrize("name", ["paper", "rough"])
+def test_orientation_and_positions_match_the_truth_on_every_trial(name, request):
+    """Each throw's trial (the still before it to the still after it): the required limits."""
+    s, cal = request.getfixturevalue(name)
+    for start, end in throws(s):
+        res = offline.process(_Dump(s), s.config, cal, start, end)
+        e = errors(s, res.rows)
+        assert abs(e["yaw_deg"]) <= 3.0
+        assert e["elbow"] <= 0.5 and e["upper"] <= 0.75 and e["fore"] <= 0.75, e
+        assert e["pos_cm"] <= 6.0, e
+        # with the final displacement known (in the estimator's world), the end lands on it
+        final = e["Rz"].T @ e["final"]
+        res2 = offline.process(_Dump(s), s.config, cal, start, end, final)
+        e2 = errors(s, res2.rows)
+        assert np.allclose(res2.rows[-1, P.SENSOR1], final, atol=1e-9)
+        assert e2["pos_cm"] <= 1.5, e2
+        moving = [r for r, m in zip(e2["R"], e2["ptp"]) if m >= 0.10]
+        assert len(moving) >= 2 and min(moving) >= 0.995, e2
+        # orientation is the causal estimator's, untouched by the look-ahead
+        assert np.array_equal(res.rows[:, P.UPPER], res2.rows[:, P.UPPER], equal_nan=True)
+
+
+def test_a_whole_session_of_throws(paper):
+    """The three throws as one span (stills and re-tares between them)."""
     s, cal = paper
     start, end = trial(s)
     res = offline.process(_Dump(s), s.config, cal, start, end)
     e = errors(s, res.rows)
-    assert abs(e["yaw_deg"]) <= 3.0
-    assert e["elbow"] <= 0.5 and e["upper"] <= 0.75 and e["fore"] <= 0.75, e
     assert e["pos_cm"] <= 6.0, e
-    # with the final displacement known (in the estimator's world), the end lands on it
-    final = e["Rz"].T @ e["final"]
-    res2 = offline.process(_Dump(s), s.config, cal, start, end, final)
+    res2 = offline.process(_Dump(s), s.config, cal, start, end, e["Rz"].T @ e["final"])
     e2 = errors(s, res2.rows)
-    assert np.allclose(res2.rows[-1, P.SENSOR1], final, atol=1e-9)
-    assert e2["pos_cm"] <= e["pos_cm"] and e2["pos_cm"] <= 2.0, e2
-    assert min(e2["R"]) >= 0.99, e2
-    # orientation is the causal estimator's, untouched by the look-ahead
-    assert np.array_equal(res.rows[:, P.UPPER], res2.rows[:, P.UPPER], equal_nan=True)
+    assert e2["pos_cm"] <= 2.0 and min(e2["R"]) >= 0.99, e2
+    assert len(res2.info["error_model"]) == len(s.info["windows"]["throws"])
 
 
 def test_rows_start_at_the_tare(paper):
@@ -101,11 +137,18 @@ def test_rows_start_at_the_tare(paper):
     res = offline.process(_Dump(s), s.config, cal, start, end)
     assert abs(res.rows[0, P.T] - start) <= 1.5 / s.rate_hz
     assert res.rows[-1, P.T] <= end + 1e-9
-    # starting mid-throw: the tare is the first still that begins after it
-    t_mid = s.info["windows"]["throws"][0][0] + 1.6   # in the forward swing
-    res = offline.process(_Dump(s), s.config, cal, t_mid, end)
-    next_still = min(a for a, b in s.info["windows"]["stills"] if a > t_mid)
-    assert next_still - 0.2 <= res.rows[0, P.T] <= next_still + 0.3
+    # starting mid-throw: the tare is the first still that begins after it, not the momentary
+    # pause of the rotation at the top of the wind-up (1.2 s in) while the shoulder moves on
+    for into in (1.0, 1.6):
+        t_mid = s.info["windows"]["throws"][0][0] + into
+        res = offline.process(_Dump(s), s.config, cal, t_mid, end)
+        next_still = min(a for a, b in s.info["windows"]["stills"] if a > t_mid)
+        assert next_still - 0.2 <= res.rows[0, P.T] <= next_still + 0.3, into
+        # the rows hold one tare, the one that completed, and poses from its end on
+        fl = res.rows[:, P.FLAGS].astype(int)
+        in_tare = np.flatnonzero(fl & F.IN_TARE)
+        assert len(in_tare) and np.all(np.diff(in_tare) == 1), into
+        assert not np.any(fl[in_tare[-1] + 1:] & (F.NO_TARE | F.IN_TARE)), into
     assert res.info["tare_start_s"] == res.rows[0, P.T]
 
 
@@ -126,39 +169,32 @@ def test_positions_are_exact_on_true_inputs(paper):
     assert len(info["stretches"]) == len(s.info["windows"]["throws"])
 
 
-def test_positions_remove_a_tilt_error(paper):
-    """A frame tilted by an error that grows over each throw (as a gyro scale error does),
-    re-levelled in the still after it: the look-ahead takes most of it out."""
-    s, cal = paper
-    start, end = trial(s)
-    i0, i1 = np.searchsorted(s.t, [start, end])
-    t = s.t[i0:i1]
-    still = np.zeros(len(t), bool)
-    retare = np.zeros(len(t), bool)
-    E = s.truth["E1"][i0:i1].copy()
-    w = s.truth["gyro"][i0:i1, 0]
-    for a, b in s.info["windows"]["stills"]:
-        still[(t >= a + 0.1) & (t <= b - 0.1)] = True
-    for a, b in s.info["windows"]["throws"]:
-        m = (t >= a) & (t < b + 1.0)
-        grow = np.cumsum(np.linalg.norm(w[m], axis=1))
-        th = np.radians(0.5) * grow / grow[-1]
-        E[m] = np.einsum("kij,kjl->kil", np.stack([rot_z(0) @ _rx(x) for x in th]), E[m])
-        retare[np.flatnonzero(m)[-1] + 1] = True
-    ref = s.truth["sensor1"][i0:i1] - s.truth["sensor1"][i0]
-    acc = np.einsum("kij,kj->ki", E, s.truth["acc"][i0:i1, 0]) - [0, 0, 9.80665]
-    v = np.zeros_like(acc)
-    v[1:] = np.cumsum(acc[1:], axis=0) / s.rate_hz
-    v[still] = 0
-    naive = np.cumsum(v, axis=0) / s.rate_hz
-    p, _ = offline.positions(t, E, s.truth["acc"][i0:i1, 0], w, still, retare)
-    rms = lambda x: np.sqrt(np.mean(np.sum((x - ref) ** 2, axis=1)))
-    assert rms(p) < 0.2 * rms(naive) and rms(p) < 0.01
-
-
-def _rx(a):
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+def test_positions_remove_the_sensor_errors(paper):
+    """Frames integrated from the true rates with a gyro scale and bias error, specific force
+    with an accelerometer gain and bias error (calibration residuals): over each throw's trial
+    the look-ahead takes nearly all of the drift out."""
+    s, _ = paper
+    dt = 1 / s.rate_hz
+    for start, end in throws(s):
+        i0, i1 = np.searchsorted(s.t, [start, end])
+        t = s.t[i0:i1]
+        w = s.truth["gyro"][i0:i1, 0] @ np.diag([1.003, 0.998, 1.002]) + np.radians([0.03, -0.02, 0.02])
+        E = np.einsum("ij,kjl->kil", s.truth["E1"][i0], fit.integrate_rotation(w, dt))
+        f = s.truth["acc"][i0:i1, 0] @ np.diag([1.002, 0.999, 1.001]) + [0.02, -0.01, 0.015]
+        still = np.zeros(len(t), bool)
+        for a, b in s.info["windows"]["stills"]:
+            still[(t >= a + 0.1) & (t <= b - 0.1)] = True
+        ref = s.truth["sensor1"][i0:i1] - s.truth["sensor1"][i0]
+        acc = np.einsum("kij,kj->ki", E, f) - [0, 0, 9.80665]
+        v = np.zeros_like(acc)
+        v[1:] = np.cumsum(acc[1:], axis=0) * dt
+        v[still] = 0
+        naive = np.cumsum(v, axis=0) * dt
+        rms = lambda x: np.sqrt(np.mean(np.sum((x - ref) ** 2, axis=1)))
+        p, _ = offline.positions(t, E, f, w, still, np.zeros(len(t), bool))
+        assert rms(p) < 0.15 * rms(naive) and rms(p) <= 0.06, (rms(p), rms(naive))
+        p, _ = offline.positions(t, E, f, w, still, np.zeros(len(t), bool), ref[-1])
+        assert rms(p) <= 0.015, rms(p)
 
 
 def test_bad_range_is_refused(paper):
