@@ -14,13 +14,15 @@ its exact rates and specific forces in SI. Measured, best of ``--repeat``:
 - a fresh process with a warm numba cache: ``python -c "from armcapd.estimate import kernels;
   kernels.warm()"``, wall time.
 
-Run: ``.venv/bin/python scripts/bench_kernel.py [--seconds S] [--repeat R]``.
+Run: ``.venv/bin/python scripts/bench_kernel.py [--seconds S] [--repeat R]``. The kernel, fusion and vqf
+runs are interleaved and their medians reported (with the load average: the machine may be shared).
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+import os
 import subprocess
 import sys
 import time
@@ -34,13 +36,20 @@ from armcapd.estimate.pose import WIDTH
 from armcapd.sim import synthesize
 
 
-def best_of(fn, repeat):
-    best = math.inf
+def interleaved(fns, repeat):
+    """{name: sorted wall times (s)} of each callable, run in turns ``repeat`` times (on a
+    shared machine every contender sees the same load)."""
+    times = {name: [] for name in fns}
     for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t0)
-    return best
+        for name, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            times[name].append(time.perf_counter() - t0)
+    return {name: sorted(v) for name, v in times.items()}
+
+
+def best_of(fn, repeat):
+    return interleaved({"": fn}, repeat)[""][0]
 
 
 def numpy_loop(t, gyro, acc, E0):
@@ -99,37 +108,15 @@ def main(argv=None):
     def kernel():
         K.integrate(t, dseq, gyro, acc, pf, est.params, K.new_state(est.params), out)
 
-    rows = []
-    dt = best_of(kernel, args.repeat)
-    k_rate = n / dt
-    rows.append(("armcapd kernel, whole array (pose per sample)", n / dt, 2 * n / dt))
+    from armcapd.fusion import Fusion
+    fusion = Fusion(s.config)
+    fusion.convert(counts[:10])
 
-    fusion = None
-    try:
-        from armcapd.fusion import Fusion
-        fusion = Fusion(s.config)
-    except ImportError as e:  # pragma: no cover - fusion is part of the package
-        print(f"fusion not available: {e}")
-    if fusion is not None:
-        fusion.convert(counts[:10])
+    def fused():
+        f = fusion.convert(counts)
+        K.integrate(t, dseq, f.gyro, f.acc, f.flags, est.params, K.new_state(est.params), out)
 
-        def fused():
-            f = fusion.convert(counts)
-            K.integrate(t, dseq, f.gyro, f.acc, f.flags, est.params, K.new_state(est.params), out)
-
-        dt = best_of(lambda: fusion.convert(counts), args.repeat)
-        rows.append(("Fusion.convert alone, whole array", n / dt, 2 * n / dt))
-        dt = best_of(fused, args.repeat)
-        fu_rate = n / dt
-        rows.append(("Fusion.convert + kernel, whole array", n / dt, 2 * n / dt))
-
-    m = 5000
-    E0 = np.eye(3)
-    dt = best_of(lambda: numpy_loop(t[:m], gyro[:m], acc[:m], E0), 1)
-    np_rate = m / dt
-    rows.append(("plain numpy per-sample loop (same update)", np_rate, 2 * np_rate))
-
-    vqf_rate = None
+    fns = {"kernel": kernel, "fusion": lambda: fusion.convert(counts), "fused": fused}
     try:
         from vqf import VQF
         g0 = [np.ascontiguousarray(gyro[:, i]) for i in range(2)]
@@ -139,11 +126,25 @@ def main(argv=None):
             for i in range(2):
                 VQF(1.0 / s.rate_hz).updateBatch(g0[i], a0[i])
 
-        dt = best_of(vqf_run, args.repeat)
-        vqf_rate = n / dt
-        rows.append(("vqf VQF.updateBatch (full 6D filter, C++), both sensors", n / dt, 2 * n / dt))
+        fns["vqf"] = vqf_run
     except ImportError:
         print("vqf not installed: skipped")
+    times = interleaved(fns, args.repeat)
+    med = {k: n / float(np.median(v)) for k, v in times.items()}      # rows/s, median run
+    best = {k: n / v[0] for k, v in times.items()}
+    labels = {"kernel": "armcapd kernel, whole array (pose per sample)",
+              "fusion": "Fusion.convert alone, whole array",
+              "fused": "Fusion.convert + kernel, whole array",
+              "vqf": "vqf VQF.updateBatch (full 6D filter, C++), both sensors"}
+    rows = [(labels[k], med[k], best[k]) for k in times]
+    k_rate, fu_rate, vqf_rate = med["kernel"], med["fused"], med.get("vqf")
+
+    m = 5000
+    E0 = np.eye(3)
+    dt = best_of(lambda: numpy_loop(t[:m], gyro[:m], acc[:m], E0), 1)
+    np_rate = m / dt
+    rows.append(("plain numpy per-sample loop (same update)", np_rate, np_rate))
+
     try:
         import imufusion
         mi = 20000
@@ -158,14 +159,16 @@ def main(argv=None):
                     ahrs.update_no_magnetometer(gd[k, i], ag[k, i])
 
         dt = best_of(imu_run, 1)
-        rows.append(("imufusion Ahrs (C, a Python call per sample), both sensors", mi / dt, 2 * mi / dt))
+        rows.append(("imufusion Ahrs (C, a Python call per sample), both sensors", mi / dt, mi / dt))
     except ImportError:
         print("imufusion not installed: skipped")
 
-    print()
-    print(f"{'':62s} {'rows/s':>12s} {'samples/s per sensor':>22s}")
-    for name, r, ps in rows:
-        print(f"{name:62s} {r:12.3e} {ps:22.3e}")
+    print(f"\nload average {os.getloadavg()[0]:.2f} (1 min) on {os.cpu_count()} cores; "
+          f"{args.repeat} interleaved runs. A row is one sample of each of the two sensors: "
+          f"rows/s is samples/s per sensor (both sensors done), twice it the sensor-samples/s.")
+    print(f"{'':62s} {'rows/s median':>14s} {'rows/s best':>12s}")
+    for name, r, b in rows:
+        print(f"{name:62s} {r:14.3e} {b:12.3e}")
 
     # per-call overhead, the daemon's way (Estimator.update on fresh small blocks)
     print()
@@ -191,25 +194,22 @@ def main(argv=None):
     cmd = [sys.executable, "-c", "from armcapd.estimate import kernels; kernels.warm()"]
     subprocess.run(cmd, check=True)
     walls = []
-    for _ in range(3):
+    for _ in range(5):
         t0 = time.perf_counter()
         subprocess.run(cmd, check=True)
         walls.append(time.perf_counter() - t0)
-    print(f"\nfresh process, warm cache, import + warm(): {min(walls):.3f} s best, "
-          f"{max(walls):.3f} s worst of 3 (python start and numpy/numba imports included)")
+    print(f"\nfresh process, warm cache, import + warm(): {np.median(walls):.3f} s median, "
+          f"{min(walls):.3f} best, {max(walls):.3f} worst of {len(walls)} (python start and "
+          f"numpy/numba imports included)")
 
-    print("\nratios (samples/s per sensor):")
+    print("\nratios (medians; samples/s per sensor):")
     print(f"  kernel / numpy loop: {k_rate / np_rate:8.1f}x")
     if vqf_rate:
         print(f"  kernel / vqf updateBatch: {k_rate / vqf_rate:8.1f}x")
-        if fusion is not None:
-            print(f"  fusion + kernel / vqf updateBatch: {fu_rate / vqf_rate:8.1f}x")
-    need = 5e6
-    print(f"  kernel {2 * k_rate / 1e6:.2f} M samples/s per sensor "
-          f"({k_rate / 1e6:.2f} M rows/s); required >= {need / 1e6:g} M")
-    if fusion is not None:
-        print(f"  fusion + kernel {2 * fu_rate / 1e6:.2f} M samples/s per sensor "
-              f"({fu_rate / 1e6:.2f} M rows/s)")
+        print(f"  fusion + kernel / vqf updateBatch: {fu_rate / vqf_rate:8.1f}x (required >= 2)")
+    print(f"  kernel {k_rate / 1e6:.2f} M, fusion + kernel {fu_rate / 1e6:.2f} M samples/s per "
+          f"sensor (both sensors; {2 * k_rate / 1e6:.2f} M and {2 * fu_rate / 1e6:.2f} M "
+          f"sensor-samples/s); required >= 5 M")
 
 
 if __name__ == "__main__":
