@@ -57,8 +57,9 @@ class DriverStats:
 
     samples: int = 0
     blocks: int = 0
-    gaps: int = 0            # discontinuities in the sequence
-    lost: int = 0            # samples missing in those gaps
+    gaps: int = 0            # discontinuities in the sequence (a reconnect's included)
+    lost: int = 0            # samples missing in those gaps (extra["lost_while_disconnected"]:
+    #                          the part of them missed while the device was away)
     checksum_errors: int = 0
     reconnects: int = 0      # each one invalidates the tare
     state: str = "closed"    # closed | connected | disconnected | ended
@@ -103,6 +104,7 @@ class Driver:
         self.options = options
         self.stats = DriverStats()
         self._next_seq: int | None = None
+        self._reconnected = False           # mark_reconnected since the last block
         #: time base: t(seq) = t0 + (seq - seq_origin) / rate_hz. A live driver leaves t0 = 0 and
         #: seq_origin to the first block; a replay sets both so that t is the file's own t.
         self.t0 = 0.0
@@ -156,8 +158,12 @@ class Driver:
             missing = block.seq0 - self._next_seq
             if missing > 0:
                 self.stats.lost += missing
+                if self._reconnected:
+                    extra = self.stats.extra
+                    extra["lost_while_disconnected"] = extra.get("lost_while_disconnected", 0) + missing
             log.warning("%s: sequence gap: expected %d, got %d (%+d samples)",
                         self.name, self._next_seq, block.seq0, missing)
+        self._reconnected = False
         self._next_seq = block.seq0 + n
         self.stats.samples += n
         self.stats.blocks += 1
@@ -171,10 +177,12 @@ class Driver:
         return self.t0 + (seq - self.seq_origin) / self.rate_hz
 
     def mark_reconnected(self):
-        """Called by a driver after it reopened its device: the tare is no longer valid."""
+        """Called by a driver after it reopened its device: the tare is no longer valid. The
+        samples missed meanwhile count as a gap at the next block (the driver numbers it on the
+        device's or the host's clock), also in ``extra["lost_while_disconnected"]``."""
         self.stats.reconnects += 1
         self.stats.state = "connected"
-        self._next_seq = None
+        self._reconnected = True
 
     @classmethod
     def list_devices(cls) -> list[dict]:

@@ -137,10 +137,6 @@ class FramedDriver(Driver):
                 self.stats.extra["seq_resets"] = self.stats.extra.get("seq_resets", 0) + 1
                 log.warning("%s: sequence counter jumped to %d: re-anchored on the host clock",
                             self.name, wire_seq)
-            if self._relinked:
-                # the base class restarts its gap accounting at a reconnect: count them here
-                self.stats.extra["lost_while_disconnected"] = (
-                    self.stats.extra.get("lost_while_disconnected", 0) + seq - self._last_seq_end)
         self._last_wire_end = (wire_seq + n) % wire.SEQ_MODULUS
         self._relinked = False
         self._last_seq_end = seq + n

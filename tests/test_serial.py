@@ -172,6 +172,9 @@ def test_hangup_disconnects_reconnects_with_backoff_and_keeps_numbering(emu):
     after = blocks[n_before:]
     assert seqs(after)[-1] - seqs(blocks[:n_before])[-1] > 2000, "samples flow again after re-plug"
     assert drv.stats.extra["lost_while_disconnected"] >= 900   # ~1 s at 1000 Hz was unplugged
+    s = seqs(blocks)                             # the status tells what the stream is missing
+    assert drv.stats.gaps == 1 and drv.stats.lost == s[-1] - s[0] + 1 - len(s)
+    assert drv.stats.lost == drv.stats.extra["lost_while_disconnected"]
 
 
 def test_open_missing_port_is_a_clear_error(tmp_path):

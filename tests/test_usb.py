@@ -172,6 +172,9 @@ def test_unplug_and_replug():
     assert states[-1] == "connected" and drv.stats.reconnects == 2
     assert len(blocks) > n_before
     assert drv.stats.extra["lost_while_disconnected"] >= be.unsent * 0.9
+    s = seqs(blocks)                               # the status tells what the stream is missing
+    assert drv.stats.gaps == 2 and drv.stats.lost == s[-1] - s[0] + 1 - len(s)
+    assert drv.stats.lost == drv.stats.extra["lost_while_disconnected"]
 
 
 @pytest.mark.skipif(HAVE_LIBUSB, reason="libusb is installed here")
