@@ -2,17 +2,19 @@
 
 Orientation (E1, E2, the link vectors, the elbow angle) is the live estimator's, sample by
 sample, unchanged. Positions are recomputed from the same frame matrices and specific force,
-knowing the whole trial:
+knowing the whole trial (:func:`positions`):
 
-1. per moving stretch between two stills, the world acceleration error is taken to grow from
-   what remains at the still before (after its re-tare) to what the still after shows before
-   its re-tare (tilt error accumulated over the motion, and accelerometer bias seen in the
-   world), in proportion to the upper arm's accumulated rotation; it is removed;
-2. the velocity left at the end of each stretch is removed as a constant acceleration over it
-   (the velocity is zero in both stills);
-3. given the measured final displacement of the upper-arm sensor (world frame, m), the
-   difference is spread over the moving stretches with a weight that is zero at their ends,
-   so velocities stay zero in the stills (the paper's correction to the final position).
+1. the trial is cut at its stills' anchors (a still's re-tare, else its middle) into spans
+   over which the frame matrices are continuous;
+2. per span, a small model of the upper-arm sensor's errors (gyro gain and bias: a tilt that
+   grows with the motion; accelerometer bias and gain; a tilt at the anchor) is fitted by
+   least squares with a prior of the size calibration leaves, to what the trial shows of it:
+   the world acceleration in the stills at both ends (zero in truth), the velocity at the
+   motion's end (zero), and, given, the measured final displacement; it is taken out;
+3. the velocity is zero in the stills and integrated over each motion from a margin into the
+   still before to one into the still after; what is left at its end is removed as a constant
+   acceleration; what is left of the final displacement is spread over the motions with a
+   weight that is zero at their ends (the paper's correction).
 
 World frame: the tare's (z up); m, m/s, m/s^2, s.
 """
@@ -128,15 +130,9 @@ def positions(t, E1, f1, w1, still, retare, final_displacement=None, min_still_s
     from its ends. The first still is the tare's; rows where E1 is nan get nan.
     ``final_displacement`` (3,) m: the sensor's measured displacement at the end.
 
-    Between two still anchors (a still's re-tare, else its middle) the frame matrices are
-    continuous and the velocity is zero at both ends. Over those spans the sensor's error model
-    (:func:`_basis`: gyro gain and bias, accelerometer bias and gain, a tilt per span) is fitted
-    by least squares with its prior to what the data show of it: the world acceleration in
-    both stills of each span (zero in truth), the velocity at the span's end (zero), and,
-    given, the final displacement; the fitted error is taken out of the acceleration. What
-    velocity is then left at a span's end is removed as a constant acceleration over it, and
-    what is left of the final displacement is spread over the motions with a weight that is
-    zero at their ends (the paper's correction), so the velocity stays zero in the stills.
+    The method is the module's (steps 1-3); ``info`` reports each motion ("stretches": its
+    span and the velocity drift left after the model) and the fitted model per span
+    ("error_model"), and the final-position correction left for step 3.
     """
     n = len(t)
     ok = np.all(np.isfinite(E1.reshape(n, 9)), axis=1)
