@@ -205,6 +205,15 @@ SCHEMA: dict[str, Any] = {
         "pub": Str(default="tcp://127.0.0.1:5555", pattern=r"(tcp|ipc|inproc)://.+"),
         "ctl": Str(default="tcp://127.0.0.1:5556", pattern=r"(tcp|ipc|inproc)://.+"),
         "hwm": Num(default=10000, integer=True, positive=True, doc="messages queued per subscriber"),
+        "curve": Str(default="auto", choices=("auto", "always"),
+                     doc="CURVE on the sockets bound to a non-loopback address (auto) or on all"),
+        "keys_dir": Str(default="", doc="CURVE keys from `armcapd keys generate DIR` (relative: to "
+                                        "the config file's directory); needed for a non-loopback bind"),
+        "require_client_keys": Bool(default=True, doc="only clients whose public key is in "
+                                                      "clients_dir may connect (false: any that "
+                                                      "knows the server's public key)"),
+        "clients_dir": Str(default="", doc="the allowed clients' public keys, *.key (default: "
+                                           "KEYS_DIR/clients)"),
     },
     "record": {
         "rotate_mb": Num(default=0.0, minimum=0.0, doc="start a new file past this size, MB (0: never)"),

@@ -27,6 +27,7 @@ from armcapd.sdnotify import Notifier
 from armcapd.stream import messages
 from armcapd.stream.control import ControlError, ControlServer
 from armcapd.stream.publish import Publisher
+from armcapd.stream.security import server_curve
 
 log = logging.getLogger("armcapd.daemon")
 
@@ -59,9 +60,10 @@ class Daemon:
         self._own_context = context is None
         self.recorder = None
         self.record_path = None
-        self.pub = Publisher(stream["pub"], stream["hwm"], context=context)
+        curve = server_curve(stream, config.path, context)   # None: loopback only, no CURVE
+        self.pub = Publisher(stream["pub"], stream["hwm"], context=context, curve=curve)
         try:
-            self.ctl = ControlServer(stream["ctl"], self.handle, context=context)
+            self.ctl = ControlServer(stream["ctl"], self.handle, context=context, curve=curve)
         except ArmcapError:
             self.pub.close()
             raise

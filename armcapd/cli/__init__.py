@@ -28,6 +28,7 @@ COMMANDS = [
     "armcapd.cli.run",
     "armcapd.cli.tail",
     "armcapd.cli.ctl",
+    "armcapd.cli.keys",
 ]
 
 

@@ -25,6 +25,8 @@ PATHS = ("path", "file")
 def register(sub):
     p = sub.add_parser("ctl", help="control the running daemon (status, tare, record, ...)")
     p.add_argument("--endpoint", default=DEFAULT_CTL, metavar="E", help=f"default: {DEFAULT_CTL}")
+    p.add_argument("--keys", metavar="DIR", help="CURVE keys for a daemon that uses them: DIR/server.key "
+                   "and DIR/client.key_secret (from `armcapd keys generate`)")
     p.add_argument("--timeout", type=float, default=5.0, metavar="S", help="seconds to wait for the reply")
     p.add_argument("--json", action="store_true", help="print the reply as JSON")
     csub = p.add_subparsers(dest="action", metavar="ACTION", required=True)
@@ -41,7 +43,7 @@ def run(args):
     if arg:
         value = getattr(args, arg)
         kw[arg] = os.path.abspath(value) if arg in PATHS else value
-    reply = control.request(args.endpoint, cmd, timeout=args.timeout, **kw)
+    reply = control.request(args.endpoint, cmd, timeout=args.timeout, keys=args.keys, **kw)
     reply.pop("ok")
     if args.json:
         print(json.dumps(reply, default=str))

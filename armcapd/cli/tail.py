@@ -23,6 +23,8 @@ def register(sub):
     p.add_argument("--format", default="csv", choices=("csv", "json"),
                    help="csv: the columns and number format of `armcapd process` (pose only)")
     p.add_argument("--endpoint", default=DEFAULT_PUB, metavar="E", help=f"default: {DEFAULT_PUB}")
+    p.add_argument("--keys", metavar="DIR", help="CURVE keys for a daemon that uses them: DIR/server.key "
+                   "and DIR/client.key_secret (from `armcapd keys generate`)")
     p.set_defaults(func=run)
 
 
@@ -44,7 +46,7 @@ def run(args):
     out = sys.stdout
     n = 0
     warned = False
-    with Subscriber(args.endpoint, topics=(args.topic,)) as sub:
+    with Subscriber(args.endpoint, topics=(args.topic,), keys=args.keys) as sub:
         if args.format == "csv":
             out.write(pose.CSV_HEADER + "\n")
             out.flush()

@@ -8,6 +8,11 @@
 
 ``lost`` counts the samples missing from ``seq`` (a slow reader's dropped messages, a
 sequence gap); a ``seq`` that goes back means the daemon was restarted (``restarts``).
+
+A daemon serving other machines uses CURVE: pass ``keys`` (a directory holding the server's
+public key ``server.key`` and this client's keypair ``client.key_secret``, as
+``armcapd keys generate`` writes them, or a :class:`~armcapd.stream.security.ClientKeys`).
+With missing or wrong keys nothing is received (ZeroMQ drops the connection in the handshake).
 """
 
 from __future__ import annotations
@@ -20,6 +25,7 @@ from armcapd.config import SCHEMA
 from armcapd.errors import ArmcapError
 
 from . import messages
+from .security import client_keys
 
 DEFAULT_PUB = SCHEMA["stream"]["pub"].default
 
@@ -28,21 +34,25 @@ class Subscriber:
     """A SUB socket on ``endpoint`` for ``topics`` (names or bytes); always takes ``meta`` too,
     subscribed last, so that every message of ``topics`` sent after ``meta`` arrived is delivered.
 
-    ``rcvhwm``: messages queued on this side before ZeroMQ drops (and ``lost`` rises).
+    ``rcvhwm``: messages queued on this side before ZeroMQ drops (and ``lost`` rises);
+    ``keys``: CURVE keys for a daemon that uses them (a keys directory or ClientKeys).
     """
 
     def __init__(self, endpoint: str | None = None, topics=("pose",), rcvhwm: int = 100000,
-                 context=None):
+                 context=None, keys=None):
         wanted = {t.encode() if isinstance(t, str) else bytes(t) for t in topics} - {messages.META}
         unknown = wanted - set(messages.TOPICS)
         if unknown:
             raise ArmcapError(f"unknown topic(s) {', '.join(sorted(t.decode() for t in unknown))} "
                               f"(known: {', '.join(t.decode() for t in messages.TOPICS)})")
+        curve = client_keys(keys)
         self.context = context or zmq.Context.instance()
         self.endpoint = endpoint or DEFAULT_PUB
         sock = self.context.socket(zmq.SUB)
         sock.setsockopt(zmq.LINGER, 0)
         sock.setsockopt(zmq.RCVHWM, rcvhwm)
+        if curve is not None:
+            curve.apply(sock)
         sock.connect(self.endpoint)
         # after connect, subscriptions go out in this order (before it, in the trie's): meta
         # last, so the publisher has the others when it answers meta
@@ -107,5 +117,6 @@ class Subscriber:
 
 
 def subscribe(endpoint: str | None = None, topics=("pose",), **kw) -> Subscriber:
-    """A :class:`Subscriber` on the daemon's stream (default ``tcp://127.0.0.1:5555``)."""
+    """A :class:`Subscriber` on the daemon's stream (default ``tcp://127.0.0.1:5555``);
+    ``keys=DIR`` for a daemon that uses CURVE."""
     return Subscriber(endpoint, topics, **kw)

@@ -4,7 +4,8 @@ A request is a msgpack map ``{"cmd": NAME, ...arguments}``; the reply is a map w
 (true, and the command's results) or ``ok: false`` and ``error`` (a sentence). Commands:
 ``status``, ``tare``, ``reset_position``, ``load_calibration`` (``path``), ``record_start``
 (``file``), ``record_stop``, ``marker`` (``label``), ``shutdown``. A malformed request gets an
-error reply; it never stops the daemon.
+error reply; it never stops the daemon. With CURVE (a non-loopback endpoint, see
+:mod:`armcapd.stream.security`) the client gives its keys (``request(..., keys=DIR)``).
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from armcapd.errors import ArmcapError
 
 from . import messages
 from .publish import bind
+from .security import client_keys
 
 log = logging.getLogger("armcapd.control")
 
@@ -55,13 +57,14 @@ def check_request(req: dict) -> tuple[str, dict]:
 
 
 class ControlServer:
-    """REP bound to ``endpoint``; ``handler(cmd, **args) -> dict`` runs a checked request."""
+    """REP bound to ``endpoint``; ``handler(cmd, **args) -> dict`` runs a checked request;
+    ``curve``: the daemon's :class:`~armcapd.stream.security.CurveServer` or None."""
 
-    def __init__(self, endpoint: str, handler, context=None):
+    def __init__(self, endpoint: str, handler, context=None, curve=None):
         self.context = context or zmq.Context.instance()
         sock = self.context.socket(zmq.REP)
         sock.setsockopt(zmq.LINGER, 0)
-        bind(sock, endpoint, "control")
+        self._curve = bind(sock, endpoint, "control", curve)
         self.sock = sock
         self.handler = handler
 
@@ -93,20 +96,28 @@ class ControlServer:
 
     def close(self):
         self.sock.close(linger=0)
+        if self._curve is not None:
+            self._curve.release()
+            self._curve = None
 
 
-def request(endpoint: str, cmd: str, timeout: float = 5.0, context=None, **args) -> dict:
+def request(endpoint: str, cmd: str, timeout: float = 5.0, context=None, keys=None, **args) -> dict:
     """Send one request and return the reply map (``ok`` true); raises ControlError when the
-    daemon answers with an error or does not answer within ``timeout`` seconds."""
+    daemon answers with an error or does not answer within ``timeout`` seconds. ``keys``: for
+    a CURVE daemon, a :class:`~armcapd.stream.security.ClientKeys` or a keys directory."""
+    curve = client_keys(keys)
     ctx = context or zmq.Context.instance()
     sock = ctx.socket(zmq.REQ)
     sock.setsockopt(zmq.LINGER, 0)
     try:
+        if curve is not None:
+            curve.apply(sock)
         sock.connect(endpoint)
         sock.send(messages.packb({"cmd": cmd, **args}))
         if not sock.poll(int(timeout * 1000)):
-            raise ControlError(f"no reply from the daemon at {endpoint} within {timeout:g} s "
-                               f"(is `armcapd run` running?)")
+            hint = ("do the keys match the daemon's?" if curve is not None else
+                    "is `armcapd run` running? does it use CURVE keys?")
+            raise ControlError(f"no reply from the daemon at {endpoint} within {timeout:g} s ({hint})")
         reply = messages.unpackb(sock.recv())
     finally:
         sock.close(linger=0)

@@ -4,7 +4,8 @@ Messages are ``[topic, msgpack map]``. Every subscription message that covers ``
 subscription to ``meta`` or to everything) is answered at once with the cached ``meta``, so a
 late subscriber has it before its first pose, with no sleeps. Send queues are bounded (SNDHWM):
 a subscriber that stops reading loses messages (it sees the gap in ``seq``); publishing never
-blocks. Connected subscribers are counted from the socket's monitor events.
+blocks. Connected subscribers are counted from the socket's monitor events. A non-loopback
+endpoint needs CURVE (``curve``, :mod:`armcapd.stream.security`).
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from zmq.utils.monitor import parse_monitor_message
 from armcapd.errors import ArmcapError
 
 from . import messages
+from .security import secure
 
 log = logging.getLogger("armcapd.stream")
 
@@ -25,18 +27,31 @@ class StreamError(ArmcapError):
     """A socket could not be bound (address in use, bad endpoint); names the endpoint."""
 
 
-def bind(sock, endpoint: str, what: str):
+def bind(sock, endpoint: str, what: str, curve=None):
+    """Bind ``sock`` (with CURVE if ``curve`` covers ``endpoint``; refused for a non-local one
+    without); returns the CurveServer the socket uses (release it on close) or None. On failure
+    the socket is closed."""
+    try:
+        used = secure(sock, endpoint, curve, what)
+    except ArmcapError:
+        sock.close(linger=0)
+        raise
     try:
         sock.bind(endpoint)
     except zmq.ZMQError as e:
         sock.close(linger=0)
+        if used is not None:
+            used.release()
         raise StreamError(f"cannot bind the {what} socket to {endpoint}: {e}") from None
+    return used
 
 
 class Publisher:
-    """XPUB bound to ``endpoint`` (tcp or ipc); ``hwm``: messages queued per subscriber."""
+    """XPUB bound to ``endpoint`` (tcp or ipc); ``hwm``: messages queued per subscriber;
+    ``curve``: the daemon's :class:`~armcapd.stream.security.CurveServer` or None."""
 
-    def __init__(self, endpoint: str, hwm: int = 10000, meta: dict | None = None, context=None):
+    def __init__(self, endpoint: str, hwm: int = 10000, meta: dict | None = None, context=None,
+                 curve=None):
         self.context = context or zmq.Context.instance()
         self.endpoint = endpoint
         sock = self.context.socket(zmq.XPUB)
@@ -44,7 +59,11 @@ class Publisher:
         sock.setsockopt(zmq.XPUB_VERBOSE, 1)   # every subscription message, repeats too
         sock.setsockopt(zmq.LINGER, 0)
         self._monitor = sock.get_monitor_socket(zmq.EVENT_ACCEPTED | zmq.EVENT_DISCONNECTED)
-        bind(sock, endpoint, "stream")
+        try:
+            self._curve = bind(sock, endpoint, "stream", curve)
+        except ArmcapError:
+            self._monitor.close(linger=0)
+            raise
         self.sock = sock
         self.subscribers = 0
         self._meta: bytes | None = None
@@ -91,3 +110,6 @@ class Publisher:
         self.sock.disable_monitor()
         self._monitor.close(linger=0)
         self.sock.close(linger=linger_ms)
+        if self._curve is not None:
+            self._curve.release()
+            self._curve = None
