@@ -20,7 +20,9 @@ own gaps are not replayed; the ``skip`` fault makes gaps).
 As a script: prints the pty path on the first line, then one JSON line per event (the first:
 ``started``, with the CLOCK_MONOTONIC time the first frame's period began); reads
 commands from stdin, one a line: ``garbage N``, ``drop N``, ``flip N``, ``skip N``, ``stall S``,
-``hangup S``, ``pause`` (stop sampling, send the backlog, print the totals); EOF quits.
+``hangup S``, ``pause`` (stop sampling, send the backlog, print the totals), ``start`` (with
+``--wait-start``: the device starts sampling now, so a host that opened the port first gets the
+source from its first sample); EOF quits.
 """
 
 from __future__ import annotations
@@ -185,12 +187,23 @@ class PtyEmulator:
             os.close(fd)
         self.master = self.slave = None
 
-    def start(self):
+    def start(self, sampling=True):
+        """Plug the pty in; start sampling now, or (``sampling=False``) at :meth:`begin`."""
         self._plug()
-        self.source.start()
+        self._sampling = sampling
+        if sampling:
+            self.source.start()
         self._thread = threading.Thread(target=self._run, name="pty-emulator", daemon=True)
         self._thread.start()
         return self
+
+    def begin(self):
+        """Start sampling (after ``start(sampling=False)``): the first frame is due one frame
+        period from now."""
+        if self.source.t0_ns is not None:
+            raise ValueError("the emulator is already sampling")
+        self.source.start()
+        self._sampling = True
 
     def stop(self):
         self._stop.set()
@@ -466,6 +479,8 @@ def main(argv=None):
     p.add_argument("--start-seq", type=int, default=0, help="the first frame's sequence number")
     p.add_argument("--samples-per-frame", type=int, default=1)
     p.add_argument("--duration", type=float, help="quit after this many seconds")
+    p.add_argument("--wait-start", action="store_true",
+                   help="plug the pty in but sample nothing until the command 'start'")
     args = p.parse_args(argv)
 
     lock = threading.Lock()
@@ -476,10 +491,15 @@ def main(argv=None):
 
     fn, nch, rate = counts_source(args)
     src = FrameSource(fn, nch, rate, args.start_seq, args.samples_per_frame, on_event=emit)
-    emu = PtyEmulator(src, args.link).start()
+    emu = PtyEmulator(src, args.link).start(sampling=not args.wait_start)
     print(emu.path, flush=True)
-    emit({"event": "started", "t0_ns": src.t0_ns, "rate_hz": rate, "channels": nch,
-          "start_seq": args.start_seq, "samples_per_frame": args.samples_per_frame})
+
+    def started():
+        emit({"event": "started", "t0_ns": src.t0_ns, "rate_hz": rate, "channels": nch,
+              "start_seq": args.start_seq, "samples_per_frame": args.samples_per_frame})
+
+    if not args.wait_start:
+        started()
     done = threading.Event()
 
     def commands():
@@ -490,6 +510,9 @@ def main(argv=None):
             try:
                 if words[0] == "pause":
                     emit({"event": "paused", **emu.pause()})
+                elif words[0] == "start":
+                    emu.begin()
+                    started()
                 else:
                     emu.inject(words[0], float(words[1]) if len(words) > 1 else None)
             except (ValueError, IndexError) as e:
