@@ -3,6 +3,7 @@ other bind refused without them, keys from `armcapd keys generate`, and clients 
 wrong or no keys (loopback with CURVE forced on by the config)."""
 
 import os
+import socket
 import stat
 import subprocess
 import sys
@@ -49,10 +50,10 @@ def stream(pub="tcp://127.0.0.1:*", ctl="tcp://127.0.0.1:*", **kw):
 
 
 def free_port():
-    s = zmq.Context.instance().socket(zmq.REP)
-    port = s.bind_to_random_port("tcp://127.0.0.1")
-    s.close(linger=0)
-    return port
+    """A tcp port free now (a plain socket: its close is immediate, unlike ZeroMQ's)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
 
 
 def pump(pub, subs, seconds):
@@ -113,9 +114,8 @@ def test_non_loopback_bind_refused_without_keys(ctx, host):
         Publisher(endpoint, context=ctx)
     with pytest.raises(SecurityError, match=r"control socket's tcp://.*:%d is not a loopback" % port):
         ControlServer(endpoint, lambda cmd, **a: {}, context=ctx)
-    probe = ctx.socket(zmq.PUB)
-    probe.bind(f"tcp://127.0.0.1:{port}")                       # nothing holds the port
-    probe.close(linger=0)
+    with socket.socket() as probe:
+        probe.bind(("0.0.0.0", port))                           # nothing holds the port
 
 
 def test_server_curve_names_endpoint_and_missing_file(tmp_path, keys):

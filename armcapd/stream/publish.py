@@ -43,6 +43,10 @@ def bind(sock, endpoint: str, what: str, curve=None):
         if used is not None:
             used.release()
         raise StreamError(f"cannot bind the {what} socket to {endpoint}: {e}") from None
+    if used is not None:
+        log.info("%s socket %s: CURVE, %s", what, endpoint,
+                 f"clients with a key in {used.clients_dir}" if used.clients_dir
+                 else "any client that has the server's public key")
     return used
 
 
