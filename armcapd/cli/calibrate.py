@@ -1,5 +1,8 @@
 """``armcapd calibrate DUMP -c CFG [--static-hanging A:B] [--locked-elbow A:B]
-[--elbow-flexion A:B] -o CAL.json``: the paper's calibration from a dump of the protocol."""
+[--elbow-flexion A:B] -o CAL.json``: the paper's calibration from a dump of the protocol.
+
+``armcapd calibrate --live [--endpoint E] [--ctl E] [--yes] -o CAL.json``: the same, guided
+step by step with the running daemon (:mod:`armcapd.estimate.guided`), loaded into it at the end."""
 
 from __future__ import annotations
 
@@ -7,6 +10,7 @@ import numpy as np
 
 from armcapd import config as _config
 from armcapd import dump as _dump
+from armcapd.config import SCHEMA
 from armcapd.errors import ArmcapError
 
 WINDOWS = ("static_hanging", "locked_elbow", "elbow_flexion")
@@ -15,12 +19,26 @@ WINDOWS = ("static_hanging", "locked_elbow", "elbow_flexion")
 def register(sub):
     p = sub.add_parser("calibrate", help="fit E12, the elbow axis, the link directions and the "
                                          "sensors' corrections from a dump of the protocol")
-    p.add_argument("dump", help="the dump (.armcap or .csv)")
-    p.add_argument("-c", "--config", help="config TOML (default: the one in the dump's header)")
+    p.add_argument("dump", nargs="?", help="the dump (.armcap or .csv); not with --live")
+    p.add_argument("-c", "--config", help="config TOML (default: the one in the dump's header; "
+                                          "with --live the daemon's)")
     for w in WINDOWS:
         p.add_argument(f"--{w.replace('_', '-')}", metavar="A:B",
                        help="the window, seconds on the dump's clock (found in the data if left out)")
     p.add_argument("-o", "--output", required=True, help="CAL.json to write")
+    g = p.add_argument_group("guided, with the running daemon")
+    g.add_argument("--live", action="store_true", help="walk through the protocol's steps with the "
+                   "daemon, check each at once, save CAL.json and load it into the daemon")
+    g.add_argument("--endpoint", metavar="E", help=f"the daemon's stream (default: the config's, "
+                   f"else {SCHEMA['stream']['pub'].default})")
+    g.add_argument("--ctl", metavar="E", help=f"the daemon's control (default: the config's, else "
+                   f"{SCHEMA['stream']['ctl'].default})")
+    g.add_argument("--record", metavar="FILE", help="the daemon records the session here (.armcap; "
+                   "default: beside CAL.json, -session.armcap)")
+    g.add_argument("--attempts", type=int, default=3, metavar="N", help="tries per step (default 3)")
+    g.add_argument("--yes", action="store_true", help="do not wait for Enter before each step")
+    g.add_argument("--timeout", type=float, default=10.0, metavar="S",
+                   help="the longest wait for the daemon, s (default 10)")
     p.set_defaults(func=run)
 
 
@@ -38,6 +56,13 @@ def parse_window(text, flag, t):
 
 
 def run(args):
+    if args.live:
+        return run_live(args)
+    if args.dump is None:
+        raise ArmcapError("give the DUMP to calibrate from, or --live for the guided calibration")
+    live_only = [o for o in ("endpoint", "ctl", "record") if getattr(args, o) is not None]
+    if live_only or args.yes:
+        raise ArmcapError(f"--{', --'.join(live_only + (['yes'] if args.yes else []))}: only with --live")
     from armcapd.estimate import fit
     from armcapd.estimate.calibration import Calibration
 
@@ -70,6 +95,23 @@ def run(args):
                       quality=q)
     cal.save(args.output)
     print(f"wrote {args.output}")
+
+
+def run_live(args):
+    from armcapd.estimate import guided
+
+    if args.dump is not None:
+        raise ArmcapError(f"--live calibrates from the daemon's stream, not from {args.dump}")
+    wins = [f"--{w.replace('_', '-')}" for w in WINDOWS if getattr(args, w) is not None]
+    if wins:
+        raise ArmcapError(f"{', '.join(wins)}: not with --live (the steps find the windows)")
+    if args.attempts < 1:
+        raise ArmcapError(f"--attempts must be at least 1, got {args.attempts}")
+    cfg = _config.load(args.config) if args.config else None
+    stream = cfg.section("stream") if cfg else {k: v.default for k, v in SCHEMA["stream"].items()}
+    guided.run(args.endpoint or stream["pub"], args.ctl or stream["ctl"], args.output,
+               record=args.record, config=cfg, attempts=args.attempts, yes=args.yes,
+               timeout=args.timeout)
 
 
 def _v(x):

@@ -1,0 +1,429 @@
+"""Guided calibration with the live daemon (``armcapd calibrate --live``).
+
+The protocol's steps, in order: the arm hanging still; the shoulder rotated with the elbow
+locked; still; the elbow flexed and extended with the shoulder still; still. Each step is
+detected on the daemon's ``imu`` stream (fused SI per sensor, each in its own frame) and timed
+on the stream's ``t`` (s); each is checked at once with the checks the fit uses
+(:func:`windows.classify`, :func:`fit.fit_e12`, :func:`fit.fit_elbow_axis`) and a weak one is
+asked again. Meanwhile the daemon records the raw blocks (control ``record_start``); at the end
+the offline fit (:func:`fit.calibrate`) runs on that recording with the windows the steps
+found, CAL.json is written and loaded into the daemon (control ``load_calibration``).
+
+Step lengths come from the config's ``[guided]`` table, still thresholds from ``[still]``.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from dataclasses import dataclass
+
+import numpy as np
+
+from armcapd import config as _config
+from armcapd import dump as _dump
+from armcapd.errors import ArmcapError
+from armcapd.stream import control
+from armcapd.stream.client import Subscriber
+from armcapd.units import DEG, G
+
+from . import fit
+from . import windows as W
+from .calibration import Calibration
+
+REST_EVERY_S = 0.5   # before the hanging still is found, the rest levels are re-estimated this often, s
+REST_KEEP_S = 10.0   # ... over this much of the latest data, s
+BAR = 30             # progress bar width, characters
+
+
+class GuidedError(ArmcapError):
+    """The guided calibration cannot go on (no daemon, a step failed too often)."""
+
+
+@dataclass(frozen=True)
+class Step:
+    """One protocol step: ``key`` (still steps: ``hang`` | ``still``; motions: ``rotation`` |
+    ``flexion``), its title and what the user is asked to do."""
+
+    key: str
+    title: str
+    prompt: str
+
+    @property
+    def still(self) -> bool:
+        return self.key in ("hang", "still")
+
+
+STEPS = (
+    Step("hang", "hanging still", "let the arm hang straight down, elbow extended, and hold it still"),
+    Step("rotation", "shoulder rotation, elbow locked",
+         "keep the elbow locked and turn the whole arm about the shoulder, in every direction"),
+    Step("still", "still", "hold the arm still"),
+    Step("flexion", "elbow flexion, shoulder still",
+         "keep the upper arm still and flex and extend the elbow, several times"),
+    Step("still", "still", "hold the arm still"),
+)
+
+
+class Samples:
+    """The ``imu`` samples of one attempt: ``seq`` (n,), ``t`` (n,) s, ``gyro``, ``acc`` (n, 2, 3)
+    rad/s, m/s^2, and ``still`` (n,): the trailing still test of the config's ``[still]``."""
+
+    def __init__(self, cfg):
+        st = cfg.section("still")
+        self.rate = cfg.rate_hz
+        self.nwin = max(int(round(st["window_s"] * self.rate)), 1)
+        self.gthr, self.athr = np.radians(st["gyro_dps"]), st["acc_g"] * G
+        self.bias, self.g_ref = np.zeros((2, 3)), np.full(2, G)
+        self.n = 0
+        self._a = {"seq": np.empty(1024, np.int64), "t": np.empty(1024), "gyro": np.empty((1024, 2, 3)),
+                   "acc": np.empty((1024, 2, 3)), "still": np.empty(1024, bool)}
+
+    def __len__(self):
+        return self.n
+
+    def __getattr__(self, name):
+        a = self.__dict__.get("_a")
+        if a is None or name not in a:
+            raise AttributeError(name)
+        return a[name][:self.n]
+
+    def add(self, m) -> int:
+        """Append one ``imu`` map; returns how many samples came."""
+        k = int(m["n"])
+        if self.n + k > len(self._a["t"]):
+            cap = 2 * (self.n + k)
+            for key, x in self._a.items():
+                y = np.empty((cap,) + x.shape[1:], x.dtype)
+                y[:self.n] = x[:self.n]
+                self._a[key] = y
+        sl = slice(self.n, self.n + k)
+        a = self._a
+        a["seq"][sl] = m["seq"] + np.arange(k)
+        a["t"][sl] = m["t"]
+        a["gyro"][sl] = np.asarray(m["gyro"], float).reshape(k, 2, 3)
+        a["acc"][sl] = np.asarray(m["acc"], float).reshape(k, 2, 3)
+        self.n += k
+        a["still"][sl] = self._still(self.n - k)
+        return k
+
+    def keep_from(self, k):
+        """Drop the samples before k."""
+        k = min(max(k, 0), self.n)
+        for x in self._a.values():
+            x[:self.n - k] = x[k:self.n]
+        self.n -= k
+
+    def copy_from(self, other, k):
+        """This buffer holds ``other``'s samples from k on (rest levels kept)."""
+        for key in self._a:
+            self._a[key] = getattr(other, key)[k:].copy()
+        self.n = len(self._a["t"])
+        self.set_rest(other.bias, other.g_ref)
+
+    def set_rest(self, bias, g_ref):
+        """What a still sensor reads (gyro (2, 3) rad/s, |f| (2,) m/s^2); re-tests every sample."""
+        self.bias, self.g_ref = np.asarray(bias, float), np.asarray(g_ref, float)
+        self._a["still"][:self.n] = self._still(0)
+
+    def _still(self, k0):
+        """The still test for samples k0.. : over the trailing window, the mean |w - bias| and
+        the mean ||f| - g_ref| of both sensors within the thresholds."""
+        a = max(k0 - self.nwin + 1, 0)
+        wn = np.linalg.norm(self.gyro[a:] - self.bias, axis=2)
+        an = np.abs(np.linalg.norm(self.acc[a:], axis=2) - self.g_ref)
+        c = np.cumsum(np.concatenate([np.zeros((1, 4)), np.concatenate([wn, an], axis=1)]), axis=0)
+        idx = np.arange(k0 - a, len(wn))
+        lo = np.maximum(idx + 1 - self.nwin, 0)
+        mean = (c[idx + 1] - c[lo]) / (idx + 1 - lo)[:, None]
+        return np.all(mean[:, :2] < self.gthr, axis=1) & np.all(mean[:, 2:] < self.athr, axis=1)
+
+
+class Console:
+    """Prompts, progress bars (on a terminal) or plain lines (otherwise) on ``out``."""
+
+    def __init__(self, out=None, yes=False):
+        self.out = out or sys.stdout
+        self.tty = self.out.isatty()
+        self.yes = yes
+        self._bar = None
+
+    def line(self, text):
+        self._end_bar()
+        print(text, file=self.out, flush=True)
+
+    def ready(self):
+        """Wait for Enter (unless ``yes``)."""
+        if not self.yes:
+            self._end_bar()
+            input("  press Enter when ready ")
+
+    def progress(self, frac, text):
+        if not self.tty:
+            return
+        n = int(round(BAR * min(max(frac, 0.0), 1.0)))
+        self._bar = f"\r  [{'#' * n}{'.' * (BAR - n)}] {text}"
+        self.out.write(self._bar + "\x1b[K")
+        self.out.flush()
+
+    def _end_bar(self):
+        if self._bar is not None:
+            self.out.write("\n")
+            self._bar = None
+
+
+class Session:
+    """A guided calibration against the daemon whose stream is ``pub`` and control ``ctl``.
+
+    ``config``: the config (default: the daemon's, from its ``meta``); ``attempts``: tries per
+    step before giving up; ``timeout`` (s): the longest wait for the daemon's stream or reply.
+    """
+
+    def __init__(self, pub, ctl, console, config=None, attempts=3, timeout=10.0, context=None):
+        self.pub, self.ctl, self.ui = pub, ctl, console
+        self.attempts, self.timeout, self.context = attempts, timeout, context
+        self.sub = Subscriber(pub, topics=("imu",), context=context)
+        meta = self.sub.wait_meta(timeout)
+        if meta is None:
+            self.sub.close()
+            raise GuidedError(f"no stream from the daemon at {pub} within {timeout:g} s "
+                              f"(is `armcapd run` running?)")
+        self.cfg = config or _config.from_dict(meta["config"], f"the daemon's config ({pub})")
+        self.g = self.cfg.section("guided")
+        self.rate = self.cfg.rate_hz
+        self.min_still = self.cfg.section("still")["min_s"]
+        self.after_seq = -1
+        self.rest = None      # (bias (2, 3), |f| (2,)) from the hanging still
+        self.E12 = None
+        self.windows = {}     # kind -> (seq_start, seq_stop)
+        self.stills = []      # (seq_start, seq_stop) of each still step
+
+    def request(self, cmd, **args):
+        return control.request(self.ctl, cmd, timeout=self.timeout, context=self.context, **args)
+
+    # -- the stream ---------------------------------------------------------------------------
+    def _samples(self, buf):
+        """Wait for the next ``imu`` message into ``buf``; returns the samples added."""
+        while True:
+            got = self.sub.recv(timeout=self.timeout)
+            if got is None:
+                raise GuidedError(f"no imu from the daemon at {self.pub} for {self.timeout:g} s")
+            topic, m = got
+            if topic != "imu":
+                continue
+            if m["seq"] + m["n"] - 1 <= self.after_seq:    # sent before the recording began
+                continue
+            return buf.add(m)
+
+    def _drain(self):
+        while self.sub.recv(timeout=0) is not None:
+            pass
+
+    def _buffer(self):
+        buf = Samples(self.cfg)
+        if self.rest is not None:
+            buf.set_rest(*self.rest)
+        return buf
+
+    # -- steps ----------------------------------------------------------------------------------
+    def run_steps(self):
+        """Every step, each repeated until it passes (at most ``attempts`` times)."""
+        buf = None
+        for i, step in enumerate(STEPS):
+            for attempt in range(1, self.attempts + 1):
+                again = " (again)" if attempt > 1 else ""
+                self.ui.line(f"step {i + 1}/{len(STEPS)}, {step.title}{again}: {step.prompt}")
+                if buf is None or not self.ui.yes:
+                    self.ui.ready()
+                    self._drain()
+                    buf = self._buffer()
+                ok, why, buf = (self._still_step if step.still else self._motion_step)(step, buf)
+                if ok:
+                    self.ui.line(f"  ok: {why}")
+                    break
+                self.ui.line(f"  repeat: {why}")
+            else:
+                raise GuidedError(f"step {i + 1} ({step.title}) failed {self.attempts} times: {why}")
+
+    def _still_step(self, step, buf):
+        """Wait for a still, then hold it ``hang_s`` / ``still_s``; (ok, text, buffer)."""
+        need = self.g["hang_s"] if step.key == "hang" else self.g["still_s"]
+        rest_at = None
+        start = None      # the first sample of the still under way
+        while True:
+            self._samples(buf)
+            if self.rest is None and (rest_at is None or buf.t[-1] >= rest_at):
+                # before the hanging still, what the sensors read at rest is estimated as it comes
+                rest_at = buf.t[-1] + REST_EVERY_S
+                buf.keep_from(len(buf) - int(REST_KEEP_S * self.rate))
+                buf.set_rest(*W.rest_levels(buf.gyro, buf.acc, self.rate))
+                start = None
+            st = buf.still
+            moving = np.flatnonzero(~st)
+            broke = start is not None and len(moving) and moving[-1] >= start
+            if broke:
+                held = buf.t[moving[-1]] - buf.t[start]
+                return False, f"not still long enough: {held:.1f} of {need:g} s; hold the arm still", buf
+            if st[-1]:
+                if start is None:
+                    start = int(moving[-1]) + 1 if len(moving) else 0
+                if buf.t[-1] - buf.t[start] >= need:
+                    end = start + int(np.searchsorted(buf.t[start:], buf.t[start] + need)) + 1
+                    return self._still_done(step, buf, start, min(end, len(buf)))
+            elif self.rest is not None:
+                buf.keep_from(len(buf) - buf.nwin)
+            held = 0.0 if start is None else buf.t[-1] - buf.t[start]
+            self.ui.progress(held / need, f"{held:.1f} / {need:g} s still" if start is not None
+                             else "waiting for the arm to be still")
+
+    def _still_done(self, step, buf, a, b):
+        if step.key == "hang":
+            if self.rest is None:
+                self.rest = (buf.gyro[a:b].mean(axis=0), np.linalg.norm(buf.acc[a:b], axis=2).mean(axis=0))
+            L1, q1 = fit.fit_link(buf.acc[a:b, 0], buf.gyro[a:b, 0] - self.rest[0][0])
+            L2, q2 = fit.fit_link(buf.acc[a:b, 1], buf.gyro[a:b, 1] - self.rest[0][1])
+            text = (f"{buf.t[b - 1] - buf.t[a]:.1f} s still, rms rate {q1['stillness_dps']:.2f} and "
+                    f"{q2['stillness_dps']:.2f} deg/s")
+        else:
+            text = f"{buf.t[b - 1] - buf.t[a]:.1f} s still"
+        self.stills.append((int(buf.seq[a]), int(buf.seq[b - 1]) + 1))
+        if step.key == "hang":
+            self.windows["static_hanging"] = self.stills[-1]
+        # the motion that follows starts from this still: the next step's buffer goes on from it
+        nxt = self._buffer()
+        nxt.copy_from(buf, max(b - buf.nwin, 0))
+        nxt.set_rest(*self.rest)
+        return True, text, nxt
+
+    def _motion_step(self, step, buf):
+        """From the still: wait for the motion, then for the still that ends it (``[still]
+        min_s``); check it; (ok, text, buffer starting at that still)."""
+        need = self.g["rotation_s"] if step.key == "rotation" else self.g["flexion_s"]
+        k = 0
+        a = None      # the motion's first sample
+        s = None      # the first sample of the still that may end it
+        while True:
+            k0 = len(buf)
+            self._samples(buf)
+            for k in range(k0, len(buf)):
+                if a is None:
+                    if not buf.still[k]:
+                        a = k
+                    continue
+                if buf.still[k]:
+                    s = k if s is None else s
+                    if buf.t[k] - buf.t[s] >= self.min_still:
+                        ok, text = self._check(step, buf, a, s, need)
+                        nxt = self._buffer()
+                        nxt.copy_from(buf, s)
+                        return ok, text, nxt
+                else:
+                    s = None
+            if a is None:
+                buf.keep_from(len(buf) - buf.nwin)
+                self.ui.progress(0.0, "waiting for the motion to start")
+            else:
+                moved = buf.t[-1 if s is None else s] - buf.t[a]
+                self.ui.progress(moved / need, f"{moved:.1f} s moving (at least {need:g} s), then "
+                                 f"hold still")
+
+    def _check(self, step, buf, a, b, need):
+        """The motion samples [a, b) against the fit's checks; (ok, text)."""
+        gyro = buf.gyro[a:b] - self.rest[0]
+        span = buf.t[b - 1] - buf.t[a]
+        what = f"the {step.title} at {buf.t[a]:.2f}:{buf.t[b - 1]:.2f} s"
+        if span < need:
+            return False, f"too short: {span:.1f} s, at least {need:g} s"
+        kinds = W.classify(gyro, self.rate, lock_min_s=need)
+        if step.key == "rotation":
+            lock = [(c, d) for kind, c, d in kinds if kind == "locked_elbow"]
+            if not lock:
+                n1, n2 = (np.linalg.norm(gyro[:, i], axis=1) for i in (0, 1))
+                same = float(np.mean(np.abs(n1 - n2) < np.radians(W.LOCK_DPS)))
+                return False, (f"the elbow did not stay locked for {need:g} s (both sensors turned "
+                               f"alike {same:.0%} of the time) or the arm hardly turned: keep the "
+                               f"elbow locked and turn the arm about the shoulder")
+            c, d = lock[0]
+            try:
+                self.E12, q = fit.fit_e12(gyro[c:d, 0], gyro[c:d, 1], what)
+            except fit.CalibrationError as e:
+                return False, str(e)
+            self.windows["locked_elbow"] = (int(buf.seq[a + c]), int(buf.seq[a + d - 1]) + 1)
+            return True, (f"{(d - c) / self.rate:.1f} s locked, excitation "
+                          f"{', '.join(f'{x:.0f}' for x in q['excitation_dps'])} deg/s, residual "
+                          f"{q['residual_dps']:.1f} deg/s")
+        if not any(kind == "elbow_flexion" for kind, _, _ in kinds):
+            n1, n2 = (np.sqrt(np.mean(np.sum(gyro[:, i] ** 2, axis=1))) / DEG for i in (0, 1))
+            return False, (f"not an elbow flexion (upper arm {n1:.0f} deg/s rms, forearm {n2:.0f}: "
+                           f"the upper arm must stay still and the forearm turn about one axis)")
+        try:
+            _, _, q = fit.fit_elbow_axis(gyro[:, 0], gyro[:, 1], self.E12, self.rate, what)
+        except fit.CalibrationError as e:
+            return False, str(e)
+        if q["excursion_deg"] < self.g["excursion_deg"]:
+            return False, (f"the elbow flexed through {q['excursion_deg']:.0f} deg, at least "
+                           f"{self.g['excursion_deg']:g} needed: flex it further")
+        self.windows["elbow_flexion"] = (int(buf.seq[a]), int(buf.seq[b - 1]) + 1)
+        return True, (f"{span:.1f} s, excursion {q['excursion_deg']:.0f} deg, axis spread "
+                      f"{q['spread_deg']:.1f} deg")
+
+    def close(self):
+        self.sub.close()
+
+
+def fit_recording(cfg, path, windows, stills):
+    """:func:`fit.calibrate` over the recording ``path`` from the hanging still to the end of
+    the last still step, with the steps' windows (kind -> (seq_start, seq_stop)); returns
+    (fit.Result, t0 of the part fitted). The steps' still test is trailing, the fit's centred:
+    the windows move back by half the still window to match."""
+    d = _dump.read(path, config=cfg)
+    lag = max(int(round(cfg.section("still")["window_s"] * cfg.rate_hz)), 1) // 2
+    seq = np.asarray(d.seq) + lag
+    c0 = int(np.searchsorted(seq, windows["static_hanging"][0]))
+    c1 = int(np.searchsorted(seq, stills[-1][1]))
+    edge = int(fit.STILL_EDGE_S * cfg.rate_hz)
+    given = {}
+    for kind, (a, b) in windows.items():
+        i, j = int(np.searchsorted(seq, a)) - c0, int(np.searchsorted(seq, b)) - c0
+        if kind == "static_hanging" and j - i > 4 * edge:
+            i, j = i + edge, j - edge       # the still test lags a motion's slow start and end
+        given[kind] = (i, j)
+    t0 = float(d.t[c0])
+    return fit.calibrate(cfg, d.counts[c0:c1], given, t0=t0), t0
+
+
+def run(pub, ctl, output, record=None, config=None, attempts=3, yes=False, timeout=10.0,
+        out=None, context=None) -> Calibration:
+    """The whole guided calibration (see the module's doc): writes ``output`` (CAL.json) and
+    loads it into the daemon; ``record``: the recording's path (default beside ``output``)."""
+    ui = Console(out, yes)
+    output = os.path.abspath(output)
+    if record is None:
+        record = os.path.splitext(output)[0] + "-session.armcap"
+    record = os.path.abspath(record)
+    s = Session(pub, ctl, ui, config, attempts, timeout, context)
+    try:
+        s.request("record_start", file=record)
+        try:
+            seq = s.request("status")["seq"]
+            s.after_seq = -1 if seq is None else int(seq)
+            ui.line(f"recording the session to {record}")
+            s.run_steps()
+        finally:
+            s.request("record_stop")
+    finally:
+        s.close()
+    ui.line("fitting the calibration to the recording")
+    res, t0 = fit_recording(s.cfg, record, s.windows, s.stills)
+    q = res.quality
+    ui.line(f"  E12: rotation {q['E12']['angle_deg']:.2f} deg, residual {q['E12']['residual_dps']:.2f} "
+            f"deg/s; elbow axis spread {q['elbow_axis']['spread_deg']:.2f} deg; mount angles "
+            f"{q['mount_angle_deg']['upper_arm']:.1f}, {q['mount_angle_deg']['forearm']:.1f} deg")
+    cal = Calibration(E12=res.E12, e1=res.e1, e2=res.e2, L1=res.L1, L2=res.L2,
+                      matching=res.matching.to_dict(), corrections=res.corrections.to_dict(),
+                      quality=q)
+    cal.save(output)
+    ui.line(f"wrote {output}")
+    reply = s.request("load_calibration", path=output)
+    ui.line(f"loaded into the daemon: {reply['calibration']['source']}")
+    return cal
