@@ -7,6 +7,7 @@ import socket
 import stat
 import subprocess
 import sys
+import threading
 import time
 
 import numpy as np
@@ -181,7 +182,6 @@ def test_curve_stream_and_control_right_wrong_and_no_keys(ctx, keys):
             except ControlError as e:
                 done[name] = e
 
-        import threading
         askers = [threading.Thread(target=ask, args=(n,), kwargs=kw) for n, kw in
                   (("right", {"keys": a}), ("wrong", {"keys": other}), ("unlisted", {"keys": unlisted}),
                    ("none", {}))]
@@ -221,6 +221,22 @@ def test_any_client_when_client_keys_not_required(ctx, keys):
         anyone.close()
         wrong.close()
         pub.close()
+
+
+def test_auto_curve_only_on_the_non_loopback_socket(ctx, keys):
+    """curve = "auto" with a public stream: the loopback control socket stays plain."""
+    a, _ = keys
+    cs = security.server_curve(stream(pub="tcp://0.0.0.0:5555", keys_dir=str(a)), context=ctx)
+    ctl = ControlServer("tcp://127.0.0.1:*", lambda cmd, **args: {"cmd": cmd}, context=ctx, curve=cs)
+    done = {}
+    t = threading.Thread(target=lambda: done.update(
+        control.request(ctl.last_endpoint, "status", timeout=2.0, context=ctx)))
+    t.start()
+    while t.is_alive():
+        ctl.poll()
+        time.sleep(0.005)
+    ctl.close()
+    assert done == {"ok": True, "cmd": "status"} and cs._auth is None
 
 
 # --- the daemon process --------------------------------------------------------------------------
