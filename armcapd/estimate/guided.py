@@ -241,7 +241,8 @@ class Session:
                 if ok:
                     self.ui.line(f"  ok: {why}")
                     break
-                self.ui.line(f"  repeat: {why}")
+                if attempt < self.attempts:
+                    self.ui.line(f"  repeat: {why}")
             else:
                 raise GuidedError(f"step {i + 1} ({step.title}) failed {self.attempts} times: {why}")
 

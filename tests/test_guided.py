@@ -1,0 +1,138 @@
+"""Guided calibration (``armcapd calibrate --live``) against a real, uncalibrated daemon
+subprocess on the synthetic rig, which performs the protocol by itself (4x real time): the
+saved CAL.json against the rig's true calibration at issue 3's limits, loaded into the daemon;
+a step too weak for the config asked again, then refused with the daemon left as it was."""
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from armcapd import config as C
+from armcapd import dump
+from armcapd.estimate import fit
+from armcapd.sim import synthesize
+from armcapd.stream import control
+from armcapd.stream.client import Subscriber
+
+PY = sys.executable
+SPEED = 4.0
+
+
+def rig_config(tmp_path, **guided):
+    raw = C.load_default().raw
+    raw = {**raw, "stream": {**raw["stream"], "pub": f"ipc://{tmp_path}/pub", "ctl": f"ipc://{tmp_path}/ctl"},
+           "driver": {"name": "sim", "options": {"scenario": "paper", "seed": 0, "speed": SPEED}},
+           "guided": {**raw.get("guided", {}), **guided}}
+    path = tmp_path / "rig.toml"
+    path.write_text(C.dumps(raw))
+    return path, raw["stream"]["pub"], raw["stream"]["ctl"]
+
+
+def armcapd(args, tmp_path):
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    return subprocess.Popen([PY, "-m", "armcapd", *args], cwd=tmp_path, env=env, text=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+
+
+@pytest.fixture
+def daemon(tmp_path):
+    """Start the uncalibrated daemon on the rig; yields a function that starts it (after the
+    calibration has connected, so that it sees the rig's session from its start)."""
+    procs = []
+
+    def start(cfg):
+        p = armcapd(["run", "-c", str(cfg), "--uncalibrated"], tmp_path)
+        procs.append(p)
+        return p
+
+    yield start
+    for p in procs:
+        if p.poll() is None:
+            p.kill()
+        p.wait(timeout=10)
+
+
+def shutdown(ctl, proc):
+    control.request(ctl, "shutdown", timeout=10)
+    assert proc.wait(timeout=20) == 0
+
+
+def test_guided_calibration_matches_the_rigs_truth_and_is_loaded(tmp_path, daemon):
+    cfg, pub, ctl = rig_config(tmp_path)
+    out = tmp_path / "cal.json"
+    flow = armcapd(["calibrate", "--live", "-c", str(cfg), "--yes", "--attempts", "6",
+                    "--timeout", "60", "-o", str(out)], tmp_path)
+    proc = daemon(cfg)
+    stdout, stderr = flow.communicate(timeout=90)
+    assert flow.returncode == 0, stdout + stderr
+    lines = stdout.splitlines()
+    assert "\r" not in stdout and "\x1b" not in stdout          # not a terminal: plain lines
+    for i, title in enumerate(("hanging still", "shoulder rotation", "still", "elbow flexion", "still")):
+        assert any(line.startswith(f"step {i + 1}/5, {title}") for line in lines), stdout
+    assert sum(line.startswith("  ok:") for line in lines) == 5, stdout
+    assert f"loaded into the daemon: {out}" in lines
+
+    rig = synthesize("paper", 0)
+    truth = rig.info["calibration"]
+    cal = json.loads(out.read_text())
+    assert fit.rotation_angle_deg(np.array(cal["E12"]).T @ np.array(truth["E12"])) <= 0.5
+    for k, limit in (("e1", 0.5), ("e2", 0.5), ("L1", 2.0), ("L2", 2.0)):
+        assert fit.angle_deg(cal[k], truth[k]) <= limit, (k, cal[k], truth[k])
+
+    # the daemon reports it, its meta carries it, and it tares with it
+    st = control.request(ctl, "status", timeout=10)
+    assert st["calibration"]["source"] == str(out) and st["recording"] is None
+    assert st["estimator"]["calibrated"]
+    with Subscriber(pub, topics=("pose",)) as sub:
+        meta = sub.wait_meta(timeout=5)
+        assert meta["calibration"]["E12"] == cal["E12"]
+        tared = [m for _, m in zip(range(2000), (m for m in sub.poses(timeout=10)
+                                                  if not np.isnan(m["elbow_deg"])))]
+    assert len(tared) == 2000
+    # the rig repeats its session: sample seq is the session's sample seq mod its length
+    true_elbow = rig.truth["elbow_deg"][np.array([m["seq"] for m in tared]) % len(rig.t)]
+    err = np.array([m["elbow_deg"] for m in tared]) - true_elbow
+    assert np.sqrt(np.mean(err ** 2)) < 0.5, err
+    # the session the fit used is on disk, on the stream's clock
+    rec = dump.read(tmp_path / "cal-session.armcap")
+    a, b = cal["quality"]["windows_s"]["locked_elbow"]
+    assert rec.t[0] <= a < b <= rec.t[-1]
+    shutdown(ctl, proc)
+
+
+def test_a_weak_step_is_asked_again_then_refused(tmp_path, daemon):
+    """A config that asks for a longer rotation than the rig makes (12 s; it turns for 10):
+    the rotation is too short, asked again; the next motion (the flexion) is no locked-elbow
+    rotation; after two attempts the command fails with exit 2 naming the step, nothing is
+    written or loaded, and the daemon stops recording."""
+    cfg, pub, ctl = rig_config(tmp_path, rotation_s=12.0)
+    out = tmp_path / "cal.json"
+    flow = armcapd(["calibrate", "--live", "-c", str(cfg), "--yes", "--attempts", "2",
+                    "--timeout", "60", "-o", str(out)], tmp_path)
+    proc = daemon(cfg)
+    stdout, stderr = flow.communicate(timeout=90)
+    assert flow.returncode == 2, stdout + stderr
+    repeats = [line for line in stdout.splitlines() if line.startswith("  repeat:")]
+    assert len(repeats) == 1 and "too short" in repeats[0] and "at least 12 s" in repeats[0], stdout
+    assert "step 2/5, shoulder rotation, elbow locked (again)" in stdout
+    assert "step 2 (shoulder rotation, elbow locked) failed 2 times" in stderr
+    assert "Traceback" not in stderr
+    assert not out.exists()
+    st = control.request(ctl, "status", timeout=10)
+    assert st["calibration"]["source"] is None and st["recording"] is None
+    assert not st["estimator"]["calibrated"]
+    shutdown(ctl, proc)
+
+
+def test_live_refuses_a_dump_and_windows(tmp_path):
+    for args, what in ((["calibrate", "--live", "x.armcap", "-o", "c.json"], "not from x.armcap"),
+                       (["calibrate", "--live", "--locked-elbow", "1:2", "-o", "c.json"], "--locked-elbow"),
+                       (["calibrate", "-o", "c.json"], "--live"),
+                       (["calibrate", "d.armcap", "--yes", "-o", "c.json"], "only with --live")):
+        r = subprocess.run([PY, "-m", "armcapd", *args], cwd=tmp_path, capture_output=True, text=True,
+                           timeout=30)
+        assert r.returncode == 2 and what in r.stderr and "Traceback" not in r.stderr, r.stderr
