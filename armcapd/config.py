@@ -215,6 +215,12 @@ SCHEMA: dict[str, Any] = {
         "clients_dir": Str(default="", doc="the allowed clients' public keys, *.key (default: "
                                            "KEYS_DIR/clients)"),
     },
+    "daemon": {
+        "realtime_priority": Num(default=0, integer=True, minimum=0, maximum=99,
+                                 doc="SCHED_FIFO priority of the acquisition thread and ZeroMQ's I/O "
+                                     "thread (0: ordinary scheduling); needs CAP_SYS_NICE or an "
+                                     "RLIMIT_RTPRIO this high (systemd: LimitRTPRIO=)"),
+    },
     "record": {
         "rotate_mb": Num(default=0.0, minimum=0.0, doc="start a new file past this size, MB (0: never)"),
         "rotate_s": Num(default=0.0, minimum=0.0, doc="start a new file past this duration, s (0: never)"),

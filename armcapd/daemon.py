@@ -6,6 +6,11 @@ subscription messages (the ``meta`` cache), control requests, the recorder's flu
 ``status`` once a second. SIGINT and SIGTERM stop the loop; the recording is closed on the way
 out. Times: ``t`` of a sample is the driver's ``t_of(seq)`` (s); ``t_mono_ns`` the block's arrival.
 The published ``seq`` is the driver's, continued (never reset) if a device restarts its count.
+
+The per-block arrays (:class:`_Work`) and the packed pose maps
+(:class:`armcapd.stream.messages.PoseBuffer`) are allocated once; a block's poses go out as soon
+as it is estimated, before its ``imu`` message and the bookkeeping. ``[daemon] realtime_priority`` (0: off) runs the
+acquisition thread and ZeroMQ's I/O thread SCHED_FIFO where that is permitted.
 """
 
 from __future__ import annotations
@@ -20,7 +25,7 @@ import numpy as np
 import zmq
 
 from armcapd import flags as F
-from armcapd.drivers.base import EndOfStream
+from armcapd.drivers.base import Driver, EndOfStream
 from armcapd.errors import ArmcapError
 from armcapd.estimate import pose
 from armcapd.sdnotify import Notifier
@@ -38,6 +43,39 @@ RECV_TIMEOUT_S = 0.05
 CLOSE_LINGER_MS = 1000   # at the end, the last poses still queued get this long to go out
 
 
+def _realtime(priority: int, context) -> int:
+    """SCHED_FIFO at ``priority`` for the acquisition thread (set in :meth:`Daemon.run`) and for
+    ZeroMQ's I/O thread (a context option, before its first socket starts the thread): the
+    priority, once it is known to be permitted (set on this thread and undone), else 0 with a
+    warning. 0 asks for ordinary scheduling."""
+    if not priority:
+        return 0
+    old = os.sched_getscheduler(0), os.sched_getparam(0)
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except OSError as e:
+        log.warning("daemon.realtime_priority = %d not permitted (%s): ordinary scheduling; it needs "
+                    "CAP_SYS_NICE or RLIMIT_RTPRIO >= %d (systemd: LimitRTPRIO=)", priority, e, priority)
+        return 0
+    os.sched_setscheduler(0, *old)
+    context.set(zmq.THREAD_SCHED_POLICY, os.SCHED_FIFO)   # libzmq aborts if this is refused:
+    context.set(zmq.THREAD_PRIORITY, priority)             # hence the check above
+    log.info("SCHED_FIFO priority %d for the acquisition and ZeroMQ I/O threads", priority)
+    return priority
+
+
+class _Work:
+    """The live path's per-block arrays, allocated once for blocks of up to ``n`` samples:
+    t (s), dseq, fused acc (m/s^2) and gyro (rad/s) per sensor and axis, part flags."""
+
+    def __init__(self, n: int):
+        self.t = np.empty(n)
+        self.dseq = np.ones(n, np.int64)
+        self.acc = np.empty((n, 2, 3))
+        self.gyro = np.empty((n, 2, 3))
+        self.flags = np.empty((n, 2), np.uint16)
+
+
 class Daemon:
     """One acquisition run.
 
@@ -48,7 +86,8 @@ class Daemon:
     """
 
     def __init__(self, config, driver, fusion, estimator, calibration: dict, *,
-                 load_calibration, recorder_factory, record: str | None = None, context=None):
+                 load_calibration, recorder_factory, record: str | None = None, context=None,
+                 wait_subscribers: int = 0):
         self.config = config
         self.driver = driver
         self.fusion = fusion
@@ -56,8 +95,11 @@ class Daemon:
         self.calibration = calibration
         self._load_calibration = load_calibration
         self._recorder_factory = recorder_factory
+        self.wait_subscribers = wait_subscribers
         stream = config.section("stream")
         self._own_context = context is None
+        self.realtime = _realtime(config.raw.get("daemon", {}).get("realtime_priority", 0),
+                                  context or zmq.Context.instance())
         self.recorder = None
         self.record_path = None
         curve = server_curve(stream, config.path, context)   # None: loopback only, no CURVE
@@ -91,6 +133,9 @@ class Daemon:
         self.cpu = 0.0
         self._lag_sum = self._lag_n = self._lag_max = 0   # block arrival -> its poses sent, ns
         self.lag_ms = {"mean": 0.0, "max": 0.0}
+        self._work = _Work(16)
+        self._poses = messages.PoseBuffer(16)
+        self._linear_clock = getattr(driver, "linear_clock", type(driver).t_of is Driver.t_of)
 
     # -- the loop ---------------------------------------------------------------------------
     def run(self) -> int:
@@ -103,7 +148,11 @@ class Daemon:
                  self.pub.last_endpoint, self.ctl.last_endpoint, self.driver.name, self.config.rate_hz)
         self.notifier.notify(ready=1, status=f"streaming on {self.pub.last_endpoint}")
         recv, pub, ctl = self.driver.recv, self.pub, self.ctl
+        sched = os.sched_getscheduler(0), os.sched_getparam(0)
+        if self.realtime:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.realtime))
         try:
+            self._hold()
             while not self.stopping:
                 try:
                     block = recv(RECV_TIMEOUT_S)
@@ -120,11 +169,26 @@ class Daemon:
                 if self.recorder is not None:
                     self.recorder.poll()
         finally:
+            os.sched_setscheduler(0, *sched)
             for s, h in old.items():
                 signal.signal(s, h)
             gc.unfreeze()
             self.close()
         return 0
+
+    def _hold(self):
+        """Before the first block: serve subscriptions and control only, until
+        ``wait_subscribers`` subscribers have the meta (and so every message after it)."""
+        if self.pub.meta_served >= self.wait_subscribers:
+            return
+        log.info("waiting for %d subscriber(s) before the first sample", self.wait_subscribers)
+        poller = zmq.Poller()
+        for sock in (self.pub.sock, self.ctl.sock):
+            poller.register(sock, zmq.POLLIN)
+        while self.pub.meta_served < self.wait_subscribers and not self.stopping:
+            poller.poll(int(RECV_TIMEOUT_S * 1000))
+            self.pub.poll()
+            self.ctl.poll()
 
     def _on_signal(self, signum, frame):
         log.info("%s: stopping", signal.Signals(signum).name)
@@ -138,27 +202,44 @@ class Daemon:
             self.est.notify_reconnect()
             log.warning("%s reconnected: tare lost", self.driver.name)
         seq0 = block.seq0 + self.seq_offset
-        dseq = np.ones(n, dtype=np.int64)
+        dseq0 = 1
         if self.last_seq is not None:
             if seq0 <= self.last_seq:   # the device restarted its count: the stream's seq goes on
                 self.seq_offset += self.last_seq + 1 - seq0
                 log.warning("%s: seq went back from %d to %d; published seq continues",
                             self.driver.name, self.last_seq, seq0)
                 seq0 = self.last_seq + 1
-            dseq[0] = seq0 - self.last_seq
-        t = self.driver.t_of(np.arange(seq0, seq0 + n))
-        f = self.fusion.convert(block.counts)
-        rows = self.est.update(t, dseq, f.gyro, f.acc, f.flags)
-        self.pub.send_many(messages.POSE, messages.pack_poses(seq0, t, block.t_mono_ns, rows))
+            dseq0 = seq0 - self.last_seq
+        if n > len(self._work.t):
+            self._work = _Work(n)
+        w = self._work
+        t, dseq, acc, gyro, part_flags = w.t[:n], w.dseq[:n], w.acc[:n], w.gyro[:n], w.flags[:n]
+        dseq[0] = dseq0
+        drv = self.driver
+        if self._linear_clock:   # the base driver's t0 + (seq - seq_origin) / rate, as Python floats
+            t0, origin, rate = drv.t0, drv.seq_origin, drv.rate_hz
+            for k in range(n):
+                t[k] = t0 + (seq0 + k - origin) / rate
+        else:
+            t[:] = drv.t_of(np.arange(seq0, seq0 + n))
+        counts, fusion = block.counts, self.fusion
+        if counts.dtype == fusion.count_dtype and counts.flags.c_contiguous \
+                and counts.shape[1] >= fusion.n_channels:
+            fusion.convert_into(counts, acc, gyro, part_flags)
+        else:   # checked (a clear error on bad counts) and converted
+            f = fusion.convert(counts)
+            acc[:], gyro[:], part_flags[:] = f.acc, f.gyro, f.flags
+        rows = self.est.update(t, dseq, gyro, acc, part_flags)
+        self.pub.send_many(messages.POSE, self._poses.fill(seq0, t, block.t_mono_ns, rows))
         lag = time.monotonic_ns() - block.t_mono_ns
         self._lag_sum += lag
         self._lag_n += 1
         self._lag_max = max(self._lag_max, lag)
         self.pub.send(messages.IMU, messages.packb(
-            messages.imu_map(seq0, t, block.t_mono_ns, f.acc, f.gyro, f.flags)))
+            messages.imu_map(seq0, t, block.t_mono_ns, acc, gyro, part_flags)))
         if self.recorder is not None:
             self.recorder.write(block)
-        sat = f.flags & SATURATED
+        sat = part_flags & SATURATED
         if sat.any():
             self.saturations += int(np.count_nonzero(sat.any(axis=1)))
         flags = int(rows[-1, pose.FLAGS])
@@ -188,7 +269,7 @@ class Daemon:
             "checksum_errors": st.checksum_errors, "reconnects": st.reconnects,
             "driver": self.driver.name, "driver_state": st.state,
             "saturations": self.saturations, "subscribers": self.pub.subscribers,
-            "cpu_percent": self.cpu, "publish_lag_ms": self.lag_ms,
+            "cpu_percent": self.cpu, "publish_lag_ms": self.lag_ms, "realtime_priority": self.realtime,
             "calibration": {"source": self.calibration["source"],
                             "quality": self.calibration.get("quality", {})},
             "tare": est["tare"], "estimator": est, "flags": self.last_flags,

@@ -9,7 +9,8 @@
 
 Options: ``source``, ``scenario``, ``seed`` (synthetic), ``speed`` (1.0 = real time, or
 ``"max"``), ``start``, ``end`` (s, on the file's clock: samples with start <= t < end), ``loop``
-(bool; seq keeps increasing across loops), ``block`` (samples per block, default 10).
+(bool; seq keeps increasing across loops), ``block`` (samples per block, default
+:data:`DEFAULT_BLOCK`).
 Gaps in a file come out as gaps; at the end :class:`EndOfStream` is raised.
 """
 
@@ -22,6 +23,8 @@ import numpy as np
 from armcapd.drivers.base import Block, Driver, DriverError, EndOfStream, now_ns
 
 OPTIONS = ("source", "scenario", "seed", "speed", "start", "end", "loop", "block")
+#: samples per block: 5 ms at 1 kHz, within the 1-5 samples a converter's FIFO typically hands over
+DEFAULT_BLOCK = 5
 
 
 def _number(name, value, *, positive=False, allow_none=True):
@@ -62,7 +65,7 @@ class SimDriver(Driver):
         self.loop = options.get("loop", False)
         if not isinstance(self.loop, bool):
             raise DriverError(f"sim: option loop: expected true or false, got {self.loop!r}")
-        block = options.get("block", 10)
+        block = options.get("block", DEFAULT_BLOCK)
         if isinstance(block, bool) or not isinstance(block, (int, np.integer)) or block < 1:
             raise DriverError(f"sim: option block: expected a positive integer, got {block!r}")
         self.block = int(block)
@@ -74,6 +77,12 @@ class SimDriver(Driver):
     @property
     def synthetic(self) -> bool:
         return self.source == "synthetic"
+
+    @property
+    def linear_clock(self) -> bool:
+        """True when :meth:`t_of` is the base class's linear clock (the synthetic rig), which a
+        caller may then compute itself; False for a replay (the file's own t)."""
+        return self._t is None
 
     @property
     def rate_hz(self) -> float:

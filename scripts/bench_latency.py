@@ -12,6 +12,11 @@ of one core, nothing lost.
 
     .venv/bin/python scripts/bench_latency.py                 # 3 x 20 s windows, 10 min in all
     .venv/bin/python scripts/bench_latency.py --minutes 1     # a quick look
+    .venv/bin/python scripts/bench_latency.py --realtime-priority 10   # daemon SCHED_FIFO
+
+The subscriber (this process, ordinary scheduling) blocks in ``recv`` with a 100 ms timeout.
+``--realtime-priority`` sets the daemon's ``[daemon] realtime_priority`` (its acquisition and
+ZeroMQ I/O threads SCHED_FIFO, if permitted; the daemon's status says whether it was).
 """
 
 from __future__ import annotations
@@ -32,6 +37,7 @@ import psutil
 import zmq
 
 from armcapd import config as C
+from armcapd.drivers.sim import DEFAULT_BLOCK
 
 REQ_P99_MS, REQ_P999_MS, REQ_CPU = 1.0, 3.0, 10.0
 
@@ -79,9 +85,10 @@ def collect(sub, seconds, on_msg=None):
     end = time.monotonic() + seconds
     recv, now = sub.recv_multipart, time.monotonic_ns
     while time.monotonic() < end:
-        if not sub.poll(100):
+        try:
+            topic, body = recv()
+        except zmq.Again:   # RCVTIMEO
             continue
-        topic, body = recv()
         t = now()
         if topic != b"pose":
             if topic == b"status" and on_msg is not None:
@@ -99,6 +106,7 @@ def subscriber(ctx, endpoint):
     s = ctx.socket(zmq.SUB)
     s.setsockopt(zmq.LINGER, 0)
     s.setsockopt(zmq.RCVHWM, 100000)
+    s.setsockopt(zmq.RCVTIMEO, 100)
     for topic in (b"pose", b"status", b"meta"):
         s.setsockopt(zmq.SUBSCRIBE, topic)
     s.connect(endpoint)
@@ -117,12 +125,16 @@ def baseline(ctx, seconds):
     return figures(lat[200:])   # the first 0.2 s: connection set-up
 
 
-def start_daemon(ctx, tmp: Path, env: dict):
-    """``armcapd run`` on the synthetic rig on free loopback ports: (process, SUB socket, seconds
-    from the spawn to the first pose)."""
+def start_daemon(ctx, tmp: Path, env: dict, realtime: int = 0, block: int | None = None):
+    """``armcapd run`` on the synthetic rig on free loopback ports, ``realtime`` its
+    ``[daemon] realtime_priority``, ``block`` the sim driver's block (None: its default):
+    (process, SUB socket, seconds from the spawn to the first pose)."""
     raw = C.load_default().raw
     pub_ep, ctl_ep = f"tcp://127.0.0.1:{free_port()}", f"tcp://127.0.0.1:{free_port()}"
-    raw = {**raw, "stream": {**raw["stream"], "pub": pub_ep, "ctl": ctl_ep}}
+    opts = {**raw["driver"]["options"], **({"block": block} if block else {})}
+    raw = {**raw, "stream": {**raw["stream"], "pub": pub_ep, "ctl": ctl_ep},
+           "daemon": {**raw["daemon"], "realtime_priority": realtime},
+           "driver": {**raw["driver"], "options": opts}}
     cfg = tmp / "bench.toml"
     cfg.write_text(C.dumps(raw))
     sub = subscriber(ctx, pub_ep)
@@ -153,6 +165,9 @@ def main():
     ap.add_argument("--window", type=float, default=20.0, help="latency window, s")
     ap.add_argument("--windows", type=int, default=3)
     ap.add_argument("--baseline", type=float, default=20.0, help="bare ZeroMQ baseline, s")
+    ap.add_argument("--realtime-priority", type=int, default=0, metavar="N",
+                    help="the daemon's [daemon] realtime_priority (SCHED_FIFO; 0: ordinary)")
+    ap.add_argument("--block", type=int, help="samples per block of the sim driver (default: its own)")
     ap.add_argument("--bare-publisher", nargs=2, metavar=("ENDPOINT", "SECONDS"), help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.bare_publisher:
@@ -172,9 +187,10 @@ def main():
     stop_daemon(daemon, sub)
     print(f"cold start: first pose {cold_first:.2f} s after `armcapd run` started, with an empty "
           f"NUMBA_CACHE_DIR (required <= 10 s)", flush=True)
-    daemon, sub, first = start_daemon(ctx, tmp, {})
-    print(f"daemon: `armcapd run` (synthetic rig, 1000 Hz, blocks of 10), first pose "
-          f"{first:.2f} s after start (warm cache)", flush=True)
+    daemon, sub, first = start_daemon(ctx, tmp, {}, args.realtime_priority, args.block)
+    block = args.block or DEFAULT_BLOCK
+    print(f"daemon: `armcapd run` (synthetic rig, 1000 Hz, blocks of {block}, realtime_priority "
+          f"{args.realtime_priority}), first pose {first:.2f} s after start (warm cache)", flush=True)
     proc = psutil.Process(daemon.pid)
     total = args.minutes * 60.0
     try:
@@ -182,8 +198,9 @@ def main():
         rows, all_seqs = [], []
         for w in range(args.windows):
             c0, t0 = sum(proc.cpu_times()[:2]), time.monotonic()
-            lags = []
-            lat, seqs = collect(sub, args.window, lambda st: lags.append(st["publish_lag_ms"]))
+            lags, rt = [], set()
+            lat, seqs = collect(sub, args.window, lambda st: (lags.append(st["publish_lag_ms"]),
+                                                              rt.add(st.get("realtime_priority"))))
             cpu = 100.0 * (sum(proc.cpu_times()[:2]) - c0) / (time.monotonic() - t0)
             f = figures(lat)
             f["cpu"] = cpu
@@ -193,7 +210,7 @@ def main():
             inside = (f"mean {np.mean([x['mean'] for x in lags]):.3f} ms, max "
                       f"{max(x['max'] for x in lags):.3f} ms" if lags else "n/a")
             print(f"  {'':<12} daemon CPU {cpu:.1f} % of one core; in the daemon (block arrival "
-                  f"-> poses sent): {inside}", flush=True)
+                  f"-> poses sent): {inside}; SCHED_FIFO in force: {sorted(rt, key=str)}", flush=True)
         rest = total - (time.monotonic() - wall0)
         if rest > 0:
             print(f"loss run: {rest:.0f} s more", flush=True)

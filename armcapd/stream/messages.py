@@ -128,6 +128,33 @@ _POSE_TEMPLATE = _PoseTemplate()
 assert _POSE_TEMPLATE.cols[0] == pose.T
 
 
+class PoseBuffer:
+    """Packed pose maps of one block at a time, in a buffer allocated once (the live path).
+
+    :meth:`fill` writes the block's maps exactly as :func:`pack_poses` makes them; ``bodies[k]``
+    is a memoryview of map k, valid until the next :meth:`fill` (ZeroMQ copies what it sends).
+    The buffer grows when a block is longer than any before.
+    """
+
+    def __init__(self, capacity: int = 16):
+        self._alloc(capacity)
+
+    def _alloc(self, capacity):
+        self.buf = np.empty((capacity, len(_POSE_TEMPLATE.template)), np.uint8)
+        self.bodies = [memoryview(r) for r in self.buf]
+
+    def fill(self, seq0: int, t: np.ndarray, t_mono_ns: int, rows: np.ndarray) -> list:
+        """Pack a block (``t`` float64 (n,) s, ``rows`` float64 (n, pose.WIDTH), both
+        C-contiguous); returns the n bodies."""
+        n = len(rows)
+        if n > len(self.buf):
+            self._alloc(n)
+        tp = _POSE_TEMPLATE
+        _fill(tp.template, tp.float_off, tp.cols, tp.int_off, rows, t, seq0, t_mono_ns,
+              pose.FLAGS, _SWAP, self.buf[:n])
+        return self.bodies[:n]
+
+
 def pack_poses(seq0: int, t, t_mono_ns: int, rows: np.ndarray) -> list[bytes]:
     """The packed pose maps of a block: sample k is ``seq0 + k`` at time ``t[k]`` (s).
 
