@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from armcapd import config as C
-from armcapd import dump
+from armcapd import dump, flags
 from armcapd.estimate import fit
 from armcapd.sim import synthesize
 from armcapd.stream import control
@@ -125,6 +125,16 @@ def test_a_weak_step_is_asked_again_then_refused(tmp_path, daemon):
     st = control.request(ctl, "status", timeout=10)
     assert st["calibration"]["source"] is None and st["recording"] is None
     assert not st["estimator"]["calibrated"]
+    # uncalibrated: imu flows, every pose is nan and flagged NO_TARE
+    with Subscriber(pub, topics=("pose", "imu")) as sub:
+        sub.wait_meta(timeout=5)
+        got = {}
+        for topic, m in sub.messages(timeout=5):
+            got.setdefault(topic, []).append(m)
+            if len(got.get("pose", ())) >= 500 and "imu" in got:
+                break
+    assert got["imu"] and np.isfinite(np.array(got["imu"][0]["acc"])).all()
+    assert all(np.isnan(m["elbow_deg"]) and m["flags"] & flags.NO_TARE for m in got["pose"])
     shutdown(ctl, proc)
 
 
@@ -136,3 +146,44 @@ def test_live_refuses_a_dump_and_windows(tmp_path):
         r = subprocess.run([PY, "-m", "armcapd", *args], cwd=tmp_path, capture_output=True, text=True,
                            timeout=30)
         assert r.returncode == 2 and what in r.stderr and "Traceback" not in r.stderr, r.stderr
+
+
+def test_on_a_terminal_prompts_wait_for_enter_and_bars_show(tmp_path, daemon):
+    """On a real pty and without --yes: each motion (and the first step) waits for Enter;
+    progress bars are drawn in place; the calibration completes and is loaded."""
+    import pty
+    import select
+    import time
+
+    cfg, pub, ctl = rig_config(tmp_path)
+    out = tmp_path / "cal.json"
+    master, slave = pty.openpty()
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    flow = subprocess.Popen([PY, "-m", "armcapd", "calibrate", "--live", "-c", str(cfg), "--attempts", "6",
+                             "--timeout", "60", "-o", str(out)], cwd=tmp_path, env=env,
+                            stdin=slave, stdout=slave, stderr=subprocess.PIPE)
+    os.close(slave)
+    proc = daemon(cfg)
+    text, enters = b"", 0
+    deadline = time.monotonic() + 90
+    try:
+        while flow.poll() is None and time.monotonic() < deadline:
+            if select.select([master], [], [], 0.5)[0]:
+                try:
+                    chunk = os.read(master, 65536)
+                except OSError:          # the flow closed the pty
+                    break
+                text += chunk
+                while text.count(b"press Enter when ready") > enters:
+                    os.write(master, b"\n")
+                    enters += 1
+        flow.wait(timeout=30)
+    finally:
+        os.close(master)
+    assert flow.returncode == 0, text.decode(errors="replace") + flow.stderr.read().decode()
+    shown = text.decode(errors="replace")
+    assert enters >= 3                                   # hanging, rotation, flexion
+    assert "\r  [" in shown and "#" in shown             # bars redrawn in place
+    assert shown.count("  ok:") == 5
+    assert out.exists() and control.request(ctl, "status", timeout=10)["calibration"]["source"] == str(out)
+    shutdown(ctl, proc)

@@ -140,10 +140,12 @@ class Samples:
 
 
 class Console:
-    """Prompts, progress bars (on a terminal) or plain lines (otherwise) on ``out``."""
+    """Prompts, progress bars (on a terminal) or plain lines (otherwise) on ``out``; Enter
+    read from ``stdin``."""
 
-    def __init__(self, out=None, yes=False):
+    def __init__(self, out=None, yes=False, stdin=None):
         self.out = out or sys.stdout
+        self.stdin = stdin or sys.stdin
         self.tty = self.out.isatty()
         self.yes = yes
         self._bar = None
@@ -156,7 +158,11 @@ class Console:
         """Wait for Enter (unless ``yes``)."""
         if not self.yes:
             self._end_bar()
-            input("  press Enter when ready ")
+            self.out.write("  press Enter when ready ")
+            self.out.flush()
+            if not self.stdin.readline():
+                raise GuidedError("no answer on stdin (closed): give --yes to go on without "
+                                  "waiting for Enter")
 
     def progress(self, frac, text):
         if not self.tty:
@@ -233,7 +239,9 @@ class Session:
             for attempt in range(1, self.attempts + 1):
                 again = " (again)" if attempt > 1 else ""
                 self.ui.line(f"step {i + 1}/{len(STEPS)}, {step.title}{again}: {step.prompt}")
-                if buf is None or not self.ui.yes:
+                # a still step goes on from the motion before it; a motion starts when the user
+                # is ready (nothing before that counts)
+                if buf is None or (not step.still and not self.ui.yes):
                     self.ui.ready()
                     self._drain()
                     buf = self._buffer()
