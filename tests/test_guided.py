@@ -98,7 +98,9 @@ def test_guided_calibration_matches_the_rigs_truth_and_is_loaded(tmp_path, daemo
     err = np.array([m["elbow_deg"] for m in tared]) - true_elbow
     assert np.sqrt(np.mean(err ** 2)) < 0.5, err
     # the session the fit used is on disk, on the stream's clock
-    rec = dump.read(tmp_path / "cal-session.armcap")
+    (rec_path,) = tmp_path.glob("cal-session-*.armcap")
+    assert f"recording the session to {rec_path}" in lines
+    rec = dump.read(rec_path)
     a, b = cal["quality"]["windows_s"]["locked_elbow"]
     assert rec.t[0] <= a < b <= rec.t[-1]
     shutdown(ctl, proc)

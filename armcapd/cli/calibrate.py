@@ -34,7 +34,7 @@ def register(sub):
     g.add_argument("--ctl", metavar="E", help=f"the daemon's control (default: the config's, else "
                    f"{SCHEMA['stream']['ctl'].default})")
     g.add_argument("--record", metavar="FILE", help="the daemon records the session here (.armcap; "
-                   "default: beside CAL.json, -session.armcap)")
+                   "default: beside CAL.json, CAL-session-<time>.armcap)")
     g.add_argument("--attempts", type=int, default=3, metavar="N", help="tries per step (default 3)")
     g.add_argument("--yes", action="store_true", help="do not wait for Enter before each step")
     g.add_argument("--timeout", type=float, default=10.0, metavar="S",

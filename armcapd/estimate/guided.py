@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import os
 import sys
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -289,8 +290,8 @@ class Session:
         if step.key == "hang":
             if self.rest is None:
                 self.rest = (buf.gyro[a:b].mean(axis=0), np.linalg.norm(buf.acc[a:b], axis=2).mean(axis=0))
-            L1, q1 = fit.fit_link(buf.acc[a:b, 0], buf.gyro[a:b, 0] - self.rest[0][0])
-            L2, q2 = fit.fit_link(buf.acc[a:b, 1], buf.gyro[a:b, 1] - self.rest[0][1])
+            _, q1 = fit.fit_link(buf.acc[a:b, 0], buf.gyro[a:b, 0] - self.rest[0][0])
+            _, q2 = fit.fit_link(buf.acc[a:b, 1], buf.gyro[a:b, 1] - self.rest[0][1])
             text = (f"{buf.t[b - 1] - buf.t[a]:.1f} s still, rms rate {q1['stillness_dps']:.2f} and "
                     f"{q2['stillness_dps']:.2f} deg/s")
         else:
@@ -308,7 +309,6 @@ class Session:
         """From the still: wait for the motion, then for the still that ends it (``[still]
         min_s``); check it; (ok, text, buffer starting at that still)."""
         need = self.g["rotation_s"] if step.key == "rotation" else self.g["flexion_s"]
-        k = 0
         a = None      # the motion's first sample
         s = None      # the first sample of the still that may end it
         while True:
@@ -404,11 +404,12 @@ def fit_recording(cfg, path, windows, stills):
 def run(pub, ctl, output, record=None, config=None, attempts=3, yes=False, timeout=10.0,
         out=None, context=None) -> Calibration:
     """The whole guided calibration (see the module's doc): writes ``output`` (CAL.json) and
-    loads it into the daemon; ``record``: the recording's path (default beside ``output``)."""
+    loads it into the daemon; ``record``: the recording's path (default beside ``output``,
+    ``CAL-session-<local time>.armcap``)."""
     ui = Console(out, yes)
     output = os.path.abspath(output)
     if record is None:
-        record = os.path.splitext(output)[0] + "-session.armcap"
+        record = f"{os.path.splitext(output)[0]}-session-{time.strftime('%Y%m%dT%H%M%S')}.armcap"
     record = os.path.abspath(record)
     s = Session(pub, ctl, ui, config, attempts, timeout, context)
     try:
