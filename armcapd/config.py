@@ -201,6 +201,15 @@ SCHEMA: dict[str, Any] = {
         "tare_s": Num(default=0.5, positive=True, doc="the tare averages this long, s"),
         "retare": Bool(default=True, doc="re-tare tilt and zero velocity in stills after motion"),
     },
+    "guided": {
+        "hang_s": Num(default=3.0, positive=True, doc="calibrate --live: the hanging still lasts this, s"),
+        "still_s": Num(default=1.5, positive=True, doc="calibrate --live: each still between motions, s"),
+        "rotation_s": Num(default=5.0, positive=True,
+                          doc="calibrate --live: the elbow-locked shoulder rotation at least, s"),
+        "flexion_s": Num(default=3.0, positive=True, doc="calibrate --live: the elbow flexion at least, s"),
+        "excursion_deg": Num(default=30.0, positive=True,
+                             doc="calibrate --live: the elbow flexes through this at least, deg"),
+    },
     "stream": {
         "pub": Str(default="tcp://127.0.0.1:5555", pattern=r"(tcp|ipc|inproc)://.+"),
         "ctl": Str(default="tcp://127.0.0.1:5556", pattern=r"(tcp|ipc|inproc)://.+"),

@@ -386,16 +386,21 @@ def true_calibration(driver):
 def make_fusion(config, cal):
     from armcapd.fusion import Corrections, Fusion, Matching
 
+    if cal is None:   # uncalibrated: the parts' nominal characteristics
+        return Fusion(config)
     return Fusion(config, Matching.from_dict(cal.matching) if cal.matching else None,
                   Corrections.from_dict(cal.corrections) if cal.corrections else None)
 
 
 def open_daemon(config_path=None, calibration_path=None, replay=None, speed=None, start=None,
-                end=None, loop=False, record=None, context=None) -> Daemon:
+                end=None, loop=False, record=None, context=None, uncalibrated=False,
+                wait_subscribers=0) -> Daemon:
     """Warm the kernels, open the driver (or the replay), and make the :class:`Daemon`.
 
     Config: ``config_path``, else for a replay the dump's own, else the shipped one. Calibration:
-    ``calibration_path``, else the synthetic rig's true one (a replay needs ``calibration_path``).
+    ``calibration_path``, else the synthetic rig's true one (a replay needs ``calibration_path``);
+    none (poses nan and NO_TARE until ``load_calibration``) with ``uncalibrated`` or for a live
+    device.
     """
     from armcapd import config as _config
     from armcapd.drivers import base
@@ -409,7 +414,7 @@ def open_daemon(config_path=None, calibration_path=None, replay=None, speed=None
     cal = Calibration.load(calibration_path) if calibration_path else None
     kernels.warm()
     if replay:
-        if cal is None:
+        if cal is None and not uncalibrated:
             raise ArmcapError(f"--replay {replay}: give the calibration with --calibration CAL.json")
         opts = {"source": str(replay), "speed": speed, "start": start, "end": end, "loop": loop}
         driver = base.get_driver_class("sim")(cfg, **{k: v for k, v in opts.items() if v is not None})
@@ -418,10 +423,11 @@ def open_daemon(config_path=None, calibration_path=None, replay=None, speed=None
         driver = base.open_driver(cfg or _config.load_default())
     try:
         cfg = driver.config
-        if cal is None:
-            if not getattr(driver, "synthetic", False):
-                raise ArmcapError(f"the {driver.name} driver needs a calibration: --calibration CAL.json "
-                                  f"(`armcapd calibrate` makes one)")
+        if cal is None and (uncalibrated or not getattr(driver, "synthetic", False)):
+            source = None
+            log.warning("no calibration: poses are nan (NO_TARE) until one is loaded "
+                        "(`armcapd ctl load-calibration CAL.json`, `armcapd calibrate --live`)")
+        elif cal is None:
             cal = true_calibration(driver)
             source = f"synthetic rig {driver.scenario!r} (seed {driver.seed}), true calibration"
         else:
@@ -440,9 +446,9 @@ def open_daemon(config_path=None, calibration_path=None, replay=None, speed=None
         def recorder(path):
             return Recorder(path, cfg, driver.name, clock=driver)
 
-        return Daemon(cfg, driver, fusion, est, {**cal.to_dict(), "source": source},
+        return Daemon(cfg, driver, fusion, est, {**(cal.to_dict() if cal else {}), "source": source},
                       load_calibration=load_calibration, recorder_factory=recorder, record=record,
-                      context=context)
+                      context=context, wait_subscribers=wait_subscribers)
     except BaseException:
         driver.close()
         raise

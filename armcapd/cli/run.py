@@ -19,22 +19,30 @@ def register(sub):
                    help="config file (default: the shipped synthetic rig; for --replay the dump's own)")
     p.add_argument("--calibration", metavar="CAL.json", help="calibration to use (default: the synthetic "
                    "rig's true one; none for a live device until `armcapd ctl load-calibration`)")
+    p.add_argument("--uncalibrated", action="store_true", help="start without a calibration: imu "
+                   "published, poses nan (NO_TARE) until one is loaded (`armcapd calibrate --live`)")
     p.add_argument("--replay", metavar="FILE", help="replay a dump (.armcap or .csv) instead of the driver")
     p.add_argument("--speed", type=speed, metavar="X|max", help="replay speed (default 1: real time)")
     p.add_argument("--start", type=float, metavar="S", help="replay from t = S (s, the file's clock)")
     p.add_argument("--end", type=float, metavar="S", help="replay up to t = S")
     p.add_argument("--loop", action="store_true", help="replay the file over and over")
+    p.add_argument("--wait-subscribers", type=int, metavar="N", help="start the replay once N "
+                   "subscribers have joined (each gets every sample from the first)")
     p.add_argument("--record", metavar="FILE", help="record the raw blocks to FILE (.armcap)")
     p.set_defaults(func=run)
 
 
 def run(args):
-    replay_only = [o for o in ("speed", "start", "end") if getattr(args, o) is not None]
+    replay_only = [o.replace("_", "-") for o in ("speed", "start", "end", "wait_subscribers")
+                   if getattr(args, o) is not None]
     if args.loop:
         replay_only.append("loop")
     if replay_only and not args.replay:
         raise ArmcapError(f"--{', --'.join(replay_only)}: only with --replay FILE")
+    if args.uncalibrated and args.calibration:
+        raise ArmcapError("--uncalibrated and --calibration exclude each other")
     d = daemon.open_daemon(config_path=args.config, calibration_path=args.calibration,
                            replay=args.replay, speed=args.speed, start=args.start, end=args.end,
-                           loop=args.loop, record=args.record)
+                           loop=args.loop, record=args.record, uncalibrated=args.uncalibrated,
+                           wait_subscribers=args.wait_subscribers or 0)
     return d.run()

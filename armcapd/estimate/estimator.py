@@ -18,7 +18,7 @@ from armcapd.errors import ArmcapError
 
 from . import kernels as K
 from .calibration import Calibration
-from .pose import WIDTH
+from .pose import FLAGS, T, WIDTH
 
 log = logging.getLogger("armcapd.estimate")
 
@@ -31,13 +31,16 @@ class EstimatorInputError(ArmcapError):
 
 class Estimator:
     """``Estimator(config, calibration)``: config an :class:`armcapd.config.Config` (rate, link
-    geometry, ``[still]``), calibration a :class:`Calibration`."""
+    geometry, ``[still]``), calibration a :class:`Calibration`, or None: uncalibrated, every
+    pose nan and flagged NO_TARE until :meth:`load_calibration`."""
 
-    def __init__(self, config, calibration: Calibration):
+    def __init__(self, config, calibration: Calibration | None):
         self.config = config
         self._cal = calibration
-        self.params = self._params(calibration)
-        self.state = K.new_state(self.params)
+        self.params = self.state = None
+        if calibration is not None:
+            self.params = self._params(calibration)
+            self.state = K.new_state(self.params)
 
     def _params(self, cal: Calibration) -> np.ndarray:
         c = self.config
@@ -68,6 +71,8 @@ class Estimator:
                                           f"{shape if n >= 0 else '(n,)'}")
         if n and dseq.min() < 1:
             raise EstimatorInputError(f"estimator: dseq must be >= 1, got {int(dseq.min())}")
+        if self.state is None:
+            return _uncalibrated(t, dseq, part_flags)
         tares = self.state[K.S_NTARES]
         out = np.empty((n, WIDTH))
         K.integrate(t, dseq, gyro, acc, part_flags, self.params, self.state, out)
@@ -81,10 +86,13 @@ class Estimator:
 
     def request_tare(self):
         """Start a new tare at the next still (the pose is nan until it is done)."""
-        self.state[K.S_TARE] = K.TARE_NONE
+        if self.state is not None:
+            self.state[K.S_TARE] = K.TARE_NONE
 
     def reset_position(self):
         """Make the upper-arm sensor's current position the origin, velocity zero."""
+        if self.state is None:
+            return
         self.state[K.S_POS:K.S_POS + 3] = 0.0
         self.state[K.S_VEL:K.S_VEL + 3] = 0.0
 
@@ -92,11 +100,15 @@ class Estimator:
         """Use ``cal`` from now on; its elbow axis defines the heading, so a new tare follows."""
         self._cal = cal
         self.params = self._params(cal)
+        if self.state is None:
+            self.state = K.new_state(self.params)
         self.request_tare()
 
     def notify_reconnect(self):
         """The device was reopened: drop the history and the tare (RECONNECTED until re-tared)."""
         s = self.state
+        if s is None:
+            return
         for i in (K.S_NHIST, K.S_CALM, K.S_STILLN, K.S_ZUPT, K.S_RI, K.S_RN, K.S_PEND):
             s[i] = 0.0
         s[K.S_RSUM:K.S_RSUM + K.RING_STRIDE] = 0.0
@@ -106,9 +118,24 @@ class Estimator:
 
     def summary(self) -> dict:
         """JSON-able: tare state ("none" | "in_tare" | "tared"), samples, stills, retares,
-        heading_fallback."""
+        heading_fallback, calibrated."""
         s = self.state
-        return {"tare": TARE_STATES[int(s[K.S_TARE])], "tares": int(s[K.S_NTARES]),
+        if s is None:
+            return {"tare": "none", "tares": 0, "samples": 0, "stills": 0, "retares": 0,
+                    "heading_fallback": False, "calibrated": False}
+        return {"calibrated": True, "tare": TARE_STATES[int(s[K.S_TARE])], "tares": int(s[K.S_NTARES]),
                 "samples": int(s[K.S_NSAMP]),
                 "stills": int(s[K.S_NSTILL]), "retares": int(s[K.S_NRETARE]),
                 "heading_fallback": bool(int(s[K.S_PERSIST]) & F.HEADING_FALLBACK)}
+
+
+def _uncalibrated(t, dseq, part_flags) -> np.ndarray:
+    """Rows of an estimator without a calibration: nan, ``t``, and the flags NO_TARE, the
+    parts' bits of both sensors, INVALID on a saturated high-range part, GAP after a gap."""
+    out = np.full((len(t), WIDTH), np.nan)
+    out[:, T] = t
+    fl = (part_flags[:, 0] | part_flags[:, 1]).astype(np.int64) | F.NO_TARE
+    fl[(fl & F.SATURATION_INVALID) != 0] |= F.INVALID
+    fl[dseq > 1] |= F.GAP
+    out[:, FLAGS] = fl
+    return out

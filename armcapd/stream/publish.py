@@ -70,6 +70,7 @@ class Publisher:
             raise
         self.sock = sock
         self.subscribers = 0
+        self.meta_served = 0     # subscriptions answered with the cached meta
         self._meta: bytes | None = None
         if meta is not None:
             self.set_meta(meta)
@@ -102,6 +103,7 @@ class Publisher:
             msg = sock.recv()
             if msg[:1] == b"\x01" and messages.META.startswith(msg[1:]) and self._meta is not None:
                 self.send(messages.META, self._meta)
+                self.meta_served += 1
         while self._monitor.poll(0):
             ev = parse_monitor_message(self._monitor.recv_multipart())["event"]
             if ev == zmq.EVENT_ACCEPTED:
