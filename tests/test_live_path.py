@@ -1,0 +1,169 @@
+"""The daemon's live path: packed poses from the preallocated buffer, the synthetic rig's stream
+against the contract (every seq, t = seq / rate) and against the one estimator run over the same
+samples in one piece, and ``[daemon] realtime_priority`` (SCHED_FIFO) on the threads it names."""
+
+import logging
+import os
+import threading
+import time
+
+import msgpack
+import numpy as np
+import pytest
+import zmq
+
+from armcapd import config as C
+from armcapd import sim
+from armcapd.daemon import make_fusion, open_daemon, true_calibration
+from armcapd.estimate import pose
+from armcapd.estimate.estimator import Estimator
+from armcapd.stream import messages
+from armcapd.stream.client import Subscriber
+
+
+def test_pose_buffer_packs_the_rows_it_is_given():
+    """Blocks of several sizes (one past the initial capacity): each body decodes to the row's
+    values, its seq and t, the block's t_mono_ns; the bytes are pack_poses' own."""
+    rng = np.random.default_rng(1)
+    buf = messages.PoseBuffer(4)
+    for seq0, n in ((7, 3), (10, 1), (11, 9), (20, 4)):
+        rows = rng.normal(size=(n, pose.WIDTH))
+        rows[:, pose.FLAGS] = rng.integers(0, 1 << 12, n)
+        rows[0, pose.WRIST] = np.nan
+        t = (seq0 + np.arange(n)) / 1000.0
+        bodies = buf.fill(seq0, t, 123_456_789_012, rows)
+        assert len(bodies) == n
+        maps = [msgpack.unpackb(b) for b in bodies]
+        assert [m["seq"] for m in maps] == list(range(seq0, seq0 + n))
+        assert [m["t"] for m in maps] == t.tolist()
+        assert {m["t_mono_ns"] for m in maps} == {123_456_789_012}
+        expect = rows.copy()
+        expect[:, pose.T] = t
+        np.testing.assert_array_equal([messages.pose_row(m) for m in maps], expect)
+        assert [bytes(b) for b in bodies] == messages.pack_poses(seq0, t, 123_456_789_012, rows)
+
+
+def _config(tmp_path, **daemon):
+    raw = C.load_default().raw
+    raw = {**raw, "stream": {**raw["stream"], "pub": f"ipc://{tmp_path}/pub",
+                             "ctl": f"ipc://{tmp_path}/ctl"},
+           "driver": {"name": "sim", "options": {"scenario": "paper", "block": 3}},
+           "daemon": {**raw["daemon"], **daemon}}
+    path = tmp_path / "rig.toml"
+    path.write_text(C.dumps(raw))
+    return path
+
+
+def _run_for(d, seconds, during=None):
+    """Run the daemon in this (the main) thread for ``seconds``; ``during()`` is called from
+    another thread halfway through."""
+    def stop():
+        time.sleep(seconds / 2)
+        if during is not None:
+            during()
+        time.sleep(seconds / 2)
+        d.stopping = True
+    th = threading.Thread(target=stop)
+    th.start()
+    try:
+        assert d.run() == 0
+    finally:
+        th.join()
+
+
+def _joined(d, sub):
+    deadline = time.monotonic() + 2
+    while sub.meta is None and time.monotonic() < deadline:
+        d.pub.poll()
+        sub.recv(timeout=0.01)
+    assert sub.meta is not None
+
+
+def test_synthetic_stream_is_the_estimator_over_the_same_samples(tmp_path):
+    """The live synthetic rig in blocks of 3: every seq from 0 on, t exactly seq / rate (the
+    stream's clock), and every pose bit for bit what one Estimator.update over the rig's first
+    samples, fused in one piece, gives."""
+    ctx = zmq.Context()
+    d = open_daemon(config_path=_config(tmp_path), context=ctx)
+    sub = Subscriber(d.pub.last_endpoint, topics=("pose",), context=ctx)
+    try:
+        _joined(d, sub)
+        _run_for(d, 1.2)
+        poses = [m for _, m in sub.messages("pose", timeout=0.5)]
+        cfg, drv = d.config, d.driver
+    finally:
+        sub.close()
+        ctx.destroy(linger=0)
+    n = len(poses)
+    assert n > 500 and sub.lost == 0
+    seq = np.array([m["seq"] for m in poses])
+    np.testing.assert_array_equal(seq, np.arange(n))
+    assert [m["t"] for m in poses] == (seq / cfg.rate_hz).tolist()
+    counts = sim.synthesize(drv.scenario, drv.seed, config=cfg).counts[:n]
+    cal = true_calibration(drv)
+    f = make_fusion(cfg, cal).convert(np.ascontiguousarray(counts, np.uint16))
+    expect = Estimator(cfg, cal).update(seq / cfg.rate_hz, np.ones(n, np.int64), f.gyro, f.acc,
+                                        f.flags)
+    got = np.array([messages.pose_row(m) for m in poses])
+    assert not np.isnan(expect[-1, pose.ELBOW])                  # the tare came within the run
+    np.testing.assert_array_equal(got, expect)
+
+
+def _fifo(tid) -> bool:
+    return os.sched_getscheduler(tid) == os.SCHED_FIFO
+
+
+def _zmq_io_threads() -> set[int]:
+    out = set()
+    for tid in os.listdir("/proc/self/task"):
+        with open(f"/proc/self/task/{tid}/comm") as f:
+            if f.read().startswith("ZMQbg/IO"):
+                out.add(int(tid))
+    return out
+
+
+def _permitted(priority) -> bool:
+    old = os.sched_getscheduler(0), os.sched_getparam(0)
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except OSError:
+        return False
+    os.sched_setscheduler(0, *old)
+    return True
+
+
+def test_realtime_priority_on_the_acquisition_and_zeromq_threads(tmp_path, caplog):
+    """With ``realtime_priority = 5``: where permitted, the thread running the loop and the
+    daemon's ZeroMQ I/O thread are SCHED_FIFO 5 while it runs (status says 5), ordinary again
+    after; where not, a warning and ordinary scheduling (status says 0)."""
+    permitted = _permitted(5)
+    before = _zmq_io_threads()
+    ctx = zmq.Context()
+    caplog.set_level(logging.INFO, logger="armcapd.daemon")
+    d = open_daemon(config_path=_config(tmp_path, realtime_priority=5), context=ctx)
+    seen = {}
+    main = threading.main_thread().native_id
+
+    def look():
+        io = _zmq_io_threads() - before
+        seen["loop"] = _fifo(main), os.sched_getparam(main).sched_priority
+        seen["io"] = [(_fifo(t), os.sched_getparam(t).sched_priority) for t in io]
+        seen["status"] = d.status()["realtime_priority"]
+    try:
+        _run_for(d, 0.4, look)
+    finally:
+        ctx.destroy(linger=0)
+    assert not _fifo(main)                                        # restored after the run
+    if permitted:
+        assert seen["loop"] == (True, 5)
+        assert seen["io"] and all(x == (True, 5) for x in seen["io"])
+        assert seen["status"] == 5
+    else:
+        assert seen["loop"][0] is False and seen["status"] == 0
+        assert any("not permitted" in r.message for r in caplog.records)
+
+
+def test_realtime_priority_out_of_range_is_a_config_error(tmp_path):
+    raw = C.load_default().raw
+    with pytest.raises(C.ConfigError, match="daemon.realtime_priority"):
+        C.from_dict({**raw, "daemon": {"realtime_priority": 100}}, "rig.toml")
