@@ -9,8 +9,9 @@ The published ``seq`` is the driver's, continued (never reset) if a device resta
 
 The per-block arrays (:class:`_Work`) and the packed pose maps
 (:class:`armcapd.stream.messages.PoseBuffer`) are allocated once; a block's poses go out as soon
-as it is estimated, before its ``imu`` message and the bookkeeping. ``[daemon] realtime_priority`` (0: off) runs the
-acquisition thread and ZeroMQ's I/O thread SCHED_FIFO where that is permitted.
+as it is estimated, before its ``imu`` message and the bookkeeping. ``[daemon]
+realtime_priority`` (0: off) runs the acquisition thread and ZeroMQ's I/O thread SCHED_FIFO
+where that is permitted.
 """
 
 from __future__ import annotations
