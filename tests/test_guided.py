@@ -40,12 +40,12 @@ def armcapd(args, tmp_path):
 
 @pytest.fixture
 def daemon(tmp_path):
-    """Start the uncalibrated daemon on the rig; yields a function that starts it (after the
-    calibration has connected, so that it sees the rig's session from its start)."""
+    """Yields a function that starts the uncalibrated daemon on the rig; the rig starts once
+    one subscriber (the calibration) has the meta, so that it sees the session from its start."""
     procs = []
 
     def start(cfg):
-        p = armcapd(["run", "-c", str(cfg), "--uncalibrated"], tmp_path)
+        p = armcapd(["run", "-c", str(cfg), "--uncalibrated", "--wait-subscribers", "1"], tmp_path)
         procs.append(p)
         return p
 
@@ -64,8 +64,8 @@ def shutdown(ctl, proc):
 def test_guided_calibration_matches_the_rigs_truth_and_is_loaded(tmp_path, daemon):
     cfg, pub, ctl = rig_config(tmp_path)
     out = tmp_path / "cal.json"
-    flow = armcapd(["calibrate", "--live", "-c", str(cfg), "--yes", "--attempts", "6",
-                    "--timeout", "60", "-o", str(out)], tmp_path)
+    flow = armcapd(["calibrate", "--live", "-c", str(cfg), "--yes", "--timeout", "60", "-o", str(out)],
+                   tmp_path)
     proc = daemon(cfg)
     stdout, stderr = flow.communicate(timeout=90)
     assert flow.returncode == 0, stdout + stderr
@@ -73,7 +73,7 @@ def test_guided_calibration_matches_the_rigs_truth_and_is_loaded(tmp_path, daemo
     assert "\r" not in stdout and "\x1b" not in stdout          # not a terminal: plain lines
     for i, title in enumerate(("hanging still", "shoulder rotation", "still", "elbow flexion", "still")):
         assert any(line.startswith(f"step {i + 1}/5, {title}") for line in lines), stdout
-    assert sum(line.startswith("  ok:") for line in lines) == 5, stdout
+    assert sum(line.startswith("  ok:") for line in lines) == 5 and "repeat:" not in stdout, stdout
     assert f"loaded into the daemon: {out}" in lines
 
     rig = synthesize("paper", 0)
@@ -161,7 +161,7 @@ def test_on_a_terminal_prompts_wait_for_enter_and_bars_show(tmp_path, daemon):
     out = tmp_path / "cal.json"
     master, slave = pty.openpty()
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    flow = subprocess.Popen([PY, "-m", "armcapd", "calibrate", "--live", "-c", str(cfg), "--attempts", "6",
+    flow = subprocess.Popen([PY, "-m", "armcapd", "calibrate", "--live", "-c", str(cfg),
                              "--timeout", "60", "-o", str(out)], cwd=tmp_path, env=env,
                             stdin=slave, stdout=slave, stderr=subprocess.PIPE)
     os.close(slave)

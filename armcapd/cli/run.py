@@ -26,15 +26,14 @@ def register(sub):
     p.add_argument("--start", type=float, metavar="S", help="replay from t = S (s, the file's clock)")
     p.add_argument("--end", type=float, metavar="S", help="replay up to t = S")
     p.add_argument("--loop", action="store_true", help="replay the file over and over")
-    p.add_argument("--wait-subscribers", type=int, metavar="N", help="start the replay once N "
-                   "subscribers have joined (each gets every sample from the first)")
+    p.add_argument("--wait-subscribers", type=int, metavar="N", help="start acquiring (or the "
+                   "replay) once N subscribers have joined: each gets every sample from the first")
     p.add_argument("--record", metavar="FILE", help="record the raw blocks to FILE (.armcap)")
     p.set_defaults(func=run)
 
 
 def run(args):
-    replay_only = [o.replace("_", "-") for o in ("speed", "start", "end", "wait_subscribers")
-                   if getattr(args, o) is not None]
+    replay_only = [o for o in ("speed", "start", "end") if getattr(args, o) is not None]
     if args.loop:
         replay_only.append("loop")
     if replay_only and not args.replay:
