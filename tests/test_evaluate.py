@@ -9,7 +9,6 @@ import json
 import subprocess
 import sys
 
-import ezc3d
 import numpy as np
 import pytest
 from matplotlib.image import imread
@@ -139,6 +138,7 @@ def test_csv_writer_round_trip_and_marker_names(tmp_path):
 
 
 def test_c3d_points_with_occlusions(tmp_path):
+    ezc3d = pytest.importorskip("ezc3d", reason="the optional peer library ezc3d is not installed")
     c = ezc3d.c3d()
     c["parameters"]["POINT"]["RATE"]["value"] = [120.0]
     c["parameters"]["POINT"]["LABELS"]["value"] = ("Arm:SHO", "Arm:ELB")
