@@ -651,3 +651,37 @@ def warm():
     state = new_state(params)
     integrate(np.arange(n) / 1000.0, np.ones(n, np.int64), np.zeros((n, 2, 3)), acc,
               np.zeros((n, 2), np.uint16), params, state, np.empty((n, WIDTH)))
+
+
+@njit(cache=True, nogil=True)
+def integrate_frames(E0, gyro, dt):
+    """One sensor's frame matrices E[k] (n, 3, 3) from E0 (3, 3) at sample 0 and the rates gyro
+    (n, 3) rad/s in its frame (bias already removed), samples dt s apart: the estimator's own
+    step (the second-order Magnus expansion of the quadratic through the last three rates, the
+    line through the first two; the exact exponential map; re-orthonormalised every ORTHO_EVERY
+    samples). ``w_world = E[k] @ w_sensor``."""
+    n = gyro.shape[0]
+    out = np.empty((n, 3, 3))
+    E = np.empty(9)
+    for i in range(3):
+        for j in range(3):
+            E[3 * i + j] = E0[i, j]
+    wa = np.empty(3)
+    wb = np.empty(3)
+    wc = np.empty(3)
+    ih = 1.0 / dt
+    iden = 1.0 / (2.0 * dt)
+    for k in range(n):
+        if k >= 1:
+            for j in range(3):
+                wa[j] = gyro[k - 2, j] if k >= 2 else 0.0
+                wb[j] = gyro[k - 1, j]
+                wc[j] = gyro[k, j]
+            r0, r1, r2 = _rotvec(wa, wb, wc, dt, ih, ih, iden, k >= 2)
+            _rotate_body(E, r0, r1, r2)
+            if k % ORTHO_EVERY == 0:
+                _orthonormalize(E)
+        for i in range(3):
+            for j in range(3):
+                out[k, i, j] = E[3 * i + j]
+    return out

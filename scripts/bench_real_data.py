@@ -1,0 +1,349 @@
+"""armcapd against real recordings with optical ground truth (../shared/data, not in the repo).
+
+BROAD (one IMU, 285.714 Hz, optical orientation, IMU frame -> ENU): per trial, the gyro bias is the
+mean rate over the initial rest (``movement == 0`` before the movement phase); the initial attitude
+is the rest's mean specific force for the tilt and heading 0 (the optical reference is NOT used
+to start: a constant heading offset is removed in the metric anyway); then the whole trial is
+integrated with armcapd's estimator step (:func:`armcapd.estimate.kernels.integrate_frames`), with
+the first-order exponential map (:func:`armcapd.estimate.fit.integrate_rotation`, the rate of one
+sample held over its period), with vqf (6D and 9D, its own bias estimation, raw gyro) and with
+imufusion (Ahrs, no magnetometer, raw gyro). Errors over the movement phase against the reference
+shifted by LAG samples, dropouts left out: total orientation error RMS after removing a constant
+heading offset (``tot``), the same after also removing a constant IMU-to-marker misalignment
+(``tot+m``, BROAD's strict figure), and the inclination error (angle between the estimated and
+the reference vertical, no offset removed).
+
+hinge (two IMUs, 50 Hz, optical orientation of both): the hinge axis in each IMU frame by
+:func:`armcapd.estimate.fit.fit_elbow_axis` (principal axis of the relative rate w2 - R21 w1):
+``gyro``: R21(t) from the two gyros integrated with ``integrate_frames`` (bias from the initial
+rest) started from the optical relative orientation at sample 0 (the reference used once);
+``optical``: R21(t) from the optics at every sample. Truth: the principal axis of the rotation
+vectors of R12(0)^T R12(t), R12 = R1^T R2 from the optics. The axis spread (atan of the second over
+the first singular value) is the hinge-model check; the joint angle (about the fitted axis, from
+the gyro-integrated relative orientation) against the optical one, RMS.
+
+Run: ``.venv/bin/python scripts/bench_real_data.py [--data DIR]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from armcapd.estimate.fit import fit_elbow_axis, integrate_rotation
+from armcapd.estimate.kernels import integrate_frames
+
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+LAG = 2  # samples: BROAD's optical reference lags the IMU
+
+
+# --- loading ---------------------------------------------------------------------------------
+
+@dataclass
+class Trial:
+    """One CSV: ``cols`` name -> column (n,), ``rate`` Hz, ``header`` the comment lines."""
+
+    name: str
+    rate: float
+    cols: dict
+    header: str
+
+    def stack(self, *names):
+        return np.ascontiguousarray(np.column_stack([self.cols[n] for n in names]))
+
+
+def load(path) -> Trial:
+    """A CSV of ../shared/data: ``#`` comment lines (with ``rate_hz = ...``), a header row, empty
+    cells read as nan."""
+    path = Path(path)
+    lines = path.read_text().splitlines()
+    head = [ln for ln in lines if ln.startswith("#")]
+    body = [ln for ln in lines if not ln.startswith("#")]
+    m = re.search(r"rate_hz\s*=\s*([0-9.]+)", "\n".join(head))
+    if m is None:
+        raise ValueError(f"{path}: no 'rate_hz = ...' comment line")
+    names = body[0].split(",")
+    text = "\n".join(body[1:])
+    text = re.sub(r"(?<=,)(?=,|$)", "nan", text, flags=re.M)
+    arr = np.loadtxt(io.StringIO(text), delimiter=",", ndmin=2)
+    return Trial(path.stem, float(m.group(1)), {n: arr[:, i] for i, n in enumerate(names)},
+                 "\n".join(head))
+
+
+# --- rotations -------------------------------------------------------------------------------
+
+def quat_to_matrix(q):
+    """R (n, 3, 3) from Hamilton quaternions (n, 4) w, x, y, z (normalised here; nan stays nan)."""
+    q = q / np.linalg.norm(q, axis=1, keepdims=True)
+    w, x, y, z = q.T
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1)], 1)
+
+
+def rot_angle(R):
+    """Rotation angle (n,) rad of each R (n, 3, 3)."""
+    return np.arccos(np.clip((np.trace(R, axis1=1, axis2=2) - 1) / 2, -1, 1))
+
+
+def rot_vec(R):
+    """Rotation vectors (n, 3) rad of R (n, 3, 3) (angles below pi)."""
+    ang = rot_angle(R)
+    v = np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], 1)
+    s = np.where(ang > 1e-9, ang / (2 * np.sin(np.maximum(ang, 1e-9))), 0.5)
+    return v * s[:, None]
+
+
+def project_so3(M):
+    u, _, vt = np.linalg.svd(M)
+    return u @ np.diag([1.0, 1.0, np.linalg.det(u @ vt)]) @ vt
+
+
+def rz(a):
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def tilt_frame(f):
+    """E (3, 3) with heading 0 whose vertical is the mean specific force f (sensor frame)."""
+    z = f / np.linalg.norm(f)
+    x = np.array([1.0, 0, 0]) - z[0] * z
+    x /= np.linalg.norm(x)
+    return np.vstack([x, np.cross(z, x), z])
+
+
+# --- BROAD: orientation ------------------------------------------------------------------------
+
+def broad_errors(E, R_ref, misalign=False, iters=20):
+    """Errors (deg) of the estimates E (n, 3, 3) against R_ref (n, 3, 3), both sensor -> world,
+    rows compared one to one: total-error RMS after the best constant heading offset (a rotation
+    about world z on the left; with ``misalign`` also a constant rotation on the right, fitted by
+    alternating chordal least squares) and the inclination-error RMS (no offset removed)."""
+    M = np.eye(3)
+    for _ in range(iters if misalign else 1):
+        A = np.einsum("kij,klj->il", R_ref, E @ M)         # sum R_ref (E M)^T
+        H = rz(np.arctan2(A[1, 0] - A[0, 1], A[0, 0] + A[1, 1]))
+        if misalign:
+            M = project_so3(np.einsum("kji,kjl->il", H @ E, R_ref))  # sum (H E)^T R_ref
+    err = rot_angle(np.einsum("ji,kjl->kil", H, R_ref) @ np.transpose(E @ M, (0, 2, 1)))
+    up_e, up_r = E[:, 2, :], R_ref[:, 2, :]                 # world z in the sensor frame
+    inc = np.arccos(np.clip(np.sum(up_e * up_r, axis=1), -1, 1))
+    return float(np.degrees(np.sqrt(np.mean(err ** 2)))), float(np.degrees(np.sqrt(np.mean(inc ** 2))))
+
+
+@dataclass
+class Broad:
+    """A BROAD trial ready to integrate: gyro, acc, mag (n, 3) SI/uT, dt s, rest and movement
+    masks (n,), the reference (n, 3, 3) shifted by LAG (nan rows: dropouts)."""
+
+    name: str
+    gyro: np.ndarray
+    acc: np.ndarray
+    mag: np.ndarray
+    dt: float
+    rest: np.ndarray
+    move: np.ndarray
+    R_ref: np.ndarray
+
+
+def broad_trial(path) -> Broad:
+    tr = load(path)
+    mv = tr.cols["movement"] > 0.5
+    rest = np.arange(len(mv)) < np.argmax(mv)
+    R = quat_to_matrix(tr.stack("q_w", "q_x", "q_y", "q_z"))
+    R_ref = np.full_like(R, np.nan)
+    R_ref[:-LAG] = R[LAG:]
+    return Broad(tr.name, tr.stack("gyr_x", "gyr_y", "gyr_z"), tr.stack("acc_x", "acc_y", "acc_z"),
+                 tr.stack("mag_x", "mag_y", "mag_z"), 1.0 / tr.rate, rest, mv, R_ref)
+
+
+def broad_estimates(b: Broad, with_filters=True):
+    """name -> E (n, 3, 3): armcapd (bias from rest), armcapd without the bias, first-order,
+    and vqf 6D/9D and imufusion where installed."""
+    bias = b.gyro[b.rest].mean(axis=0)
+    E0 = tilt_frame(b.acc[b.rest].mean(axis=0))
+    w = np.ascontiguousarray(b.gyro - bias)
+    out = {"armcapd": integrate_frames(E0, w, b.dt),
+           "first-order": E0 @ integrate_rotation(w, b.dt),
+           "armcapd, no bias": integrate_frames(E0, b.gyro, b.dt)}
+    if not with_filters:
+        return out
+    try:
+        from vqf import VQF
+        r = VQF(b.dt).updateBatch(b.gyro, b.acc, np.ascontiguousarray(b.mag))
+        out["vqf 6D"] = quat_to_matrix(r["quat6D"])
+        out["vqf 9D"] = quat_to_matrix(r["quat9D"])
+    except ImportError:
+        pass
+    try:
+        import imufusion
+        ahrs = imufusion.Ahrs()
+        ahrs.set_sample_period(b.dt)
+        gd, ag = np.degrees(b.gyro), b.acc / 9.80665
+        q = np.empty((len(gd), 4))
+        for k in range(len(gd)):
+            ahrs.update_no_magnetometer(gd[k], ag[k])
+            q[k] = ahrs.get_quaternion()
+        out["imufusion"] = quat_to_matrix(q)
+    except ImportError:
+        pass
+    return out
+
+
+def broad_table(b: Broad, estimates):
+    """name -> (tot, tot+m, inclination) deg over the movement phase, dropouts left out."""
+    use = b.move & np.isfinite(b.R_ref[:, 0, 0])
+    return {k: (*broad_errors(E[use], b.R_ref[use])[:1], *broad_errors(E[use], b.R_ref[use], True))
+            for k, E in estimates.items()}
+
+
+#: the relative rate error (scale factor and axis misalignment) assumed for a calibrated MEMS gyro
+KAPPA = 1e-3
+#: the initial tilt's error (deg) allowed for from a ~0.05 m/s^2 accelerometer bias
+TILT0_DEG = 0.5
+
+
+def drift_bound_deg(b: Broad):
+    """An upper bound (deg) on the integrated orientation error at the movement's end: the error
+    angle grows at most as fast as the rate error |dw| <= KAPPA |w| + |db|, so
+    err <= TILT0_DEG + KAPPA * (angle turned) + (|bias change across the rest| + 3 sd / sqrt(N)) * T
+    + 3 sd sqrt(T dt) (the white noise's random walk), T the time from sample 0 to the movement's end."""
+    sd, db, _, _ = rest_noise(b)
+    end = len(b.move) - int(np.argmax(b.move[::-1]))
+    T = end * b.dt
+    turned = float(np.sum(np.linalg.norm(b.gyro[:end], axis=1)) * b.dt)
+    resid = db + 3 * sd / np.sqrt(b.rest.sum())
+    return TILT0_DEG + float(np.degrees(KAPPA * turned + resid * T + 3 * sd * np.sqrt(T * b.dt)))
+
+
+def rest_noise(b: Broad):
+    """The rest's gyro figures: white-noise std (rad/s, per axis, rms over axes), the bias change
+    between the rest's two halves (rad/s, norm), the rest and movement durations (s)."""
+    g = b.gyro[b.rest]
+    h = len(g) // 2
+    sd = float(np.sqrt(np.mean(np.var(g, axis=0))))
+    db = float(np.linalg.norm(g[:h].mean(axis=0) - g[h:].mean(axis=0)))
+    return sd, db, len(g) * b.dt, float(b.move.sum() * b.dt)
+
+
+# --- hinge: sensor-to-segment calibration -----------------------------------------------------
+
+@dataclass
+class Hinge:
+    """A hinge trial: rates (n, 3) of each IMU in its frame, the optical R1, R2 (n, 3, 3)."""
+
+    name: str
+    w1: np.ndarray
+    w2: np.ndarray
+    R1: np.ndarray
+    R2: np.ndarray
+    rate: float
+
+
+def hinge_trial(path) -> Hinge:
+    tr = load(path)
+    return Hinge(tr.name, tr.stack("gyr1_x", "gyr1_y", "gyr1_z"), tr.stack("gyr2_x", "gyr2_y", "gyr2_z"),
+                 quat_to_matrix(tr.stack("q1_w", "q1_x", "q1_y", "q1_z")),
+                 quat_to_matrix(tr.stack("q2_w", "q2_x", "q2_y", "q2_z")), tr.rate)
+
+
+def initial_rest(w, rate, thr=0.05, min_s=0.5):
+    """The slice of the initial rest: samples from 0 while every |w| of each (n, 3) rate array
+    stays below thr rad/s (at least min_s s, else the first min_s s)."""
+    fast = np.zeros(len(w[0]), bool)
+    for x in w:
+        fast |= np.linalg.norm(x, axis=1) > thr
+    n = int(np.argmax(fast)) if fast.any() else len(fast)
+    return slice(0, max(n, int(min_s * rate)))
+
+
+def hinge_truth(h: Hinge):
+    """The optical hinge axis: j2 (frame 2) the principal axis of the rotation vectors of
+    R12(0)^T R12(t), j1 = mean R12(t) j2 (frame 1); and the spread (deg) of that fit."""
+    R12 = np.einsum("kji,kjl->kil", h.R1, h.R2)
+    v = rot_vec(np.einsum("ji,kjl->kil", R12[0], R12))
+    _, s, vt = np.linalg.svd(v, full_matrices=False)
+    j2 = vt[0]
+    j1 = (R12 @ j2).mean(axis=0)
+    return j1 / np.linalg.norm(j1), j2, float(np.degrees(np.arctan2(s[1], s[0]))), R12
+
+
+def signed_angle(R, j):
+    """The angle (n,) rad of each R (n, 3, 3) about the unit axis j (its rotation vector on j)."""
+    return rot_vec(R) @ j
+
+
+def hinge_fit(h: Hinge, source="gyro"):
+    """fit_elbow_axis on w2 - R21(t) w1: e1, e2, its quality, and R12(t) (n, 3, 3) used.
+    ``source`` 'gyro': R12(t) = R1(t)^T R2(t) from the gyros integrated with integrate_frames
+    (bias: the initial rest's mean) started at the optical R1(0), R2(0); 'optical': the optics'."""
+    if source == "optical":
+        R12 = np.einsum("kji,kjl->kil", h.R1, h.R2)
+    else:
+        rest = initial_rest((h.w1, h.w2), h.rate)
+        dt = 1.0 / h.rate
+        E1 = integrate_frames(h.R1[0], np.ascontiguousarray(h.w1 - h.w1[rest].mean(axis=0)), dt)
+        E2 = integrate_frames(h.R2[0], np.ascontiguousarray(h.w2 - h.w2[rest].mean(axis=0)), dt)
+        R12 = np.einsum("kji,kjl->kil", E1, E2)
+    w1_in2 = np.einsum("kji,kj->ki", R12, h.w1)          # R21 w1 = R12^T w1
+    _, e2, q = fit_elbow_axis(w1_in2, h.w2, np.eye(3), h.rate)
+    e1 = (R12 @ e2).mean(axis=0)
+    return e1 / np.linalg.norm(e1), e2, q, R12
+
+
+def axis_error_deg(a, b):
+    """Angle (deg) between two axes, sign ignored."""
+    return float(np.degrees(np.arccos(min(1.0, abs(float(a @ b))))))
+
+
+def hinge_table(h: Hinge):
+    """Per source: axis errors in frames 1 and 2 (deg), the fit's spread (deg), joint angle RMS
+    (deg; gyro-integrated relative orientation about the fitted e2 vs the optical one about j2;
+    nan for the 'optical' source, whose relative orientation is the reference's own)."""
+    j1, j2, tspread, R12o = hinge_truth(h)
+    th_ref = signed_angle(np.einsum("ji,kjl->kil", R12o[0], R12o), j2)
+    rows = {"truth": (0.0, 0.0, tspread, 0.0)}
+    for src in ("gyro", "optical"):
+        e1, e2, q, R12 = hinge_fit(h, src)
+        s = 1.0 if e2 @ j2 > 0 else -1.0
+        th = s * signed_angle(np.einsum("ji,kjl->kil", R12[0], R12), e2)
+        rms = float(np.degrees(np.sqrt(np.mean((th - th_ref) ** 2))))
+        rows[src] = (axis_error_deg(e1, j1), axis_error_deg(e2, j2), q["spread_deg"],
+                     rms if src == "gyro" else float("nan"))
+    return rows
+
+
+# --- main --------------------------------------------------------------------------------------
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", type=Path, default=DATA, help=f"the data folder (default {DATA})")
+    args = ap.parse_args(argv)
+    print("BROAD, movement phase (deg): tot = total-error RMS after a constant heading offset, "
+          "tot+m = also a constant misalignment removed, inc = inclination-error RMS")
+    for path in sorted((args.data / "broad").glob("*.csv")):
+        b = broad_trial(path)
+        sd, db, trest, tmove = rest_noise(b)
+        print(f"\n{b.name}: rest {trest:.0f} s, movement {tmove:.0f} s, gyro noise "
+              f"{np.degrees(sd):.3f} deg/s rms/axis, bias change across the rest "
+              f"{np.degrees(db) * 3600:.1f} deg/h; drift bound {drift_bound_deg(b):.1f} deg")
+        print(f"  {'':18s} {'tot':>7s} {'tot+m':>7s} {'inc':>7s}")
+        for k, (t, tm, inc) in broad_table(b, broad_estimates(b)).items():
+            print(f"  {k:18s} {t:7.2f} {tm:7.2f} {inc:7.2f}")
+    print("\nhinge: axis errors (deg) in IMU 1 / IMU 2 frames, spread (deg) of the principal axis,"
+          " joint angle RMS (deg) vs the optics; truth row: the optical axis fit's own spread")
+    print(f"  {'trial':12s} {'R21 from':8s} {'e1 err':>7s} {'e2 err':>7s} {'spread':>7s} {'angle':>7s}")
+    for path in sorted((args.data / "hinge").glob("*.csv")):
+        h = hinge_trial(path)
+        for src, (a1, a2, sp, ang) in hinge_table(h).items():
+            print(f"  {h.name:12s} {src:8s} {a1:7.2f} {a2:7.2f} {sp:7.2f} {ang:7.2f}")
+
+
+if __name__ == "__main__":
+    main()

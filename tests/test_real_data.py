@@ -1,0 +1,108 @@
+"""armcapd on real recordings with optical ground truth (../shared/data: BROAD and a hinge rig).
+
+Orientation: the gyro integrated with the estimator's own step (kernels.integrate_frames), bias
+from the initial rest, tilt from the rest's specific force, heading 0 (a constant heading offset
+is removed in the metric), against the optical reference over BROAD's movement phase. Hinge: the
+axis by fit_elbow_axis on w2 - R21 w1 with R21 from the two integrated gyros (the optics used
+once, for the relative orientation at sample 0), against the optical relative rotation's axis.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+if not DATA.is_dir():
+    pytest.skip("../shared/data is absent", allow_module_level=True)
+
+from armcapd.estimate.fit import integrate_rotation  # noqa: E402
+from armcapd.estimate.kernels import integrate_frames  # noqa: E402
+
+_spec = importlib.util.spec_from_file_location(
+    "bench_real_data", Path(__file__).resolve().parents[1] / "scripts" / "bench_real_data.py")
+B = sys.modules["bench_real_data"] = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(B)
+
+ROTATION = ["02_undisturbed_slow_rotation_B", "07_undisturbed_fast_rotation_B"]
+HINGE_1D = ["data_1D_01", "data_1D_02", "data_1D_03"]
+#: the axis accuracy asked of the hinge calibration (deg): the paper's own rig ended ~3 deg off
+AXIS_DEG = 5.0
+
+
+def test_integrate_frames_on_an_analytic_rotation():
+    """R(t) = Rz(a t) Rx(b t): body rate Rx(b t)^T (0, 0, a) + (b, 0, 0); the estimator's step
+    follows it to well below the first-order map's error."""
+    a, b, dt, n = 3.0, 5.0, 1.0 / 285.714, 2000
+    t = np.arange(n) * dt
+    c, s = np.cos(b * t), np.sin(b * t)
+    w = np.column_stack([np.full(n, b), a * s, a * c])
+    truth = np.einsum("kij,kjl->kil", np.stack([B.rz(x) for x in a * t]),
+                      np.stack([[[1, 0, 0], [0, ci, -si], [0, si, ci]] for ci, si in zip(c, s)]))
+    E = integrate_frames(np.eye(3), w, dt)
+    err = np.degrees(B.rot_angle(np.einsum("kji,kjl->kil", truth, E))).max()
+    err1 = np.degrees(B.rot_angle(np.einsum("kji,kjl->kil", truth, integrate_rotation(w, dt)))).max()
+    assert err < 1e-3
+    assert err1 > 100 * err
+
+
+@pytest.fixture(scope="module", params=ROTATION)
+def rotation(request):
+    b = B.broad_trial(DATA / "broad" / f"{request.param}.csv")
+    return b, B.broad_table(b, B.broad_estimates(b, with_filters=False))
+
+
+def test_bias_from_rest_keeps_the_error_under_the_drift_bound(rotation):
+    """Total (heading offset removed) and inclination RMS over the movement below the bound from
+    the gyro's noise, the bias change across the rest, the angle turned and the trial's length."""
+    b, tab = rotation
+    bound = B.drift_bound_deg(b)
+    tot, _, inc = tab["armcapd"]
+    assert tot < bound, (tot, bound)
+    assert inc < bound, (inc, bound)
+
+
+def test_high_order_step_not_worse_than_first_order(rotation):
+    _, tab = rotation
+    assert tab["armcapd"][0] <= tab["first-order"][0]
+    assert tab["armcapd"][2] <= tab["first-order"][2]
+
+
+def test_without_the_rest_bias_the_error_is_much_larger(rotation):
+    _, tab = rotation
+    assert tab["armcapd, no bias"][0] > 2 * tab["armcapd"][0]
+    assert tab["armcapd, no bias"][2] > 2 * tab["armcapd"][2]
+
+
+@pytest.fixture(scope="module")
+def hinges():
+    return {n: B.hinge_table(B.hinge_trial(DATA / "hinge" / f"{n}.csv"))
+            for n in HINGE_1D + ["data_2D_01"]}
+
+
+@pytest.mark.parametrize("name", HINGE_1D)
+def test_hinge_axis_from_the_gyros(hinges, name):
+    """The axis in each IMU frame within AXIS_DEG of the optical one, the fit hinge-like."""
+    e1_err, e2_err, spread, _ = hinges[name]["gyro"]
+    assert e1_err < AXIS_DEG and e2_err < AXIS_DEG, (e1_err, e2_err)
+    assert spread < AXIS_DEG
+
+
+def test_hinge_joint_angle_follows_the_optics(hinges):
+    """The joint angle from the integrated relative orientation: RMS within 10 deg over 60 s of
+    arbitrary motion at 50 Hz (gyro-only relative orientation drifts, no correction)."""
+    for name in HINGE_1D:
+        assert hinges[name]["gyro"][3] < 10.0, name
+
+
+def test_the_2dof_joint_is_noticed_as_no_hinge(hinges):
+    """The principal axis' spread tells the 2-DOF trial from every 1-DOF one, from the gyros and
+    from the optics alike: the 2-DOF spread exceeds 4 AXIS_DEG and 4 times the largest 1-DOF."""
+    for src in ("gyro", "optical"):
+        one = max(hinges[n][src][2] for n in HINGE_1D)
+        two = hinges["data_2D_01"][src][2]
+        assert two > 4 * AXIS_DEG and two > 4 * one, (src, one, two)
