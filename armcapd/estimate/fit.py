@@ -36,6 +36,9 @@ MIN_EXCITATION_RATIO = 0.1
 MIN_RATE_DPS = 5.0
 #: left out at both ends of every still (s): the still test lags a motion's slow start and end.
 STILL_EDGE_S = 0.25
+#: a pivot fit whose gyro or accelerometer gain is off 1 by more than this (fraction, along any
+#: direction) has not converged: real parts are a few percent off.
+MAX_GAIN_ERROR = 0.1
 
 
 class CalibrationError(ArmcapError):
@@ -236,6 +239,13 @@ def _levenberg_marquardt(fun, p, iters=40, tol=1e-10):
     return p, r
 
 
+def _embed(p0, held, q):
+    """p0 with its entries not ``held`` replaced by q."""
+    p = p0.copy()
+    p[~held] = q
+    return p
+
+
 def fit_pivot(gyro, acc, rate_hz, segments, stills, smooth_s=0.05, step=10) -> PivotFit:
     """One sensor's gyro gain (symmetric: scale and cross-axis; its rotation is the frame's
     definition), accelerometer gain (3x3, onto the gyro's axes) and bias, gyro bias.
@@ -246,7 +256,14 @@ def fit_pivot(gyro, acc, rate_hz, segments, stills, smooth_s=0.05, step=10) -> P
     """
     bias = np.mean(np.concatenate([gyro[sl] for sl in stills]), axis=0)
     prob = _PivotProblem(gyro, acc, rate_hz, bias, segments, stills, smooth_s, step)
-    p, r = _levenberg_marquardt(prob.residual, prob.start())
+    # Two stages: the gyro's nominal gain held while the levers, tilts and accelerometer settle,
+    # then all free. Freed at once, the first steps (levers 0, tilt from one sample) can trade
+    # the gyro's scale for lever and tilt and sink into a minimum with the scale near 0.
+    p0 = prob.start()
+    held = np.zeros(len(p0), bool)
+    held[:6] = True
+    p, _ = _levenberg_marquardt(lambda q: prob.residual(_embed(p0, held, q)), p0[~held])
+    p, r = _levenberg_marquardt(prob.residual, _embed(p0, held, p))
     Gc, A, b = prob.unpack(p)
     nseg = sum(len(s[2]) for s in prob.seg) * 3
     q = {
@@ -260,6 +277,8 @@ def fit_pivot(gyro, acc, rate_hz, segments, stills, smooth_s=0.05, step=10) -> P
         "acc_axes_rotation_deg": rotation_angle_deg(_polar(A)),
         "segments": len(segments), "stills": len(stills),
     }
+    gains = np.concatenate([np.linalg.eigvalsh(Gc), np.linalg.svd(A, compute_uv=False)])
+    q["converged"] = bool(np.all(np.abs(gains - 1.0) <= MAX_GAIN_ERROR))
     return PivotFit(Gc, bias, A, b, q)
 
 
@@ -404,6 +423,8 @@ def calibrate(config, counts, given=None, t0=0.0) -> Result:
     if not (given and given.get("static_hanging") is not None):
         a, b = use["static_hanging"]
         use["static_hanging"] = (a + edge, b - edge) if b - a > 4 * edge else (a, b)
+    else:   # a given window that runs into the motion next to it: its still part only
+        use["static_hanging"] = W.still_part(use["static_hanging"], still_runs, int(0.5 * rate))
     hang, lock, flex = (slice(*use[k]) for k in WINDOW_KINDS)
     stills = [slice(a, b) for a, b in still_runs]
     # a locked-elbow motion that cannot give E12 is refused before anything is fitted to it
@@ -411,6 +432,14 @@ def calibrate(config, counts, given=None, t0=0.0) -> Result:
     gain, bias, qs = np.tile(np.eye(3), (2, 2, 1, 1)), np.zeros((2, 2, 3)), {}
     for s, segs in ((0, [lock]), (1, [lock, flex])):
         pf = fit_pivot(fu1.gyro[:, s], fu1.acc[:, s], rate, segs, stills)
+        if not pf.quality["converged"]:
+            names = ("locked-elbow",) if s == 0 else ("locked-elbow", "elbow-flexion")
+            raise CalibrationError(
+                f"{('upper arm', 'forearm')[s]}: the fit of its gyro and accelerometer gains over "
+                f"the {' and '.join(_what(k, use, rate, t0) for k in names)} did not converge "
+                f"(gyro scale {', '.join(f'{x:.3f}' for x in pf.quality['gyro_scale'])}, more "
+                f"than {MAX_GAIN_ERROR:.0%} off 1): check that the elbow was locked, and the "
+                f"upper arm still, over those windows")
         gain[s, 0], bias[s, 0], gain[s, 1], bias[s, 1] = pf.acc_gain, pf.acc_bias, pf.gyro_gain, pf.gyro_bias
         qs[("upper_arm", "forearm")[s]] = pf.quality
     corrections = Corrections(gain, bias)

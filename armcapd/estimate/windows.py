@@ -157,5 +157,14 @@ def find(gyro, acc, rate_hz, gyro_dps=6.0, acc_g=0.05, window_s=0.1, min_s=1.0,
     return out
 
 
+def still_part(window, still_runs, min_len):
+    """``window`` (start, stop) cut to the still run (start, stop) it overlaps most, when that
+    overlap is at least ``min_len`` samples; else ``window`` unchanged."""
+    a, b = window
+    best = max(((min(b, d) - max(a, c), (max(a, c), min(b, d))) for c, d in still_runs),
+               default=(0, window))
+    return best[1] if best[0] >= min_len else (a, b)
+
+
 def first(windows: list[Window], kind: str) -> Window | None:
     return next((w for w in windows if w.kind == kind), None)
