@@ -8,19 +8,24 @@ integrated with armcapd's estimator step (:func:`armcapd.estimate.kernels.integr
 the first-order exponential map (:func:`armcapd.estimate.fit.integrate_rotation`, the rate of one
 sample held over its period), with vqf (6D and 9D, its own bias estimation, raw gyro) and with
 imufusion (Ahrs, no magnetometer, raw gyro). Errors over the movement phase against the reference
-shifted by LAG samples, dropouts left out: total orientation error RMS after removing a constant
+moved by the lag at which its finite-difference body rate best matches the gyro (found per trial:
+-1 sample on all five, i.e. the CSV's reference LEADS by one sample, not lags by 2 as the data's
+README says; ``--lag`` forces one), dropouts left out: total orientation error RMS after removing a constant
 heading offset (``tot``), the same after also removing a constant IMU-to-marker misalignment
 (``tot+m``, BROAD's strict figure), and the inclination error (angle between the estimated and
 the reference vertical, no offset removed).
 
-hinge (two IMUs, 50 Hz, optical orientation of both): the hinge axis in each IMU frame by
-:func:`armcapd.estimate.fit.fit_elbow_axis` (principal axis of the relative rate w2 - R21 w1):
-``gyro``: R21(t) from the two gyros integrated with ``integrate_frames`` (bias from the initial
-rest) started from the optical relative orientation at sample 0 (the reference used once);
-``optical``: R21(t) from the optics at every sample. Truth: the principal axis of the rotation
-vectors of R12(0)^T R12(t), R12 = R1^T R2 from the optics. The axis spread (atan of the second over
-the first singular value) is the hinge-model check; the joint angle (about the fitted axis, from
-the gyro-integrated relative orientation) against the optical one, RMS.
+hinge (two IMUs, 50 Hz, optical orientation of both): the hinge axis in each IMU frame, three ways.
+``imu-only``: :func:`fit_hinge_constraint`, the two gyros alone (|w1 x j1| = |w2 x j2|); model
+check atan(rms residual / rms |w2|); joint angle the integral of j2 . w2 - j1 . w1 (bias from the
+initial rest); the optics give only the relative sign of j1, j2 (R12 at sample 0) and the axes'
+sign convention for the comparison. ``gyro``: :func:`armcapd.estimate.fit.fit_elbow_axis` (the
+principal axis of the relative rate w2 - R21 w1, model check its spread: atan of the second over
+the first singular value) with R21(t) from the two gyros integrated with ``integrate_frames``
+(bias from the initial rest) started from the optical R1(0), R2(0) (the reference used once);
+joint angle about the fitted axis from that relative orientation. ``optical``: the same with
+R21(t) from the optics at every sample (axis only). Truth: the principal axis of the rotation
+vectors of R12(0)^T R12(t), R12 = R1^T R2 from the optics (its own spread in the ``truth`` row).
 
 Run: ``.venv/bin/python scripts/bench_real_data.py [--data DIR]``.
 """
@@ -39,7 +44,7 @@ from armcapd.estimate.fit import fit_elbow_axis, integrate_rotation
 from armcapd.estimate.kernels import integrate_frames
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
-LAG = 2  # samples: BROAD's optical reference lags the IMU
+MAX_LAG = 6  # samples searched either way for the reference's time offset
 
 
 # --- loading ---------------------------------------------------------------------------------
@@ -137,10 +142,34 @@ def broad_errors(E, R_ref, misalign=False, iters=20):
     return float(np.degrees(np.sqrt(np.mean(err ** 2)))), float(np.degrees(np.sqrt(np.mean(inc ** 2))))
 
 
+def shift(x, lag):
+    """x (n, ...) moved so that row k holds x[k + lag]; rows from outside are nan."""
+    y = np.full_like(x, np.nan)
+    if lag >= 0:
+        y[:len(x) - lag] = x[lag:]
+    else:
+        y[-lag:] = x[:lag]
+    return y
+
+
+def reference_lag(gyro, R, dt):
+    """The sample offset (int) of the optical reference R (n, 3, 3) against the gyro (n, 3):
+    the lag whose optical body rate (log R[k]^T R[k+1] / dt, over dropouts nan) best matches the
+    gyro's (mean of samples k, k+1) in the mean square, within +-MAX_LAG. No estimate is used."""
+    wo = rot_vec(np.einsum("kji,kjl->kil", R[:-1], R[1:])) / dt
+    wg = 0.5 * (gyro[:-1] + gyro[1:])
+    cost = []
+    for lag in range(-MAX_LAG, MAX_LAG + 1):
+        d = np.sum((shift(wo, lag) - wg) ** 2, axis=1)
+        cost.append(np.mean(d[np.isfinite(d)]))
+    return int(np.argmin(cost)) - MAX_LAG
+
+
 @dataclass
 class Broad:
     """A BROAD trial ready to integrate: gyro, acc, mag (n, 3) SI/uT, dt s, rest and movement
-    masks (n,), the reference (n, 3, 3) shifted by LAG (nan rows: dropouts)."""
+    masks (n,), the reference (n, 3, 3) moved by ``lag`` samples (row k the optics' k + lag; nan
+    rows: dropouts)."""
 
     name: str
     gyro: np.ndarray
@@ -150,17 +179,20 @@ class Broad:
     rest: np.ndarray
     move: np.ndarray
     R_ref: np.ndarray
+    lag: int
 
 
-def broad_trial(path) -> Broad:
+def broad_trial(path, lag=None) -> Broad:
+    """A BROAD CSV; ``lag`` (samples) of the reference, by default :func:`reference_lag`'s."""
     tr = load(path)
     mv = tr.cols["movement"] > 0.5
     rest = np.arange(len(mv)) < np.argmax(mv)
     R = quat_to_matrix(tr.stack("q_w", "q_x", "q_y", "q_z"))
-    R_ref = np.full_like(R, np.nan)
-    R_ref[:-LAG] = R[LAG:]
-    return Broad(tr.name, tr.stack("gyr_x", "gyr_y", "gyr_z"), tr.stack("acc_x", "acc_y", "acc_z"),
-                 tr.stack("mag_x", "mag_y", "mag_z"), 1.0 / tr.rate, rest, mv, R_ref)
+    gyro = tr.stack("gyr_x", "gyr_y", "gyr_z")
+    if lag is None:
+        lag = reference_lag(gyro, R, 1.0 / tr.rate)
+    return Broad(tr.name, gyro, tr.stack("acc_x", "acc_y", "acc_z"), tr.stack("mag_x", "mag_y", "mag_z"),
+                 1.0 / tr.rate, rest, mv, shift(R, lag), lag)
 
 
 def broad_estimates(b: Broad, with_filters=True):
@@ -297,6 +329,66 @@ def hinge_fit(h: Hinge, source="gyro"):
     return e1 / np.linalg.norm(e1), e2, q, R12
 
 
+def _tangent(j):
+    """Two unit vectors completing the unit j to an orthonormal basis."""
+    u = np.cross(j, [1.0, 0, 0] if abs(j[0]) < 0.9 else [0, 1.0, 0])
+    u /= np.linalg.norm(u)
+    return u, np.cross(j, u)
+
+
+def _constraint(w1, w2, j1, j2):
+    """|w1 x j1| - |w2 x j2| (n,) rad/s: zero for a hinge along j1 (frame 1) = j2 (frame 2)."""
+    return np.linalg.norm(np.cross(w1, j1), axis=1) - np.linalg.norm(np.cross(w2, j2), axis=1)
+
+
+def _constraint_grad(w, j):
+    """d|w x j|/dj (n, 3) on the unit sphere (the tangent part)."""
+    c = w @ j
+    n = np.maximum(np.linalg.norm(np.cross(w, j), axis=1), 1e-9)
+    return -(c / n)[:, None] * (w - c[:, None] * j)
+
+
+def fit_hinge_constraint(w1, w2, starts=8, iters=50, min_rate=0.1):
+    """The hinge axis in each IMU frame from the two gyros alone, no relative orientation: a
+    hinge's rates satisfy |w1 x j1| = |w2 x j2| (the rate off the axis is common to both
+    segments); j1, j2 (unit, each up to its sign) minimise its square sum (Levenberg-Marquardt on
+    the two spheres, from ``starts`` seeded random starts) over samples where either |w| exceeds
+    ``min_rate`` rad/s. Returns j1, j2 and the model check: atan(rms residual / rms |w2|), deg."""
+    fast = (np.linalg.norm(w1, axis=1) > min_rate) | (np.linalg.norm(w2, axis=1) > min_rate)
+    w1, w2 = w1[fast], w2[fast]
+    rng = np.random.default_rng(0)
+    best = None
+    for _ in range(starts):
+        j = [x / np.linalg.norm(x) for x in rng.normal(size=(2, 3))]
+        r = _constraint(w1, w2, *j)
+        cost, lam = r @ r, 1e-3
+        for _ in range(iters):
+            J = np.column_stack([sg * _constraint_grad(w, j[i]) @ t
+                                 for i, (w, sg) in enumerate(((w1, 1.0), (w2, -1.0)))
+                                 for t in _tangent(j[i])])
+            A, g = J.T @ J, J.T @ r
+            improved = False
+            while lam < 1e8:
+                d = np.linalg.solve(A + lam * np.diag(np.diag(A) + 1e-12), -g)
+                nj = []
+                for i in range(2):
+                    u, v = _tangent(j[i])
+                    x = j[i] + d[2 * i] * u + d[2 * i + 1] * v
+                    nj.append(x / np.linalg.norm(x))
+                rn = _constraint(w1, w2, *nj)
+                if rn @ rn < cost:
+                    small = cost - rn @ rn < 1e-12 * cost
+                    j, r, cost, lam, improved = nj, rn, rn @ rn, max(lam / 10, 1e-9), True
+                    break
+                lam *= 10
+            if not improved or small:
+                break
+        if best is None or cost < best[0]:
+            best = (cost, j)
+    rms_w = np.sqrt(np.mean(np.sum(w2 ** 2, axis=1)))
+    return best[1][0], best[1][1], float(np.degrees(np.arctan2(np.sqrt(best[0] / len(w1)), rms_w)))
+
+
 def axis_error_deg(a, b):
     """Angle (deg) between two axes, sign ignored."""
     return float(np.degrees(np.arccos(min(1.0, abs(float(a @ b))))))
@@ -309,6 +401,16 @@ def hinge_table(h: Hinge):
     j1, j2, tspread, R12o = hinge_truth(h)
     th_ref = signed_angle(np.einsum("ji,kjl->kil", R12o[0], R12o), j2)
     rows = {"truth": (0.0, 0.0, tspread, 0.0)}
+    # gyros only: the constraint fit; the joint angle the integral of j2 . w2 - j1 . w1 (bias from
+    # the initial rest), the relative sign of j1, j2 from the optical R12 at sample 0
+    e1, e2, check = fit_hinge_constraint(h.w1, h.w2)
+    e2 = e2 if e2 @ j2 > 0 else -e2
+    e1 = e1 if e1 @ (R12o[0] @ e2) > 0 else -e1
+    rest = initial_rest((h.w1, h.w2), h.rate)
+    rate = (h.w2 - h.w2[rest].mean(axis=0)) @ e2 - (h.w1 - h.w1[rest].mean(axis=0)) @ e1
+    th = np.concatenate([[0.0], np.cumsum(0.5 * (rate[1:] + rate[:-1]))]) / h.rate
+    rows["imu-only"] = (axis_error_deg(e1, j1), axis_error_deg(e2, j2), check,
+                        float(np.degrees(np.sqrt(np.mean((th - th_ref) ** 2)))))
     for src in ("gyro", "optical"):
         e1, e2, q, R12 = hinge_fit(h, src)
         s = 1.0 if e2 @ j2 > 0 else -1.0
@@ -324,21 +426,25 @@ def hinge_table(h: Hinge):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", type=Path, default=DATA, help=f"the data folder (default {DATA})")
+    ap.add_argument("--lag", type=int, default=None,
+                    help="BROAD reference offset, samples (row k compared with the optics' k + LAG; "
+                         "default: found from the rates)")
     args = ap.parse_args(argv)
     print("BROAD, movement phase (deg): tot = total-error RMS after a constant heading offset, "
           "tot+m = also a constant misalignment removed, inc = inclination-error RMS")
     for path in sorted((args.data / "broad").glob("*.csv")):
-        b = broad_trial(path)
+        b = broad_trial(path, args.lag)
         sd, db, trest, tmove = rest_noise(b)
-        print(f"\n{b.name}: rest {trest:.0f} s, movement {tmove:.0f} s, gyro noise "
+        print(f"\n{b.name}: reference lag {b.lag:+d} samples, rest {trest:.0f} s, movement {tmove:.0f} s, gyro noise "
               f"{np.degrees(sd):.3f} deg/s rms/axis, bias change across the rest "
               f"{np.degrees(db) * 3600:.1f} deg/h; drift bound {drift_bound_deg(b):.1f} deg")
         print(f"  {'':18s} {'tot':>7s} {'tot+m':>7s} {'inc':>7s}")
         for k, (t, tm, inc) in broad_table(b, broad_estimates(b)).items():
             print(f"  {k:18s} {t:7.2f} {tm:7.2f} {inc:7.2f}")
-    print("\nhinge: axis errors (deg) in IMU 1 / IMU 2 frames, spread (deg) of the principal axis,"
-          " joint angle RMS (deg) vs the optics; truth row: the optical axis fit's own spread")
-    print(f"  {'trial':12s} {'R21 from':8s} {'e1 err':>7s} {'e2 err':>7s} {'spread':>7s} {'angle':>7s}")
+    print("\nhinge: axis errors (deg) in IMU 1 / IMU 2 frames, the hinge-model check (deg: imu-only "
+          "atan(constraint residual / rate), the others the principal axis' spread), joint angle "
+          "RMS (deg) vs the optics; truth row: the optical axis fit's own spread")
+    print(f"  {'trial':12s} {'method':8s} {'e1 err':>7s} {'e2 err':>7s} {'check':>7s} {'angle':>7s}")
     for path in sorted((args.data / "hinge").glob("*.csv")):
         h = hinge_trial(path)
         for src, (a1, a2, sp, ang) in hinge_table(h).items():

@@ -32,6 +32,8 @@ ROTATION = ["02_undisturbed_slow_rotation_B", "07_undisturbed_fast_rotation_B"]
 HINGE_1D = ["data_1D_01", "data_1D_02", "data_1D_03"]
 #: the axis accuracy asked of the hinge calibration (deg): the paper's own rig ended ~3 deg off
 AXIS_DEG = 5.0
+#: a hinge-model check above this (deg) says the joint is no hinge
+HINGE_CHECK_DEG = 2 * AXIS_DEG
 
 
 def test_integrate_frames_on_an_analytic_rotation():
@@ -85,24 +87,27 @@ def hinges():
 
 
 @pytest.mark.parametrize("name", HINGE_1D)
-def test_hinge_axis_from_the_gyros(hinges, name):
+@pytest.mark.parametrize("method", ["imu-only", "gyro"])
+def test_hinge_axis_from_the_gyros(hinges, name, method):
     """The axis in each IMU frame within AXIS_DEG of the optical one, the fit hinge-like."""
-    e1_err, e2_err, spread, _ = hinges[name]["gyro"]
+    e1_err, e2_err, check, _ = hinges[name][method]
     assert e1_err < AXIS_DEG and e2_err < AXIS_DEG, (e1_err, e2_err)
-    assert spread < AXIS_DEG
+    assert check < AXIS_DEG
 
 
 def test_hinge_joint_angle_follows_the_optics(hinges):
-    """The joint angle from the integrated relative orientation: RMS within 10 deg over 60 s of
-    arbitrary motion at 50 Hz (gyro-only relative orientation drifts, no correction)."""
+    """The joint angle from the gyros (integrated, no drift correction): RMS within 10 deg of the
+    optical one over 60 s of arbitrary motion at 50 Hz."""
     for name in HINGE_1D:
-        assert hinges[name]["gyro"][3] < 10.0, name
+        for method in ("imu-only", "gyro"):
+            assert hinges[name][method][3] < 10.0, (name, method)
 
 
-def test_the_2dof_joint_is_noticed_as_no_hinge(hinges):
-    """The principal axis' spread tells the 2-DOF trial from every 1-DOF one, from the gyros and
-    from the optics alike: the 2-DOF spread exceeds 4 AXIS_DEG and 4 times the largest 1-DOF."""
-    for src in ("gyro", "optical"):
-        one = max(hinges[n][src][2] for n in HINGE_1D)
-        two = hinges["data_2D_01"][src][2]
-        assert two > 4 * AXIS_DEG and two > 4 * one, (src, one, two)
+@pytest.mark.parametrize("method", ["imu-only", "gyro", "optical"])
+def test_the_2dof_joint_is_noticed_as_no_hinge(hinges, method):
+    """The hinge-model check (the constraint's residual; the principal axis' spread) is below
+    HINGE_CHECK_DEG on every 1-DOF trial and above it, by a factor 4 over the largest 1-DOF
+    figure, on the 2-DOF one."""
+    one = max(hinges[n][method][2] for n in HINGE_1D)
+    two = hinges["data_2D_01"][method][2]
+    assert one < HINGE_CHECK_DEG < two and two > 4 * one, (one, two)
