@@ -10,10 +10,10 @@ sample held over its period), with vqf (6D and 9D, its own bias estimation, raw 
 imufusion (Ahrs, no magnetometer, raw gyro). Errors over the movement phase against the reference
 moved by the lag at which its finite-difference body rate best matches the gyro (found per trial:
 -1 sample on all five, i.e. the CSV's reference LEADS by one sample, not lags by 2 as the data's
-README says; ``--lag`` forces one), dropouts left out: total orientation error RMS after removing a constant
-heading offset (``tot``), the same after also removing a constant IMU-to-marker misalignment
-(``tot+m``, BROAD's strict figure), and the inclination error (angle between the estimated and
-the reference vertical, no offset removed).
+README says; ``--lag`` forces one), dropouts left out: total orientation error RMS after removing
+a constant heading offset (``tot``), the same after also removing a constant IMU-to-marker
+misalignment (``tot+m``, BROAD's strict figure), and the inclination error (angle between the
+estimated and the reference vertical, no offset removed).
 
 hinge (two IMUs, 50 Hz, optical orientation of both): the hinge axis in each IMU frame, three ways.
 ``imu-only``: :func:`fit_hinge_constraint`, the two gyros alone (|w1 x j1| = |w2 x j2|); model
@@ -139,7 +139,7 @@ def broad_errors(E, R_ref, misalign=False, iters=20):
     err = rot_angle(np.einsum("ji,kjl->kil", H, R_ref) @ np.transpose(E @ M, (0, 2, 1)))
     up_e, up_r = E[:, 2, :], R_ref[:, 2, :]                 # world z in the sensor frame
     inc = np.arccos(np.clip(np.sum(up_e * up_r, axis=1), -1, 1))
-    return float(np.degrees(np.sqrt(np.mean(err ** 2)))), float(np.degrees(np.sqrt(np.mean(inc ** 2))))
+    return tuple(float(np.degrees(np.sqrt(np.mean(x ** 2)))) for x in (err, inc))
 
 
 def shift(x, lag):
@@ -191,8 +191,8 @@ def broad_trial(path, lag=None) -> Broad:
     gyro = tr.stack("gyr_x", "gyr_y", "gyr_z")
     if lag is None:
         lag = reference_lag(gyro, R, 1.0 / tr.rate)
-    return Broad(tr.name, gyro, tr.stack("acc_x", "acc_y", "acc_z"), tr.stack("mag_x", "mag_y", "mag_z"),
-                 1.0 / tr.rate, rest, mv, shift(R, lag), lag)
+    return Broad(tr.name, gyro, tr.stack("acc_x", "acc_y", "acc_z"),
+                 tr.stack("mag_x", "mag_y", "mag_z"), 1.0 / tr.rate, rest, mv, shift(R, lag), lag)
 
 
 def broad_estimates(b: Broad, with_filters=True):
@@ -245,7 +245,8 @@ def drift_bound_deg(b: Broad):
     """An upper bound (deg) on the integrated orientation error at the movement's end: the error
     angle grows at most as fast as the rate error |dw| <= KAPPA |w| + |db|, so
     err <= TILT0_DEG + KAPPA * (angle turned) + (|bias change across the rest| + 3 sd / sqrt(N)) * T
-    + 3 sd sqrt(T dt) (the white noise's random walk), T the time from sample 0 to the movement's end."""
+    + 3 sd sqrt(T dt) (the white noise's random walk), T the time from sample 0 to the movement's
+    end."""
     sd, db, _, _ = rest_noise(b)
     end = len(b.move) - int(np.argmax(b.move[::-1]))
     T = end * b.dt
@@ -280,7 +281,8 @@ class Hinge:
 
 def hinge_trial(path) -> Hinge:
     tr = load(path)
-    return Hinge(tr.name, tr.stack("gyr1_x", "gyr1_y", "gyr1_z"), tr.stack("gyr2_x", "gyr2_y", "gyr2_z"),
+    return Hinge(tr.name, tr.stack("gyr1_x", "gyr1_y", "gyr1_z"),
+                 tr.stack("gyr2_x", "gyr2_y", "gyr2_z"),
                  quat_to_matrix(tr.stack("q1_w", "q1_x", "q1_y", "q1_z")),
                  quat_to_matrix(tr.stack("q2_w", "q2_x", "q2_y", "q2_z")), tr.rate)
 
@@ -427,7 +429,8 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", type=Path, default=DATA, help=f"the data folder (default {DATA})")
     ap.add_argument("--lag", type=int, default=None,
-                    help="BROAD reference offset, samples (row k compared with the optics' k + LAG; "
+                    help="BROAD reference offset, samples (row k compared with the optics' "
+                         "k + LAG; "
                          "default: found from the rates)")
     args = ap.parse_args(argv)
     print("BROAD, movement phase (deg): tot = total-error RMS after a constant heading offset, "
@@ -435,16 +438,19 @@ def main(argv=None):
     for path in sorted((args.data / "broad").glob("*.csv")):
         b = broad_trial(path, args.lag)
         sd, db, trest, tmove = rest_noise(b)
-        print(f"\n{b.name}: reference lag {b.lag:+d} samples, rest {trest:.0f} s, movement {tmove:.0f} s, gyro noise "
+        print(f"\n{b.name}: reference lag {b.lag:+d} samples, rest {trest:.0f} s, movement "
+              f"{tmove:.0f} s, gyro noise "
               f"{np.degrees(sd):.3f} deg/s rms/axis, bias change across the rest "
               f"{np.degrees(db) * 3600:.1f} deg/h; drift bound {drift_bound_deg(b):.1f} deg")
         print(f"  {'':18s} {'tot':>7s} {'tot+m':>7s} {'inc':>7s}")
         for k, (t, tm, inc) in broad_table(b, broad_estimates(b)).items():
             print(f"  {k:18s} {t:7.2f} {tm:7.2f} {inc:7.2f}")
-    print("\nhinge: axis errors (deg) in IMU 1 / IMU 2 frames, the hinge-model check (deg: imu-only "
+    print("\nhinge: axis errors (deg) in IMU 1 / IMU 2 frames, the hinge-model check (deg: "
+          "imu-only "
           "atan(constraint residual / rate), the others the principal axis' spread), joint angle "
           "RMS (deg) vs the optics; truth row: the optical axis fit's own spread")
-    print(f"  {'trial':12s} {'method':8s} {'e1 err':>7s} {'e2 err':>7s} {'check':>7s} {'angle':>7s}")
+    print(f"  {'trial':12s} {'method':8s}" + "".join(f" {c:>7s}" for c in
+                                                   ("e1 err", "e2 err", "check", "angle")))
     for path in sorted((args.data / "hinge").glob("*.csv")):
         h = hinge_trial(path)
         for src, (a1, a2, sp, ang) in hinge_table(h).items():

@@ -47,7 +47,8 @@ def test_integrate_frames_on_an_analytic_rotation():
                       np.stack([[[1, 0, 0], [0, ci, -si], [0, si, ci]] for ci, si in zip(c, s)]))
     E = integrate_frames(np.eye(3), w, dt)
     err = np.degrees(B.rot_angle(np.einsum("kji,kjl->kil", truth, E))).max()
-    err1 = np.degrees(B.rot_angle(np.einsum("kji,kjl->kil", truth, integrate_rotation(w, dt)))).max()
+    E1 = integrate_rotation(w, dt)
+    err1 = np.degrees(B.rot_angle(np.einsum("kji,kjl->kil", truth, E1))).max()
     assert err < 1e-3
     assert err1 > 100 * err
 
