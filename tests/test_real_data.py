@@ -20,6 +20,8 @@ DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 if not DATA.is_dir():
     pytest.skip("../shared/data is absent", allow_module_level=True)
 
+from armcapd.estimate import kernels as K  # noqa: E402
+from armcapd.estimate import pose  # noqa: E402
 from armcapd.estimate.fit import integrate_rotation  # noqa: E402
 from armcapd.estimate.kernels import integrate_frames  # noqa: E402
 
@@ -51,6 +53,28 @@ def test_integrate_frames_on_an_analytic_rotation():
     err1 = np.degrees(B.rot_angle(np.einsum("kji,kjl->kil", truth, E1))).max()
     assert err < 1e-3
     assert err1 > 100 * err
+
+
+def test_integrate_frames_is_the_estimator_kernels_step(rotation):
+    """On a real trial's rates: the estimator kernel (state set as tared, no re-tares) and
+    integrate_frames give the same frames, to rounding."""
+    b, _ = rotation
+    n = 20000
+    w = np.ascontiguousarray(b.gyro[:n] - b.gyro[b.rest].mean(axis=0))
+    E0 = B.tilt_frame(b.acc[b.rest].mean(axis=0))
+    params = K.make_params(1.0 / b.dt, (0, -1, 0), (0, -1, 0), (0, 0, -1), (0, 0, -1), 0.6, 0.6,
+                           0.3, 6.0, 0.05, 0.1, 1.0, 0.5, False)
+    state = K.new_state(params)
+    state[K.S_TARE] = K.TARE_DONE
+    state[K.S_E1:K.S_E1 + 9] = E0.ravel()
+    state[K.S_E2:K.S_E2 + 9] = E0.ravel()
+    out = np.empty((n, pose.WIDTH))
+    K.integrate(np.arange(n) * b.dt, np.ones(n, np.int64), np.stack([w, w], axis=1),
+                np.ascontiguousarray(np.stack([b.acc[:n]] * 2, axis=1)), np.zeros((n, 2), np.uint16),
+                params, state, out)
+    E = integrate_frames(E0, w, b.dt)
+    assert np.abs(out[:, pose.E1].reshape(n, 3, 3) - E).max() < 1e-9
+    assert np.degrees(B.rot_angle(E[-1:] @ E0.T)).max() > 10.0  # it did turn
 
 
 @pytest.fixture(scope="module", params=ROTATION)
@@ -112,3 +136,13 @@ def test_the_2dof_joint_is_noticed_as_no_hinge(hinges, method):
     one = max(hinges[n][method][2] for n in HINGE_1D)
     two = hinges["data_2D_01"][method][2]
     assert one < HINGE_CHECK_DEG < two and two > 4 * one, (one, two)
+
+
+def test_reference_offset_found_from_the_rates_beats_the_readme_lag(rotation):
+    """The offset at which the optics' body rate matches the gyro is a small one, and comparing
+    there gives a smaller error than at the +2 samples the data's README states."""
+    b, tab = rotation
+    assert abs(b.lag) <= 3
+    b2 = B.broad_trial(DATA / "broad" / f"{b.name}.csv", lag=2)
+    if b.lag != 2:
+        assert tab["armcapd"][0] < B.broad_table(b2, B.broad_estimates(b2, False))["armcapd"][0]
