@@ -144,5 +144,4 @@ def test_reference_offset_found_from_the_rates_beats_the_readme_lag(rotation):
     b, tab = rotation
     assert abs(b.lag) <= 3
     b2 = B.broad_trial(DATA / "broad" / f"{b.name}.csv", lag=2)
-    if b.lag != 2:
-        assert tab["armcapd"][0] < B.broad_table(b2, B.broad_estimates(b2, False))["armcapd"][0]
+    assert tab["armcapd"][0] < B.broad_table(b2, B.broad_estimates(b2, False))["armcapd"][0]
