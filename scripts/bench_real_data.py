@@ -40,6 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
+from armcapd.errors import DataError
 from armcapd.estimate.fit import fit_elbow_axis, integrate_rotation
 from armcapd.estimate.kernels import integrate_frames
 
@@ -64,18 +65,23 @@ class Trial:
 
 def load(path) -> Trial:
     """A CSV of ../shared/data: ``#`` comment lines (with ``rate_hz = ...``), a header row, empty
-    cells read as nan."""
+    cells read as nan. DataError (naming the file) when it cannot be read so."""
     path = Path(path)
     lines = path.read_text().splitlines()
     head = [ln for ln in lines if ln.startswith("#")]
     body = [ln for ln in lines if not ln.startswith("#")]
     m = re.search(r"rate_hz\s*=\s*([0-9.]+)", "\n".join(head))
     if m is None:
-        raise ValueError(f"{path}: no 'rate_hz = ...' comment line")
+        raise DataError(f"{path}: no 'rate_hz = ...' comment line")
     names = body[0].split(",")
     text = "\n".join(body[1:])
     text = re.sub(r"(?<=,)(?=,|$)", "nan", text, flags=re.M)
-    arr = np.loadtxt(io.StringIO(text), delimiter=",", ndmin=2)
+    try:
+        arr = np.loadtxt(io.StringIO(text), delimiter=",", ndmin=2)
+    except ValueError as e:  # numpy names the line, counted from the first data row
+        raise DataError(f"{path}: {e} (line {len(head) + 1} is the header row)") from None
+    if arr.shape[1] != len(names):
+        raise DataError(f"{path}: {arr.shape[1]} columns, the header row names {len(names)}")
     return Trial(path.stem, float(m.group(1)), {n: arr[:, i] for i, n in enumerate(names)},
                  "\n".join(head))
 
@@ -433,6 +439,9 @@ def main(argv=None):
                          "k + LAG; "
                          "default: found from the rates)")
     args = ap.parse_args(argv)
+    for sub in ("broad", "hinge"):
+        if not (args.data / sub).is_dir():
+            raise SystemExit(f"{args.data / sub}: no such folder (the real recordings)")
     print("BROAD, movement phase (deg): tot = total-error RMS after a constant heading offset, "
           "tot+m = also a constant misalignment removed, inc = inclination-error RMS")
     for path in sorted((args.data / "broad").glob("*.csv")):
