@@ -52,14 +52,21 @@ MAX_LAG = 6  # samples searched either way for the reference's time offset
 
 @dataclass
 class Trial:
-    """One CSV: ``cols`` name -> column (n,), ``rate`` Hz, ``header`` the comment lines."""
+    """One CSV: ``cols`` name -> column (n,), ``rate`` Hz."""
 
-    name: str
+    path: Path
     rate: float
     cols: dict
-    header: str
+
+    @property
+    def name(self):
+        return self.path.stem
 
     def stack(self, *names):
+        """The named columns side by side (n, len(names)); DataError naming a missing one."""
+        missing = [n for n in names if n not in self.cols]
+        if missing:
+            raise DataError(f"{self.path}: no column {', '.join(missing)} in the header row")
         return np.ascontiguousarray(np.column_stack([self.cols[n] for n in names]))
 
 
@@ -82,8 +89,7 @@ def load(path) -> Trial:
         raise DataError(f"{path}: {e} (line {len(head) + 1} is the header row)") from None
     if arr.shape[1] != len(names):
         raise DataError(f"{path}: {arr.shape[1]} columns, the header row names {len(names)}")
-    return Trial(path.stem, float(m.group(1)), {n: arr[:, i] for i, n in enumerate(names)},
-                 "\n".join(head))
+    return Trial(path, float(m.group(1)), {n: arr[:, i] for i, n in enumerate(names)})
 
 
 # --- rotations -------------------------------------------------------------------------------
