@@ -4,7 +4,7 @@ To add a driver: write one factory ``make(tmp_path, hole) -> Driver`` (not yet o
 append it to ``FACTORIES`` under a name. With ``hole == 0`` the driver's source must be clean
 (contiguous seq); with ``hole > 0`` it must deliver one sequence hole of exactly ``hole``
 samples after at least 50 samples (e.g. the serial emulator drops that many samples' frames, the
-virtual USB backend skips that many), or call ``pytest.skip`` when it cannot. A factory should
+virtual USB backend skips that many); a source that cannot have holes is listed in ``NO_HOLES``. A factory should
 run its source fast (speed max or a fast emulator) and end or keep producing for >= 2000 samples.
 
 Contract: open/close and the context manager; ``recv(timeout)`` returns a Block or None within
@@ -26,8 +26,6 @@ SLACK_S = 0.25
 
 
 def _sim_synthetic(tmp_path, hole):
-    if hole:
-        pytest.skip("the synthetic rig has no holes")
     return get_driver_class("sim")(CFG, source="synthetic", scenario="paper", seed=0, speed="max")
 
 
@@ -103,9 +101,18 @@ FACTORIES["serial-pty"] = _serial_pty
 FACTORIES["usb-virtual"] = _usb_virtual
 
 
+#: sources that cannot deliver a sequence hole (the synthetic rig is generated, never lost)
+NO_HOLES = {"sim-synthetic"}
+
+
 @pytest.fixture(params=sorted(FACTORIES))
 def make(request, tmp_path):
     return lambda hole=0: FACTORIES[request.param](tmp_path, hole)
+
+
+@pytest.fixture(params=sorted(set(FACTORIES) - NO_HOLES))
+def make_with_hole(request, tmp_path):
+    return lambda hole: FACTORIES[request.param](tmp_path, hole)
 
 
 def _take(drv, n_samples, timeout=1.0):
@@ -160,8 +167,8 @@ def test_recv_honours_its_timeout(make):
             assert b is None or isinstance(b, Block)
 
 
-def test_a_hole_is_reported(make):
-    drv = make(hole=37)
+def test_a_hole_is_reported(make_with_hole):
+    drv = make_with_hole(37)
     with drv:
         blocks = _take(drv, 2000)
     assert drv.stats.gaps == 1 and drv.stats.lost == 37
