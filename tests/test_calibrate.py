@@ -125,3 +125,62 @@ def test_cli_bad_window_exits_2(tmp_path):
                         "-c", str(tmp_path / "config.toml"), "--locked-elbow", "5-8",
                         "-o", str(tmp_path / "cal.json")], capture_output=True, text=True)
     assert r.returncode == 2 and "--locked-elbow" in r.stderr and "Traceback" not in r.stderr
+
+
+# --- windows given off by up to 0.3 s at either end ------------------------------------------
+
+def _errors(s, res):
+    truth = s.info["calibration"]
+    return {"E12": rot_angle(res.E12, np.asarray(truth["E12"])),
+            "e1": angle(res.e1, truth["e1"]), "e2": angle(res.e2, truth["e2"]),
+            "L1": angle(res.L1, truth["L1"]), "L2": angle(res.L2, truth["L2"])}
+
+
+def _within_limits(err):
+    """The issue's limits: E12, e1, e2 within 0.5 deg, L1, L2 within 2 deg."""
+    return all(err[k] <= 0.5 for k in ("E12", "e1", "e2")) and err["L1"] <= 2 and err["L2"] <= 2
+
+
+# (start, stop) offsets, s: later, earlier, overlapping the stills on both sides, inside the
+# motion; each scenario gets two, each offset two scenarios (the file stays fast)
+OFFSETS = {"paper": [(0.3, 0.3), (-0.3, 0.3)], "arbitrary": [(-0.3, -0.3), (0.3, -0.3)],
+           "fast": [(0.3, 0.3), (0.3, -0.3)], "rough": [(-0.3, -0.3), (-0.3, 0.3)]}
+
+
+@pytest.mark.parametrize("scenario, da, db", [(k, *o) for k, v in OFFSETS.items() for o in v])
+def test_windows_given_off_by_0_3_s(scenario, da, db):
+    """Every window given off the truth's by 0.3 s at either end (the hanging one can only end
+    off, or start late): the estimates stay within the accuracy limits, every pivot fit
+    converged."""
+    s = synthesize(scenario, seed=0)
+    r, win = s.rate_hz, s.info["windows"]
+    given = {k: (int(round((win[k][0] + da) * r)), int(round((win[k][1] + db) * r)))
+             for k in ("locked_elbow", "elbow_flexion")}
+    hang_end = win["static_hanging"][1] + db
+    given["static_hanging"] = (int(round(max(da, 0.0) * r)), int(round(hang_end * r)))
+    res = fit.calibrate(s.config, s.counts, given)
+    err = _errors(s, res)
+    assert _within_limits(err), (s.info["scenario"], da, db, err)
+    assert all(q["converged"] for q in res.quality["sensor_errors"].values())
+
+
+def test_locked_window_shifted_50_ms_on_a_cut_dump():
+    """The case that once sank the forearm's pivot fit into a gyro scale near 0 (E12 13.7 deg
+    off): the paper's rig, the dump cut in the still after the flexion, the locked-elbow window
+    (samples) moved 50 ms later."""
+    s = synthesize("paper", seed=0)
+    res = fit.calibrate(s.config, s.counts[:25460],
+                        {"locked_elbow": (4647, 13453), "elbow_flexion": (16155, 23948)})
+    assert _within_limits(_errors(s, res)), _errors(s, res)
+
+
+def test_locked_window_reaching_into_the_elbow_move_is_cut():
+    """arbitrary: the elbow flexes to its locked angle just before the shoulder rotation; a
+    locked-elbow window started 1.2 s early (into that move) is cut to where both sensors
+    turn together: the fit's residual stays at the noise level and E12 within its limit."""
+    s = synthesize("arbitrary", seed=0)
+    r, (a, b) = s.rate_hz, s.info["windows"]["locked_elbow"]
+    res = fit.calibrate(s.config, s.counts, {"locked_elbow": (int((a - 1.2) * r), int(b * r))})
+    assert res.windows["locked_elbow"][0] > int((a - 1.2) * r)
+    assert res.quality["E12"]["residual_dps"] < 3.0
+    assert _within_limits(_errors(s, res)), _errors(s, res)

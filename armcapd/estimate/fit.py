@@ -384,8 +384,10 @@ class Result:
 
 def calibrate(config, counts, given=None, t0=0.0) -> Result:
     """Calibrate from a dump's counts (n, ch). ``given``: kind -> (start, stop) samples for any
-    of ``WINDOW_KINDS``; the others are found in the data (:func:`windows.find`). ``t0`` (s):
-    the time of sample 0, for the messages and the report."""
+    of ``WINDOW_KINDS``; the others are found in the data (:func:`windows.find`). A given
+    hanging window is cut to the still it overlaps (:func:`windows.still_part`), a given
+    locked-elbow window to where both sensors turn together (:func:`windows.locked_part`).
+    ``t0`` (s): the time of sample 0, for the messages and the report."""
     from armcapd.fusion import Corrections, Fusion, Matching
 
     from . import windows as W
@@ -417,6 +419,9 @@ def calibrate(config, counts, given=None, t0=0.0) -> Result:
         mask[a:b] = True
     matching = Matching.fit(config, counts, still_mask=mask)
     fu1 = Fusion(config, matching).convert(counts)
+    if given and given.get("locked_elbow") is not None:
+        use["locked_elbow"] = W.locked_part(fu1.gyro - fu1.gyro[mask].mean(axis=0), rate,
+                                            use["locked_elbow"])
 
     # each sensor's gains and biases: both turn about the shoulder in the locked-elbow motion,
     # the forearm about the elbow in the flexion

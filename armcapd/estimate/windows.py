@@ -100,18 +100,37 @@ def stills(mask, rate_hz, min_s=1.0) -> list[tuple[int, int]]:
     return [(a, b) for a, b in runs(mask) if (b - a) >= min_s * rate_hz]
 
 
-def _locked_run(gyro, rate_hz, min_s):
-    """The longest run ``(a, b)`` (indices into ``gyro``) over which both sensors turn at the
-    same rate (their |w| within ``LOCK_DPS`` of each other, smoothed over 0.2 s) and the arm
-    turns; None if shorter than ``min_s``."""
+def _together(gyro, rate_hz):
+    """The longest run ``(a, b)`` (indices into ``gyro`` (n, 2, 3) rad/s, biases removed) over
+    which both sensors turn at the same rate (their |w| within ``LOCK_DPS`` of each other,
+    smoothed over 0.2 s), and the upper arm's smoothed |w| (n,)."""
     w = max(int(0.2 * rate_hz), 1)
     n1 = moving_mean(np.linalg.norm(gyro[:, 0], axis=1), w)
     n2 = moving_mean(np.linalg.norm(gyro[:, 1], axis=1), w)
-    best = None
-    for a, b in runs(np.abs(n1 - n2) < np.radians(LOCK_DPS)):
-        if b - a >= min_s * rate_hz and (best is None or b - a > best[1] - best[0]):
-            best = (a, b)
-    if best is None or np.sqrt(np.mean(n1[best[0]:best[1]] ** 2)) < np.radians(MOVING_DPS):
+    best = max(runs(np.abs(n1 - n2) < np.radians(LOCK_DPS)), key=lambda r: r[1] - r[0],
+               default=None)
+    return best, n1
+
+
+def locked_part(gyro, rate_hz, window, min_s=2.0):
+    """A given locked-elbow ``window`` (start, stop) cut to its longest run where both sensors
+    turn at the same rate (gyro (n, 2, 3) rad/s, biases removed; see :func:`_together`): the
+    elbow moving into or out of its locked angle at the ends is left out. Unchanged when that
+    run is shorter than ``min_s`` (the fit then reports the mismatch in its residual)."""
+    a, b = window
+    best, _ = _together(gyro[a:b], rate_hz)
+    if best is None or best[1] - best[0] < min_s * rate_hz:
+        return window
+    return a + best[0], a + best[1]
+
+
+def _locked_run(gyro, rate_hz, min_s):
+    """The longest run ``(a, b)`` (indices into ``gyro``) over which both sensors turn at the
+    same rate (:func:`_together`) and the arm turns, less ``LOCK_TRIM_S`` at both ends; None
+    if shorter than ``min_s``."""
+    best, n1 = _together(gyro, rate_hz)
+    if best is None or best[1] - best[0] < min_s * rate_hz or \
+            np.sqrt(np.mean(n1[best[0]:best[1]] ** 2)) < np.radians(MOVING_DPS):
         return None
     trim = int(LOCK_TRIM_S * rate_hz)    # the elbow may still be settling at the ends
     return best[0] + trim, best[1] - trim
