@@ -17,6 +17,9 @@ of one core, nothing lost.
 The subscriber (this process, ordinary scheduling) blocks in ``recv`` with a 100 ms timeout.
 ``--realtime-priority`` sets the daemon's ``[daemon] realtime_priority`` (its acquisition and
 ZeroMQ I/O threads SCHED_FIFO, if permitted; the daemon's status says whether it was).
+``--subscriber-realtime N``, a diagnostic: this subscriber process (its thread and its ZeroMQ I/O
+thread, for the baseline and the daemon alike) runs SCHED_FIFO N too, which shows how much of
+the tail is the subscriber waiting for a core.
 """
 
 from __future__ import annotations
@@ -168,6 +171,8 @@ def main():
     ap.add_argument("--realtime-priority", type=int, default=0, metavar="N",
                     help="the daemon's [daemon] realtime_priority (SCHED_FIFO; 0: ordinary)")
     ap.add_argument("--block", type=int, help="samples per block of the sim driver (default: its own)")
+    ap.add_argument("--subscriber-realtime", type=int, default=0, metavar="N",
+                    help="diagnostic: run this subscriber SCHED_FIFO N as well (0: ordinary)")
     ap.add_argument("--bare-publisher", nargs=2, metavar=("ENDPOINT", "SECONDS"), help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.bare_publisher:
@@ -175,7 +180,14 @@ def main():
         return 0
 
     ctx = zmq.Context()
-    print(f"bench_latency: {os.cpu_count()} CPUs, load {os.getloadavg()[0]:.2f}", flush=True)
+    if args.subscriber_realtime:   # before the first socket starts the I/O thread
+        os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK,   # not the daemon
+                              os.sched_param(args.subscriber_realtime))
+        ctx.set(zmq.THREAD_SCHED_POLICY, os.SCHED_FIFO)
+        ctx.set(zmq.THREAD_PRIORITY, args.subscriber_realtime)
+    print(f"bench_latency: {os.cpu_count()} CPUs, load {os.getloadavg()[0]:.2f}, subscriber "
+          f"{'SCHED_FIFO %d' % args.subscriber_realtime if args.subscriber_realtime else 'ordinary'}",
+          flush=True)
     print(f"baseline: bare ZeroMQ PUB -> SUB, tcp loopback, 1000 msg/s, {args.baseline:g} s", flush=True)
     base = baseline(ctx, args.baseline)
     show("zmq alone", base)
