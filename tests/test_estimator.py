@@ -78,7 +78,6 @@ def test_tare_request_reset_position_and_reconnect(paper):
     tr = s.truth
     est = Estimator(s.config, session_calibration(s))
     assert est.summary()["tare"] == "none"
-    n = len(s.t)
     i_tare = int(0.3 * s.rate_hz)
     a = feed(est, s.t[:i_tare], tr["gyro"][:i_tare], tr["acc"][:i_tare])
     assert est.summary()["tare"] == "in_tare"

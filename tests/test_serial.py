@@ -9,7 +9,6 @@ import subprocess
 import sys
 import threading
 import time
-import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -17,23 +16,16 @@ import pytest
 
 from armcapd import config, wire
 from armcapd.drivers import base
+from link_checks import check_exact, collect, driver_config, ramp, seqs
 
 ROOT = Path(__file__).resolve().parents[1]
 EMULATOR = ROOT / "scripts" / "emulator.py"
 WRAP_START = wire.SEQ_MODULUS - 700          # the 32-bit counter wraps 0.7 s into each run
 
 
-def ramp(seq0, n, n_channels=32):
-    """The emulator's counts, restated: channel c of sample s reads (s (c + 1) + 977 c) mod 2^16."""
-    s = np.arange(seq0, seq0 + n, dtype=np.uint64)[:, None]
-    c = np.arange(n_channels, dtype=np.uint64)[None, :]
-    return ((s * (c + 1) + 977 * c) % 65536).astype(np.uint16)
-
 
 def make_config(**options):
-    raw = tomllib.loads(config.default_path().read_text())
-    raw["driver"] = {"name": "serial", "options": options}
-    return config.from_dict(raw, "<test>")
+    return driver_config("serial", **options)
 
 
 class Emulator:
@@ -78,27 +70,7 @@ def emu(tmp_path):
     e.close()
 
 
-def collect(drv, seconds, blocks, states=None):
-    """recv() for ``seconds``; every block is appended, and the driver state after each call."""
-    end = time.monotonic() + seconds
-    while time.monotonic() < end:
-        b = drv.recv(timeout=0.05)
-        if b is not None:
-            blocks.append(b)
-        if states is not None:
-            states.append(drv.stats.state)
-    return blocks
 
-
-def check_exact(blocks):
-    """Every sample is the ramp's value for its (extended) sequence number."""
-    for b in blocks:
-        assert b.counts.dtype == np.uint16 and b.counts.shape[1] == 32
-        np.testing.assert_array_equal(b.counts, ramp(b.seq0, len(b)))
-
-
-def seqs(blocks):
-    return np.concatenate([np.arange(b.seq0, b.seq0 + len(b)) for b in blocks])
 
 
 def test_clean_stream_is_exact_and_contiguous_across_the_wrap(emu):

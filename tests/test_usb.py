@@ -5,8 +5,6 @@ clear error on a machine without libusb. Ground truth: the emulator's ramp and i
 import importlib.util
 import subprocess
 import sys
-import time
-import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -15,8 +13,8 @@ import usb.backend.libusb0
 import usb.backend.libusb1
 import usb.backend.openusb
 
-from armcapd import config
 from armcapd.drivers import base
+from link_checks import check_exact, collect, driver_config, seqs
 
 ROOT = Path(__file__).resolve().parents[1]
 _spec = importlib.util.spec_from_file_location("emulator", ROOT / "scripts" / "emulator.py")
@@ -28,17 +26,9 @@ HAVE_LIBUSB = any(m.get_backend() is not None
                   for m in (usb.backend.libusb1, usb.backend.libusb0, usb.backend.openusb))
 
 
-def ramp(seq0, n, n_channels=32):
-    """The emulator's counts, restated: channel c of sample s reads (s (c + 1) + 977 c) mod 2^16."""
-    s = np.arange(seq0, seq0 + n, dtype=np.uint64)[:, None]
-    c = np.arange(n_channels, dtype=np.uint64)[None, :]
-    return ((s * (c + 1) + 977 * c) % 65536).astype(np.uint16)
-
 
 def make_config(**options):
-    raw = tomllib.loads(config.default_path().read_text())
-    raw["driver"] = {"name": "usb", "options": options}
-    return config.from_dict(raw, "<test>")
+    return driver_config("usb", **options)
 
 
 def device(samples_per_frame=1, **kw):
@@ -51,25 +41,7 @@ def open_usb(backend, **options):
     return base.open_driver(make_config(**opts), backend=backend)
 
 
-def collect(drv, seconds, blocks, states=None):
-    end = time.monotonic() + seconds
-    while time.monotonic() < end:
-        b = drv.recv(timeout=0.05)
-        if b is not None:
-            blocks.append(b)
-        if states is not None:
-            states.append(drv.stats.state)
-    return blocks
 
-
-def check_exact(blocks):
-    for b in blocks:
-        assert b.counts.dtype == np.uint16 and b.counts.shape[1] == 32
-        np.testing.assert_array_equal(b.counts, ramp(b.seq0, len(b)))
-
-
-def seqs(blocks):
-    return np.concatenate([np.arange(b.seq0, b.seq0 + len(b)) for b in blocks])
 
 
 @pytest.mark.parametrize("k", [1, 8])

@@ -227,8 +227,6 @@ def synthesize(truth: dict, truth_rate_hz: float, *, rate_hz=120.0, seed=0, yaw_
 def write_simulated(session, outdir, args=None) -> dict:
     """``armcapd simulate``'s extra output: ``vicon.csv``, a take of the session's truth from a lab
     frame (see :func:`synthesize`, defaults), and ``vicon.json``, that take's truth."""
-    import json
-
     seed = session.info["seed"]
     markers, info = synthesize(session.truth, session.rate_hz, seed=seed)
     paths = {"vicon": Path(outdir) / "vicon.csv", "vicon_truth": Path(outdir) / "vicon.json"}

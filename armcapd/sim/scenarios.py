@@ -32,7 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .arm import MOUNT0, Arm, mount_about_normal, random_rotation
-from .motion import Bump, Osc, Signal, Step
+from .motion import Bump, Osc, Step
 
 D = np.pi / 180.0
 
