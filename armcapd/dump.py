@@ -118,6 +118,19 @@ def read(path, config=None) -> Dump:
     return _read_native(path) if _kind(path) == "native" else _read_csv(path, config)
 
 
+def read_with_config(path, config_path=None):
+    """The dump and the config it is to be read with: ``config_path`` (a TOML file) if given,
+    else the config in the dump's header. Returns (Dump, Config)."""
+    from armcapd import config as _config
+
+    cfg = _config.load(config_path) if config_path else None
+    d = read(path, config=cfg)
+    cfg = cfg or d.config
+    if cfg is None:
+        raise ArmcapError(f"{path}: no config in the dump: give one with -c CFG")
+    return d, cfg
+
+
 def write(path, header, seq, counts, t=None) -> None:
     """Write a whole dump, native or CSV by extension. ``seq``: (n,) int64, or the first seq
     (consecutive); ``t``: (n,) s, default the header's clock (:func:`canonical_t`). The header

@@ -13,7 +13,7 @@ import pytest
 
 from armcapd import config, dump
 from armcapd.cli.convert import convert
-from armcapd.errors import DataError
+from armcapd.errors import ArmcapError, DataError
 
 CFG = config.load_default()
 NCH = CFG.n_channels
@@ -283,3 +283,17 @@ def test_invalid_header_config_is_a_warning_not_a_crash(tmp_path):
     d = dump.read(tmp_path / "a.armcap")
     assert d.config is None and len(d) == 20
     assert len(d.warnings) == 1 and "bogus_key" in d.warnings[0]
+
+
+def test_read_with_config_takes_the_file_or_the_header_and_names_a_missing_one(tmp_path):
+    foreign = tmp_path / "foreign.csv"
+    foreign.write_text("t," + ",".join(f"ch{i}" for i in range(32)) + "\n"
+                       + "".join(f"{k / 1000:.3f}," + ",".join(["32768"] * 32) + "\n" for k in range(5)))
+    with pytest.raises(ArmcapError, match=f"{foreign}: no config in the dump"):
+        dump.read_with_config(foreign)
+    d, cfg = dump.read_with_config(foreign, config.default_path())
+    assert cfg.path == str(config.default_path()) and len(d.seq) == 5
+    native = tmp_path / "own.armcap"
+    dump.write(native, dump.make_header(config.load_default(), "test"), 0, d.counts)
+    d2, cfg2 = dump.read_with_config(native)
+    assert cfg2.raw == config.load_default().raw and np.array_equal(d2.counts, d.counts)

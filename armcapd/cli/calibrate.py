@@ -66,11 +66,7 @@ def run(args):
     from armcapd.estimate import fit
     from armcapd.estimate.calibration import Calibration
 
-    cfg = _config.load(args.config) if args.config else None
-    d = _dump.read(args.dump, config=cfg)
-    cfg = cfg or d.config
-    if cfg is None:
-        raise ArmcapError(f"{args.dump}: no config in the dump: give one with -c CFG")
+    d, cfg = _dump.read_with_config(args.dump, args.config)
     t = np.asarray(d.t, dtype=np.float64)
     given = {}
     for w in WINDOWS:

@@ -4,7 +4,6 @@ positions with look-ahead (:mod:`armcapd.estimate.offline`)."""
 
 from __future__ import annotations
 
-from armcapd import config as _config
 from armcapd import dump as _dump
 from armcapd.errors import ArmcapError
 
@@ -29,11 +28,7 @@ def run(args):
 
     if args.start is not None and args.end is not None and args.end <= args.start:
         raise ArmcapError(f"--end ({args.end:g}) must be after --start ({args.start:g})")
-    cfg = _config.load(args.config) if args.config else None
-    d = _dump.read(args.dump, config=cfg)
-    cfg = cfg or d.config
-    if cfg is None:
-        raise ArmcapError(f"{args.dump}: no config in the dump: give one with -c CFG")
+    d, cfg = _dump.read_with_config(args.dump, args.config)
     cal = Calibration.load(args.calibration)
     res = offline.process(d, cfg, cal, args.start, args.end, args.final_position)
     with open(args.output, "w", encoding="utf-8") as f:
