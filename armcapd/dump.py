@@ -27,6 +27,7 @@ import msgpack
 import numpy as np
 from numba import njit
 
+from armcapd import config as _config
 from armcapd.errors import ArmcapError, DataError
 
 FORMAT = "armcap"
@@ -59,7 +60,6 @@ def make_header(config, driver: str, t0: float = 0.0, **extra) -> dict:
 
 def _config_of(header, path, warn: list):
     """The header's config as a Config, or None (with a warning when it does not validate)."""
-    from armcapd import config as _config
     raw = header.get("config")
     if not raw:
         return None
@@ -121,8 +121,6 @@ def read(path, config=None) -> Dump:
 def read_with_config(path, config_path=None):
     """The dump and the config it is to be read with: ``config_path`` (a TOML file) if given,
     else the config in the dump's header. Returns (Dump, Config)."""
-    from armcapd import config as _config
-
     cfg = _config.load(config_path) if config_path else None
     d = read(path, config=cfg)
     cfg = cfg or d.config
