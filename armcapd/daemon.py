@@ -375,11 +375,10 @@ class Daemon:
 # --- building a run ----------------------------------------------------------------------------
 
 def true_calibration(driver):
-    """The synthetic rig's own calibration (the driver's scenario and seed)."""
-    from armcapd import sim
+    """The synthetic rig's own calibration (of the open sim driver's scenario and seed)."""
     from armcapd.estimate.calibration import Calibration
 
-    truth = sim.synthesize(driver.scenario, driver.seed).info["calibration"]
+    truth = driver.rig_calibration
     return Calibration.from_dict({k: np.asarray(truth[k]).tolist() for k in ("E12", "e1", "e2", "L1", "L2")},
                                  f"the synthetic rig's {driver.scenario!r} (seed {driver.seed})")
 

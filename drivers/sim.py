@@ -73,6 +73,7 @@ class SimDriver(Driver):
         self._seq = None       # (n,) their seq (replay only)
         self._counts = None    # (n, ch) uint16: the samples played
         self._rate = None
+        self.rig_calibration = None   # the synthetic rig's true E12, e1, e2, L1, L2 (once open)
 
     @property
     def synthetic(self) -> bool:
@@ -124,6 +125,7 @@ class SimDriver(Driver):
             raise DriverError(f"sim: {e}") from None
         counts = np.ascontiguousarray(s.counts, dtype=np.uint16)
         self._adopt(s.config, s.rate_hz, counts.shape[1], f"scenario {self.scenario!r}")
+        self.rig_calibration = s.info["calibration"]
         self._counts = counts
         n = len(counts)
         self._bounds = [(a, min(a + self.block, n)) for a in range(0, n, self.block)]

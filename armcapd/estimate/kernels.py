@@ -543,8 +543,11 @@ def integrate(t, dseq, gyro, acc, part_flags, params, state, out):
                 nt = state[S_TAREN]
                 for o in range(6):
                     state[S_BIAS + o] = state[S_TSUM + o] / nt
-                f1 = state[S_TSUM + 6:S_TSUM + 9] / nt
-                f2 = state[S_TSUM + 9:S_TSUM + 12] / nt
+                f1 = np.empty(3)
+                f2 = np.empty(3)
+                for j in range(3):
+                    f1[j] = state[S_TSUM + 6 + j] / nt
+                    f2[j] = state[S_TSUM + 9 + j] / nt
                 fallback = _horizontal_sin(f1, e1) < FALLBACK_SIN or _horizontal_sin(f2, e2) < FALLBACK_SIN
                 _tare_frame(E1, f1, e1, fallback)
                 _tare_frame(E2, f2, e2, fallback)

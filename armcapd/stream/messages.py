@@ -111,7 +111,8 @@ def _fill(template, float_off, cols, int_off, rows, t, seq0, t_mono_ns, flags_co
     u = np.empty(1, np.uint64)
     ub = u.view(np.uint8)
     for k in range(out.shape[0]):
-        out[k, :] = template
+        for b in range(template.shape[0]):   # element loops: a slice assignment costs ~2 s of compile
+            out[k, b] = template[b]
         for j in range(float_off.shape[0]):
             f[0] = t[k] if j == 0 else rows[k, cols[j]]
             o = float_off[j]
