@@ -1,7 +1,7 @@
 """The acquisition loop: driver -> fusion -> estimator -> stream, for every sample.
 
 Per driver block: fuse the counts, run the estimator, publish one ``pose`` per sample and one
-``imu`` for the block, and hand the block to the recorder. Between blocks (never blocking):
+``imu`` for the block (while somebody subscribes to it), and hand the block to the recorder. Between blocks (never blocking):
 subscription messages (the ``meta`` cache), control requests, the recorder's flush, and a
 ``status`` once a second. SIGINT and SIGTERM stop the loop; the recording is closed on the way
 out. Times: ``t`` of a sample is the driver's ``t_of(seq)`` (s); ``t_mono_ns`` the block's arrival.
@@ -29,6 +29,7 @@ from armcapd import flags as F
 from armcapd.drivers.base import Driver, EndOfStream
 from armcapd.errors import ArmcapError
 from armcapd.estimate import pose
+from armcapd.live_kernel import SATURATED, live_block
 from armcapd.sdnotify import Notifier
 from armcapd.stream import messages
 from armcapd.stream.control import ControlError, ControlServer
@@ -37,7 +38,6 @@ from armcapd.stream.security import server_curve
 
 log = logging.getLogger("armcapd.daemon")
 
-SATURATED = F.ACC_LOW_SAT | F.ACC_HIGH_SAT | F.GYRO_LOW_SAT | F.GYRO_HIGH_SAT
 STATUS_S = 1.0      # status period, s
 LOG_S = 10.0        # a status log line this often, s
 RECV_TIMEOUT_S = 0.05
@@ -66,8 +66,9 @@ def _realtime(priority: int, context) -> int:
 
 
 class _Work:
-    """The live path's per-block arrays, allocated once for blocks of up to ``n`` samples:
-    t (s), dseq, fused acc (m/s^2) and gyro (rad/s) per sensor and axis, part flags."""
+    """The live path's arrays for blocks of exactly ``n`` samples, allocated once: t (s),
+    dseq, fused acc (m/s^2) and gyro (rad/s) per sensor and axis, part flags, pose rows and
+    their packed maps (``poses``, a :class:`~armcapd.stream.messages.PoseBuffer`)."""
 
     def __init__(self, n: int):
         self.t = np.empty(n)
@@ -75,6 +76,9 @@ class _Work:
         self.acc = np.empty((n, 2, 3))
         self.gyro = np.empty((n, 2, 3))
         self.flags = np.empty((n, 2), np.uint16)
+        self.rows = np.empty((n, pose.WIDTH))
+        self.poses = messages.PoseBuffer(n)
+        self.arrays = (self.t, self.dseq, self.acc, self.gyro, self.flags, self.rows, self.poses.buf)
 
 
 class Daemon:
@@ -134,8 +138,7 @@ class Daemon:
         self.cpu = 0.0
         self._lag_sum = self._lag_n = self._lag_max = 0   # block arrival -> its poses sent, ns
         self.lag_ms = {"mean": 0.0, "max": 0.0}
-        self._work = _Work(16)
-        self._poses = messages.PoseBuffer(16)
+        self._works: dict[int, _Work] = {}   # by block length
         self._linear_clock = getattr(driver, "linear_clock", type(driver).t_of is Driver.t_of)
 
     # -- the loop ---------------------------------------------------------------------------
@@ -211,45 +214,58 @@ class Daemon:
                             self.driver.name, self.last_seq, seq0)
                 seq0 = self.last_seq + 1
             dseq0 = seq0 - self.last_seq
-        if n > len(self._work.t):
-            self._work = _Work(n)
-        w = self._work
-        t, dseq, acc, gyro, part_flags = w.t[:n], w.dseq[:n], w.acc[:n], w.gyro[:n], w.flags[:n]
-        dseq[0] = dseq0
-        drv = self.driver
-        if self._linear_clock:   # the base driver's t0 + (seq - seq_origin) / rate, as Python floats
-            t0, origin, rate = drv.t0, drv.seq_origin, drv.rate_hz
-            for k in range(n):
-                t[k] = t0 + (seq0 + k - origin) / rate
+        w = self._works.get(n)
+        if w is None:
+            w = self._works[n] = _Work(n)
+        drv, est, fusion, pub = self.driver, self.est, self.fusion, self.pub
+        if self._linear_clock:   # the base driver's t0 + (seq - seq_origin) / rate
+            clock = (drv.t0, drv.seq_origin, drv.rate_hz, 1.0)
         else:
-            t[:] = drv.t_of(np.arange(seq0, seq0 + n))
-        counts, fusion = block.counts, self.fusion
-        if counts.dtype == fusion.count_dtype and counts.flags.c_contiguous \
-                and counts.shape[1] >= fusion.n_channels:
-            fusion.convert_into(counts, acc, gyro, part_flags)
-        else:   # checked (a clear error on bad counts) and converted
-            f = fusion.convert(counts)
-            acc[:], gyro[:], part_flags[:] = f.acc, f.gyro, f.flags
-        rows = self.est.update(t, dseq, gyro, acc, part_flags)
-        self.pub.send_many(messages.POSE, self._poses.fill(seq0, t, block.t_mono_ns, rows))
+            clock = (0.0, 0, 1.0, 0.0)
+            w.t[:] = drv.t_of(np.arange(seq0, seq0 + n))
+        counts = block.counts
+        if est.state is not None and counts.dtype == fusion.count_dtype \
+                and counts.flags.c_contiguous and counts.shape[1] >= fusion.n_channels:
+            tares = est.tares
+            saturated, flags = live_block(counts, fusion.kernel_args, clock, seq0, dseq0,
+                                          block.t_mono_ns, est.params, est.state, w.arrays,
+                                          messages.POSE_PACKER)
+            if est.tares != tares:
+                est.log_tare()
+            bodies = w.poses.bodies
+        else:   # uncalibrated, or counts to check (a clear error on bad ones) and convert
+            saturated, flags, bodies = self._process_checked(counts, w, seq0, dseq0, block.t_mono_ns)
+        pub.send_many(messages.POSE, bodies)
         lag = time.monotonic_ns() - block.t_mono_ns
         self._lag_sum += lag
         self._lag_n += 1
         self._lag_max = max(self._lag_max, lag)
-        self.pub.send(messages.IMU, messages.packb(
-            messages.imu_map(seq0, t, block.t_mono_ns, acc, gyro, part_flags)))
+        if pub.wanted(messages.IMU):
+            pub.send(messages.IMU, messages.packb(
+                messages.imu_map(seq0, w.t, block.t_mono_ns, w.acc, w.gyro, w.flags)))
         if self.recorder is not None:
             self.recorder.write(block)
-        sat = part_flags & SATURATED
-        if sat.any():
-            self.saturations += int(np.count_nonzero(sat.any(axis=1)))
-        flags = int(rows[-1, pose.FLAGS])
+        self.saturations += saturated
         last = seq0 + n - 1
         if (flags ^ self.last_flags) & (F.NO_TARE | F.IN_TARE) or self.last_seq is None:
             log.info("seq %d: %s", last, "no tare yet (waiting for a still)" if flags & F.NO_TARE
                      else "tare under way" if flags & F.IN_TARE else "tared")
         self.last_flags = flags
         self.last_seq = last
+
+    def _process_checked(self, counts, w, seq0, dseq0, t_mono_ns):
+        """:meth:`process`'s steps one call each: fusion with its checks, the estimator (also
+        uncalibrated), the packing; returns (saturated samples, the last flags, the bodies)."""
+        f = self.fusion.convert(counts)
+        w.acc[:], w.gyro[:], w.flags[:] = f.acc, f.gyro, f.flags
+        w.dseq[0] = dseq0
+        if self._linear_clock:   # as live_block computes it
+            drv = self.driver
+            w.t[:] = drv.t0 + (np.arange(seq0, seq0 + len(w.t)) - drv.seq_origin) / drv.rate_hz
+        self.est.update_into(w.t, w.dseq, w.gyro, w.acc, w.flags, w.rows)
+        saturated = int(np.count_nonzero((w.flags & SATURATED).any(axis=1)))
+        return (saturated, int(w.rows[-1, pose.FLAGS]),
+                w.poses.fill(seq0, w.t, t_mono_ns, w.rows))
 
     # -- status and meta --------------------------------------------------------------------
     def _meta(self) -> dict:
@@ -404,7 +420,7 @@ def open_daemon(config_path=None, calibration_path=None, replay=None, speed=None
     """
     from armcapd import config as _config
     from armcapd.drivers import base
-    from armcapd.estimate import kernels
+    from armcapd import live_kernel
     from armcapd.estimate.calibration import Calibration
     from armcapd.estimate.estimator import Estimator
     from armcapd.record import Recorder
@@ -412,7 +428,7 @@ def open_daemon(config_path=None, calibration_path=None, replay=None, speed=None
     t0 = time.monotonic()
     cfg = _config.load(config_path) if config_path else None
     cal = Calibration.load(calibration_path) if calibration_path else None
-    kernels.warm()
+    live_kernel.warm(parts_in_child=True)
     if replay:
         if cal is None and not uncalibrated:
             raise ArmcapError(f"--replay {replay}: give the calibration with --calibration CAL.json")
@@ -433,8 +449,6 @@ def open_daemon(config_path=None, calibration_path=None, replay=None, speed=None
         else:
             source = str(calibration_path)
         fusion = make_fusion(cfg, cal)
-        fusion.convert(np.zeros((1, cfg.n_channels), np.uint16))   # compile or load the kernels now
-        messages.pack_poses(0, np.zeros(1), 0, np.zeros((1, pose.WIDTH)))
         est = Estimator(cfg, cal)
         log.info("driver %s open, kernels warm in %.1f s; calibration: %s",
                  driver.name, time.monotonic() - t0, source)

@@ -372,6 +372,8 @@ class Fusion:
             offset = np.array([(v0 - q.zero_v) / q.v_per_unit * si for q in parts])
             self._lin[p] = (chans, scale, offset)
         self.ints, self.par = self._pack()
+        #: fuse()'s arguments between the counts and the outputs
+        self.kernel_args = (self.ints, self.par, self.lo_frac, self.hi_frac, self.sat_frac, self.cmax)
 
     def _pack(self):
         ints = np.zeros((2, 2, N_INT), dtype=np.int64)
@@ -425,8 +427,7 @@ class Fusion:
     def convert_into(self, counts, acc, gyro, flags):
         """Fuse counts (n, ch) of ``count_dtype``, C-contiguous, into preallocated acc, gyro (>= n, 2, 3)
         float64 and flags (>= n, 2) uint16, without checks or allocation (the live path)."""
-        fuse(counts, self.ints, self.par, self.lo_frac, self.hi_frac, self.sat_frac, self.cmax,
-             acc, gyro, flags)
+        fuse(counts, *self.kernel_args, acc, gyro, flags)
 
     def parts(self, counts) -> dict:
         """Each part's physical values, SI, in its own axes (no matching, blending or

@@ -14,7 +14,8 @@ of one core, nothing lost.
     .venv/bin/python scripts/bench_latency.py --minutes 1     # a quick look
     .venv/bin/python scripts/bench_latency.py --realtime-priority 10   # daemon SCHED_FIFO
 
-The subscriber (this process, ordinary scheduling) blocks in ``recv`` with a 100 ms timeout.
+The subscriber (this process, ordinary scheduling) blocks in ``recv`` with a 100 ms timeout,
+stamps each message as it comes off the socket and decodes once none is waiting.
 ``--realtime-priority`` sets the daemon's ``[daemon] realtime_priority`` (its acquisition and
 ZeroMQ I/O threads SCHED_FIFO, if permitted; the daemon's status says whether it was).
 ``--subscriber-realtime N``, a diagnostic: this subscriber process (its thread and its ZeroMQ I/O
@@ -81,27 +82,32 @@ def show(label, f):
 
 
 def collect(sub, seconds, on_msg=None):
-    """Latencies (ns) of the pose messages received over ``seconds``; (lat, seqs)."""
+    """Latencies (ns) of the pose messages received over ``seconds``; (lat, seqs). Each message
+    is stamped as it comes off the socket; the messages waiting (a block's poses arrive
+    together) are all taken before any is decoded."""
     lat = np.empty(int(seconds * 1200) + 1000, np.int64)
     seqs = np.empty_like(lat)
     k = 0
     end = time.monotonic() + seconds
-    recv, now = sub.recv_multipart, time.monotonic_ns
+    recv, now, got = sub.recv_multipart, time.monotonic_ns, []
     while time.monotonic() < end:
         try:
-            topic, body = recv()
-        except zmq.Again:   # RCVTIMEO
-            continue
-        t = now()
-        if topic != b"pose":
-            if topic == b"status" and on_msg is not None:
-                on_msg(msgpack.unpackb(body))
-            continue
-        m = msgpack.unpackb(body)
-        if k == len(lat):
-            lat, seqs = np.resize(lat, 2 * k), np.resize(seqs, 2 * k)
-        lat[k], seqs[k] = t - m["t_mono_ns"], m["seq"]
-        k += 1
+            got.append((*recv(), now()))
+            while True:
+                got.append((*recv(zmq.NOBLOCK), now()))
+        except zmq.Again:   # RCVTIMEO, or nothing more waiting
+            pass
+        for topic, body, t in got:
+            if topic != b"pose":
+                if topic == b"status" and on_msg is not None:
+                    on_msg(msgpack.unpackb(body))
+                continue
+            m = msgpack.unpackb(body)
+            if k == len(lat):
+                lat, seqs = np.resize(lat, 2 * k), np.resize(seqs, 2 * k)
+            lat[k], seqs[k] = t - m["t_mono_ns"], m["seq"]
+            k += 1
+        got.clear()
     return lat[:k], seqs[:k]
 
 

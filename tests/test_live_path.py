@@ -14,7 +14,9 @@ import zmq
 
 from armcapd import config as C
 from armcapd import sim
-from armcapd.daemon import make_fusion, open_daemon, true_calibration
+from armcapd.daemon import _Work, make_fusion, open_daemon, true_calibration
+from armcapd.estimate.calibration import Calibration
+from armcapd.live_kernel import SATURATED, live_block
 from armcapd.estimate import pose
 from armcapd.estimate.estimator import Estimator
 from armcapd.stream import messages
@@ -41,6 +43,54 @@ def test_pose_buffer_packs_the_rows_it_is_given():
         expect[:, pose.T] = t
         np.testing.assert_array_equal([messages.pose_row(m) for m in maps], expect)
         assert [bytes(b) for b in bodies] == messages.pack_poses(seq0, t, 123_456_789_012, rows)
+
+
+def test_live_block_is_fusion_estimator_and_packing_in_one_call():
+    """The daemon's one-call kernel against the three steps it stands for, on the fast
+    scenario (low-range parts past their range): blocks of 1..7 samples, 4 samples missing
+    between two blocks, times from the linear clock and given ones in turn; the packed maps
+    byte for byte, the saturated samples as numpy counts them from the fusion's flags, the
+    last flags."""
+    s = sim.synthesize("fast", 0)
+    cfg = s.config
+    truth = s.info["calibration"]
+    cal = Calibration.from_dict({k: np.asarray(truth[k]).tolist() for k in ("E12", "e1", "e2", "L1", "L2")},
+                                "the rig's truth")
+    fusion = make_fusion(cfg, cal)
+    counts = np.ascontiguousarray(s.counts[:28000], np.uint16)   # the first throw from 26.3 s
+    seqs = np.r_[0:20000, 20004:28000]
+    dseq = np.diff(seqs, prepend=-1)
+    t0, rate = 2.5, cfg.rate_hz
+    t_all = t0 + seqs / rate
+    f = fusion.convert(counts[seqs])
+    expect = Estimator(cfg, cal).update(t_all, dseq, f.gyro, f.acc, f.flags)
+    sat_expect = (f.flags & SATURATED).any(axis=1)
+    assert sat_expect.sum() > 50                # the scenario does drive parts past their range
+    est = Estimator(cfg, cal)
+    blocks = []
+    for a, b in ((0, 20000), (20000, len(seqs))):  # driver blocks never span a gap
+        i = a
+        while i < b:
+            n = min(1 + len(blocks) % 7, b - i)
+            blocks.append((i, n))
+            i += n
+    works, saturated = {}, 0
+    for j, (i, n) in enumerate(blocks):
+        w = works.setdefault(n, _Work(n))
+        linear = j % 2 == 0
+        if not linear:
+            w.t[:] = t_all[i:i + n]
+        seq0 = int(seqs[i])
+        got_sat, flags = live_block(counts[seq0:seq0 + n], fusion.kernel_args,
+                                    (t0, 0, rate, 1.0 if linear else 0.0), seq0, int(dseq[i]),
+                                    77, est.params, est.state, w.arrays, messages.POSE_PACKER)
+        assert [bytes(b) for b in w.poses.bodies] == messages.pack_poses(
+            seq0, t_all[i:i + n], 77, expect[i:i + n]), f"block {j} at seq {seq0}"
+        assert got_sat == int(sat_expect[i:i + n].sum())
+        assert flags == int(expect[i + n - 1, pose.FLAGS])
+        saturated += got_sat
+    assert saturated == int(sat_expect.sum())
+    assert not np.isnan(expect[-1, pose.ELBOW])   # tared within the span: real poses compared
 
 
 def _config(tmp_path, **daemon):

@@ -80,6 +80,13 @@ def test_pose_map_keys_and_round_trip():
     np.testing.assert_array_equal(back, expect)       # nan compares equal here
 
 
+def test_pose_integers_exact_beyond_float_precision():
+    """seq and t_mono_ns are packed as exact integers, also past 2**53 (a long uptime in ns)."""
+    big_seq, big_ns = 2**53 + 1, 2**62 + 3
+    (m,) = [msgpack.unpackb(b) for b in messages.pack_poses(big_seq, np.zeros(1), big_ns, rows(1))]
+    assert m["seq"] == big_seq and m["t_mono_ns"] == big_ns
+
+
 def test_csv_row_format():
     r = rows(1)[0]
     r[pose.T] = 1.25
@@ -124,6 +131,32 @@ def test_subscriber_count(ctx, pub):
     assert pump(pub, lambda: pub.subscribers == 1)
     b.close()
     assert pump(pub, lambda: pub.subscribers == 0)
+
+
+def test_wanted_follows_subscriptions_and_disconnects(ctx, pub):
+    """``wanted`` is True exactly while some connected subscriber's prefix covers the topic: two
+    holders of ``imu``, one leaving keeps it wanted; a raw SUB on everything covers every topic."""
+    ep = pub.last_endpoint
+    poses = Subscriber(ep, topics=("pose",), context=ctx)
+    assert pump(pub, lambda: pub.meta_served >= 1, subs=[poses])
+    assert pub.wanted(messages.POSE) and not pub.wanted(messages.IMU)
+    a = Subscriber(ep, topics=("imu",), context=ctx)
+    b = Subscriber(ep, topics=("imu", "status"), context=ctx)
+    assert pump(pub, lambda: pub.meta_served >= 3, subs=[a, b])
+    assert pub.wanted(messages.IMU) and pub.wanted(messages.STATUS)
+    a.close()
+    assert not pump(pub, lambda: not pub.wanted(messages.IMU), timeout=0.5)   # b still holds it
+    b.close()
+    assert pump(pub, lambda: not pub.wanted(messages.IMU) and not pub.wanted(messages.STATUS))
+    assert pub.wanted(messages.POSE)
+    everything = ctx.socket(zmq.SUB)
+    everything.setsockopt(zmq.LINGER, 0)
+    everything.setsockopt(zmq.SUBSCRIBE, b"")
+    everything.connect(ep)
+    assert pump(pub, lambda: pub.wanted(messages.IMU) and pub.wanted(messages.STATUS))
+    everything.close()
+    poses.close()
+    assert pump(pub, lambda: not any(pub.wanted(t) for t in messages.TOPICS))
 
 
 def test_ipc_endpoint(ctx, tmp_path):

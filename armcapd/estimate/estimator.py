@@ -71,18 +71,33 @@ class Estimator:
                                           f"{shape if n >= 0 else '(n,)'}")
         if n and dseq.min() < 1:
             raise EstimatorInputError(f"estimator: dseq must be >= 1, got {int(dseq.min())}")
+        return self.update_into(t, dseq, gyro, acc, part_flags, np.empty((n, WIDTH)))
+
+    def update_into(self, t, dseq, gyro, acc, part_flags, out) -> np.ndarray:
+        """:meth:`update` into ``out`` (n, pose.WIDTH) float64, for arrays already of the right
+        dtypes, shapes and C order and dseq >= 1, unchecked (the daemon's per-block call)."""
         if self.state is None:
-            return _uncalibrated(t, dseq, part_flags)
-        tares = self.state[K.S_NTARES]
-        out = np.empty((n, WIDTH))
+            out[:] = _uncalibrated(t, dseq, part_flags)
+            return out
+        tares = self.tares
         K.integrate(t, dseq, gyro, acc, part_flags, self.params, self.state, out)
-        if self.state[K.S_NTARES] != tares:
-            if self.summary()["heading_fallback"]:
-                log.warning("tare: the elbow axis is within 10 deg of vertical; heading from the "
-                            "sensors' i axes (the paper's rule)")
-            else:
-                log.info("tare done")
+        if self.tares != tares:
+            self.log_tare()
         return out
+
+    @property
+    def tares(self) -> float:
+        """Tares completed so far (0 uncalibrated); a caller that runs ``K.integrate`` on
+        :attr:`params` and :attr:`state` itself calls :meth:`log_tare` when this rose."""
+        return 0.0 if self.state is None else self.state[K.S_NTARES]
+
+    def log_tare(self):
+        """Log the tare just completed (and the heading rule it used)."""
+        if self.summary()["heading_fallback"]:
+            log.warning("tare: the elbow axis is within 10 deg of vertical; heading from the "
+                        "sensors' i axes (the paper's rule)")
+        else:
+            log.info("tare done")
 
     def request_tare(self):
         """Start a new tare at the next still (the pose is nan until it is done)."""

@@ -74,9 +74,10 @@ class ControlServer:
 
     def poll(self):
         """Answer every request waiting now; never blocks."""
-        while self.sock.poll(0):
-            frames = self.sock.recv_multipart()
-            self.sock.send(messages.packb(self._answer(frames)))
+        sock = self.sock
+        while sock.getsockopt(zmq.EVENTS) & zmq.POLLIN:
+            frames = sock.recv_multipart()
+            sock.send(messages.packb(self._answer(frames)))
 
     def _answer(self, frames) -> dict:
         try:

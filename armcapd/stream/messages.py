@@ -1,8 +1,9 @@
 """The stream's message schema: topics, map keys, the schema version, packing and unpacking.
 
 Every message has two frames, ``[topic, msgpack map]``; every map carries ``v`` (the schema
-version). Topics: ``pose`` (one per sample), ``imu`` (one per driver block), ``status``
-(once a second), ``meta`` (the last-value cache a new subscriber gets at once).
+version). Topics: ``pose`` (one per sample), ``imu`` (one per driver block, while somebody
+subscribes to it), ``status`` (once a second), ``meta`` (the last-value cache a new subscriber
+gets at once).
 
 The ``pose`` map (world frame of the tare: z up, x where the hand moves when the elbow flexes;
 m, deg, s): ``seq``, ``t`` (s, the stream's clock), ``t_mono_ns`` (host CLOCK_MONOTONIC when the
@@ -93,16 +94,17 @@ class _PoseTemplate:
 
     def pack(self, seq0, t, t_mono_ns, rows) -> list[bytes]:
         buf = np.empty((len(rows), len(self.template)), np.uint8)
-        _fill(self.template, self.float_off, self.cols, self.int_off, rows, t, seq0, t_mono_ns,
-              pose.FLAGS, _SWAP, buf)
+        fill_poses(self.template, self.float_off, self.cols, self.int_off, rows, t, seq0,
+                   t_mono_ns, buf)
         return [r.tobytes() for r in buf]
 
 
 _SWAP = sys.byteorder == "little"   # msgpack numbers are big-endian
+_FLAGS = pose.FLAGS
 
 
 @njit(cache=True, nogil=True)
-def _fill(template, float_off, cols, int_off, rows, t, seq0, t_mono_ns, flags_col, swap, out):
+def fill_poses(template, float_off, cols, int_off, rows, t, seq0, t_mono_ns, out):
     """out[k] = template with sample k's values written big-endian at their offsets: the
     floats rows[k, cols] (t[k] in place of the first, the t column), then seq0 + k,
     t_mono_ns and the integer flags."""
@@ -117,16 +119,20 @@ def _fill(template, float_off, cols, int_off, rows, t, seq0, t_mono_ns, flags_co
             f[0] = t[k] if j == 0 else rows[k, cols[j]]
             o = float_off[j]
             for b in range(8):
-                out[k, o + b] = fb[7 - b] if swap else fb[b]
+                out[k, o + b] = fb[7 - b] if _SWAP else fb[b]
         for j in range(3):
-            u[0] = seq0 + k if j == 0 else t_mono_ns if j == 1 else np.uint64(rows[k, flags_col])
+            u[0] = (np.uint64(seq0 + k) if j == 0 else np.uint64(t_mono_ns) if j == 1
+                    else np.uint64(rows[k, _FLAGS]))   # all uint64: exact
             o = int_off[j]
             for b in range(8):
-                out[k, o + b] = ub[7 - b] if swap else ub[b]
+                out[k, o + b] = ub[7 - b] if _SWAP else ub[b]
 
 
 _POSE_TEMPLATE = _PoseTemplate()
 assert _POSE_TEMPLATE.cols[0] == pose.T
+#: fill_poses()'s template arguments (template, float offsets, columns, int offsets)
+POSE_PACKER = (_POSE_TEMPLATE.template, _POSE_TEMPLATE.float_off, _POSE_TEMPLATE.cols,
+               _POSE_TEMPLATE.int_off)
 
 
 class PoseBuffer:
@@ -151,8 +157,8 @@ class PoseBuffer:
         if n > len(self.buf):
             self._alloc(n)
         tp = _POSE_TEMPLATE
-        _fill(tp.template, tp.float_off, tp.cols, tp.int_off, rows, t, seq0, t_mono_ns,
-              pose.FLAGS, _SWAP, self.buf[:n])
+        fill_poses(tp.template, tp.float_off, tp.cols, tp.int_off, rows, t, seq0, t_mono_ns,
+                   self.buf[:n])
         return self.bodies[:n]
 
 

@@ -2,7 +2,10 @@
 
 Messages are ``[topic, msgpack map]``. Every subscription message that covers ``meta`` (a
 subscription to ``meta`` or to everything) is answered at once with the cached ``meta``, so a
-late subscriber has it before its first pose, with no sleeps. Send queues are bounded (SNDHWM):
+late subscriber has it before its first pose, with no sleeps. The prefixes subscribed are
+tracked (XPUB passes every subscription and, once nobody holds a prefix any more, its
+unsubscription, a disconnect included), so a topic nobody wants need not be packed
+(:meth:`Publisher.wanted`). Send queues are bounded (SNDHWM):
 a subscriber that stops reading loses messages (it sees the gap in ``seq``); publishing never
 blocks. Connected subscribers are counted from the socket's monitor events. A non-loopback
 endpoint needs CURVE (``curve``, :mod:`armcapd.stream.security`).
@@ -71,6 +74,8 @@ class Publisher:
         self.sock = sock
         self.subscribers = 0
         self.meta_served = 0     # subscriptions answered with the cached meta
+        self._prefixes: set[bytes] = set()   # prefixes some subscriber holds
+        self._wanted: dict[bytes, bool] = {}
         self._meta: bytes | None = None
         if meta is not None:
             self.set_meta(meta)
@@ -96,15 +101,29 @@ class Publisher:
             send(topic, more)
             send(body, last)
 
+    def wanted(self, topic: bytes) -> bool:
+        """Whether some subscriber's subscription covers ``topic``."""
+        w = self._wanted.get(topic)
+        if w is None:
+            w = self._wanted[topic] = any(topic.startswith(p) for p in self._prefixes)
+        return w
+
     def poll(self):
         """Serve subscription messages and monitor events that are waiting; never blocks."""
-        sock = self.sock
-        while sock.poll(0):
+        sock, events, pollin = self.sock, zmq.EVENTS, zmq.POLLIN
+        while sock.getsockopt(events) & pollin:
             msg = sock.recv()
-            if msg[:1] == b"\x01" and messages.META.startswith(msg[1:]) and self._meta is not None:
-                self.send(messages.META, self._meta)
-                self.meta_served += 1
-        while self._monitor.poll(0):
+            kind, prefix = msg[:1], msg[1:]
+            if kind == b"\x01":
+                self._prefixes.add(prefix)
+                self._wanted.clear()
+                if messages.META.startswith(prefix) and self._meta is not None:
+                    self.send(messages.META, self._meta)
+                    self.meta_served += 1
+            elif kind == b"\x00":
+                self._prefixes.discard(prefix)
+                self._wanted.clear()
+        while self._monitor.getsockopt(events) & pollin:
             ev = parse_monitor_message(self._monitor.recv_multipart())["event"]
             if ev == zmq.EVENT_ACCEPTED:
                 self.subscribers += 1
