@@ -7,14 +7,19 @@ USB CDC port ignores it), plus ``backoff_s`` / ``backoff_max_s`` of the reconnec
 
 from __future__ import annotations
 
+import select
+
 import serial
 import serial.tools.list_ports
+from serial.urlhandler.protocol_socket import Serial as SocketSerial
 
 from armcapd.drivers.base import DriverError
 from armcapd.drivers.framed import FramedDriver, LinkLost
 
 #: the port's own read timeout, s: the longest one read blocks, whatever recv's timeout
 READ_SLICE_S = 0.01
+#: bytes taken per read from a socket:// port (about 50 frames of 32 channels)
+SOCKET_CHUNK = 4096
 
 
 class SerialDriver(FramedDriver):
@@ -30,6 +35,7 @@ class SerialDriver(FramedDriver):
         if not isinstance(baud, int) or isinstance(baud, bool) or baud <= 0:
             raise DriverError(f"driver 'serial': option baudrate must be a positive integer, got {baud!r}")
         self._port: serial.SerialBase | None = None
+        self._socket = False   # a socket:// port, read without blocking (see _read)
 
     def _connect(self):
         try:
@@ -37,6 +43,10 @@ class SerialDriver(FramedDriver):
                                                timeout=READ_SLICE_S)
         except (serial.SerialException, ValueError) as e:
             raise DriverError(f"driver 'serial': cannot open {self.opt['port']}: {e}") from None
+        # socket://'s in_waiting is 1 or 0 (readable or not), not a byte count: read it in chunks
+        self._socket = isinstance(self._port, SocketSerial)
+        if self._socket:
+            self._port.timeout = 0
 
     def _disconnect(self):
         port, self._port = self._port, None
@@ -49,6 +59,12 @@ class SerialDriver(FramedDriver):
     def _read(self, timeout):
         port = self._port
         try:
+            if self._socket:
+                data = port.read(SOCKET_CHUNK)   # what is there, at once
+                if data or timeout <= 0:
+                    return data
+                select.select([port], [], [], min(timeout, READ_SLICE_S))
+                return port.read(SOCKET_CHUNK)
             waiting = port.in_waiting
             if waiting:
                 return port.read(waiting)

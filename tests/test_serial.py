@@ -173,6 +173,7 @@ def test_socket_url_and_peer_closing():
     def serve():
         conn, _ = server.accept()
         with conn:
+            time.sleep(0.2)   # pyserial's socket:// open() ends by discarding what has arrived
             conn.sendall(b"".join(wire.encode_frame(s, ramp(s, 1)) for s in range(n)))
             time.sleep(0.3)
 
