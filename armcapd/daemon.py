@@ -218,8 +218,9 @@ class Daemon:
         if w is None:
             w = self._works[n] = _Work(n)
         drv, est, fusion, pub = self.driver, self.est, self.fusion, self.pub
-        if self._linear_clock:   # the base driver's t0 + (seq - seq_origin) / rate
-            clock = (drv.t0, drv.seq_origin, drv.rate_hz, 1.0)
+        if self._linear_clock:   # the base driver's t0 + (seq - seq_origin) / rate; the types
+            #                      fixed (a config's rate may be an int): one compiled live_block
+            clock = (float(drv.t0), int(drv.seq_origin), float(drv.rate_hz), 1.0)
         else:
             clock = (0.0, 0, 1.0, 0.0)
             w.t[:] = drv.t_of(np.arange(seq0, seq0 + n))
@@ -419,8 +420,8 @@ def open_daemon(config_path=None, calibration_path=None, replay=None, speed=None
     device.
     """
     from armcapd import config as _config
-    from armcapd.drivers import base
     from armcapd import live_kernel
+    from armcapd.drivers import base
     from armcapd.estimate.calibration import Calibration
     from armcapd.estimate.estimator import Estimator
     from armcapd.record import Recorder
@@ -428,7 +429,7 @@ def open_daemon(config_path=None, calibration_path=None, replay=None, speed=None
     t0 = time.monotonic()
     cfg = _config.load(config_path) if config_path else None
     cal = Calibration.load(calibration_path) if calibration_path else None
-    live_kernel.warm(parts_in_child=True)
+    warmed = live_kernel.warm(cfg, parts_in_child=True)   # before the device is opened
     if replay:
         if cal is None and not uncalibrated:
             raise ArmcapError(f"--replay {replay}: give the calibration with --calibration CAL.json")
@@ -449,6 +450,8 @@ def open_daemon(config_path=None, calibration_path=None, replay=None, speed=None
         else:
             source = str(calibration_path)
         fusion = make_fusion(cfg, cal)
+        if fusion.count_dtype != warmed:   # a replay's own config, of a converter of another width
+            live_kernel.warm(cfg)
         est = Estimator(cfg, cal)
         log.info("driver %s open, kernels warm in %.1f s; calibration: %s",
                  driver.name, time.monotonic() - t0, source)

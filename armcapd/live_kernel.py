@@ -19,13 +19,12 @@ import numpy as np
 from numba import njit
 
 from armcapd import flags as F
+from armcapd.config import load_default
 from armcapd.estimate import kernels, pose
 from armcapd.estimate.kernels import integrate
-from armcapd.config import load_default
 from armcapd.fusion import Fusion
 from armcapd.fusion_kernels import fuse
-from armcapd.stream import messages
-from armcapd.stream.messages import fill_poses
+from armcapd.stream.messages import POSE_PACKER, fill_poses, pack_poses
 
 SATURATED = F.ACC_LOW_SAT | F.ACC_HIGH_SAT | F.GYRO_LOW_SAT | F.GYRO_HIGH_SAT
 FLAGS_COL = pose.FLAGS
@@ -36,7 +35,7 @@ def live_block(counts, fz, clock, seq0, dseq0, t_mono_ns, params, state, work, p
     """One block of n samples, in place; returns (samples with a part saturated, the last
     pose's flags).
 
-    counts (n, ch) uint16 raw ADC; fz the fusion's (ints, par, lo_frac, hi_frac, sat_frac,
+    counts (n, ch) raw ADC counts (the fusion's count dtype); fz the fusion's (ints, par, lo_frac, hi_frac, sat_frac,
     cmax); clock (t0 s, seq_origin, rate Hz, linear): when linear (> 0), t[k] = t0 + (seq0 + k -
     seq_origin) / rate, else work's t holds the samples' times already; seq0 the first sample's
     published seq, dseq0 the samples since the previous one (>= 1); t_mono_ns its arrival (host
@@ -62,13 +61,14 @@ def live_block(counts, fz, clock, seq0, dseq0, t_mono_ns, params, state, work, p
     return saturated, int(rows[n - 1, FLAGS_COL])
 
 
-def warm(parts_in_child: bool = False):
+def warm(config=None, parts_in_child: bool = False):
     """Compile (or load from the on-disk cache) live_block and the kernels it calls, with the
-    argument types the daemon passes, and run it once on a tiny block.
+    argument types the daemon passes for ``config`` (default: the shipped one; what matters is
+    its converter's count dtype), and run it once on a tiny block; returns that count dtype.
 
     ``parts_in_child``: meanwhile a child process (:func:`warm_parts`) compiles the pose packer
     and the fusion kernel into the cache, which this process then loads instead of compiling
-    them after the estimator's kernel: on a cold cache about 1 s of the ~7 s comes off the
+    them after the estimator's kernel: on a cold cache about 2 s of the ~8 s come off the
     critical path where a second core is free. Nothing waits for the child.
     """
     child = None
@@ -80,24 +80,26 @@ def warm(parts_in_child: bool = False):
         except OSError:
             child = None   # compiled here instead
     kernels.warm()
-    cfg, fz = warm_parts()
+    cfg, fusion = warm_parts(config)
     params = kernels.make_params(1000.0, (0, -1, 0), (0, -1, 0), (0, 0, -1), (0, 0, -1), 0.6, 0.6,
                                  0.3, 6.0, 0.05, 0.002, 0.003, 0.003, True)
     n = 4
     work = (np.empty(n), np.ones(n, np.int64), np.empty((n, 2, 3)), np.empty((n, 2, 3)),
             np.empty((n, 2), np.uint16), np.empty((n, pose.WIDTH)),
-            np.empty((n, len(messages.POSE_PACKER[0])), np.uint8))
-    live_block(np.full((n, cfg.n_channels), 32768, np.uint16), fz, (0.0, 0, 1000.0, 1.0), 0, 1, 0,
-               params, kernels.new_state(params), work, messages.POSE_PACKER)
+            np.empty((n, len(POSE_PACKER[0])), np.uint8))
+    live_block(np.full((n, cfg.n_channels), fusion.cmax // 2, fusion.count_dtype),
+               fusion.kernel_args, (0.0, 0, 1000.0, 1.0), 0, 1, 0, params,
+               kernels.new_state(params), work, POSE_PACKER)
     if child is not None:   # reaped whenever it ends
         threading.Thread(target=child.wait, name="armcapd-warm-reaper", daemon=True).start()
+    return fusion.count_dtype
 
 
-def warm_parts():
-    """Compile (or load) the pose packer and the fusion kernel; returns (the shipped config,
-    its fusion's kernel_args)."""
-    messages.pack_poses(0, np.zeros(1), 0, np.zeros((1, pose.WIDTH)))
-    cfg = load_default()
+def warm_parts(config=None):
+    """Compile (or load) the pose packer and the fusion kernel for ``config`` (default: the
+    shipped one); returns (the config, its Fusion)."""
+    pack_poses(0, np.zeros(1), 0, np.zeros((1, pose.WIDTH)))
+    cfg = config or load_default()
     fusion = Fusion(cfg)
-    fusion.convert(np.full((1, cfg.n_channels), 32768, np.uint16))
-    return cfg, fusion.kernel_args
+    fusion.convert(np.full((1, cfg.n_channels), fusion.cmax // 2, fusion.count_dtype))
+    return cfg, fusion

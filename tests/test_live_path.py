@@ -1,6 +1,8 @@
-"""The daemon's live path: packed poses from the preallocated buffer, the synthetic rig's stream
-against the contract (every seq, t = seq / rate) and against the one estimator run over the same
-samples in one piece, and ``[daemon] realtime_priority`` (SCHED_FIFO) on the threads it names."""
+"""The daemon's live path: packed poses from the preallocated buffer, the one-call block kernel
+against the steps it stands for (and warmed for the converter's count dtype), the synthetic rig's
+stream against the contract (every seq, t = seq / rate) and against the one estimator run over
+the same samples in one piece, and ``[daemon] realtime_priority`` (SCHED_FIFO) on the threads it
+names."""
 
 import logging
 import os
@@ -13,14 +15,20 @@ import pytest
 import zmq
 
 from armcapd import config as C
-from armcapd import sim
+from armcapd import live_kernel, sim
 from armcapd.daemon import _Work, make_fusion, open_daemon, true_calibration
-from armcapd.estimate.calibration import Calibration
-from armcapd.live_kernel import SATURATED, live_block
 from armcapd.estimate import pose
+from armcapd.estimate.calibration import Calibration
 from armcapd.estimate.estimator import Estimator
+from armcapd.live_kernel import SATURATED, live_block
 from armcapd.stream import messages
 from armcapd.stream.client import Subscriber
+
+
+def true_calibration_of(rig):
+    truth = rig.info["calibration"]
+    return Calibration.from_dict({k: np.asarray(truth[k]).tolist() for k in ("E12", "e1", "e2", "L1", "L2")},
+                                 "the rig's truth")
 
 
 def test_pose_buffer_packs_the_rows_it_is_given():
@@ -53,9 +61,7 @@ def test_live_block_is_fusion_estimator_and_packing_in_one_call():
     last flags."""
     s = sim.synthesize("fast", 0)
     cfg = s.config
-    truth = s.info["calibration"]
-    cal = Calibration.from_dict({k: np.asarray(truth[k]).tolist() for k in ("E12", "e1", "e2", "L1", "L2")},
-                                "the rig's truth")
+    cal = true_calibration_of(s)
     fusion = make_fusion(cfg, cal)
     counts = np.ascontiguousarray(s.counts[:28000], np.uint16)   # the first throw from 26.3 s
     seqs = np.r_[0:20000, 20004:28000]
@@ -91,6 +97,28 @@ def test_live_block_is_fusion_estimator_and_packing_in_one_call():
         saturated += got_sat
     assert saturated == int(sat_expect.sum())
     assert not np.isnan(expect[-1, pose.ELBOW])   # tared within the span: real poses compared
+
+
+def test_warm_covers_the_converters_count_dtype():
+    """live_kernel.warm(config) for a 24-bit converter compiles live_block for its uint32
+    counts: the first block then needs no compile, and its poses are the checked path's."""
+    raw = C.load_default().raw
+    cfg = C.from_dict({**raw, "adc": {**raw["adc"], "bits": 24}})
+    assert live_kernel.warm(cfg) == np.uint32
+    compiled = len(live_block.signatures)
+    rig = sim.synthesize("paper", 0)
+    cal = true_calibration_of(rig)
+    fusion, est = make_fusion(cfg, cal), Estimator(cfg, cal)
+    n = 5
+    counts = (np.ascontiguousarray(rig.counts[:n], np.uint32) << 8)   # the same volts, 24 bits
+    w = _Work(n)
+    live_block(counts, fusion.kernel_args, (0.0, 0, cfg.rate_hz, 1.0), 0, 1, 9, est.params,
+               est.state, w.arrays, messages.POSE_PACKER)
+    assert len(live_block.signatures) == compiled
+    f = fusion.convert(counts)
+    t = np.arange(n) / cfg.rate_hz
+    expect = Estimator(cfg, cal).update(t, np.ones(n, np.int64), f.gyro, f.acc, f.flags)
+    assert [bytes(b) for b in w.poses.bodies] == messages.pack_poses(0, t, 9, expect)
 
 
 def _config(tmp_path, **daemon):
@@ -135,10 +163,13 @@ def test_synthetic_stream_is_the_estimator_over_the_same_samples(tmp_path):
     samples, fused in one piece, gives."""
     ctx = zmq.Context()
     d = open_daemon(config_path=_config(tmp_path), context=ctx)
+    d.driver._rate = int(d.driver.rate_hz)      # as a config's `rate_hz = 1000` would give it
+    compiled = set(live_block.signatures)
     sub = Subscriber(d.pub.last_endpoint, topics=("pose",), context=ctx)
     try:
         _joined(d, sub)
         _run_for(d, 1.2)
+        assert set(live_block.signatures) == compiled   # warm before the first block: no compile
         poses = [m for _, m in sub.messages("pose", timeout=0.5)]
         cfg, drv = d.config, d.driver
     finally:
