@@ -1,9 +1,9 @@
 """The acquisition loop: driver -> fusion -> estimator -> stream, for every sample.
 
 Per driver block: fuse the counts, run the estimator, publish one ``pose`` per sample and one
-``imu`` for the block (while somebody subscribes to it), and hand the block to the recorder. Between blocks (never blocking):
-subscription messages (the ``meta`` cache), control requests, the recorder's flush, and a
-``status`` once a second. SIGINT and SIGTERM stop the loop; the recording is closed on the way
+``imu`` for the block (while somebody subscribes to it), and hand the block to the recorder.
+Between blocks (never blocking): subscription messages (the ``meta`` cache), control requests,
+the recorder's flush, and a ``status`` once a second. SIGINT and SIGTERM stop the loop; the recording is closed on the way
 out. Times: ``t`` of a sample is the driver's ``t_of(seq)`` (s); ``t_mono_ns`` the block's arrival.
 The published ``seq`` is the driver's, continued (never reset) if a device restarts its count.
 
@@ -260,9 +260,8 @@ class Daemon:
         f = self.fusion.convert(counts)
         w.acc[:], w.gyro[:], w.flags[:] = f.acc, f.gyro, f.flags
         w.dseq[0] = dseq0
-        if self._linear_clock:   # as live_block computes it
-            drv = self.driver
-            w.t[:] = drv.t0 + (np.arange(seq0, seq0 + len(w.t)) - drv.seq_origin) / drv.rate_hz
+        if self._linear_clock:   # what live_block computes (process() left it to the kernel)
+            w.t[:] = self.driver.t_of(np.arange(seq0, seq0 + len(w.t)))
         self.est.update_into(w.t, w.dseq, w.gyro, w.acc, w.flags, w.rows)
         saturated = int(np.count_nonzero((w.flags & SATURATED).any(axis=1)))
         return (saturated, int(w.rows[-1, pose.FLAGS]),

@@ -165,7 +165,8 @@ def test_bad_options_are_named():
 
 
 def test_socket_url_and_peer_closing():
-    """A pyserial URL (socket://) works the same; the peer closing is a disconnect."""
+    """A pyserial URL (socket://) works the same, a burst read in chunks (not byte by byte:
+    in_waiting is 0 or 1 there); the peer closing is a disconnect."""
     server = socket.create_server(("127.0.0.1", 0))
     port = server.getsockname()[1]
     n = 300
@@ -187,6 +188,7 @@ def test_socket_url_and_peer_closing():
         server.close()
     check_exact(blocks)
     assert seqs(blocks).tolist() == list(range(n))
+    assert len(blocks) <= n // 10   # the burst read in chunks (frames read together: one block)
     assert states[-1] == "disconnected"
 
 

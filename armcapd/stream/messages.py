@@ -156,9 +156,7 @@ class PoseBuffer:
         n = len(rows)
         if n > len(self.buf):
             self._alloc(n)
-        tp = _POSE_TEMPLATE
-        fill_poses(tp.template, tp.float_off, tp.cols, tp.int_off, rows, t, seq0, t_mono_ns,
-                   self.buf[:n])
+        fill_poses(*POSE_PACKER, rows, t, seq0, t_mono_ns, self.buf[:n])
         return self.bodies[:n]
 
 
