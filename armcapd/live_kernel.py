@@ -74,8 +74,7 @@ def warm(config=None, parts_in_child: bool = False):
     child = None
     if parts_in_child:
         try:
-            child = subprocess.Popen([sys.executable, "-c", "from armcapd.live_kernel import "
-                                      "warm_parts; warm_parts()"], stdin=subprocess.DEVNULL,
+            child = subprocess.Popen(WARM_PARTS_CHILD, stdin=subprocess.DEVNULL,
                                      stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         except OSError:
             child = None   # compiled here instead
@@ -93,6 +92,10 @@ def warm(config=None, parts_in_child: bool = False):
     if child is not None:   # reaped whenever it ends
         threading.Thread(target=child.wait, name="armcapd-warm-reaper", daemon=True).start()
     return fusion.count_dtype
+
+
+#: the child process of ``warm(parts_in_child=True)``
+WARM_PARTS_CHILD = [sys.executable, "-c", "from armcapd.live_kernel import warm_parts; warm_parts()"]
 
 
 def warm_parts(config=None):

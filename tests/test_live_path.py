@@ -6,6 +6,8 @@ names."""
 
 import logging
 import os
+import subprocess
+import sys
 import threading
 import time
 
@@ -97,6 +99,19 @@ def test_live_block_is_fusion_estimator_and_packing_in_one_call():
         saturated += got_sat
     assert saturated == int(sat_expect.sum())
     assert not np.isnan(expect[-1, pose.ELBOW])   # tared within the span: real poses compared
+
+
+def test_the_warm_child_fills_the_cache(tmp_path):
+    """warm(parts_in_child=True)'s child, run on an empty numba cache, leaves the pose packer
+    and the fusion kernel in it: a later process loads both instead of compiling them."""
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path)}
+    subprocess.run(live_kernel.WARM_PARTS_CHILD, env=env, check=True, timeout=300)
+    probe = ("from armcapd import live_kernel as L; L.warm_parts(); "
+             "print(sum(L.fill_poses.stats.cache_hits.values()), sum(L.fuse.stats.cache_hits.values()), "
+             "sum(L.fill_poses.stats.cache_misses.values()) + sum(L.fuse.stats.cache_misses.values()))")
+    out = subprocess.run([sys.executable, "-c", probe], env=env, check=True, timeout=300,
+                         capture_output=True, text=True).stdout.split()
+    assert out == ["1", "1", "0"]
 
 
 def test_warm_covers_the_converters_count_dtype():
