@@ -94,8 +94,10 @@ def warm(config=None, parts_in_child: bool = False):
     return fusion.count_dtype
 
 
-#: the child process of ``warm(parts_in_child=True)``
-WARM_PARTS_CHILD = [sys.executable, "-c", "from armcapd.live_kernel import warm_parts; warm_parts()"]
+#: the child process of ``warm(parts_in_child=True)``, at the lowest priority: it only takes a
+#: core nobody else wants, never the daemon's
+WARM_PARTS_CHILD = [sys.executable, "-c",
+                    "import os; os.nice(19); from armcapd.live_kernel import warm_parts; warm_parts()"]
 
 
 def warm_parts(config=None):
