@@ -340,8 +340,9 @@ class Config:
         return self.raw[name]
 
 
-def from_dict(data: dict, path="<config>") -> Config:
-    """Validate a parsed TOML dict; raises ConfigError listing every problem."""
+def from_dict(data: dict, path="<config>", check_driver=True) -> Config:
+    """Validate a parsed TOML dict; raises ConfigError listing every problem. ``check_driver``:
+    also check ``[driver.options]`` against the options the named driver declares."""
     problems: list[str] = []
     v = _validate(SCHEMA, data, "", problems)
     _cross_check(v, problems)

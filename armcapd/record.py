@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from armcapd import dump
+from armcapd import dumps
 from armcapd.errors import ArmcapError
 
 
@@ -31,8 +31,8 @@ class Recorder:
 
     def __init__(self, path, config, driver_name: str, rotate_mb=None, rotate_s=None, clock=None):
         self.path = Path(path)
-        if self.path.suffix != dump.NATIVE_EXT:
-            raise ArmcapError(f"{self.path}: a recording must end in {dump.NATIVE_EXT}")
+        if self.path.suffix != dumps.NATIVE_EXT:
+            raise ArmcapError(f"{self.path}: a recording must end in {dumps.NATIVE_EXT}")
         if self.path.exists():
             raise ArmcapError(f"{self.path}: exists (armcapd never overwrites a recording)")
         sec = config.section("record")
@@ -45,7 +45,7 @@ class Recorder:
         self.clock = clock
         self.files: list[Path] = []
         self.samples = self.gaps = self.lost = 0
-        self._writer: dump.NativeWriter | None = None
+        self._writer: dumps.NativeWriter | None = None
         self._pending_markers: list[tuple[int, str]] = []
         self._origin = None  # (t0, seq_origin)
         self._file_seq_first = self._next_seq = None
@@ -57,9 +57,9 @@ class Recorder:
         origin_t, origin_seq = self._origin
         t0 = origin_t + (seq0 - origin_seq) / self.config.rate_hz
         path = part_path(self.path, len(self.files))
-        header = dump.make_header(self.config, self.driver_name, t0, seq_first=int(seq0),
+        header = dumps.make_header(self.config, self.driver_name, t0, seq_first=int(seq0),
                                   part=len(self.files), origin_t=origin_t, origin_seq=origin_seq)
-        self._writer = dump.NativeWriter(path, header)
+        self._writer = dumps.NativeWriter(path, header)
         self.files.append(path)
         self._file_seq_first = seq0
         for m in self._pending_markers:

@@ -71,7 +71,7 @@ class SimDriver(Driver):
         self.block = int(block)
         self._t = None         # (n,) the replayed samples' own t, s (replay only)
         self._seq = None       # (n,) their seq (replay only)
-        self._counts = None    # (n, ch) uint16: the samples played
+        self._counts = None    # (n, ch) uint16 (uint32 beyond 16 bits): the samples played
         self._rate = None
         self.rig_calibration = None   # the synthetic rig's true E12, e1, e2, L1, L2 (once open)
 
@@ -123,7 +123,7 @@ class SimDriver(Driver):
             s = sim.synthesize(scenario=self.scenario, seed=self.seed, config=self.config)
         except sim.UnknownScenario as e:
             raise DriverError(f"sim: {e}") from None
-        counts = np.ascontiguousarray(s.counts, dtype=np.uint16)
+        counts = np.ascontiguousarray(s.counts)
         self._adopt(s.config, s.rate_hz, counts.shape[1], f"scenario {self.scenario!r}")
         self.rig_calibration = s.info["calibration"]
         self._counts = counts
@@ -133,8 +133,8 @@ class SimDriver(Driver):
         self.t0, self.seq_origin = 0.0, 0
 
     def _open_replay(self):
-        from armcapd import dump
-        d = dump.read(self.source, self.config)
+        from armcapd import dumps
+        d = dumps.read(self.source, self.config)
         self._adopt(d.config, d.rate_hz, d.n_channels, self.source)
         keep = np.ones(len(d), bool)
         if self.start is not None:
@@ -147,7 +147,7 @@ class SimDriver(Driver):
                               f"{d.t[-1] if len(d) else 0:g} s)")
         self._file_seq, self._file_t = d.seq, d.t
         self._seq, self._t, self._counts = d.seq[keep], d.t[keep], d.counts[keep]
-        self._bounds = list(dump.block_bounds(self._seq, self.block))
+        self._bounds = list(dumps.block_bounds(self._seq, self.block))
         self._span_seq = int(self._seq[-1] - self._seq[0]) + 1
         self._span_t = float(self._t[-1] - self._t[0]) + 1.0 / self._rate
         self.t0, self.seq_origin = float(d.t[0]), int(d.seq[0])

@@ -145,7 +145,7 @@ def cal_errors(cal, truth_cal):
 def run_one(scenario, seed, work):
     """(calibration errors, {span: metrics}) of one simulated session."""
     from armcapd import config as _config
-    from armcapd import dump as _dump
+    from armcapd import dumps as _dump
     from armcapd.estimate import offline
     from armcapd.estimate.calibration import Calibration
 

@@ -20,7 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
-from armcapd import config, dump
+from armcapd import config
+from armcapd import dumps as dump
 from armcapd.drivers.base import EndOfStream, get_driver_class
 
 

@@ -458,7 +458,7 @@ class VirtualUsbBackend(usb.backend.IBackend):
 def counts_source(args):
     """(counts_fn, n_channels, rate_hz) for the command line's --scenario / --dump / ramp."""
     if args.dump:
-        from armcapd import dump
+        from armcapd import dumps as dump
         d = dump.read(args.dump)
         return looped(d.counts, args.start_seq), d.counts.shape[1], float(d.header.get("rate_hz", args.rate))
     if args.scenario:

@@ -13,7 +13,8 @@ import pytest
 import zmq
 
 from armcapd import config as C
-from armcapd import dump, flags
+from armcapd import dumps as dump
+from armcapd import flags
 from armcapd.estimate import pose
 from armcapd.estimate.calibration import Calibration
 from armcapd.stream import control

@@ -18,7 +18,7 @@ import time
 import numpy as np
 import pytest
 
-from armcapd import config, dump
+from armcapd import config, dumps
 from armcapd.drivers.base import Block, EndOfStream, get_driver_class
 
 CFG = config.load_default()
@@ -37,7 +37,7 @@ def _replay_file(tmp_path, hole, ext):
         seq[100:] += hole
     p = tmp_path / f"contract-hole{hole}{ext}"
     if not p.exists():
-        dump.write(p, dump.make_header(CFG, "test"), seq, counts)
+        dumps.write(p, dumps.make_header(CFG, "test"), seq, counts)
     return get_driver_class("sim")(CFG, source=str(p), speed="max")
 
 

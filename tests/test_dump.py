@@ -4,14 +4,16 @@ Ground truth is the data each test builds itself (random counts, its own seq and
 """
 
 import json
+import struct
 import subprocess
 import sys
+import zlib
 
 import msgpack
 import numpy as np
 import pytest
 
-from armcapd import config, dump
+from armcapd import config, dumps
 from armcapd.cli.convert import convert
 from armcapd.errors import ArmcapError, DataError
 
@@ -30,9 +32,9 @@ def _data(n=2500, seed=0, gap_at=None, gap=0, seq0=1000):
 
 
 def _native(path, seq, counts, block=10, t0=0.0, markers=()):
-    header = dump.make_header(CFG, "test", t0, seq_first=int(seq[0]))
-    with dump.NativeWriter(path, header) as w:
-        for a, b in dump.block_bounds(seq, block):
+    header = dumps.make_header(CFG, "test", t0, seq_first=int(seq[0]))
+    with dumps.NativeWriter(path, header) as w:
+        for a, b in dumps.block_bounds(seq, block):
             w.write_block(int(seq[a]), 5_000_000 + a, counts[a:b])
         for m in markers:
             w.write_marker(*m)
@@ -55,7 +57,7 @@ def test_native_round_trip_with_gap_and_markers(tmp_path):
     seq, counts = _data(gap_at=1234, gap=17)
     p = tmp_path / "a.armcap"
     _native(p, seq, counts, t0=12.5, markers=[(1500, "throw"), (2000, "still")])
-    d = dump.read(p)
+    d = dumps.read(p)
     assert d.warnings == [] and d.dropped_tail_bytes == 0
     np.testing.assert_array_equal(d.seq, seq)
     np.testing.assert_array_equal(d.counts, counts)
@@ -79,7 +81,7 @@ def test_native_cut_anywhere_keeps_complete_blocks(tmp_path):
     for cut in cuts:
         q = tmp_path / f"cut{cut}.armcap"
         q.write_bytes(data[:cut])
-        d = dump.read(q)
+        d = dumps.read(q)
         complete = [r for r in recs[1:] if r[1] <= cut]
         n_ok = 10 * len(complete)
         np.testing.assert_array_equal(d.counts, counts[:n_ok])
@@ -99,7 +101,7 @@ def test_native_bad_checksum_in_the_middle_is_skipped_and_named(tmp_path):
     data = bytearray(p.read_bytes())
     data[end - 30] ^= 0xFF               # a byte inside its counts
     p.write_bytes(bytes(data))
-    d = dump.read(p)
+    d = dumps.read(p)
     keep = np.r_[0:70, 80:200]
     np.testing.assert_array_equal(d.seq, seq[keep])
     np.testing.assert_array_equal(d.counts, counts[keep])
@@ -115,7 +117,7 @@ def test_native_damaged_record_structure_resynchronises(tmp_path):
     data = bytearray(p.read_bytes())
     data[start:start + 12] = b"\xc1" * 12   # 0xc1 is never used in msgpack
     p.write_bytes(bytes(data))
-    d = dump.read(p)
+    d = dumps.read(p)
     keep = np.r_[0:30, 40:200]
     np.testing.assert_array_equal(d.seq, seq[keep])
     np.testing.assert_array_equal(d.counts, counts[keep])
@@ -126,25 +128,25 @@ def test_not_a_dump_names_the_file(tmp_path):
     p = tmp_path / "x.armcap"
     p.write_bytes(b"hello world")
     with pytest.raises(DataError, match=r"x\.armcap.*byte 0"):
-        dump.read(p)
+        dumps.read(p)
     with pytest.raises(DataError, match="unknown dump format"):
-        dump.read(tmp_path / "x.bin")
+        dumps.read(tmp_path / "x.bin")
 
 
 def test_native_csv_native_is_bit_exact(tmp_path):
     seq, counts = _data(gap_at=900, gap=3, seq0=77)
     a = tmp_path / "a.armcap"
     _native(a, seq, counts, t0=3.25)
-    d1 = dump.read(a)
+    d1 = dumps.read(a)
     c = tmp_path / "a.csv"
-    dump.write(c, d1.header, d1.seq, d1.counts)
-    d2 = dump.read(c)
+    dumps.write(c, d1.header, d1.seq, d1.counts)
+    d2 = dumps.read(c)
     np.testing.assert_array_equal(d2.seq, seq)
     np.testing.assert_array_equal(d2.counts, counts)
     np.testing.assert_array_equal(d2.t, d1.t)
     b = tmp_path / "b.armcap"
-    dump.write(b, d2.header, d2.seq, d2.counts)
-    d3 = dump.read(b)
+    dumps.write(b, d2.header, d2.seq, d2.counts)
+    d3 = dumps.read(b)
     np.testing.assert_array_equal(d3.seq, seq)
     np.testing.assert_array_equal(d3.counts, counts)
     np.testing.assert_array_equal(d3.t, d1.t)
@@ -162,14 +164,14 @@ def test_csv_native_csv_is_bit_exact_with_its_own_t(tmp_path):
     lines += [repr(float(ti)) + "," + ",".join(str(v) for v in row) for ti, row in zip(t, counts)]
     src = tmp_path / "foreign.csv"
     src.write_text("\n".join(lines) + "\n")
-    d = dump.read(src)
+    d = dumps.read(src)
     np.testing.assert_array_equal(d.t, t)
     np.testing.assert_array_equal(d.seq, np.round((t - t[0]) * d.rate_hz).astype(np.int64))
     assert d.t_mono_ns is None
     for a, b in (("foreign.csv", "mid.armcap"), ("mid.armcap", "back.csv"), ("back.csv", "mid2.armcap"),
                  ("mid2.armcap", "back2.csv")):
         convert(tmp_path / a, tmp_path / b)
-    back = dump.read(tmp_path / "back.csv")
+    back = dumps.read(tmp_path / "back.csv")
     np.testing.assert_array_equal(back.t, t)
     np.testing.assert_array_equal(back.counts, counts)
     np.testing.assert_array_equal(back.seq, d.seq)
@@ -219,7 +221,7 @@ def test_csv_bad_row_names_its_physical_line(tmp_path, bad, what):
     rows = GOOD[:5] + [bad] + GOOD[6:]
     p, nhead = _csv(tmp_path, rows, comments=("# one", "# two"))
     with pytest.raises(DataError) as e:
-        dump.read(p, CFG)
+        dumps.read(p, CFG)
     msg = str(e.value)
     assert f"{p}: line {nhead + 6}:" in msg and what in msg, msg
 
@@ -228,12 +230,12 @@ def test_csv_comment_between_rows_counts_as_a_line(tmp_path):
     rows = GOOD[:3] + ["# note"] + GOOD[3:6] + ["0.0061,1,2,99999"]
     p, nhead = _csv(tmp_path, rows)
     with pytest.raises(DataError, match=rf"line {nhead + 8}:.*out of range"):
-        dump.read(p, CFG)
+        dumps.read(p, CFG)
 
 
 def test_csv_truncated_tail_is_a_warning(tmp_path):
     p, nhead = _csv(tmp_path, GOOD + ["0.010,1,2"], end="")
-    d = dump.read(p, CFG)
+    d = dumps.read(p, CFG)
     assert len(d) == 10
     np.testing.assert_array_equal(d.counts[:, 0], np.arange(10))
     assert len(d.warnings) == 1 and "truncated tail" in d.warnings[0]
@@ -242,8 +244,8 @@ def test_csv_truncated_tail_is_a_warning(tmp_path):
 
 def test_csv_rate_from_config_or_from_t(tmp_path):
     p, _ = _csv(tmp_path, [f"{k / 500!r},1,2,3" for k in range(20)])
-    assert dump.read(p).rate_hz == pytest.approx(500.0)
-    d = dump.read(p, CFG)
+    assert dumps.read(p).rate_hz == pytest.approx(500.0)
+    d = dumps.read(p, CFG)
     assert d.rate_hz == RATE
     np.testing.assert_array_equal(d.seq, 2 * np.arange(20))   # 500 Hz rows on a 1 kHz clock
 
@@ -264,12 +266,12 @@ def test_lost_first_block_keeps_the_clock_through_conversion(tmp_path):
     data = bytearray(p.read_bytes())
     data[end - 20] ^= 0x55
     p.write_bytes(bytes(data))
-    d = dump.read(p)
+    d = dumps.read(p)
     np.testing.assert_array_equal(d.t, 4.0 + (seq[10:] - seq[0]) / RATE)
-    dump.write(tmp_path / "a.csv", d.header, d.seq, d.counts, d.t)
-    c = dump.read(tmp_path / "a.csv")
-    dump.write(tmp_path / "b.armcap", c.header, c.seq, c.counts, c.t)
-    b = dump.read(tmp_path / "b.armcap")
+    dumps.write(tmp_path / "a.csv", d.header, d.seq, d.counts, d.t)
+    c = dumps.read(tmp_path / "a.csv")
+    dumps.write(tmp_path / "b.armcap", c.header, c.seq, c.counts, c.t)
+    b = dumps.read(tmp_path / "b.armcap")
     for x in (c, b):
         np.testing.assert_array_equal(x.seq, seq[10:])
         np.testing.assert_array_equal(x.t, d.t)
@@ -278,9 +280,9 @@ def test_lost_first_block_keeps_the_clock_through_conversion(tmp_path):
 
 def test_invalid_header_config_is_a_warning_not_a_crash(tmp_path):
     seq, counts = _data(n=20)
-    header = dict(dump.make_header(CFG, "test"), config=dict(CFG.raw, bogus_key=1))
-    dump.write(tmp_path / "a.armcap", header, seq, counts)
-    d = dump.read(tmp_path / "a.armcap")
+    header = dict(dumps.make_header(CFG, "test"), config=dict(CFG.raw, bogus_key=1))
+    dumps.write(tmp_path / "a.armcap", header, seq, counts)
+    d = dumps.read(tmp_path / "a.armcap")
     assert d.config is None and len(d) == 20
     assert len(d.warnings) == 1 and "bogus_key" in d.warnings[0]
 
@@ -290,10 +292,148 @@ def test_read_with_config_takes_the_file_or_the_header_and_names_a_missing_one(t
     foreign.write_text("t," + ",".join(f"ch{i}" for i in range(32)) + "\n"
                        + "".join(f"{k / 1000:.3f}," + ",".join(["32768"] * 32) + "\n" for k in range(5)))
     with pytest.raises(ArmcapError, match=f"{foreign}: no config in the dump"):
-        dump.read_with_config(foreign)
-    d, cfg = dump.read_with_config(foreign, config.default_path())
+        dumps.read_with_config(foreign)
+    d, cfg = dumps.read_with_config(foreign, config.default_path())
     assert cfg.path == str(config.default_path()) and len(d.seq) == 5
     native = tmp_path / "own.armcap"
-    dump.write(native, dump.make_header(config.load_default(), "test"), 0, d.counts)
-    d2, cfg2 = dump.read_with_config(native)
+    dumps.write(native, dumps.make_header(config.load_default(), "test"), 0, d.counts)
+    d2, cfg2 = dumps.read_with_config(native)
     assert cfg2.raw == config.load_default().raw and np.array_equal(d2.counts, d.counts)
+
+
+@pytest.mark.parametrize("bad,what", [
+    ("1_0.5,1,2,3", "t is not a number: '1_0.5'"),        # float() reads it; the grammar does not
+    (" 0.0045,1,2,3", "t is not a number: ' 0.0045'"),
+    ("inf,1,2,3", "t is not a number: 'inf'"),
+    ("nan,1,2,3", "t is not a number: 'nan'"),
+    ("0.0045e,1,2,3", "t is not a number"),
+    ("1e400,1,2,3", "t is not finite: '1e400'"),          # valid text, beyond float64
+    ("0.00400000000000000001,1,2,3", "does not increase"),  # 20 digits: converted apart, same rule
+    ("0.0045,1,\u0661,3", "ch1 is not an integer count"),  # a digit, but not an ASCII one
+    ("0.0045,1,2,3 ", "ch2 is not an integer count: '3 '"),
+])
+def test_csv_one_grammar_decides_every_row(tmp_path, bad, what):
+    rows = GOOD[:5] + [bad] + GOOD[6:]
+    p, nhead = _csv(tmp_path, rows)
+    with pytest.raises(DataError) as e:
+        dumps.read(p, CFG)
+    assert f"line {nhead + 6}: " in str(e.value) and what in str(e.value), str(e.value)
+
+
+def test_csv_grammar_accepts_its_forms(tmp_path):
+    ts = ["+.5", "0.6", "7e-1", "8.E-1", "0.9000000000000000000001", "1.0e0"]
+    p, _ = _csv(tmp_path, [f"{t},1,2,3" for t in ts])
+    d = dumps.read(p, CFG)
+    np.testing.assert_array_equal(d.t, [0.5, 0.6, 0.7, 0.8, 0.9, 1.0])
+
+
+# --- the documented native format, byte for byte ----------------------------------------
+
+def _documented_block(seq0, t_mono_ns, counts, fmt="<H"):
+    """A block record built from docs/dump-format.md, not by armcapd's writer."""
+    n, ch = counts.shape
+    cb = struct.pack("<" + fmt[1] * (n * ch), *counts.ravel().tolist())
+    crc = zlib.crc32(cb, zlib.crc32(struct.pack("<qqqq", seq0, t_mono_ns, n, ch)))
+    # the keys in the documented order (msgpack keeps a dict's order)
+    return msgpack.packb({"type": "block", "seq0": seq0, "t_mono_ns": t_mono_ns, "n": n, "ch": ch,
+                          "counts": cb, "crc": crc}, use_bin_type=True)
+
+
+def _fixed_header(cfg, **extra):
+    adc = cfg.raw["adc"]
+    return {"type": "header", "format": "armcap", "version": 1, "rate_hz": float(adc["rate_hz"]),
+            "channels": adc["channels"], "bits": adc["bits"], "volts": list(adc["volts"]),
+            "config": cfg.raw, "driver": "test", "start_time": "2026-12-14T21:00:00.123456+00:00",
+            "start_mono_ns": 123456789, "t0": 0.5, "seq_first": 40, **extra}
+
+
+def test_16_bit_files_are_the_documented_bytes(tmp_path):
+    seq, counts = _data(n=23, seq0=40)
+    header = _fixed_header(CFG)
+    expected = msgpack.packb(header, use_bin_type=True)
+    expected += _documented_block(40, 7_000, counts[:10]) + _documented_block(50, 9_000, counts[10:])
+    p = tmp_path / "w.armcap"
+    with dumps.NativeWriter(p, header) as w:
+        w.write_block(40, 7_000, counts[:10])
+        w.write_block(50, 9_000, counts[10:])
+    assert p.read_bytes() == expected
+    whole = tmp_path / "whole.armcap"           # a converted dump: one block of <= 1000, t_mono_ns 0
+    dumps.write(whole, header, seq, counts)
+    assert whole.read_bytes() == msgpack.packb(header, use_bin_type=True) + _documented_block(40, 0, counts)
+    assert "count_dtype" not in dumps.make_header(CFG, "test")
+
+
+def _cfg_bits(bits):
+    raw = json.loads(json.dumps(CFG.raw))
+    raw["adc"]["bits"] = bits
+    return config.from_dict(raw, f"<{bits}-bit>")
+
+
+def test_wide_counts_are_stored_wide_and_survive_every_conversion(tmp_path):
+    cfg = _cfg_bits(24)
+    rng = np.random.default_rng(5)
+    counts = rng.integers(0, 1 << 24, (300, NCH)).astype(np.uint32)
+    counts[0, :3] = [70000, 65536, (1 << 24) - 1]
+    header = dumps.make_header(cfg, "test", seq_first=0)
+    assert header["count_dtype"] == "<u4"
+    a = tmp_path / "a.armcap"
+    with dumps.NativeWriter(a, header) as w:
+        for s in range(0, 300, 7):
+            w.write_block(s, 0, counts[s:s + 7])
+    d = dumps.read(a)
+    assert d.counts.dtype == np.uint32 and d.warnings == []
+    np.testing.assert_array_equal(d.counts, counts)
+    # the stored bytes are the documented <u4, read apart from our reader
+    rec = list(msgpack.Unpacker(open(a, "rb"), raw=False))[1]
+    assert np.frombuffer(rec["counts"], "<u4")[:3].tolist() == [70000, 65536, (1 << 24) - 1]
+    convert(a, tmp_path / "a.csv")
+    row = (tmp_path / "a.csv").read_text().splitlines()[2].split(",")
+    assert row[1:4] == ["70000", "65536", "16777215"]
+    c = dumps.read(tmp_path / "a.csv")
+    np.testing.assert_array_equal(c.counts, counts)
+    convert(tmp_path / "a.csv", tmp_path / "b.armcap")
+    b = dumps.read(tmp_path / "b.armcap")
+    np.testing.assert_array_equal(b.counts, counts)
+    assert b.header["count_dtype"] == "<u4" and b.counts.dtype == np.uint32
+    convert(tmp_path / "b.armcap", tmp_path / "b.csv")
+    assert (tmp_path / "a.csv").read_bytes() == (tmp_path / "b.csv").read_bytes()
+
+
+def test_a_count_too_wide_for_the_file_is_refused_never_wrapped(tmp_path):
+    p = tmp_path / "a.armcap"
+    ok = np.full((5, NCH), 1000, np.uint32)
+    with dumps.NativeWriter(p, dumps.make_header(CFG, "test")) as w:
+        w.write_block(0, 0, ok)
+        bad = ok.copy()
+        bad[2, 4] = 70000
+        with pytest.raises(ArmcapError, match="70000 do not fit <u2"):
+            w.write_block(5, 0, bad)
+        w.write_block(10, 0, ok)
+    d = dumps.read(p)
+    assert d.warnings == [] and d.seq.tolist() == list(range(5)) + list(range(10, 15))
+    assert 4464 not in d.counts
+    with pytest.raises(ArmcapError, match="do not fit"):
+        dumps.write(tmp_path / "b.csv", dumps.make_header(CFG, "test"), 0, bad)
+
+
+def test_an_old_wide_file_without_count_dtype_reads_as_before(tmp_path):
+    cfg = _cfg_bits(24)
+    header = _fixed_header(cfg)                  # what armcapd wrote before count_dtype: <u2
+    counts = np.arange(2 * NCH, dtype=np.uint16).reshape(2, NCH)
+    p = tmp_path / "old.armcap"
+    p.write_bytes(msgpack.packb(header, use_bin_type=True) + _documented_block(40, 1, counts))
+    d = dumps.read(p)
+    assert d.warnings == [] and d.counts.dtype == np.uint16
+    np.testing.assert_array_equal(d.counts, counts)
+
+
+def test_csv_of_24_bit_counts_checks_their_range(tmp_path):
+    cfg = _cfg_bits(24)
+    rows = [f"{k / 1000!r},{70000 + k},16777215,0" for k in range(5)]
+    p, nhead = _csv(tmp_path, rows + ["0.005,1,16777216,3"])
+    with pytest.raises(DataError, match=rf"line {nhead + 6}: ch1 = 16777216 is out of range 0..16777215 \(24-bit"):
+        dumps.read(p, cfg)
+    p, _ = _csv(tmp_path, rows, name="ok.csv")
+    d = dumps.read(p, cfg)
+    assert d.counts.dtype == np.uint32 and d.counts[:, 0].tolist() == [70000 + k for k in range(5)]
+    assert d.header["count_dtype"] == "<u4"

@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 
 from armcapd import config as C
-from armcapd import dump, flags
+from armcapd import dumps as dump
+from armcapd import flags
 from armcapd.estimate import fit
 from armcapd.sim import synthesize
 from armcapd.stream import control

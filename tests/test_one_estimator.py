@@ -11,7 +11,8 @@ import sys
 import numpy as np
 
 from armcapd import config as C
-from armcapd import dump, flags
+from armcapd import dumps as dump
+from armcapd import flags
 from armcapd.estimate import pose
 
 PY = sys.executable

@@ -10,7 +10,7 @@ import sys
 import numpy as np
 import pytest
 
-from armcapd import dump as _dump
+from armcapd import dumps as _dump
 from armcapd import flags as F
 from armcapd.errors import ArmcapError
 from armcapd.estimate import fit, offline

@@ -12,7 +12,7 @@ import msgpack
 import numpy as np
 import pytest
 
-from armcapd import config, dump
+from armcapd import config, dumps
 from armcapd.drivers.base import Block
 from armcapd.errors import ArmcapError
 from armcapd.record import Recorder, part_path
@@ -42,7 +42,7 @@ def test_rotation_by_duration_names_and_contents(tmp_path):
             rec.write(b)
     names = [p.name for p in rec.files]
     assert names == ["run.armcap", "run-001.armcap", "run-002.armcap", "run-003.armcap"]
-    parts = [dump.read(p) for p in rec.files]
+    parts = [dumps.read(p) for p in rec.files]
     assert all(len(d) == 500 and d.warnings == [] for d in parts)
     np.testing.assert_array_equal(np.concatenate([d.seq for d in parts]), seq)
     np.testing.assert_array_equal(np.concatenate([d.counts for d in parts]), counts)
@@ -61,7 +61,7 @@ def test_rotation_by_size_and_gap_count(tmp_path):
     assert len(rec.files) > 2
     assert all(p.stat().st_size < 0.05e6 + 2000 for p in rec.files)
     assert rec.files[1] == part_path(path, 1) == tmp_path / "big-001.armcap"
-    parts = [dump.read(p) for p in rec.files]
+    parts = [dumps.read(p) for p in rec.files]
     np.testing.assert_array_equal(np.concatenate([d.seq for d in parts]), seq)
     np.testing.assert_array_equal(np.concatenate([d.counts for d in parts]), counts)
     assert rec.gaps == 1 and rec.lost == 25
@@ -94,12 +94,12 @@ def replay_config(tmp_path):
     """A config whose driver replays a 20 s file in real time; returns (config path, source dump)."""
     rng = np.random.default_rng(5)
     src = tmp_path / "source.armcap"
-    dump.write(src, dump.make_header(CFG, "test"), 0,
+    dumps.write(src, dumps.make_header(CFG, "test"), 0,
                rng.integers(0, 65536, (20_000, NCH), dtype=np.uint16))
     raw = dict(CFG.raw, driver={"name": "sim", "options": {"source": str(src), "speed": 1.0}})
     cfg = tmp_path / "replay.toml"
     cfg.write_text(config.dumps(raw))
-    return cfg, dump.read(src)
+    return cfg, dumps.read(src)
 
 
 def _truth_synthetic():
@@ -132,7 +132,7 @@ def test_sigkill_mid_run_replays_to_the_last_complete_block(tmp_path, request, s
     proc.send_signal(signal.SIGKILL)
     killed_ns = time.monotonic_ns()
     proc.wait()
-    d = dump.read(out)
+    d = dumps.read(out)
     data = out.read_bytes()
     ends = _record_ends(data)
     assert d.dropped_tail_bytes == len(data) - ends[-1]
@@ -154,7 +154,7 @@ def test_sigterm_stops_cleanly_with_a_summary(tmp_path, replay_config):
     proc.send_signal(signal.SIGTERM)
     stdout, stderr = proc.communicate(timeout=10)
     assert proc.returncode == 0, stderr
-    d = dump.read(out)
+    d = dumps.read(out)
     assert d.warnings == [] and d.dropped_tail_bytes == 0
     assert f"{len(d)} samples" in stdout and "0 gap(s)" in stdout and "1 file(s)" in stdout
     np.testing.assert_array_equal(d.counts, src.counts[d.seq])
@@ -169,7 +169,7 @@ def test_duration_and_rotation_flags(tmp_path, replay_config):
     assert r.returncode == 0, r.stderr
     files = [out, tmp_path / "d-001.armcap", tmp_path / "d-002.armcap"]
     assert all(os.path.exists(f) for f in files) and "3 file(s)" in r.stdout
-    parts = [dump.read(f) for f in files]
+    parts = [dumps.read(f) for f in files]
     seq = np.concatenate([p.seq for p in parts])
     assert len(seq) == 600
     np.testing.assert_array_equal(seq, np.arange(600))
@@ -184,12 +184,12 @@ def test_blocks_reach_the_file_within_100_ms_of_poll(tmp_path):
             rec.write(b)
         time.sleep(0.11)
         rec.poll()
-        d = dump.read(path)                       # what another process would see now
+        d = dumps.read(path)                       # what another process would see now
         np.testing.assert_array_equal(d.counts, counts[:50])
         assert d.warnings == []
         rec.marker(60, "m")
         for b in blocks[5:]:
             rec.write(b)
-    d = dump.read(path)
+    d = dumps.read(path)
     np.testing.assert_array_equal(d.counts, counts)
     assert d.markers == [(60, "m")]

@@ -10,7 +10,8 @@ import time
 import numpy as np
 import pytest
 
-from armcapd import config, dump
+from armcapd import config
+from armcapd import dumps as dump
 from armcapd.drivers.base import DriverError, EndOfStream, get_driver_class
 
 CFG = config.load_default()

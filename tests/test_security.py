@@ -15,7 +15,8 @@ import pytest
 import zmq
 
 from armcapd import config as C
-from armcapd import dump, flags
+from armcapd import dumps as dump
+from armcapd import flags
 from armcapd.estimate.calibration import Calibration
 from armcapd.stream import control, security
 from armcapd.stream.client import Subscriber

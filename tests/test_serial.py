@@ -199,7 +199,7 @@ def test_list_devices_shape():
 
 @pytest.mark.parametrize("source", ["scenario", "dump"])
 def test_emulator_plays_the_synthetic_rig_or_a_dump(tmp_path, source):
-    from armcapd import dump
+    from armcapd import dumps
     from armcapd.sim import synthesize
     if source == "scenario":
         truth = synthesize("paper", 0).counts
@@ -208,7 +208,7 @@ def test_emulator_plays_the_synthetic_rig_or_a_dump(tmp_path, source):
         cfg = config.load_default()
         truth = np.random.default_rng(5).integers(0, 65536, (700, cfg.n_channels), dtype=np.uint16)
         path = tmp_path / "played.armcap"
-        dump.write(path, dump.make_header(cfg, "test"), np.arange(len(truth)), truth)
+        dumps.write(path, dumps.make_header(cfg, "test"), np.arange(len(truth)), truth)
         args = ["--dump", str(path)]
     emu = Emulator(tmp_path / "ttySRC", *args)
     try:

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from armcapd import config as _config
-from armcapd import dump
+from armcapd import dumps as dump
 from armcapd.cli import main
 from armcapd.sim import SCENARIOS, TRUTH_KEYS, UnknownScenario, synthesize, write_session
 from armcapd.sim.arm import ELBOW_AXIS, GRAVITY, expm_so3

@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from armcapd import config as _config
-from armcapd import dump as _dump
+from armcapd import dumps as _dump
 from armcapd.config import SCHEMA
 from armcapd.errors import ArmcapError
 

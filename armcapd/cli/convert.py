@@ -3,7 +3,7 @@
 
 from pathlib import Path
 
-from armcapd import dump
+from armcapd import dumps
 from armcapd.errors import ArmcapError
 
 
@@ -18,8 +18,8 @@ def convert(src, dst):
     """Convert one dump; returns the Dump read (its warnings say what a damaged input lost)."""
     if Path(dst).exists():
         raise ArmcapError(f"{dst}: exists (convert never overwrites)")
-    d = dump.read(src)
-    dump.write(dst, d.header, d.seq, d.counts, d.t)
+    d = dumps.read(src)
+    dumps.write(dst, d.header, d.seq, d.counts, d.t)
     return d
 
 

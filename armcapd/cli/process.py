@@ -4,7 +4,7 @@ positions with look-ahead (:mod:`armcapd.estimate.offline`)."""
 
 from __future__ import annotations
 
-from armcapd import dump as _dump
+from armcapd import dumps as _dump
 from armcapd.errors import ArmcapError
 
 

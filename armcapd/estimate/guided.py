@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from armcapd import config as _config
-from armcapd import dump as _dump
+from armcapd import dumps as _dump
 from armcapd.errors import ArmcapError
 from armcapd.stream import control
 from armcapd.stream.client import Subscriber

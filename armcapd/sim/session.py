@@ -152,7 +152,7 @@ def write_session(s: Session, outdir, overwrite=False) -> dict:
     """Write ``dump.armcap``, ``config.toml``, ``truth.npz`` and ``truth.json`` into ``outdir``
     (created if missing); returns {what: path}. Existing files are an error (nothing is
     written) unless ``overwrite``."""
-    from armcapd import dump
+    from armcapd import dumps as dump
 
     out = Path(outdir)
     paths = {what: out / name for what, name in FILES.items()}
