@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from .drivers import base as drivers
 from .errors import ConfigError
 
 SENSORS = ("upper_arm", "forearm")
@@ -290,6 +291,17 @@ def _cross_check(v, problems):
                 problems.append(f"{path}.zero_v: {zero} lies outside adc.volts {volts}")
 
 
+def _check_driver_options(section, problems):
+    """``[driver.options]`` against the options the driver declares (when it can be had: an
+    unknown driver, or one whose dependency is missing, is the business of whoever opens it)."""
+    if not isinstance(section.get("name"), str) or not isinstance(section.get("options"), dict):
+        return
+    try:
+        problems.extend(drivers.option_problems(section["name"], section["options"], "driver.options."))
+    except drivers.DriverError:
+        pass
+
+
 # --- typed view ----------------------------------------------------------------------
 
 @dataclass(frozen=True)
@@ -346,6 +358,8 @@ def from_dict(data: dict, path="<config>", check_driver=True) -> Config:
     problems: list[str] = []
     v = _validate(SCHEMA, data, "", problems)
     _cross_check(v, problems)
+    if check_driver:
+        _check_driver_options(v["driver"], problems)
     if problems:
         raise ConfigError(path, problems)
     sensors = {}

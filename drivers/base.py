@@ -4,6 +4,11 @@ A driver knows bytes and devices, nothing of physics. It yields :class:`Block` s
 counts; the public :meth:`Driver.recv` wraps the driver's private ``_recv_internal`` and does the
 bookkeeping every driver shares (sequence gaps, counters), so a gap is reported, never hidden.
 
+Each driver class declares its keyword options in ``OPTIONS`` (:mod:`armcapd.drivers.options`):
+the same table checks the config's ``[driver.options]``, the keywords a driver is made with
+and ``armcapd run -o KEY=VALUE``. :meth:`Driver.list_devices` returns :class:`Device` s, option
+sets that open the device they describe (``cls(config, **device)``).
+
 Drivers are found in a small table of built-ins plus the entry-point group ``armcapd.drivers``
 and imported only when asked for: a driver whose dependency is missing fails alone, with
 :class:`DriverImportError` naming what is missing; a name nobody provides is
@@ -12,6 +17,7 @@ and imported only when asked for: a driver whose dependency is missing fails alo
 
 from __future__ import annotations
 
+import enum
 import importlib
 import logging
 import time
@@ -20,6 +26,8 @@ from importlib.metadata import entry_points
 
 import numpy as np
 
+from armcapd.drivers import options as _options
+from armcapd.drivers.options import Option
 from armcapd.errors import ArmcapError
 
 log = logging.getLogger("armcapd.drivers")
@@ -40,7 +48,7 @@ class Block:
 
     seq0: sequence number of the first sample (sample k of the block is seq0 + k).
     t_mono_ns: host CLOCK_MONOTONIC (ns) when the block arrived.
-    counts: (n, channels) uint16 raw ADC counts.
+    counts: (n, channels) raw ADC counts, uint16 (uint32 for a converter of more than 16 bits).
     """
 
     seq0: int
@@ -49,6 +57,15 @@ class Block:
 
     def __len__(self):
         return len(self.counts)
+
+
+class DriverState(enum.StrEnum):
+    """Where a driver is; its value is the string status messages carry."""
+
+    CLOSED = "closed"
+    CONNECTED = "connected"
+    DISCONNECTED = "disconnected"   # the link went away; the driver is reconnecting
+    ENDED = "ended"                 # the source has no more samples
 
 
 @dataclass
@@ -62,7 +79,7 @@ class DriverStats:
     #                          the part of them missed while the device was away)
     checksum_errors: int = 0
     reconnects: int = 0      # each one invalidates the tare
-    state: str = "closed"    # closed | connected | disconnected | ended
+    state: DriverState = DriverState.CLOSED
     extra: dict = field(default_factory=dict)
 
 
@@ -89,19 +106,34 @@ class DriverImportError(DriverError):
         self.missing = missing
 
 
+class Device(dict):
+    """A device a driver sees: the options that open it (``cls(config, **device)``), and
+    ``info``, what else is known of it (a description, USB ids, a bus address)."""
+
+    def __init__(self, options: dict, **info):
+        super().__init__(options)
+        self.info = info
+
+
 class Driver:
-    """Base class: subclasses implement ``_recv_internal`` and, where they can, ``_open``,
-    ``_close`` and ``list_devices``.
+    """Base class: subclasses declare ``OPTIONS`` and implement ``_recv_internal`` and, where
+    they can, ``_open``, ``_close`` and ``list_devices``.
 
     ``config`` is the validated :class:`armcapd.config.Config`; ``options`` come from the
-    config's ``[driver.options]`` and the command line (a driver rejects unknown ones).
+    config's ``[driver.options]`` and the command line, checked against ``OPTIONS``: an unknown
+    one, a wrong type or a value out of range is a DriverError naming each. ``self.options``
+    holds them, with the defaults of those not given.
     """
 
     name = "base"
+    #: name -> :class:`Option`: every keyword option the driver takes
+    OPTIONS: dict[str, Option] = {}
 
     def __init__(self, config, **options):
         self.config = config
-        self.options = options
+        self.options, found = _options.problems(self.OPTIONS, options)
+        if found:
+            raise DriverError(f"driver {self.name!r}: option " + "; option ".join(found))
         self.stats = DriverStats()
         self._next_seq: int | None = None
         self._reconnected = False           # mark_reconnected since the last block
@@ -121,13 +153,13 @@ class Driver:
     # -- lifecycle --------------------------------------------------------------------
     def open(self):
         self._open()
-        self.stats.state = "connected"
+        self.stats.state = DriverState.CONNECTED
         return self
 
     def close(self):
-        if self.stats.state != "closed":
+        if self.stats.state != DriverState.CLOSED:
             self._close()
-            self.stats.state = "closed"
+            self.stats.state = DriverState.CLOSED
 
     def __enter__(self):
         return self.open()
@@ -181,12 +213,12 @@ class Driver:
         samples missed meanwhile count as a gap at the next block (the driver numbers it on the
         device's or the host's clock), also in ``extra["lost_while_disconnected"]``."""
         self.stats.reconnects += 1
-        self.stats.state = "connected"
+        self.stats.state = DriverState.CONNECTED
         self._reconnected = True
 
     @classmethod
-    def list_devices(cls) -> list[dict]:
-        """What this driver can see on this machine: one dict per device."""
+    def list_devices(cls) -> list[Device]:
+        """What this driver can see on this machine: per device, the options that open it."""
         return []
 
 
@@ -220,6 +252,21 @@ def get_driver_class(name: str) -> type[Driver]:
         except ImportError as e:
             raise DriverImportError(name, e) from e
     raise UnknownDriverError(name, known_drivers())
+
+
+def option_problems(name: str, options: dict, prefix: str = "") -> list[str]:
+    """What is wrong with ``options`` for the driver ``name``, one line per problem, each
+    starting with its key path (``prefix`` + key); UnknownDriverError / DriverImportError when
+    the driver cannot be had."""
+    return _options.problems(get_driver_class(name).OPTIONS, options, prefix)[1]
+
+
+def parse_options(name: str, texts) -> dict:
+    """Command-line ``KEY=VALUE`` options of the driver ``name``, typed as it declares them."""
+    try:
+        return _options.parse_assignments(get_driver_class(name).OPTIONS, texts)
+    except ValueError as e:
+        raise DriverError(f"driver {name!r}: {e}") from None
 
 
 def open_driver(config, name: str | None = None, **overrides) -> Driver:

@@ -16,7 +16,8 @@ from collections import deque
 import numpy as np
 
 from armcapd import wire
-from armcapd.drivers.base import Block, Driver, DriverError, now_ns
+from armcapd.drivers.base import Block, Driver, DriverError, DriverState, now_ns
+from armcapd.drivers.options import Option
 
 log = logging.getLogger("armcapd.drivers")
 
@@ -32,26 +33,17 @@ class LinkLost(Exception):
 class FramedDriver(Driver):
     """Base of drivers whose device speaks docs/wire-protocol.md over a byte link.
 
-    Options common to all: ``backoff_s`` (first reconnect delay, s), ``backoff_max_s``
-    (the delay doubles up to this, s). Subclasses list their own in ``OPTIONS``.
+    Its options, which a subclass adds to its own ``OPTIONS``: ``backoff_s`` (first reconnect
+    delay, s), ``backoff_max_s`` (the delay doubles up to this, s).
     """
 
-    OPTIONS: dict = {}
-    COMMON_OPTIONS = {"backoff_s": 0.05, "backoff_max_s": 2.0}
+    OPTIONS = {
+        "backoff_s": Option(float, 0.05, "s", "first delay before reopening a lost link", above=0),
+        "backoff_max_s": Option(float, 2.0, "s", "the reopen delay doubles up to this", above=0),
+    }
 
     def __init__(self, config, **options):
-        known = {**self.COMMON_OPTIONS, **self.OPTIONS}
-        unknown = sorted(set(options) - set(known))
-        if unknown:
-            raise DriverError(f"driver {self.name!r}: unknown option(s) {', '.join(unknown)} "
-                              f"(known: {', '.join(sorted(known))})")
         super().__init__(config, **options)
-        self.opt = {**known, **options}
-        for key in self.COMMON_OPTIONS:
-            value = self.opt[key]
-            if not isinstance(value, (int, float)) or isinstance(value, bool) or value <= 0:
-                raise DriverError(f"driver {self.name!r}: option {key} must be a positive number "
-                                  f"of seconds, got {value!r}")
         self.deframer = wire.Deframer(self.n_channels)
         self._queue: deque = deque()        # (seq, t_mono_ns, counts) of frames not yet returned
         self._last_wire_end: int | None = None
@@ -60,7 +52,7 @@ class FramedDriver(Driver):
         self._relinked = False               # the link was reopened since the last frame
         self._connected = False
         self._retry_at = 0.0
-        self._backoff = self.opt["backoff_s"]
+        self._backoff = self.options["backoff_s"]
 
     # -- what a link implements -----------------------------------------------------------
     def _connect(self):
@@ -159,11 +151,11 @@ class FramedDriver(Driver):
         log.warning("%s: link lost (%s); reconnecting", self.name, why)
         self._disconnect()
         self._connected = False
-        self.stats.state = "disconnected"
+        self.stats.state = DriverState.DISCONNECTED
         self.stats.extra["last_error"] = str(why)
         self.deframer.resync()
         self._relinked = True
-        self._backoff = self.opt["backoff_s"]
+        self._backoff = self.options["backoff_s"]
         self._retry_at = time.monotonic() + self._backoff
 
     def _try_reconnect(self, left: float | None):
@@ -175,7 +167,7 @@ class FramedDriver(Driver):
         try:
             self._connect()
         except (DriverError, OSError, ValueError) as e:
-            self._backoff = min(2 * self._backoff, self.opt["backoff_max_s"])
+            self._backoff = min(2 * self._backoff, self.options["backoff_max_s"])
             self._retry_at = time.monotonic() + self._backoff
             self.stats.extra["last_error"] = str(e)
             return

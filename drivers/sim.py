@@ -7,10 +7,7 @@
   deadlines: the block ending with sample k is released at
   ``start_mono + (t_k - t_first) / speed`` (no per-block sleeps to accumulate drift).
 
-Options: ``source``, ``scenario``, ``seed`` (synthetic), ``speed`` (1.0 = real time, or
-``"max"``), ``start``, ``end`` (s, on the file's clock: samples with start <= t < end), ``loop``
-(bool; seq keeps increasing across loops), ``block`` (samples per block, default
-:data:`DEFAULT_BLOCK`).
+Options: :attr:`SimDriver.OPTIONS` (``armcapd devices --options`` lists them).
 Gaps in a file come out as gaps; at the end :class:`EndOfStream` is raised.
 """
 
@@ -20,23 +17,11 @@ import time
 
 import numpy as np
 
-from armcapd.drivers.base import Block, Driver, DriverError, EndOfStream, now_ns
+from armcapd.drivers.base import Block, Device, Driver, DriverError, DriverState, EndOfStream, now_ns
+from armcapd.drivers.options import Option
 
-OPTIONS = ("source", "scenario", "seed", "speed", "start", "end", "loop", "block")
 #: samples per block: 5 ms at 1 kHz, within the 1-5 samples a converter's FIFO typically hands over
 DEFAULT_BLOCK = 5
-
-
-def _number(name, value, *, positive=False, allow_none=True):
-    if value is None and allow_none:
-        return None
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise DriverError(f"sim: option {name}: expected a number, got {value!r}") from None
-    if positive and not v > 0:
-        raise DriverError(f"sim: option {name}: must be positive, got {value!r}")
-    return v
 
 
 class SimDriver(Driver):
@@ -44,31 +29,27 @@ class SimDriver(Driver):
     replay (the dump's own config is used) or for the synthetic rig (the scenario's)."""
 
     name = "sim"
+    OPTIONS = {
+        "source": Option(str, "synthetic", "", "'synthetic' (the synthetic rig) or the path of a "
+                         "dump to replay (.armcap or .csv)"),
+        "scenario": Option(str, "paper", "", "the synthetic rig's scenario (`armcapd devices` lists them)"),
+        "seed": Option(int, 0, "", "the synthetic rig's random seed", minimum=0),
+        "speed": Option(float, 1.0, "x real time", "pace of the samples, or 'max': as fast as read",
+                        above=0, words=("max",)),
+        "start": Option(float, None, "s", "replay the samples from t = start (the file's clock)"),
+        "end": Option(float, None, "s", "replay the samples before t = end"),
+        "loop": Option(bool, False, "", "replay over and over (seq keeps increasing)"),
+        "block": Option(int, DEFAULT_BLOCK, "samples", "samples per block", minimum=1),
+    }
 
     def __init__(self, config=None, **options):
-        unknown = sorted(set(options) - set(OPTIONS))
-        if unknown:
-            raise DriverError(f"sim: unknown option(s) {', '.join(unknown)} (known: {', '.join(OPTIONS)})")
         super().__init__(config, **options)
-        self.source = str(options.get("source", "synthetic"))
-        self.scenario = str(options.get("scenario", "paper"))
-        seed = options.get("seed", 0)
-        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
-            raise DriverError(f"sim: option seed: expected an integer, got {seed!r}")
-        self.seed = int(seed)
-        speed = options.get("speed", 1.0)
-        self.speed = None if str(speed).lower() == "max" else _number("speed", speed, positive=True)
-        self.start = _number("start", options.get("start"))
-        self.end = _number("end", options.get("end"))
+        o = self.options
+        self.source, self.scenario, self.seed = o["source"], o["scenario"], o["seed"]
+        self.speed = None if o["speed"] == "max" else o["speed"]
+        self.start, self.end, self.loop, self.block = o["start"], o["end"], o["loop"], o["block"]
         if self.start is not None and self.end is not None and not self.end > self.start:
-            raise DriverError(f"sim: option end ({self.end}) must be after start ({self.start})")
-        self.loop = options.get("loop", False)
-        if not isinstance(self.loop, bool):
-            raise DriverError(f"sim: option loop: expected true or false, got {self.loop!r}")
-        block = options.get("block", DEFAULT_BLOCK)
-        if isinstance(block, bool) or not isinstance(block, (int, np.integer)) or block < 1:
-            raise DriverError(f"sim: option block: expected a positive integer, got {block!r}")
-        self.block = int(block)
+            raise DriverError(f"driver 'sim': option end ({self.end}) must be after start ({self.start})")
         self._t = None         # (n,) the replayed samples' own t, s (replay only)
         self._seq = None       # (n,) their seq (replay only)
         self._counts = None    # (n, ch) uint16 (uint32 beyond 16 bits): the samples played
@@ -161,7 +142,7 @@ class SimDriver(Driver):
         """The next (seq0, counts, deadline_ns) to release."""
         if self._j == len(self._bounds):
             if not (self.loop or self.synthetic):
-                self.stats.state = "ended"
+                self.stats.state = DriverState.ENDED
                 raise EndOfStream(self.source)
             self._j = 0
             self._loop_i += 1
@@ -203,10 +184,8 @@ class SimDriver(Driver):
         return float(t) if np.ndim(t) == 0 else t
 
     @classmethod
-    def list_devices(cls) -> list[dict]:
+    def list_devices(cls) -> list[Device]:
+        """The synthetic rig, once per scenario (a dump is replayed with ``source=PATH``)."""
         from armcapd import sim
-        devices = [{"device": f"synthetic:{name}", "source": "synthetic", "scenario": name,
-                    "about": about} for name, about in sim.SCENARIOS.items()]
-        devices.append({"device": "replay", "source": "PATH (.armcap or .csv)",
-                        "about": "replays a dump; options speed, start, end, loop"})
-        return devices
+        return [Device({"source": "synthetic", "scenario": name}, device=f"synthetic:{name}", about=about)
+                for name, about in sim.SCENARIOS.items()]

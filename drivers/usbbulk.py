@@ -1,11 +1,9 @@
 """The USB driver: a converter whose bulk-IN endpoint carries docs/wire-protocol.md frames.
 
-Options (``[driver.options]``): ``vid``, ``pid`` (integers, e.g. ``0x1209``, or hex strings
-``"1209"``), ``serial_number`` (the device's serial-number string; unset: the first matching
-device), ``endpoint`` (bulk-IN address, default ``0x81``), ``interface`` (default 0),
-``read_size`` (bytes per bulk read, default 4096), plus ``backoff_s`` / ``backoff_max_s``.
-From Python, ``backend`` passes a pyusb backend object (``usb.backend.IBackend``) instead of
-libusb's; without one and without libusb installed, opening fails with a DriverError that says so.
+Options: see :attr:`UsbDriver.OPTIONS` (``armcapd devices --options`` lists them). From Python,
+the keyword ``backend`` (not an option: an object) passes a pyusb backend
+(``usb.backend.IBackend``) instead of libusb's; without one and without libusb installed,
+opening fails with a DriverError that says so.
 """
 
 from __future__ import annotations
@@ -17,8 +15,9 @@ import usb.backend.openusb
 import usb.core
 import usb.util
 
-from armcapd.drivers.base import DriverError
+from armcapd.drivers.base import Device, DriverError
 from armcapd.drivers.framed import FramedDriver, LinkLost
+from armcapd.drivers.options import Option
 
 #: VID/PID of armcapd's converter firmware (the pid.codes test PID until a board has its own)
 DEFAULT_VID, DEFAULT_PID = 0x1209, 0x0001
@@ -37,18 +36,6 @@ def system_backend():
     raise DriverError(f"driver 'usb': {NO_BACKEND}")
 
 
-def _usb_id(name, value) -> int:
-    if isinstance(value, str):
-        try:
-            value = int(value, 16)
-        except ValueError:
-            raise DriverError(f"driver 'usb': option {name} must be a 16-bit id, "
-                              f"e.g. 0x1209 or \"1209\", got {value!r}") from None
-    if not isinstance(value, int) or isinstance(value, bool) or not 0 <= value <= 0xFFFF:
-        raise DriverError(f"driver 'usb': option {name} must be a 16-bit id, got {value!r}")
-    return value
-
-
 def _serial_of(dev) -> str | None:
     try:
         return usb.util.get_string(dev, dev.iSerialNumber)
@@ -58,33 +45,36 @@ def _serial_of(dev) -> str | None:
 
 class UsbDriver(FramedDriver):
     name = "usb"
-    OPTIONS = {"vid": DEFAULT_VID, "pid": DEFAULT_PID, "serial_number": None, "endpoint": 0x81,
-               "interface": 0, "read_size": 4096, "backend": None}
+    OPTIONS = {
+        "vid": Option(int, DEFAULT_VID, "", "USB vendor id (0x1209, or as lsusb shows it: \"1209\")",
+                      minimum=0, maximum=0xFFFF, hex=True),
+        "pid": Option(int, DEFAULT_PID, "", "USB product id", minimum=0, maximum=0xFFFF, hex=True),
+        "serial_number": Option(str, None, "", "the device's serial-number string (unset: the "
+                                "first device with vid and pid)"),
+        "endpoint": Option(int, 0x81, "", "bulk-IN endpoint address", minimum=0x81, maximum=0x8F,
+                           hex=True),
+        "interface": Option(int, 0, "", "the interface claimed", minimum=0, maximum=255),
+        "read_size": Option(int, 4096, "bytes", "bytes asked for per bulk read", minimum=64,
+                            maximum=1 << 20),
+        **FramedDriver.OPTIONS,
+    }
 
-    def __init__(self, config, **options):
+    def __init__(self, config, backend=None, **options):
         super().__init__(config, **options)
-        o = self.opt
-        self.vid, self.pid = _usb_id("vid", o["vid"]), _usb_id("pid", o["pid"])
-        if o["serial_number"] is not None and not isinstance(o["serial_number"], str):
-            raise DriverError(f"driver 'usb': option serial_number must be a string, "
-                              f"got {o['serial_number']!r}")
-        for key, lo, hi in (("endpoint", 0x81, 0x8F), ("interface", 0, 255), ("read_size", 64, 1 << 20)):
-            v = o[key]
-            if not isinstance(v, int) or isinstance(v, bool) or not lo <= v <= hi:
-                raise DriverError(f"driver 'usb': option {key} must be an integer in "
-                                  f"{lo:#x}..{hi:#x}, got {v!r}")
-        if o["backend"] is not None and not isinstance(o["backend"], usb.backend.IBackend):
-            raise DriverError("driver 'usb': option backend must be a usb.backend.IBackend")
+        if backend is not None and not isinstance(backend, usb.backend.IBackend):
+            raise DriverError("driver 'usb': backend must be a usb.backend.IBackend")
+        self.backend = backend
+        self.vid, self.pid = self.options["vid"], self.options["pid"]
         self._dev = None
 
     @property
     def _wanted(self) -> str:
-        sn = self.opt["serial_number"]
+        sn = self.options["serial_number"]
         return f"{self.vid:04x}:{self.pid:04x}" + (f" with serial number {sn!r}" if sn else "")
 
     def _connect(self):
-        backend = self.opt["backend"] or system_backend()
-        sn = self.opt["serial_number"]
+        backend = self.backend or system_backend()
+        sn = self.options["serial_number"]
         try:
             dev = usb.core.find(idVendor=self.vid, idProduct=self.pid, backend=backend,
                                 custom_match=None if sn is None else (lambda d: _serial_of(d) == sn))
@@ -92,7 +82,7 @@ class UsbDriver(FramedDriver):
             raise DriverError(f"driver 'usb': cannot enumerate USB devices: {e}") from None
         if dev is None:
             raise DriverError(f"driver 'usb': no USB device {self._wanted}")
-        intf, ep = self.opt["interface"], self.opt["endpoint"]
+        intf, ep = self.options["interface"], self.options["endpoint"]
         try:
             try:
                 if dev.is_kernel_driver_active(intf):
@@ -121,7 +111,7 @@ class UsbDriver(FramedDriver):
 
     def _read(self, timeout):
         try:
-            data = self._dev.read(self.opt["endpoint"], self.opt["read_size"],
+            data = self._dev.read(self.options["endpoint"], self.options["read_size"],
                                   timeout=max(1, int(timeout * 1000)))
         except usb.core.USBTimeoutError:
             return b""
@@ -130,15 +120,20 @@ class UsbDriver(FramedDriver):
         return data.tobytes()
 
     @classmethod
-    def list_devices(cls, backend=None, ids=None) -> list[dict]:
-        """USB devices with a known (or one of ``ids``) VID/PID pair."""
+    def list_devices(cls, backend=None, ids=None) -> list[Device]:
+        """USB devices with a known (or one of ``ids``) VID/PID pair: ``vid``, ``pid`` and,
+        where the device has one, ``serial_number``; its bus and address as info."""
         wanted = set(KNOWN_IDS) | set(ids or ())
         backend = backend or system_backend()
         try:
             devs = usb.core.find(find_all=True, backend=backend,
                                  custom_match=lambda d: (d.idVendor, d.idProduct) in wanted)
-            return [{"vid": f"0x{d.idVendor:04x}", "pid": f"0x{d.idProduct:04x}",
-                     "serial_number": _serial_of(d) or "", "bus": d.bus, "address": d.address}
-                    for d in devs]
+            out = []
+            for d in devs:
+                sn = _serial_of(d)
+                options = {"vid": f"0x{d.idVendor:04x}", "pid": f"0x{d.idProduct:04x}"}
+                out.append(Device({**options, **({"serial_number": sn} if sn else {})},
+                                  bus=d.bus, address=d.address))
+            return out
         except usb.core.USBError as e:
             raise DriverError(f"driver 'usb': cannot enumerate USB devices: {e}") from None

@@ -159,3 +159,54 @@ def test_cli_check_ok_and_errors(tmp_path):
     assert res.returncode == 2
     assert f"{bad}: adc.rate_hz: must be positive, got 0" in res.stderr
     assert "Traceback" not in res.stderr
+
+
+SERIAL_OPTIONS = """
+[driver]
+name = "serial"
+[driver.options]
+port = "/dev/ttyACM0"
+baudrate = "fast"
+parity = "even"
+backoff_s = -1.0
+"""
+
+
+def test_cli_check_names_each_bad_driver_option_on_one_line(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text(CONTRACT + SERIAL_OPTIONS)
+    res = run_cli("config", "check", str(bad))
+    assert res.returncode == 2 and "Traceback" not in res.stderr
+    lines = res.stderr.splitlines()
+    assert lines[0] == f"armcapd: error: {bad}: 3 problem(s) in the config"
+    assert lines[1:] == [
+        f"  {bad}: driver.options.parity: unknown option (known: port, baudrate, backoff_s, backoff_max_s)",
+        f"  {bad}: driver.options.baudrate: expected a positive integer, got a string ('fast')",
+        f"  {bad}: driver.options.backoff_s: expected a positive number, got -1.0"]
+
+
+@pytest.mark.parametrize("options,problem", [
+    ({"speed": 0}, "driver.options.speed: expected a positive number or 'max', got 0"),
+    ({"speed": "fast"}, "driver.options.speed: expected a positive number or 'max', got a string ('fast')"),
+    ({"loop": 1}, "driver.options.loop: expected true or false, got an integer (1)"),
+    ({"seed": -1}, "driver.options.seed: expected an integer >= 0, got -1"),
+    ({"block": 2.5}, "driver.options.block: expected a positive integer, got a number (2.5)"),
+    ({"source": 3}, "driver.options.source: expected a string, got an integer (3)"),
+])
+def test_sim_options_are_checked_with_their_key_path(tmp_path, options, problem):
+    body = "\n".join(f"{k} = {config._toml_value(v)}" for k, v in options.items())
+    assert problems_of(CONTRACT + f'[driver]\nname = "sim"\n[driver.options]\n{body}\n', tmp_path) == [problem]
+
+
+def test_good_driver_options_pass_and_stay_as_written(tmp_path):
+    text = CONTRACT + '[driver]\nname = "usb"\n[driver.options]\nvid = "1209"\nendpoint = 0x82\n'
+    cfg = config.loads(text)
+    assert cfg.section("driver")["options"] == {"vid": "1209", "endpoint": 0x82}   # a dump's header keeps them
+
+
+def test_cli_check_names_an_unknown_driver(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text(CONTRACT + '[driver]\nname = "nosuch"\n[driver.options]\nx = 1\n')
+    res = run_cli("config", "check", str(bad))
+    assert res.returncode == 2 and "Traceback" not in res.stderr
+    assert res.stderr.splitlines()[1] == f"  {bad}: driver.name: unknown driver 'nosuch' (known: serial, sim, usb)"

@@ -10,16 +10,19 @@ run its source fast (speed max or a fast emulator) and end or keep producing for
 Contract: open/close and the context manager; ``recv(timeout)`` returns a Block or None within
 the timeout (plus slack); counts are uint16 (n, config channels); seq is contiguous for a clean
 source; t_mono_ns is non-decreasing and close to time.monotonic_ns(); a hole is reported in the
-stats (gaps == 1, lost == its size); ``list_devices()`` returns a list of dicts.
+stats (gaps == 1, lost == its size); ``list_devices()`` returns Devices whose keys are declared
+options with valid values; the state is a DriverState whose value is the status string.
 """
 
+import json
 import time
 
+import msgpack
 import numpy as np
 import pytest
 
 from armcapd import config, dumps
-from armcapd.drivers.base import Block, EndOfStream, get_driver_class
+from armcapd.drivers.base import Block, Device, DriverState, EndOfStream, get_driver_class
 
 CFG = config.load_default()
 SLACK_S = 0.25
@@ -178,10 +181,35 @@ def test_a_hole_is_reported(make_with_hole):
     assert sorted(jumps[jumps != 0]) == [37]
 
 
-def test_list_devices_returns_dicts(make):
+def test_list_devices_returns_declared_options(make):
+    cls = type(make())
+    devices = cls.list_devices()
+    assert isinstance(devices, list) and devices and all(isinstance(d, Device) for d in devices)
+    for d in devices:
+        assert set(d) <= set(cls.OPTIONS), d
+        for key, value in d.items():
+            cls.OPTIONS[key].check(value)          # raises if the listed value is not valid
+
+
+def test_state_is_an_enum_with_the_status_strings(make):
     drv = make()
-    devices = type(drv).list_devices()
-    assert isinstance(devices, list) and devices and all(isinstance(d, dict) for d in devices)
+    assert drv.stats.state is DriverState.CLOSED and drv.stats.state == "closed"
+    with drv:
+        assert drv.stats.state is DriverState.CONNECTED
+        assert msgpack.unpackb(msgpack.packb({"state": drv.stats.state})) == {"state": "connected"}
+        assert json.dumps(drv.stats.state) == '"connected"' and f"{drv.stats.state}" == "connected"
+
+
+def test_every_listed_scenario_opens_as_listed():
+    """The sim driver's list_devices() -> SimDriver(config, **device) -> the scenario's samples."""
+    from armcapd.sim import SCENARIOS, synthesize
+    devices = get_driver_class("sim").list_devices()
+    assert [d["scenario"] for d in devices] == list(SCENARIOS)
+    for d in devices:
+        with get_driver_class("sim")(CFG, speed="max", **d) as drv:
+            block = drv.recv(5.0)
+        truth = synthesize(d["scenario"], 0, config=CFG).counts
+        np.testing.assert_array_equal(block.counts, truth[:len(block)])
 
 
 def test_time_base_counts_samples_at_the_rate(make):

@@ -137,9 +137,9 @@ def test_recv_timeout_returns_none_in_time(native):
 
 
 @pytest.mark.parametrize("opts,match", [
-    ({"sped": 2}, "unknown option.*sped"),
-    ({"speed": "fast"}, "speed: expected a number"),
-    ({"speed": 0}, "speed: must be positive"),
+    ({"sped": 2}, "sped: unknown option"),
+    ({"speed": "fast"}, "speed: expected a positive number or .max., got a string"),
+    ({"speed": 0}, "speed: expected a positive number or .max., got 0"),
     ({"block": 0}, "block: expected a positive integer"),
     ({"start": 3, "end": 2}, "end .* must be after start"),
     ({"loop": "yes"}, "loop: expected true or false"),

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from armcapd import config, wire
+from armcapd.errors import ConfigError
 from armcapd.drivers import base
 from link_checks import check_exact, collect, driver_config, ramp, seqs
 
@@ -155,13 +156,18 @@ def test_open_missing_port_is_a_clear_error(tmp_path):
         base.open_driver(make_config(port=str(missing)))
 
 
-def test_bad_options_are_named():
-    with pytest.raises(base.DriverError, match="unknown option.*speed"):
-        base.open_driver(make_config(port="loop://", speed=9600))
-    with pytest.raises(base.DriverError, match="port is required"):
-        base.open_driver(make_config())
-    with pytest.raises(base.DriverError, match="baudrate"):
-        base.open_driver(make_config(port="loop://", baudrate="fast"))
+def test_bad_options_are_named_by_the_config_and_by_the_driver():
+    cases = [({"port": "loop://", "speed": 9600}, "speed: unknown option"),
+             ({}, "port: required"),
+             ({"port": "loop://", "baudrate": "fast"}, r"baudrate: expected a positive integer, got a string \('fast'\)"),
+             ({"port": "loop://", "baudrate": 0}, "baudrate: expected a positive integer, got 0"),
+             ({"port": "loop://", "backoff_s": float("nan")}, "backoff_s: expected a positive number")]
+    serial_cls = base.get_driver_class("serial")
+    for options, match in cases:
+        with pytest.raises(ConfigError, match="driver.options." + match):
+            make_config(**options)
+        with pytest.raises(base.DriverError, match="driver 'serial': option " + match):
+            serial_cls(config.load_default(), **options)
 
 
 def test_socket_url_and_peer_closing():
@@ -194,7 +200,21 @@ def test_socket_url_and_peer_closing():
 
 def test_list_devices_shape():
     for d in base.get_driver_class("serial").list_devices():
-        assert d["port"]
+        assert set(d) == {"port"} and d["port"] and "description" in d.info
+
+
+def test_a_listed_pty_opens_as_listed(emu):
+    """list_devices() -> Driver(config, **device): the round trip opens the emulator's pty."""
+    found = base.get_driver_class("serial").list_devices(also=[emu.path, "/nonexistent*"])
+    mine = [d for d in found if d["port"] == emu.path]
+    assert mine == [{"port": emu.path}] and mine[0].info == {"description": "terminal"}
+    drv = base.get_driver_class("serial")(config.load_default(), **mine[0]).open()
+    try:
+        blocks = collect(drv, 0.5, [])
+    finally:
+        drv.close()
+    check_exact(blocks)
+    assert sum(len(b) for b in blocks) > 100
 
 
 @pytest.mark.parametrize("source", ["scenario", "dump"])

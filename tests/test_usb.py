@@ -13,7 +13,9 @@ import usb.backend.libusb0
 import usb.backend.libusb1
 import usb.backend.openusb
 
+from armcapd import config
 from armcapd.drivers import base
+from armcapd.errors import ConfigError
 from link_checks import check_exact, collect, driver_config, seqs
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -69,13 +71,17 @@ def test_device_is_chosen_by_vid_pid_and_serial_number():
     open_usb(be, vid="1209", pid="0x0001").close()      # hex strings as lsusb shows them
 
 
-def test_bad_options_are_named():
-    with pytest.raises(base.DriverError, match="unknown option.*product"):
-        open_usb(device(), product=1)
-    with pytest.raises(base.DriverError, match="vid"):
-        open_usb(device(), vid="zz")
-    with pytest.raises(base.DriverError, match="endpoint"):
-        open_usb(device(), endpoint=0x01)
+def test_bad_options_are_named_by_the_config_and_by_the_driver():
+    cases = [({"product": 1}, "product: unknown option"),
+             ({"vid": "zz"}, r"vid: expected an integer \(or a hexadecimal string\) in 0x0..0xffff, got a string"),
+             ({"pid": 0x10000}, "pid: expected .* in 0x0..0xffff, got 65536"),
+             ({"endpoint": 0x01}, "endpoint: expected .* in 0x81..0x8f, got 1"),
+             ({"serial_number": 42}, "serial_number: expected a string, got an integer")]
+    for options, match in cases:
+        with pytest.raises(ConfigError, match="driver.options." + match):
+            make_config(**options)
+        with pytest.raises(base.DriverError, match="driver 'usb': option " + match):
+            base.get_driver_class("usb")(config.load_default(), backend=device(), **options)
 
 
 @pytest.mark.parametrize("fault", ["garbage", "drop", "flip"])
@@ -158,9 +164,18 @@ def test_no_libusb_is_a_clear_error():
     assert "usb: unavailable" in r.stdout and "libusb" in r.stdout
 
 
-def test_list_devices_on_the_virtual_bus():
+def test_list_devices_on_the_virtual_bus_opens_what_it_lists():
     be = device()
-    found = base.get_driver_class("usb").list_devices(backend=be)
-    assert found == [{"vid": "0x1209", "pid": "0x0001", "serial_number": SN, "bus": 1, "address": 2}]
+    usb_cls = base.get_driver_class("usb")
+    found = usb_cls.list_devices(backend=be)
+    assert found == [{"vid": "0x1209", "pid": "0x0001", "serial_number": SN}]
+    assert found[0].info == {"bus": 1, "address": 2}
+    drv = usb_cls(config.load_default(), backend=be, **found[0]).open()      # the round trip
+    try:
+        blocks = collect(drv, 0.3, [])
+    finally:
+        drv.close()
+    check_exact(blocks)
+    assert sum(len(b) for b in blocks) > 50
     be.unplug()
-    assert base.get_driver_class("usb").list_devices(backend=be) == []
+    assert usb_cls.list_devices(backend=be) == []

@@ -1,6 +1,8 @@
-"""``armcapd config check FILE``: validate a config and report every problem."""
+"""``armcapd config check FILE``: validate a config (its driver's options too) and report every problem."""
 
 from armcapd import config
+from armcapd.drivers import base
+from armcapd.errors import ConfigError
 
 
 def register(sub):
@@ -16,6 +18,10 @@ def register(sub):
 
 def check(args):
     cfg = config.load(args.file)
+    try:
+        base.get_driver_class(cfg.section("driver")["name"])
+    except base.DriverError as e:
+        raise ConfigError(args.file, [f"driver.name: {e}"]) from None
     n = sum(len(p.channels) for s in cfg.sensors.values() for p in s.parts.values())
     print(f"{args.file}: ok ({len(cfg.sensors)} sensors, {n} channels of {cfg.n_channels}, "
           f"{cfg.rate_hz:g} Hz)")
