@@ -410,13 +410,14 @@ def make_fusion(config, cal):
 
 def open_daemon(config_path=None, calibration_path=None, replay=None, speed=None, start=None,
                 end=None, loop=False, record=None, context=None, uncalibrated=False,
-                wait_subscribers=0) -> Daemon:
+                wait_subscribers=0, driver=None, driver_options=None) -> Daemon:
     """Warm the kernels, open the driver (or the replay), and make the :class:`Daemon`.
 
     Config: ``config_path``, else for a replay the dump's own, else the shipped one. Calibration:
     ``calibration_path``, else the synthetic rig's true one (a replay needs ``calibration_path``);
     none (poses nan and NO_TARE until ``load_calibration``) with ``uncalibrated`` or for a live
-    device.
+    device. Driver: ``driver`` (default the config's) with ``driver_options`` over the config's
+    (for a replay: more options of the sim driver).
     """
     from armcapd import config as _config
     from armcapd import live_kernel
@@ -432,11 +433,12 @@ def open_daemon(config_path=None, calibration_path=None, replay=None, speed=None
     if replay:
         if cal is None and not uncalibrated:
             raise ArmcapError(f"--replay {replay}: give the calibration with --calibration CAL.json")
-        opts = {"source": str(replay), "speed": speed, "start": start, "end": end, "loop": loop}
+        opts = {"source": str(replay), "speed": speed, "start": start, "end": end, "loop": loop,
+                **(driver_options or {})}
         driver = base.get_driver_class("sim")(cfg, **{k: v for k, v in opts.items() if v is not None})
         driver.open()
     else:
-        driver = base.open_driver(cfg or _config.load_default())
+        driver = base.open_driver(cfg or _config.load_default(), driver, **(driver_options or {}))
     try:
         cfg = driver.config
         if cal is None and (uncalibrated or not getattr(driver, "synthetic", False)):

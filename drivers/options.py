@@ -108,11 +108,11 @@ class Option:
         return self.check(value)
 
     def describe(self) -> str:
-        """One line: type, unit, default and doc."""
+        """One line: type, unit, default, what a value must be, and doc."""
         unit = f" [{self.unit}]" if self.unit else ""
         default = ("required" if self.required else "default unset" if self.default is None
                    else f"default {self._show(self.default) if self.type is int else repr(self.default)}")
-        return f"{self.type.__name__}{unit}, {default}: {self.doc}"
+        return f"{self.type.__name__}{unit}, {default} ({self.expected()}): {self.doc}"
 
 
 def _is_np_number(value, kind) -> bool:

@@ -193,3 +193,112 @@ def test_blocks_reach_the_file_within_100_ms_of_poll(tmp_path):
     d = dumps.read(path)
     np.testing.assert_array_equal(d.counts, counts)
     assert d.markers == [(60, "m")]
+
+
+# --- a 24-bit converter, end to end through a real entry-point plug-in -------------------
+
+WIDE_PLUGIN = '''
+import numpy as np
+from armcapd.drivers.base import Block, Driver, DriverState, EndOfStream, now_ns
+from armcapd.drivers.options import Option
+
+
+class WideDriver(Driver):
+    """A 24-bit converter: sample k, channel c reads (base + 1000 k + 7 c) mod 2**24."""
+
+    name = "wide24"
+    OPTIONS = {"samples": Option(int, 3000, "samples", "how many before the end", minimum=1),
+               "base": Option(int, 70000, "counts", "channel 0 of sample 0", minimum=0)}
+
+    def _open(self):
+        self._k = 0
+
+    def _recv_internal(self, timeout):
+        total = self.options["samples"]
+        if self._k >= total:
+            self.stats.state = DriverState.ENDED
+            raise EndOfStream(self.name)
+        k = self._k + np.arange(min(10, total - self._k))[:, None]
+        self._k += len(k)
+        c = (self.options["base"] + 1000 * k + 7 * np.arange(self.n_channels)) % (1 << 24)
+        return Block(int(k[0, 0]), now_ns(), c.astype(np.uint32))
+'''
+
+
+def _wide_truth(n, base=70000):
+    k = np.arange(n)[:, None]
+    return (base + 1000 * k + 7 * np.arange(NCH)) % (1 << 24)
+
+
+@pytest.fixture
+def wide_rig(tmp_path):
+    """The plug-in installed as a real distribution (dist-info, entry point) on a private path,
+    and a 24-bit config that names it, streaming on ipc:// endpoints in tmp_path."""
+    site = tmp_path / "site"
+    site.mkdir()
+    (site / "armcap_wide.py").write_text(WIDE_PLUGIN)
+    dist = site / "armcap_wide-1.0.dist-info"
+    dist.mkdir()
+    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: armcap-wide\nVersion: 1.0\n")
+    (dist / "entry_points.txt").write_text("[armcapd.drivers]\nwide24 = armcap_wide:WideDriver\n")
+    raw = config.load_default().raw
+    raw = {**raw, "adc": {**raw["adc"], "bits": 24},
+           "driver": {"name": "wide24", "options": {"samples": 3000}},
+           "stream": {**raw["stream"], "pub": f"ipc://{tmp_path}/pub", "ctl": f"ipc://{tmp_path}/ctl"}}
+    cfg_path = tmp_path / "wide.toml"
+    cfg_path.write_text(config.dumps(raw))
+    env = {**os.environ, "PYTHONPATH": str(site)}
+
+    def cli(*args, timeout=300):
+        return subprocess.run([sys.executable, "-m", "armcapd", *args], cwd=tmp_path, env=env,
+                              capture_output=True, text=True, timeout=timeout)
+    return cfg_path, cli
+
+
+def test_a_24_bit_plugin_driver_end_to_end(tmp_path, wide_rig):
+    """config check -> record -> convert to CSV and back -> run --driver -o with --record ->
+    run --replay with --record: every count exact (70000 stays 70000), stored as <u4."""
+    cfg_path, cli = wide_rig
+    truth = _wide_truth(3000)
+    assert truth.max() > 65535 and truth[0, 0] == 70000
+    r = cli("config", "check", str(cfg_path))
+    assert r.returncode == 0, r.stderr
+    r = cli("record", "rec.armcap", "-c", str(cfg_path))
+    assert r.returncode == 0, r.stderr
+    rec = dumps.read(tmp_path / "rec.armcap")
+    assert rec.header["count_dtype"] == "<u4" and rec.header["driver"] == "wide24"
+    assert rec.counts.dtype == np.uint32 and rec.warnings == []
+    np.testing.assert_array_equal(rec.counts, truth)
+    for a, b in (("rec.armcap", "rec.csv"), ("rec.csv", "back.armcap")):
+        r = cli("convert", a, b)
+        assert r.returncode == 0, r.stderr
+    assert (tmp_path / "rec.csv").read_text().splitlines()[2].split(",")[1] == "70000"
+    np.testing.assert_array_equal(dumps.read(tmp_path / "back.armcap").counts, truth)
+    # the live daemon, the plug-in chosen and set on the command line
+    r = cli("run", "-c", str(cfg_path), "--driver", "wide24", "-o", "samples=1500", "-o", "base=0x20000",
+            "--uncalibrated", "--record", "live.armcap")
+    assert r.returncode == 0, r.stderr
+    live = dumps.read(tmp_path / "live.armcap")
+    assert live.header["count_dtype"] == "<u4"
+    np.testing.assert_array_equal(live.counts, _wide_truth(1500, base=0x20000))
+    # the recording replayed through the daemon, recorded again
+    r = cli("run", "--replay", "back.armcap", "--speed", "max", "--uncalibrated", "-o", "block=64",
+            "--record", "replayed.armcap")
+    assert r.returncode == 0, r.stderr
+    np.testing.assert_array_equal(dumps.read(tmp_path / "replayed.armcap").counts, truth)
+
+
+def test_a_plugin_declares_its_options_like_a_builtin(tmp_path, wide_rig):
+    cfg_path, cli = wide_rig
+    bad = tmp_path / "bad.toml"
+    bad.write_text(cfg_path.read_text().replace("samples = 3000", 'samples = "many"\nrate = 2'))
+    r = cli("config", "check", str(bad))
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert f"{bad}: driver.options.rate: unknown option (known: samples, base)" in r.stderr
+    assert f"{bad}: driver.options.samples: expected a positive integer, got a string ('many')" in r.stderr
+    r = cli("run", "-c", str(cfg_path), "-o", "samples=0")
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert r.stderr.strip() == ("armcapd: error: driver 'wide24': -o samples=0: option samples: "
+                                "expected a positive integer, got 0")
+    r = cli("devices", "--options")
+    assert "wide24: 2 option(s)" in r.stdout and "  samples: int [samples], default 3000" in r.stdout

@@ -2,11 +2,18 @@
 
 With no arguments: the synthetic rig, the shipped config and the rig's own true calibration,
 until Ctrl-C. With ``--replay FILE``: a dump replayed through the same path; exits 0 at its end
-(or at ``--end``) unless ``--loop``.
+(or at ``--end``) unless ``--loop``. ``--driver NAME -o KEY=VALUE ...`` picks the driver and its
+options (over the config's ``[driver]``); ``--replay FILE`` is short for
+``--driver sim -o source=FILE``, ``--speed`` etc. for the sim driver's options of those names.
 """
 
+from armcapd import config as _config
 from armcapd import daemon
+from armcapd.drivers import base
 from armcapd.errors import ArmcapError
+
+#: the replay flags: short forms of the sim driver's options of these names
+REPLAY_FLAGS = ("speed", "start", "end", "loop")
 
 
 def speed(text):
@@ -21,7 +28,13 @@ def register(sub):
                    "rig's true one; none for a live device until `armcapd ctl load-calibration`)")
     p.add_argument("--uncalibrated", action="store_true", help="start without a calibration: imu "
                    "published, poses nan (NO_TARE) until one is loaded (`armcapd calibrate --live`)")
-    p.add_argument("--replay", metavar="FILE", help="replay a dump (.armcap or .csv) instead of the driver")
+    p.add_argument("--driver", metavar="NAME", help="the driver (default: the config's [driver] name; "
+                   "`armcapd devices` lists each one's devices, `--options` its options)")
+    p.add_argument("-o", "--driver-option", dest="driver_options", action="append", default=[],
+                   metavar="KEY=VALUE", help="a driver option, over the config's [driver.options] "
+                   "(repeatable; the value is read as the option's declared type)")
+    p.add_argument("--replay", metavar="FILE", help="replay a dump (.armcap or .csv) instead of the "
+                   "driver (short for --driver sim -o source=FILE)")
     p.add_argument("--speed", type=speed, metavar="X|max", help="replay speed (default 1: real time)")
     p.add_argument("--start", type=float, metavar="S", help="replay from t = S (s, the file's clock)")
     p.add_argument("--end", type=float, metavar="S", help="replay up to t = S")
@@ -32,16 +45,38 @@ def register(sub):
     p.set_defaults(func=run)
 
 
+def driver_choice(args):
+    """(driver name or None for the config's, its typed options, the replayed file or None)."""
+    if args.replay and args.driver not in (None, "sim"):
+        raise ArmcapError(f"--replay is the sim driver's source option, not one of --driver {args.driver}'s")
+    name = "sim" if args.replay else args.driver
+    effective = name
+    if args.driver_options and effective is None:
+        effective = (_config.load(args.config) if args.config else _config.load_default()).section("driver")["name"]
+    options = base.parse_options(effective, args.driver_options) if effective else {}
+    if args.replay:
+        if "source" in options:
+            raise ArmcapError("--replay FILE and -o source=...: say it once")
+        options["source"] = args.replay
+    replay = None
+    if effective == "sim" and options.get("source", "synthetic") != "synthetic":
+        replay = options.pop("source")
+    flags = [f for f in REPLAY_FLAGS if (args.loop if f == "loop" else getattr(args, f) is not None)]
+    if flags and not replay:
+        raise ArmcapError(f"--{', --'.join(flags)}: only with --replay FILE")
+    twice = [f for f in flags if f in options]
+    if twice:
+        raise ArmcapError(f"--{twice[0]} and -o {twice[0]}=...: say it once")
+    options.update({f: getattr(args, f) for f in flags})
+    return name, options, replay
+
+
 def run(args):
-    replay_only = [o for o in ("speed", "start", "end") if getattr(args, o) is not None]
-    if args.loop:
-        replay_only.append("loop")
-    if replay_only and not args.replay:
-        raise ArmcapError(f"--{', --'.join(replay_only)}: only with --replay FILE")
     if args.uncalibrated and args.calibration:
         raise ArmcapError("--uncalibrated and --calibration exclude each other")
+    name, options, replay = driver_choice(args)
     d = daemon.open_daemon(config_path=args.config, calibration_path=args.calibration,
-                           replay=args.replay, speed=args.speed, start=args.start, end=args.end,
-                           loop=args.loop, record=args.record, uncalibrated=args.uncalibrated,
-                           wait_subscribers=args.wait_subscribers or 0)
+                           replay=replay, record=args.record, uncalibrated=args.uncalibrated,
+                           wait_subscribers=args.wait_subscribers or 0, driver=name,
+                           driver_options=options)
     return d.run()
