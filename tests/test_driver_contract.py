@@ -219,3 +219,42 @@ def test_time_base_counts_samples_at_the_rate(make):
         t = np.asarray(drv.t_of(seq), dtype=np.float64)
     np.testing.assert_allclose(np.diff(t), 1.0 / CFG.rate_hz, rtol=1e-9)
     assert drv.t_of(int(seq[0])) == t[0]
+
+
+def _run_args(*argv):
+    from armcapd.cli import build_parser
+    from armcapd.cli.run import driver_choice
+    return driver_choice(build_parser().parse_args(["run", *argv]))
+
+
+def test_the_command_line_picks_the_driver_and_types_its_options():
+    assert _run_args() == (None, {}, None)
+    assert _run_args("--driver", "serial", "-o", "port=/dev/ttyACM0", "-o", "baudrate=115200",
+                     "-o", "backoff_s=0.5") == ("serial", {"port": "/dev/ttyACM0", "baudrate": 115200,
+                                                           "backoff_s": 0.5}, None)
+    assert _run_args("--driver", "usb", "-o", "vid=1209", "-o", "endpoint=0x82") == (
+        "usb", {"vid": 0x1209, "endpoint": 0x82}, None)
+    # --replay FILE is the sim driver's source option; its flags are the sim driver's options
+    assert _run_args("--replay", "a.armcap", "--speed", "max", "--loop", "-o", "block=7") == (
+        "sim", {"block": 7, "speed": "max", "loop": True}, "a.armcap")
+    assert _run_args("--driver", "sim", "-o", "source=a.armcap", "-o", "start=1.5") == (
+        "sim", {"start": 1.5}, "a.armcap")
+    assert _run_args("-o", "scenario=fast", "-o", "seed=3") == (None, {"scenario": "fast", "seed": 3}, None)
+
+
+@pytest.mark.parametrize("argv,message", [
+    (["--driver", "serial", "-o", "baudrate=fast"],
+     "driver 'serial': -o baudrate=fast: option baudrate: expected a positive integer, got 'fast'"),
+    (["--driver", "sim", "-o", "loop=maybe"], "option loop: expected true or false, got 'maybe'"),
+    (["--driver", "sim", "-o", "speed"], "-o 'speed': expected KEY=VALUE"),
+    (["--driver", "usb", "-o", "colour=red"], "unknown option 'colour'"),
+    (["--driver", "nosuch"], "unknown driver 'nosuch'"),
+    (["--driver", "usb", "--replay", "a.armcap"], "--replay is the sim driver's source option"),
+    (["--replay", "a.armcap", "--speed", "2", "-o", "speed=3"], "--speed and -o speed=...: say it once"),
+    (["--speed", "2"], "--speed: only with --replay FILE"),
+])
+def test_a_bad_driver_choice_is_one_clear_error(argv, message):
+    from armcapd.errors import ArmcapError
+    with pytest.raises(ArmcapError) as e:
+        _run_args(*argv)
+    assert message in str(e.value) and "\n" not in str(e.value)
