@@ -437,3 +437,14 @@ def test_csv_of_24_bit_counts_checks_their_range(tmp_path):
     d = dumps.read(p, cfg)
     assert d.counts.dtype == np.uint32 and d.counts[:, 0].tolist() == [70000 + k for k in range(5)]
     assert d.header["count_dtype"] == "<u4"
+
+
+def test_input_format_dispatch(tmp_path):
+    seq, counts = _data(n=50)
+    p = tmp_path / "a.armcap"
+    _native(p, seq, counts)
+    np.testing.assert_array_equal(dumps.read_input(p, CFG).counts, counts)   # "counts": by suffix
+    np.testing.assert_array_equal(dumps.read_input(p).counts, counts)
+    other = config.Config("other.toml", {**CFG.raw, "input": {"format": "tea-leaves"}}, CFG.sensors)
+    with pytest.raises(ArmcapError, match="input.format: unknown 'tea-leaves' .known: counts"):
+        dumps.read_input(p, other)
