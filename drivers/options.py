@@ -6,7 +6,6 @@ parses ``armcapd run -o KEY=VALUE``; a plug-in driver declares its options the s
 
 from __future__ import annotations
 
-import math
 import os
 from dataclasses import dataclass
 
@@ -77,11 +76,7 @@ class Option:
                 value = int(value, 16)
             except ValueError:
                 raise ValueError(f"expected {self.expected()}, got {_show(value)}") from None
-        ok = {bool: lambda v: isinstance(v, bool),
-              int: lambda v: isinstance(v, int) and not isinstance(v, bool),
-              float: lambda v: isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v),
-              str: lambda v: isinstance(v, str)}[self.type]
-        if not ok(value) and not (self.type in (int, float) and _is_np_number(value, self.type)):
+        if not _is_a(value, self.type):
             raise ValueError(f"expected {self.expected()}, got {_show(value)}")
         if self.type in (int, float):
             number = self.type(value)
@@ -115,10 +110,16 @@ class Option:
         return f"{self.type.__name__}{unit}, {default} ({self.expected()}): {self.doc}"
 
 
-def _is_np_number(value, kind) -> bool:
-    """numpy integers (and floats, for a float option) given from Python."""
-    return isinstance(value, np.integer) or (kind is float and isinstance(value, np.floating)
-                                             and bool(np.isfinite(value)))
+def _is_a(value, kind) -> bool:
+    """``value`` is of the option type ``kind`` (numpy numbers given from Python count; a float
+    must be finite)."""
+    if kind is bool or kind is str:
+        return isinstance(value, kind)
+    if isinstance(value, bool):
+        return False
+    if kind is int:
+        return isinstance(value, (int, np.integer))
+    return isinstance(value, (int, float, np.integer, np.floating)) and bool(np.isfinite(float(value)))
 
 
 def problems(declared: dict, given: dict, prefix: str = "") -> tuple[dict, list[str]]:
