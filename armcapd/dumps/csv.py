@@ -3,9 +3,9 @@
 header as one: ``# armcapd-header: {json}``).
 
 One grammar reads every row: :func:`_parse_body` (compiled) accepts a row or says which field
-broke which rule; the messages below only put its finding into words. ``t`` is
-``[+-]digits[.digits][(e|E)[+-]digits]`` (at least one digit before the exponent), a count is
-``digits`` within ``0 .. 2^bits - 1``.
+broke which rule; the messages below only put its finding into words. ``t`` is a decimal number
+as :func:`scan_decimal` reads it (a compiled reader of CSV numbers can call it too), a count is
+ASCII digits within ``0 .. 2^bits - 1``.
 """
 
 from __future__ import annotations
@@ -174,76 +174,89 @@ def read(path, config=None) -> Dump:
     return Dump(str(path), header, seq, counts, t, None, [], warn, dropped, cfg)
 
 
+@njit(inline="always", nogil=True)
+def scan_decimal(buf, pos):
+    """The grammar's decimal number at ``buf[pos:]`` (uint8): ``[+-]`` digits with an optional
+    ``.`` and fraction (one digit at least), then optionally ``(e|E)[+-]digits``.
+
+    Returns (end, value, status): status 0, value exact (a mantissa of at most 15 digits and a
+    power of ten within +-22: one correctly rounded operation); 1, valid text whose value needs
+    a second look (``float(buf[pos:end])``, value nan); -1, not a number.
+    """
+    size = len(buf)
+    neg = False
+    if pos < size and (buf[pos] == 45 or buf[pos] == 43):
+        neg = buf[pos] == 45
+        pos += 1
+    mant = 0
+    ndig = 0
+    nseen = 0
+    exp10 = 0
+    while pos < size and 48 <= buf[pos] <= 57:
+        if ndig < 18:
+            mant = mant * 10 + (buf[pos] - 48)
+            if mant > 0:
+                ndig += 1
+        else:
+            exp10 += 1
+            ndig += 1
+        nseen += 1
+        pos += 1
+    if pos < size and buf[pos] == 46:
+        pos += 1
+        while pos < size and 48 <= buf[pos] <= 57:
+            if ndig < 18:
+                mant = mant * 10 + (buf[pos] - 48)
+                exp10 -= 1
+                if mant > 0:
+                    ndig += 1
+            else:
+                ndig += 1
+            nseen += 1
+            pos += 1
+    if nseen == 0:
+        return pos, np.nan, -1
+    if pos < size and (buf[pos] == 101 or buf[pos] == 69):
+        pos += 1
+        eneg = False
+        if pos < size and (buf[pos] == 45 or buf[pos] == 43):
+            eneg = buf[pos] == 45
+            pos += 1
+        e = 0
+        ne = 0
+        while pos < size and 48 <= buf[pos] <= 57:
+            if e < 10000:
+                e = e * 10 + (buf[pos] - 48)
+            ne += 1
+            pos += 1
+        if ne == 0:
+            return pos, np.nan, -1
+        exp10 += -e if eneg else e
+    if ndig <= 15 and -22 <= exp10 <= 22:
+        v = float(mant)
+        v = v / 10.0 ** (-exp10) if exp10 < 0 else v * 10.0 ** exp10
+        return pos, -v if neg else v, 0
+    return pos, np.nan, 1
+
+
 @njit(cache=True, nogil=True)
 def _parse_body(buf, n_rows, nch, top, t_out, c_out, slow):
     """Parse ``n_rows`` lines ``t,c0,...`` of ``buf`` (uint8) into t_out (s) and c_out (counts).
 
-    t is exact where its decimal mantissa has at most 15 digits and its power of ten is within
-    +-22 (one correctly rounded operation); other rows get ``slow[r] = True`` (their t text is
-    valid, the caller converts it). Returns (row, problem, field) of the first row that breaks
-    the grammar (problem BAD_T, T_ORDER, BAD_COUNT or COUNT_RANGE; field the channel), or
+    t by :func:`scan_decimal`; a row whose t needs a second look gets ``slow[r] = True`` (its
+    text is valid, the caller converts it). Returns (row, problem, field) of the first row that
+    breaks the grammar (problem BAD_T, T_ORDER, BAD_COUNT or COUNT_RANGE; field the channel), or
     (-1, 0, 0).
     """
     pos = 0
     size = len(buf)
     prev = -np.inf
     for r in range(n_rows):
-        # t: [+-]digits[.digits][(e|E)[+-]digits]
-        neg = False
-        if pos < size and (buf[pos] == 45 or buf[pos] == 43):
-            neg = buf[pos] == 45
-            pos += 1
-        mant = 0
-        ndig = 0
-        nseen = 0
-        exp10 = 0
-        while pos < size and 48 <= buf[pos] <= 57:
-            if ndig < 18:
-                mant = mant * 10 + (buf[pos] - 48)
-                if mant > 0:
-                    ndig += 1
-            else:
-                exp10 += 1
-                ndig += 1
-            nseen += 1
-            pos += 1
-        if pos < size and buf[pos] == 46:
-            pos += 1
-            while pos < size and 48 <= buf[pos] <= 57:
-                if ndig < 18:
-                    mant = mant * 10 + (buf[pos] - 48)
-                    exp10 -= 1
-                    if mant > 0:
-                        ndig += 1
-                else:
-                    ndig += 1
-                nseen += 1
-                pos += 1
-        if nseen == 0:
-            return r, BAD_T, 0
-        if pos < size and (buf[pos] == 101 or buf[pos] == 69):
-            pos += 1
-            eneg = False
-            if pos < size and (buf[pos] == 45 or buf[pos] == 43):
-                eneg = buf[pos] == 45
-                pos += 1
-            e = 0
-            ne = 0
-            while pos < size and 48 <= buf[pos] <= 57:
-                if e < 10000:
-                    e = e * 10 + (buf[pos] - 48)
-                ne += 1
-                pos += 1
-            if ne == 0:
-                return r, BAD_T, 0
-            exp10 += -e if eneg else e
-        if pos >= size or buf[pos] != 44:
+        pos, v, status = scan_decimal(buf, pos)
+        if status < 0 or pos >= size or buf[pos] != 44:
             return r, BAD_T, 0
         pos += 1
-        if ndig <= 15 and -22 <= exp10 <= 22:
-            v = float(mant)
-            v = v / 10.0 ** (-exp10) if exp10 < 0 else v * 10.0 ** exp10
-            v = -v if neg else v
+        if status == 0:
             if not v > prev:
                 return r, T_ORDER, 0
             t_out[r] = v
@@ -254,11 +267,11 @@ def _parse_body(buf, n_rows, nch, top, t_out, c_out, slow):
             prev = -np.inf
         # counts: digits only
         for c in range(nch):
-            v = 0
+            cv = 0
             nd = 0
             while pos < size and 48 <= buf[pos] <= 57:
-                if v <= top:
-                    v = v * 10 + (buf[pos] - 48)
+                if cv <= top:
+                    cv = cv * 10 + (buf[pos] - 48)
                 nd += 1
                 pos += 1
             if nd == 0:
@@ -268,9 +281,9 @@ def _parse_body(buf, n_rows, nch, top, t_out, c_out, slow):
                 pos += 1
             if pos >= size or buf[pos] != (10 if last else 44):
                 return r, BAD_COUNT, c
-            if v > top:
+            if cv > top:
                 return r, COUNT_RANGE, c
-            c_out[r, c] = v
+            c_out[r, c] = cv
             pos += 1
     return -1, 0, 0
 
