@@ -22,7 +22,6 @@ import importlib
 import logging
 import time
 from dataclasses import dataclass, field
-from importlib.metadata import entry_points
 
 import numpy as np
 
@@ -230,6 +229,8 @@ def now_ns() -> int:
 # --- registry ----------------------------------------------------------------------------
 
 def _entry_points() -> dict:
+    # imported here, when a driver is looked up: importing the config (and armcapd.client) stays light
+    from importlib.metadata import entry_points
     return {ep.name: ep for ep in entry_points(group=ENTRY_POINT_GROUP)}
 
 
