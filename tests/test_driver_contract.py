@@ -10,16 +10,19 @@ run its source fast (speed max or a fast emulator) and end or keep producing for
 Contract: open/close and the context manager; ``recv(timeout)`` returns a Block or None within
 the timeout (plus slack); counts are uint16 (n, config channels); seq is contiguous for a clean
 source; t_mono_ns is non-decreasing and close to time.monotonic_ns(); a hole is reported in the
-stats (gaps == 1, lost == its size); ``list_devices()`` returns a list of dicts.
+stats (gaps == 1, lost == its size); ``list_devices()`` returns Devices whose keys are declared
+options with valid values; the state is a DriverState whose value is the status string.
 """
 
+import json
 import time
 
+import msgpack
 import numpy as np
 import pytest
 
-from armcapd import config, dump
-from armcapd.drivers.base import Block, EndOfStream, get_driver_class
+from armcapd import config, dumps
+from armcapd.drivers.base import Block, Device, DriverState, EndOfStream, get_driver_class
 
 CFG = config.load_default()
 SLACK_S = 0.25
@@ -37,7 +40,7 @@ def _replay_file(tmp_path, hole, ext):
         seq[100:] += hole
     p = tmp_path / f"contract-hole{hole}{ext}"
     if not p.exists():
-        dump.write(p, dump.make_header(CFG, "test"), seq, counts)
+        dumps.write(p, dumps.make_header(CFG, "test"), seq, counts)
     return get_driver_class("sim")(CFG, source=str(p), speed="max")
 
 
@@ -178,10 +181,35 @@ def test_a_hole_is_reported(make_with_hole):
     assert sorted(jumps[jumps != 0]) == [37]
 
 
-def test_list_devices_returns_dicts(make):
+def test_list_devices_returns_declared_options(make):
+    cls = type(make())
+    devices = cls.list_devices()
+    assert isinstance(devices, list) and devices and all(isinstance(d, Device) for d in devices)
+    for d in devices:
+        assert set(d) <= set(cls.OPTIONS), d
+        for key, value in d.items():
+            cls.OPTIONS[key].check(value)          # raises if the listed value is not valid
+
+
+def test_state_is_an_enum_with_the_status_strings(make):
     drv = make()
-    devices = type(drv).list_devices()
-    assert isinstance(devices, list) and devices and all(isinstance(d, dict) for d in devices)
+    assert drv.stats.state is DriverState.CLOSED and drv.stats.state == "closed"
+    with drv:
+        assert drv.stats.state is DriverState.CONNECTED
+        assert msgpack.unpackb(msgpack.packb({"state": drv.stats.state})) == {"state": "connected"}
+        assert json.dumps(drv.stats.state) == '"connected"' and f"{drv.stats.state}" == "connected"
+
+
+def test_every_listed_scenario_opens_as_listed():
+    """The sim driver's list_devices() -> SimDriver(config, **device) -> the scenario's samples."""
+    from armcapd.sim import SCENARIOS, synthesize
+    devices = get_driver_class("sim").list_devices()
+    assert [d["scenario"] for d in devices] == list(SCENARIOS)
+    for d in devices:
+        with get_driver_class("sim")(CFG, speed="max", **d) as drv:
+            block = drv.recv(5.0)
+        truth = synthesize(d["scenario"], 0, config=CFG).counts
+        np.testing.assert_array_equal(block.counts, truth[:len(block)])
 
 
 def test_time_base_counts_samples_at_the_rate(make):
@@ -191,3 +219,42 @@ def test_time_base_counts_samples_at_the_rate(make):
         t = np.asarray(drv.t_of(seq), dtype=np.float64)
     np.testing.assert_allclose(np.diff(t), 1.0 / CFG.rate_hz, rtol=1e-9)
     assert drv.t_of(int(seq[0])) == t[0]
+
+
+def _run_args(*argv):
+    from armcapd.cli import build_parser
+    from armcapd.cli.run import driver_choice
+    return driver_choice(build_parser().parse_args(["run", *argv]))
+
+
+def test_the_command_line_picks_the_driver_and_types_its_options():
+    assert _run_args() == (None, {}, None)
+    assert _run_args("--driver", "serial", "-o", "port=/dev/ttyACM0", "-o", "baudrate=115200",
+                     "-o", "backoff_s=0.5") == ("serial", {"port": "/dev/ttyACM0", "baudrate": 115200,
+                                                           "backoff_s": 0.5}, None)
+    assert _run_args("--driver", "usb", "-o", "vid=1209", "-o", "endpoint=0x82") == (
+        "usb", {"vid": 0x1209, "endpoint": 0x82}, None)
+    # --replay FILE is the sim driver's source option; its flags are the sim driver's options
+    assert _run_args("--replay", "a.armcap", "--speed", "max", "--loop", "-o", "block=7") == (
+        "sim", {"block": 7, "speed": "max", "loop": True}, "a.armcap")
+    assert _run_args("--driver", "sim", "-o", "source=a.armcap", "-o", "start=1.5") == (
+        "sim", {"start": 1.5}, "a.armcap")
+    assert _run_args("-o", "scenario=fast", "-o", "seed=3") == (None, {"scenario": "fast", "seed": 3}, None)
+
+
+@pytest.mark.parametrize("argv,message", [
+    (["--driver", "serial", "-o", "baudrate=fast"],
+     "driver 'serial': -o baudrate=fast: option baudrate: expected a positive integer, got 'fast'"),
+    (["--driver", "sim", "-o", "loop=maybe"], "option loop: expected true or false, got 'maybe'"),
+    (["--driver", "sim", "-o", "speed"], "-o 'speed': expected KEY=VALUE"),
+    (["--driver", "usb", "-o", "colour=red"], "unknown option 'colour'"),
+    (["--driver", "nosuch"], "unknown driver 'nosuch'"),
+    (["--driver", "usb", "--replay", "a.armcap"], "--replay is the sim driver's source option"),
+    (["--replay", "a.armcap", "--speed", "2", "-o", "speed=3"], "--speed and -o speed=...: say it once"),
+    (["--speed", "2"], "--speed: only with --replay FILE"),
+])
+def test_a_bad_driver_choice_is_one_clear_error(argv, message):
+    from armcapd.errors import ArmcapError
+    with pytest.raises(ArmcapError) as e:
+        _run_args(*argv)
+    assert message in str(e.value) and "\n" not in str(e.value)
