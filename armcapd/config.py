@@ -3,6 +3,10 @@
 Every problem in a file is collected and reported at once, each with its key path
 (``sensors.forearm.gyro_low.channels``); unknown keys are named as they were written.
 Units: volts, g (accelerometers), deg/s (gyroscopes), metres, seconds, hertz.
+
+``[input]`` says what the recordings hold: ``format = "counts"`` (the default) the ADC dump of
+``[adc]`` and the sensors' parts; ``"imu-csv"`` a CSV already in physical units, mapped by
+column names (:data:`INPUT_SCHEMA`), with the sensors' geometry only.
 """
 
 from __future__ import annotations
@@ -17,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from .errors import ConfigError
+from .units import DEG, G
 
 SENSORS = ("upper_arm", "forearm")
 PARTS = ("acc_low", "acc_high", "gyro_low", "gyro_high")
@@ -142,6 +147,17 @@ class Bool(Field):
         return value
 
 
+class Columns(Field):
+    """The CSV column names of the x, y and z axes."""
+
+    def check(self, value, path, problems):
+        if not (isinstance(value, list) and len(value) == 3
+                and all(isinstance(v, str) and v.strip() for v in value)):
+            problems.append(f"{path}: expected 3 column names [x, y, z], got {_show(value)}")
+            return None
+        return [v.strip() for v in value]
+
+
 class FreeTable(Field):
     """A table whose keys belong to someone else (a driver's options); checked there."""
 
@@ -237,6 +253,95 @@ SCHEMA: dict[str, Any] = {
 }
 
 
+# --- [input]: what the recordings hold --------------------------------------------------
+
+INPUT_FORMATS = ("counts", "imu-csv")
+ACC_UNITS = {"m/s^2": 1.0, "g": G}          # SI (m/s^2) per unit
+GYRO_UNITS = {"rad/s": 1.0, "deg/s": DEG}   # SI (rad/s) per unit
+
+INPUT_SENSOR_SCHEMA = {
+    "acc": Columns(required=True, doc="columns of the specific force (+1 g up at rest), x, y, z"),
+    "gyro": Columns(required=True, doc="columns of the angular rate, x, y, z"),
+    "acc_unit": Str(required=True, choices=tuple(ACC_UNITS)),
+    "gyro_unit": Str(required=True, choices=tuple(GYRO_UNITS)),
+}
+
+INPUT_SCHEMA = {
+    "format": Str(default="counts", choices=INPUT_FORMATS),
+    "rate_hz": Num(required=True, positive=True, doc="rows are consecutive samples at this rate"),
+    "time": Str(default="", doc="the time column, s (optional; checked against rate_hz)"),
+    **{s: INPUT_SENSOR_SCHEMA for s in SENSORS},
+}
+
+#: imu-csv: the sensors are geometry only
+GEOMETRY_SCHEMA = {k: SENSOR_SCHEMA[k] for k in ("link_length_m", "sensor_distance_m")}
+IMU_CSV = 'input.format = "imu-csv"'
+
+
+def _input_format(data) -> str:
+    """The format the file asks for (an invalid one is reported by the schema)."""
+    sec = data.get("input") if isinstance(data, dict) else None
+    fmt = sec.get("format", "counts") if isinstance(sec, dict) else "counts"
+    return fmt if fmt in INPUT_FORMATS else "counts"
+
+
+def _split_input(data, problems):
+    """``data`` without what ``[input]`` rules out, the schema to check it against, and the
+    normalised ``[input]`` section (None for a counts config without one)."""
+    fmt = _input_format(data)
+    sec = data.get("input")
+    if fmt == "counts":
+        if sec is None:
+            return data, SCHEMA, None
+        if not isinstance(sec, dict):
+            problems.append(f"input: expected a table, got {_show(sec)}")
+            sec = {}
+        else:
+            for k in sec:
+                if k != "format":
+                    problems.append(f"input.{k}: only with {IMU_CSV} (counts are mapped by [adc] "
+                                    f"and the sensors' parts)")
+        rest = {k: v for k, v in data.items() if k != "input"}
+        only = {k: v for k, v in sec.items() if k == "format"}
+        return rest, SCHEMA, _validate({"format": INPUT_SCHEMA["format"]}, only, "input", problems)
+    rest = {k: v for k, v in data.items() if k not in ("input", "adc")}
+    if "adc" in data:
+        problems.append(f"adc: not with {IMU_CSV} (the CSV is in physical units; remove [adc])")
+    sensors = data.get("sensors")
+    if isinstance(sensors, dict):
+        rest["sensors"] = {}
+        for s, sv in sensors.items():
+            if isinstance(sv, dict):
+                for p in PARTS:
+                    if p in sv:
+                        problems.append(f"sensors.{s}.{p}: not with {IMU_CSV} (the sensors are "
+                                        f"geometry only: link_length_m, sensor_distance_m)")
+                sv = {k: v for k, v in sv.items() if k not in PARTS}
+            rest["sensors"][s] = sv
+    schema = {k: v for k, v in SCHEMA.items() if k != "adc"}
+    schema["sensors"] = {s: GEOMETRY_SCHEMA for s in SENSORS}
+    inp = _validate(INPUT_SCHEMA, sec, "input", problems)
+    _check_columns(inp, problems)
+    return rest, schema, inp
+
+
+def _check_columns(inp, problems):
+    """Within one sensor a column stands for one axis; the time column for none. Both sensors
+    may map the same columns (one IMU as both)."""
+    time = inp.get("time")
+    for s in SENSORS:
+        seen: dict[str, str] = {}
+        for kind in ("acc", "gyro"):
+            for axis, col in zip(AXES, inp.get(s, {}).get(kind) or ()):
+                key = f"input.{s}.{kind} ({axis})"
+                if time and col == time:
+                    problems.append(f"{key}: column {col!r} is the time column (input.time)")
+                elif col in seen:
+                    problems.append(f"{key}: column {col!r} is already {seen[col]}")
+                else:
+                    seen[col] = key
+
+
 def _validate(schema, data, prefix, problems):
     out = {}
     if not isinstance(data, dict):
@@ -329,8 +434,18 @@ class Config:
         return self.raw["adc"]
 
     @property
+    def input_format(self) -> str:
+        """"counts" (ADC dumps, [adc]) or "imu-csv" (a CSV in physical units, [input])."""
+        return self.raw.get("input", {}).get("format", "counts")
+
+    @property
+    def physical(self) -> bool:
+        """True for an imu-csv config: the data come in SI, with no ADC, parts or fusion."""
+        return self.input_format == "imu-csv"
+
+    @property
     def rate_hz(self) -> float:
-        return self.raw["adc"]["rate_hz"]
+        return self.raw["input"]["rate_hz"] if self.physical else self.raw["adc"]["rate_hz"]
 
     @property
     def n_channels(self) -> int:
@@ -343,8 +458,12 @@ class Config:
 def from_dict(data: dict, path="<config>") -> Config:
     """Validate a parsed TOML dict; raises ConfigError listing every problem."""
     problems: list[str] = []
-    v = _validate(SCHEMA, data, "", problems)
-    _cross_check(v, problems)
+    rest, schema, inp = _split_input(data, problems) if isinstance(data, dict) else (data, SCHEMA, None)
+    v = _validate(schema, rest, "", problems)
+    if inp is not None:
+        v["input"] = inp
+    if "adc" in schema:
+        _cross_check(v, problems)
     if problems:
         raise ConfigError(path, problems)
     sensors = {}
@@ -352,7 +471,7 @@ def from_dict(data: dict, path="<config>") -> Config:
         sv = v["sensors"][s]
         parts = {p: Part(p, p.split("_")[0], np.array(sv[p]["channels"], dtype=np.int64),
                          np.array(sv[p]["zero_v"]), np.array(sv[p]["v_per_unit"]), sv[p]["range"])
-                 for p in PARTS}
+                 for p in PARTS if p in sv}
         sensors[s] = Sensor(s, sv["link_length_m"], sv["sensor_distance_m"], parts)
     return Config(str(path), v, sensors)
 

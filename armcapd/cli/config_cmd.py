@@ -16,6 +16,11 @@ def register(sub):
 
 def check(args):
     cfg = config.load(args.file)
+    if cfg.physical:
+        inp = cfg.section("input")
+        time = f"time column {inp['time']!r}" if inp["time"] else "no time column"
+        print(f"{args.file}: ok (imu-csv, {len(cfg.sensors)} sensors, {time}, {cfg.rate_hz:g} Hz)")
+        return
     n = sum(len(p.channels) for s in cfg.sensors.values() for p in s.parts.values())
     print(f"{args.file}: ok ({len(cfg.sensors)} sensors, {n} channels of {cfg.n_channels}, "
           f"{cfg.rate_hz:g} Hz)")
