@@ -9,9 +9,10 @@ from __future__ import annotations
 import numpy as np
 
 from armcapd import config as _config
-from armcapd import dump as _dump
 from armcapd.config import SCHEMA
 from armcapd.errors import ArmcapError
+
+from . import inputs
 
 WINDOWS = ("static_hanging", "locked_elbow", "elbow_flexion")
 
@@ -19,7 +20,9 @@ WINDOWS = ("static_hanging", "locked_elbow", "elbow_flexion")
 def register(sub):
     p = sub.add_parser("calibrate", help="fit E12, the elbow axis, the link directions and the "
                                          "sensors' corrections from a dump of the protocol")
-    p.add_argument("dump", nargs="?", help="the dump (.armcap or .csv); not with --live")
+    p.add_argument("dump", nargs="?", help="the dump (.armcap or .csv), or a CSV in physical units "
+                   "(a config with [input] format = \"imu-csv\": no matching of the parts, no "
+                   "fit of the sensors' gains and biases); not with --live")
     p.add_argument("-c", "--config", help="config TOML (default: the one in the dump's header; "
                                           "with --live the daemon's)")
     for w in WINDOWS:
@@ -66,14 +69,21 @@ def run(args):
     from armcapd.estimate import fit
     from armcapd.estimate.calibration import Calibration
 
-    d, cfg = _dump.read_with_config(args.dump, args.config)
+    d, cfg = inputs.read(args.dump, args.config)
+    inputs.warn(d, cfg)
     t = np.asarray(d.t, dtype=np.float64)
     given = {}
     for w in WINDOWS:
         v = getattr(args, w)
         if v is not None:
             given[w] = parse_window(v, f"--{w.replace('_', '-')}", t)
-    res = fit.calibrate(cfg, d.counts, given, t0=float(t[0]))
+    if cfg.physical:
+        res = fit.calibrate_si(cfg, d.gyro, d.acc, given, t0=float(t[0]))
+        if res.quality["missing_filled"]:
+            print(f"{args.dump}: {res.quality['missing_filled']} samples with missing values "
+                  f"interpolated for the fits")
+    else:
+        res = fit.calibrate(cfg, d.counts, given, t0=float(t[0]))
     print(f"{args.dump}: found {fit.describe(res.found, cfg.rate_hz, float(t[0])) or 'no windows'}")
     for w in WINDOWS:
         a, b = res.windows[w]
@@ -87,7 +97,8 @@ def run(args):
     print(f"  links: L1 {_v(res.L1)}, L2 {_v(res.L2)}; mount angles "
           f"{q['mount_angle_deg']['upper_arm']:.1f}, {q['mount_angle_deg']['forearm']:.1f} deg")
     cal = Calibration(E12=res.E12, e1=res.e1, e2=res.e2, L1=res.L1, L2=res.L2,
-                      matching=res.matching.to_dict(), corrections=res.corrections.to_dict(),
+                      matching=res.matching.to_dict() if res.matching else None,
+                      corrections=res.corrections.to_dict() if res.corrections else None,
                       quality=q)
     cal.save(args.output)
     print(f"wrote {args.output}")

@@ -4,13 +4,15 @@ positions with look-ahead (:mod:`armcapd.estimate.offline`)."""
 
 from __future__ import annotations
 
-from armcapd import dump as _dump
 from armcapd.errors import ArmcapError
+
+from . import inputs
 
 
 def register(sub):
     p = sub.add_parser("process", help="estimate the arm's poses over a dump into POSE.csv")
-    p.add_argument("dump", help="the dump (.armcap or .csv)")
+    p.add_argument("dump", help="the dump (.armcap or .csv), or a CSV in physical units "
+                                "(a config with [input] format = \"imu-csv\")")
     p.add_argument("-c", "--config", help="config TOML (default: the one in the dump's header)")
     p.add_argument("--calibration", required=True, metavar="CAL.json")
     p.add_argument("--start", type=float, metavar="S", help="trial start, s on the dump's clock")
@@ -28,8 +30,12 @@ def run(args):
 
     if args.start is not None and args.end is not None and args.end <= args.start:
         raise ArmcapError(f"--end ({args.end:g}) must be after --start ({args.start:g})")
-    d, cfg = _dump.read_with_config(args.dump, args.config)
+    d, cfg = inputs.read(args.dump, args.config)
+    inputs.warn(d, cfg)
     cal = Calibration.load(args.calibration)
+    if cfg.physical and (cal.matching or cal.corrections):
+        print(f"note: {args.calibration}: its matching and corrections are for ADC counts, "
+              f"not applied to the physical-unit input")
     res = offline.process(d, cfg, cal, args.start, args.end, args.final_position)
     with open(args.output, "w", encoding="utf-8") as f:
         pose.write_csv(f, res.rows)

@@ -8,6 +8,8 @@ from armcapd.drivers import base
 from armcapd.drivers.base import EndOfStream
 from armcapd.record import Recorder
 
+from . import inputs
+
 
 def register(sub):
     p = sub.add_parser("record", help="record raw ADC blocks to a .armcap file")
@@ -21,6 +23,7 @@ def register(sub):
 
 def run(args):
     cfg = _config.load(args.config) if args.config else _config.load_default()
+    inputs.refuse_physical(cfg, "record")
     stop = []
     handler = lambda signum, frame: stop.append(signum)  # noqa: E731
     old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}

@@ -13,7 +13,8 @@ acc (specific force) m/s^2; ``rate_hz`` the sample rate. Results are in the same
 - :func:`fit_elbow_axis`: e2 as the principal axis of the forearm's rate relative to the upper
   arm, sign by the first movement (flexion), e1 = E12 e2.
 - :func:`fit_link`: L = -g/|g| over the hanging still (17, 18).
-- :func:`calibrate`: all of it from a dump's counts, windows found (:mod:`.windows`) or given.
+- :func:`calibrate`: all of it from a dump's counts, windows found (:mod:`.windows`) or given;
+  :func:`calibrate_si`: the same from samples already in SI, less the fits that need counts.
 """
 
 from __future__ import annotations
@@ -390,12 +391,70 @@ def calibrate(config, counts, given=None, t0=0.0) -> Result:
     ``t0`` (s): the time of sample 0, for the messages and the report."""
     from armcapd.fusion import Corrections, Fusion, Matching
 
+    rate = config.rate_hz
+    fu0 = Fusion(config).convert(counts)
+    use, found, still_runs, mask = _windows(config, fu0.gyro, fu0.acc, given, t0)
+    matching = Matching.fit(config, counts, still_mask=mask)
+    fu1 = Fusion(config, matching).convert(counts)
+    _settle(use, given, fu1.gyro - fu1.gyro[mask].mean(axis=0), still_runs, rate)
+    hang, lock, flex = (slice(*use[k]) for k in WINDOW_KINDS)
+    stills = [slice(a, b) for a, b in still_runs]
+    # a locked-elbow motion that cannot give E12 is refused before anything is fitted to it
+    fit_e12(fu1.gyro[lock, 0], fu1.gyro[lock, 1], _what("locked-elbow", use, rate, t0))
+    # each sensor's gains and biases: both turn about the shoulder in the locked-elbow motion,
+    # the forearm about the elbow in the flexion
+    gain, bias, qs = np.tile(np.eye(3), (2, 2, 1, 1)), np.zeros((2, 2, 3)), {}
+    for s, segs in ((0, [lock]), (1, [lock, flex])):
+        pf = fit_pivot(fu1.gyro[:, s], fu1.acc[:, s], rate, segs, stills)
+        if not pf.quality["converged"]:
+            names = ("locked-elbow",) if s == 0 else ("locked-elbow", "elbow-flexion")
+            raise CalibrationError(
+                f"{('upper arm', 'forearm')[s]}: the fit of its gyro and accelerometer gains over "
+                f"the {' and '.join(_what(k, use, rate, t0) for k in names)} did not converge "
+                f"(gyro scale {', '.join(f'{x:.3f}' for x in pf.quality['gyro_scale'])}, more "
+                f"than {MAX_GAIN_ERROR:.0%} off 1): check that the elbow was locked, and the "
+                f"upper arm still, over those windows")
+        gain[s, 0], bias[s, 0], gain[s, 1], bias[s, 1] = pf.acc_gain, pf.acc_bias, pf.gyro_gain, pf.gyro_bias
+        qs[("upper_arm", "forearm")[s]] = pf.quality
+    corrections = Corrections(gain, bias)
+    fu = Fusion(config, matching, corrections).convert(counts)
+    est, quality = _geometry(fu.gyro, fu.acc, use, rate, t0, {"sensor_errors": qs})
+    return Result(*est, matching, corrections, quality, use, found)
+
+
+def calibrate_si(config, gyro, acc, given=None, t0=0.0) -> Result:
+    """Calibrate from samples already in SI (gyro (n, 2, 3) rad/s, acc (n, 2, 3) m/s^2, each
+    sensor's frame; an imu-csv file), as :func:`calibrate` does from counts, less what needs
+    counts and parts: no matching of the parts and no fit of the sensors' gains and biases
+    (``matching`` and ``corrections`` None). The gyro biases, the stills' mean rates, are taken
+    out for the E12 and elbow-axis fits. Missing values (nan) are filled in by linear
+    interpolation for the fits (``quality["missing_filled"]``: how many samples)."""
+    rate = config.rate_hz
+    gyro, acc = np.array(gyro, dtype=np.float64), np.array(acc, dtype=np.float64)
+    bad = ~(np.isfinite(gyro).all(axis=(1, 2)) & np.isfinite(acc).all(axis=(1, 2)))
+    if bad.all():
+        raise CalibrationError("every sample has a missing value")
+    if bad.any():
+        k = np.arange(len(bad))
+        for x in (gyro, acc):
+            flat = x.reshape(len(x), -1)
+            for c in range(flat.shape[1]):
+                flat[bad, c] = np.interp(k[bad], k[~bad], flat[~bad, c])
+    use, found, still_runs, mask = _windows(config, gyro, acc, given, t0)
+    gyro = gyro - gyro[mask].mean(axis=0)
+    _settle(use, given, gyro, still_runs, rate)
+    est, quality = _geometry(gyro, acc, use, rate, t0, {"missing_filled": int(bad.sum())})
+    return Result(*est, None, None, quality, use, found)
+
+
+def _windows(config, gyro, acc, given, t0):
+    """The protocol's windows to use (kind -> (start, stop)), every window found, the still
+    runs less their edges, and their mask (n,), from fused SI samples (n, 2, 3)."""
     from . import windows as W
 
     rate = config.rate_hz
     st = config.section("still")
-    fu0 = Fusion(config).convert(counts)
-    found = W.find(fu0.gyro, fu0.acc, rate, st["gyro_dps"], st["acc_g"], st["window_s"], st["min_s"])
+    found = W.find(gyro, acc, rate, st["gyro_dps"], st["acc_g"], st["window_s"], st["min_s"])
     use = {}
     for kind in WINDOW_KINDS:
         if given and given.get(kind) is not None:
@@ -414,57 +473,46 @@ def calibrate(config, counts, given=None, t0=0.0) -> Result:
     if not still_runs:
         raise CalibrationError("no still of at least "
                                f"{st['min_s']:g} s in the data: the gyro biases need one")
-    mask = np.zeros(len(counts), bool)
+    mask = np.zeros(len(gyro), bool)
     for a, b in still_runs:
         mask[a:b] = True
-    matching = Matching.fit(config, counts, still_mask=mask)
-    fu1 = Fusion(config, matching).convert(counts)
-    if given and given.get("locked_elbow") is not None:
-        use["locked_elbow"] = W.locked_part(fu1.gyro - fu1.gyro[mask].mean(axis=0), rate,
-                                            use["locked_elbow"])
+    return use, found, still_runs, mask
 
-    # each sensor's gains and biases: both turn about the shoulder in the locked-elbow motion,
-    # the forearm about the elbow in the flexion
+
+def _settle(use, given, gyro, still_runs, rate):
+    """Cut the windows in ``use`` (in place) to their usable part: a given locked-elbow window
+    to where both sensors turn together (gyro (n, 2, 3) rad/s, biases removed); the hanging
+    window to its still part (a found one less the still test's edges)."""
+    from . import windows as W
+
+    edge = int(STILL_EDGE_S * rate)
+    if given and given.get("locked_elbow") is not None:
+        use["locked_elbow"] = W.locked_part(gyro, rate, use["locked_elbow"])
     if not (given and given.get("static_hanging") is not None):
         a, b = use["static_hanging"]
         use["static_hanging"] = (a + edge, b - edge) if b - a > 4 * edge else (a, b)
     else:   # a given window that runs into the motion next to it: its still part only
         use["static_hanging"] = W.still_part(use["static_hanging"], still_runs, int(0.5 * rate))
-    hang, lock, flex = (slice(*use[k]) for k in WINDOW_KINDS)
-    stills = [slice(a, b) for a, b in still_runs]
-    # a locked-elbow motion that cannot give E12 is refused before anything is fitted to it
-    fit_e12(fu1.gyro[lock, 0], fu1.gyro[lock, 1], _what("locked-elbow", use, rate, t0))
-    gain, bias, qs = np.tile(np.eye(3), (2, 2, 1, 1)), np.zeros((2, 2, 3)), {}
-    for s, segs in ((0, [lock]), (1, [lock, flex])):
-        pf = fit_pivot(fu1.gyro[:, s], fu1.acc[:, s], rate, segs, stills)
-        if not pf.quality["converged"]:
-            names = ("locked-elbow",) if s == 0 else ("locked-elbow", "elbow-flexion")
-            raise CalibrationError(
-                f"{('upper arm', 'forearm')[s]}: the fit of its gyro and accelerometer gains over "
-                f"the {' and '.join(_what(k, use, rate, t0) for k in names)} did not converge "
-                f"(gyro scale {', '.join(f'{x:.3f}' for x in pf.quality['gyro_scale'])}, more "
-                f"than {MAX_GAIN_ERROR:.0%} off 1): check that the elbow was locked, and the "
-                f"upper arm still, over those windows")
-        gain[s, 0], bias[s, 0], gain[s, 1], bias[s, 1] = pf.acc_gain, pf.acc_bias, pf.gyro_gain, pf.gyro_bias
-        qs[("upper_arm", "forearm")[s]] = pf.quality
-    corrections = Corrections(gain, bias)
-    fu = Fusion(config, matching, corrections).convert(counts)
 
-    E12, q12 = fit_e12(fu.gyro[lock, 0], fu.gyro[lock, 1], _what("locked-elbow", use, rate, t0))
-    e1, e2, qe = fit_elbow_axis(fu.gyro[flex, 0], fu.gyro[flex, 1], E12, rate,
+
+def _geometry(gyro, acc, use, rate, t0, more):
+    """(E12, e1, e2, L1, L2) from (corrected) SI samples (n, 2, 3) over the windows ``use``,
+    and the quality figures (with ``more`` before the windows)."""
+    hang, lock, flex = (slice(*use[k]) for k in WINDOW_KINDS)
+    E12, q12 = fit_e12(gyro[lock, 0], gyro[lock, 1], _what("locked-elbow", use, rate, t0))
+    e1, e2, qe = fit_elbow_axis(gyro[flex, 0], gyro[flex, 1], E12, rate,
                                 _what("elbow-flexion", use, rate, t0))
-    L1, q1 = fit_link(fu.acc[hang, 0], fu.gyro[hang, 0])
-    L2, q2 = fit_link(fu.acc[hang, 1], fu.gyro[hang, 1])
-    quality = {
+    L1, q1 = fit_link(acc[hang, 0], gyro[hang, 0])
+    L2, q2 = fit_link(acc[hang, 1], gyro[hang, 1])
+    return (E12, e1, e2, L1, L2), {
         "E12": {**q12, "angle_deg": rotation_angle_deg(E12)},
         "elbow_axis": qe,
         "L1": q1, "L2": q2,
         "mount_angle_deg": {"upper_arm": mount_angle_deg(L1, e1), "forearm": mount_angle_deg(L2, e2)},
         "link_vs_axis_deg": {"upper_arm": angle_deg(L1, e1), "forearm": angle_deg(L2, e2)},
-        "sensor_errors": qs,
+        **more,
         "windows_s": {k: [t0 + a / rate, t0 + b / rate] for k, (a, b) in use.items()},
     }
-    return Result(E12, e1, e2, L1, L2, matching, corrections, quality, use, found)
 
 
 def _what(name, use, rate, t0):

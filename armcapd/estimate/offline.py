@@ -27,7 +27,7 @@ import numpy as np
 
 from armcapd import flags as F
 from armcapd.errors import ArmcapError
-from armcapd.fusion import Corrections, Fusion, Matching
+from armcapd.fusion import Corrections, Fused, Fusion, Matching
 from armcapd.units import G
 
 from . import pose as P
@@ -127,7 +127,8 @@ def positions(t, E1, f1, w1, still, retare, final_displacement=None, min_still_s
     specific force, w1 (n, 3) rate (rad/s), both in sensor 1's frame; still, retare (n,) bool
     (the estimator's STILL and RETARE flags); stills shorter than ``min_still_s`` (a pause
     mid-motion) count as motion; the acceleration error a still shows is taken ``edge_s`` away
-    from its ends. The first still is the tare's; rows where E1 is nan get nan.
+    from its ends. The first still is the tare's; rows where E1 is nan, or f1 or w1 (a missing
+    value: an imu-csv file's empty cell), get nan.
     ``final_displacement`` (3,) m: the sensor's measured displacement at the end.
 
     The method is the module's (steps 1-3); ``info`` reports each motion ("stretches": its
@@ -135,9 +136,11 @@ def positions(t, E1, f1, w1, still, retare, final_displacement=None, min_still_s
     ("error_model"), and the final-position correction left for step 3.
     """
     n = len(t)
-    ok = np.all(np.isfinite(E1.reshape(n, 9)), axis=1)
+    ok = (np.all(np.isfinite(E1.reshape(n, 9)), axis=1) & np.all(np.isfinite(f1), axis=1)
+          & np.all(np.isfinite(w1), axis=1))
     E1 = np.where(ok[:, None, None], E1, 0.0)
     f1 = np.where(ok[:, None], f1, 0.0)
+    w1 = np.where(ok[:, None], w1, 0.0)
     fw = np.einsum("kij,kj->ki", E1, f1)
     acc = fw - np.array([0.0, 0.0, G])
     acc[~ok] = 0.0
@@ -145,7 +148,8 @@ def positions(t, E1, f1, w1, still, retare, final_displacement=None, min_still_s
     st = [(a, b) for a, b in runs(still) if t[b - 1] - t[a] >= min_still_s]
     if not st:
         raise ArmcapError("no still in the trial to anchor the positions on")
-    w = w1 - w1[st[0][0]:st[0][1]].mean(axis=0)
+    a0, b0 = st[0]
+    w = w1 - w1[a0:b0][ok[a0:b0]].mean(axis=0)
     w[~ok] = 0.0
     dt = np.diff(t)
     info = {"stretches": []}
@@ -231,17 +235,27 @@ def _range(t, start, end):
     return i0, i1
 
 
+def _si(dump, config, cal, i0, i1):
+    """Samples i0 .. i1 of ``dump`` in SI (a :class:`armcapd.fusion.Fused`): an imu-csv file's
+    as read (a physical config: the calibration's matching and corrections are for counts),
+    else the counts fused with the calibration's matching and corrections."""
+    if config.physical:
+        return Fused(dump.acc[i0:i1], dump.gyro[i0:i1], dump.flags[i0:i1])
+    fusion = Fusion(config, Matching.from_dict(cal.matching) if cal.matching else None,
+                    Corrections.from_dict(cal.corrections) if cal.corrections else None)
+    return fusion.convert(dump.counts[i0:i1])
+
+
 def process(dump, config, cal, start=None, end=None, final_position=None) -> Result:
-    """Run the estimator over ``dump`` (armcapd.dump.Dump) from ``start`` to ``end`` (s, on
-    the dump's clock) with the calibration ``cal``, and return the rows from the tare's first
+    """Run the estimator over ``dump`` (an armcapd.dump.Dump, or an imu-csv file's
+    armcapd.dumps.imu_csv.ImuCsv for a physical config) from ``start`` to ``end`` (s, on the
+    dump's clock) with the calibration ``cal``, and return the rows from the tare's first
     sample on, positions recomputed with look-ahead (see the module's doc)."""
     from .estimator import Estimator
 
-    fusion = Fusion(config, Matching.from_dict(cal.matching) if cal.matching else None,
-                    Corrections.from_dict(cal.corrections) if cal.corrections else None)
     t = np.asarray(dump.t, dtype=np.float64)
     i0, i1 = _range(t, start, end)
-    fu = fusion.convert(dump.counts[i0:i1])
+    fu = _si(dump, config, cal, i0, i1)
     seq = np.asarray(dump.seq[i0:i1], dtype=np.int64)
     dseq = np.concatenate([[1], np.diff(seq)]).astype(np.int64)
     est = Estimator(config, cal)
