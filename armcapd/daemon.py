@@ -400,8 +400,13 @@ def true_calibration(driver):
 
 
 def make_fusion(config, cal):
+    """The fusion stage for ``config`` and the calibration ``cal`` (None: nominal); for an
+    imu-csv config, whose replay blocks are SI already, :class:`armcapd.dumps.imu_csv.SiFusion`."""
     from armcapd.fusion import Corrections, Fusion, Matching
 
+    if config.physical:
+        from armcapd.dumps.imu_csv import SiFusion
+        return SiFusion()
     if cal is None:   # uncalibrated: the parts' nominal characteristics
         return Fusion(config)
     return Fusion(config, Matching.from_dict(cal.matching) if cal.matching else None,
@@ -428,7 +433,15 @@ def open_daemon(config_path=None, calibration_path=None, replay=None, speed=None
     t0 = time.monotonic()
     cfg = _config.load(config_path) if config_path else None
     cal = Calibration.load(calibration_path) if calibration_path else None
-    warmed = live_kernel.warm(cfg, parts_in_child=True)   # before the device is opened
+    physical = cfg is not None and cfg.physical
+    if physical and not replay:
+        raise ArmcapError(f"{cfg.path}: input.format is \"imu-csv\": no driver delivers physical "
+                          f"units; replay a file with --replay FILE")
+    if physical and record:
+        raise ArmcapError(f"--record {record}: records ADC counts; {cfg.path} reads a CSV in "
+                          f"physical units")
+    # before the device is opened; an imu-csv replay has no counts: the estimator's kernels only
+    warmed = live_kernel.warm(None if physical else cfg, parts_in_child=True)
     if replay:
         if cal is None and not uncalibrated:
             raise ArmcapError(f"--replay {replay}: give the calibration with --calibration CAL.json")
@@ -449,7 +462,7 @@ def open_daemon(config_path=None, calibration_path=None, replay=None, speed=None
         else:
             source = str(calibration_path)
         fusion = make_fusion(cfg, cal)
-        if fusion.count_dtype != warmed:   # a replay's own config, of a converter of another width
+        if fusion.count_dtype not in (None, warmed):   # a replay's own config, of a converter of another width
             live_kernel.warm(cfg)
         est = Estimator(cfg, cal)
         log.info("driver %s open, kernels warm in %.1f s; calibration: %s",
@@ -460,6 +473,9 @@ def open_daemon(config_path=None, calibration_path=None, replay=None, speed=None
             return {**c.to_dict(), "source": str(path)}, c, make_fusion(cfg, c)
 
         def recorder(path):
+            if cfg.physical:
+                raise ArmcapError(f"record {path}: records ADC counts; this replay is of a CSV "
+                                  f"in physical units")
             return Recorder(path, cfg, driver.name, clock=driver)
 
         return Daemon(cfg, driver, fusion, est, {**(cal.to_dict() if cal else {}), "source": source},

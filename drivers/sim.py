@@ -3,7 +3,9 @@
 - ``source="synthetic"`` (default): the synthetic rig (:func:`armcapd.sim.synthesize` of
   ``scenario``, ``seed``, with the driver's config as its channel map), its session repeated
   until stopped, seq continuing across repeats, paced like a replay (``speed``).
-- ``source=PATH``: replay of a native (``.armcap``) or CSV dump, paced against absolute
+- ``source=PATH``: replay of a native (``.armcap``) or CSV dump (or, for an imu-csv config, of
+  a CSV in physical units: its blocks hold :data:`armcapd.dumps.imu_csv.SAMPLE` records, SI,
+  in place of counts), paced against absolute
   deadlines: the block ending with sample k is released at
   ``start_mono + (t_k - t_first) / speed`` (no per-block sleeps to accumulate drift).
 
@@ -91,6 +93,8 @@ class SimDriver(Driver):
 
     @property
     def n_channels(self) -> int:
+        if self.config is not None and self.config.physical:
+            return 0
         return self._counts.shape[1] if self._counts is not None else self.config.n_channels
 
     # -- lifecycle ------------------------------------------------------------------------
@@ -134,8 +138,14 @@ class SimDriver(Driver):
 
     def _open_replay(self):
         from armcapd import dump
-        d = dump.read(self.source, self.config)
-        self._adopt(d.config, d.rate_hz, d.n_channels, self.source)
+        if self.config is not None and self.config.physical:   # SI samples, not counts
+            from armcapd.dumps import imu_csv
+            d = imu_csv.read(self.source, self.config)
+            self._rate, payload = float(self.config.rate_hz), d.samples()
+        else:
+            d = dump.read(self.source, self.config)
+            self._adopt(d.config, d.rate_hz, d.n_channels, self.source)
+            payload = d.counts
         keep = np.ones(len(d), bool)
         if self.start is not None:
             keep &= d.t >= self.start
@@ -146,7 +156,7 @@ class SimDriver(Driver):
                               f"end={self.end} (the file covers t = {d.t[0] if len(d) else 0:g} .. "
                               f"{d.t[-1] if len(d) else 0:g} s)")
         self._file_seq, self._file_t = d.seq, d.t
-        self._seq, self._t, self._counts = d.seq[keep], d.t[keep], d.counts[keep]
+        self._seq, self._t, self._counts = d.seq[keep], d.t[keep], payload[keep]
         self._bounds = list(dump.block_bounds(self._seq, self.block))
         self._span_seq = int(self._seq[-1] - self._seq[0]) + 1
         self._span_t = float(self._t[-1] - self._t[0]) + 1.0 / self._rate
