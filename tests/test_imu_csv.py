@@ -194,11 +194,18 @@ def test_bad_files_exit_2_with_one_line(tmp_path, still_cal, kind):
     one_line_error(cli("calibrate", path, "-c", cfg, "-o", tmp_path / "c.json"), str(path), *words)
 
 
-def test_record_and_run_without_replay_refuse_an_imu_csv_config(tmp_path):
+def test_record_convert_and_run_without_replay_refuse_it(tmp_path, still_cal):
     cfg = still_config(tmp_path)
     one_line_error(cli("record", tmp_path / "r.armcap", "-c", cfg), "record", "ADC counts")
     assert not (tmp_path / "r.armcap").exists()
     one_line_error(cli("run", "-c", cfg), "--replay FILE")
+    head, rows = still_rows(50)
+    path = write_csv(tmp_path / "s.csv", head, rows)
+    one_line_error(cli("convert", path, tmp_path / "s.armcap"), "convert is for ADC count dumps")
+    assert not (tmp_path / "s.armcap").exists()
+    # without its config, a physical-units CSV is taken for a counts dump: the error says why
+    one_line_error(cli("process", path, "--calibration", still_cal, "-o", tmp_path / "p.csv"),
+                   str(path), 'format = "imu-csv"')
 
 
 # --- the still arm: missing values, gaps, any rate ------------------------------------------

@@ -4,7 +4,7 @@
 from pathlib import Path
 
 from armcapd import dump
-from armcapd.errors import ArmcapError
+from armcapd.errors import ArmcapError, DataError
 
 
 def register(sub):
@@ -18,7 +18,14 @@ def convert(src, dst):
     """Convert one dump; returns the Dump read (its warnings say what a damaged input lost)."""
     if Path(dst).exists():
         raise ArmcapError(f"{dst}: exists (convert never overwrites)")
-    d = dump.read(src)
+    try:
+        d = dump.read(src)
+    except DataError as e:
+        if Path(src).suffix.lower() == dump.CSV_EXT:   # perhaps a CSV in physical units
+            raise DataError(f"{e} (convert is for ADC count dumps; a CSV in physical units is "
+                            f"read as it is by calibrate, process and run --replay with its "
+                            f"config)") from None
+        raise
     dump.write(dst, d.header, d.seq, d.counts, d.t)
     return d
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from armcapd import config as _config
 from armcapd import dump as _dump
+from armcapd.errors import ArmcapError, DataError
 
 
 def read(path, config_path=None):
@@ -15,7 +16,13 @@ def read(path, config_path=None):
     if cfg is not None and cfg.physical:
         from armcapd.dumps import imu_csv
         return imu_csv.read(path, cfg), cfg
-    return _dump.read_with_config(path, config_path)
+    try:
+        return _dump.read_with_config(path, config_path)
+    except DataError as e:
+        if config_path is None and str(path).lower().endswith(".csv"):
+            raise DataError(f"{e} (a CSV in physical units is read with its config: -c CFG with "
+                            f"[input] format = \"imu-csv\")") from None
+        raise
 
 
 def warn(data, cfg):
@@ -27,8 +34,6 @@ def warn(data, cfg):
 
 def refuse_physical(cfg, command):
     """``command`` works on ADC counts only: a clear error for an imu-csv config."""
-    from armcapd.errors import ArmcapError
-
     if cfg is not None and cfg.physical:
         raise ArmcapError(f"{cfg.path}: input.format is \"imu-csv\": {command} works on ADC "
                           f"counts only (calibrate, process and run --replay read the CSV as it is)")

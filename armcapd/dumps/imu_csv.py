@@ -99,7 +99,7 @@ def _lines(path):
     """The data lines as (physical line number, text), after the header; and the header's
     line number and cells. A last line cut short (no newline, fewer cells) is dropped."""
     try:
-        text = Path(path).read_bytes().decode("utf-8")
+        text = Path(path).read_bytes().decode("utf-8-sig")
     except OSError as e:
         raise DataError(f"{path}: cannot read: {e.strerror}") from None
     except UnicodeDecodeError as e:
