@@ -449,7 +449,8 @@ class Config:
 
     @property
     def n_channels(self) -> int:
-        return self.raw["adc"]["channels"]
+        """The converter's channels (0 for an imu-csv config: no converter)."""
+        return 0 if self.physical else self.raw["adc"]["channels"]
 
     def section(self, name) -> dict:
         return self.raw[name]
