@@ -180,29 +180,29 @@ def read(path, config) -> ImuCsv:
 
 def _numbers(path, cells, line_no, key, col, empty_ok):
     """One column's cells as float64 (n,); an empty cell is nan when ``empty_ok``, else an
-    error, as is text, naming the line."""
-    filled = [c if c else "nan" for c in cells] if empty_ok else cells
+    error, as are text and (for the time) a value that is not finite, naming the line."""
     try:
-        x = np.array(filled, dtype=np.float64)
+        x = np.array([c or "nan" for c in cells] if empty_ok else cells, dtype=np.float64)
+    except ValueError:   # the first bad cell, named (or a form only Python's float reads)
+        x = np.array([_cell(path, c, line_no[r], key, col, empty_ok) for r, c in enumerate(cells)])
+    if not empty_ok and not np.all(np.isfinite(x)):
+        r = int(np.flatnonzero(~np.isfinite(x))[0])
+        raise DataError(f"{path}: line {line_no[r]}: {key}: column {col!r} holds {cells[r]!r}, "
+                        f"not a finite time")
+    return x
+
+
+def _cell(path, cell, no, key, col, empty_ok) -> float:
+    if not cell:
+        if empty_ok:
+            return np.nan
+        raise DataError(f"{path}: line {no}: {key}: the cell of column {col!r} is empty (the "
+                        f"time of every sample is needed)")
+    try:
+        return float(cell)
     except ValueError:
-        x = None
-    if x is not None and (empty_ok or np.all(np.isfinite(x))):
-        return x
-    for r, c in enumerate(cells):
-        if not c:
-            if not empty_ok:
-                raise DataError(f"{path}: line {line_no[r]}: {key}: the cell of column {col!r} "
-                                f"is empty (the time of every sample is needed)")
-            continue
-        try:
-            v = float(c)
-        except ValueError:
-            raise DataError(f"{path}: line {line_no[r]}: {key}: column {col!r} holds "
-                            f"{c[:40]!r}, not a number") from None
-        if not (empty_ok or np.isfinite(v)):
-            raise DataError(f"{path}: line {line_no[r]}: {key}: column {col!r} holds {c!r}, "
-                            f"not a finite time")
-    raise AssertionError("unreachable: a bad cell was not found")  # pragma: no cover
+        raise DataError(f"{path}: line {no}: {key}: column {col!r} holds {cell[:40]!r}, not a "
+                        f"number") from None
 
 
 def _time_to_seq(path, t, line_no, rate, col):
