@@ -31,7 +31,7 @@ CSV_EXT = csv.SUFFIX
 #: (``write(path, header, seq, counts, t)``) ADC dumps of that format
 ADC_FORMATS = {NATIVE_EXT: native, CSV_EXT: csv}
 #: ``[input] format`` -> module path (imported when asked for) with ``read(path, config)``
-INPUT_FORMATS = {"counts": __name__}
+INPUT_FORMATS = {"counts": __name__, "imu-csv": "armcapd.dumps.imu_csv"}
 
 
 def _format_of(path):
