@@ -16,7 +16,9 @@ from matplotlib.image import imread
 from armcapd import flags as F
 from armcapd.errors import DataError
 from armcapd.estimate import pose as P
-from armcapd.evaluate import metrics, posefile, report, resample, run, vicon
+from armcapd.evaluate import align, metrics, nexus_csv, posefile, report, resample, run, takes
+from armcapd.evaluate.take import Take
+from armcapd.sim import vicon as sim_vicon
 
 RATE = 1000.0
 VICON_RATE = 120.0
@@ -59,7 +61,7 @@ def write_pose(path, t, est, flags=None):
 
 def turned(truth, yaw_deg, shift=(0.0, 0.0, 0.0)):
     """The truth seen in a world frame whose heading differs by yaw_deg."""
-    R = vicon.rot_z(yaw_deg)
+    R = align.rot_z(yaw_deg)
     out = {k: (v @ R.T + (shift if k in run.KEYS else 0.0)) for k, v in truth.items() if k != "elbow_deg"}
     out["elbow_deg"] = truth["elbow_deg"].copy()
     return out
@@ -67,8 +69,8 @@ def turned(truth, yaw_deg, shift=(0.0, 0.0, 0.0)):
 
 def evaluate_files(tmp_path, t, est, take, **kw):
     write_pose(tmp_path / "pose.csv", t, est)
-    vicon.write_csv(tmp_path / "vicon.csv", take, VICON_RATE)
-    return run.evaluate(posefile.read(tmp_path / "pose.csv"), vicon.read(tmp_path / "vicon.csv"), **kw)
+    nexus_csv.write(tmp_path / "vicon.csv", take, VICON_RATE)
+    return run.evaluate(posefile.read(tmp_path / "pose.csv"), takes.read(tmp_path / "vicon.csv"), **kw)
 
 
 # --- Vicon files -----------------------------------------------------------------------
@@ -96,7 +98,7 @@ Model Outputs
 def test_nexus_csv_section_frames_units_and_occlusions(tmp_path):
     path = tmp_path / "take.csv"
     path.write_text(NEXUS)
-    take = vicon.read(path)
+    take = takes.read(path)
     assert take.rate_hz == 100.0 and take.n_frames == 4          # frames 100..103, 102 missing
     sho, elb = take.marker("SHO"), take.marker("Arm:ELB")
     np.testing.assert_allclose(sho[0], [0.0015, 0.0025, 1.0])
@@ -109,13 +111,13 @@ def test_nexus_csv_section_frames_units_and_occlusions(tmp_path):
     (lambda s: s.replace(",,mm,mm,mm,mm,mm,mm", ",,mm,mm,mm,in,in,in"), ["line 12", "unit", "in"]),
     (lambda s: s.replace("103,0,1.8", "103,0,x1.8"), ["line 15", "SHO"]),
     (lambda s: s.replace("103,0", "101,0"), ["line 15", "frame 101"]),
-    (lambda s: s.replace("Trajectories", "Nothing"), ["no 'Trajectories' section"]),
+    (lambda s: s.replace("Trajectories", "Nothing"), ["no Trajectories section", "it holds: Devices, Nothing"]),
 ])
 def test_nexus_csv_errors_name_file_and_line(tmp_path, edit, words):
     path = tmp_path / "bad.csv"
     path.write_text(edit(NEXUS))
     with pytest.raises(DataError) as e:
-        vicon.read(path)
+        takes.read(path)
     assert str(path) in str(e.value)
     for w in words:
         assert w in str(e.value)
@@ -125,14 +127,14 @@ def test_csv_writer_round_trip_and_marker_names(tmp_path):
     rng = np.random.default_rng(3)
     m = {"SHO": rng.normal(size=(50, 3)), "ELB": rng.normal(size=(50, 3))}
     m["ELB"][10:14] = np.nan
-    vicon.write_csv(tmp_path / "v.csv", m, 120.0, subject="Arm")
-    take = vicon.read(tmp_path / "v.csv")
+    nexus_csv.write(tmp_path / "v.csv", m, 120.0, subject="Arm")
+    take = takes.read(tmp_path / "v.csv")
     assert take.rate_hz == 120.0 and set(take.markers) == {"Arm:SHO", "Arm:ELB"}
     np.testing.assert_allclose(take.marker("ELB"), m["ELB"], atol=1e-6)   # 1 um: the file's 0.001 mm
     np.testing.assert_allclose(take.marker("Arm:SHO"), m["SHO"], atol=1e-6)
     with pytest.raises(DataError, match="no marker 'WRI'.*Arm:SHO"):
         take.marker("WRI")
-    both = vicon.Take("x.csv", 120.0, {"A:SHO": m["SHO"], "B:SHO": m["SHO"]})
+    both = Take("x.csv", 120.0, {"A:SHO": m["SHO"], "B:SHO": m["SHO"]})
     with pytest.raises(DataError, match="ambiguous"):
         both.marker("SHO")
 
@@ -148,7 +150,7 @@ def test_c3d_points_with_occlusions(tmp_path):
     pts[:3, 1, 5:9] = np.nan
     c["data"]["points"] = pts
     c.write(str(tmp_path / "t.c3d"))
-    take = vicon.read(tmp_path / "t.c3d")
+    take = takes.read(tmp_path / "t.c3d")
     assert take.rate_hz == 120.0
     np.testing.assert_allclose(take.marker("SHO"), xyz[:, 0].T / 1000, atol=1e-7)
     elb = take.marker("ELB")
@@ -184,7 +186,7 @@ def test_resampling_is_cubic_and_leaves_long_gaps_out():
 def test_sync_recovers_the_offset_to_sub_millisecond(tmp_path, offset_s, start_s, span):
     """The take covers the whole session; the pose file may be only part of it."""
     t, truth = arm()
-    take, _ = vicon.synthesize(truth, RATE, offset_s=start_s + offset_s, noise_m=0.0005, occlusions=3, seed=2)
+    take, _ = sim_vicon.synthesize(truth, RATE, offset_s=start_s + offset_s, noise_m=0.0005, occlusions=3, seed=2)
     if span:
         keep = (t >= span[0]) & (t < span[1])
         t, truth = t[keep], {k: v[keep] for k, v in truth.items()}
@@ -204,7 +206,7 @@ def test_recovers_heading_angle_errors_and_position_noise(tmp_path):
     est["sensor1"] = est["sensor1"] + rng.normal(0, sigma, est["sensor1"].shape)
     elbow_err = 2.0 + 1.5 * np.sin(2 * np.pi * 0.25 * t)
     est["elbow_deg"] = truth["elbow_deg"] + elbow_err
-    take, _ = vicon.synthesize(truth, RATE, yaw_deg=yaw_lab, offset_s=0.0411, noise_m=1e-4, occlusions=0)
+    take, _ = sim_vicon.synthesize(truth, RATE, yaw_deg=yaw_lab, offset_s=0.0411, noise_m=1e-4, occlusions=0)
     m = evaluate_files(tmp_path, t, est, take).metrics
 
     assert abs(m["yaw_deg"] - (yaw_lab - yaw_est)) < 0.05
@@ -249,7 +251,7 @@ def test_occlusions_left_out_short_ones_bridged(tmp_path):
                                  np.full(bad.sum(), np.radians(40.0)))
     offset = 0.0173
     gaps = [("WRI", 2.95 - offset, 0.7), ("ELB", 5.0, 0.03)]     # take time; 0.03 s < 50 ms
-    take, _ = vicon.synthesize(truth, RATE, offset_s=offset, noise_m=1e-4, occlusions=gaps)
+    take, _ = sim_vicon.synthesize(truth, RATE, offset_s=offset, noise_m=1e-4, occlusions=gaps)
     m = evaluate_files(tmp_path, t, est, take).metrics
     assert m["fore_rms_deg"] < 0.1                              # the wrong rows had no wrist marker
     wrist_gone = (t > 2.95 - 1 / VICON_RATE) & (t < 3.65 + 1 / VICON_RATE)
@@ -268,10 +270,10 @@ def test_rows_without_a_pose_are_left_out(tmp_path):
     for k in posefile.VECTORS:
         est[k][:1500] = np.nan
         est[k][1500:2000] += 0.3                                # rubbish while taring
-    take, _ = vicon.synthesize(truth, RATE, offset_s=0.0, noise_m=1e-4, occlusions=0)
+    take, _ = sim_vicon.synthesize(truth, RATE, offset_s=0.0, noise_m=1e-4, occlusions=0)
     write_pose(tmp_path / "pose.csv", t, est, flags)
-    vicon.write_csv(tmp_path / "vicon.csv", take, VICON_RATE)
-    m = run.evaluate(posefile.read(tmp_path / "pose.csv"), vicon.read(tmp_path / "vicon.csv")).metrics
+    nexus_csv.write(tmp_path / "vicon.csv", take, VICON_RATE)
+    m = run.evaluate(posefile.read(tmp_path / "pose.csv"), takes.read(tmp_path / "vicon.csv")).metrics
     assert m["n_pose_rows"] == len(t) - 2000
     assert m["upper_rms_deg"] < 0.05 and m["pos_rms_m"] < 1e-3
 
@@ -287,8 +289,8 @@ def test_cli_writes_metrics_figures_and_report(tmp_path):
     est = turned(truth, 20.0)
     write_pose(tmp_path / "pose.csv", t, est)
     names = {"shoulder": "Sh", "elbow": "El", "wrist": "Wr", "sensor1": "Sens"}
-    take, _ = vicon.synthesize(truth, RATE, yaw_deg=-35.0, offset_s=0.0829, names=names, seed=4)
-    vicon.write_csv(tmp_path / "take.csv", take, VICON_RATE, subject="Rig")
+    take, _ = sim_vicon.synthesize(truth, RATE, yaw_deg=-35.0, offset_s=0.0829, names=names, seed=4)
+    nexus_csv.write(tmp_path / "take.csv", take, VICON_RATE, subject="Rig")
     r = cli("evaluate", tmp_path / "pose.csv", "--vicon", tmp_path / "take.csv", "-o", tmp_path / "out",
             "--markers", "shoulder=Sh,elbow=Rig:El,wrist=Wr,sensor1=Sens", "--vicon-start", 0)
     assert r.returncode == 0, r.stderr
@@ -312,7 +314,7 @@ def test_errors_are_clear(tmp_path, capsys):
 
     t, truth = arm(T=3.0)
     write_pose(tmp_path / "pose.csv", t, truth)
-    vicon.write_csv(tmp_path / "take.csv", vicon.synthesize(truth, RATE, occlusions=0)[0], VICON_RATE)
+    nexus_csv.write(tmp_path / "take.csv", sim_vicon.synthesize(truth, RATE, occlusions=0)[0], VICON_RATE)
     base = ["evaluate", str(tmp_path / "pose.csv"), "--vicon", str(tmp_path / "take.csv"), "-o", str(tmp_path / "o")]
     assert main(base + ["--markers", "wrist=HAND"]) == 2
     err = capsys.readouterr().err
@@ -342,10 +344,10 @@ def test_simulated_paper_session(tmp_path):
     drift = np.outer((t / t[-1]) ** 2, [0.03, -0.02, 0.01])          # m, as double integration drifts
     for k in run.KEYS:
         est[k] = est[k] + drift
-    take, _ = vicon.synthesize(truth, s.rate_hz, yaw_deg=12.5, offset_s=0.0371, noise_m=2e-4, occlusions=4, seed=7)
+    take, _ = sim_vicon.synthesize(truth, s.rate_hz, yaw_deg=12.5, offset_s=0.0371, noise_m=2e-4, occlusions=4, seed=7)
     write_pose(tmp_path / "pose.csv", t, est, flags)
-    vicon.write_csv(tmp_path / "vicon.csv", take, VICON_RATE)
-    ev = run.evaluate(posefile.read(tmp_path / "pose.csv"), vicon.read(tmp_path / "vicon.csv"))
+    nexus_csv.write(tmp_path / "vicon.csv", take, VICON_RATE)
+    ev = run.evaluate(posefile.read(tmp_path / "pose.csv"), takes.read(tmp_path / "vicon.csv"))
     m = ev.metrics
     assert abs(m["yaw_deg"] - 32.5) < 0.05 and abs(m["offset_s"] - 0.0371) < 0.5e-3
     seen = np.isfinite(ev.ref["upper"]).all(axis=1) & (flags == 0)
@@ -365,11 +367,11 @@ def test_simulate_writes_a_lab_take_of_its_truth(tmp_path):
     assert main(["simulate", str(tmp_path / "s"), "--scenario", "paper", "--seed", "3"]) == 0
     z = np.load(tmp_path / "s" / "truth.npz")
     info = json.loads((tmp_path / "s" / "vicon.json").read_text())
-    take = vicon.read(tmp_path / "s" / "vicon.csv")
+    take = takes.read(tmp_path / "s" / "vicon.csv")
     assert take.rate_hz == info["rate_hz"] == VICON_RATE
     tk = info["offset_s"] + np.arange(take.n_frames) / take.rate_hz
     assert tk[0] >= 0 and tk[-1] <= z["t"][-1] + 1 / take.rate_hz
-    R = vicon.rot_z(info["yaw_deg"])
+    R = align.rot_z(info["yaw_deg"])
     for key, name in info["markers"].items():
         expect = np.stack([np.interp(tk, z["t"], z[key][:, i]) for i in range(3)], 1) @ R.T + info["shift_m"]
         got = take.marker(name)
@@ -405,7 +407,7 @@ def test_a_pose_without_positions_still_gets_its_angles(tmp_path):
     est = turned(truth, 10.0)
     for k in run.KEYS:
         est[k] = np.full_like(est[k], np.nan)
-    take, _ = vicon.synthesize(truth, RATE, yaw_deg=-5.0, offset_s=0.031, noise_m=1e-4, occlusions=0)
+    take, _ = sim_vicon.synthesize(truth, RATE, yaw_deg=-5.0, offset_s=0.031, noise_m=1e-4, occlusions=0)
     ev = evaluate_files(tmp_path, t, est, take)
     m = ev.metrics
     assert abs(m["yaw_deg"] - (-15.0)) < 0.05 and abs(m["offset_s"] - 0.031) < 0.5e-3

@@ -45,7 +45,7 @@ def parse_markers(text: str) -> dict[str, str]:
 
 
 def run(args):
-    from armcapd.evaluate import posefile, report, vicon
+    from armcapd.evaluate import posefile, report, takes
     from armcapd.evaluate.run import evaluate
 
     markers = parse_markers(args.markers)
@@ -55,7 +55,7 @@ def run(args):
     pose = posefile.read(args.pose)
     if abs(pose.rate_hz - cfg.rate_hz) > 0.01 * cfg.rate_hz:
         log.warning("%s: pose rows at %.1f Hz, the config says %g Hz", args.pose, pose.rate_hz, cfg.rate_hz)
-    take = vicon.read(args.vicon)
+    take = takes.read(args.vicon)
     ev = evaluate(pose, take, markers, args.vicon_start, args.max_gap, args.search)
     m = ev.metrics
     for seg, key in (("upper_arm", "upper_length_m"), ("forearm", "fore_length_m")):

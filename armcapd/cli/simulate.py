@@ -12,8 +12,8 @@ from __future__ import annotations
 import argparse
 
 def _vicon_take(session, outdir, args):
-    """vicon.csv and vicon.json: a lab's optical take of the truth (armcapd.evaluate.vicon)."""
-    from armcapd.evaluate.vicon import write_simulated
+    """vicon.csv and vicon.json: a lab's optical take of the truth (armcapd.sim.vicon)."""
+    from armcapd.sim.vicon import write_simulated
     return write_simulated(session, outdir, args)
 
 

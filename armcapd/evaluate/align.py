@@ -13,7 +13,12 @@ import numpy as np
 
 from armcapd.errors import DataError
 
-from .vicon import rot_z
+
+
+def rot_z(yaw_deg: float) -> np.ndarray:
+    """The rotation about the vertical (z) by ``yaw_deg`` (counter-clockwise seen from above)."""
+    c, s = np.cos(np.radians(yaw_deg)), np.sin(np.radians(yaw_deg))
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 @dataclass(frozen=True)

@@ -9,7 +9,7 @@ import numpy as np
 from . import align, metrics, sync
 from .posefile import Pose
 from .resample import at_times
-from .vicon import DEFAULT_MARKERS, Take
+from .take import DEFAULT_MARKERS, Take
 
 KEYS = ("shoulder", "elbow", "wrist", "sensor1")
 
