@@ -21,6 +21,7 @@ COMMANDS = [
     "armcapd.cli.devices",
     "armcapd.cli.simulate",
     "armcapd.cli.evaluate",
+    "armcapd.cli.vicon",
     "armcapd.cli.record",
     "armcapd.cli.convert",
     "armcapd.cli.calibrate",

@@ -56,7 +56,11 @@ def run(args):
     if abs(pose.rate_hz - cfg.rate_hz) > 0.01 * cfg.rate_hz:
         log.warning("%s: pose rows at %.1f Hz, the config says %g Hz", args.pose, pose.rate_hz, cfg.rate_hz)
     take = takes.read(args.vicon)
+    for note in take.notes:
+        log.warning("%s: %s", args.vicon, note)
     ev = evaluate(pose, take, markers, args.vicon_start, args.max_gap, args.search)
+    for w in ev.warnings:
+        log.warning("%s", w)
     m = ev.metrics
     for seg, key in (("upper_arm", "upper_length_m"), ("forearm", "fore_length_m")):
         link = cfg.sensors[seg].link_length_m

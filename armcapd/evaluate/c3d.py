@@ -6,11 +6,13 @@ DESCRIPTIONS, DESCRIPTIONS2, ...; the scale (POINT:SCALE, applied by ezc3d) and 
 when absent); the rate POINT:RATE (the header's when absent); the header's first frame (1-based).
 A point is not seen in a frame where its residual is negative or it sits at exactly (0, 0, 0), as
 capture software writes gaps. Points whose labels POINT:ANGLES, FORCES, MOMENTS, POWERS, SCALARS or
-REACTIONS (and their LABELS2-style continuations) list are model outputs and left out.
+REACTIONS (and their LABELS2-style continuations) list are model outputs and left out. A file
+holding fewer frames than its header gives is refused (ezc3d would cut it short silently).
 """
 
 from __future__ import annotations
 
+import struct
 from pathlib import Path
 
 import numpy as np
@@ -45,6 +47,19 @@ def _sections(c) -> list[str]:
     return [name for name, n in held if n > 0]
 
 
+def _header_frames(path: Path) -> int | None:
+    """The frame count the header gives (words 4 and 5; byte order from the parameter section's
+    processor type, 86 = big-endian); None when unreadable or at the 16-bit limit."""
+    with open(path, "rb") as f:
+        head = f.read(512)
+        if len(head) < 12 or not head[0]:
+            return None
+        f.seek((head[0] - 1) * 512 + 3)
+        proc = f.read(1)
+    first, last = struct.unpack_from(">HH" if proc == b"\x56" else "<HH", head, 6)
+    return None if last >= 0xFFFF or last < first else last - first + 1
+
+
 def read(path) -> Take:
     """Read the markers of a C3D file (needs the optional ezc3d: ``pip install 'armcapd[c3d]'``)."""
     path = Path(path)
@@ -61,6 +76,9 @@ def read(path) -> Take:
         raise DataError(f"{path}: not a readable C3D file ({e})") from None
     point = c["parameters"].get("POINT", {})
     points = np.asarray(c["data"]["points"], dtype=float)            # (4, points, frames)
+    expected = _header_frames(path)
+    if expected is not None and points.shape[2] < expected:
+        raise DataError(f"{path}: truncated: {points.shape[2]} of the {expected} frames its header gives")
     sections = _sections(c)
     n = points.shape[1]
     if n == 0:

@@ -1,7 +1,8 @@
 """The evaluation's outputs: ``metrics.json`` (a contract), the figures and a one-page Markdown report.
 
 metrics.json holds at least ``elbow_rms_deg``, ``elbow_r``, ``upper_rms_deg``, ``fore_rms_deg``,
-``pos_r`` ([x, y, z]), ``pos_rms_m``, ``yaw_deg``, ``offset_s`` (deg, m, s; ``null`` where undefined).
+``pos_r`` ([x, y, z]), ``pos_rms_m``, ``yaw_deg``, ``offset_s`` (deg, m, s; ``null`` where undefined),
+``sync_r`` (the time sync's correlation) and ``sync_warning`` (why the sync may be wrong, or ``null``).
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ from . import figures
 from .run import Evaluation
 
 CONTRACT = ("elbow_rms_deg", "elbow_r", "upper_rms_deg", "fore_rms_deg", "pos_r", "pos_rms_m",
-            "yaw_deg", "offset_s")
+            "yaw_deg", "offset_s", "sync_r", "sync_warning")
 
 #: the paper's Table 1 (position R of the upper-arm sensor, x, y, z) and Table 2 (forearm and
 #: upper-arm RMS angle error, deg; elbow angle R), three trials and the mean, as printed.
@@ -88,6 +89,7 @@ def write(ev: Evaluation, outdir, pose_path="", vicon_path="") -> dict[str, Path
             "(z up) after the fitted lab-frame yaw and shift; over the pose rows that have Vicon data "
             f"(occlusions longer than {ev.metrics['max_gap_s'] * 1e3:g} ms left out). "
             "The paper's figures are from METHOD.md (Tables 1 and 2).", "",
+            *(f"**Warning: {w}**\n" for w in ev.warnings),
             tables(ev.metrics),
             "## Figures", "",
             f"![Arm and sensor trajectories (Figs. 9, 10)]({pngs['trajectory']})", "",

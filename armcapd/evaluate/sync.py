@@ -29,28 +29,37 @@ FINE_HALF_S = 0.004    # the parabola is fitted over +-this around the peak,
 FINE_STEP_S = 0.00025  # at this step
 SMOOTH_S = 0.01     # both sides' signals are smoothed alike (Gaussian, sigma in s)
 MIN_OVERLAP = 0.5   # of the pose rows: a lag seeing less of them is not a candidate
+POOR_R = 0.5        # a sync correlating less than this is reported as poor
 
 
 @dataclass(frozen=True)
 class Sync:
     """offset_s: the take's first frame is at ``start + offset_s`` on the dump's clock; r: the
-    correlation there (mean over the signals); n: the pose rows compared."""
+    correlation there (mean over the signals); n: the pose rows compared; warning: why the sync
+    may be wrong (a low r, or the offset at the edge of the search), None when it looks right."""
 
     offset_s: float
     r: float
     n: int
+    warning: str | None = None
+
+
+def window_frames(rate_hz: float, sigma_s=SMOOTH_S) -> int:
+    """The length (frames) of :func:`smooth`'s kernel at ``rate_hz``."""
+    return 2 * max(1, int(np.ceil(3 * sigma_s * rate_hz))) + 1
 
 
 def smooth(x: np.ndarray, rate_hz: float, sigma_s=SMOOTH_S) -> np.ndarray:
     """Gaussian smoothing (sigma in s) of the columns of ``x`` (n, c) sampled at ``rate_hz``;
     nan cells are left out of the weights (and stay nan)."""
-    half = max(1, int(np.ceil(3 * sigma_s * rate_hz)))
+    half = window_frames(rate_hz, sigma_s) // 2
     k = np.exp(-0.5 * (np.arange(-half, half + 1) / (sigma_s * rate_hz)) ** 2)
     ok = np.isfinite(x)
     out = np.empty_like(x, dtype=float)
+    n = len(x)
     for j in range(x.shape[1]):
-        w = np.convolve(ok[:, j].astype(float), k, mode="same")
-        out[:, j] = np.convolve(np.where(ok[:, j], x[:, j], 0.0), k, mode="same") / np.where(w > 0, w, 1.0)
+        w = np.convolve(ok[:, j].astype(float), k)[half:half + n]
+        out[:, j] = np.convolve(np.where(ok[:, j], x[:, j], 0.0), k)[half:half + n] / np.where(w > 0, w, 1.0)
     out[~ok] = np.nan
     return out
 
@@ -139,8 +148,7 @@ def find_offset(t: np.ndarray, pose_sig: np.ndarray, take_sig: np.ndarray, rate_
 
     grid, coarse = _coarse(t, pose_sig, take_sig, rate_hz, start_s, search_s)
     if not np.isfinite(coarse).any():
-        raise DataError("time sync: the take does not overlap the pose rows within "
-                        f"+-{search_s:g} s of --vicon-start {start_s:g} s")
+        raise DataError(_no_candidate(t, len(take_sig), rate_hz, start_s, search_s, grid))
     offset = grid[np.nanargmax(coarse)]
     for _ in range(2):   # a parabola through r near the peak (r is rough on the scale of the rows)
         fine = offset + np.arange(-FINE_HALF_S, FINE_HALF_S + FINE_STEP_S / 2, FINE_STEP_S)
@@ -150,4 +158,28 @@ def find_offset(t: np.ndarray, pose_sig: np.ndarray, take_sig: np.ndarray, rate_
         c2, c1, _ = np.polyfit(fine[ok] - offset, r[ok], 2) if ok.sum() >= 3 else (0.0, 0.0, 0.0)
         vertex = -c1 / (2 * c2) if c2 < 0 else np.inf
         offset = offset + vertex if abs(vertex) <= FINE_HALF_S else fine[ok][np.argmax(r[ok])]
-    return Sync(float(offset), float(r_at(offset)), int(len(t)))
+    r = float(r_at(offset))
+    warning = None
+    if abs(offset) > search_s - FINE_HALF_S:
+        warning = (f"the time offset found, {offset:+.3f} s, is at the edge of the search (+-{search_s:g} s "
+                   f"of --vicon-start {start_s:g} s): the right one may be outside it (--search, --vicon-start)")
+    elif not r >= POOR_R:
+        warning = (f"the time sync is poor (correlation r = {r:.2f}, below {POOR_R:g}): the take may not "
+                   "show this motion, or the markers may be the wrong ones")
+    return Sync(float(offset), r, int(len(t)), warning)
+
+
+def _no_candidate(t, n_frames, rate_hz, start_s, search_s, grid) -> str:
+    """Why no offset was a candidate: no overlap at all, too little of it, or markers not seen."""
+    inside = (np.searchsorted(t, start_s + grid + (n_frames - 1) / rate_hz, side="right")
+              - np.searchsorted(t, start_s + grid, side="left"))
+    cover = inside.max() / len(t)   # of the pose rows, in the take's span at the best offset
+    where = f"within +-{search_s:g} s of --vicon-start {start_s:g} s"
+    if cover == 0:
+        return f"time sync: the take does not overlap the pose rows {where}"
+    if cover < MIN_OVERLAP:
+        return (f"time sync: the take ({(n_frames - 1) / rate_hz:.2f} s) covers at most {100 * cover:.0f} % "
+                f"of the pose rows ({t[-1] - t[0]:.2f} s) at any offset {where}; the sync needs "
+                f"{100 * MIN_OVERLAP:.0f} % (cut the pose rows to the take, or move --vicon-start)")
+    return ("time sync: the shoulder, elbow and wrist markers are seen together in too few of the frames "
+            f"over the pose rows (at most {100 * MIN_OVERLAP:.0f} % of the rows needed) {where}")
