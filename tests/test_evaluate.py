@@ -417,3 +417,100 @@ def test_a_pose_without_positions_still_gets_its_angles(tmp_path):
     j = json.loads(paths["metrics"].read_text())
     assert j["pos_rms_m"] is None and j["pos_r"] == [None, None, None]
     assert "n/a" in paths["report"].read_text() and imread(paths["sensor"]).shape[0] >= 500
+
+
+# --- what went wrong, said --------------------------------------------------------------------
+
+def take_files(tmp_path, T=6.0, **kw):
+    """A pose file of the truth and a take of it (0.5 mm noise, no occlusions, 21.3 ms late)."""
+    t, truth = arm(T=T)
+    write_pose(tmp_path / "pose.csv", t, truth)
+    take, _ = sim_vicon.synthesize(truth, RATE, **{"offset_s": 0.0213, "noise_m": 5e-4, "occlusions": 0, **kw})
+    return t, truth, take
+
+
+def evaluate_cli(tmp_path, take, *extra):
+    nexus_csv.write(tmp_path / "take.csv", take, VICON_RATE)
+    return cli("evaluate", tmp_path / "pose.csv", "--vicon", tmp_path / "take.csv", "-o", tmp_path / "out", *extra)
+
+
+def test_a_marker_never_seen_has_its_own_message(tmp_path, capsys):
+    from armcapd.cli import main
+
+    _, _, take = take_files(tmp_path)
+    take["WRI"][:] = np.nan
+    nexus_csv.write(tmp_path / "take.csv", take, VICON_RATE)
+    assert main(["evaluate", str(tmp_path / "pose.csv"), "--vicon", str(tmp_path / "take.csv"),
+                 "-o", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "take.csv" in err and "'Arm:WRI'" in err and "never seen" in err
+
+
+def test_too_little_overlap_is_not_no_overlap(tmp_path, capsys):
+    from armcapd.cli import main
+
+    t, truth, take = take_files(tmp_path, T=8.0)
+    short = {k: v[:int(1.5 * VICON_RATE)] for k, v in take.items()}         # 1.5 s of the 8 s
+    nexus_csv.write(tmp_path / "take.csv", short, VICON_RATE)
+    base = ["evaluate", str(tmp_path / "pose.csv"), "--vicon", str(tmp_path / "take.csv"), "-o", str(tmp_path / "o")]
+    assert main(base) == 2
+    err = capsys.readouterr().err
+    assert "covers at most 19 %" in err and "50 %" in err and "does not overlap" not in err
+    assert main(base + ["--vicon-start", "100"]) == 2
+    assert "does not overlap" in capsys.readouterr().err
+
+
+def test_a_take_shorter_than_the_smoothing_window(tmp_path, capsys):
+    from armcapd.cli import main
+    from armcapd.evaluate import sync
+
+    _, _, take = take_files(tmp_path, T=2.0)
+    window = sync.window_frames(VICON_RATE)
+    assert window == 9                          # 3 sigma of 10 ms each side at 120 Hz, and the centre
+    nexus_csv.write(tmp_path / "take.csv", {k: v[:window - 1] for k, v in take.items()}, VICON_RATE)
+    assert main(["evaluate", str(tmp_path / "pose.csv"), "--vicon", str(tmp_path / "take.csv"),
+                 "-o", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "8 frames" in err and "smoothing window (9 frames" in err
+    assert "Traceback" not in err
+
+
+def test_a_sync_at_the_edge_of_the_search_is_warned_everywhere(tmp_path):
+    _, _, take = take_files(tmp_path, offset_s=0.8)
+    r = evaluate_cli(tmp_path, take, "--search", "0.5")
+    assert r.returncode == 0, r.stderr
+    m = json.loads((tmp_path / "out" / "metrics.json").read_text())
+    assert abs(m["offset_s"]) > 0.49 and "edge of the search" in m["sync_warning"]
+    assert isinstance(m["sync_r"], float)
+    assert "edge of the search" in r.stderr and "edge of the search" not in r.stdout
+    assert "edge of the search" in (tmp_path / "out" / "report.md").read_text()
+
+
+def test_a_good_sync_has_no_warning(tmp_path):
+    _, _, take = take_files(tmp_path)
+    r = evaluate_cli(tmp_path, take)
+    assert r.returncode == 0, r.stderr
+    m = json.loads((tmp_path / "out" / "metrics.json").read_text())
+    assert m["sync_warning"] is None and m["sync_r"] > 0.9 and abs(m["offset_s"] - 0.0213) < 0.5e-3
+    assert "WARNING" not in r.stderr and "Warning" not in (tmp_path / "out" / "report.md").read_text()
+
+
+def test_a_poor_sync_is_warned(tmp_path):
+    t, truth, _ = take_files(tmp_path)
+    warped = t + 0.8 * np.sin(2 * np.pi * 0.15 * t)          # the same arm, its timing warped by up to 0.8 s
+    other = {k: np.stack([np.interp(warped, t, v[:, i]) for i in range(3)], 1) for k, v in truth.items()
+             if k in run.KEYS}
+    take, _ = sim_vicon.synthesize(other, RATE, offset_s=0.0, noise_m=5e-4, occlusions=0)
+    r = evaluate_cli(tmp_path, take)
+    m = json.loads((tmp_path / "out" / "metrics.json").read_text())
+    assert r.returncode == 0 and m["sync_r"] < 0.5 and "poor" in m["sync_warning"] and "poor" in r.stderr
+
+
+def test_markers_the_wrong_way_round_are_warned(tmp_path):
+    _, _, take = take_files(tmp_path)
+    r = evaluate_cli(tmp_path, take, "--markers", "shoulder=WRI,wrist=SHO")
+    assert r.returncode == 0, r.stderr
+    m = json.loads((tmp_path / "out" / "metrics.json").read_text())
+    assert m["upper_rms_deg"] > 45 and "wrong way round" in m["segment_warning"]
+    assert "wrong way round" in r.stderr and "Arm:WRI -> Arm:ELB" in r.stderr
+    assert "wrong way round" in (tmp_path / "out" / "report.md").read_text()
