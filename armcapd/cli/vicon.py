@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import json
 import logging
+import os
+import sys
 
 log = logging.getLogger("armcapd.vicon")
 
@@ -54,5 +56,8 @@ def run_info(args):
     for note in take.notes:
         log.warning("%s: %s", args.file, note)
     s = summary(take)
-    print(json.dumps(s) if args.json else table(s, take))
+    try:
+        print(json.dumps(s) if args.json else table(s, take), flush=True)
+    except BrokenPipeError:             # the reader went away (| head): no traceback at exit
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
     return 0
