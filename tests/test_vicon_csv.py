@@ -164,6 +164,12 @@ def test_older_layout_field_header_no_units_row(tmp_path):
     r = info(path)
     assert r.returncode == 0 and "taken as mm" in r.stderr and "model outputs" in r.stderr
     assert "taken as mm" not in r.stdout and "*12" in r.stdout
+    r = info(path, "--json")
+    assert json.loads(r.stdout) == {            # stdout holds the JSON alone, the notes go to stderr
+        "format": "nexus-csv", "rate_hz": 120.0, "frames": 2, "first_frame": 31, "units": "m",
+        "sections": ["TRAJECTORIES"], "markers": [{"name": "LSHO", "visible": 1.0}, {"name": "*12", "visible": 0.5},
+                                                  {"name": "LELB", "visible": 0.5}]}
+    assert "taken as mm" in r.stderr
 
 
 def test_frames_numbered_with_a_gap_and_latin1_names(tmp_path):
@@ -230,3 +236,15 @@ def test_missing_file_and_folder_one_line(tmp_path):
     assert "dir.csv" in one_clear_line(info(tmp_path / "dir.csv"))
     (tmp_path / "bin.csv").write_bytes(bytes(range(256)) * 50)
     assert "bin.csv" in one_clear_line(info(tmp_path / "bin.csv"))
+
+
+def test_semicolons_and_decimal_commas(tmp_path):
+    """An export made under European locale settings: ';' between cells, ',' as the decimal mark."""
+    text = ("Trajectories;;;;\n119,88;;;;\n;;Arm:SHO;;\nFrame;Sub Frame;X;Y;Z\n;;mm;mm;mm\n"
+            "1;0;-391,888;-6180,01;1734,43\n2;0;;;\n")
+    take = takes.read(write(tmp_path, text))
+    assert take.rate_hz == 119.88 and take.sections == ["Trajectories"]
+    np.testing.assert_allclose(take.marker("SHO")[0], [-0.391888, -6.18001, 1.73443])
+    assert np.isnan(take.marker("SHO")[1]).all()
+    take = takes.read(write(tmp_path, text.replace(",", "."), "dots.csv"))
+    np.testing.assert_allclose(take.marker("SHO")[0], [-0.391888, -6.18001, 1.73443])

@@ -29,7 +29,7 @@ def _strings(group: dict, name: str) -> list[str]:
     """A string parameter and its continuations (NAME, NAME2, NAME3, ...), stripped."""
     out, k = [], 1
     while (p := group.get(name if k == 1 else f"{name}{k}")) is not None:
-        out += [str(s).strip() for s in np.atleast_1d(p["value"])]
+        out += [str(s).replace("\0", "").strip() for s in np.atleast_1d(p["value"])]
         k += 1
     return out
 

@@ -4,7 +4,9 @@ The file is a run of sections, each: its name alone on a line (any case: ``Traje
 ``TRAJECTORIES``, ``Devices``, ``Model Outputs``, ...), the rate (``100`` or ``100,Hz``), the
 names (``Subject:Marker``, each over its X, Y, Z columns), the column header, the units (Nexus
 2.x: ``mm`` under each column; the older layout has none, and its values are mm), then one line per
-frame, ended by a blank line, a line of commas, or the next section's name. Nexus 2.x headers are
+frame, ended by a blank line, a line of commas, or the next section's name. Cells are separated
+by commas, or by semicolons (exports under European locale settings; then a decimal comma is read
+too). Nexus 2.x headers are
 ``Frame,Sub Frame,X,Y,Z,...``, the older layout's ``Field #,X,Y,Z,...``; an empty cell is a marker
 not seen in that frame. The older layout also puts Plug-in Gait's model outputs (names ending in
 Angle(s), Force(s), Moment(s), Power(s)) among the trajectories; they are left out.
@@ -38,10 +40,13 @@ def _number(cell: str):
 
 
 class _Lines:
-    """The file's lines, numbered from 1, as lists of cells (decoded as UTF-8, else Windows-1252)."""
+    """The file's lines, numbered from 1, as lists of cells (decoded as UTF-8, else Windows-1252).
+
+    The separator is the comma, or the semicolon (with a decimal comma allowed) when the first line
+    holding either has more semicolons, as exports made under European locale settings are."""
 
     def __init__(self, f, path):
-        self.f, self.path, self.no, self.latin = f, path, 0, False
+        self.f, self.path, self.no, self.latin, self.delimiter = f, path, 0, False, None
 
     def raw(self):
         """The next line as text (None at the end)."""
@@ -60,10 +65,16 @@ class _Lines:
     def cells(self, text: str) -> list[str]:
         if "\0" in text:
             raise DataError(f"{self.path}: line {self.no}: a NUL byte (not a text CSV file?)")
+        if self.delimiter is None and ("," in text or ";" in text):
+            self.delimiter = ";" if text.count(";") > text.count(",") else ","
         try:
-            return next(csv.reader([text]), [])
+            return next(csv.reader([text], delimiter=self.delimiter or ","), [])
         except csv.Error as e:
             raise DataError(f"{self.path}: line {self.no}: not CSV ({e})") from None
+
+    def number(self, cell: str) -> float:
+        """A cell's value (ValueError if not a number)."""
+        return float(cell.replace(",", ".") if self.delimiter == ";" else cell)
 
     def row(self):
         text = self.raw()
@@ -96,7 +107,7 @@ def read(path) -> Take:
             if text[:1] in _FIRST_OF_NUMBER:         # a frame of some section, or a rate line
                 if title is not None:
                     row = lines.cells(text)
-                    if _number(row[0]) is not None:
+                    if _is_number(lines, row[0]):
                         sections.append(title)
                         if title.casefold() == "trajectories" and take is None:
                             take, ended = _trajectories(lines, path, row)
@@ -117,7 +128,7 @@ def read(path) -> Take:
 def _trajectories(lines: _Lines, path, rate_row):
     """Read the section from its rate line; returns (the take, the line that ended it or None)."""
     at = lines.no
-    rate = _number(rate_row[0])
+    rate = lines.number(rate_row[0])
     if not rate > 0:
         raise DataError(f"{path}: line {at}: the frame rate must be positive, got {rate_row[0].strip()!r}")
     name_row, axis_row = lines.row(), lines.row()
@@ -173,6 +184,14 @@ def _trajectories(lines: _Lines, path, rate_row):
     return take, ended
 
 
+def _is_number(lines: _Lines, cell: str) -> bool:
+    try:
+        lines.number(cell)
+        return True
+    except ValueError:
+        return False
+
+
 def _unit(path, line, row, name, col) -> float:
     unit = (row[col].strip() if col < len(row) else "") or "mm"
     if unit.lower() not in UNIT_M:
@@ -196,9 +215,9 @@ def _frames(lines: _Lines, path, row, columns):
             raise DataError(f"{path}: line {lines.no}: frame {frame} does not follow frame {frames[-1]}")
         width = len(row)
         try:
-            values = [float(row[c]) if c < width and row[c].strip() else np.nan for c in cols]
+            values = [lines.number(row[c]) if c < width and row[c].strip() else np.nan for c in cols]
         except ValueError:
-            bad = next(k for k, c in enumerate(cols) if c < width and row[c].strip() and _number(row[c]) is None)
+            bad = next(k for k, c in enumerate(cols) if c < width and row[c].strip() and not _is_number(lines, row[c]))
             raise DataError(f"{path}: line {lines.no}: marker {columns[bad // 3][0]!r} (column {cols[bad] + 1}): "
                             f"not a number: {row[cols[bad]]!r}") from None
         if n == len(data):
