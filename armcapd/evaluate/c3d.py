@@ -12,7 +12,10 @@ holding fewer frames than its header gives is refused (ezc3d would cut it short 
 
 from __future__ import annotations
 
+import contextlib
+import os
 import struct
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -47,6 +50,19 @@ def _sections(c) -> list[str]:
     return [name for name, n in held if n > 0]
 
 
+@contextlib.contextmanager
+def _stdout_to_stderr():
+    """While ezc3d reads: anything its C++ side prints goes to stderr, never into our stdout."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    os.dup2(2, 1)
+    try:
+        yield
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
+
+
 def _header_frames(path: Path) -> int | None:
     """The frame count the header gives (words 4 and 5; byte order from the parameter section's
     processor type, 86 = big-endian); None when unreadable or at the 16-bit limit."""
@@ -71,7 +87,8 @@ def read(path) -> Take:
     if not path.is_file():
         raise DataError(f"{path}: no such file")
     try:
-        c = ezc3d.c3d(str(path))
+        with _stdout_to_stderr():
+            c = ezc3d.c3d(str(path))
     except Exception as e:  # ezc3d raises plain RuntimeError/ValueError/IndexError on a bad file
         raise DataError(f"{path}: not a readable C3D file ({e})") from None
     point = c["parameters"].get("POINT", {})
@@ -102,7 +119,7 @@ def read(path) -> Take:
     labels = (_strings(point, "LABELS") + [""] * n)[:n]
     descriptions = (_strings(point, "DESCRIPTIONS") + [""] * n)[:n]
     listed = {s for g in OUTPUT_GROUPS for s in _strings(point, g) if s}
-    is_output = [lab in listed or (lab and bare(lab) in listed) for lab in labels]
+    is_output = [bool(lab) and (lab in listed or bare(lab) in listed) for lab in labels]
     names = unique_names(labels)
     xyz = points[:3] * UNIT_M[unit.lower()]
     residual = np.asarray(c["data"]["meta_points"]["residuals"], dtype=float)[0]   # (points, frames)
