@@ -1,0 +1,375 @@
+"""The elbow (hinge) axis, the joint centre and what follows from them, from arbitrary motion.
+
+Inputs: each sensor's gyro (n, 3) rad/s and specific force (n, 3) m/s^2 in its own frame, at any
+rate ``rate_hz`` (biases removed as well as known). Outputs in the same frames.
+
+1. Axis (Seel et al. 2012, the kinematic hinge constraint): for a hinge, each segment's rate
+   off the axis is the same vector seen from either side, so ``|w1 x e1| = |w2 x e2|`` at every
+   sample; e1, e2 minimise the squared differences (Gauss-Newton on the two unit spheres, a few
+   starts). The fit's residual, as ``atan(rms residual / rms rate)`` (deg), decides whether the
+   joint is a hinge at all; the axes' uncertainty (deg) is the Gauss-Newton covariance with the
+   residual's own variance and its correlation time (neighbouring samples are not independent).
+2. Joint centre (Seel 2012; Olsson et al. 2020): the specific force at the joint,
+   ``g_i = f_i + [dw_i]x r_i + [w_i]x^2 r_i``, is one vector seen from both sensors, so
+   ``|g1| = |g2|``; r1, r2 (sensor to joint, m) minimise the differences. A hinge leaves the shift
+   along the axis free: the point nearest both sensors is taken.
+3. Sign: both axes point the same way when the joint centre's force has the same component
+   along them (``g1 . e1 = g2 . e2``, a rotation about the axis leaves it alone).
+4. What follows: L1 (shoulder -> elbow) along the joint centre seen from sensor 1 off the axis,
+   L2 (elbow -> wrist) away from it seen from sensor 2, both exact for sensors on their link's
+   line (the paper's rig); E12 the rotation about the hinge that makes the arm straight (L1 onto
+   L2). Not determined (None, written as null) when the joint centre is not. The axes' common
+   sign: flexion positive, taken as the side of the straight arm the elbow spends its time on
+   (a real elbow flexes, it barely hyperextends); without L1, L2 the sign is arbitrary.
+
+Refusals (:class:`FreeMotionError`): :class:`NotAHinge` with the residual figure that decided
+it; :class:`TooLittleExcitation` naming the axes that did not turn (never worded as the first).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from armcapd.errors import ArmcapError
+from armcapd.units import DEG, G
+
+#: samples turning slower than this (deg/s, either sensor) are left out of the fits.
+MIN_RATE_DPS = 10.0
+#: the hinge constraint's residual beyond this (deg, atan(rms residual / rms rate)): not a hinge.
+MAX_HINGE_RESIDUAL_DEG = 7.0
+#: each segment must turn about at least two directions, the second at least this (deg/s rms)
+#: and this fraction of the first; the elbow must flex at least this much (deg/s rms).
+MIN_EXCITATION_DPS = 10.0
+MIN_EXCITATION_RATIO = 0.1
+MIN_FLEXION_DPS = 10.0
+#: the axes' uncertainty beyond this (deg): too little excitation.
+MAX_AXIS_UNCERTAINTY_DEG = 2.0
+#: the joint centre's uncertainty (m) beyond which L1, L2, E12 are not determined.
+MAX_CENTRE_UNCERTAINTY_M = 0.01
+#: the fits use at most this rate (Hz): a 1 kHz session is decimated (the rates are smooth).
+FIT_RATE_HZ = 100.0
+#: the rates' derivative for the joint centre: central difference after a moving mean this
+#: long (s); the specific forces get the same moving mean.
+SMOOTH_S = 0.02
+
+
+class FreeMotionError(ArmcapError):
+    """The free motion cannot give a hinge calibration (the message says why)."""
+
+
+class NotAHinge(FreeMotionError):
+    """The joint does not move like a hinge (the message gives the deciding figure)."""
+
+
+class TooLittleExcitation(FreeMotionError):
+    """The motion did not turn the segments about enough axes (the message names them)."""
+
+
+@dataclass
+class HingeFit:
+    """What the free motion determines: e1, e2 (unit, each sensor's frame, consistent signs),
+    r1, r2 (m, sensor to joint centre; None if not determined), L1, L2, E12 (None if not
+    determined), and the figures (``quality``, JSON-able)."""
+
+    e1: np.ndarray
+    e2: np.ndarray
+    r1: np.ndarray | None
+    r2: np.ndarray | None
+    L1: np.ndarray | None
+    L2: np.ndarray | None
+    E12: np.ndarray | None
+    quality: dict = field(default_factory=dict)
+
+
+def _unit(v):
+    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+
+def _tangent(j):
+    """Two unit vectors (2, 3) orthogonal to the unit j and to each other."""
+    a = np.array([1.0, 0, 0]) if abs(j[0]) < 0.9 else np.array([0, 1.0, 0])
+    b1 = _unit(np.cross(j, a))
+    return np.stack([b1, np.cross(j, b1)])
+
+
+def _moving_mean(x, width):
+    if width <= 1:
+        return x
+    c = np.cumsum(np.concatenate([np.zeros((1,) + x.shape[1:]), x]), axis=0)
+    n = len(x)
+    lo = np.clip(np.arange(n) - width // 2, 0, n)
+    hi = np.clip(np.arange(n) + width - width // 2, 0, n)
+    return (c[hi] - c[lo]) / (hi - lo)[:, None]
+
+
+def _correlation_factor(r):
+    """1 + 2 sum of the residual's autocorrelation up to its first non-positive lag: how many
+    samples count as one independent one (the covariance is scaled by it)."""
+    r = r - r.mean()
+    v = r @ r
+    if v <= 0:
+        return 1.0
+    s = 0.0
+    for lag in range(1, min(len(r) // 4, 200)):
+        rho = (r[:-lag] @ r[lag:]) / v
+        if rho <= 0:
+            break
+        s += rho
+    return 1.0 + 2.0 * s
+
+
+# --- 1. the axis ------------------------------------------------------------------------------
+
+def _hinge_residual(w1, w2, j1, j2):
+    c1, c2 = np.cross(w1, j1), np.cross(w2, j2)
+    n1, n2 = np.linalg.norm(c1, axis=1), np.linalg.norm(c2, axis=1)
+    return n1 - n2, c1, c2, n1, n2
+
+
+def _fit_axes(w1, w2, j1, j2, iters=30):
+    """Gauss-Newton from (j1, j2); returns j1, j2, residual (n,), Jacobian (n, 4), tangents."""
+    for _ in range(iters):
+        r, c1, c2, n1, n2 = _hinge_residual(w1, w2, j1, j2)
+        B1, B2 = _tangent(j1), _tangent(j2)
+        # d|w x j| / dj = ((w x j) x w) / |w x j|
+        g1 = np.cross(c1, w1) / np.maximum(n1, 1e-9)[:, None]
+        g2 = np.cross(c2, w2) / np.maximum(n2, 1e-9)[:, None]
+        J = np.column_stack([g1 @ B1.T, -(g2 @ B2.T)])
+        step, *_ = np.linalg.lstsq(J, -r, rcond=None)
+        j1 = _unit(j1 + step[:2] @ B1)
+        j2 = _unit(j2 + step[2:] @ B2)
+        if np.abs(step).max() < 1e-10:
+            break
+    r, c1, c2, n1, n2 = _hinge_residual(w1, w2, j1, j2)
+    B1, B2 = _tangent(j1), _tangent(j2)
+    g1 = np.cross(c1, w1) / np.maximum(n1, 1e-9)[:, None]
+    g2 = np.cross(c2, w2) / np.maximum(n2, 1e-9)[:, None]
+    J = np.column_stack([g1 @ B1.T, -(g2 @ B2.T)])
+    return j1, j2, r, J
+
+
+def _starts(w1, w2):
+    """Starting axes: each sensor's principal rate directions paired, and a few fixed ones."""
+    _, _, v1 = np.linalg.svd(w1, full_matrices=False)
+    _, _, v2 = np.linalg.svd(w2, full_matrices=False)
+    rel = w2 - w1 * 0  # the forearm's own principal direction is a good guess for e2
+    _, _, vr = np.linalg.svd(rel, full_matrices=False)
+    fixed = [_unit(np.array(v, float)) for v in ((1, 1, 1), (1, -1, 0.5), (-0.5, 1, -1))]
+    cands = [(v1[i], vr[k]) for i in range(3) for k in range(3)]
+    cands += [(a, b) for a in fixed for b in fixed]
+    return cands
+
+
+def fit_axis(w1, w2):
+    """e1, e2 (unit, signs not yet related), the residual figure and the uncertainties.
+
+    w1, w2 (n, 3) rad/s, samples already selected. Returns (e1, e2, quality dict)."""
+    best = None
+    for j1, j2 in _starts(w1, w2):
+        e1, e2, r, J = _fit_axes(w1, w2, j1, j2, iters=15)
+        cost = r @ r
+        if best is None or cost < best[0] - 1e-12:
+            best = (cost, e1, e2)
+    e1, e2, r, J = _fit_axes(w1, w2, best[1], best[2])
+    n = len(r)
+    rms_rate = np.sqrt(np.mean(0.5 * (np.sum(w1 ** 2, 1) + np.sum(w2 ** 2, 1))))
+    resid_deg = float(np.degrees(np.arctan2(np.sqrt(np.mean(r ** 2)), rms_rate)))
+    sigma2 = (r @ r) / max(n - 4, 1) * _correlation_factor(r)
+    JtJ = J.T @ J
+    try:
+        cov = sigma2 * np.linalg.inv(JtJ)
+        unc = [float(np.degrees(np.sqrt(max(np.linalg.eigvalsh(cov[s, s]).max(), 0.0))))
+               for s in (slice(0, 2), slice(2, 4))]
+    except np.linalg.LinAlgError:
+        unc = [float("inf"), float("inf")]
+    return e1, e2, {"hinge_residual_deg": resid_deg,
+                    "hinge_residual_dps": float(np.degrees(np.sqrt(np.mean(r ** 2)))),
+                    "axis_uncertainty_deg": unc, "samples": int(n)}
+
+
+# --- 2. the joint centre ----------------------------------------------------------------------
+
+def _gamma(w, dw):
+    """Gamma (n, 3, 3) with Gamma r = dw x r + w x (w x r)."""
+    n = len(w)
+    K = np.zeros((n, 3, 3))
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -w[:, 2], w[:, 1], -w[:, 0]
+    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = w[:, 2], -w[:, 1], w[:, 0]
+    D = np.zeros((n, 3, 3))
+    D[:, 0, 1], D[:, 0, 2], D[:, 1, 2] = -dw[:, 2], dw[:, 1], -dw[:, 0]
+    D[:, 1, 0], D[:, 2, 0], D[:, 2, 1] = dw[:, 2], -dw[:, 1], dw[:, 0]
+    return D + K @ K
+
+
+def fit_centre(f1, f2, G1, G2, e1, e2, iters=20):
+    """r1, r2 (m) with |f1 + G1 r1| = |f2 + G2 r2| (least squares; shift along the axes fixed to
+    the point nearest both sensors) and the uncertainty (m) of the part off the axes."""
+    r1, r2 = np.zeros(3), np.zeros(3)
+    # the axial direction is free: parametrise r_i off the axis only (2 + 2 parameters)
+    B1, B2 = _tangent(e1), _tangent(e2)
+    p = np.zeros(4)
+    for _ in range(iters):
+        r1, r2 = p[:2] @ B1, p[2:] @ B2
+        g1 = f1 + np.einsum("nij,j->ni", G1, r1)
+        g2 = f2 + np.einsum("nij,j->ni", G2, r2)
+        n1, n2 = np.linalg.norm(g1, axis=1), np.linalg.norm(g2, axis=1)
+        res = n1 - n2
+        d1 = np.einsum("ni,nij->nj", g1 / n1[:, None], G1) @ B1.T
+        d2 = np.einsum("ni,nij->nj", g2 / n2[:, None], G2) @ B2.T
+        J = np.column_stack([d1, -d2])
+        step, *_ = np.linalg.lstsq(J, -res, rcond=None)
+        p = p + step
+        if np.abs(step).max() < 1e-8:
+            break
+    r1, r2 = p[:2] @ B1, p[2:] @ B2
+    g1 = f1 + np.einsum("nij,j->ni", G1, r1)
+    g2 = f2 + np.einsum("nij,j->ni", G2, r2)
+    res = np.linalg.norm(g1, axis=1) - np.linalg.norm(g2, axis=1)
+    sigma2 = (res @ res) / max(len(res) - 4, 1) * _correlation_factor(res)
+    try:
+        unc = float(np.sqrt(max(np.linalg.eigvalsh(sigma2 * np.linalg.inv(J.T @ J)).max(), 0.0)))
+    except np.linalg.LinAlgError:
+        unc = float("inf")
+    return r1, r2, g1, g2, {"residual_ms2": float(np.sqrt(np.mean(res ** 2))), "uncertainty_m": unc}
+
+
+# --- the whole fit ----------------------------------------------------------------------------
+
+def _excitation(w):
+    """rms rate (deg/s) along the principal directions (3,) and the directions (3, 3)."""
+    _, s, vt = np.linalg.svd(w, full_matrices=False)
+    return s / np.sqrt(len(w)) / DEG, vt
+
+
+def _check_excitation(w1, w2):
+    """Raise TooLittleExcitation naming each segment's missing directions (sensor frames)."""
+    missing = []
+    figures = {}
+    for name, w in (("upper arm", w1), ("forearm", w2)):
+        exc, vt = _excitation(w)
+        figures[name] = exc.tolist()
+        if exc[1] < MIN_EXCITATION_DPS or exc[1] < MIN_EXCITATION_RATIO * exc[0]:
+            about = ", ".join("(" + ", ".join(f"{c:+.2f}" for c in vt[i]) + ")" for i in (1, 2))
+            missing.append(f"the {name} turned about one direction only ({exc[0]:.0f} deg/s rms "
+                           f"about ({', '.join(f'{c:+.2f}' for c in vt[0])}), {exc[1]:.1f} and "
+                           f"{exc[2]:.1f} deg/s about {about} in its sensor's frame)")
+    if missing:
+        raise TooLittleExcitation(
+            f"too little excitation for the elbow axis: {'; '.join(missing)}; each segment must "
+            f"turn about at least two directions (the second >= {MIN_EXCITATION_DPS:g} deg/s rms "
+            f"and >= {MIN_EXCITATION_RATIO:.0%} of the first)")
+    return figures
+
+
+def calibrate(gyro1, acc1, gyro2, acc2, rate_hz, what="the free motion") -> HingeFit:
+    """The hinge calibration from free motion of both segments (see the module docstring).
+
+    gyro_i (n, 3) rad/s, acc_i (n, 3) m/s^2 (specific force), sensor frames, biases removed;
+    rows with a non-finite value are left out. Raises NotAHinge / TooLittleExcitation."""
+    gyro1, acc1, gyro2, acc2 = (np.asarray(x, dtype=np.float64) for x in (gyro1, acc1, gyro2, acc2))
+    width = max(int(round(SMOOTH_S * rate_hz)), 1)
+    ok = np.all(np.isfinite(np.concatenate([gyro1, acc1, gyro2, acc2], axis=1)), axis=1)
+    w1s, w2s = _moving_mean(np.where(ok[:, None], gyro1, 0), width), _moving_mean(np.where(ok[:, None], gyro2, 0), width)
+    f1s, f2s = _moving_mean(np.where(ok[:, None], acc1, 0), width), _moving_mean(np.where(ok[:, None], acc2, 0), width)
+    dw1, dw2 = np.gradient(w1s, 1.0 / rate_hz, axis=0), np.gradient(w2s, 1.0 / rate_hz, axis=0)
+    okw = ok.copy()
+    okw[1:] &= ok[:-1]
+    okw[:-1] &= ok[1:]
+    step = max(int(rate_hz // FIT_RATE_HZ), 1)
+    idx = np.arange(width, len(ok) - width, step)
+    idx = idx[okw[idx]]
+    fast = np.maximum(np.linalg.norm(w1s[idx], axis=1), np.linalg.norm(w2s[idx], axis=1)) > MIN_RATE_DPS * DEG
+    idx = idx[fast]
+    if len(idx) < 50:
+        raise TooLittleExcitation(f"too little excitation in {what}: fewer than 50 samples "
+                                  f"(at {min(FIT_RATE_HZ, rate_hz):g} Hz) turn faster than "
+                                  f"{MIN_RATE_DPS:g} deg/s: move both segments")
+    w1, w2 = w1s[idx], w2s[idx]
+    exc = _check_excitation(w1, w2)
+    e1, e2, q = fit_axis(w1, w2)
+    if q["hinge_residual_deg"] > MAX_HINGE_RESIDUAL_DEG:
+        raise NotAHinge(
+            f"{what}: not a hinge: the hinge constraint |w1 x e1| = |w2 x e2| leaves "
+            f"{q['hinge_residual_deg']:.1f} deg (atan of rms residual {q['hinge_residual_dps']:.1f} "
+            f"deg/s over the rms rate; a hinge stays below {MAX_HINGE_RESIDUAL_DEG:g} deg)")
+    flex = np.sqrt(np.mean((w2 @ e2 - w1 @ e1) ** 2)) / DEG
+    flex = min(flex, np.sqrt(np.mean((w2 @ e2 + w1 @ e1) ** 2)) / DEG)
+    if flex < MIN_FLEXION_DPS:
+        raise TooLittleExcitation(
+            f"too little excitation for the elbow axis in {what}: the elbow hardly flexed "
+            f"({flex:.1f} deg/s rms about the hinge, at least {MIN_FLEXION_DPS:g}): with the "
+            f"elbow locked any axis fits; flex and extend it while moving")
+    if max(q["axis_uncertainty_deg"]) > MAX_AXIS_UNCERTAINTY_DEG:
+        raise TooLittleExcitation(
+            f"too little excitation for the elbow axis in {what}: its uncertainty is "
+            f"{q['axis_uncertainty_deg'][0]:.1f} deg (upper arm), {q['axis_uncertainty_deg'][1]:.1f} "
+            f"deg (forearm), above {MAX_AXIS_UNCERTAINTY_DEG:g}: turn both segments about more "
+            f"directions (rms rates {', '.join(f'{x:.0f}' for x in exc['upper arm'])} deg/s "
+            f"(upper arm), {', '.join(f'{x:.0f}' for x in exc['forearm'])} deg/s (forearm) along "
+            f"their principal directions)")
+
+    # joint centre, then the sign of e2 from the centre's force along the axis
+    G1, G2 = _gamma(w1, dw1[idx]), _gamma(w2, dw2[idx])
+    f1, f2 = f1s[idx], f2s[idx]
+    r1, r2, g1, g2, qc = fit_centre(f1, f2, G1, G2, e1, e2)
+    corr = float(np.sum((g1 @ e1) * (g2 @ e2)))
+    if corr < 0:
+        e2 = -e2
+    axial = np.abs(g1 @ e1) + np.abs(g2 @ e2)
+    qc["axial_agreement_ms2"] = float(np.sqrt(np.mean((g1 @ e1 - g2 @ e2) ** 2)))
+    qc["axial_rms_ms2"] = float(np.sqrt(np.mean(axial ** 2)) / 2)
+    determined = qc["uncertainty_m"] <= MAX_CENTRE_UNCERTAINTY_M
+    L1 = L2 = E12 = None
+    sign_by = "arbitrary"
+    if determined:
+        L1, L2 = _unit(r1 - (r1 @ e1) * e1), -_unit(r2 - (r2 @ e2) * e2)
+        # flexion positive: the elbow spends its time on the positive side of the straight arm
+        theta = hinge_angles(w1s, w2s, e1, e2, rate_hz)
+        E12 = straight_rotation(e1, e2, L1, L2)
+        a0 = _acc_angles(f1s[idx], f2s[idx], G1, G2, r1, r2, e1, e2, E12)
+        off = np.angle(np.sum(np.exp(1j * (a0 - theta[idx]))))
+        rel = np.angle(np.exp(1j * (theta[idx] + off)))
+        if np.median(rel) < 0:
+            e1, e2 = -e1, -e2
+            E12 = straight_rotation(e1, e2, L1, L2)
+        sign_by = "flexion positive (the side of the straight arm the elbow spent its time on)"
+    _, s1, _ = np.linalg.svd(w1, full_matrices=False)
+    quality = {
+        "method": "free_motion",
+        **q,
+        "excitation_dps": exc,
+        "flexion_dps": float(flex),
+        "joint_centre": {**qc, "r1_m": r1.tolist(), "r2_m": r2.tolist(), "determined": bool(determined)},
+        "sign": sign_by,
+        "window_samples": int(len(ok)),
+    }
+    return HingeFit(e1, e2, r1 if determined else None, r2 if determined else None, L1, L2, E12, quality)
+
+
+def straight_rotation(e1, e2, L1, L2):
+    """E12 (w1 = E12 w2) at the straight arm: the rotation taking e2 onto e1 and the part of L2
+    off the axis onto that of L1."""
+    a2 = _unit(L2 - (L2 @ e2) * e2)
+    a1 = _unit(L1 - (L1 @ e1) * e1)
+    F1 = np.column_stack([a1, np.cross(e1, a1), e1])
+    F2 = np.column_stack([a2, np.cross(e2, a2), e2])
+    return F1 @ F2.T
+
+
+def hinge_angles(w1, w2, e1, e2, rate_hz):
+    """The angle about the hinge (rad, (n,)) integrated from the rates, 0 at sample 0."""
+    d = w2 @ e2 - w1 @ e1
+    return np.concatenate([[0.0], np.cumsum(0.5 * (d[1:] + d[:-1]))]) / rate_hz
+
+
+def _acc_angles(f1, f2, G1, G2, r1, r2, e1, e2, E12):
+    """The hinge angle (rad) relative to E12 each sample would show from the joint centre's
+    specific force seen from both sides (no weighting)."""
+    g1 = f1 + np.einsum("nij,j->ni", G1, r1)
+    g2 = f2 + np.einsum("nij,j->ni", G2, r2)
+    x2 = _tangent(e2)[0]
+    y2 = np.cross(e2, x2)
+    x1, y1 = E12 @ x2, E12 @ y2
+    return np.arctan2(g1 @ y1, g1 @ x1) - np.arctan2(g2 @ y2, g2 @ x2)

@@ -1,0 +1,168 @@
+"""The free-motion hinge calibration and the hinge-held elbow angle on real two-IMU recordings.
+
+Every CSV in ../shared/data/hinge/ (50 Hz, two IMUs across a joint, optical orientation of both,
+IMU frame -> lab): gyro biases from the sensors' rest levels (:func:`armcapd.estimate.windows.
+rest_levels`, no optics), then :func:`armcapd.estimate.free_motion.calibrate` over the whole
+trial and :func:`armcapd.estimate.hinge.run_batch` (both sensors integrated with the estimator's
+step plus the hinge stage) for the elbow angle. The optics are used only to score:
+
+- axis: the principal axis of the rotation vectors of R12(0)^T R12(t), R12 = R1^T R2 (in IMU
+  2's frame; in IMU 1's, R12(0) times it); error = angle to e1 / e2 up to sign;
+- angle: the optical angle about that axis, atan2(sin, cos) of R12(0)^T R12(t); error =
+  the estimate minus it (the sign matched to the axes'), wrapped, one constant (circular mean)
+  removed, RMS over the trial. The optics glitch now and then (a marker set jumps ~30-180 deg
+  for 1-3 samples while both gyros say otherwise): a reference sample next to a step whose
+  optical rate disagrees with the gyros' relative rate by more than ``GLITCH_DPS`` is left out
+  (counted in ``ref out``; ``all``: the RMS with them);
+- rows: % of rows with a finite angle;
+- ``long xK``: the trial played forward, backward (time reversed: gyro negated, specific force
+  as is: still a possible motion, continuous at the joins), forward, ... K times (a session K
+  minutes long), with each gyro's bias drifting linearly by ``DRIFT_DPS`` per axis over it; the
+  RMS over the first and the last minute.
+
+The 2-DOF file must be refused as not a hinge; the line prints the refusal.
+
+Run: ``.venv/bin/python scripts/bench_hinge.py [--data DIR] [--long K]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_real_data import load, quat_to_matrix  # noqa: E402
+
+from armcapd.estimate import free_motion as fm  # noqa: E402
+from armcapd.estimate import hinge as hg  # noqa: E402
+from armcapd.estimate.windows import rest_levels  # noqa: E402
+
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "hinge"
+GLITCH_DPS = 100.0
+DRIFT_DPS = 0.3
+
+
+def columns(tr):
+    """gyro, acc (n, 2, 3) SI and the optical R12 (n, 3, 3)."""
+    gyro = np.stack([tr.stack(f"gyr{i}_x", f"gyr{i}_y", f"gyr{i}_z") for i in (1, 2)], 1)
+    acc = np.stack([tr.stack(f"acc{i}_x", f"acc{i}_y", f"acc{i}_z") for i in (1, 2)], 1)
+    R1 = quat_to_matrix(tr.stack("q1_w", "q1_x", "q1_y", "q1_z"))
+    R2 = quat_to_matrix(tr.stack("q2_w", "q2_x", "q2_y", "q2_z"))
+    return gyro, acc, np.einsum("nji,njk->nik", R1, R2)
+
+
+def optical_axis(R12):
+    """j1, j2 (unit, IMU frames) and the optical angle (n,) rad about j2, from R12 (n, 3, 3)."""
+    M = np.einsum("ji,njk->nik", R12[0], R12)
+    v = np.stack([M[:, 2, 1] - M[:, 1, 2], M[:, 0, 2] - M[:, 2, 0], M[:, 1, 0] - M[:, 0, 1]], 1) / 2
+    c = (np.trace(M, axis1=1, axis2=2) - 1) / 2
+    ang = np.arctan2(np.linalg.norm(v, axis=1), c)
+    rv = v / np.maximum(np.linalg.norm(v, axis=1), 1e-12)[:, None] * ang[:, None]
+    ok = np.isfinite(rv).all(1)
+    j2 = np.linalg.svd(rv[ok], full_matrices=False)[2][0]
+    return R12[0] @ j2, j2, np.arctan2(v @ j2, c)
+
+
+def glitches(theta_ref, gyro, e1, e2, rate):
+    """Reference samples next to a step whose optical rate disagrees with the gyros' (n,) bool."""
+    d_ref = np.degrees(np.angle(np.exp(1j * np.diff(theta_ref)))) * rate
+    rel = np.degrees(gyro[:, 1] @ e2 - gyro[:, 0] @ e1)
+    bad = np.abs(d_ref - 0.5 * (rel[1:] + rel[:-1])) > GLITCH_DPS
+    out = np.zeros(len(theta_ref), bool)
+    out[:-1] |= bad
+    out[1:] |= bad
+    return out | ~np.isfinite(theta_ref)
+
+
+def angle_errors(elbow_deg, theta_ref, valid):
+    """Estimate minus reference (deg), wrapped, one constant removed (circular mean over valid)."""
+    d = np.radians(elbow_deg) - theta_ref
+    off = np.angle(np.nanmean(np.exp(1j * d[valid])))
+    return np.degrees(np.angle(np.exp(1j * (d - off))))
+
+
+def axis_err(e, j):
+    return float(np.degrees(np.arccos(min(1.0, abs(float(e @ j))))))
+
+
+def palindrome(x, k, negate=False):
+    """x forward, backward, forward, ... k times (the backward copies negated with ``negate``)."""
+    parts = [x if i % 2 == 0 else (-x[::-1] if negate else x[::-1]) for i in range(k)]
+    return np.concatenate(parts)
+
+
+def trial(path, long_k):
+    tr = load(path)
+    gyro, acc, R12 = columns(tr)
+    rate = tr.rate
+    bias, _ = rest_levels(gyro, acc, rate)
+    g = gyro - bias
+    try:
+        fit = fm.calibrate(g[:, 0], acc[:, 0], g[:, 1], acc[:, 1], rate, path.name)
+    except fm.FreeMotionError as e:
+        return {"name": tr.name, "refused": f"{type(e).__name__}: {e}"}
+    j1, j2, th_ref = optical_axis(R12)
+    sign = 1.0 if fit.e2 @ j2 >= 0 else -1.0
+    p = hg.make_params(fit.e1, fit.e2, fit.E12, fit.r1, fit.r2)
+    elbow, _, _ = hg.run_batch(np.ascontiguousarray(g), np.ascontiguousarray(acc), rate, p,
+                               max(1, int(0.5 * rate)))
+    ref = sign * th_ref
+    valid = ~glitches(ref, g, fit.e1, fit.e2, rate)
+    err = angle_errors(elbow, ref, valid)
+    row = {"name": tr.name, "e1": axis_err(fit.e1, j1), "e2": axis_err(fit.e2, j2),
+           "resid": fit.quality["hinge_residual_deg"], "unc": max(fit.quality["axis_uncertainty_deg"]),
+           "rms": float(np.sqrt(np.mean(err[valid] ** 2))),
+           "rms_all": float(np.sqrt(np.mean(err[np.isfinite(err)] ** 2))), "rows": 100 * float(np.isfinite(elbow).mean()),
+           "ref_out": int((~valid).sum()), "n": len(elbow), "fit": fit}
+    if long_k > 1:
+        gl = palindrome(g, long_k, negate=True)
+        n = len(gl)
+        drift = np.radians(DRIFT_DPS) * (np.arange(n) / n)[:, None, None] * np.array([1.0, -1.0, 1.0])
+        gl = gl + drift * np.array([1.0, -1.0])[None, :, None]
+        al = palindrome(acc, long_k)
+        el, _, _ = hg.run_batch(np.ascontiguousarray(gl), np.ascontiguousarray(al), rate, p,
+                                max(1, int(0.5 * rate)))
+        rl, vl = palindrome(ref, long_k), palindrome(valid, long_k)
+        e = angle_errors(el, rl, vl)
+        m = int(60 * rate)
+        row["long_first"] = float(np.sqrt(np.mean(e[:m][vl[:m]] ** 2)))
+        row["long_last"] = float(np.sqrt(np.mean(e[-m:][vl[-m:]] ** 2)))
+        row["long_s"] = n / rate
+    return row
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--data", type=Path, default=DATA)
+    ap.add_argument("--long", type=int, default=5, metavar="K", help="palindromic copies (default 5)")
+    a = ap.parse_args(argv)
+    files = sorted(a.data.glob("*.csv"))
+    if not files:
+        print(f"{a.data}: no CSV files", file=sys.stderr)
+        return 2
+    print(f"hinge data: {a.data} (free-motion calibration over each whole trial; angle RMS with "
+          f"one constant offset removed; long: x{a.long} palindrome, bias drift {DRIFT_DPS} deg/s)")
+    print(f"{'trial':12s} {'e1 deg':>7s} {'e2 deg':>7s} {'resid':>6s} {'unc':>5s} {'angle':>6s} "
+          f"{'all':>6s} {'rows %':>7s} {'ref out':>7s} {'long 1st':>8s} {'long last':>9s}")
+    ok = True
+    for f in files:
+        r = trial(f, a.long)
+        one_dof = "_1D_" in f.name
+        if "refused" in r:
+            print(f"{r['name']:12s} refused: {r['refused']}")
+            ok &= (not one_dof) and r["refused"].startswith("NotAHinge") and "not a hinge" in r["refused"]
+            continue
+        lf = f"{r.get('long_first', float('nan')):8.2f} {r.get('long_last', float('nan')):9.2f}"
+        print(f"{r['name']:12s} {r['e1']:7.2f} {r['e2']:7.2f} {r['resid']:6.2f} {r['unc']:5.2f} "
+              f"{r['rms']:6.2f} {r['rms_all']:6.2f} {r['rows']:7.1f} {r['ref_out']:7d} {lf}")
+        ok &= one_dof and r["e1"] <= 2 and r["e2"] <= 2 and r["rms"] <= 3 and r["rows"] >= 95
+    print("required (1-DOF: axis <= 2 deg both frames, angle RMS <= 3 deg, >= 95 % rows; 2-DOF "
+          f"refused as not a hinge): {'met' if ok else 'NOT met'}")
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
