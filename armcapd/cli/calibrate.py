@@ -1,6 +1,11 @@
 """``armcapd calibrate DUMP -c CFG [--static-hanging A:B] [--locked-elbow A:B]
 [--elbow-flexion A:B] -o CAL.json``: the paper's calibration from a dump of the protocol.
 
+``armcapd calibrate DUMP -c CFG --free-motion [--start S] [--end S] -o CAL.json``: the elbow axis
+from arbitrary motion of both segments (:mod:`armcapd.estimate.free_motion`), with what the data
+determine of E12, L1, L2 (null where they do not); a joint that is not a hinge, or too little
+excitation, is refused (exit 2, nothing written).
+
 ``armcapd calibrate --live [--endpoint E] [--ctl E] [--yes] -o CAL.json``: the same, guided
 step by step with the running daemon (:mod:`armcapd.estimate.guided`), loaded into it at the end."""
 
@@ -26,6 +31,13 @@ def register(sub):
         p.add_argument(f"--{w.replace('_', '-')}", metavar="A:B",
                        help="the window, seconds on the dump's clock (found in the data if left out)")
     p.add_argument("-o", "--output", required=True, help="CAL.json to write")
+    f = p.add_argument_group("from free motion")
+    f.add_argument("--free-motion", action="store_true", help="the elbow axis (and what the data "
+                   "determine of E12, L1, L2) from arbitrary motion of both segments")
+    f.add_argument("--start", type=float, metavar="S", help="with --free-motion: from S seconds "
+                   "on the dump's clock (default: its start)")
+    f.add_argument("--end", type=float, metavar="S", help="with --free-motion: up to S seconds "
+                   "(default: its end)")
     g = p.add_argument_group("guided, with the running daemon")
     g.add_argument("--live", action="store_true", help="walk through the protocol's steps with the "
                    "daemon, check each at once, save CAL.json and load it into the daemon")
@@ -63,6 +75,10 @@ def run(args):
     live_only = [o for o in ("endpoint", "ctl", "record") if getattr(args, o) is not None]
     if live_only or args.yes:
         raise ArmcapError(f"--{', --'.join(live_only + (['yes'] if args.yes else []))}: only with --live")
+    if args.free_motion:
+        return run_free_motion(args)
+    if args.start is not None or args.end is not None:
+        raise ArmcapError("--start, --end: only with --free-motion")
     from armcapd.estimate import fit
     from armcapd.estimate.calibration import Calibration
 
@@ -91,6 +107,49 @@ def run(args):
                       quality=q)
     cal.save(args.output)
     print(f"wrote {args.output}")
+
+
+def run_free_motion(args):
+    from armcapd.estimate import free_motion
+
+    wins = [f"--{w.replace('_', '-')}" for w in WINDOWS if getattr(args, w) is not None]
+    if wins:
+        raise ArmcapError(f"{', '.join(wins)}: not with --free-motion (use --start, --end)")
+    d, cfg = _dump.read_with_config(args.dump, args.config)
+    t = np.asarray(d.t, dtype=np.float64)
+    a = 0 if args.start is None else int(np.searchsorted(t, args.start))
+    b = len(t) if args.end is None else int(np.searchsorted(t, args.end))
+    if args.start is not None and not t[0] <= args.start < t[-1]:
+        raise ArmcapError(f"--start {args.start:g}: outside the dump ({t[0]:g}:{t[-1]:g} s)")
+    if b <= a:
+        raise ArmcapError(f"--end {args.end:g}: must lie after --start and the dump's start "
+                          f"({t[0]:g}:{t[-1]:g} s)")
+    what = f"{args.dump} {t[a]:.2f}:{t[b - 1]:.2f} s"
+    fit, matching = free_motion.calibrate_counts(cfg, d.counts, a, b, what)
+    write_free_motion(fit, matching, args.output, what)
+
+
+def write_free_motion(fit, matching, output, what):
+    """Print the fit's summary and write CAL.json (null where not determined)."""
+    import json
+    from pathlib import Path
+
+    from armcapd.estimate import free_motion
+
+    q = fit.quality
+    print(f"{what}: elbow axis e1 {_v(fit.e1)}, e2 {_v(fit.e2)}, uncertainty "
+          f"{', '.join(f'{x:.2f}' for x in q['axis_uncertainty_deg'])} deg, hinge residual "
+          f"{q['hinge_residual_deg']:.2f} deg")
+    print(f"  excitation: upper arm {', '.join(f'{x:.0f}' for x in q['excitation_dps']['upper arm'])}, "
+          f"forearm {', '.join(f'{x:.0f}' for x in q['excitation_dps']['forearm'])} deg/s; "
+          f"flexion {q['flexion_dps']:.0f} deg/s")
+    if fit.L1 is None:
+        print("  joint centre not determined: E12, L1, L2 null")
+    else:
+        print(f"  joint centre r1 {_v(fit.r1)}, r2 {_v(fit.r2)} m; L1 {_v(fit.L1)}, L2 {_v(fit.L2)}")
+    Path(output).write_text(json.dumps(free_motion.cal_dict(fit, matching), indent=2) + "\n",
+                            encoding="utf-8")
+    print(f"wrote {output}")
 
 
 def run_live(args):

@@ -46,8 +46,13 @@ MIN_EXCITATION_RATIO = 0.1
 MIN_FLEXION_DPS = 10.0
 #: the axes' uncertainty beyond this (deg): too little excitation.
 MAX_AXIS_UNCERTAINTY_DEG = 2.0
-#: the joint centre's uncertainty (m) beyond which L1, L2, E12 are not determined.
-MAX_CENTRE_UNCERTAINTY_M = 0.01
+#: L1, L2 (and E12) are not determined when the joint centre's uncertainty, as an angle seen
+#: from the nearer sensor off the axis, is beyond this (deg).
+MAX_LINK_UNCERTAINTY_DEG = 5.0
+#: each gyro axis' scale error relative to the others: a prior (fraction, rms) and the most
+#: believed (beyond it the axes are fitted without scales).
+SCALE_PRIOR = 0.02
+MAX_SCALE_ERROR = 0.1
 #: the fits use at most this rate (Hz): a 1 kHz session is decimated (the rates are smooth).
 FIT_RATE_HZ = 100.0
 #: the rates' derivative for the joint centre: central difference after a moving mean this
@@ -128,26 +133,53 @@ def _hinge_residual(w1, w2, j1, j2):
     return n1 - n2, c1, c2, n1, n2
 
 
-def _fit_axes(w1, w2, j1, j2, iters=30):
-    """Gauss-Newton from (j1, j2); returns j1, j2, residual (n,), Jacobian (n, 4), tangents."""
-    for _ in range(iters):
-        r, c1, c2, n1, n2 = _hinge_residual(w1, w2, j1, j2)
-        B1, B2 = _tangent(j1), _tangent(j2)
-        # d|w x j| / dj = ((w x j) x w) / |w x j|
-        g1 = np.cross(c1, w1) / np.maximum(n1, 1e-9)[:, None]
-        g2 = np.cross(c2, w2) / np.maximum(n2, 1e-9)[:, None]
-        J = np.column_stack([g1 @ B1.T, -(g2 @ B2.T)])
-        step, *_ = np.linalg.lstsq(J, -r, rcond=None)
-        j1 = _unit(j1 + step[:2] @ B1)
-        j2 = _unit(j2 + step[2:] @ B2)
-        if np.abs(step).max() < 1e-10:
-            break
+def _axes_jacobian(w1, w2, j1, j2):
+    """Residual (n,) and its Jacobian (n, 4) in the tangent planes of j1, j2 (and the
+    tangents), with d|w x j| / dj = ((w x j) x w) / |w x j|."""
     r, c1, c2, n1, n2 = _hinge_residual(w1, w2, j1, j2)
     B1, B2 = _tangent(j1), _tangent(j2)
     g1 = np.cross(c1, w1) / np.maximum(n1, 1e-9)[:, None]
     g2 = np.cross(c2, w2) / np.maximum(n2, 1e-9)[:, None]
-    J = np.column_stack([g1 @ B1.T, -(g2 @ B2.T)])
-    return j1, j2, r, J
+    return r, np.column_stack([g1 @ B1.T, -(g2 @ B2.T)]), c1, c2, n1, n2, B1, B2
+
+
+def _fit_axes(w1, w2, j1, j2, iters=30, scales=None):
+    """Gauss-Newton from (j1, j2); with ``scales`` (the residual's rms, rad/s, of a fit without
+    them) each gyro axis' scale too: the rates seen as ``(1 + a_i) w``, the common scale, which
+    the constraint cannot see, held by sum(a) = 0, and a prior of SCALE_PRIOR on each a_i (all
+    scales 0 is a trivial zero of the constraint, far from here). Returns j1, j2, a (6,),
+    residual (n,), Jacobian (n, 4 or 10)."""
+    a = np.zeros(6)
+    done = False
+    for it in range(iters + 1):
+        v1, v2 = w1 * (1 + a[:3]), w2 * (1 + a[3:])
+        r, J, c1, c2, n1, n2, _, _ = _axes_jacobian(v1, v2, j1, j2)
+        if scales is not None:
+            # d|c| / da_k = (c / |c|) . ((w_k x_k) x j)
+            u1, u2 = c1 / np.maximum(n1, 1e-9)[:, None], c2 / np.maximum(n2, 1e-9)[:, None]
+            Js = np.empty((len(r), 6))
+            for k in range(3):
+                ek = np.zeros(3)
+                ek[k] = 1.0
+                Js[:, k] = w1[:, k] * (u1 @ np.cross(ek, j1))
+                Js[:, 3 + k] = -w2[:, k] * (u2 @ np.cross(ek, j2))
+            J = np.column_stack([J, Js])
+        if done or it == iters:
+            break
+        if scales:
+            extra = np.zeros((7, 10))
+            extra[0, 4:] = np.sqrt(len(r)) * scales
+            extra[1:, 4:] = np.eye(6) * scales / SCALE_PRIOR
+            step, *_ = np.linalg.lstsq(np.vstack([J, extra]),
+                                       -np.concatenate([r, extra[:, 4:] @ a]), rcond=None)
+            a = a + step[4:]
+        else:
+            step, *_ = np.linalg.lstsq(J, -r, rcond=None)
+        B1, B2 = _tangent(j1), _tangent(j2)
+        j1 = _unit(j1 + step[:2] @ B1)
+        j2 = _unit(j2 + step[2:4] @ B2)
+        done = np.abs(step).max() < 1e-10
+    return j1, j2, a, r, J
 
 
 def _starts(w1, w2):
@@ -162,22 +194,34 @@ def _starts(w1, w2):
     return cands
 
 
-def fit_axis(w1, w2):
-    """e1, e2 (unit, signs not yet related), the residual figure and the uncertainties.
+def fit_axis(w1, w2, scales=True):
+    """e1, e2 (unit, signs not yet related), the residual figure and the uncertainties; with
+    ``scales`` each gyro axis' scale error relative to the others is fitted alongside (a few
+    percent on the rig's parts tilt the axis by up to ~1 deg).
 
     w1, w2 (n, 3) rad/s, samples already selected. Returns (e1, e2, quality dict)."""
     best = None
     for j1, j2 in _starts(w1, w2):
-        e1, e2, r, J = _fit_axes(w1, w2, j1, j2, iters=15)
+        e1, e2, _, r, _ = _fit_axes(w1, w2, j1, j2, iters=15)
         cost = r @ r
         if best is None or cost < best[0] - 1e-12:
             best = (cost, e1, e2)
-    e1, e2, r, J = _fit_axes(w1, w2, best[1], best[2])
+    e1, e2, a, r, J = _fit_axes(w1, w2, best[1], best[2])
+    if scales:
+        s1, s2, sa, sr, sJ = _fit_axes(w1, w2, e1, e2, scales=np.sqrt(np.mean(r ** 2)))
+        if np.abs(sa).max() <= MAX_SCALE_ERROR:
+            e1, e2, a, r, J = s1, s2, sa, sr, sJ
+        else:
+            scales = False
     n = len(r)
     rms_rate = np.sqrt(np.mean(0.5 * (np.sum(w1 ** 2, 1) + np.sum(w2 ** 2, 1))))
     resid_deg = float(np.degrees(np.arctan2(np.sqrt(np.mean(r ** 2)), rms_rate)))
-    sigma2 = (r @ r) / max(n - 4, 1) * _correlation_factor(r)
+    sigma2 = (r @ r) / max(n - J.shape[1], 1) * _correlation_factor(r)
     JtJ = J.T @ J
+    if scales:   # the gauge sum(a) = 0 and the prior
+        g = np.zeros(10)
+        g[4:] = 1.0
+        JtJ = JtJ + n * np.outer(g, g) + np.diag(np.r_[np.zeros(4), np.full(6, 1 / SCALE_PRIOR ** 2)]) * sigma2 / _correlation_factor(r)
     try:
         cov = sigma2 * np.linalg.inv(JtJ)
         unc = [float(np.degrees(np.sqrt(max(np.linalg.eigvalsh(cov[s, s]).max(), 0.0))))
@@ -186,7 +230,8 @@ def fit_axis(w1, w2):
         unc = [float("inf"), float("inf")]
     return e1, e2, {"hinge_residual_deg": resid_deg,
                     "hinge_residual_dps": float(np.degrees(np.sqrt(np.mean(r ** 2)))),
-                    "axis_uncertainty_deg": unc, "samples": int(n)}
+                    "axis_uncertainty_deg": unc, "samples": int(n),
+                    "gyro_scale_errors": a.tolist() if scales else None}
 
 
 # --- 2. the joint centre ----------------------------------------------------------------------
@@ -320,7 +365,9 @@ def calibrate(gyro1, acc1, gyro2, acc2, rate_hz, what="the free motion") -> Hing
     axial = np.abs(g1 @ e1) + np.abs(g2 @ e2)
     qc["axial_agreement_ms2"] = float(np.sqrt(np.mean((g1 @ e1 - g2 @ e2) ** 2)))
     qc["axial_rms_ms2"] = float(np.sqrt(np.mean(axial ** 2)) / 2)
-    determined = qc["uncertainty_m"] <= MAX_CENTRE_UNCERTAINTY_M
+    lever = min(np.linalg.norm(r1 - (r1 @ e1) * e1), np.linalg.norm(r2 - (r2 @ e2) * e2))
+    qc["link_uncertainty_deg"] = float(np.degrees(np.arctan2(qc["uncertainty_m"], lever)))
+    determined = qc["link_uncertainty_deg"] <= MAX_LINK_UNCERTAINTY_DEG
     L1 = L2 = E12 = None
     sign_by = "arbitrary"
     if determined:
@@ -373,3 +420,46 @@ def _acc_angles(f1, f2, G1, G2, r1, r2, e1, e2, E12):
     y2 = np.cross(e2, x2)
     x1, y1 = E12 @ x2, E12 @ y2
     return np.arctan2(g1 @ y1, g1 @ x1) - np.arctan2(g2 @ y2, g2 @ x2)
+
+
+# --- from a dump of the rig -------------------------------------------------------------------
+
+def calibrate_counts(config, counts, start=None, stop=None, what="the dump"):
+    """The free-motion calibration from a dump's counts (n, ch) over samples [start, stop):
+    fused as the protocol's calibration fuses them (high-to-low matching fitted with the
+    stills, :class:`armcapd.fusion.Matching`), gyro biases the mean over the stills (else the
+    sensors' rest levels). Returns (HingeFit, Matching)."""
+    from armcapd.fusion import Fusion, Matching
+
+    from . import windows as W
+
+    rate = config.rate_hz
+    st = config.section("still")
+    fu0 = Fusion(config).convert(counts)
+    bias0, g_ref = W.rest_levels(fu0.gyro, fu0.acc, rate, st["window_s"])
+    mask = W.still_mask(fu0.gyro, fu0.acc, rate, st["gyro_dps"], st["acc_g"], st["window_s"],
+                        bias0, g_ref)
+    runs = W.stills(mask, rate, st["min_s"])
+    still = np.zeros(len(counts), bool)
+    for a, b in runs:
+        still[a:b] = True
+    matching = Matching.fit(config, counts, still_mask=still if runs else None)
+    fu = Fusion(config, matching).convert(counts)
+    bias = fu.gyro[still].mean(axis=0) if runs else W.rest_levels(fu.gyro, fu.acc, rate, st["window_s"])[0]
+    sl = slice(start, stop)
+    g = fu.gyro[sl] - bias
+    fit = calibrate(g[:, 0], fu.acc[sl, 0], g[:, 1], fu.acc[sl, 1], rate, what)
+    fit.quality["gyro_bias_rad_s"] = np.asarray(bias).tolist()
+    fit.quality["stills"] = len(runs)
+    return fit, matching
+
+
+def cal_dict(fit: HingeFit, matching=None) -> dict:
+    """CAL.json's content for a free-motion fit (E12, L1, L2 null where not determined)."""
+    def v(x):
+        return None if x is None else np.asarray(x).tolist()
+    d = {"E12": v(fit.E12), "e1": v(fit.e1), "e2": v(fit.e2), "L1": v(fit.L1), "L2": v(fit.L2),
+         "quality": fit.quality}
+    if matching is not None:
+        d["matching"] = matching.to_dict()
+    return d
