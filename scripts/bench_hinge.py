@@ -22,7 +22,18 @@ step plus the hinge stage) for the elbow angle. The optics are used only to scor
 
 The 2-DOF file must be refused as not a hinge; the line prints the refusal.
 
-Run: ``.venv/bin/python scripts/bench_hinge.py [--data DIR] [--long K]``.
+Simulated (``--sim``, the rig at 1 kHz, synthesized in memory): the free-motion axes on the
+``paper``, ``arbitrary``, ``fast`` and ``rough`` scenarios against the truth (up to one common
+sign; required within 1 deg); and on ``long`` (10 min of continuous arbitrary motion) the elbow
+angle of the batch driver against the truth, RMS over the first and the last minute of the
+continuous motion, no offset removed, with the free-motion and with the protocol's calibration
+(each with its own fusion tables; the protocol's from the session's protocol part, before the
+continuous motion; the free motion's from the whole session; joint centre from the rig's geometry, ``r1 = (l1 - d1) L1``,
+``r2 = -d2 L2``; gyro biases from the hanging still), beside the same driver with the hinge hold
+off (``k_theta = k_rel = 0``: the gyros' relative rate integrated). Required: last <= 1.5x first
+and both <= 1 deg with the hold on.
+
+Run: ``.venv/bin/python scripts/bench_hinge.py [--data DIR] [--long K] [--sim] [--seed N]``.
 """
 
 from __future__ import annotations
@@ -134,10 +145,87 @@ def trial(path, long_k):
     return row
 
 
+# --- the simulated rig ---------------------------------------------------------------------------
+
+def axis_vs_truth(e1, e2, truth):
+    """Axis errors (deg) against the truth, up to one common sign."""
+    t1, t2 = np.asarray(truth["e1"]), np.asarray(truth["e2"])
+    s = 1.0 if e1 @ t1 + e2 @ t2 >= 0 else -1.0
+    return tuple(float(np.degrees(np.arccos(np.clip(s * e @ t, -1, 1)))) for e, t in ((e1, t1), (e2, t2)))
+
+
+def sim_elbow(session, e1, e2, E12, L1, L2, matching=None, corrections=None, hold=True):
+    """The batch driver's elbow (n,) deg on a synthetic session with this calibration."""
+    from armcapd.fusion import Fusion
+
+    cfg = session.config
+    rate = cfg.rate_hz
+    fu = Fusion(cfg, matching, corrections).convert(session.counts)
+    a, b = (int(round(x * rate)) for x in session.info["windows"]["static_hanging"])
+    bias = fu.gyro[a:b].mean(axis=0)
+    up, fo = cfg.sensors["upper_arm"], cfg.sensors["forearm"]
+    r1 = None if L1 is None else (up.link_length_m - up.sensor_distance_m) * np.asarray(L1)
+    r2 = None if L2 is None else -fo.sensor_distance_m * np.asarray(L2)
+    gains = {} if hold else {"k_theta": 0.0, "k_rel": 0.0}
+    p = hg.params_for(e1, e2, E12, L1, L2, r1, r2, **gains)
+    elbow, _, _ = hg.run_batch(np.ascontiguousarray(fu.gyro - bias), fu.acc, rate, p, b - a)
+    return elbow
+
+
+def sim_tables(seed):
+    from armcapd.estimate import fit as protocol
+    from armcapd.sim.session import synthesize
+
+    ok = True
+    print(f"\nsimulated rig (seed {seed}): free-motion axis over the whole session vs the truth "
+          f"(one common sign)")
+    print(f"{'scenario':10s} {'e1 deg':>7s} {'e2 deg':>7s} {'unc':>5s} {'L1 deg':>7s} {'elbow fm':>9s} "
+          f"{'elbow pr':>9s}")
+    for name in ("paper", "arbitrary", "fast", "rough"):
+        s = synthesize(name, seed)
+        tr = s.info["calibration"]
+        f, m = fm.calibrate_counts(s.config, s.counts, what=name)
+        a1, a2 = axis_vs_truth(f.e1, f.e2, tr)
+        l1 = "   null" if f.L1 is None else f"{np.degrees(np.arccos(np.clip(f.L1 @ tr['L1'], -1, 1))):7.2f}"
+        el_f = sim_elbow(s, f.e1, f.e2, f.E12, f.L1, f.L2, m)
+        pr = protocol.calibrate(s.config, s.counts)
+        el_p = sim_elbow(s, pr.e1, pr.e2, pr.E12, pr.L1, pr.L2, pr.matching, pr.corrections)
+        rms = [float(np.sqrt(np.mean((e - s.truth["elbow_deg"]) ** 2))) for e in (el_f, el_p)]
+        print(f"{name:10s} {a1:7.2f} {a2:7.2f} {max(f.quality['axis_uncertainty_deg']):5.2f} {l1} "
+              f"{rms[0]:9.2f} {rms[1]:9.2f}")
+        ok &= max(a1, a2) <= 1.0
+    s = synthesize("long", seed)
+    rate = s.config.rate_hz
+    (fa, fb), = s.info["windows"]["free"]
+    first = slice(int(fa * rate), int((fa + 60) * rate))
+    last = slice(int((fb - 60) * rate), int(fb * rate))
+    print(f"\nlong ({s.duration / 60:.1f} min, {fb - fa:.0f} s of continuous motion): elbow RMS "
+          f"(deg, no offset removed) over the first and the last minute of it")
+    print(f"{'calibration':12s} {'hold':>5s} {'first':>7s} {'last':>7s} {'ratio':>6s}")
+    f, m = fm.calibrate_counts(s.config, s.counts, what="long")
+    pr = protocol.calibrate(s.config, s.counts[:int(fa * rate)])   # the protocol part of it
+    cals = {"free-motion": (f.e1, f.e2, f.E12, f.L1, f.L2, m, None),
+            "protocol": (pr.e1, pr.e2, pr.E12, pr.L1, pr.L2, pr.matching, pr.corrections)}
+    for label, c in cals.items():
+        for hold in (True, False):
+            err = sim_elbow(s, *c, hold=hold) - s.truth["elbow_deg"]
+            r1, r2 = (float(np.sqrt(np.mean(err[x] ** 2))) for x in (first, last))
+            print(f"{label:12s} {'on' if hold else 'off':>5s} {r1:7.2f} {r2:7.2f} {r2 / r1:6.2f}")
+            if hold:
+                ok &= r2 <= 1.5 * r1 and max(r1, r2) <= 1.0
+    a1, a2 = axis_vs_truth(f.e1, f.e2, s.info["calibration"])
+    print(f"long's free-motion axis: {a1:.2f}, {a2:.2f} deg off the truth")
+    print(f"required (axes within 1 deg; long: last <= 1.5x first, both <= 1 deg): "
+          f"{'met' if ok else 'NOT met'}")
+    return ok
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--data", type=Path, default=DATA)
     ap.add_argument("--long", type=int, default=5, metavar="K", help="palindromic copies (default 5)")
+    ap.add_argument("--sim", action="store_true", help="also the simulated rig's tables")
+    ap.add_argument("--seed", type=int, default=0)
     a = ap.parse_args(argv)
     files = sorted(a.data.glob("*.csv"))
     if not files:
@@ -161,6 +249,8 @@ def main(argv=None):
         ok &= one_dof and r["e1"] <= 2 and r["e2"] <= 2 and r["rms"] <= 3 and r["rows"] >= 95
     print("required (1-DOF: axis <= 2 deg both frames, angle RMS <= 3 deg, >= 95 % rows; 2-DOF "
           f"refused as not a hinge): {'met' if ok else 'NOT met'}")
+    if a.sim:
+        ok &= sim_tables(a.seed)
     return 0 if ok else 1
 
 

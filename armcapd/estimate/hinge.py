@@ -100,6 +100,30 @@ def straight_zero(e1, e2, E12, L1, L2) -> float:
     return float(math.remainder(a1 - a2, 2 * math.pi))
 
 
+def params_for(e1, e2, E12=None, L1=None, L2=None, r1=None, r2=None, **gains) -> np.ndarray:
+    """The params for a calibration: with E12, L1, L2 the elbow is 0 at the straight arm; with
+    E12 null, theta is about the smallest rotation taking e2 onto e1 and the elbow's zero is
+    that; with L1 or L2 null the zero is E12's own angle (the protocol's locked elbow). r1, r2
+    (m): the joint centre seen from each sensor; the rig's geometry gives ``r1 = (l1 - d1) L1``,
+    ``r2 = -d2 L2`` (the sensors on their links' lines); None: the sensors' own forces."""
+    if E12 is None:
+        E12 = _smallest_rotation(np.asarray(e2, float), np.asarray(e1, float))
+    zero = 0.0 if L1 is None or L2 is None else straight_zero(e1, e2, E12, L1, L2)
+    return make_params(e1, e2, E12, r1, r2, zero, **gains)
+
+
+def _smallest_rotation(a, b):
+    """The rotation (3, 3) of least angle taking the unit a onto the unit b."""
+    a, b = a / np.linalg.norm(a), b / np.linalg.norm(b)
+    v, c = np.cross(a, b), float(a @ b)
+    if c < -0.999999:
+        u = np.cross(a, [1.0, 0, 0] if abs(a[0]) < 0.9 else [0, 1.0, 0])
+        u /= np.linalg.norm(u)
+        return 2 * np.outer(u, u) - np.eye(3)
+    K = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+    return np.eye(3) + K + K @ K / (1 + c)
+
+
 def new_state() -> np.ndarray:
     return np.zeros(HS_SIZE)
 

@@ -19,6 +19,13 @@ exact bounds are in ``Session.info["windows"]`` and ``["phases"]``):
    also ends turned 10 deg about the vertical);
 7. final still (4 s).
 
+``long`` puts between 5. and 6. ``free_s`` seconds of continuous arbitrary motion (phase
+``free``), no stills: each shoulder angle a sum of two sinusoids of incommensurate frequencies
+(0.1-0.45 Hz, 10-40 deg), the elbow flexed to ~60 deg and swinging 0-120 deg the same way
+(never hyperextended), the shoulder's position wandering by a few cm; all faded in and out over
+2 s. Each term is one closed-form sinusoid over the whole phase, so a long session costs no more
+per sample to synthesize than a short one.
+
 Paces (peaks at the forearm sensor over seeds): ``paper``, a few hundred deg/s (forearm
 ~650-710 deg/s and ~4.3-5 g, upper arm ~340-390 deg/s); ``fast``, pitching-like (forearm
 ~3000-3300 deg/s and ~80-95 g, upper arm ~1450-1650 deg/s and ~20-26 g), far past the
@@ -47,6 +54,7 @@ class Scenario:
     pace: str = "paper"          # of the throws: "paper" | "fast"
     error_factor: float = 1.0    # multiplies every part error and the noise
     throws: int = 3
+    free_s: float = 0.0          # continuous arbitrary arm motion after the protocol, s
 
 
 CATALOG = {s.name: s for s in [
@@ -58,6 +66,9 @@ CATALOG = {s.name: s for s in [
              "~90 g): far past the low-range parts", pace="fast"),
     Scenario("rough", "the paper's rig and pace with noisier parts: every error and the "
              "noise doubled", error_factor=2.0),
+    Scenario("long", "the paper's rig: the protocol, then 10 minutes of continuous arbitrary "
+             "arm motion (shoulder, elbow and shoulder position all moving, no stills), one "
+             "throw", throws=1, free_s=600.0),
 ]}
 
 #: scenario name -> one-line description (for --help).
@@ -154,6 +165,13 @@ def build(scenario: Scenario, config, rng, mount_override=None):
     phases.append(("still", t, t + 2.0))
     t += 2.0
 
+    # -- continuous arbitrary motion -----------------------------------------------------------
+    if scenario.free_s:
+        end = _add_free(arm, t, scenario.free_s, rng)
+        phases.append(("free", t, end))
+        phases.append(("still", end, end + 2.0))
+        t = end + 2.0
+
     # -- throws ---------------------------------------------------------------------------------
     pace = PACES[scenario.pace]
     for k in range(scenario.throws):
@@ -165,6 +183,30 @@ def build(scenario: Scenario, config, rng, mount_override=None):
             t += 2.0
     phases.append(("final_still", t, t + 4.0))
     return arm, phases, locked
+
+
+def _add_free(arm: Arm, t0: float, T: float, rng) -> float:
+    """Add ``T`` s of continuous arbitrary motion from t0 (hanging, still); returns when it has
+    ended (hanging and still again)."""
+    q1, q2, q3 = arm.shoulder_angles
+    r = 2.0  # fade in / out, s
+
+    def osc(sig, amp_deg, f):
+        sig.add(Osc(t0, t0 + T, rng.uniform(0.8, 1.2) * amp_deg * D, f * rng.uniform(0.95, 1.05),
+                    rng.uniform(0, 2 * np.pi), ramp=r))
+
+    for sig, (a1, f1), (a2, f2) in ((q1, (40.0, 0.11), (20.0, 0.29)),
+                                    (q2, (35.0, 0.13), (20.0, 0.37)),
+                                    (q3, (25.0, 0.17), (10.0, 0.41))):
+        osc(sig, a1, f1)
+        osc(sig, a2, f2)
+    el = arm.elbow
+    el.add(Step(t0, t0 + r, 60.0 * D), Step(t0 + T - r, t0 + T, -60.0 * D))
+    osc(el, 38.0, 0.21)   # 60 +- (38 + 10) * 1.2 deg at most: 2.4-117.6 deg
+    osc(el, 10.0, 0.53)
+    for sig, f in zip(arm.shoulder_pos, (0.07, 0.09, 0.05)):
+        sig.add(Osc(t0, t0 + T, 0.04, f * rng.uniform(0.95, 1.05), rng.uniform(0, 2 * np.pi), ramp=r))
+    return t0 + T
 
 
 def _add_throw(arm: Arm, t0: float, p: Pace, rng, last=False) -> float:

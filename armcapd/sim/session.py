@@ -124,6 +124,7 @@ def _windows(phases) -> dict:
         "elbow_flexion": first["elbow_flexion"],
         "stills": [[a, b] for k, a, b in phases if k in ("static_hanging", "still", "final_still")],
         "throws": [[a, b] for k, a, b in phases if k == "throw"],
+        "free": [[a, b] for k, a, b in phases if k == "free"],
         "final_still": first["final_still"],
     }
 
@@ -131,7 +132,7 @@ def _windows(phases) -> dict:
 def _peaks(full, phases) -> dict:
     """Peak |rate| (deg/s) and |specific force| (g) per sensor, overall and in the protocol."""
     t = full["t"]
-    first_throw = next(a for k, a, b in phases if k == "throw")
+    first_throw = next(a for k, a, b in phases if k in ("throw", "free"))
     proto = t < first_throw
     out = {}
     for i, s in enumerate(("upper_arm", "forearm")):
