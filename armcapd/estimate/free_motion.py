@@ -46,6 +46,9 @@ MIN_EXCITATION_RATIO = 0.1
 MIN_FLEXION_DPS = 10.0
 #: the axes' uncertainty beyond this (deg): too little excitation.
 MAX_AXIS_UNCERTAINTY_DEG = 2.0
+#: the accelerometers' biases fitted with the joint centre: a prior (m/s^2 rms per axis; the
+#: rig's low-range parts: 10-20 mg).
+ACC_BIAS_PRIOR = 0.2
 #: L1, L2 (and E12) are not determined when the joint centre's uncertainty, as an angle seen
 #: from the nearer sensor off the axis, is beyond this (deg).
 MAX_LINK_UNCERTAINTY_DEG = 5.0
@@ -248,36 +251,59 @@ def _gamma(w, dw):
     return D + K @ K
 
 
-def fit_centre(f1, f2, G1, G2, e1, e2, iters=20):
-    """r1, r2 (m) with |f1 + G1 r1| = |f2 + G2 r2| (least squares; shift along the axes fixed to
-    the point nearest both sensors) and the uncertainty (m) of the part off the axes."""
-    r1, r2 = np.zeros(3), np.zeros(3)
-    # the axial direction is free: parametrise r_i off the axis only (2 + 2 parameters)
-    B1, B2 = _tangent(e1), _tangent(e2)
-    p = np.zeros(4)
-    for _ in range(iters):
-        r1, r2 = p[:2] @ B1, p[2:] @ B2
-        g1 = f1 + np.einsum("nij,j->ni", G1, r1)
-        g2 = f2 + np.einsum("nij,j->ni", G2, r2)
+def _centre_gn(f1, f2, G1, G2, B1, B2, prior, iters=20):
+    """Gauss-Newton for r_i = B_i p_i (off the axes) and, with ``prior`` (residual per unit of
+    bias; None: no biases), the accelerometer biases b_i, each held toward 0 by ``prior * b_i``
+    rows. Returns p (4 or 10), residual (n,), Jacobian (n, 4 or 10; without the prior rows)."""
+    k = 4 if prior is None else 10
+    p = np.zeros(k)
+    done = False
+    for it in range(iters + 1):
+        b1, b2 = (p[4:7], p[7:10]) if k == 10 else (0.0, 0.0)
+        g1 = f1 - b1 + np.einsum("nij,j->ni", G1, p[:2] @ B1)
+        g2 = f2 - b2 + np.einsum("nij,j->ni", G2, p[2:4] @ B2)
         n1, n2 = np.linalg.norm(g1, axis=1), np.linalg.norm(g2, axis=1)
         res = n1 - n2
-        d1 = np.einsum("ni,nij->nj", g1 / n1[:, None], G1) @ B1.T
-        d2 = np.einsum("ni,nij->nj", g2 / n2[:, None], G2) @ B2.T
-        J = np.column_stack([d1, -d2])
-        step, *_ = np.linalg.lstsq(J, -res, rcond=None)
-        p = p + step
-        if np.abs(step).max() < 1e-8:
+        u1, u2 = g1 / n1[:, None], g2 / n2[:, None]
+        cols = [np.einsum("ni,nij->nj", u1, G1) @ B1.T, -(np.einsum("ni,nij->nj", u2, G2) @ B2.T)]
+        if k == 10:
+            cols += [-u1, u2]
+        J = np.column_stack(cols)
+        if done or it == iters:
             break
-    r1, r2 = p[:2] @ B1, p[2:] @ B2
-    g1 = f1 + np.einsum("nij,j->ni", G1, r1)
-    g2 = f2 + np.einsum("nij,j->ni", G2, r2)
-    res = np.linalg.norm(g1, axis=1) - np.linalg.norm(g2, axis=1)
-    sigma2 = (res @ res) / max(len(res) - 4, 1) * _correlation_factor(res)
+        if k == 10:
+            P = np.zeros((6, 10))
+            P[:, 4:] = prior * np.eye(6)
+            step, *_ = np.linalg.lstsq(np.vstack([J, P]), -np.concatenate([res, P @ p]), rcond=None)
+        else:
+            step, *_ = np.linalg.lstsq(J, -res, rcond=None)
+        p = p + step
+        done = np.abs(step).max() < 1e-8
+    return p, res, J
+
+
+def fit_centre(f1, f2, G1, G2, e1, e2):
+    """r1, r2 (m) with |f1 - b1 + G1 r1| = |f2 - b2 + G2 r2| (least squares; r only off the axes:
+    a hinge leaves the shift along them free, the point nearest both sensors is taken), b_i the
+    accelerometers' biases (m/s^2, held toward 0 by a prior of ACC_BIAS_PRIOR: in slow motion a
+    bias of 0.1 m/s^2 weighs as much as the centripetal term of a lever's few cm); the
+    uncertainty (m) of r off the axes."""
+    B1, B2 = _tangent(e1), _tangent(e2)
+    _, res0, _ = _centre_gn(f1, f2, G1, G2, B1, B2, None)
+    prior = np.sqrt(np.mean(res0 ** 2)) / ACC_BIAS_PRIOR
+    p, res, J = _centre_gn(f1, f2, G1, G2, B1, B2, prior)
+    r1, r2 = p[:2] @ B1, p[2:4] @ B2
+    g1 = f1 - p[4:7] + np.einsum("nij,j->ni", G1, r1)
+    g2 = f2 - p[7:10] + np.einsum("nij,j->ni", G2, r2)
+    sigma2 = (res @ res) / max(len(res) - 10, 1) * _correlation_factor(res)
     try:
-        unc = float(np.sqrt(max(np.linalg.eigvalsh(sigma2 * np.linalg.inv(J.T @ J)).max(), 0.0)))
+        cov = sigma2 * np.linalg.inv(J.T @ J + (prior ** 2 / _correlation_factor(res)) *
+                                     np.diag(np.r_[np.zeros(4), np.ones(6)]))
+        unc = float(np.sqrt(max(np.linalg.eigvalsh(cov[:4, :4]).max(), 0.0)))
     except np.linalg.LinAlgError:
         unc = float("inf")
-    return r1, r2, g1, g2, {"residual_ms2": float(np.sqrt(np.mean(res ** 2))), "uncertainty_m": unc}
+    return r1, r2, g1, g2, {"residual_ms2": float(np.sqrt(np.mean(res ** 2))), "uncertainty_m": unc,
+                            "acc_bias_ms2": [p[4:7].tolist(), p[7:10].tolist()]}
 
 
 # --- the whole fit ----------------------------------------------------------------------------

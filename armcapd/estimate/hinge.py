@@ -13,6 +13,7 @@ the forearm about e2, flexion with the calibration's signs) and, each sample:
    ``k_theta`` (1/s) times a weight: the smaller of the two off-axis parts over g (capped at 1:
    none when the hinge is vertical) times ``exp(-d^2 / 2 sigma^2)``, d (m/s^2) the disagreement
    of the two sides in off-axis magnitude and axial part (a bad joint-centre force is ignored);
+   from the start, until the measurements weigh 1 / k_theta seconds, their running mean instead;
 3. moves the forearm's frame toward the hinge, ``E2 <- E2 exp(min(1, k_rel h) log(E2^T E1 E12
    Rot(e2, theta)))`` (Weygers and Kok 2020: the relative orientation kept on the constraint),
    so the forearm follows the upper arm's heading wherever that drifts.
@@ -51,7 +52,7 @@ HP_SIZE = 28
 
 # --- state layout (float64) --------------------------------------------------------------------
 HS_THETA = 0     # theta, rad (unwrapped)
-HS_INIT = 1      # 1 once theta was set from the joint centre's force
+HS_INIT = 1      # the measurements' weight (times s) taken in so far, up to 1 / k_theta
 HS_N = 2         # samples kept in the history (0, 1, 2)
 HS_W1 = 3        # rates of the previous sample, both sensors (6), rad/s
 HS_W2 = 9        # rates of the sample before that (6)
@@ -231,7 +232,7 @@ def hinge_step(E1, E2, r1, r2, w, f, h, p, s):
     forces, both sensors (biases removed), sensor frames; h: the step's length, s; p: params
     (``make_params``); s: state (``new_state``)."""
     dth = _dot(r2, 0, p, HP_E2) - _dot(r1, 0, p, HP_E1)
-    if s[HS_INIT] == 0.0 and s[HS_N] == 0.0:
+    if s[HS_N] == 0.0:
         s[HS_THETA] = _relative_theta(E1, E2, p)
     else:
         s[HS_THETA] += dth
@@ -242,12 +243,15 @@ def hinge_step(E1, E2, r1, r2, w, f, h, p, s):
         prev = s[HS_THETA] - dth
         err = _wrap(th_m - prev)
         s[HS_WEIGHT] = wgt
-        if s[HS_INIT] == 0.0:
-            if wgt > 0.5:
-                s[HS_THETA] = prev + err + dth
-                s[HS_INIT] = 1.0
+        # a fast start: the running mean of the measurements until they weigh 1 / k_theta
+        # seconds, then the constant gain (one noisy sample never sets theta)
+        full = 1.0 / max(p[HP_KTH], 1e-12)
+        if p[HP_KTH] > 0.0 and s[HS_INIT] < full and wgt > 0.0:
+            s[HS_INIT] = min(s[HS_INIT] + wgt * h, full)
+            gain = wgt * h / s[HS_INIT]
         else:
-            s[HS_THETA] += min(1.0, p[HP_KTH] * h * wgt) * err
+            gain = p[HP_KTH] * h * wgt
+        s[HS_THETA] += min(1.0, gain) * err
     # the forearm's frame toward the hinge
     T = np.empty(9)
     _target(E1, p, s[HS_THETA], T)
