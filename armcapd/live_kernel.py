@@ -1,5 +1,5 @@
-"""The daemon's per-block kernel: a driver block's raw counts to its packed pose messages in
-one compiled call.
+"""The compiled block step: a driver block's raw counts to its packed pose messages in one
+call (:class:`armcapd.pipeline.Pipeline` chooses it, or the checked step, per block).
 
 It runs, in order and on the same arrays, what :meth:`armcapd.fusion.Fusion.convert_into`,
 :meth:`armcapd.estimate.estimator.Estimator.update_into` and
@@ -42,7 +42,8 @@ def live_block(counts, fz, clock, seq0, dseq0, t_mono_ns, params, state, work, p
     CLOCK_MONOTONIC, ns); params, state the estimator's; work, each of n rows: t (s), dseq
     (dseq[1:] == 1), acc (m/s^2), gyro (rad/s), part flags, pose rows (pose.WIDTH) and the
     packed pose maps (uint8, the template's length), the last two written; packer the pose
-    template's (bytes, float offsets, columns, int offsets).
+    template's (bytes, float offsets, columns, int offsets). The clock is the block's
+    (:class:`armcapd.drivers.base.Clock`), its types fixed: (float, int, float, float).
     """
     t, dseq, acc, gyro, pflags, rows, buf = work
     n = counts.shape[0]

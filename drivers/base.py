@@ -35,20 +35,45 @@ BUILTIN = {
 
 
 @dataclass(frozen=True)
+class Clock:
+    """The stream's linear time base: sample ``seq`` was taken at
+    ``t0 + (seq - seq_origin) / rate_hz`` (s)."""
+
+    t0: float
+    seq_origin: int
+    rate_hz: float
+
+    def t_of(self, seq):
+        """The time (s) of sample ``seq`` (int or array)."""
+        return self.t0 + (seq - self.seq_origin) / self.rate_hz
+
+
+@dataclass(frozen=True)
 class Block:
-    """Consecutive samples as they arrived from the converter.
+    """Consecutive samples as they arrived from the converter, with their time origin.
 
     seq0: sequence number of the first sample (sample k of the block is seq0 + k).
     t_mono_ns: host CLOCK_MONOTONIC (ns) when the block arrived.
     counts: (n, channels) uint16 raw ADC counts.
+    clock: the stream's :class:`Clock` (set by :meth:`Driver.recv`).
+    t: (n,) float64 the samples' own times (s) where the source has them (a replayed file's),
+    else None: the clock's.
     """
 
     seq0: int
     t_mono_ns: int
     counts: np.ndarray
+    clock: Clock | None = None
+    t: np.ndarray | None = None
 
     def __len__(self):
         return len(self.counts)
+
+    def times(self) -> np.ndarray:
+        """(n,) float64 the samples' times (s): ``t``, else the clock's at seq0, seq0 + 1, ..."""
+        if self.t is not None:
+            return self.t
+        return self.clock.t_of(np.arange(self.seq0, self.seq0 + len(self.counts)))
 
 
 @dataclass
@@ -106,9 +131,11 @@ class Driver:
         self._next_seq: int | None = None
         self._reconnected = False           # mark_reconnected since the last block
         #: time base: t(seq) = t0 + (seq - seq_origin) / rate_hz. A live driver leaves t0 = 0 and
-        #: seq_origin to the first block; a replay sets both so that t is the file's own t.
+        #: seq_origin to the first block; a replay sets both so that t is the file's own t. Fixed
+        #: at the first block after open, as the :class:`Clock` every block carries.
         self.t0 = 0.0
         self.seq_origin: int | None = None
+        self._clock: Clock | None = None
 
     @property
     def rate_hz(self) -> float:
@@ -120,6 +147,7 @@ class Driver:
 
     # -- lifecycle --------------------------------------------------------------------
     def open(self):
+        self._clock = None
         self._open()
         self.stats.state = "connected"
         return self
@@ -143,7 +171,8 @@ class Driver:
 
     # -- data ---------------------------------------------------------------------------
     def recv(self, timeout: float | None = None) -> Block | None:
-        """The next block, or None when none arrived within ``timeout`` seconds.
+        """The next block (with the stream's :class:`Clock`), or None when none arrived within
+        ``timeout`` seconds.
 
         Raises EndOfStream when the source is exhausted.
         """
@@ -151,8 +180,10 @@ class Driver:
         if block is None:
             return None
         n = len(block.counts)
-        if self.seq_origin is None:
-            self.seq_origin = block.seq0
+        if self._clock is None:
+            if self.seq_origin is None:
+                self.seq_origin = block.seq0
+            self._clock = Clock(float(self.t0), int(self.seq_origin), float(self.rate_hz))
         if self._next_seq is not None and block.seq0 != self._next_seq:
             self.stats.gaps += 1
             missing = block.seq0 - self._next_seq
@@ -167,14 +198,10 @@ class Driver:
         self._next_seq = block.seq0 + n
         self.stats.samples += n
         self.stats.blocks += 1
-        return block
+        return Block(block.seq0, block.t_mono_ns, block.counts, self._clock, block.t)
 
     def _recv_internal(self, timeout: float | None) -> Block | None:
         raise NotImplementedError
-
-    def t_of(self, seq):
-        """The time (s) of sample ``seq`` (int or array) on the stream's clock."""
-        return self.t0 + (seq - self.seq_origin) / self.rate_hz
 
     def mark_reconnected(self):
         """Called by a driver after it reopened its device: the tare is no longer valid. The

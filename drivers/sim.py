@@ -80,12 +80,6 @@ class SimDriver(Driver):
         return self.source == "synthetic"
 
     @property
-    def linear_clock(self) -> bool:
-        """True when :meth:`t_of` is the base class's linear clock (the synthetic rig), which a
-        caller may then compute itself; False for a replay (the file's own t)."""
-        return self._t is None
-
-    @property
     def rate_hz(self) -> float:
         return self._rate if self._rate is not None else self.config.rate_hz
 
@@ -145,7 +139,6 @@ class SimDriver(Driver):
             raise DriverError(f"sim: {self.source}: no samples between start={self.start} and "
                               f"end={self.end} (the file covers t = {d.t[0] if len(d) else 0:g} .. "
                               f"{d.t[-1] if len(d) else 0:g} s)")
-        self._file_seq, self._file_t = d.seq, d.t
         self._seq, self._t, self._counts = d.seq[keep], d.t[keep], d.counts[keep]
         self._bounds = list(dump.block_bounds(self._seq, self.block))
         self._span_seq = int(self._seq[-1] - self._seq[0]) + 1
@@ -158,7 +151,8 @@ class SimDriver(Driver):
 
     # -- data -------------------------------------------------------------------------------
     def _next(self):
-        """The next (seq0, counts, deadline_ns) to release."""
+        """The next (seq0, counts, t, deadline_ns) to release; t the file's own times in the
+        first pass of a replay, else None (the stream's clock: a loop's samples go on from it)."""
         if self._j == len(self._bounds):
             if not (self.loop or self.synthetic):
                 self.stats.state = "ended"
@@ -167,21 +161,24 @@ class SimDriver(Driver):
             self._loop_i += 1
         a, b = self._bounds[self._j]
         self._j += 1
+        t = None
         if self.synthetic:
             seq0 = a + self._loop_i * self._span_seq
             offset_s = (seq0 + (b - a) - 1) / self._rate
         else:
             seq0 = int(self._seq[a]) + self._loop_i * self._span_seq
             offset_s = float(self._t[b - 1] - self._t[0]) + self._loop_i * self._span_t
+            if self._loop_i == 0:
+                t = self._t[a:b]
         deadline = 0 if self.speed is None else self._start_ns + round(offset_s / self.speed * 1e9)
-        return seq0, self._counts[a:b], deadline
+        return seq0, self._counts[a:b], t, deadline
 
     def _recv_internal(self, timeout):
         if self._start_ns is None:
             self._start_ns = now_ns()
         if self._pending is None:
             self._pending = self._next()
-        seq0, counts, deadline = self._pending
+        seq0, counts, t, deadline = self._pending
         wait_s = (deadline - now_ns()) / 1e9
         if wait_s > 0:
             if timeout is not None and wait_s > timeout:
@@ -189,18 +186,7 @@ class SimDriver(Driver):
                 return None
             time.sleep(wait_s)
         self._pending = None
-        return Block(seq0, now_ns(), counts)
-
-    def t_of(self, seq):
-        """t (s) of ``seq``: the file's own t for a sample of the replayed file, else the
-        stream's clock ``t0 + (seq - seq_origin) / rate_hz``."""
-        t = super().t_of(np.asarray(seq))
-        if self._t is not None:
-            s = np.asarray(seq)
-            idx = np.clip(np.searchsorted(self._file_seq, s), 0, len(self._file_seq) - 1)
-            hit = self._file_seq[idx] == s
-            t = np.where(hit, self._file_t[idx], t)
-        return float(t) if np.ndim(t) == 0 else t
+        return Block(seq0, now_ns(), counts, t=t)
 
     @classmethod
     def list_devices(cls) -> list[dict]:

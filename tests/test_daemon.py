@@ -21,6 +21,11 @@ from armcapd.stream.client import Subscriber
 
 PY = sys.executable
 RATE = 1000.0
+#: waits on a busy machine (both cores taken), s: each ends as soon as what it waits for comes.
+#: STARTUP_S: a daemon subprocess's imports and kernel warm-up before its first message; WAIT_S:
+#: anything else (a reply, a process's exit, the next message of a running stream)
+STARTUP_S = 180.0
+WAIT_S = 60.0
 
 
 def still_counts(cfg, n):
@@ -85,7 +90,7 @@ def test_replay_in_process_publishes_every_sample(tmp_path, rig):
                     record=str(tmp_path / "rec.armcap"), context=ctx)
     sub = Subscriber(d.pub.last_endpoint, topics=("pose", "imu", "status"), context=ctx)
     try:
-        deadline = time.monotonic() + 2
+        deadline = time.monotonic() + WAIT_S
         while sub.meta is None and time.monotonic() < deadline:
             d.pub.poll()
             sub.recv(timeout=0.01)
@@ -94,7 +99,7 @@ def test_replay_in_process_publishes_every_sample(tmp_path, rig):
         assert {c["label"] for c in sub.meta["channels"]} == set(pose.COLUMNS) - {"t"}
         assert d.run() == 0
         got = {"pose": [], "imu": [], "status": []}
-        for topic, m in sub.messages(timeout=0.5):
+        for topic, m in sub.messages(timeout=5.0):   # all sent: what is still on its way
             got.setdefault(topic, []).append(m)
     finally:
         sub.close()
@@ -143,12 +148,12 @@ def test_run_replay_exits_zero_at_the_end(tmp_path, rig):
                  tmp_path)
     try:
         poses = []
-        for m in sub.poses(timeout=10.0):
+        for m in sub.poses(timeout=STARTUP_S):
             poses.append(m)
             if m["seq"] == 100 + 3000 - 1:
                 break
-        rc = proc.wait(timeout=20)
-        out, err = tail.communicate(timeout=10)
+        rc = proc.wait(timeout=WAIT_S)
+        out, err = tail.communicate(timeout=WAIT_S)
     finally:
         for p in (proc, tail):
             if p.poll() is None:
@@ -186,7 +191,7 @@ def test_sigint_stops_cleanly_with_recording_and_control(tmp_path, rig):
                   "--loop", "--record", str(rec)], tmp_path)
     try:
         st = None
-        for topic, m in sub.messages(timeout=15.0):
+        for topic, m in sub.messages(timeout=STARTUP_S):
             if topic == "status":
                 st = m
                 break
@@ -201,20 +206,20 @@ def test_sigint_stops_cleanly_with_recording_and_control(tmp_path, rig):
         waited = time.monotonic() - t0
         late.close()
         assert meta is not None and waited < 1.0 and meta["calibration"]["source"] == str(cal_path)
-        reply = control.request(ctl, "marker", label="throw 1", context=ctx)
+        reply = control.request(ctl, "marker", label="throw 1", timeout=WAIT_S, context=ctx)
         assert reply["recorded"] and reply["seq"] >= 100
         bad = ctx.socket(zmq.REQ)
         bad.setsockopt(zmq.LINGER, 0)
         bad.connect(ctl)
         bad.send(b"\xc1garbage")
-        assert bad.poll(5000)
+        assert bad.poll(int(WAIT_S * 1000))
         assert b"not a msgpack" in bad.recv()
         bad.close()
-        out = subprocess.run([PY, "-m", "armcapd", "ctl", "--endpoint", ctl, "status"],
-                             capture_output=True, text=True, timeout=20)
+        out = subprocess.run([PY, "-m", "armcapd", "ctl", "--endpoint", ctl, "--timeout",
+                              str(WAIT_S), "status"], capture_output=True, text=True, timeout=2 * WAIT_S)
         assert out.returncode == 0 and "samples:" in out.stdout, out.stderr
         proc.send_signal(signal.SIGINT)
-        rc = proc.wait(timeout=15)
+        rc = proc.wait(timeout=WAIT_S)
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -243,42 +248,43 @@ def test_ctl_commands_shutdown_and_errors(tmp_path, rig):
     proc = start(["run", "-c", str(cfg_path), "--calibration", str(cal_path), "--replay", str(path),
                   "--loop"], tmp_path)
     try:
-        assert sub.recv(timeout=15.0) is not None and sub.wait_meta(5.0) is not None
+        assert sub.recv(timeout=STARTUP_S) is not None and sub.wait_meta(WAIT_S) is not None
         cal2 = tmp_path / "cal2.json"
         cal2.write_text(cal_path.read_text())
-        reply = control.request(ctl, "load_calibration", path=str(cal2), context=ctx)
+        reply = control.request(ctl, "load_calibration", path=str(cal2), timeout=WAIT_S, context=ctx)
         assert reply["calibration"]["source"] == str(cal2)
-        deadline = time.monotonic() + 5
+        deadline = time.monotonic() + WAIT_S
         while sub.meta["calibration"]["source"] != str(cal2) and time.monotonic() < deadline:
             sub.recv(timeout=0.1)
         assert sub.meta["calibration"]["source"] == str(cal2)
-        for m in sub.poses(timeout=5.0):          # tared again at the still after the load
+        for m in sub.poses(timeout=WAIT_S):          # tared again at the still after the load
             if not m["flags"] & (flags.NO_TARE | flags.IN_TARE):
                 break
-        control.request(ctl, "tare", context=ctx)
+        control.request(ctl, "tare", timeout=WAIT_S, context=ctx)
         retared = False
-        for m in sub.poses(timeout=5.0):
+        for m in sub.poses(timeout=WAIT_S):
             if m["flags"] & flags.IN_TARE:
                 retared = True
                 break
         assert retared
         part = tmp_path / "part.armcap"
-        assert control.request(ctl, "record_start", file=str(part), context=ctx)["file"] == str(part)
+        assert control.request(ctl, "record_start", file=str(part), timeout=WAIT_S, context=ctx)["file"] == str(part)
         with pytest.raises(control.ControlError, match="already recording"):
-            control.request(ctl, "record_start", file=str(tmp_path / "other.armcap"), context=ctx)
-        for _ in zip(range(300), sub.poses(timeout=5.0)):
+            control.request(ctl, "record_start", file=str(tmp_path / "other.armcap"), timeout=WAIT_S, context=ctx)
+        for _ in zip(range(300), sub.poses(timeout=WAIT_S)):
             pass
-        assert control.request(ctl, "record_stop", context=ctx)["file"] == str(part)
+        assert control.request(ctl, "record_stop", timeout=WAIT_S, context=ctx)["file"] == str(part)
         d = dump.read(part)
         assert len(d.seq) > 0 and not d.warnings
         np.testing.assert_array_equal(np.diff(d.seq), 1)
-        bad = subprocess.run([PY, "-m", "armcapd", "ctl", "--endpoint", ctl, "load-calibration",
-                              "missing.json"], capture_output=True, text=True, timeout=20, cwd=tmp_path)
+        bad = subprocess.run([PY, "-m", "armcapd", "ctl", "--endpoint", ctl, "--timeout", str(WAIT_S),
+                              "load-calibration", "missing.json"], capture_output=True, text=True,
+                             timeout=2 * WAIT_S, cwd=tmp_path)
         assert bad.returncode == 2 and "missing.json" in bad.stderr and "Traceback" not in bad.stderr
-        ok = subprocess.run([PY, "-m", "armcapd", "ctl", "--endpoint", ctl, "shutdown"],
-                            capture_output=True, text=True, timeout=20)
+        ok = subprocess.run([PY, "-m", "armcapd", "ctl", "--endpoint", ctl, "--timeout", str(WAIT_S),
+                             "shutdown"], capture_output=True, text=True, timeout=2 * WAIT_S)
         assert ok.returncode == 0, ok.stderr
-        rc = proc.wait(timeout=15)
+        rc = proc.wait(timeout=WAIT_S)
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -286,13 +292,13 @@ def test_ctl_commands_shutdown_and_errors(tmp_path, rig):
         ctx.destroy(linger=0)
     assert rc == 0, proc.stderr.read()
     gone = subprocess.run([PY, "-m", "armcapd", "ctl", "--endpoint", ctl, "--timeout", "0.3", "status"],
-                          capture_output=True, text=True, timeout=20)
+                          capture_output=True, text=True, timeout=WAIT_S)
     assert gone.returncode == 2 and "no reply from the daemon" in gone.stderr
 
 
 def test_run_rejects_replay_options_without_replay(tmp_path):
     out = subprocess.run([PY, "-m", "armcapd", "run", "--speed", "2"], capture_output=True,
-                         text=True, timeout=20)
+                         text=True, timeout=WAIT_S)
     assert out.returncode == 2 and "--speed: only with --replay" in out.stderr
 
 
@@ -343,7 +349,7 @@ def test_sd_notify_ready_watchdog_stopping(tmp_path, rig):
     cfg_path = config_file(tmp_path, raw, pub, ctl)
     ns = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
     ns.bind(str(tmp_path / "notify"))
-    ns.settimeout(20)
+    ns.settimeout(STARTUP_S)
     env = {**os.environ, "NOTIFY_SOCKET": str(tmp_path / "notify"), "WATCHDOG_USEC": "3000000"}
     proc = subprocess.Popen([PY, "-m", "armcapd", "run", "-c", str(cfg_path), "--calibration",
                              str(cal_path), "--replay", str(path), "--loop"], cwd=tmp_path, env=env,
@@ -356,7 +362,7 @@ def test_sd_notify_ready_watchdog_stopping(tmp_path, rig):
         proc.send_signal(signal.SIGTERM)
         while "STOPPING=1" not in got[-1]:
             got.append(ns.recv(4096).decode())
-        assert proc.wait(timeout=15) == 0
+        assert proc.wait(timeout=WAIT_S) == 0
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -370,6 +376,7 @@ def test_seq_never_resets_when_a_device_restarts_its_count(tmp_path, rig):
     from armcapd.daemon import Daemon, make_fusion
     from armcapd.drivers.base import Block, Driver, EndOfStream, now_ns
     from armcapd.estimate.estimator import Estimator
+    from armcapd.pipeline import Pipeline
 
     raw, _, cal_path = rig
     cfg = C.from_dict({**raw, "stream": {**raw["stream"], "pub": "tcp://127.0.0.1:*",
@@ -394,16 +401,16 @@ def test_seq_never_resets_when_a_device_restarts_its_count(tmp_path, rig):
     cal = Calibration.load(cal_path)
     drv = Restarting(cfg).open()
     ctx = zmq.Context()
-    d = Daemon(cfg, drv, make_fusion(cfg, cal), Estimator(cfg, cal), {"source": str(cal_path)},
+    d = Daemon(cfg, drv, Pipeline(make_fusion(cfg, cal), Estimator(cfg, cal)), {"source": str(cal_path)},
                load_calibration=None, recorder_factory=None, context=ctx)
     sub = Subscriber(d.pub.last_endpoint, context=ctx)
     try:
-        deadline = time.monotonic() + 2
+        deadline = time.monotonic() + WAIT_S
         while sub.meta is None and time.monotonic() < deadline:
             d.pub.poll()
             sub.recv(timeout=0.01)
         assert d.run() == 0
-        poses = list(sub.poses(timeout=0.5))
+        poses = list(sub.poses(timeout=5.0))   # all sent: what is still on its way
     finally:
         sub.close()
         ctx.destroy(linger=0)
@@ -430,7 +437,7 @@ def test_endpoint_in_use_is_a_clear_error(tmp_path, rig):
                 open_daemon(config_path=cfg_path, calibration_path=cal_path, replay=path, context=ctx)
         out = subprocess.run([PY, "-m", "armcapd", "run", "-c", str(cfg_path), "--calibration",
                               str(cal_path), "--replay", str(path)], capture_output=True, text=True,
-                             timeout=60)
+                             timeout=STARTUP_S)
         assert out.returncode == 2 and f"127.0.0.1:{port}" in out.stderr
         assert "Traceback" not in out.stderr
     finally:
@@ -463,15 +470,15 @@ def test_killed_and_restarted_daemon(tmp_path, rig):
         for k in range(2):
             procs.append(start(args, tmp_path))
             sub.meta = None
-            got = [m["seq"] for _, m in zip(range(1500), sub.poses(timeout=15.0))]
+            got = [m["seq"] for _, m in zip(range(1500), sub.poses(timeout=STARTUP_S))]
             assert len(got) == 1500 and sub.meta is not None
             assert got == list(range(got[0], got[0] + 1500))
             if k == 0:
                 procs[0].kill()
-                procs[0].wait(timeout=10)    # its ipc files stay behind; the new one binds anyway
+                procs[0].wait(timeout=WAIT_S)    # its ipc files stay behind; the new one binds anyway
         assert sub.restarts == 1
-        assert control.request(ctl, "shutdown", context=ctx)["stopping"]
-        assert procs[1].wait(timeout=15) == 0
+        assert control.request(ctl, "shutdown", timeout=WAIT_S, context=ctx)["stopping"]
+        assert procs[1].wait(timeout=WAIT_S) == 0
     finally:
         for p in procs:
             if p.poll() is None:

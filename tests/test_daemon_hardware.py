@@ -282,6 +282,7 @@ def test_usb_daemon_in_process_keeps_streaming_through_faults_and_replug(rig):
     from armcapd.daemon import Daemon, make_fusion
     from armcapd.drivers import base
     from armcapd.estimate.estimator import Estimator
+    from armcapd.pipeline import Pipeline
 
     session, cal_path = rig
     raw = rig_config({"name": "usb", "options": {"vid": VID, "pid": PID, "serial_number": SN,
@@ -294,7 +295,7 @@ def test_usb_daemon_in_process_keeps_streaming_through_faults_and_replug(rig):
                                session.rate_hz, START_SEQ)
     be = emulator.VirtualUsbBackend(src, vid=VID, pid=PID, serial_number=SN)   # sampling from now
     ctx = zmq.Context()
-    d = Daemon(cfg, base.open_driver(cfg, backend=be), fusion, est,
+    d = Daemon(cfg, base.open_driver(cfg, backend=be), Pipeline(fusion, est),
                {**cal.to_dict(), "source": str(cal_path)}, load_calibration=None,
                recorder_factory=None, context=ctx)
     ctl = d.ctl.last_endpoint

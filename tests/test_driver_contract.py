@@ -187,7 +187,7 @@ def test_list_devices_returns_dicts(make):
 def test_time_base_counts_samples_at_the_rate(make):
     with make() as drv:
         blocks = _take(drv, 300)
-        seq = np.concatenate([b.seq0 + np.arange(len(b)) for b in blocks])
-        t = np.asarray(drv.t_of(seq), dtype=np.float64)
+        t = np.concatenate([b.times() for b in blocks])
+    assert t.dtype == np.float64
     np.testing.assert_allclose(np.diff(t), 1.0 / CFG.rate_hz, rtol=1e-9)
-    assert drv.t_of(int(seq[0])) == t[0]
+    assert blocks[0].clock.t_of(blocks[0].seq0) == t[0]

@@ -18,11 +18,13 @@ import zmq
 
 from armcapd import config as C
 from armcapd import live_kernel, sim
-from armcapd.daemon import _Work, make_fusion, open_daemon, true_calibration
+from armcapd.daemon import make_fusion, open_daemon, true_calibration
 from armcapd.estimate import pose
 from armcapd.estimate.calibration import Calibration
 from armcapd.estimate.estimator import Estimator
 from armcapd.live_kernel import SATURATED, live_block
+from armcapd.drivers.base import Block, Clock
+from armcapd.pipeline import Pipeline, Poses
 from armcapd.stream import messages
 from armcapd.stream.client import Subscriber
 
@@ -84,7 +86,7 @@ def test_live_block_is_fusion_estimator_and_packing_in_one_call():
             i += n
     works, saturated = {}, 0
     for j, (i, n) in enumerate(blocks):
-        w = works.setdefault(n, _Work(n))
+        w = works.setdefault(n, Poses(n))
         linear = j % 2 == 0
         if not linear:
             w.t[:] = t_all[i:i + n]
@@ -92,13 +94,60 @@ def test_live_block_is_fusion_estimator_and_packing_in_one_call():
         got_sat, flags = live_block(counts[seq0:seq0 + n], fusion.kernel_args,
                                     (t0, 0, rate, 1.0 if linear else 0.0), seq0, int(dseq[i]),
                                     77, est.params, est.state, w.arrays, messages.POSE_PACKER)
-        assert [bytes(b) for b in w.poses.bodies] == messages.pack_poses(
+        assert [bytes(b) for b in w.bodies] == messages.pack_poses(
             seq0, t_all[i:i + n], 77, expect[i:i + n]), f"block {j} at seq {seq0}"
         assert got_sat == int(sat_expect[i:i + n].sum())
         assert flags == int(expect[i + n - 1, pose.FLAGS])
         saturated += got_sat
     assert saturated == int(sat_expect.sum())
     assert not np.isnan(expect[-1, pose.ELBOW])   # tared within the span: real poses compared
+
+
+def test_pipeline_step_compiled_and_checked_give_the_same_poses(caplog):
+    """Pipeline.step over the fast scenario in blocks of 1..7 samples, 4 samples missing
+    between two of them, each block's time from its clock or its own times in turn, and its
+    counts alternately as the compiled step takes them and not (a strided view: the checked
+    step): every block's packed poses byte for byte the one estimator's over the same samples
+    in one piece, its saturated samples and last flags; each tare logged once; Pipeline.estimate
+    (the offline path) gives the same rows."""
+    s = sim.synthesize("fast", 0)
+    cfg = s.config
+    cal = true_calibration_of(s)
+    counts = np.ascontiguousarray(s.counts[:28000], np.uint16)
+    seqs = np.r_[0:20000, 20004:28000]
+    clock = Clock(2.5, 0, cfg.rate_hz)
+    t_all = clock.t_of(seqs)
+    f = make_fusion(cfg, cal).convert(counts[seqs])
+    expect = Estimator(cfg, cal).update(t_all, np.diff(seqs, prepend=-1), f.gyro, f.acc, f.flags)
+    sat_expect = (f.flags & SATURATED).any(axis=1)
+    wide = np.zeros((len(counts), 2 * counts.shape[1]), np.uint16)
+    wide[:, ::2] = counts
+    strided = wide[:, ::2]                       # the same counts, not C-contiguous
+    live = Pipeline(make_fusion(cfg, cal), Estimator(cfg, cal))
+    offline = Pipeline(make_fusion(cfg, cal), Estimator(cfg, cal))
+    caplog.set_level(logging.INFO, logger="armcapd.estimate")
+    rows, j = [], 0
+    for a, b in ((0, 20000), (20000, len(seqs))):   # driver blocks never span a gap
+        i = a
+        while i < b:
+            n = min(1 + j % 7, b - i)
+            seq0 = int(seqs[i])
+            src = counts if j % 4 < 2 else strided
+            block = Block(seq0, 77, src[seq0:seq0 + n], clock, None if j % 2 else t_all[i:i + n])
+            p = live.step(block)
+            assert [bytes(x) for x in p.bodies] == messages.pack_poses(
+                seq0, t_all[i:i + n], 77, expect[i:i + n]), f"block {j} at seq {seq0}"
+            assert p.saturated == int(sat_expect[i:i + n].sum())
+            assert p.flags == int(expect[i + n - 1, pose.FLAGS]) and p.seq0 == seq0
+            rows.append(offline.estimate(Block(seq0, 0, counts[seq0:seq0 + n], t=t_all[i:i + n])).rows)
+            i += n
+            j += 1
+    assert sat_expect.sum() > 50 and not np.isnan(expect[-1, pose.ELBOW])
+    np.testing.assert_array_equal(np.concatenate(rows), expect)
+    tares = int(live.estimator.summary()["tares"])
+    assert tares >= 1
+    logged = [r for r in caplog.records if r.name == "armcapd.estimate" and "tare" in r.message]
+    assert len(logged) == 2 * tares                    # the live and the offline pipeline's
 
 
 def test_the_warm_child_fills_the_cache(tmp_path):
@@ -126,14 +175,14 @@ def test_warm_covers_the_converters_count_dtype():
     fusion, est = make_fusion(cfg, cal), Estimator(cfg, cal)
     n = 5
     counts = (np.ascontiguousarray(rig.counts[:n], np.uint32) << 8)   # the same volts, 24 bits
-    w = _Work(n)
+    w = Poses(n)
     live_block(counts, fusion.kernel_args, (0.0, 0, cfg.rate_hz, 1.0), 0, 1, 9, est.params,
                est.state, w.arrays, messages.POSE_PACKER)
     assert len(live_block.signatures) == compiled
     f = fusion.convert(counts)
     t = np.arange(n) / cfg.rate_hz
     expect = Estimator(cfg, cal).update(t, np.ones(n, np.int64), f.gyro, f.acc, f.flags)
-    assert [bytes(b) for b in w.poses.bodies] == messages.pack_poses(0, t, 9, expect)
+    assert [bytes(b) for b in w.bodies] == messages.pack_poses(0, t, 9, expect)
 
 
 def _config(tmp_path, **daemon):
@@ -148,9 +197,13 @@ def _config(tmp_path, **daemon):
 
 
 def _run_for(d, seconds, during=None):
-    """Run the daemon in this (the main) thread for ``seconds``; ``during()`` is called from
-    another thread halfway through."""
+    """Run the daemon in this (the main) thread for ``seconds`` from its first block (however
+    long a busy machine takes to get there); ``during()`` is called from another thread halfway
+    through."""
     def stop():
+        deadline = time.monotonic() + 60
+        while d.driver.stats.blocks == 0 and time.monotonic() < deadline:
+            time.sleep(0.01)
         time.sleep(seconds / 2)
         if during is not None:
             during()

@@ -1,4 +1,4 @@
-"""Replay by the sim driver: pacing against absolute deadlines, speed, start/end, loop, t_of.
+"""Replay by the sim driver: pacing against absolute deadlines, speed, start/end, loop, the blocks' times.
 
 Ground truth: the dump each test writes (its seq, t and counts) and the deadlines
 start + (t_k - t_first) / speed. Timing bounds are loose (a shared 2-core machine); the
@@ -79,11 +79,11 @@ def test_start_end_select_on_the_files_clock(native):
     with SimDriver(CFG, source=str(p), speed="max", start=2.5, end=3.25, block=7) as drv:
         blocks = drain(drv)
         seq = np.concatenate([b.seq0 + np.arange(len(b)) for b in blocks])
-        t = drv.t_of(seq)
+        t = np.concatenate([b.times() for b in blocks])
     sel = (d.t >= 2.5) & (d.t < 3.25)
     np.testing.assert_array_equal(seq, d.seq[sel])
     np.testing.assert_array_equal(np.concatenate([b.counts for b in blocks]), d.counts[sel])
-    np.testing.assert_array_equal(t, d.t[sel])            # t_of is the file's own t, bit for bit
+    np.testing.assert_array_equal(t, d.t[sel])            # the blocks carry the file's own t, bit for bit
     assert max(len(b) for b in blocks) == 7
 
 
@@ -98,6 +98,9 @@ def test_loop_continues_seq_and_repeats_counts(native):
     np.testing.assert_array_equal(seq, 500 + np.arange(len(seq)))   # no reset, no gap
     np.testing.assert_array_equal(counts, d.counts[np.arange(len(seq)) % 100])
     assert drv.stats.gaps == 0
+    t = np.concatenate([b.times() for b in got])              # the file's t, then its clock's
+    np.testing.assert_array_equal(t[:100], d.t[:100])
+    np.testing.assert_array_equal(t[100:], d.t[0] + (seq[100:] - d.seq[0]) / CFG.rate_hz)
 
 
 def test_loop_pacing_continues_across_the_wrap(native):
@@ -120,9 +123,7 @@ def test_csv_replay_with_jittered_t_gives_the_files_t(tmp_path):
     dump.write(p, dump.make_header(CFG, "test", t[0]), 0, counts, t)
     with SimDriver(CFG, source=str(p), speed="max") as drv:
         blocks = drain(drv)
-        seq = np.concatenate([b.seq0 + np.arange(len(b)) for b in blocks])
-        np.testing.assert_array_equal(drv.t_of(seq), t)
-        assert drv.t_of(int(seq[5])) == t[5]
+        np.testing.assert_array_equal(np.concatenate([b.times() for b in blocks]), t)
     np.testing.assert_array_equal(np.concatenate([b.counts for b in blocks]), counts)
 
 
@@ -179,9 +180,10 @@ def test_synthetic_repeats_its_session_with_seq_continuing():
             got.append(b)
             total += len(b)
         assert drv.stats.gaps == 0
-        assert drv.t_of(n) == n / s.rate_hz
     seq = np.concatenate([b.seq0 + np.arange(len(b)) for b in got])
     np.testing.assert_array_equal(seq, np.arange(len(seq)))
+    assert all(b.t is None for b in got)                       # the rig's clock: t = seq / rate
+    np.testing.assert_array_equal(np.concatenate([b.times() for b in got]), seq / s.rate_hz)
     np.testing.assert_array_equal(np.concatenate([b.counts for b in got]), s.counts[seq % n])
 
 

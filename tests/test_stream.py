@@ -176,10 +176,15 @@ def test_bind_failure_names_endpoint(ctx, pub):
         Publisher(pub.last_endpoint, context=ctx)
 
 
-def test_stalled_subscriber_never_slows_publishing(ctx):
+def test_stalled_subscriber_never_slows_publishing(ctx, tmp_path):
     """A subscriber that stops reading loses messages (and counts them from seq); the
-    publisher never blocks and a reading subscriber loses nothing."""
-    p = Publisher(ANY, hwm=1000, meta=META, context=ctx)
+    publisher never blocks and a reading subscriber loses nothing.
+
+    The loss is certain, however busy the machine: 50000 maps (~23 MB) are far more than the
+    publisher's queue (1000), the subscriber's (10) and a unix socket's kernel buffers (~0.4 MB;
+    not TCP's, which grow to tens of MB on loopback) hold; it shows in seq once a message gets
+    through after it (a probe, sent until one does)."""
+    p = Publisher(f"ipc://{tmp_path}/pub", hwm=1000, meta=META, context=ctx)
     stalled = Subscriber(p.last_endpoint, rcvhwm=10, context=ctx)
     active = Subscriber(p.last_endpoint, context=ctx)
     try:
@@ -195,8 +200,16 @@ def test_stalled_subscriber_never_slows_publishing(ctx):
                 assert active.recv(timeout=10.0) is not None, "the active subscriber starved"
         n = batch * batches
         assert active.received == n and active.lost == 0
-        got = [m["seq"] for m in stalled.poses(timeout=0.3)]
-        assert 0 < len(got) < n
+        got = []
+        deadline = time.monotonic() + 60
+        while not got or got[-1] < n:   # drain what the stalled one holds, then the probe
+            assert time.monotonic() < deadline, "the probe never reached the stalled subscriber"
+            p.send_many(messages.POSE, messages.pack_poses(n, np.zeros(1), 0, rows(1)))
+            for m in stalled.poses(timeout=0.2):
+                got.append(m["seq"])
+                if m["seq"] >= n:
+                    break
+        assert got[-1] == n and 0 < len(got) - 1 < n
         assert got == sorted(got)
         assert stalled.lost == got[-1] - got[0] + 1 - len(got) > 0
     finally:
@@ -260,7 +273,7 @@ def raw_request(ctx, endpoint, frames):
     s.connect(endpoint)
     try:
         s.send_multipart(frames)
-        assert s.poll(2000), "no reply"
+        assert s.poll(30000), "no reply"
         return msgpack.unpackb(s.recv())
     finally:
         s.close()
@@ -275,6 +288,30 @@ def test_control_commands(ctx, served):
     assert served.calls[1:] == [("load_calibration", {"path": "cal.json"}),
                                 ("record_start", {"file": "x.armcap"}),
                                 ("marker", {"label": "throw 1"})]
+
+
+def test_one_command_table_for_protocol_daemon_and_ctl(monkeypatch):
+    """control.COMMANDS is what a request is checked against, what the daemon has a handler
+    for and what ``armcapd ctl`` offers (a command added to it gets its subcommand, an optional
+    argument its optional positional); an optional argument may be left out, not mistyped."""
+    from armcapd.cli import build_parser
+    from armcapd.daemon.commands import HANDLERS
+
+    assert set(HANDLERS) == set(control.COMMANDS)
+    assert [c.cli_name for c in control.COMMANDS.values()] == [
+        "status", "tare", "reset-position", "load-calibration", "record-start", "record-stop",
+        "marker", "shutdown"]
+    extra = control.Command("trial_start", "a trial begins", (control.Arg("label", required=False),))
+    monkeypatch.setitem(control.COMMANDS, "trial_start", extra)
+    assert control.check_request({"cmd": "trial_start"}) == ("trial_start", {})
+    assert control.check_request({"cmd": "trial_start", "label": "a"}) == ("trial_start", {"label": "a"})
+    with pytest.raises(control.ControlError, match="needs 'label' \\(str\\), got 3"):
+        control.check_request({"cmd": "trial_start", "label": 3})
+    parser = build_parser()
+    assert parser.parse_args(["ctl", "trial-start"]).ctl_command is extra
+    assert parser.parse_args(["ctl", "trial-start", "x"]).label == "x"
+    args = parser.parse_args(["ctl", "record-start", "a.armcap"])
+    assert args.ctl_command.name == "record_start" and args.file == "a.armcap"
 
 
 @pytest.mark.parametrize("frames, match", [

@@ -8,20 +8,6 @@ from armcapd.stream import control
 
 DEFAULT_CTL = SCHEMA["stream"]["ctl"].default
 
-#: command line name -> (request, argument name, help); paths are sent absolute
-ACTIONS = {
-    "status": ("status", None, "the daemon's status"),
-    "tare": ("tare", None, "tare now (hold the arm still)"),
-    "reset-position": ("reset_position", None, "zero the position and velocity"),
-    "load-calibration": ("load_calibration", "path", "load CAL.json into the daemon"),
-    "record-start": ("record_start", "file", "start recording to FILE"),
-    "record-stop": ("record_stop", None, "stop recording"),
-    "marker": ("marker", "label", "put a labelled marker into the recording"),
-    "shutdown": ("shutdown", None, "stop the daemon"),
-}
-PATHS = ("path", "file")
-
-
 def register(sub):
     p = sub.add_parser("ctl", help="control the running daemon (status, tare, record, ...)")
     p.add_argument("--endpoint", default=DEFAULT_CTL, metavar="E", help=f"default: {DEFAULT_CTL}")
@@ -30,20 +16,22 @@ def register(sub):
     p.add_argument("--timeout", type=float, default=5.0, metavar="S", help="seconds to wait for the reply")
     p.add_argument("--json", action="store_true", help="print the reply as JSON")
     csub = p.add_subparsers(dest="action", metavar="ACTION", required=True)
-    for name, (_, arg, text) in ACTIONS.items():
-        a = csub.add_parser(name, help=text)
-        if arg:
-            a.add_argument(arg, metavar=arg.upper())
+    for command in control.COMMANDS.values():   # the one table of the protocol and the daemon
+        a = csub.add_parser(command.cli_name, help=command.help)
+        for arg in command.args:
+            a.add_argument(arg.name, metavar=arg.name.upper(), nargs=None if arg.required else "?")
+        a.set_defaults(ctl_command=command)
     p.set_defaults(func=run)
 
 
 def run(args):
-    cmd, arg, _ = ACTIONS[args.action]
+    command = args.ctl_command
     kw = {}
-    if arg:
-        value = getattr(args, arg)
-        kw[arg] = os.path.abspath(value) if arg in PATHS else value
-    reply = control.request(args.endpoint, cmd, timeout=args.timeout, keys=args.keys, **kw)
+    for arg in command.args:
+        value = getattr(args, arg.name)
+        if value is not None:
+            kw[arg.name] = os.path.abspath(value) if arg.path else value
+    reply = control.request(args.endpoint, command.name, timeout=args.timeout, keys=args.keys, **kw)
     reply.pop("ok")
     if args.json:
         print(json.dumps(reply, default=str))

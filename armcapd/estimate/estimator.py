@@ -79,16 +79,13 @@ class Estimator:
         if self.state is None:
             out[:] = _uncalibrated(t, dseq, part_flags)
             return out
-        tares = self.tares
         K.integrate(t, dseq, gyro, acc, part_flags, self.params, self.state, out)
-        if self.tares != tares:
-            self.log_tare()
         return out
 
     @property
     def tares(self) -> float:
-        """Tares completed so far (0 uncalibrated); a caller that runs ``K.integrate`` on
-        :attr:`params` and :attr:`state` itself calls :meth:`log_tare` when this rose."""
+        """Tares completed so far (0 uncalibrated); :class:`armcapd.pipeline.Pipeline` calls
+        :meth:`log_tare` when a step raised it."""
         return 0.0 if self.state is None else self.state[K.S_NTARES]
 
     def log_tare(self):

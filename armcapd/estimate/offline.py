@@ -1,7 +1,8 @@
 """Offline processing of a dump: the causal estimator, then positions with look-ahead.
 
 Orientation (E1, E2, the link vectors, the elbow angle) is the live estimator's, sample by
-sample, unchanged. Positions are recomputed from the same frame matrices and specific force,
+sample, unchanged: the dump goes through the live path's step (:meth:`armcapd.pipeline.Pipeline.estimate`,
+one block per run of consecutive samples, at the dump's own t). Positions are recomputed from the same frame matrices and specific force,
 knowing the whole trial (:func:`positions`):
 
 1. the trial is cut at its stills' anchors (a still's re-tare, else its middle) into spans
@@ -25,12 +26,16 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from armcapd import dump as _dump
 from armcapd import flags as F
+from armcapd.drivers.base import Block
 from armcapd.errors import ArmcapError
 from armcapd.fusion import Corrections, Fusion, Matching
+from armcapd.pipeline import Pipeline
 from armcapd.units import G
 
 from . import pose as P
+from .estimator import Estimator
 from .windows import runs
 
 
@@ -235,17 +240,18 @@ def process(dump, config, cal, start=None, end=None, final_position=None) -> Res
     """Run the estimator over ``dump`` (armcapd.dump.Dump) from ``start`` to ``end`` (s, on
     the dump's clock) with the calibration ``cal``, and return the rows from the tare's first
     sample on, positions recomputed with look-ahead (see the module's doc)."""
-    from .estimator import Estimator
-
     fusion = Fusion(config, Matching.from_dict(cal.matching) if cal.matching else None,
                     Corrections.from_dict(cal.corrections) if cal.corrections else None)
     t = np.asarray(dump.t, dtype=np.float64)
     i0, i1 = _range(t, start, end)
-    fu = fusion.convert(dump.counts[i0:i1])
-    seq = np.asarray(dump.seq[i0:i1], dtype=np.int64)
-    dseq = np.concatenate([[1], np.diff(seq)]).astype(np.int64)
-    est = Estimator(config, cal)
-    rows = est.update(t[i0:i1], dseq, fu.gyro, fu.acc, fu.flags)
+    seq = np.asarray(dump.seq, dtype=np.int64)
+    pipeline = Pipeline(fusion, Estimator(config, cal))
+    # the live path's step over each run of consecutive samples, at the dump's own t
+    steps = [pipeline.estimate(Block(int(seq[i0 + a]), 0, dump.counts[i0 + a:i0 + b],
+                                     t=t[i0 + a:i0 + b]))
+             for a, b in _dump.block_bounds(seq[i0:i1], i1 - i0)]
+    rows = np.concatenate([p.rows for p in steps])
+    acc1, gyro1 = (np.concatenate([getattr(p, k)[:, 0] for p in steps]) for k in ("acc", "gyro"))
     fl = rows[:, P.FLAGS].astype(np.int64)
     done = np.flatnonzero((fl & (F.NO_TARE | F.IN_TARE)) == 0)
     if len(done) == 0:
@@ -259,7 +265,7 @@ def process(dump, config, cal, start=None, end=None, final_position=None) -> Res
     k0 = max(first - (nwin - 1), 0)
     rows, fl = rows[k0:], fl[k0:]
     E1 = rows[:, P.E1].reshape(-1, 3, 3)
-    p, info = positions(rows[:, P.T], E1, fu.acc[k0:, 0], fu.gyro[k0:, 0],
+    p, info = positions(rows[:, P.T], E1, acc1[k0:], gyro1[k0:],
                         (fl & F.STILL) != 0, (fl & F.RETARE) != 0, final_position)
     shift = p - rows[:, P.SENSOR1]
     for sl in (P.SENSOR1, P.SHOULDER, P.ELBOW_POS, P.WRIST):

@@ -1,16 +1,17 @@
 """The control socket (REP) and its client.
 
 A request is a msgpack map ``{"cmd": NAME, ...arguments}``; the reply is a map with ``ok``
-(true, and the command's results) or ``ok: false`` and ``error`` (a sentence). Commands:
-``status``, ``tare``, ``reset_position``, ``load_calibration`` (``path``), ``record_start``
-(``file``), ``record_stop``, ``marker`` (``label``), ``shutdown``. A malformed request gets an
-error reply; it never stops the daemon. With CURVE (a non-loopback endpoint, see
+(true, and the command's results) or ``ok: false`` and ``error`` (a sentence). The commands and
+their arguments are :data:`COMMANDS`, the one table the daemon (a handler per command) and
+``armcapd ctl`` (a subcommand per command) are built from. A malformed request gets an error
+reply; it never stops the daemon. With CURVE (a non-loopback endpoint, see
 :mod:`armcapd.stream.security`) the client gives its keys (``request(..., keys=DIR)``).
 """
 
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass
 
 import zmq
 
@@ -22,17 +23,43 @@ from .security import client_keys
 
 log = logging.getLogger("armcapd.control")
 
-#: command -> its required arguments (name, type)
-COMMANDS = {
-    "status": {},
-    "tare": {},
-    "reset_position": {},
-    "load_calibration": {"path": str},
-    "record_start": {"file": str},
-    "record_stop": {},
-    "marker": {"label": str},
-    "shutdown": {},
-}
+
+@dataclass(frozen=True)
+class Arg:
+    """A request's argument: its key and type; ``required`` (else it may be left out);
+    ``path``: a file name, which ``armcapd ctl`` sends absolute."""
+
+    name: str
+    type: type = str
+    required: bool = True
+    path: bool = False
+
+
+@dataclass(frozen=True)
+class Command:
+    """A control command: ``name`` (the request's ``cmd``; ``armcapd ctl`` spells it with
+    ``-`` for ``_``), a help line, its arguments."""
+
+    name: str
+    help: str
+    args: tuple[Arg, ...] = ()
+
+    @property
+    def cli_name(self) -> str:
+        return self.name.replace("_", "-")
+
+
+#: the control commands, by request name
+COMMANDS = {c.name: c for c in (
+    Command("status", "the daemon's status"),
+    Command("tare", "tare now (hold the arm still)"),
+    Command("reset_position", "zero the position and velocity"),
+    Command("load_calibration", "load CAL.json into the daemon", (Arg("path", path=True),)),
+    Command("record_start", "start recording to FILE", (Arg("file", path=True),)),
+    Command("record_stop", "stop recording"),
+    Command("marker", "put a labelled marker into the recording", (Arg("label"),)),
+    Command("shutdown", "stop the daemon"),
+)}
 
 
 class ControlError(ArmcapError):
@@ -47,10 +74,11 @@ def check_request(req: dict) -> tuple[str, dict]:
     if cmd not in COMMANDS:
         raise ControlError(f"unknown command {cmd!r} (known: {', '.join(COMMANDS)})")
     args = {k: v for k, v in req.items() if k != "cmd"}
-    for name, typ in COMMANDS[cmd].items():
-        if not isinstance(args.get(name), typ):
-            raise ControlError(f"{cmd}: needs {name!r} ({typ.__name__}), got {args.get(name)!r}")
-    extra = set(args) - set(COMMANDS[cmd])
+    spec = COMMANDS[cmd].args
+    for a in spec:
+        if (a.required or a.name in args) and not isinstance(args.get(a.name), a.type):
+            raise ControlError(f"{cmd}: needs {a.name!r} ({a.type.__name__}), got {args.get(a.name)!r}")
+    extra = set(args) - {a.name for a in spec}
     if extra:
         raise ControlError(f"{cmd}: unknown argument(s) {', '.join(sorted(map(str, extra)))}")
     return cmd, args

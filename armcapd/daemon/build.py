@@ -1,0 +1,94 @@
+"""Building a run: the kernels warmed, the driver (or the replay) opened, the calibration
+chosen, the pipeline and the :class:`~.loop.Daemon` made."""
+
+from __future__ import annotations
+
+import logging
+import time
+
+import numpy as np
+
+from armcapd import config as _config
+from armcapd import live_kernel
+from armcapd.drivers import base
+from armcapd.errors import ArmcapError
+from armcapd.estimate.calibration import Calibration
+from armcapd.estimate.estimator import Estimator
+from armcapd.fusion import Corrections, Fusion, Matching
+from armcapd.pipeline import Pipeline
+from armcapd.record import Recorder
+
+from .loop import Daemon
+
+log = logging.getLogger("armcapd.daemon")
+
+
+def true_calibration(driver):
+    """The synthetic rig's own calibration (of the open sim driver's scenario and seed)."""
+    truth = driver.rig_calibration
+    return Calibration.from_dict({k: np.asarray(truth[k]).tolist() for k in ("E12", "e1", "e2", "L1", "L2")},
+                                 f"the synthetic rig's {driver.scenario!r} (seed {driver.seed})")
+
+
+def make_fusion(config, cal):
+    """The Fusion of ``cal`` (its matching and corrections), or the nominal one for None."""
+    if cal is None:   # uncalibrated: the parts' nominal characteristics
+        return Fusion(config)
+    return Fusion(config, Matching.from_dict(cal.matching) if cal.matching else None,
+                  Corrections.from_dict(cal.corrections) if cal.corrections else None)
+
+
+def open_daemon(config_path=None, calibration_path=None, replay=None, speed=None, start=None,
+                end=None, loop=False, record=None, context=None, uncalibrated=False,
+                wait_subscribers=0) -> Daemon:
+    """Warm the kernels, open the driver (or the replay), and make the :class:`Daemon`.
+
+    Config: ``config_path``, else for a replay the dump's own, else the shipped one. Calibration:
+    ``calibration_path``, else the synthetic rig's true one (a replay needs ``calibration_path``);
+    none (poses nan and NO_TARE until ``load_calibration``) with ``uncalibrated`` or for a live
+    device.
+    """
+    t0 = time.monotonic()
+    cfg = _config.load(config_path) if config_path else None
+    cal = Calibration.load(calibration_path) if calibration_path else None
+    warmed = live_kernel.warm(cfg, parts_in_child=True)   # before the device is opened
+    if replay:
+        if cal is None and not uncalibrated:
+            raise ArmcapError(f"--replay {replay}: give the calibration with --calibration CAL.json")
+        opts = {"source": str(replay), "speed": speed, "start": start, "end": end, "loop": loop}
+        driver = base.get_driver_class("sim")(cfg, **{k: v for k, v in opts.items() if v is not None})
+        driver.open()
+    else:
+        driver = base.open_driver(cfg or _config.load_default())
+    try:
+        cfg = driver.config
+        if cal is None and (uncalibrated or not getattr(driver, "synthetic", False)):
+            source = None
+            log.warning("no calibration: poses are nan (NO_TARE) until one is loaded "
+                        "(`armcapd ctl load-calibration CAL.json`, `armcapd calibrate --live`)")
+        elif cal is None:
+            cal = true_calibration(driver)
+            source = f"synthetic rig {driver.scenario!r} (seed {driver.seed}), true calibration"
+        else:
+            source = str(calibration_path)
+        fusion = make_fusion(cfg, cal)
+        if fusion.count_dtype != warmed:   # a replay's own config, of a converter of another width
+            live_kernel.warm(cfg)
+        est = Estimator(cfg, cal)
+        log.info("driver %s open, kernels warm in %.1f s; calibration: %s",
+                 driver.name, time.monotonic() - t0, source)
+
+        def load_calibration(path):
+            c = Calibration.load(path)
+            return {**c.to_dict(), "source": str(path)}, c, make_fusion(cfg, c)
+
+        def recorder(path):
+            return Recorder(path, cfg, driver.name, clock=driver)
+
+        return Daemon(cfg, driver, Pipeline(fusion, est),
+                      {**(cal.to_dict() if cal else {}), "source": source},
+                      load_calibration=load_calibration, recorder_factory=recorder, record=record,
+                      context=context, wait_subscribers=wait_subscribers)
+    except BaseException:
+        driver.close()
+        raise
