@@ -41,11 +41,11 @@ class Poses:
         self.gyro = np.empty((n, 2, 3))
         self.part_flags = np.empty((n, 2), np.uint16)
         self.rows = np.empty((n, pose.WIDTH))
-        self._packed = messages.PoseBuffer(n) if packed else None
-        self.bodies = self._packed.bodies if packed else []
+        self.packed = messages.PoseBuffer(n) if packed else None
+        self.bodies = self.packed.bodies if packed else []
         #: live_block's work tuple
         self.arrays = (self.t, self.dseq, self.acc, self.gyro, self.part_flags, self.rows,
-                       self._packed.buf if packed else None)
+                       self.packed.buf if packed else None)
         self.seq0 = self.t_mono_ns = self.saturated = self.flags = 0
 
     def __len__(self):
@@ -96,7 +96,7 @@ class Pipeline:
                                               messages.POSE_PACKER)
         else:   # uncalibrated, or counts to check (a clear error on bad ones) and convert
             self._checked(block, dseq0, p)
-            p._packed.fill(block.seq0, p.t, block.t_mono_ns, p.rows)
+            p.packed.fill(block.seq0, p.t, block.t_mono_ns, p.rows)
         p.seq0, p.t_mono_ns = block.seq0, block.t_mono_ns
         self._stepped(block, tares)
         return p

@@ -268,9 +268,11 @@ def test_ctl_commands_shutdown_and_errors(tmp_path, rig):
                 break
         assert retared
         part = tmp_path / "part.armcap"
-        assert control.request(ctl, "record_start", file=str(part), timeout=WAIT_S, context=ctx)["file"] == str(part)
+        reply = control.request(ctl, "record_start", file=str(part), timeout=WAIT_S, context=ctx)
+        assert reply["file"] == str(part)
         with pytest.raises(control.ControlError, match="already recording"):
-            control.request(ctl, "record_start", file=str(tmp_path / "other.armcap"), timeout=WAIT_S, context=ctx)
+            control.request(ctl, "record_start", file=str(tmp_path / "other.armcap"), timeout=WAIT_S,
+                            context=ctx)
         for _ in zip(range(300), sub.poses(timeout=WAIT_S)):
             pass
         assert control.request(ctl, "record_stop", timeout=WAIT_S, context=ctx)["file"] == str(part)
@@ -470,7 +472,13 @@ def test_killed_and_restarted_daemon(tmp_path, rig):
         for k in range(2):
             procs.append(start(args, tmp_path))
             sub.meta = None
-            got = [m["seq"] for _, m in zip(range(1500), sub.poses(timeout=STARTUP_S))]
+            got = []
+            for m in sub.poses(timeout=STARTUP_S):
+                if sub.meta is None:     # the killed daemon's last poses, still queued here
+                    continue
+                got.append(m["seq"])
+                if len(got) == 1500:
+                    break
             assert len(got) == 1500 and sub.meta is not None
             assert got == list(range(got[0], got[0] + 1500))
             if k == 0:

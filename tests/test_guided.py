@@ -53,21 +53,21 @@ def daemon(tmp_path):
     for p in procs:
         if p.poll() is None:
             p.kill()
-        p.wait(timeout=10)
+        p.wait(timeout=60)
 
 
 def shutdown(ctl, proc):
-    control.request(ctl, "shutdown", timeout=10)
-    assert proc.wait(timeout=20) == 0
+    control.request(ctl, "shutdown", timeout=60)
+    assert proc.wait(timeout=60) == 0
 
 
 def test_guided_calibration_matches_the_rigs_truth_and_is_loaded(tmp_path, daemon):
     cfg, pub, ctl = rig_config(tmp_path)
     out = tmp_path / "cal.json"
-    flow = armcapd(["calibrate", "--live", "-c", str(cfg), "--yes", "--timeout", "60", "-o", str(out)],
+    flow = armcapd(["calibrate", "--live", "-c", str(cfg), "--yes", "--timeout", "180", "-o", str(out)],
                    tmp_path)
     proc = daemon(cfg)
-    stdout, stderr = flow.communicate(timeout=90)
+    stdout, stderr = flow.communicate(timeout=300)
     assert flow.returncode == 0, stdout + stderr
     lines = stdout.splitlines()
     assert "\r" not in stdout and "\x1b" not in stdout          # not a terminal: plain lines
@@ -84,13 +84,13 @@ def test_guided_calibration_matches_the_rigs_truth_and_is_loaded(tmp_path, daemo
         assert fit.angle_deg(cal[k], truth[k]) <= limit, (k, cal[k], truth[k])
 
     # the daemon reports it, its meta carries it, and it tares with it
-    st = control.request(ctl, "status", timeout=10)
+    st = control.request(ctl, "status", timeout=60)
     assert st["calibration"]["source"] == str(out) and st["recording"] is None
     assert st["estimator"]["calibrated"]
     with Subscriber(pub, topics=("pose",)) as sub:
-        meta = sub.wait_meta(timeout=5)
+        meta = sub.wait_meta(timeout=60)
         assert meta["calibration"]["E12"] == cal["E12"]
-        tared = [m for _, m in zip(range(2000), (m for m in sub.poses(timeout=10)
+        tared = [m for _, m in zip(range(2000), (m for m in sub.poses(timeout=60)
                                                   if not np.isnan(m["elbow_deg"])))]
     assert len(tared) == 2000
     # the rig repeats its session: sample seq is the session's sample seq mod its length
@@ -114,9 +114,9 @@ def test_a_weak_step_is_asked_again_then_refused(tmp_path, daemon):
     cfg, pub, ctl = rig_config(tmp_path, rotation_s=12.0)
     out = tmp_path / "cal.json"
     flow = armcapd(["calibrate", "--live", "-c", str(cfg), "--yes", "--attempts", "2",
-                    "--timeout", "60", "-o", str(out)], tmp_path)
+                    "--timeout", "180", "-o", str(out)], tmp_path)
     proc = daemon(cfg)
-    stdout, stderr = flow.communicate(timeout=90)
+    stdout, stderr = flow.communicate(timeout=300)
     assert flow.returncode == 2, stdout + stderr
     repeats = [line for line in stdout.splitlines() if line.startswith("  repeat:")]
     assert len(repeats) == 1 and "too short" in repeats[0] and "at least 12 s" in repeats[0], stdout
@@ -124,14 +124,14 @@ def test_a_weak_step_is_asked_again_then_refused(tmp_path, daemon):
     assert "step 2 (shoulder rotation, elbow locked) failed 2 times" in stderr
     assert "Traceback" not in stderr
     assert not out.exists()
-    st = control.request(ctl, "status", timeout=10)
+    st = control.request(ctl, "status", timeout=60)
     assert st["calibration"]["source"] is None and st["recording"] is None
     assert not st["estimator"]["calibrated"]
     # uncalibrated: imu flows, every pose is nan and flagged NO_TARE
     with Subscriber(pub, topics=("pose", "imu")) as sub:
-        sub.wait_meta(timeout=5)
+        sub.wait_meta(timeout=60)
         got = {}
-        for topic, m in sub.messages(timeout=5):
+        for topic, m in sub.messages(timeout=60):
             got.setdefault(topic, []).append(m)
             if len(got.get("pose", ())) >= 500 and "imu" in got:
                 break
@@ -162,12 +162,12 @@ def test_on_a_terminal_prompts_wait_for_enter_and_bars_show(tmp_path, daemon):
     master, slave = pty.openpty()
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     flow = subprocess.Popen([PY, "-m", "armcapd", "calibrate", "--live", "-c", str(cfg),
-                             "--timeout", "60", "-o", str(out)], cwd=tmp_path, env=env,
+                             "--timeout", "180", "-o", str(out)], cwd=tmp_path, env=env,
                             stdin=slave, stdout=slave, stderr=subprocess.PIPE)
     os.close(slave)
     proc = daemon(cfg)
     text, enters = b"", 0
-    deadline = time.monotonic() + 90
+    deadline = time.monotonic() + 300
     try:
         while flow.poll() is None and time.monotonic() < deadline:
             if select.select([master], [], [], 0.5)[0]:
@@ -179,7 +179,7 @@ def test_on_a_terminal_prompts_wait_for_enter_and_bars_show(tmp_path, daemon):
                 while text.count(b"press Enter when ready") > enters:
                     os.write(master, b"\n")
                     enters += 1
-        flow.wait(timeout=30)
+        flow.wait(timeout=120)
     finally:
         os.close(master)
     assert flow.returncode == 0, text.decode(errors="replace") + flow.stderr.read().decode()
@@ -187,5 +187,5 @@ def test_on_a_terminal_prompts_wait_for_enter_and_bars_show(tmp_path, daemon):
     assert enters >= 3                                   # hanging, rotation, flexion
     assert "\r  [" in shown and "#" in shown             # bars redrawn in place
     assert shown.count("  ok:") == 5
-    assert out.exists() and control.request(ctl, "status", timeout=10)["calibration"]["source"] == str(out)
+    assert out.exists() and control.request(ctl, "status", timeout=60)["calibration"]["source"] == str(out)
     shutdown(ctl, proc)

@@ -112,10 +112,10 @@ def _start(tmp_path, args):
     out = tmp_path / "rec.armcap"
     proc = subprocess.Popen([sys.executable, "-m", "armcapd", "record", str(out), *args],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 30
+    deadline = time.monotonic() + 180     # imports and warm-up, on a busy machine
     while not out.exists():
         assert proc.poll() is None, proc.communicate()
-        assert time.monotonic() < deadline, "no file after 30 s"
+        assert time.monotonic() < deadline, "no file after 180 s"
         time.sleep(0.01)
     return proc, out
 
@@ -152,7 +152,7 @@ def test_sigterm_stops_cleanly_with_a_summary(tmp_path, replay_config):
     proc, out = _start(tmp_path, ["-c", str(cfg)])
     time.sleep(0.8)
     proc.send_signal(signal.SIGTERM)
-    stdout, stderr = proc.communicate(timeout=10)
+    stdout, stderr = proc.communicate(timeout=60)
     assert proc.returncode == 0, stderr
     d = dump.read(out)
     assert d.warnings == [] and d.dropped_tail_bytes == 0

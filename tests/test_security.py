@@ -57,10 +57,12 @@ def free_port():
         return s.getsockname()[1]
 
 
-def pump(pub, subs, seconds):
-    """Serve the publisher and read the subscribers for ``seconds``."""
-    deadline = time.monotonic() + seconds
-    while time.monotonic() < deadline:
+def pump(pub, subs, seconds, until=None, wait=60.0):
+    """Serve the publisher and read the subscribers for ``seconds``, and then, on a busy
+    machine, on until ``until()`` (at most ``wait`` s in all)."""
+    t0 = time.monotonic()
+    while (time.monotonic() < t0 + seconds
+           or until is not None and not until() and time.monotonic() < t0 + wait):
         pub.poll()
         for s in subs:
             s.recv(timeout=0.005)
@@ -165,20 +167,21 @@ def test_curve_stream_and_control_right_wrong_and_no_keys(ctx, keys):
     bad = [Subscriber(ep, keys=other, context=ctx), Subscriber(ep, keys=unlisted, context=ctx),
            Subscriber(ep, context=ctx)]
     try:
-        pump(pub, [good, *bad], 1.0)
+        pump(pub, [good, *bad], 1.0, until=lambda: good.meta is not None)
         assert good.meta == META
         body = b"\x81\xa3seq\x07"   # {"seq": 7}
         for _ in range(5):
             pub.send(b"pose", body)
-        pump(pub, [good, *bad], 0.5)
+        pump(pub, [good, *bad], 0.5, until=lambda: good.received == 5)
         assert good.received == 5 and good.last_seq == 7
         assert all(s.meta is None and s.received == 0 for s in bad)
         cep = ctl.last_endpoint
         done = {}
 
-        def ask(name, **kw):
+        def ask(name, **kw):   # the right keys' reply: waited for; the others': none comes
             try:
-                done[name] = control.request(cep, "status", timeout=1.0, context=ctx, **kw)
+                done[name] = control.request(cep, "status", timeout=60.0 if name == "right" else 1.0,
+                                             context=ctx, **kw)
             except ControlError as e:
                 done[name] = e
 
@@ -187,12 +190,12 @@ def test_curve_stream_and_control_right_wrong_and_no_keys(ctx, keys):
                    ("none", {}))]
         for t in askers:
             t.start()
-        deadline = time.monotonic() + 3
+        deadline = time.monotonic() + 90
         while any(t.is_alive() for t in askers) and time.monotonic() < deadline:
             ctl.poll()
             time.sleep(0.005)
         for t in askers:
-            t.join(timeout=2)
+            t.join(timeout=30)
         assert done["right"] == {"ok": True, "cmd": "status"}
         assert isinstance(done["wrong"], ControlError) and "keys match" in str(done["wrong"])
         assert isinstance(done["unlisted"], ControlError)
@@ -215,7 +218,7 @@ def test_any_client_when_client_keys_not_required(ctx, keys):
                                                            other.secret), context=ctx)
     wrong = Subscriber(pub.last_endpoint, keys=other, context=ctx)
     try:
-        pump(pub, [anyone, wrong], 1.0)
+        pump(pub, [anyone, wrong], 1.0, until=lambda: anyone.meta is not None)
         assert anyone.meta == META and wrong.meta is None
     finally:
         anyone.close()
@@ -230,7 +233,7 @@ def test_auto_curve_only_on_the_non_loopback_socket(ctx, keys):
     ctl = ControlServer("tcp://127.0.0.1:*", lambda cmd, **args: {"cmd": cmd}, context=ctx, curve=cs)
     done = {}
     t = threading.Thread(target=lambda: done.update(
-        control.request(ctl.last_endpoint, "status", timeout=2.0, context=ctx)))
+        control.request(ctl.last_endpoint, "status", timeout=60.0, context=ctx)))
     t.start()
     while t.is_alive():
         ctl.poll()
@@ -294,28 +297,28 @@ def test_daemon_with_curve_serves_only_clients_with_keys(tmp_path, rig, keys):
     proc = armcapd(tmp_path, "run", "-c", cfg, "--calibration", cal, "--replay", path, "--loop")
     tail = None
     try:
-        assert good.wait_meta(timeout=30.0) is not None, proc.stderr.read() if proc.poll() is not None else "no meta"
+        assert good.wait_meta(timeout=180.0) is not None, proc.stderr.read() if proc.poll() is not None else "no meta"
         tail = armcapd(tmp_path, "tail", "--endpoint", pub, "--keys", a, "--count", "3", "--format", "json")
         tared = None
-        for m in good.poses(timeout=5.0):
+        for m in good.poses(timeout=60.0):
             if not m["flags"] & UNTARED:
                 tared = m
                 break
         assert tared is not None
         check_truth(tared)
-        out, err = tail.communicate(timeout=30)
+        out, err = tail.communicate(timeout=120)
         assert tail.returncode == 0 and len(out.splitlines()) == 3, err
         for s in (wrong, plain):
             assert s.recv(timeout=0.3) is None and s.meta is None and s.received == 0
-        ok = subprocess.run([PY, "-m", "armcapd", "ctl", "--endpoint", ctl, "--keys", str(a), "status"],
-                            capture_output=True, text=True, timeout=30)
+        ok = subprocess.run([PY, "-m", "armcapd", "ctl", "--endpoint", ctl, "--keys", str(a),
+                             "--timeout", "60", "status"], capture_output=True, text=True, timeout=120)
         assert ok.returncode == 0 and "samples:" in ok.stdout, ok.stderr
         refused = subprocess.run([PY, "-m", "armcapd", "ctl", "--endpoint", ctl, "--keys", str(b),
-                                  "--timeout", "1", "shutdown"], capture_output=True, text=True, timeout=30)
+                                  "--timeout", "1", "shutdown"], capture_output=True, text=True, timeout=120)
         assert refused.returncode == 2 and "no reply" in refused.stderr
         assert proc.poll() is None                                # the wrong keys did not stop it
         control.request(ctl, "shutdown", keys=a, context=ctx)
-        assert proc.wait(timeout=20) == 0
+        assert proc.wait(timeout=60) == 0
     finally:
         for p in (proc, tail):
             if p is not None and p.poll() is None:

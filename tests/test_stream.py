@@ -381,6 +381,7 @@ def test_wait_meta_gives_up_while_poses_flow(ctx):
             assert pump(p, lambda: p.subscribers == 1)
             for k in range(20):
                 p.send_many(messages.POSE, messages.pack_poses(100 * k, np.zeros(100), 0, rows(100)))
+            assert sub.sock.poll(30000)      # poses are waiting (not read): they flow
             t0 = time.monotonic()
             assert sub.wait_meta(timeout=0.2) is None
             assert time.monotonic() - t0 < 2.0 and sub.received > 0

@@ -1,8 +1,9 @@
 """Offline processing of a dump: the causal estimator, then positions with look-ahead.
 
 Orientation (E1, E2, the link vectors, the elbow angle) is the live estimator's, sample by
-sample, unchanged: the dump goes through the live path's step (:meth:`armcapd.pipeline.Pipeline.estimate`,
-one block per run of consecutive samples, at the dump's own t). Positions are recomputed from the same frame matrices and specific force,
+sample, unchanged: the dump goes through the live path's step
+(:meth:`armcapd.pipeline.Pipeline.estimate`, a block per run of consecutive samples, at the
+dump's own t). Positions are recomputed from the same frame matrices and specific force,
 knowing the whole trial (:func:`positions`):
 
 1. the trial is cut at its stills' anchors (a still's re-tare, else its middle) into spans
