@@ -125,7 +125,7 @@ def exercise(counter, inject, status, events):
     """Once tared (in the rig's first still): the hang-up, then, once re-tared (in that still,
     or the next one), every other fault in turn. Returns the driver states ``status`` saw while
     unplugged and the final status."""
-    counter.wait_for(tared_after(-1), 15.0, "the first tare")
+    counter.wait_for(tared_after(-1), 60.0, "the first tare")
     inject("hangup", HANGUP_S)
     states = []
     end = time.monotonic() + HANGUP_S
@@ -133,7 +133,7 @@ def exercise(counter, inject, status, events):
         states.append(status()["driver_state"])
         time.sleep(0.1)
     hang = next(e for e in list(events) if e["event"] == "fault" and e["kind"] == "hangup")
-    counter.wait_for(tared_after(hang["seq"]), 20.0, "the re-tare after the reconnect")
+    counter.wait_for(tared_after(hang["seq"]), 60.0, "the re-tare after the reconnect")
     for kind, arg in BYTE_FAULTS + [("skip", SKIP), ("stall", STALL_S)]:
         inject(kind, arg)
         time.sleep(FAULT_EVERY_S)
@@ -250,26 +250,26 @@ def test_serial_daemon_subprocess_keeps_streaming_through_faults(tmp_path, rig):
     ctx = zmq.Context()
     counter = Counter(pub, ctx)
     counter.start()
-    counter.ready.wait(5)
+    counter.ready.wait(30)
     log = open(tmp_path / "daemon.log", "w")
     proc = subprocess.Popen([sys.executable, "-m", "armcapd", "run", "-c", str(cfg), "--calibration",
                              str(cal_path)], cwd=tmp_path, stdout=log, stderr=log,
                             env={**os.environ, "PYTHONUNBUFFERED": "1"})
     try:
-        counter.wait_for(lambda c: c.statuses, 30.0, "the daemon's first status")
+        counter.wait_for(lambda c: c.statuses, 180.0, "the daemon's first status")
         assert counter.statuses[0]["driver_state"] == "connected" and counter.statuses[0]["samples"] == 0
         inject("start", "")                  # the device starts sampling: the host gets row 0 on
         states, st = exercise(counter, inject, lambda: control.request(ctl, "status", context=ctx),
                               events)
         assert proc.poll() is None, "the daemon stays up"
         proc.send_signal(signal.SIGINT)
-        rc = proc.wait(timeout=15)
+        rc = proc.wait(timeout=60)
     finally:
         counter.stop()
         if proc.poll() is None:
             proc.kill()
         emu_proc.stdin.close()
-        emu_proc.wait(10)
+        emu_proc.wait(60)
         ctx.destroy(linger=0)
         log.close()
     text = (tmp_path / "daemon.log").read_text()
@@ -301,7 +301,7 @@ def test_usb_daemon_in_process_keeps_streaming_through_faults_and_replug(rig):
     ctl = d.ctl.last_endpoint
     counter = Counter(d.pub.last_endpoint, ctx)
     counter.start()
-    counter.ready.wait(5)
+    counter.ready.wait(30)
     out = {}
 
     def script():

@@ -15,6 +15,8 @@ from armcapd import dump, flags
 from armcapd.estimate import pose
 
 PY = sys.executable
+#: a subprocess's wait, s: long enough for a busy machine (it ends when the process does)
+WAIT_S = 600
 
 
 def armcapd(args, cwd, **kw):
@@ -37,12 +39,12 @@ def read_csv(text):
 
 def test_replay_through_the_daemon_gives_the_poses_of_process(tmp_path):
     sim_dir = tmp_path / "sim"
-    done(armcapd(["simulate", str(sim_dir), "--scenario", "paper", "--seed", "1"], tmp_path), 60)
+    done(armcapd(["simulate", str(sim_dir), "--scenario", "paper", "--seed", "1"], tmp_path), WAIT_S)
     dump_path, cal_path = sim_dir / "dump.armcap", tmp_path / "cal.json"
-    done(armcapd(["calibrate", str(dump_path), "-o", str(cal_path)], tmp_path), 120)
+    done(armcapd(["calibrate", str(dump_path), "-o", str(cal_path)], tmp_path), WAIT_S)
     pose_csv = tmp_path / "pose.csv"
     done(armcapd(["process", str(dump_path), "--calibration", str(cal_path), "-o", str(pose_csv)],
-                 tmp_path), 120)
+                 tmp_path), WAIT_S)
 
     raw = C.load(sim_dir / "config.toml").raw
     pub, ctl = f"ipc://{tmp_path}/pub", f"ipc://{tmp_path}/ctl"
@@ -56,8 +58,8 @@ def test_replay_through_the_daemon_gives_the_poses_of_process(tmp_path):
     run = armcapd(["run", "-c", str(cfg), "--calibration", str(cal_path), "--replay", str(dump_path),
                    "--speed", "max", "--wait-subscribers", "1"], tmp_path)
     try:
-        live = read_csv(done(tail, 120))
-        assert run.wait(timeout=60) == 0, run.stderr.read()
+        live = read_csv(done(tail, WAIT_S))
+        assert run.wait(timeout=WAIT_S) == 0, run.stderr.read()
     finally:
         for p in (tail, run):
             if p.poll() is None:

@@ -115,7 +115,9 @@ def _start(tmp_path, args):
     deadline = time.monotonic() + 180     # imports and warm-up, on a busy machine
     while not out.exists():
         assert proc.poll() is None, proc.communicate()
-        assert time.monotonic() < deadline, "no file after 180 s"
+        if time.monotonic() > deadline:
+            proc.kill()
+            raise AssertionError(f"no file after 180 s: {proc.communicate()}")
         time.sleep(0.01)
     return proc, out
 
