@@ -215,10 +215,9 @@ def test_every_listed_scenario_opens_as_listed():
 def test_time_base_counts_samples_at_the_rate(make):
     with make() as drv:
         blocks = _take(drv, 300)
-        seq = np.concatenate([b.seq0 + np.arange(len(b)) for b in blocks])
-        t = np.asarray(drv.t_of(seq), dtype=np.float64)
+        t = np.concatenate([b.times() for b in blocks])
+    assert t.dtype == np.float64
     np.testing.assert_allclose(np.diff(t), 1.0 / CFG.rate_hz, rtol=1e-9)
-    assert drv.t_of(int(seq[0])) == t[0]
 
 
 def _run_args(*argv):
@@ -258,3 +257,4 @@ def test_a_bad_driver_choice_is_one_clear_error(argv, message):
     with pytest.raises(ArmcapError) as e:
         _run_args(*argv)
     assert message in str(e.value) and "\n" not in str(e.value)
+    assert blocks[0].clock.t_of(blocks[0].seq0) == t[0]
