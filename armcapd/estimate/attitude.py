@@ -1,0 +1,392 @@
+"""Drift-bounded attitude (numba): gyro bias tracked at rest, gravity-aided tilt, held in fast motion.
+
+Stage functions on one sensor's frame ``E`` (row-major 9: the sensor axes as columns in the world,
+``v_world = E v_sensor``, world z up) and its small state array (layout ``S_*``), per sample, all
+in SI (rad/s, m/s^2 specific force, +1 g up at rest, s). Every setting is in seconds or physical
+units (``make_params``), never samples, so any rate works (BROAD 285.7 Hz, 50 Hz, the rig 1 kHz)
+and a step may be of any length (gaps). No fastmath: the stages check for NaN.
+
+Per sample, in this order (:func:`orientations` is the batch driver):
+
+1. :func:`rest_step` - rest detection and the bias at rest. The rates and specific force are
+   low-passed (first order, ``rest_tau_s``); the sensor is at rest after ``rest_min_s`` of
+   samples each within ``rest_gyro_dps`` and ``rest_acc`` of those means, and with the mean rate
+   within ``rest_bias_dps`` of the bias estimate (a slow steady turn is not a bias). **At rest**
+   the bias moves toward the raw rate with gain ``dt / (W + dt)``, ``W`` the seconds of rest the
+   estimate is worth: it grows by dt at rest up to ``bias_tau_s`` and decays in motion with
+   ``bias_forget_s`` (the bias drifts). Cost: ~15 flops.
+2. the strapdown step (kernels' ``_rotvec``/``_rotate_body``, the rates less the bias): always.
+3. :func:`gate_step` - fast motion: ``|w| > fast_dps`` or ``||f| - g| > fast_acc``; the tilt
+   stage is held from such a sample until ``fast_hold_s`` after the last one. Cost: ~10 flops.
+4. :func:`tilt_step` - **only when not held**: the specific force in an almost-inertial frame
+   (the world of the gyro integration alone: the stored filter state turns with every correction)
+   is low-passed by a 2nd-order Butterworth filter of time constant ``tau_acc_s`` (cut-off
+   sqrt(2)/(2 pi tau)); in that frame the body's acceleration integrates to its velocity change,
+   so the filter keeps gravity and little else. E is then turned about a horizontal axis (heading
+   untouched) by the smallest rotation taking the filtered vector onto +z. A held sample neither
+   feeds the filter nor corrects: a throw stays pure integration from before it. Cost: ~110 flops.
+
+``attitude = "strapdown"`` (``aided`` 0) runs stage 2 alone with the tare's bias: today's pure
+integration. Measured cost: scripts/bench_attitude.py (ns/sample, aided and strapdown).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from armcapd.units import G
+
+from .kernels import ORTHO_EVERY, _orthonormalize, _rotate_body, _rotvec
+
+# --- params layout (make_params) -------------------------------------------------------------
+P_AIDED = 0        # 1: stages 1, 3, 4 on; 0: strapdown (the tare's bias, pure integration)
+P_REST_TAU = 1     # rest detector's low-pass time constant, s
+P_REST_W = 2       # rest: |w - mean w| below this, rad/s
+P_REST_A = 3       # rest: |f - mean f| below this, m/s^2
+P_REST_DB = 4      # rest: |mean w - bias| below this, rad/s
+P_REST_T = 5       # rest after this long within the thresholds, s
+P_BIAS_TAU = 6     # the rest bias averages at most this long, s
+P_BIAS_FORGET = 7  # the bias estimate's worth decays in motion with this time constant, s
+P_FAST_W = 8       # fast motion: |w| above this, rad/s
+P_FAST_A = 9       # fast motion: ||f| - g| above this, m/s^2
+P_FAST_HOLD = 10   # the tilt stage stays held this long after fast motion, s
+P_TAU_ACC = 11     # the tilt low-pass' time constant, s
+P_SIZE = 12
+
+# --- state layout (new_state) -----------------------------------------------------------------
+S_BIAS = 0         # gyro bias (3), rad/s
+S_WORTH = 3        # seconds of rest the bias estimate is worth
+S_RW = 4           # rest low-pass of the rates (3), rad/s
+S_RA = 7           # rest low-pass of the specific force (3), m/s^2
+S_REST_T = 10      # seconds within the rest thresholds
+S_REST = 11        # 1: at rest
+S_HOLD = 12        # seconds the tilt stage stays held
+S_LPN = 13         # 0: the tilt low-pass not started yet
+S_LPY = 14         # its output (3), world, m/s^2
+S_LPZ1 = 17        # its two state vectors (3 + 3), world (transposed direct form II)
+S_LPZ2 = 20
+S_LPDT = 23        # the step its coefficients are for, s
+S_LPC = 24         # its coefficients b0, a1, a2 (b1 = 2 b0, b2 = b0)
+S_W1 = 27          # bias-corrected rates of the previous sample (3), rad/s
+S_W2 = 30          # ... of the sample before that (3)
+S_HP = 33          # the previous step, s
+S_NHIST = 34       # previous samples available to the interpolation (0, 1, 2)
+S_NSTEP = 35       # steps integrated (re-orthonormalisation every ORTHO_EVERY)
+S_CORR = 36        # the tilt correction applied at the last sample, rad
+S_DV = 37          # world specific force less the filter's output, integrated over the hold (3), m/s
+S_SIZE = 40
+
+
+def make_params(aided=True, rest_tau_s=0.5, rest_gyro_dps=2.0, rest_acc=0.5, rest_bias_dps=0.5,
+                rest_min_s=1.5, bias_tau_s=10.0, bias_forget_s=60.0, fast_dps=1000.0,
+                fast_acc_g=4.0, fast_hold_s=0.5, tau_acc_s=3.0) -> np.ndarray:
+    """The params array. Units: s, deg/s, m/s^2 (rest_acc), g (fast_acc_g). Why each default:
+
+    - rest_gyro_dps 2, rest_acc 0.5 m/s^2: ~4x the rms of a sample's deviation from its mean for
+      MEMS parts (gyros 0.1-0.3 deg/s, accelerometers ~7 mg rms/axis), below any deliberate motion
+      (2 deg/s for 1.5 s is 3 deg).
+    - rest_bias_dps 0.5: a bias instability of ~0.01 deg/s/sqrt(s) moves the bias by ~0.3 deg/s
+      in 15 min; a larger mean rate is a slow turn, not the bias.
+    - rest_tau_s 0.5, rest_min_s 1.5: the mean settles in ~3 tau; a hand's pause shorter than
+      that is no rest.
+    - bias_tau_s 10: 0.2 deg/s of noise averages to 0.004 deg/s over 10 s at 285 Hz, the size of
+      the bias changes seen in ~20 s on real parts: averaging longer buys nothing.
+    - bias_forget_s 60: after a minute of motion a new rest counts as much as the old estimate.
+    - fast_dps 1000, fast_acc_g 4: beyond slow and handheld motion; at 1000 deg/s a sensor 0.13 m
+      from the axis feels 4 g of centripetal force, below the rig's +-5 g low-range part, so above
+      either the accelerometer is no gravity reference (its gain error alone ~0.3 % of the force)
+      while the gyro over such a burst (a throw turns ~1 turn) errs by ~0.1 % of the angle.
+    - fast_hold_s 0.5: a throw's follow-through decays over ~1 s; the hold covers its tail.
+    - tau_acc_s 3: the tilt lag error is bias error x tau (0.01 deg/s -> 0.03 deg), the gain
+      error x rate x tau (0.1 % x 300 deg/s x 3 s ~ 1 deg worst case, mostly averaged by the
+      turning), while linear acceleration leaks as ~displacement x (sqrt(2)/tau)^2: 0.3 m ->
+      0.07 m/s^2 -> 0.4 deg; shorter tau lets through more of the body's acceleration.
+    """
+    p = np.zeros(P_SIZE)
+    p[P_AIDED] = 1.0 if aided else 0.0
+    p[P_REST_TAU] = rest_tau_s
+    p[P_REST_W] = math.radians(rest_gyro_dps)
+    p[P_REST_A] = rest_acc
+    p[P_REST_DB] = math.radians(rest_bias_dps)
+    p[P_REST_T] = rest_min_s
+    p[P_BIAS_TAU] = bias_tau_s
+    p[P_BIAS_FORGET] = bias_forget_s
+    p[P_FAST_W] = math.radians(fast_dps)
+    p[P_FAST_A] = fast_acc_g * G
+    p[P_FAST_HOLD] = fast_hold_s
+    p[P_TAU_ACC] = tau_acc_s
+    for name, v in (("rest_tau_s", rest_tau_s), ("rest_min_s", rest_min_s),
+                    ("bias_tau_s", bias_tau_s), ("bias_forget_s", bias_forget_s),
+                    ("tau_acc_s", tau_acc_s)):
+        if not v > 0:
+            raise ValueError(f"{name} must be > 0, got {v}")
+    return p
+
+
+def new_state(bias=(0.0, 0.0, 0.0), worth_s=0.0) -> np.ndarray:
+    """A fresh state: the tare's bias (3, rad/s), worth ``worth_s`` seconds of rest."""
+    s = np.zeros(S_SIZE)
+    s[S_BIAS:S_BIAS + 3] = bias
+    s[S_WORTH] = worth_s
+    return s
+
+
+@njit(cache=True, nogil=True)
+def rest_step(state, params, w, f, dt):
+    """Rest detection and the bias at rest for one sample: w (3) raw rates rad/s, f (3) m/s^2,
+    dt s since the previous sample. Updates the state; returns True at rest."""
+    k = dt / (params[P_REST_TAU] + dt)
+    dw2 = 0.0
+    da2 = 0.0
+    db2 = 0.0
+    for j in range(3):
+        state[S_RW + j] += k * (w[j] - state[S_RW + j])
+        state[S_RA + j] += k * (f[j] - state[S_RA + j])
+        v = w[j] - state[S_RW + j]
+        dw2 += v * v
+        v = f[j] - state[S_RA + j]
+        da2 += v * v
+        v = state[S_RW + j] - state[S_BIAS + j]
+        db2 += v * v
+    pw, pa, pb = params[P_REST_W], params[P_REST_A], params[P_REST_DB]
+    if dw2 < pw * pw and da2 < pa * pa and db2 < pb * pb:
+        state[S_REST_T] += dt
+    else:
+        state[S_REST_T] = 0.0
+    rest = state[S_REST_T] >= params[P_REST_T]
+    state[S_REST] = 1.0 if rest else 0.0
+    if rest:
+        worth = min(state[S_WORTH] + dt, params[P_BIAS_TAU])
+        state[S_WORTH] = worth
+        g = dt / worth
+        for j in range(3):
+            state[S_BIAS + j] += g * (w[j] - state[S_BIAS + j])
+    else:
+        state[S_WORTH] *= math.exp(-dt / params[P_BIAS_FORGET])
+    return rest
+
+
+@njit(cache=True, nogil=True)
+def gate_step(state, params, w, f, dt):
+    """The fast-motion hold for one sample (w rad/s bias-corrected, f m/s^2, dt s): True while
+    the tilt stage is held (fast now, or within ``fast_hold_s`` after)."""
+    w2 = w[0] * w[0] + w[1] * w[1] + w[2] * w[2]
+    fn = math.sqrt(f[0] * f[0] + f[1] * f[1] + f[2] * f[2])
+    if w2 > params[P_FAST_W] * params[P_FAST_W] or abs(fn - G) > params[P_FAST_A]:
+        state[S_HOLD] = params[P_FAST_HOLD]
+        return True
+    if state[S_HOLD] > 0.0:
+        state[S_HOLD] -= dt
+        return True
+    return False
+
+
+@njit(cache=True, nogil=True)
+def _butter_coeffs(state, tau, dt):
+    """The 2nd-order Butterworth low-pass' coefficients (b0, a1, a2) for time constant tau s at
+    step dt s (cut-off sqrt(2)/(2 pi tau), bilinear transform), cached in the state per dt."""
+    if state[S_LPDT] == dt:
+        return
+    fc = math.sqrt(2.0) / (2.0 * math.pi * tau)
+    c = math.tan(math.pi * min(fc * dt, 0.45))
+    d = c * c + math.sqrt(2.0) * c + 1.0
+    state[S_LPC] = c * c / d
+    state[S_LPC + 1] = 2.0 * (c * c - 1.0) / d
+    state[S_LPC + 2] = (1.0 - math.sqrt(2.0) * c + c * c) / d
+    state[S_LPDT] = dt
+
+
+@njit(cache=True, nogil=True)
+def hold_step(E, state, f, dt):
+    """A held sample: the filter stands still; what the world specific force E f (f (3) m/s^2,
+    sensor frame) differs from its output is integrated over dt s, for the next fed sample."""
+    for j in range(3):
+        x = E[3 * j] * f[0] + E[3 * j + 1] * f[1] + E[3 * j + 2] * f[2]
+        state[S_DV + j] += (x - state[S_LPY + j]) * dt
+
+
+@njit(cache=True, nogil=True)
+def tilt_step(E, state, params, f, dt):
+    """The gravity-aided tilt correction for one sample: f (3) m/s^2 in the sensor frame, dt s.
+    Feeds E f to the low-pass (world-stored; the first sample after a hold also carries the
+    hold's integral, so the body's velocity change over it still cancels in the filter), then
+    turns E (and the filter's state with it) by the smallest rotation taking the filtered vector
+    onto +z. Returns that angle, rad."""
+    idt = 1.0 / dt
+    x0 = E[0] * f[0] + E[1] * f[1] + E[2] * f[2] + state[S_DV] * idt
+    x1 = E[3] * f[0] + E[4] * f[1] + E[5] * f[2] + state[S_DV + 1] * idt
+    x2 = E[6] * f[0] + E[7] * f[1] + E[8] * f[2] + state[S_DV + 2] * idt
+    state[S_DV] = state[S_DV + 1] = state[S_DV + 2] = 0.0
+    if state[S_LPN] == 0.0:  # start in steady state on this sample
+        _butter_coeffs(state, params[P_TAU_ACC], dt)
+        b0, a2 = state[S_LPC], state[S_LPC + 2]
+        for j, x in enumerate((x0, x1, x2)):
+            state[S_LPY + j] = x
+            state[S_LPZ1 + j] = (1.0 - b0) * x
+            state[S_LPZ2 + j] = (b0 - a2) * x
+        state[S_LPN] = 1.0
+    else:
+        _butter_coeffs(state, params[P_TAU_ACC], dt)
+        b0, a1, a2 = state[S_LPC], state[S_LPC + 1], state[S_LPC + 2]
+        for j, x in enumerate((x0, x1, x2)):
+            y = b0 * x + state[S_LPZ1 + j]
+            state[S_LPZ1 + j] = 2.0 * b0 * x - a1 * y + state[S_LPZ2 + j]
+            state[S_LPZ2 + j] = b0 * x - a2 * y
+            state[S_LPY + j] = y
+    u0, u1, u2 = state[S_LPY], state[S_LPY + 1], state[S_LPY + 2]
+    nu = math.sqrt(u0 * u0 + u1 * u1 + u2 * u2)
+    if not nu > 0.0:
+        return 0.0
+    u0, u1, u2 = u0 / nu, u1 / nu, u2 / nu
+    if u2 <= 0.0:  # the filter points down: no small correction exists; integrate on
+        return 0.0
+    # R = I + [a]x + [a]x^2 / (1 + u.z), a = u x z = (u1, -u0, 0): horizontal, heading kept
+    a0, a1 = u1, -u0
+    q = 1.0 / (1.0 + u2)
+    R00, R01, R02 = 1.0 - q * a1 * a1, q * a0 * a1, a1
+    R10, R11, R12 = R01, 1.0 - q * a0 * a0, -a0
+    R20, R21, R22 = -a1, a0, 1.0 - q * (a0 * a0 + a1 * a1)
+    for j in range(3):
+        x, y, z = E[j], E[3 + j], E[6 + j]
+        E[j] = R00 * x + R01 * y + R02 * z
+        E[3 + j] = R10 * x + R11 * y + R12 * z
+        E[6 + j] = R20 * x + R21 * y + R22 * z
+    for o in (S_LPY, S_LPZ1, S_LPZ2):
+        x, y, z = state[o], state[o + 1], state[o + 2]
+        state[o] = R00 * x + R01 * y + R02 * z
+        state[o + 1] = R10 * x + R11 * y + R12 * z
+        state[o + 2] = R20 * x + R21 * y + R22 * z
+    return math.asin(min(1.0, math.sqrt(a0 * a0 + a1 * a1)))
+
+
+@njit(cache=True, nogil=True)
+def step(E, state, params, w, f, h):
+    """One sample through all stages: w (3) raw rates rad/s, f (3) m/s^2, h s since the previous
+    sample (0 for the first). Returns False (nothing done) when a value is not finite."""
+    for j in range(3):
+        if not (math.isfinite(w[j]) and math.isfinite(f[j])):
+            return False
+    aided = params[P_AIDED] != 0.0
+    if aided and h > 0.0:
+        rest_step(state, params, w, f, h)
+    wc = np.empty(3)
+    for j in range(3):
+        wc[j] = w[j] - state[S_BIAS + j]
+    if state[S_NHIST] >= 1 and h > 0.0:
+        quadratic = state[S_NHIST] >= 2
+        ihp = 1.0 / state[S_HP] if quadratic else 0.0
+        iden = 1.0 / (h + state[S_HP]) if quadratic else 0.0
+        r0, r1, r2 = _rotvec(state[S_W2:S_W2 + 3], state[S_W1:S_W1 + 3], wc, h, 1.0 / h,
+                             ihp, iden, quadratic)
+        _rotate_body(E, r0, r1, r2)
+        state[S_NSTEP] += 1.0
+        if int(state[S_NSTEP]) % ORTHO_EVERY == 0:
+            _orthonormalize(E)
+    for j in range(3):
+        state[S_W2 + j] = state[S_W1 + j]
+        state[S_W1 + j] = wc[j]
+    state[S_HP] = h
+    if state[S_NHIST] < 2:
+        state[S_NHIST] += 1.0
+    state[S_CORR] = 0.0
+    if aided and h > 0.0:
+        if gate_step(state, params, wc, f, h) and state[S_LPN] != 0.0:
+            hold_step(E, state, f, h)
+        else:
+            state[S_CORR] = tilt_step(E, state, params, f, h)
+    return True
+
+
+@njit(cache=True, nogil=True)
+def run(E, state, params, t, gyro, acc, qout, corr, rest):
+    """Run :func:`step` over samples at times t (n,) s with rates gyro (n, 3) rad/s and specific
+    force acc (n, 3) m/s^2; writes the orientation quaternions qout (n, 4) (w, x, y, z, sensor to
+    world, w >= 0; nan where a value is not finite), the tilt correction corr (n,) rad and the
+    rest flag rest (n,) per sample. A non-finite sample is skipped (its period joins the next)."""
+    n = t.shape[0]
+    tprev = np.nan
+    for k in range(n):
+        h = 0.0 if math.isnan(tprev) else t[k] - tprev
+        ok = step(E, state, params, gyro[k], acc[k], h)
+        if ok:
+            tprev = t[k]
+            _quat(E, qout[k])
+        else:
+            qout[k, :] = np.nan
+        corr[k] = state[S_CORR] if ok else 0.0
+        rest[k] = state[S_REST] != 0.0
+
+
+@njit(cache=True, nogil=True)
+def _quat(E, q):
+    """q (4) <- the unit quaternion (w >= 0) of the rotation E (row-major 9)."""
+    tr = E[0] + E[4] + E[8]
+    if tr > 0.0:
+        s = 2.0 * math.sqrt(1.0 + tr)
+        q[0], q[1], q[2], q[3] = 0.25 * s, (E[7] - E[5]) / s, (E[2] - E[6]) / s, (E[3] - E[1]) / s
+    elif E[0] > E[4] and E[0] > E[8]:
+        s = 2.0 * math.sqrt(1.0 + E[0] - E[4] - E[8])
+        q[0], q[1], q[2], q[3] = (E[7] - E[5]) / s, 0.25 * s, (E[1] + E[3]) / s, (E[2] + E[6]) / s
+    elif E[4] > E[8]:
+        s = 2.0 * math.sqrt(1.0 + E[4] - E[0] - E[8])
+        q[0], q[1], q[2], q[3] = (E[2] - E[6]) / s, (E[1] + E[3]) / s, 0.25 * s, (E[5] + E[7]) / s
+    else:
+        s = 2.0 * math.sqrt(1.0 + E[8] - E[0] - E[4])
+        q[0], q[1], q[2], q[3] = (E[3] - E[1]) / s, (E[2] + E[6]) / s, (E[5] + E[7]) / s, 0.25 * s
+    if q[0] < 0.0:
+        for j in range(4):
+            q[j] = -q[j]
+    nq = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    for j in range(4):
+        q[j] /= nq
+
+
+def tare_frame(f):
+    """E (3, 3) whose vertical is the mean specific force f (3, sensor frame) and whose world x
+    is the sensor's x axis made horizontal (its y axis if x is near vertical)."""
+    z = np.asarray(f, dtype=float) / np.linalg.norm(f)
+    a = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.999 else np.array([0.0, 1.0, 0.0])
+    x = a - (a @ z) * z
+    x /= np.linalg.norm(x)
+    return np.vstack([x, np.cross(z, x), z])
+
+
+def orientations(t_or_rate, gyro, acc, params, tare_s=0.5, trace=False):
+    """Sensor-to-world quaternions (n, 4) (w, x, y, z; Hamilton; world z up) of one sensor.
+
+    t_or_rate: the sample times (n,) s, or the rate Hz of consecutive samples; gyro (n, 3) rad/s
+    and acc (n, 3) m/s^2 in the sensor frame; params from :func:`make_params`. The tare: the
+    first ``tare_s`` s give the initial tilt (world x the sensor's x made horizontal) and the
+    bias (the sensor is assumed still then); integration runs from sample 0. With ``trace`` also
+    a dict of per-sample arrays: ``correction`` (rad, the tilt correction at each sample),
+    ``rest`` (bool)."""
+    gyro = np.ascontiguousarray(gyro, dtype=np.float64)
+    acc = np.ascontiguousarray(acc, dtype=np.float64)
+    n = len(gyro)
+    if gyro.shape != (n, 3) or acc.shape != (n, 3):
+        raise ValueError(f"gyro and acc must be (n, 3), got {gyro.shape} and {acc.shape}")
+    if np.ndim(t_or_rate) == 0:
+        t = np.arange(n) / float(t_or_rate)
+    else:
+        t = np.ascontiguousarray(t_or_rate, dtype=np.float64)
+        if t.shape != (n,):
+            raise ValueError(f"t must be ({n},), got {t.shape}")
+    first = t <= t[0] + tare_s
+    ok = first & np.all(np.isfinite(gyro) & np.isfinite(acc), axis=1)
+    E = np.ascontiguousarray(tare_frame(acc[ok].mean(axis=0)).ravel())
+    state = new_state(gyro[ok].mean(axis=0), min(tare_s, params[P_BIAS_TAU]))
+    q = np.empty((n, 4))
+    corr = np.empty(n)
+    rest = np.empty(n, dtype=np.bool_)
+    run(E, state, np.asarray(params, dtype=np.float64), t, gyro, acc, q, corr, rest)
+    return (q, {"correction": corr, "rest": rest}) if trace else q
+
+
+def warm():
+    """Compile (or load from the numba cache) the stages on a tiny input."""
+    acc = np.zeros((4, 3))
+    acc[:, 2] = G
+    orientations(100.0, np.zeros((4, 3)), acc, make_params())
