@@ -27,7 +27,13 @@ joint angle about the fitted axis from that relative orientation. ``optical``: t
 R21(t) from the optics at every sample (axis only). Truth: the principal axis of the rotation
 vectors of R12(0)^T R12(t), R12 = R1^T R2 from the optics (its own spread in the ``truth`` row).
 
-Run: ``.venv/bin/python scripts/bench_real_data.py [--data DIR]``.
+The summary table (``--summary`` prints it alone): per BROAD trial, each method's quaternions
+(:func:`armcapd.estimate.attitude.orientations` aided and strapdown, both from a 0.5 s tare at
+the trial's start; vqf 6D; imufusion), the total-error RMS over the movement phase after one
+constant heading offset, the reference's time offset searched over +-3 samples per method (the
+best kept); the mean and median over the trials. Required: aided no worse than vqf 6D on both.
+
+Run: ``.venv/bin/python scripts/bench_real_data.py [--data DIR] [--summary]``.
 """
 
 from __future__ import annotations
@@ -41,6 +47,7 @@ from pathlib import Path
 import numpy as np
 
 from armcapd.errors import DataError
+from armcapd.estimate import attitude
 from armcapd.estimate.fit import fit_elbow_axis, integrate_rotation
 from armcapd.estimate.kernels import integrate_frames
 
@@ -247,6 +254,77 @@ def broad_table(b: Broad, estimates):
             for k, E in estimates.items()}
 
 
+SUMMARY_LAG = 3  # samples searched either way per method in the summary table
+SUMMARY = ("armcapd aided", "armcapd strapdown", "vqf 6D", "imufusion")
+
+
+def summary_quaternions(b: Broad):
+    """name -> quaternions (n, 4), sensor -> world, for the summary's methods (vqf and
+    imufusion only where installed); armcapd's from a tare over the trial's first 0.5 s."""
+    rate = 1.0 / b.dt
+    out = {"armcapd aided": attitude.orientations(rate, b.gyro, b.acc, attitude.make_params()),
+           "armcapd strapdown": attitude.orientations(rate, b.gyro, b.acc,
+                                                      attitude.make_params(aided=False))}
+    try:
+        from vqf import VQF
+        out["vqf 6D"] = VQF(b.dt).updateBatch(b.gyro, b.acc)["quat6D"]
+    except ImportError:
+        pass
+    try:
+        import imufusion
+        ahrs = imufusion.Ahrs()
+        ahrs.set_sample_period(b.dt)
+        gd, ag = np.degrees(b.gyro), b.acc / 9.80665
+        q = np.empty((len(gd), 4))
+        for k in range(len(gd)):
+            ahrs.update_no_magnetometer(gd[k], ag[k])
+            q[k] = ahrs.get_quaternion()
+        out["imufusion"] = q
+    except ImportError:
+        pass
+    return out
+
+
+def summary_error(b: Broad, q, max_lag=SUMMARY_LAG):
+    """The total-error RMS (deg) over the movement phase after one constant heading offset of
+    the quaternions q (n, 4) against b's reference (taken as unshifted: ``broad_trial(path,
+    0)``), the smallest over the reference's offsets -max_lag..max_lag samples; and that lag."""
+    E = quat_to_matrix(np.asarray(q, dtype=float))
+    best = (np.inf, 0)
+    for lag in range(-max_lag, max_lag + 1):
+        R = shift(b.R_ref, lag)
+        use = b.move & np.isfinite(R[:, 0, 0]) & np.isfinite(E[:, 0, 0])
+        best = min(best, (broad_errors(E[use], R[use])[0], lag))
+    return best
+
+
+def summary_table(paths):
+    """{trial: {method: (error deg, lag)}} for the BROAD CSVs ``paths``."""
+    rows = {}
+    for path in paths:
+        b = broad_trial(path, 0)
+        rows[b.name] = {k: summary_error(b, q) for k, q in summary_quaternions(b).items()}
+    return rows
+
+
+def print_summary(rows):
+    methods = [m for m in SUMMARY if all(m in r for r in rows.values())]
+    print(f"BROAD: total orientation error RMS (deg) over the movement phase, one constant heading "
+          f"offset removed, the reference's offset searched over +-{SUMMARY_LAG} samples per "
+          f"method (best lag in brackets)")
+    print(f"  {'trial':36s}" + "".join(f" {m:>18s}" for m in methods))
+    for name, r in rows.items():
+        print(f"  {name:36s}" + "".join(f" {r[m][0]:12.3f} ({r[m][1]:+d})" for m in methods))
+    for stat in (np.mean, np.median):
+        print(f"  {stat.__name__:36s}" + "".join(
+            f" {stat([r[m][0] for r in rows.values()]):17.3f} " for m in methods))
+    if "vqf 6D" in methods:
+        ok = all(stat([r["armcapd aided"][0] for r in rows.values()])
+                 <= stat([r["vqf 6D"][0] for r in rows.values()]) for stat in (np.mean, np.median))
+        print(f"  armcapd aided no worse than vqf 6D on the mean and the median: "
+              f"{'yes' if ok else 'NO'}")
+
+
 #: the relative rate error (scale factor and axis misalignment) assumed for a calibrated MEMS gyro
 KAPPA = 1e-3
 #: the initial tilt's error (deg) allowed for from a ~0.05 m/s^2 accelerometer bias
@@ -444,10 +522,16 @@ def main(argv=None):
                     help="BROAD reference offset, samples (row k compared with the optics' "
                          "k + LAG; "
                          "default: found from the rates)")
+    ap.add_argument("--summary", action="store_true",
+                    help="print the BROAD summary table (aided, strapdown, vqf 6D, imufusion) only")
     args = ap.parse_args(argv)
     for sub in ("broad", "hinge"):
         if not (args.data / sub).is_dir():
             raise SystemExit(f"{args.data / sub}: no such folder (the real recordings)")
+    print_summary(summary_table(sorted((args.data / "broad").glob("*.csv"))))
+    if args.summary:
+        return
+    print()
     print("BROAD, movement phase (deg): tot = total-error RMS after a constant heading offset, "
           "tot+m = also a constant misalignment removed, inc = inclination-error RMS")
     for path in sorted((args.data / "broad").glob("*.csv")):

@@ -17,7 +17,9 @@ Per sample, in this order (:func:`orientations` is the batch driver):
    ``bias_forget_s`` (the bias drifts). Cost: ~15 flops.
 2. the strapdown step (kernels' ``_rotvec``/``_rotate_body``, the rates less the bias): always.
 3. :func:`gate_step` - fast motion: ``|w| > fast_dps`` or ``||f| - g| > fast_acc``; the tilt
-   stage is held from such a sample until ``fast_hold_s`` after the last one. Cost: ~10 flops.
+   stage is held from such a sample until ``fast_hold_s`` after the last one: no correction, the
+   filter stands still and what the held samples' world specific force adds is handed to the
+   first fed sample after (so a velocity change over the hold still cancels). Cost: ~15 flops.
 4. :func:`tilt_step` - **only when not held**: the specific force in an almost-inertial frame
    (the world of the gyro integration alone: the stored filter state turns with every correction)
    is low-passed by a 2nd-order Butterworth filter of time constant ``tau_acc_s`` (cut-off
@@ -54,7 +56,11 @@ P_FAST_W = 8       # fast motion: |w| above this, rad/s
 P_FAST_A = 9       # fast motion: ||f| - g| above this, m/s^2
 P_FAST_HOLD = 10   # the tilt stage stays held this long after fast motion, s
 P_TAU_ACC = 11     # the tilt low-pass' time constant, s
-P_SIZE = 12
+P_BIAS_RW = 12     # the bias' random walk, (rad/s)^2 per s (its variance grows so in motion)
+P_BIAS_P0 = 13     # the bias' variance after a rest, (rad/s)^2
+P_CORR_S = 14      # the correction rate's disturbance, (rad/s)^2 s (a density: per sample / dt)
+P_MOTION_BIAS = 15 # 1: the bias is also estimated in motion, from the tilt corrections
+P_SIZE = 16
 
 # --- state layout (new_state) -----------------------------------------------------------------
 S_BIAS = 0         # gyro bias (3), rad/s
@@ -77,12 +83,16 @@ S_NHIST = 34       # previous samples available to the interpolation (0, 1, 2)
 S_NSTEP = 35       # steps integrated (re-orthonormalisation every ORTHO_EVERY)
 S_CORR = 36        # the tilt correction applied at the last sample, rad
 S_DV = 37          # world specific force less the filter's output, integrated over the hold (3), m/s
-S_SIZE = 40
+S_P = 40           # the bias' covariance (3 x 3, row-major), (rad/s)^2
+S_LPE = 49         # low-pass (the tilt filter's) of E's rows x, y (6) and of (E b)_x,y (2): out,
+S_NLPE = 8         # then its two state blocks (S_LPE + 8, S_LPE + 16)
+S_SIZE = 73
 
 
 def make_params(aided=True, rest_tau_s=0.5, rest_gyro_dps=2.0, rest_acc=0.5, rest_bias_dps=0.5,
                 rest_min_s=1.5, bias_tau_s=10.0, bias_forget_s=60.0, fast_dps=1000.0,
-                fast_acc_g=4.0, fast_hold_s=0.5, tau_acc_s=3.0) -> np.ndarray:
+                fast_acc_g=10.0, fast_hold_s=0.5, tau_acc_s=3.0, motion_bias=True,
+                bias_rw_dps=0.01, bias_rest_dps=0.01, corr_noise_dps=0.3) -> np.ndarray:
     """The params array. Units: s, deg/s, m/s^2 (rest_acc), g (fast_acc_g). Why each default:
 
     - rest_gyro_dps 2, rest_acc 0.5 m/s^2: ~4x the rms of a sample's deviation from its mean for
@@ -95,15 +105,22 @@ def make_params(aided=True, rest_tau_s=0.5, rest_gyro_dps=2.0, rest_acc=0.5, res
     - bias_tau_s 10: 0.2 deg/s of noise averages to 0.004 deg/s over 10 s at 285 Hz, the size of
       the bias changes seen in ~20 s on real parts: averaging longer buys nothing.
     - bias_forget_s 60: after a minute of motion a new rest counts as much as the old estimate.
-    - fast_dps 1000, fast_acc_g 4: beyond slow and handheld motion; at 1000 deg/s a sensor 0.13 m
-      from the axis feels 4 g of centripetal force, below the rig's +-5 g low-range part, so above
-      either the accelerometer is no gravity reference (its gain error alone ~0.3 % of the force)
-      while the gyro over such a burst (a throw turns ~1 turn) errs by ~0.1 % of the angle.
+    - fast_dps 1000: beyond slow and handheld motion (a turn in 0.36 s); there a sensor 0.13 m from
+      the axis already feels 4 g of centripetal force, so the rate gate fires before the
+      accelerometer sees the throw, while the gyro over such a burst (~1 turn) errs by ~0.1 %
+      of the angle. fast_acc_g 10: an order of magnitude above gravity, where the part's ~0.3 %
+      gain error alone is 0.3 m/s^2 (~2 deg of apparent tilt) and the rig's +-120 g part, not
+      its +-5 g one, is being read; handheld shaking and taps below it are left to the filter,
+      in whose frame they cancel.
     - fast_hold_s 0.5: a throw's follow-through decays over ~1 s; the hold covers its tail.
     - tau_acc_s 3: the tilt lag error is bias error x tau (0.01 deg/s -> 0.03 deg), the gain
       error x rate x tau (0.1 % x 300 deg/s x 3 s ~ 1 deg worst case, mostly averaged by the
       turning), while linear acceleration leaks as ~displacement x (sqrt(2)/tau)^2: 0.3 m ->
       0.07 m/s^2 -> 0.4 deg; shorter tau lets through more of the body's acceleration.
+    - bias_rw_dps 0.01 deg/s/sqrt(s): MEMS bias instability (the simulated ENC-03M's): the bias
+      may move 0.1 deg/s in 100 s of motion; bias_rest_dps 0.01: what a rest leaves of it.
+    - corr_noise_dps 0.3: the tilt correction's rate not due to the bias, correlated over tau
+      (density 0.3^2 x tau): mostly the gyro's gain error (~0.1 %) times the rate (~300 deg/s).
     """
     p = np.zeros(P_SIZE)
     p[P_AIDED] = 1.0 if aided else 0.0
@@ -118,6 +135,10 @@ def make_params(aided=True, rest_tau_s=0.5, rest_gyro_dps=2.0, rest_acc=0.5, res
     p[P_FAST_A] = fast_acc_g * G
     p[P_FAST_HOLD] = fast_hold_s
     p[P_TAU_ACC] = tau_acc_s
+    p[P_MOTION_BIAS] = 1.0 if motion_bias else 0.0
+    p[P_BIAS_RW] = math.radians(bias_rw_dps) ** 2
+    p[P_BIAS_P0] = math.radians(bias_rest_dps) ** 2
+    p[P_CORR_S] = math.radians(corr_noise_dps) ** 2 * tau_acc_s
     for name, v in (("rest_tau_s", rest_tau_s), ("rest_min_s", rest_min_s),
                     ("bias_tau_s", bias_tau_s), ("bias_forget_s", bias_forget_s),
                     ("tau_acc_s", tau_acc_s)):
@@ -131,6 +152,8 @@ def new_state(bias=(0.0, 0.0, 0.0), worth_s=0.0) -> np.ndarray:
     s = np.zeros(S_SIZE)
     s[S_BIAS:S_BIAS + 3] = bias
     s[S_WORTH] = worth_s
+    for j in range(3):
+        s[S_P + 4 * j] = (0.5 * math.pi / 180.0) ** 2   # a tare's bias: ~0.5 deg/s unknown
     return s
 
 
@@ -164,6 +187,11 @@ def rest_step(state, params, w, f, dt):
         g = dt / worth
         for j in range(3):
             state[S_BIAS + j] += g * (w[j] - state[S_BIAS + j])
+        p0 = params[P_BIAS_P0]
+        for j in range(9):
+            state[S_P + j] = 0.0
+            if j % 4 == 0:
+                state[S_P + j] = min(p0 * params[P_BIAS_TAU] / worth, (0.5 * math.pi / 180.0) ** 2)
     else:
         state[S_WORTH] *= math.exp(-dt / params[P_BIAS_FORGET])
     return rest
@@ -259,7 +287,72 @@ def tilt_step(E, state, params, f, dt):
         state[o] = R00 * x + R01 * y + R02 * z
         state[o + 1] = R10 * x + R11 * y + R12 * z
         state[o + 2] = R20 * x + R21 * y + R22 * z
-    return math.asin(min(1.0, math.sqrt(a0 * a0 + a1 * a1)))
+    sa = math.sqrt(a0 * a0 + a1 * a1)
+    ang = math.asin(min(1.0, sa))
+    if params[P_MOTION_BIAS] != 0.0 and state[S_REST] == 0.0:
+        k = ang / (sa * dt) if sa > 0.0 else 0.0
+        motion_bias_step(E, state, params, a0 * k, a1 * k, dt)
+    return ang
+
+
+@njit(cache=True, nogil=True)
+def motion_bias_step(E, state, params, c0, c1, dt):
+    """The bias in motion from the tilt correction's rate c = (c0, c1) rad/s (world, horizontal;
+    applied to E over dt s): in steady state c = LP(E (b_est - b))_xy, LP the tilt filter, so
+    LP(E b_est)_xy - c = LP(E)_xy b observes the bias' two world-horizontal components (a
+    Kalman update; the vertical one only as the sensor turns). Cost ~150 flops."""
+    b0, a1, a2 = state[S_LPC], state[S_LPC + 1], state[S_LPC + 2]
+    x = np.empty(S_NLPE)
+    for i in range(2):
+        for j in range(3):
+            x[3 * i + j] = E[3 * i + j]
+        x[6 + i] = E[3 * i] * state[S_BIAS] + E[3 * i + 1] * state[S_BIAS + 1] \
+            + E[3 * i + 2] * state[S_BIAS + 2]
+    o1, o2 = S_LPE + S_NLPE, S_LPE + 2 * S_NLPE
+    if state[S_LPN] < 2.0:  # start in steady state
+        for j in range(S_NLPE):
+            state[S_LPE + j] = x[j]
+            state[o1 + j] = (1.0 - b0) * x[j]
+            state[o2 + j] = (b0 - a2) * x[j]
+        state[S_LPN] = 2.0
+    else:
+        for j in range(S_NLPE):
+            y = b0 * x[j] + state[o1 + j]
+            state[o1 + j] = 2.0 * b0 * x[j] - a1 * y + state[o2 + j]
+            state[o2 + j] = b0 * x[j] - a2 * y
+            state[S_LPE + j] = y
+    P = state[S_P:S_P + 9]
+    q = params[P_BIAS_RW] * dt
+    for j in range(3):
+        P[4 * j] += q
+    H = state[S_LPE:S_LPE + 6]          # (2, 3) row-major
+    bb = state[S_BIAS:S_BIAS + 3]
+    e0 = state[S_LPE + 6] - c0 - (H[0] * bb[0] + H[1] * bb[1] + H[2] * bb[2])
+    e1 = state[S_LPE + 7] - c1 - (H[3] * bb[0] + H[4] * bb[1] + H[5] * bb[2])
+    lim = params[P_REST_DB]
+    e0 = max(-lim, min(lim, e0))
+    e1 = max(-lim, min(lim, e1))
+    # PH = P H^T (3, 2); S = H P H^T + r I (2, 2)
+    r = params[P_CORR_S] / dt
+    ph = np.empty(6)
+    for i in range(3):
+        for m in range(2):
+            ph[2 * i + m] = P[3 * i] * H[3 * m] + P[3 * i + 1] * H[3 * m + 1] + P[3 * i + 2] * H[3 * m + 2]
+    s00 = H[0] * ph[0] + H[1] * ph[2] + H[2] * ph[4] + r
+    s01 = H[0] * ph[1] + H[1] * ph[3] + H[2] * ph[5]
+    s11 = H[3] * ph[1] + H[4] * ph[3] + H[5] * ph[5] + r
+    det = s00 * s11 - s01 * s01
+    i00, i01, i11 = s11 / det, -s01 / det, s00 / det
+    K = np.empty(6)                     # (3, 2) = PH S^-1
+    for i in range(3):
+        K[2 * i] = ph[2 * i] * i00 + ph[2 * i + 1] * i01
+        K[2 * i + 1] = ph[2 * i] * i01 + ph[2 * i + 1] * i11
+    for i in range(3):
+        bb[i] += K[2 * i] * e0 + K[2 * i + 1] * e1
+    # P <- P - K H P = P - K (PH)^T
+    for i in range(3):
+        for j in range(3):
+            P[3 * i + j] -= K[2 * i] * ph[2 * j] + K[2 * i + 1] * ph[2 * j + 1]
 
 
 @njit(cache=True, nogil=True)
