@@ -25,8 +25,10 @@ Per sample, in this order (:func:`orientations` is the batch driver):
    is low-passed by a 2nd-order Butterworth filter of time constant ``tau_acc_s`` (cut-off
    sqrt(2)/(2 pi tau)); in that frame the body's acceleration integrates to its velocity change,
    so the filter keeps gravity and little else. E is then turned about a horizontal axis (heading
-   untouched) by the smallest rotation taking the filtered vector onto +z. A held sample neither
-   feeds the filter nor corrects: a throw stays pure integration from before it. Cost: ~110 flops.
+   untouched) by the smallest rotation taking the filtered vector onto +z. A held sample does
+   not correct: a throw stays pure integration from before it. Cost: ~110 flops. **In motion**
+   (not at rest, not held) :func:`motion_bias_step` then updates the bias from the correction's
+   rate (a Kalman step on the bias' world-horizontal part; ``motion_bias``). Cost: ~150 flops.
 
 ``attitude = "strapdown"`` (``aided`` 0) runs stage 2 alone with the tare's bias: today's pure
 integration. Measured cost: scripts/bench_attitude.py (ns/sample, aided and strapdown).
@@ -86,7 +88,9 @@ S_DV = 37          # world specific force less the filter's output, integrated o
 S_P = 40           # the bias' covariance (3 x 3, row-major), (rad/s)^2
 S_LPE = 49         # low-pass (the tilt filter's) of E's rows x, y (6) and of (E b)_x,y (2): out,
 S_NLPE = 8         # then its two state blocks (S_LPE + 8, S_LPE + 16)
-S_SIZE = 73
+S_WC = 73          # scratch: the current sample's bias-corrected rates (3)
+S_TMP = 76         # scratch for motion_bias_step (20)
+S_SIZE = 96
 
 
 def make_params(aided=True, rest_tau_s=0.5, rest_gyro_dps=2.0, rest_acc=0.5, rest_bias_dps=0.5,
@@ -302,7 +306,7 @@ def motion_bias_step(E, state, params, c0, c1, dt):
     LP(E b_est)_xy - c = LP(E)_xy b observes the bias' two world-horizontal components (a
     Kalman update; the vertical one only as the sensor turns). Cost ~150 flops."""
     b0, a1, a2 = state[S_LPC], state[S_LPC + 1], state[S_LPC + 2]
-    x = np.empty(S_NLPE)
+    x = state[S_TMP:S_TMP + S_NLPE]
     for i in range(2):
         for j in range(3):
             x[3 * i + j] = E[3 * i + j]
@@ -334,7 +338,7 @@ def motion_bias_step(E, state, params, c0, c1, dt):
     e1 = max(-lim, min(lim, e1))
     # PH = P H^T (3, 2); S = H P H^T + r I (2, 2)
     r = params[P_CORR_S] / dt
-    ph = np.empty(6)
+    ph = state[S_TMP + 8:S_TMP + 14]
     for i in range(3):
         for m in range(2):
             ph[2 * i + m] = P[3 * i] * H[3 * m] + P[3 * i + 1] * H[3 * m + 1] + P[3 * i + 2] * H[3 * m + 2]
@@ -343,7 +347,7 @@ def motion_bias_step(E, state, params, c0, c1, dt):
     s11 = H[3] * ph[1] + H[4] * ph[3] + H[5] * ph[5] + r
     det = s00 * s11 - s01 * s01
     i00, i01, i11 = s11 / det, -s01 / det, s00 / det
-    K = np.empty(6)                     # (3, 2) = PH S^-1
+    K = state[S_TMP + 14:S_TMP + 20]    # (3, 2) = PH S^-1
     for i in range(3):
         K[2 * i] = ph[2 * i] * i00 + ph[2 * i + 1] * i01
         K[2 * i + 1] = ph[2 * i] * i01 + ph[2 * i + 1] * i11
@@ -365,7 +369,7 @@ def step(E, state, params, w, f, h):
     aided = params[P_AIDED] != 0.0
     if aided and h > 0.0:
         rest_step(state, params, w, f, h)
-    wc = np.empty(3)
+    wc = state[S_WC:S_WC + 3]
     for j in range(3):
         wc[j] = w[j] - state[S_BIAS + j]
     if state[S_NHIST] >= 1 and h > 0.0:
