@@ -40,9 +40,10 @@ def time_run(params, t, gyro, acc, repeats=5):
     for _ in range(repeats):
         E = np.eye(3).ravel().copy()
         state = A.new_state()
-        q, c, r = np.empty((n, 4)), np.empty(n), np.empty(n, dtype=np.bool_)
+        q, c = np.empty((n, 4)), np.empty(n)
+        r, h = np.empty(n, dtype=np.bool_), np.empty(n, dtype=np.bool_)
         t0 = time.perf_counter()
-        A.run(E, state, params, t, gyro, acc, q, c, r)
+        A.run(E, state, params, t, gyro, acc, q, c, r, h)
         best = min(best, time.perf_counter() - t0)
     return best / n * 1e9
 

@@ -9,15 +9,17 @@ and a step may be of any length (gaps). No fastmath: the stages check for NaN.
 Per sample, in this order (:func:`orientations` is the batch driver):
 
 1. :func:`rest_step` - rest detection and the bias at rest. The rates and specific force are
-   low-passed (first order, ``rest_tau_s``); the sensor is at rest after ``rest_min_s`` of
+   averaged over the current calm stretch (its mean, then first order with ``rest_tau_s``; a
+   sample beyond the thresholds restarts it); the sensor is at rest after ``rest_min_s`` of
    samples each within ``rest_gyro_dps`` and ``rest_acc`` of those means, and with the mean rate
    within ``rest_bias_dps`` of the bias estimate (a slow steady turn is not a bias). **At rest**
    the bias moves toward the raw rate with gain ``dt / (W + dt)``, ``W`` the seconds of rest the
    estimate is worth: it grows by dt at rest up to ``bias_tau_s`` and decays in motion with
    ``bias_forget_s`` (the bias drifts). Cost: ~15 flops.
 2. the strapdown step (kernels' ``_rotvec``/``_rotate_body``, the rates less the bias): always.
-3. :func:`gate_step` - fast motion: ``|w| > fast_dps`` or ``||f| - g| > fast_acc``; the tilt
-   stage is held from such a sample until ``fast_hold_s`` after the last one: no correction, the
+3. :func:`gate_step` - the hold: for ``fresh_s`` after a rest ends (a motion that short, a
+   throw, is better integrated from the rest than corrected), and in fast motion, ``|w| >
+   fast_dps`` or ``||f| - g| > fast_acc``, until ``fast_hold_s`` after it: no correction, the
    filter stands still and what the held samples' world specific force adds is handed to the
    first fed sample after (so a velocity change over the hold still cancels). Cost: ~15 flops.
 4. :func:`tilt_step` - **only when not held**: the specific force in an almost-inertial frame
@@ -29,6 +31,9 @@ Per sample, in this order (:func:`orientations` is the batch driver):
    not correct: a throw stays pure integration from before it. Cost: ~110 flops. **In motion**
    (not at rest, not held) :func:`motion_bias_step` then updates the bias from the correction's
    rate (a Kalman step on the bias' world-horizontal part; ``motion_bias``). Cost: ~150 flops.
+   **At rest** the specific force is gravity alone: the filter is pulled toward the rest's mean
+   (world) with the rest detector's time constant and set to steady state there, so a still
+   levels the tilt within ~1 s as the kernel's re-tare does. Cost: ~30 flops.
 
 ``attitude = "strapdown"`` (``aided`` 0) runs stage 2 alone with the tare's bias: today's pure
 integration. Measured cost: scripts/bench_attitude.py (ns/sample, aided and strapdown).
@@ -62,7 +67,8 @@ P_BIAS_RW = 12     # the bias' random walk, (rad/s)^2 per s (its variance grows 
 P_BIAS_P0 = 13     # the bias' variance after a rest, (rad/s)^2
 P_CORR_S = 14      # the correction rate's disturbance, (rad/s)^2 s (a density: per sample / dt)
 P_MOTION_BIAS = 15 # 1: the bias is also estimated in motion, from the tilt corrections
-P_SIZE = 16
+P_FRESH = 16       # the tilt stage stays held this long after a rest ends, s
+P_SIZE = 17
 
 # --- state layout (new_state) -----------------------------------------------------------------
 S_BIAS = 0         # gyro bias (3), rad/s
@@ -90,13 +96,16 @@ S_LPE = 49         # low-pass (the tilt filter's) of E's rows x, y (6) and of (E
 S_NLPE = 8         # then its two state blocks (S_LPE + 8, S_LPE + 16)
 S_WC = 73          # scratch: the current sample's bias-corrected rates (3)
 S_TMP = 76         # scratch for motion_bias_step (20)
-S_SIZE = 96
+S_HELD = 96        # 1: the last sample was held (fast motion, or fresh from a rest)
+S_FRESH = 97       # seconds the tilt stage stays held after the last rest
+S_SIZE = 98
 
 
 def make_params(aided=True, rest_tau_s=0.5, rest_gyro_dps=2.0, rest_acc=0.5, rest_bias_dps=0.5,
                 rest_min_s=1.5, bias_tau_s=10.0, bias_forget_s=60.0, fast_dps=1000.0,
                 fast_acc_g=10.0, fast_hold_s=0.5, tau_acc_s=3.0, motion_bias=True,
-                bias_rw_dps=0.01, bias_rest_dps=0.01, corr_noise_dps=0.3) -> np.ndarray:
+                bias_rw_dps=0.01, bias_rest_dps=0.01, corr_noise_dps=0.3,
+                fresh_s=4.0) -> np.ndarray:
     """The params array. Units: s, deg/s, m/s^2 (rest_acc), g (fast_acc_g). Why each default:
 
     - rest_gyro_dps 2, rest_acc 0.5 m/s^2: ~4x the rms of a sample's deviation from its mean for
@@ -116,6 +125,11 @@ def make_params(aided=True, rest_tau_s=0.5, rest_gyro_dps=2.0, rest_acc=0.5, res
       gain error alone is 0.3 m/s^2 (~2 deg of apparent tilt) and the rig's +-120 g part, not
       its +-5 g one, is being read; handheld shaking and taps below it are left to the filter,
       in whose frame they cancel.
+    - fresh_s 4: after a rest the tilt is right to ~0.02 deg and the gyro adds ~0.1 % of the
+      angle turned (a throw: 1-2 turns, < 1 deg) and ~0.01 deg/s x t, while the filter's leak of
+      a motion's acceleration is largest in its first seconds (the velocity has not come back
+      yet); a throw from the wind-up to the end of the follow-through lasts 2-3.5 s, so it is
+      pure integration from the rest before it.
     - fast_hold_s 0.5: a throw's follow-through decays over ~1 s; the hold covers its tail.
     - tau_acc_s 3: the tilt lag error is bias error x tau (0.01 deg/s -> 0.03 deg), the gain
       error x rate x tau (0.1 % x 300 deg/s x 3 s ~ 1 deg worst case, mostly averaged by the
@@ -138,6 +152,7 @@ def make_params(aided=True, rest_tau_s=0.5, rest_gyro_dps=2.0, rest_acc=0.5, res
     p[P_FAST_W] = math.radians(fast_dps)
     p[P_FAST_A] = fast_acc_g * G
     p[P_FAST_HOLD] = fast_hold_s
+    p[P_FRESH] = fresh_s
     p[P_TAU_ACC] = tau_acc_s
     p[P_MOTION_BIAS] = 1.0 if motion_bias else 0.0
     p[P_BIAS_RW] = math.radians(bias_rw_dps) ** 2
@@ -165,7 +180,7 @@ def new_state(bias=(0.0, 0.0, 0.0), worth_s=0.0) -> np.ndarray:
 def rest_step(state, params, w, f, dt):
     """Rest detection and the bias at rest for one sample: w (3) raw rates rad/s, f (3) m/s^2,
     dt s since the previous sample. Updates the state; returns True at rest."""
-    k = dt / (params[P_REST_TAU] + dt)
+    k = dt / (min(state[S_REST_T], params[P_REST_TAU]) + dt)  # the calm stretch's mean
     dw2 = 0.0
     da2 = 0.0
     db2 = 0.0
@@ -186,6 +201,10 @@ def rest_step(state, params, w, f, dt):
     rest = state[S_REST_T] >= params[P_REST_T]
     state[S_REST] = 1.0 if rest else 0.0
     if rest:
+        state[S_FRESH] = params[P_FRESH]
+    elif state[S_FRESH] > 0.0:
+        state[S_FRESH] -= dt
+    if rest:
         worth = min(state[S_WORTH] + dt, params[P_BIAS_TAU])
         state[S_WORTH] = worth
         g = dt / worth
@@ -203,8 +222,9 @@ def rest_step(state, params, w, f, dt):
 
 @njit(cache=True, nogil=True)
 def gate_step(state, params, w, f, dt):
-    """The fast-motion hold for one sample (w rad/s bias-corrected, f m/s^2, dt s): True while
-    the tilt stage is held (fast now, or within ``fast_hold_s`` after)."""
+    """The hold for one sample (w rad/s bias-corrected, f m/s^2, dt s): True while the tilt
+    stage is held: fast now, or within ``fast_hold_s`` after, or within ``fresh_s`` after a
+    rest (rest_step counts that down)."""
     w2 = w[0] * w[0] + w[1] * w[1] + w[2] * w[2]
     fn = math.sqrt(f[0] * f[0] + f[1] * f[1] + f[2] * f[2])
     if w2 > params[P_FAST_W] * params[P_FAST_W] or abs(fn - G) > params[P_FAST_A]:
@@ -213,7 +233,7 @@ def gate_step(state, params, w, f, dt):
     if state[S_HOLD] > 0.0:
         state[S_HOLD] -= dt
         return True
-    return False
+    return state[S_FRESH] > 0.0 and state[S_REST] == 0.0
 
 
 @njit(cache=True, nogil=True)
@@ -247,6 +267,8 @@ def tilt_step(E, state, params, f, dt):
     hold's integral, so the body's velocity change over it still cancels in the filter), then
     turns E (and the filter's state with it) by the smallest rotation taking the filtered vector
     onto +z. Returns that angle, rad."""
+    if state[S_REST] != 0.0:  # a rest ends a hold: the filter re-anchors to gravity below
+        state[S_DV] = state[S_DV + 1] = state[S_DV + 2] = 0.0
     idt = 1.0 / dt
     x0 = E[0] * f[0] + E[1] * f[1] + E[2] * f[2] + state[S_DV] * idt
     x1 = E[3] * f[0] + E[4] * f[1] + E[5] * f[2] + state[S_DV + 1] * idt
@@ -268,6 +290,15 @@ def tilt_step(E, state, params, f, dt):
             state[S_LPZ1 + j] = 2.0 * b0 * x - a1 * y + state[S_LPZ2 + j]
             state[S_LPZ2 + j] = b0 * x - a2 * y
             state[S_LPY + j] = y
+        if state[S_REST] != 0.0:  # at rest f is gravity alone: pull toward the rest's mean
+            k = dt / (params[P_REST_TAU] + dt)
+            for j in range(3):
+                m = E[3 * j] * state[S_RA] + E[3 * j + 1] * state[S_RA + 1] \
+                    + E[3 * j + 2] * state[S_RA + 2]
+                y = state[S_LPY + j] + k * (m - state[S_LPY + j])
+                state[S_LPY + j] = y
+                state[S_LPZ1 + j] = (1.0 - b0) * y
+                state[S_LPZ2 + j] = (b0 - a2) * y
     u0, u1, u2 = state[S_LPY], state[S_LPY + 1], state[S_LPY + 2]
     nu = math.sqrt(u0 * u0 + u1 * u1 + u2 * u2)
     if not nu > 0.0:
@@ -389,20 +420,23 @@ def step(E, state, params, w, f, h):
     if state[S_NHIST] < 2:
         state[S_NHIST] += 1.0
     state[S_CORR] = 0.0
+    state[S_HELD] = 0.0
     if aided and h > 0.0:
         if gate_step(state, params, wc, f, h) and state[S_LPN] != 0.0:
             hold_step(E, state, f, h)
+            state[S_HELD] = 1.0
         else:
             state[S_CORR] = tilt_step(E, state, params, f, h)
     return True
 
 
 @njit(cache=True, nogil=True)
-def run(E, state, params, t, gyro, acc, qout, corr, rest):
+def run(E, state, params, t, gyro, acc, qout, corr, rest, held):
     """Run :func:`step` over samples at times t (n,) s with rates gyro (n, 3) rad/s and specific
     force acc (n, 3) m/s^2; writes the orientation quaternions qout (n, 4) (w, x, y, z, sensor to
     world, w >= 0; nan where a value is not finite), the tilt correction corr (n,) rad and the
-    rest flag rest (n,) per sample. A non-finite sample is skipped (its period joins the next)."""
+    rest and fast-motion hold flags rest, held (n,) per sample. A non-finite sample is skipped
+    (its period joins the next)."""
     n = t.shape[0]
     tprev = np.nan
     for k in range(n):
@@ -415,6 +449,7 @@ def run(E, state, params, t, gyro, acc, qout, corr, rest):
             qout[k, :] = np.nan
         corr[k] = state[S_CORR] if ok else 0.0
         rest[k] = state[S_REST] != 0.0
+        held[k] = state[S_HELD] != 0.0
 
 
 @njit(cache=True, nogil=True)
@@ -459,7 +494,7 @@ def orientations(t_or_rate, gyro, acc, params, tare_s=0.5, trace=False):
     first ``tare_s`` s give the initial tilt (world x the sensor's x made horizontal) and the
     bias (the sensor is assumed still then); integration runs from sample 0. With ``trace`` also
     a dict of per-sample arrays: ``correction`` (rad, the tilt correction at each sample),
-    ``rest`` (bool)."""
+    ``rest``, ``held`` (bool: at rest; the tilt stage held by fast motion)."""
     gyro = np.ascontiguousarray(gyro, dtype=np.float64)
     acc = np.ascontiguousarray(acc, dtype=np.float64)
     n = len(gyro)
@@ -478,8 +513,9 @@ def orientations(t_or_rate, gyro, acc, params, tare_s=0.5, trace=False):
     q = np.empty((n, 4))
     corr = np.empty(n)
     rest = np.empty(n, dtype=np.bool_)
-    run(E, state, np.asarray(params, dtype=np.float64), t, gyro, acc, q, corr, rest)
-    return (q, {"correction": corr, "rest": rest}) if trace else q
+    held = np.empty(n, dtype=np.bool_)
+    run(E, state, np.asarray(params, dtype=np.float64), t, gyro, acc, q, corr, rest, held)
+    return (q, {"correction": corr, "rest": rest, "held": held}) if trace else q
 
 
 def warm():
