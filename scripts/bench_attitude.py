@@ -41,9 +41,9 @@ def time_run(params, t, gyro, acc, repeats=5):
         E = np.eye(3).ravel().copy()
         state = A.new_state()
         q, c = np.empty((n, 4)), np.empty(n)
-        r, h = np.empty(n, dtype=np.bool_), np.empty(n, dtype=np.bool_)
+        r, h, b = np.empty(n, dtype=np.bool_), np.empty(n, dtype=np.bool_), np.empty((n, 3))
         t0 = time.perf_counter()
-        A.run(E, state, params, t, gyro, acc, q, c, r, h)
+        A.run(E, state, params, t, gyro, acc, q, c, r, h, b)
         best = min(best, time.perf_counter() - t0)
     return best / n * 1e9
 

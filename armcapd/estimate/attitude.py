@@ -239,9 +239,7 @@ def gate_step(state, params, w, f, dt):
 @njit(cache=True, nogil=True)
 def _butter_coeffs(state, tau, dt):
     """The 2nd-order Butterworth low-pass' coefficients (b0, a1, a2) for time constant tau s at
-    step dt s (cut-off sqrt(2)/(2 pi tau), bilinear transform), cached in the state per dt."""
-    if state[S_LPDT] == dt:
-        return
+    step dt s (cut-off sqrt(2)/(2 pi tau), bilinear transform), into the state with that step."""
     fc = math.sqrt(2.0) / (2.0 * math.pi * tau)
     c = math.tan(math.pi * min(fc * dt, 0.45))
     d = c * c + math.sqrt(2.0) * c + 1.0
@@ -274,7 +272,7 @@ def tilt_step(E, state, params, f, dt):
     x1 = E[3] * f[0] + E[4] * f[1] + E[5] * f[2] + state[S_DV + 1] * idt
     x2 = E[6] * f[0] + E[7] * f[1] + E[8] * f[2] + state[S_DV + 2] * idt
     state[S_DV] = state[S_DV + 1] = state[S_DV + 2] = 0.0
-    if state[S_LPN] == 0.0:  # start in steady state on this sample
+    if state[S_LPN] == 0.0:  # start in steady state on this sample, at this step
         _butter_coeffs(state, params[P_TAU_ACC], dt)
         b0, a2 = state[S_LPC], state[S_LPC + 2]
         for j, x in enumerate((x0, x1, x2)):
@@ -283,13 +281,16 @@ def tilt_step(E, state, params, f, dt):
             state[S_LPZ2 + j] = (b0 - a2) * x
         state[S_LPN] = 1.0
     else:
-        _butter_coeffs(state, params[P_TAU_ACC], dt)
+        # fixed coefficients (changing them would kick the filter): a step of m nominal steps
+        # (a gap) is m updates with this input held
         b0, a1, a2 = state[S_LPC], state[S_LPC + 1], state[S_LPC + 2]
-        for j, x in enumerate((x0, x1, x2)):
-            y = b0 * x + state[S_LPZ1 + j]
-            state[S_LPZ1 + j] = 2.0 * b0 * x - a1 * y + state[S_LPZ2 + j]
-            state[S_LPZ2 + j] = b0 * x - a2 * y
-            state[S_LPY + j] = y
+        m = max(1, int(round(dt / state[S_LPDT])))
+        for _ in range(m):
+            for j, x in enumerate((x0, x1, x2)):
+                y = b0 * x + state[S_LPZ1 + j]
+                state[S_LPZ1 + j] = 2.0 * b0 * x - a1 * y + state[S_LPZ2 + j]
+                state[S_LPZ2 + j] = b0 * x - a2 * y
+                state[S_LPY + j] = y
         if state[S_REST] != 0.0:  # at rest f is gravity alone: pull toward the rest's mean
             k = dt / (params[P_REST_TAU] + dt)
             for j in range(3):
@@ -351,11 +352,12 @@ def motion_bias_step(E, state, params, c0, c1, dt):
             state[o2 + j] = (b0 - a2) * x[j]
         state[S_LPN] = 2.0
     else:
-        for j in range(S_NLPE):
-            y = b0 * x[j] + state[o1 + j]
-            state[o1 + j] = 2.0 * b0 * x[j] - a1 * y + state[o2 + j]
-            state[o2 + j] = b0 * x[j] - a2 * y
-            state[S_LPE + j] = y
+        for _ in range(max(1, int(round(dt / state[S_LPDT])))):  # as the tilt filter steps
+            for j in range(S_NLPE):
+                y = b0 * x[j] + state[o1 + j]
+                state[o1 + j] = 2.0 * b0 * x[j] - a1 * y + state[o2 + j]
+                state[o2 + j] = b0 * x[j] - a2 * y
+                state[S_LPE + j] = y
     P = state[S_P:S_P + 9]
     q = params[P_BIAS_RW] * dt
     for j in range(3):
@@ -431,12 +433,12 @@ def step(E, state, params, w, f, h):
 
 
 @njit(cache=True, nogil=True)
-def run(E, state, params, t, gyro, acc, qout, corr, rest, held):
+def run(E, state, params, t, gyro, acc, qout, corr, rest, held, bias):
     """Run :func:`step` over samples at times t (n,) s with rates gyro (n, 3) rad/s and specific
     force acc (n, 3) m/s^2; writes the orientation quaternions qout (n, 4) (w, x, y, z, sensor to
     world, w >= 0; nan where a value is not finite), the tilt correction corr (n,) rad and the
-    rest and fast-motion hold flags rest, held (n,) per sample. A non-finite sample is skipped
-    (its period joins the next)."""
+    rest and hold flags rest, held (n,) and the bias estimate bias (n, 3) rad/s per sample. A
+    non-finite sample is skipped (its period joins the next)."""
     n = t.shape[0]
     tprev = np.nan
     for k in range(n):
@@ -450,6 +452,8 @@ def run(E, state, params, t, gyro, acc, qout, corr, rest, held):
         corr[k] = state[S_CORR] if ok else 0.0
         rest[k] = state[S_REST] != 0.0
         held[k] = state[S_HELD] != 0.0
+        for j in range(3):
+            bias[k, j] = state[S_BIAS + j]
 
 
 @njit(cache=True, nogil=True)
@@ -494,7 +498,7 @@ def orientations(t_or_rate, gyro, acc, params, tare_s=0.5, trace=False):
     first ``tare_s`` s give the initial tilt (world x the sensor's x made horizontal) and the
     bias (the sensor is assumed still then); integration runs from sample 0. With ``trace`` also
     a dict of per-sample arrays: ``correction`` (rad, the tilt correction at each sample),
-    ``rest``, ``held`` (bool: at rest; the tilt stage held by fast motion)."""
+    ``rest``, ``held`` (bool: at rest; the tilt stage held), ``bias`` (n, 3) rad/s."""
     gyro = np.ascontiguousarray(gyro, dtype=np.float64)
     acc = np.ascontiguousarray(acc, dtype=np.float64)
     n = len(gyro)
@@ -514,8 +518,9 @@ def orientations(t_or_rate, gyro, acc, params, tare_s=0.5, trace=False):
     corr = np.empty(n)
     rest = np.empty(n, dtype=np.bool_)
     held = np.empty(n, dtype=np.bool_)
-    run(E, state, np.asarray(params, dtype=np.float64), t, gyro, acc, q, corr, rest, held)
-    return (q, {"correction": corr, "rest": rest, "held": held}) if trace else q
+    bias = np.empty((n, 3))
+    run(E, state, np.asarray(params, dtype=np.float64), t, gyro, acc, q, corr, rest, held, bias)
+    return (q, {"correction": corr, "rest": rest, "held": held, "bias": bias}) if trace else q
 
 
 def warm():
