@@ -101,16 +101,17 @@ S_FRESH = 97       # seconds the tilt stage stays held after the last rest
 S_SIZE = 98
 
 
-def make_params(aided=True, rest_tau_s=0.5, rest_gyro_dps=2.0, rest_acc=0.5, rest_bias_dps=0.5,
+def make_params(aided=True, rest_tau_s=0.5, rest_gyro_dps=3.0, rest_acc=0.7, rest_bias_dps=0.5,
                 rest_min_s=1.5, bias_tau_s=10.0, bias_forget_s=60.0, fast_dps=1000.0,
                 fast_acc_g=10.0, fast_hold_s=0.5, tau_acc_s=3.0, motion_bias=True,
                 bias_rw_dps=0.01, bias_rest_dps=0.01, corr_noise_dps=0.3,
                 fresh_s=4.0) -> np.ndarray:
     """The params array. Units: s, deg/s, m/s^2 (rest_acc), g (fast_acc_g). Why each default:
 
-    - rest_gyro_dps 2, rest_acc 0.5 m/s^2: ~4x the rms of a sample's deviation from its mean for
-      MEMS parts (gyros 0.1-0.3 deg/s, accelerometers ~7 mg rms/axis), below any deliberate motion
-      (2 deg/s for 1.5 s is 3 deg).
+    - rest_gyro_dps 3, rest_acc 0.7 m/s^2: 5x the per-sample noise (rms per axis) of the noisiest
+      parts expected (gyros 0.1-0.6 deg/s, accelerometers 7-14 mg), so that 1.5 s of noise at
+      1 kHz rarely breaks a rest; far below any deliberate motion (3 deg/s for 1.5 s is 4.5 deg,
+      and a slow steady turn is caught by rest_bias_dps).
     - rest_bias_dps 0.5: a bias instability of ~0.01 deg/s/sqrt(s) moves the bias by ~0.3 deg/s
       in 15 min; a larger mean rate is a slow turn, not the bias.
     - rest_tau_s 0.5, rest_min_s 1.5: the mean settles in ~3 tau; a hand's pause shorter than
