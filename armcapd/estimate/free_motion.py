@@ -21,6 +21,9 @@ rate ``rate_hz`` (biases removed as well as known). Outputs in the same frames.
    L2). Not determined (None, written as null) when the joint centre is not. The axes' common
    sign: flexion positive, taken as the side of the straight arm the elbow spends its time on
    (a real elbow flexes, it barely hyperextends); without L1, L2 the sign is arbitrary.
+   ``process`` needs L1, L2 today: a CAL.json with them null is refused (exit 2, naming the key)
+   until the estimator runs the hinge stage (:mod:`.hinge`), whose elbow is then zero at the
+   smallest rotation taking e2 onto e1 (:func:`armcapd.estimate.hinge.params_for`).
 
 Refusals (:class:`FreeMotionError`): :class:`NotAHinge` with the residual figure that decided
 it; :class:`TooLittleExcitation` naming the axes that did not turn (never worded as the first).
