@@ -192,10 +192,8 @@ def _starts(w1, w2):
     """Starting axes: each sensor's principal rate directions paired, and a few fixed ones."""
     _, _, v1 = np.linalg.svd(w1, full_matrices=False)
     _, _, v2 = np.linalg.svd(w2, full_matrices=False)
-    rel = w2 - w1 * 0  # the forearm's own principal direction is a good guess for e2
-    _, _, vr = np.linalg.svd(rel, full_matrices=False)
     fixed = [_unit(np.array(v, float)) for v in ((1, 1, 1), (1, -1, 0.5), (-0.5, 1, -1))]
-    cands = [(v1[i], vr[k]) for i in range(3) for k in range(3)]
+    cands = [(v1[i], v2[k]) for i in range(3) for k in range(3)]
     cands += [(a, b) for a in fixed for b in fixed]
     return cands
 
@@ -411,7 +409,6 @@ def calibrate(gyro1, acc1, gyro2, acc2, rate_hz, what="the free motion") -> Hing
             e1, e2 = -e1, -e2
             E12 = straight_rotation(e1, e2, L1, L2)
         sign_by = "flexion positive (the side of the straight arm the elbow spent its time on)"
-    _, s1, _ = np.linalg.svd(w1, full_matrices=False)
     quality = {
         "method": "free_motion",
         **q,
