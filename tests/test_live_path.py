@@ -126,6 +126,7 @@ def test_pipeline_step_compiled_and_checked_give_the_same_poses(caplog):
     live = Pipeline(make_fusion(cfg, cal), Estimator(cfg, cal))
     offline = Pipeline(make_fusion(cfg, cal), Estimator(cfg, cal))
     caplog.set_level(logging.INFO, logger="armcapd.estimate")
+    before = len(caplog.records)
     rows, j = [], 0
     for a, b in ((0, 20000), (20000, len(seqs))):   # driver blocks never span a gap
         i = a
@@ -146,7 +147,7 @@ def test_pipeline_step_compiled_and_checked_give_the_same_poses(caplog):
     np.testing.assert_array_equal(np.concatenate(rows), expect)
     tares = int(live.estimator.summary()["tares"])
     assert tares >= 1
-    logged = [r for r in caplog.records if r.name == "armcapd.estimate" and "tare" in r.message]
+    logged = [r for r in caplog.records[before:] if r.name == "armcapd.estimate" and "tare" in r.message]
     assert len(logged) == 2 * tares                    # the live and the offline pipeline's
 
 

@@ -71,11 +71,16 @@ class Estimator:
                                           f"{shape if n >= 0 else '(n,)'}")
         if n and dseq.min() < 1:
             raise EstimatorInputError(f"estimator: dseq must be >= 1, got {int(dseq.min())}")
-        return self.update_into(t, dseq, gyro, acc, part_flags, np.empty((n, WIDTH)))
+        tares = self.tares
+        out = self.update_into(t, dseq, gyro, acc, part_flags, np.empty((n, WIDTH)))
+        if self.tares != tares:
+            self.log_tare()
+        return out
 
     def update_into(self, t, dseq, gyro, acc, part_flags, out) -> np.ndarray:
         """:meth:`update` into ``out`` (n, pose.WIDTH) float64, for arrays already of the right
-        dtypes, shapes and C order and dseq >= 1, unchecked (the daemon's per-block call)."""
+        dtypes, shapes and C order and dseq >= 1, unchecked, and without logging a tare (the
+        pipeline's checked step, which logs it)."""
         if self.state is None:
             out[:] = _uncalibrated(t, dseq, part_flags)
             return out
@@ -84,8 +89,8 @@ class Estimator:
 
     @property
     def tares(self) -> float:
-        """Tares completed so far (0 uncalibrated); :class:`armcapd.pipeline.Pipeline` calls
-        :meth:`log_tare` when a step raised it."""
+        """Tares completed so far (0 uncalibrated); :meth:`update` and
+        :class:`armcapd.pipeline.Pipeline` call :meth:`log_tare` when a call raised it."""
         return 0.0 if self.state is None else self.state[K.S_NTARES]
 
     def log_tare(self):
