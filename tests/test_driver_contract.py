@@ -218,6 +218,7 @@ def test_time_base_counts_samples_at_the_rate(make):
         t = np.concatenate([b.times() for b in blocks])
     assert t.dtype == np.float64
     np.testing.assert_allclose(np.diff(t), 1.0 / CFG.rate_hz, rtol=1e-9)
+    assert blocks[0].clock.t_of(blocks[0].seq0) == t[0]
 
 
 def _run_args(*argv):
@@ -257,4 +258,3 @@ def test_a_bad_driver_choice_is_one_clear_error(argv, message):
     with pytest.raises(ArmcapError) as e:
         _run_args(*argv)
     assert message in str(e.value) and "\n" not in str(e.value)
-    assert blocks[0].clock.t_of(blocks[0].seq0) == t[0]
