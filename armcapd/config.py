@@ -230,6 +230,14 @@ SCHEMA: dict[str, Any] = {
                                      "thread (0: ordinary scheduling); needs CAP_SYS_NICE or an "
                                      "RLIMIT_RTPRIO this high (systemd: LimitRTPRIO=)"),
     },
+    "lsl": {   # the Lab Streaming Layer outlets (armcapd.lab.lsl; the optional extra `lsl`)
+        "enabled": Bool(default=False, doc="publish the poses and the markers over LSL "
+                                           "(also `armcapd run --lsl`)"),
+        "name": Str(default="armcapd", pattern=r"\S.*",
+                    doc="the pose stream's name; the markers' is NAME-markers"),
+        "source_id": Str(default="", doc="the streams' LSL source_id (default: made from this "
+                                         "config's rig, the same across restarts of the rig)"),
+    },
     "record": {
         "rotate_mb": Num(default=0.0, minimum=0.0, doc="start a new file past this size, MB (0: never)"),
         "rotate_s": Num(default=0.0, minimum=0.0, doc="start a new file past this duration, s (0: never)"),

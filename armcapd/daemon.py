@@ -6,6 +6,8 @@ Between blocks (never blocking): subscription messages (the ``meta`` cache), con
 the recorder's flush, and a ``status`` once a second. SIGINT and SIGTERM stop the loop; the recording is closed on the way
 out. Times: ``t`` of a sample is the driver's ``t_of(seq)`` (s); ``t_mono_ns`` the block's arrival.
 The published ``seq`` is the driver's, continued (never reset) if a device restarts its count.
+With a ``sink`` (the LSL outlets, :class:`armcapd.lab.lsl.LslSink`) each block's pose rows and
+arrival, and every marker, also go to it.
 
 The per-block arrays (:class:`_Work`) and the packed pose maps
 (:class:`armcapd.stream.messages.PoseBuffer`) are allocated once; a block's poses go out as soon
@@ -92,7 +94,7 @@ class Daemon:
 
     def __init__(self, config, driver, fusion, estimator, calibration: dict, *,
                  load_calibration, recorder_factory, record: str | None = None, context=None,
-                 wait_subscribers: int = 0):
+                 wait_subscribers: int = 0, sink=None):
         self.config = config
         self.driver = driver
         self.fusion = fusion
@@ -101,6 +103,7 @@ class Daemon:
         self._load_calibration = load_calibration
         self._recorder_factory = recorder_factory
         self.wait_subscribers = wait_subscribers
+        self.sink = sink   # .block(rows, t_mono_ns), .marker(label), .close(); or None
         stream = config.section("stream")
         self._own_context = context is None
         self.realtime = _realtime(config.raw.get("daemon", {}).get("realtime_priority", 0),
@@ -129,6 +132,8 @@ class Daemon:
         self.last_flags = F.NO_TARE
         self.saturations = 0
         self.markers = 0
+        self.last_marker: dict | None = None   # {"label", "seq"} of the last marker
+        self.trial: dict | None = None         # {"label", "seq"} of the trial under way
         self.started = time.monotonic()
         self._reconnects = driver.stats.reconnects
         self._cpu0 = time.process_time()
@@ -241,6 +246,8 @@ class Daemon:
         self._lag_sum += lag
         self._lag_n += 1
         self._lag_max = max(self._lag_max, lag)
+        if self.sink is not None:
+            self.sink.block(w.rows, block.t_mono_ns)
         if pub.wanted(messages.IMU):
             pub.send(messages.IMU, messages.packb(
                 messages.imu_map(seq0, w.t, block.t_mono_ns, w.acc, w.gyro, w.flags)))
@@ -291,6 +298,7 @@ class Daemon:
                             "quality": self.calibration.get("quality", {})},
             "tare": est["tare"], "estimator": est, "flags": self.last_flags,
             "recording": self.record_path, "markers": self.markers,
+            "last_marker": self.last_marker, "trial": self.trial,
         }
 
     def _status(self, now):
@@ -344,18 +352,38 @@ class Daemon:
                 raise ControlError("record_stop: not recording")
             return {"file": self._record_stop()}
         if cmd == "marker":
-            seq = self.last_seq
-            recorded = self.recorder is not None and seq is not None
-            if recorded:
-                self.recorder.marker(seq - self.seq_offset, args["label"])
-            self.markers += 1
-            log.info("marker %r at seq %s%s", args["label"], seq, "" if recorded else " (not recording)")
-            return {"seq": seq, "recorded": recorded}
+            return self._marker(args["label"])
+        if cmd == "trial_start":
+            if self.trial is not None:
+                raise ControlError(f"trial {self.trial['label']!r} is under way since "
+                                   f"seq {self.trial['seq']} (trial-stop first)")
+            label = args.get("label", "")
+            reply = self._marker(f"trial-start:{label}" if label else "trial-start")
+            self.trial = {"label": label, "seq": reply["seq"]}
+            return reply
+        if cmd == "trial_stop":
+            if self.trial is None:
+                raise ControlError("no trial under way")
+            self.trial = None
+            return self._marker("trial-stop")
         if cmd == "shutdown":
             log.info("shutdown requested")
             self.stopping = True
             return {"stopping": True}
         raise ControlError(f"unknown command {cmd!r}")
+
+    def _marker(self, label: str) -> dict:
+        """A marker at the last published sample: into the recording, to the sink, counted."""
+        seq = self.last_seq
+        recorded = self.recorder is not None and seq is not None
+        if recorded:
+            self.recorder.marker(seq - self.seq_offset, label)
+        if self.sink is not None:
+            self.sink.marker(label)
+        self.markers += 1
+        self.last_marker = {"label": label, "seq": seq}
+        log.info("marker %r at seq %s%s", label, seq, "" if recorded else " (not recording)")
+        return {"seq": seq, "recorded": recorded}
 
     def _record_start(self, path: str) -> str:
         if self.recorder is not None:
@@ -384,6 +412,8 @@ class Daemon:
             if self._own_context:
                 zmq.Context.instance().term()    # waits (up to the linger) for queued messages
             self.driver.close()
+            if self.sink is not None:
+                self.sink.close()
             self.notifier.close()
             log.info("stopped after %d samples", self.driver.stats.samples)
 
@@ -410,13 +440,13 @@ def make_fusion(config, cal):
 
 def open_daemon(config_path=None, calibration_path=None, replay=None, speed=None, start=None,
                 end=None, loop=False, record=None, context=None, uncalibrated=False,
-                wait_subscribers=0) -> Daemon:
+                wait_subscribers=0, lsl=False) -> Daemon:
     """Warm the kernels, open the driver (or the replay), and make the :class:`Daemon`.
 
     Config: ``config_path``, else for a replay the dump's own, else the shipped one. Calibration:
     ``calibration_path``, else the synthetic rig's true one (a replay needs ``calibration_path``);
     none (poses nan and NO_TARE until ``load_calibration``) with ``uncalibrated`` or for a live
-    device.
+    device. LSL outlets with ``lsl`` or ``[lsl] enabled`` (pylsl missing: a clear error first).
     """
     from armcapd import config as _config
     from armcapd import live_kernel
@@ -427,6 +457,9 @@ def open_daemon(config_path=None, calibration_path=None, replay=None, speed=None
 
     t0 = time.monotonic()
     cfg = _config.load(config_path) if config_path else None
+    if lsl or (cfg is not None and cfg.section("lsl")["enabled"]):
+        from armcapd.lab import lsl as _lsl
+        _lsl.require("--lsl" if lsl else f"{cfg.path}: lsl.enabled")
     cal = Calibration.load(calibration_path) if calibration_path else None
     warmed = live_kernel.warm(cfg, parts_in_child=True)   # before the device is opened
     if replay:
@@ -462,9 +495,15 @@ def open_daemon(config_path=None, calibration_path=None, replay=None, speed=None
         def recorder(path):
             return Recorder(path, cfg, driver.name, clock=driver)
 
+        sink = None
+        if lsl or cfg.section("lsl")["enabled"]:
+            from armcapd.lab.lsl import LslSink
+            sink = LslSink(cfg, driver)
+            log.info("LSL outlets %r (source_id %s) and %r", sink.name, sink.source_id,
+                     f"{sink.name}-markers")
         return Daemon(cfg, driver, fusion, est, {**(cal.to_dict() if cal else {}), "source": source},
                       load_calibration=load_calibration, recorder_factory=recorder, record=record,
-                      context=context, wait_subscribers=wait_subscribers)
+                      context=context, wait_subscribers=wait_subscribers, sink=sink)
     except BaseException:
         driver.close()
         raise

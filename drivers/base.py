@@ -98,6 +98,9 @@ class Driver:
     """
 
     name = "base"
+    #: the time from a block's last sample being taken to the block's arrival at the host, s,
+    #: where the driver knows it (a converter's FIFO, a transfer); the LSL time stamps use it
+    latency_s = 0.0
 
     def __init__(self, config, **options):
         self.config = config

@@ -17,9 +17,13 @@ ACTIONS = {
     "record-start": ("record_start", "file", "start recording to FILE"),
     "record-stop": ("record_stop", None, "stop recording"),
     "marker": ("marker", "label", "put a labelled marker into the recording"),
+    "trial-start": ("trial_start", "label", "start a trial: the marker trial-start:LABEL "
+                    "(LABEL optional)"),
+    "trial-stop": ("trial_stop", None, "end the trial: the marker trial-stop"),
     "shutdown": ("shutdown", None, "stop the daemon"),
 }
 PATHS = ("path", "file")
+OPTIONAL = {"trial-start"}   # their argument may be left out
 
 
 def register(sub):
@@ -33,7 +37,7 @@ def register(sub):
     for name, (_, arg, text) in ACTIONS.items():
         a = csub.add_parser(name, help=text)
         if arg:
-            a.add_argument(arg, metavar=arg.upper())
+            a.add_argument(arg, metavar=arg.upper(), nargs="?" if name in OPTIONAL else None)
     p.set_defaults(func=run)
 
 
@@ -42,7 +46,8 @@ def run(args):
     kw = {}
     if arg:
         value = getattr(args, arg)
-        kw[arg] = os.path.abspath(value) if arg in PATHS else value
+        if value is not None:
+            kw[arg] = os.path.abspath(value) if arg in PATHS else value
     reply = control.request(args.endpoint, cmd, timeout=args.timeout, keys=args.keys, **kw)
     reply.pop("ok")
     if args.json:

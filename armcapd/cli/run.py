@@ -29,6 +29,8 @@ def register(sub):
     p.add_argument("--wait-subscribers", type=int, metavar="N", help="start acquiring (or the "
                    "replay) once N subscribers have joined: each gets every sample from the first")
     p.add_argument("--record", metavar="FILE", help="record the raw blocks to FILE (.armcap)")
+    p.add_argument("--lsl", action="store_true", help="publish the poses and markers over Lab "
+                   "Streaming Layer too (as [lsl] enabled = true; needs the extra `lsl`)")
     p.set_defaults(func=run)
 
 
@@ -43,5 +45,5 @@ def run(args):
     d = daemon.open_daemon(config_path=args.config, calibration_path=args.calibration,
                            replay=args.replay, speed=args.speed, start=args.start, end=args.end,
                            loop=args.loop, record=args.record, uncalibrated=args.uncalibrated,
-                           wait_subscribers=args.wait_subscribers or 0)
+                           wait_subscribers=args.wait_subscribers or 0, lsl=args.lsl)
     return d.run()

@@ -3,7 +3,9 @@
 A request is a msgpack map ``{"cmd": NAME, ...arguments}``; the reply is a map with ``ok``
 (true, and the command's results) or ``ok: false`` and ``error`` (a sentence). Commands:
 ``status``, ``tare``, ``reset_position``, ``load_calibration`` (``path``), ``record_start``
-(``file``), ``record_stop``, ``marker`` (``label``), ``shutdown``. A malformed request gets an
+(``file``), ``record_stop``, ``marker`` (``label``), ``trial_start`` (optional ``label``: the
+marker ``trial-start:LABEL``, or ``trial-start``), ``trial_stop`` (the marker ``trial-stop``),
+``shutdown``. A malformed request gets an
 error reply; it never stops the daemon. With CURVE (a non-loopback endpoint, see
 :mod:`armcapd.stream.security`) the client gives its keys (``request(..., keys=DIR)``).
 """
@@ -31,8 +33,12 @@ COMMANDS = {
     "record_start": {"file": str},
     "record_stop": {},
     "marker": {"label": str},
+    "trial_start": {},
+    "trial_stop": {},
     "shutdown": {},
 }
+#: command -> its optional arguments (name, type)
+OPTIONAL = {"trial_start": {"label": str}}
 
 
 class ControlError(ArmcapError):
@@ -50,7 +56,10 @@ def check_request(req: dict) -> tuple[str, dict]:
     for name, typ in COMMANDS[cmd].items():
         if not isinstance(args.get(name), typ):
             raise ControlError(f"{cmd}: needs {name!r} ({typ.__name__}), got {args.get(name)!r}")
-    extra = set(args) - set(COMMANDS[cmd])
+    for name, typ in OPTIONAL.get(cmd, {}).items():
+        if name in args and not isinstance(args[name], typ):
+            raise ControlError(f"{cmd}: {name!r} must be a {typ.__name__}, got {args[name]!r}")
+    extra = set(args) - set(COMMANDS[cmd]) - set(OPTIONAL.get(cmd, {}))
     if extra:
         raise ControlError(f"{cmd}: unknown argument(s) {', '.join(sorted(map(str, extra)))}")
     return cmd, args

@@ -196,7 +196,7 @@ FRAME_CONVENTION = (
 _POS = [("sensor1", "upper_arm sensor"), ("shoulder", "shoulder"), ("elbow", "elbow"), ("wrist", "wrist")]
 
 
-def _channels() -> list[dict]:
+def pose_channels() -> list[dict]:
     """The pose channels in the XDF MoCap metadata vocabulary (label, marker, type, unit)."""
     ch = [{"label": "elbow_deg", "marker": "elbow", "type": "JointAngle", "unit": "degrees"}]
     for key, what in (("upper", "upper_arm"), ("fore", "forearm")):
@@ -221,7 +221,7 @@ def meta_map(config, calibration: dict, *, source_id: str, driver: str) -> dict:
         "nominal_srate": config.rate_hz, "channel_format": "float64",
         "topics": [t.decode() for t in TOPICS],
         "pose_keys": list(POSE_KEYS),
-        "channels": _channels(), "channel_count": len(_channels()),
+        "channels": pose_channels(), "channel_count": len(pose_channels()),
         "csv_columns": list(pose.CSV_COLUMNS),
         "imu": {"sensors": list(SENSORS), "axes": list(AXES), "acc_unit": "m/s^2", "gyro_unit": "rad/s",
                 "frame": "sensor (its low-range gyroscope's axes)"},
