@@ -27,6 +27,7 @@ COMMANDS = [
     "armcapd.cli.process",
     "armcapd.cli.run",
     "armcapd.cli.tail",
+    "armcapd.cli.view",
     "armcapd.cli.ctl",
     "armcapd.cli.keys",
 ]
