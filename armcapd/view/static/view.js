@@ -5,12 +5,12 @@
 "use strict";
 
 const view = window.armcapdView = {
-  sse: "connecting", connected: false, seq: null, elbow_deg: null, elbowText: "—",
+  sse: "connecting", connected: false, seq: null, t: null, elbow_deg: null, elbowText: "—",
   flags: [], frames: 0, drawn: 0, snapshots: 0,
 };
 const $ = (id) => document.getElementById(id);
 const canvas = $("scene"), ctx = canvas.getContext("2d");
-const cam = { yaw: -2.2, pitch: 0.3, dist: 2.4 };
+const cam = { yaw: -2.2, pitch: 0.3, zoom: 1 };   // the distance: 2.8 arm lengths times zoom
 let prev = null, cur = null;          // the two newest snapshots, with their arrival (ms)
 const trail = [];                     // recent wrist positions, shoulder-relative
 const TRAIL = 45;
@@ -73,6 +73,7 @@ function update(s) {
   const p = s.pose;
   if (p) {
     view.seq = p.seq;
+    view.t = p.t;
     view.elbow_deg = p.elbow_deg;
     view.elbowText = p.elbow_deg === null ? "—" : `${p.elbow_deg.toFixed(1)}°`;
     $("elbow").textContent = view.elbowText;
@@ -113,16 +114,22 @@ function lerp(a, b, t) { return add(scale(a, 1 - t), scale(b, t)); }
 function elbowOf(p, L) { return scale(p.upper, L.upper_arm); }
 function wristOf(p, L) { return add(elbowOf(p, L), scale(p.fore, L.forearm)); }
 
-// world point -> [screen x, screen y, depth]; the camera orbits the middle of the hanging arm
-function project(q, w, h) {
+function armLength() {
   const L = (cur && cur.links) || { upper_arm: 0.3, forearm: 0.3 };
-  const target = [0, 0, -(L.upper_arm + L.forearm) / 2];
+  return L.upper_arm + L.forearm;
+}
+
+// world point -> [screen x, screen y, depth]; the camera orbits a point just below the
+// shoulder, far enough for the arm to fit in any pose
+function project(q, w, h) {
+  const len = armLength(), dist = 2.8 * len * cam.zoom;
+  const target = [0, 0, -0.15 * len];
   const x = q[0] - target[0], y = q[1] - target[1], z = q[2] - target[2];
   const cy = Math.cos(cam.yaw), sy = Math.sin(cam.yaw), cp = Math.cos(cam.pitch), sp = Math.sin(cam.pitch);
   const x1 = cy * x + sy * y, y1 = -sy * x + cy * y;
   const depth = cp * y1 - sp * z, up = sp * y1 + cp * z;
-  const f = 1.25 * Math.min(w, h) / (cam.dist + depth);
-  return [w / 2 + x1 * f, h / 2 - up * f, cam.dist + depth];
+  const f = 1.25 * Math.min(w, h) / (dist + depth);
+  return [w / 2 + x1 * f, h / 2 - up * f, dist + depth];
 }
 
 function line(a, b, w, h, color, width) {
@@ -137,7 +144,7 @@ function dot(q, w, h, color, r) {
   const Q = project(q, w, h);
   if (Q[2] <= 0.05) return;
   ctx.fillStyle = color;
-  ctx.beginPath(); ctx.arc(Q[0], Q[1], r * cam.dist / Q[2], 0, 2 * Math.PI); ctx.fill();
+  ctx.beginPath(); ctx.arc(Q[0], Q[1], r * 2.8 * armLength() * cam.zoom / Q[2], 0, 2 * Math.PI); ctx.fill();
 }
 
 function text(q, w, h, s, color) {
@@ -148,11 +155,11 @@ function text(q, w, h, s, color) {
 
 function drawScene(w, h) {
   const L = (cur && cur.links) || { upper_arm: 0.3, forearm: 0.3 };
-  const floor = -(L.upper_arm + L.forearm) - 0.1;
-  for (let i = -10; i <= 10; i++) {          // the floor: 2 m x 2 m, 0.1 m squares
+  const floor = -(L.upper_arm + L.forearm) - 0.1, half = Math.ceil(12 * armLength());
+  for (let i = -half; i <= half; i++) {      // the floor, 0.1 m squares
     const c = i === 0 ? "#3a4552" : "#262e38";
-    line([i / 10, -1, floor], [i / 10, 1, floor], w, h, c, 1);
-    line([-1, i / 10, floor], [1, i / 10, floor], w, h, c, 1);
+    line([i / 10, -half / 10, floor], [i / 10, half / 10, floor], w, h, c, 1);
+    line([-half / 10, i / 10, floor], [half / 10, i / 10, floor], w, h, c, 1);
   }
   line([0, 0, 0], [0.15, 0, 0], w, h, "#e5484d", 2);     // the world axes at the shoulder
   line([0, 0, 0], [0, 0.15, 0], w, h, "#3fb96b", 2);
@@ -222,7 +229,7 @@ canvas.addEventListener("pointermove", (e) => {
 });
 canvas.addEventListener("wheel", (e) => {
   e.preventDefault();
-  cam.dist = Math.max(0.8, Math.min(8, cam.dist * Math.exp(e.deltaY * 0.001)));
+  cam.zoom = Math.max(0.3, Math.min(4, cam.zoom * Math.exp(e.deltaY * 0.001)));
 }, { passive: false });
 
 connect();
