@@ -28,6 +28,7 @@ def test_wheel_maps_drivers_and_configs_under_armcapd(wheel):
     assert "drivers" not in tops and "config" not in tops
     assert "armcapd/drivers/base.py" in names
     assert "armcapd/configs/default.toml" in names
+    assert {"armcapd/view/static/index.html", "armcapd/view/static/view.js"} <= set(names)   # the page, offline
 
 
 def test_plain_install_runs_without_a_checkout(wheel, tmp_path):
