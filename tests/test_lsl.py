@@ -120,13 +120,16 @@ def test_pose_and_marker_streams_with_a_real_inlet(tmp_path):
         control.request(ctl, "trial_start", label="throw")
         control.request(ctl, "marker", label="between")
         control.request(ctl, "trial_stop")
-        control.request(ctl, "trial_start")            # no label
+        cli = subprocess.run([PY, "-m", "armcapd", "ctl", "--endpoint", ctl, "trial-start"],
+                             capture_output=True, text=True, timeout=60)   # no label
+        assert cli.returncode == 0 and "recorded: True" in cli.stdout, cli.stderr
         st = control.request(ctl, "status")
         with pytest.raises(control.ControlError, match="under way"):
             control.request(ctl, "trial_start", label="again")
         control.request(ctl, "trial_stop")
-        with pytest.raises(control.ControlError, match="no trial"):
-            control.request(ctl, "trial_stop")
+        cli = subprocess.run([PY, "-m", "armcapd", "ctl", "--endpoint", ctl, "trial-stop"],
+                             capture_output=True, text=True, timeout=60)
+        assert cli.returncode == 2 and cli.stderr.strip() == "armcapd: error: trial_stop: no trial under way"
         got = []
         deadline = time.monotonic() + 10
         while len(got) < 5 and time.monotonic() < deadline:
