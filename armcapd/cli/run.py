@@ -42,6 +42,8 @@ def register(sub):
     p.add_argument("--wait-subscribers", type=int, metavar="N", help="start acquiring (or the "
                    "replay) once N subscribers have joined: each gets every sample from the first")
     p.add_argument("--record", metavar="FILE", help="record the raw blocks to FILE (.armcap)")
+    p.add_argument("--lsl", action="store_true", help="publish the poses and markers over Lab "
+                   "Streaming Layer too (as [lsl] enabled = true; needs the extra `lsl`)")
     p.set_defaults(func=run)
 
 
@@ -78,5 +80,5 @@ def run(args):
     d = daemon.open_daemon(config_path=args.config, calibration_path=args.calibration,
                            replay=replay, record=args.record, uncalibrated=args.uncalibrated,
                            wait_subscribers=args.wait_subscribers or 0, driver=name,
-                           driver_options=options)
+                           driver_options=options, lsl=args.lsl)
     return d.run()

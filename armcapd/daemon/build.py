@@ -44,17 +44,21 @@ def make_fusion(config, cal):
 
 def open_daemon(config_path=None, calibration_path=None, replay=None, speed=None, start=None,
                 end=None, loop=False, record=None, context=None, uncalibrated=False,
-                wait_subscribers=0, driver=None, driver_options=None) -> Daemon:
+                wait_subscribers=0, driver=None, driver_options=None, lsl=False) -> Daemon:
     """Warm the kernels, open the driver (or the replay), and make the :class:`Daemon`.
 
     Config: ``config_path``, else for a replay the dump's own, else the shipped one. Calibration:
     ``calibration_path``, else the synthetic rig's true one (a replay needs ``calibration_path``);
     none (poses nan and NO_TARE until ``load_calibration``) with ``uncalibrated`` or for a live
     device. Driver: ``driver`` (default the config's) with ``driver_options`` over the config's
-    (for a replay: more options of the sim driver).
+    (for a replay: more options of the sim driver). LSL outlets with ``lsl`` or ``[lsl] enabled``
+    (pylsl missing: a clear error before anything is opened).
     """
     t0 = time.monotonic()
     cfg = _config.load(config_path) if config_path else None
+    if lsl or (cfg is not None and cfg.section("lsl")["enabled"]):
+        from armcapd.lab import lsl as _lsl
+        _lsl.require("--lsl" if lsl else f"{cfg.path}: lsl.enabled")
     cal = Calibration.load(calibration_path) if calibration_path else None
     physical = cfg is not None and cfg.physical
     if physical and not replay:
@@ -102,10 +106,16 @@ def open_daemon(config_path=None, calibration_path=None, replay=None, speed=None
                                   f"in physical units")
             return Recorder(path, cfg, driver.name, clock=driver)
 
+        outlets = []
+        if lsl or cfg.section("lsl")["enabled"]:
+            from armcapd.lab.lsl import LslSink
+            outlets.append(LslSink(cfg, driver))
+            log.info("LSL outlets %r (source_id %s) and %r", outlets[0].name, outlets[0].source_id,
+                     f"{outlets[0].name}-markers")
         return Daemon(cfg, driver, Pipeline(fusion, est),
                       {**(cal.to_dict() if cal else {}), "source": source},
                       load_calibration=load_calibration, recorder_factory=recorder, record=record,
-                      context=context, wait_subscribers=wait_subscribers)
+                      context=context, wait_subscribers=wait_subscribers, outlets=outlets)
     except BaseException:
         driver.close()
         raise

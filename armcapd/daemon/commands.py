@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import logging
 
-from armcapd.stream.control import COMMANDS
+from armcapd.stream.control import COMMANDS, ControlError
 
 log = logging.getLogger("armcapd.daemon")
 
@@ -67,9 +67,25 @@ def _record_stop(d) -> dict:
 
 @handles("marker")
 def _marker(d, label) -> dict:
-    seq = d.seq.last
-    recorded = d.recording.marker(label, seq, None if seq is None else d.seq.driver_seq(seq))
-    return {"seq": seq, "recorded": recorded}
+    return d.mark(label)
+
+
+@handles("trial_start")
+def _trial_start(d, label="") -> dict:
+    if d.trial is not None:
+        raise ControlError(f"trial {d.trial['label']!r} is under way since seq {d.trial['seq']} "
+                           f"(trial-stop first)")
+    reply = d.mark(f"trial-start:{label}" if label else "trial-start")
+    d.trial = {"label": label, "seq": reply["seq"]}
+    return reply
+
+
+@handles("trial_stop")
+def _trial_stop(d) -> dict:
+    if d.trial is None:
+        raise ControlError("no trial under way")
+    d.trial = None
+    return d.mark("trial-stop")
 
 
 @handles("shutdown")

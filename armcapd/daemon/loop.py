@@ -48,12 +48,14 @@ class Daemon:
     calibration described by ``calibration`` (a plain dict for ``meta`` and ``status``, with its
     ``source``); ``load_calibration(path) -> (calibration dict, Calibration, Fusion)``: what the
     control command uses; ``recorder_factory(path) -> Recorder``; ``sinks``: more per-block
-    sinks, ``sink(block, poses)``, called in order after the built-in ones.
+    sinks, ``sink(block, poses)``, called in order after the built-in ones; ``outlets``: sinks
+    that also take every marker (``.marker(label)``) and are closed with the daemon (``.close()``;
+    the LSL outlets, :class:`armcapd.lab.lsl.LslSink`).
     """
 
     def __init__(self, config, driver, pipeline, calibration: dict, *, load_calibration,
                  recorder_factory, record: str | None = None, context=None,
-                 wait_subscribers: int = 0, sinks=()):
+                 wait_subscribers: int = 0, sinks=(), outlets=()):
         self.config = config
         self.driver = driver
         self.pipeline = pipeline
@@ -87,7 +89,10 @@ class Daemon:
         self._reconnects = driver.stats.reconnects
         #: per-block sinks, ``sink(block, poses)``: block the driver's as it came, poses the
         #: pipeline's (:class:`armcapd.pipeline.Poses`, valid during the call)
-        self.sinks = [self._send_imu, self.recording.write, *sinks]
+        self.outlets = list(outlets)
+        self.sinks = [self._send_imu, self.recording.write, *sinks, *self.outlets]
+        self.last_marker: dict | None = None   # {"label", "seq"} of the last marker
+        self.trial: dict | None = None         # {"label", "seq"} of the trial under way
 
     # -- the loop ---------------------------------------------------------------------------
     def run(self) -> int:
@@ -185,7 +190,17 @@ class Daemon:
                             "quality": self.calibration.get("quality", {})},
             "tare": est["tare"], "estimator": est, "flags": m.last_flags,
             "recording": self.recording.path, "markers": self.recording.markers,
+            "last_marker": self.last_marker, "trial": self.trial,
         }
+
+    def mark(self, label: str) -> dict:
+        """A marker at the last published sample: into the recording and every outlet."""
+        seq = self.seq.last
+        recorded = self.recording.marker(label, seq, None if seq is None else self.seq.driver_seq(seq))
+        for outlet in self.outlets:
+            outlet.marker(label)
+        self.last_marker = {"label": label, "seq": seq}
+        return {"seq": seq, "recorded": recorded}
 
     def _status(self, now):
         self.monitor.period(now)
@@ -208,5 +223,7 @@ class Daemon:
             if self._own_context:
                 zmq.Context.instance().term()    # waits (up to the linger) for queued messages
             self.driver.close()
+            for outlet in self.outlets:
+                outlet.close()
             self.notifier.close()
             log.info("stopped after %d samples", self.driver.stats.samples)

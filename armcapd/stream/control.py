@@ -58,6 +58,9 @@ COMMANDS = {c.name: c for c in (
     Command("record_start", "start recording to FILE", (Arg("file", path=True),)),
     Command("record_stop", "stop recording"),
     Command("marker", "put a labelled marker into the recording", (Arg("label"),)),
+    Command("trial_start", "start a trial: the marker trial-start:LABEL (LABEL optional)",
+            (Arg("label", required=False),)),
+    Command("trial_stop", "end the trial: the marker trial-stop"),
     Command("shutdown", "stop the daemon"),
 )}
 
