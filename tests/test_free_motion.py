@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from armcapd import dump
+from armcapd import dumps
 from armcapd.estimate import fit as protocol
 from armcapd.estimate import free_motion as fm
 from armcapd.estimate import hinge as hg
@@ -169,8 +169,8 @@ def test_cli_refuses_a_joint_that_is_not_a_hinge(paper, tmp_path):
     counts = counts[:n]
     counts[:, fore] = other.counts[:n, fore]
     path = tmp_path / "mixed.armcap"
-    d = dump.read(out / "dump.armcap")
-    dump.write(path, d.header, 0, counts)
+    d = dumps.read(out / "dump.armcap")
+    dumps.write(path, d.header, 0, counts)
     cal = tmp_path / "CAL.json"
     r = cli("calibrate", str(path), "-c", str(out / "config.toml"), "--free-motion", "-o", str(cal))
     assert r.returncode == 2

@@ -21,7 +21,7 @@ os.environ["LSLAPICFG"] = str(Path(__file__).with_name("lsl_api.cfg"))   # befor
 pylsl = pytest.importorskip("pylsl", reason="the optional extra lsl (pylsl) is not installed")
 
 from armcapd import config as C   # noqa: E402
-from armcapd import dump, flags   # noqa: E402
+from armcapd import dumps, flags   # noqa: E402
 from armcapd.estimate import pose   # noqa: E402
 from armcapd.stream import control   # noqa: E402
 from armcapd.stream.client import Subscriber   # noqa: E402
@@ -173,7 +173,7 @@ def test_pose_and_marker_streams_with_a_real_inlet(tmp_path):
     assert all(a < b for a, b in zip(t, t[1:])) and all(g[1] <= g[2] for g in got)
     assert st["trial"]["label"] == "" and st["last_marker"]["label"] == "trial-start"
     assert st["markers"] == 4
-    labels = [label for _, label in dump.read(rec).markers]
+    labels = [label for _, label in dumps.read(rec).markers]
     assert labels == ["trial-start:throw", "between", "trial-stop", "trial-start", "trial-stop"]
 
 

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from armcapd import config as C
-from armcapd import dump, flags, sim
+from armcapd import dumps, flags, sim
 from armcapd.estimate.calibration import Calibration
 from armcapd.stream.client import Subscriber
 
@@ -35,7 +35,7 @@ def flexion(tmp_path_factory):
     s = sim.synthesize(scenario="paper", seed=0)
     a, b = int(START_S * s.rate_hz), int(END_S * s.rate_hz)
     path = d / "flexion.armcap"
-    dump.write(path, dump.make_header(s.config, "sim", t0=START_S), a, s.counts[a:b])
+    dumps.write(path, dumps.make_header(s.config, "sim", t0=START_S), a, s.counts[a:b])
     truth = s.info["calibration"]
     cal = d / "cal.json"
     Calibration.from_dict({k: np.asarray(truth[k]).tolist() for k in ("E12", "e1", "e2", "L1", "L2")},
