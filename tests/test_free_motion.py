@@ -61,6 +61,12 @@ def test_long_session_elbow_does_not_drift():
     rate = s.config.rate_hz
     (fa, fb), = s.info["windows"]["free"]
     assert fb - fa >= 600
+    # continuous: no still in the motion (both segments turn faster than 5 deg/s on >= 99 % of it),
+    # a real elbow's range (never hyperextended)
+    k = slice(int((fa + 2) * rate), int((fb - 2) * rate))
+    turning = np.linalg.norm(s.truth["gyro"][k], axis=2).min(axis=1) > np.radians(5)
+    assert turning.mean() >= 0.99
+    assert s.truth["elbow_deg"][k].min() >= 0 and s.truth["elbow_deg"][k].max() <= 125
     first = slice(int(fa * rate), int((fa + 60) * rate))
     last = slice(int((fb - 60) * rate), int(fb * rate))
     f, m = fm.calibrate_counts(s.config, s.counts, what="long")

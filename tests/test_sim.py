@@ -12,6 +12,9 @@ from armcapd import config as _config
 from armcapd import dump
 from armcapd.cli import main
 from armcapd.sim import SCENARIOS, TRUTH_KEYS, UnknownScenario, synthesize, write_session
+
+#: the protocol-and-throws sessions (``long``'s 10 minutes are checked in test_free_motion.py)
+SHORT = sorted(set(SCENARIOS) - {"long"})
 from armcapd.sim.arm import ELBOW_AXIS, GRAVITY, expm_so3
 from armcapd.sim.sensors import MAGNITUDES, volts_from_counts
 from armcapd.units import G
@@ -46,7 +49,7 @@ def test_scenarios_listed_and_unknown_refused():
         synthesize("nope")
 
 
-@pytest.mark.parametrize("scenario", sorted(SCENARIOS))
+@pytest.mark.parametrize("scenario", SHORT)
 def test_session_layout(scenario):
     s = session(scenario)
     n = len(s.t)
@@ -210,7 +213,7 @@ def test_world_frame_contract_at_the_tare(scenario):
     np.testing.assert_allclose(tr["sensor2"] - tr["elbow"], 0.3 * tr["fore"], atol=1e-12)
 
 
-@pytest.mark.parametrize("scenario", sorted(SCENARIOS))
+@pytest.mark.parametrize("scenario", SHORT)
 def test_protocol_windows(scenario):
     s = session(scenario)
     w, tr = s.info["windows"], s.truth
