@@ -42,7 +42,7 @@ import numpy as np
 
 from armcapd.errors import DataError
 from armcapd.estimate.fit import fit_elbow_axis, integrate_rotation
-from armcapd.estimate.kernels import integrate_frames
+from armcapd.estimate.rotation import integrate_frames
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 MAX_LAG = 6  # samples searched either way for the reference's time offset

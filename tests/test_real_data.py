@@ -23,7 +23,7 @@ if not DATA.is_dir():
 from armcapd.estimate import kernels as K  # noqa: E402
 from armcapd.estimate import pose  # noqa: E402
 from armcapd.estimate.fit import integrate_rotation  # noqa: E402
-from armcapd.estimate.kernels import integrate_frames  # noqa: E402
+from armcapd.estimate.rotation import integrate_frames  # noqa: E402
 
 _spec = importlib.util.spec_from_file_location(
     "bench_real_data", Path(__file__).resolve().parents[1] / "scripts" / "bench_real_data.py")

@@ -22,9 +22,6 @@ from .pose import FLAGS, T, WIDTH
 
 log = logging.getLogger("armcapd.estimate")
 
-TARE_STATES = {K.TARE_NONE: "none", K.TARE_RUNNING: "in_tare", K.TARE_DONE: "tared"}
-
-
 class EstimatorInputError(ArmcapError):
     """Arrays handed to :meth:`Estimator.update` that do not fit together."""
 
@@ -32,23 +29,31 @@ class EstimatorInputError(ArmcapError):
 class Estimator:
     """``Estimator(config, calibration)``: config an :class:`armcapd.config.Config` (rate, link
     geometry, ``[still]``), calibration a :class:`Calibration`, or None: uncalibrated, every
-    pose nan and flagged NO_TARE until :meth:`load_calibration`."""
+    pose nan and flagged NO_TARE until :meth:`load_calibration`; with ``orientation_only``
+    (and no calibration) only each sensor's orientation is estimated, from the tare on, the
+    world's x axis the sensor's own x axis made horizontal at the tare (the arm's columns
+    nan)."""
 
-    def __init__(self, config, calibration: Calibration | None):
+    def __init__(self, config, calibration: Calibration | None, orientation_only: bool = False):
+        if orientation_only and calibration is not None:
+            raise ValueError("orientation_only is the mode without a calibration")
         self.config = config
         self._cal = calibration
         self.params = self.state = None
-        if calibration is not None:
+        if calibration is not None or orientation_only:
             self.params = self._params(calibration)
             self.state = K.new_state(self.params)
 
-    def _params(self, cal: Calibration) -> np.ndarray:
+    def _params(self, cal: Calibration | None) -> np.ndarray:
         c = self.config
-        up, fore = c.sensors["upper_arm"], c.sensors["forearm"]
         st = c.section("still")
+        still = (st["gyro_dps"], st["acc_g"], st["window_s"], st["min_s"], st["tare_s"],
+                 st["retare"])
+        if cal is None:
+            return K.orientation_params(c.rate_hz, *still)
+        up, fore = c.sensors["upper_arm"], c.sensors["forearm"]
         return K.make_params(c.rate_hz, cal.e1, cal.e2, cal.L1, cal.L2, up.link_length_m,
-                             fore.link_length_m, up.sensor_distance_m, st["gyro_dps"], st["acc_g"],
-                             st["window_s"], st["min_s"], st["tare_s"], st["retare"])
+                             fore.link_length_m, up.sensor_distance_m, *still)
 
     @property
     def calibration(self) -> Calibration:
@@ -86,10 +91,10 @@ class Estimator:
         return out
 
     @property
-    def tares(self) -> float:
+    def tares(self) -> int:
         """Tares completed so far (0 uncalibrated); a caller that runs ``K.integrate`` on
         :attr:`params` and :attr:`state` itself calls :meth:`log_tare` when this rose."""
-        return 0.0 if self.state is None else self.state[K.S_NTARES]
+        return 0 if self.state is None else K.tares(self.state)
 
     def log_tare(self):
         """Log the tare just completed (and the heading rule it used)."""
@@ -102,46 +107,31 @@ class Estimator:
     def request_tare(self):
         """Start a new tare at the next still (the pose is nan until it is done)."""
         if self.state is not None:
-            self.state[K.S_TARE] = K.TARE_NONE
+            K.request_tare(self.state)
 
     def reset_position(self):
         """Make the upper-arm sensor's current position the origin, velocity zero."""
-        if self.state is None:
-            return
-        self.state[K.S_POS:K.S_POS + 3] = 0.0
-        self.state[K.S_VEL:K.S_VEL + 3] = 0.0
+        if self.state is not None:
+            K.reset_position(self.state)
 
     def load_calibration(self, cal: Calibration):
         """Use ``cal`` from now on; its elbow axis defines the heading, so a new tare follows."""
         self._cal = cal
         self.params = self._params(cal)
-        if self.state is None:
-            self.state = K.new_state(self.params)
-        self.request_tare()
+        self.state = K.load_calibration(self.state, self.params)
 
     def notify_reconnect(self):
         """The device was reopened: drop the history and the tare (RECONNECTED until re-tared)."""
-        s = self.state
-        if s is None:
-            return
-        for i in (K.S_NHIST, K.S_CALM, K.S_STILLN, K.S_ZUPT, K.S_RI, K.S_RN, K.S_PEND):
-            s[i] = 0.0
-        s[K.S_RSUM:K.S_RSUM + K.RING_STRIDE] = 0.0
-        s[K.S_HSUM:K.S_HSUM + 3] = 0.0
-        s[K.S_TARE] = K.TARE_NONE
-        s[K.S_PERSIST] = float(int(s[K.S_PERSIST]) | F.RECONNECTED)
+        if self.state is not None:
+            K.reconnect(self.state)
 
     def summary(self) -> dict:
         """JSON-able: tare state ("none" | "in_tare" | "tared"), samples, stills, retares,
         heading_fallback, calibrated."""
-        s = self.state
-        if s is None:
+        if self.state is None:
             return {"tare": "none", "tares": 0, "samples": 0, "stills": 0, "retares": 0,
                     "heading_fallback": False, "calibrated": False}
-        return {"calibrated": True, "tare": TARE_STATES[int(s[K.S_TARE])], "tares": int(s[K.S_NTARES]),
-                "samples": int(s[K.S_NSAMP]),
-                "stills": int(s[K.S_NSTILL]), "retares": int(s[K.S_NRETARE]),
-                "heading_fallback": bool(int(s[K.S_PERSIST]) & F.HEADING_FALLBACK)}
+        return {"calibrated": self._cal is not None, **K.summary(self.state)}
 
 
 def _uncalibrated(t, dseq, part_flags) -> np.ndarray:

@@ -9,13 +9,12 @@ Units SI: rad/s, m/s^2 (specific force, +g up at rest), m, s. Frames: a sensor's
 low-range gyroscope's axes; ``E = [i j k]`` (columns: the sensor axes in the world) maps sensor
 vectors into the world, ``w_world = E @ w_sensor``. World (the tare's): z up, x the horizontal
 direction the hand moves when the elbow flexes from the tare pose, y = z x x; origin the upper-arm
-sensor at the tare. Sensor 0 is the upper arm, 1 the forearm.
+sensor at the tare. Sensor 0 is the upper arm, 1 the forearm. Orientation-only params
+(:func:`orientation_params`, no calibration): x is each sensor's own x axis made horizontal at
+the tare (its y axis if x is vertical); only the orientations are estimated (the arm's columns
+nan).
 
-Orientation: per step, the body rates are interpolated by the quadratic through the last three
-samples (the line through the last two right after a start), and the step's rotation vector is its
-Magnus expansion to second order, ``theta = int w + 1/2 int alpha x w`` (alpha the running
-integral of w), applied with the exact exponential map; the frames are re-orthonormalised
-every ORTHO_EVERY samples (a product of rotations drifts by ~1e-16 per step in rounding). A gap
+Orientation: :mod:`armcapd.estimate.rotation`'s integrator on the bias-corrected rates. A gap
 of k-1 missing samples (``dseq = k``) is one step of k sample periods on the same interpolation.
 
 Position: the upper-arm sensor's specific force rotated into the world plus ``(0, 0, -g)``,
@@ -24,7 +23,8 @@ lasted two windows, if the velocity is below V_ZUPT then, else once it has laste
 pause of the arm while the body carries it looks still for a moment), and when such a still ends it restarts from the integral of the acceleration over
 the window (the motion may have begun there, below the thresholds).
 
-Stills: a sample is still when, over the trailing ``window`` samples, every bias-corrected rate of
+Stills (:mod:`armcapd.still`'s trailing test, plus the world-acceleration test once tared): a
+sample is still when, over the trailing ``window`` samples, every bias-corrected rate of
 both sensors is below the gyro threshold (before the tare, whose biases are not known yet: every
 rate within the threshold of the trailing window's mean rate, so a steady rotation at the very
 start would pass for a still), each sensor's mean specific force is within the
@@ -42,7 +42,8 @@ samples (the whole still when it is shorter than ``n_tare + window``), flag RETA
 Flags (armcapd.flags), per row: both sensors' part bits ORed; INVALID where a high-range part
 saturated or a value was not finite; GAP after missing samples; STILL; RETARE; NO_TARE before a
 tare is under way, IN_TARE during it (both with nan values); HEADING_FALLBACK on every row of a
-tare that used the paper's heading rule; RECONNECTED (set by the estimator) until the next tare.
+tare that used the paper's heading rule; RECONNECTED (set by :func:`reconnect`) until the next
+tare. The orientations q1, q2 are nan before and during the tare and on INVALID rows.
 
 Layouts: ``params`` (float64, :func:`make_params`) and ``state`` (float64, :func:`new_state`) are
 indexed by the ``P_*`` and ``S_*`` offsets below; frame matrices are stored row-major.
@@ -57,8 +58,10 @@ from numba import njit
 
 from armcapd import flags as _flags
 from armcapd.estimate import pose as _pose
-
-G = 9.80665  # m/s^2, standard gravity
+from armcapd.estimate.rotation import (ORTHO_EVERY, expmap, level, mat_vec, mul_right,
+                                       orthonormalize, quaternion, rotvec)
+from armcapd.still import gravity_level, rate_calm
+from armcapd.units import G
 
 # --- params layout -------------------------------------------------------------------------
 P_RATE = 0      # sample rate, Hz
@@ -76,7 +79,8 @@ P_NMIN = 19     # a still this long (samples) after motion re-tares
 P_NTARE = 20    # the tare averages this many samples
 P_RETARE = 21   # 1: re-tare in stills after motion, 0: never
 P_NZUPT = 22    # the velocity is held at zero once a still has lasted this many samples
-P_SIZE = 23
+P_ARM = 23      # 1: a calibration (the arm; heading from the elbow axis), 0: orientations only
+P_SIZE = 24
 
 # --- state layout --------------------------------------------------------------------------
 S_E1 = 0        # E1, row-major (9)
@@ -114,7 +118,6 @@ S_RING = 98     # ring of the last ``window`` samples, RING_STRIDE values each: 
 RING_STRIDE = 15
 
 TARE_NONE, TARE_RUNNING, TARE_DONE = 0, 1, 2
-ORTHO_EVERY = 8  # samples between re-orthonormalisations of the frames
 V_ZUPT = 0.1     # m/s: a still younger than n_min holds the velocity at zero only from below this
 FALLBACK_SIN = math.sin(math.radians(10.0))  # elbow axis within 10 deg of vertical
 
@@ -140,13 +143,18 @@ C_ELBOW_POS = _pose.ELBOW_POS.start
 C_WRIST = _pose.WRIST.start
 C_E1 = _pose.E1.start
 C_E2 = _pose.E2.start
+C_Q1 = _pose.Q1.start
+C_Q2 = _pose.Q2.start
+#: the arm's columns: nan in orientation-only mode
+C_ARM = tuple(c for c in range(_pose.ELBOW, _pose.FLAGS))
 
 
 def make_params(rate, e1, e2, L1, L2, l1, l2, d1, gyro_dps, acc_g, window_s, min_s, tare_s,
-                retare) -> np.ndarray:
+                retare, arm=True) -> np.ndarray:
     """The params array: rate Hz; e1, e2, L1, L2 unit vectors in their sensors' frames; l1, l2, d1
     m; still thresholds deg/s and g, durations s (rounded to samples; the tare and the re-tare
-    still last at least the window); retare bool."""
+    still last at least the window); retare bool; ``arm`` False: orientations only (see
+    :func:`orientation_params`)."""
     p = np.zeros(P_SIZE)
     p[P_RATE] = rate
     for off, v in ((P_E1, e1), (P_E2, e2), (P_L1, L1), (P_L2, L2)):
@@ -161,7 +169,17 @@ def make_params(rate, e1, e2, L1, L2, l1, l2, d1, gyro_dps, acc_g, window_s, min
     p[P_NTARE] = max(nwin, round(tare_s * rate))
     p[P_RETARE] = 1.0 if retare else 0.0
     p[P_NZUPT] = 2 * nwin
+    p[P_ARM] = 1.0 if arm else 0.0
     return p
+
+
+def orientation_params(rate, gyro_dps, acc_g, window_s, min_s, tare_s, retare) -> np.ndarray:
+    """Params without a calibration: each sensor's orientation from the tare on, the world's x
+    axis the sensor's own x axis made horizontal at the tare (its y axis if x is vertical); the
+    arm's columns nan."""
+    x = (1.0, 0.0, 0.0)
+    return make_params(rate, x, x, x, x, 0.0, 0.0, 0.0, gyro_dps, acc_g, window_s, min_s, tare_s,
+                       retare, arm=False)
 
 
 def new_state(params) -> np.ndarray:
@@ -169,89 +187,56 @@ def new_state(params) -> np.ndarray:
     return np.zeros(S_RING + RING_STRIDE * int(params[P_NWIN]))
 
 
-@njit(cache=True, nogil=True, inline='always')
-def _rotvec(wa, wb, wc, h, ih, ihp, iden, quadratic):
-    """Rotation vector (rad, body frame) of the step from t_b to t_c = t_b + h, from the rates
-    wa at t_b - hp, wb at t_b and wc at t_c (rad/s): the second-order Magnus expansion of the
-    quadratic through the three (``quadratic``) or of the line through the last two.
-    ih = 1/h, ihp = 1/hp, iden = 1/(h + hp)."""
-    a0, a1, a2 = wb[0], wb[1], wb[2]
-    f0 = (wc[0] - a0) * ih
-    f1 = (wc[1] - a1) * ih
-    f2 = (wc[2] - a2) * ih
-    if quadratic:
-        c0 = (f0 - (a0 - wa[0]) * ihp) * iden
-        c1 = (f1 - (a1 - wa[1]) * ihp) * iden
-        c2 = (f2 - (a2 - wa[2]) * ihp) * iden
-    else:
-        c0 = c1 = c2 = 0.0
-    b0, b1, b2 = f0 - c0 * h, f1 - c1 * h, f2 - c2 * h
-    # w(tau) = a + b tau + c tau^2 on [0, h]
-    h2 = h * h
-    i1, i2, i3 = h, h2 * 0.5, h2 * h / 3.0
-    k3, k4, k5 = h2 * h / 12.0, h2 * h2 / 12.0, h2 * h2 * h / 60.0
-    r0 = a0 * i1 + b0 * i2 + c0 * i3
-    r1 = a1 * i1 + b1 * i2 + c1 * i3
-    r2 = a2 * i1 + b2 * i2 + c2 * i3
-    # 1/2 int alpha x w = (a x b) h^3/12 + (a x c) h^4/12 + (b x c) h^5/60
-    r0 += (a1 * b2 - a2 * b1) * k3 + (a1 * c2 - a2 * c1) * k4 + (b1 * c2 - b2 * c1) * k5
-    r1 += (a2 * b0 - a0 * b2) * k3 + (a2 * c0 - a0 * c2) * k4 + (b2 * c0 - b0 * c2) * k5
-    r2 += (a0 * b1 - a1 * b0) * k3 + (a0 * c1 - a1 * c0) * k4 + (b0 * c1 - b1 * c0) * k5
-    return r0, r1, r2
+# --- what the estimator does to the state between blocks -------------------------------------
+
+def request_tare(state):
+    """Start a new tare at the next still (the pose is nan until it is done)."""
+    state[S_TARE] = TARE_NONE
 
 
-@njit(cache=True, nogil=True, inline='always')
-def _rotate_body(E, r0, r1, r2):
-    """E <- E exp([r]x) (Rodrigues), E row-major (9), r the body-frame rotation vector, rad."""
-    th2 = r0 * r0 + r1 * r1 + r2 * r2
-    if th2 < 0.0625:  # |r| < 0.25 rad: the series, truncation below 1e-17
-        s = 1.0 + th2 * (-1.0 / 6.0 + th2 * (1.0 / 120.0 + th2 * (-1.0 / 5040.0 + th2 * (
-            1.0 / 362880.0 - th2 / 39916800.0))))
-        c = 0.5 + th2 * (-1.0 / 24.0 + th2 * (1.0 / 720.0 + th2 * (-1.0 / 40320.0 + th2 * (
-            1.0 / 3628800.0 - th2 / 479001600.0))))
-    else:
-        th = math.sqrt(th2)
-        s = math.sin(th) / th
-        c = (1.0 - math.cos(th)) / th2
-    # R = I + s K + c K^2, K = [r]x
-    R00 = 1.0 - c * (r1 * r1 + r2 * r2)
-    R11 = 1.0 - c * (r0 * r0 + r2 * r2)
-    R22 = 1.0 - c * (r0 * r0 + r1 * r1)
-    R01 = c * r0 * r1 - s * r2
-    R10 = c * r0 * r1 + s * r2
-    R02 = c * r0 * r2 + s * r1
-    R20 = c * r0 * r2 - s * r1
-    R12 = c * r1 * r2 - s * r0
-    R21 = c * r1 * r2 + s * r0
-    for i in range(3):
-        x, y, z = E[3 * i], E[3 * i + 1], E[3 * i + 2]
-        E[3 * i] = x * R00 + y * R10 + z * R20
-        E[3 * i + 1] = x * R01 + y * R11 + z * R21
-        E[3 * i + 2] = x * R02 + y * R12 + z * R22
+def reset_position(state):
+    """Make the upper-arm sensor's current position the origin, velocity zero."""
+    state[S_POS:S_POS + 3] = 0.0
+    state[S_VEL:S_VEL + 3] = 0.0
 
 
-@njit(cache=True, nogil=True)
-def _orthonormalize(E):
-    """One symmetric step E <- E (3 I - E^T E) / 2 (E row-major, 9): removes the rounding drift
-    of the products of rotations, keeping E closest to the rotation it drifted from."""
-    m00 = E[0] * E[0] + E[3] * E[3] + E[6] * E[6]
-    m11 = E[1] * E[1] + E[4] * E[4] + E[7] * E[7]
-    m22 = E[2] * E[2] + E[5] * E[5] + E[8] * E[8]
-    m01 = E[0] * E[1] + E[3] * E[4] + E[6] * E[7]
-    m02 = E[0] * E[2] + E[3] * E[5] + E[6] * E[8]
-    m12 = E[1] * E[2] + E[4] * E[5] + E[7] * E[8]
-    n00, n11, n22 = 1.5 - 0.5 * m00, 1.5 - 0.5 * m11, 1.5 - 0.5 * m22
-    n01, n02, n12 = -0.5 * m01, -0.5 * m02, -0.5 * m12
-    for i in range(3):
-        x, y, z = E[3 * i], E[3 * i + 1], E[3 * i + 2]
-        E[3 * i] = x * n00 + y * n01 + z * n02
-        E[3 * i + 1] = x * n01 + y * n11 + z * n12
-        E[3 * i + 2] = x * n02 + y * n12 + z * n22
+def reconnect(state):
+    """The device was reopened: drop the history and the tare (RECONNECTED until re-tared)."""
+    for i in (S_NHIST, S_CALM, S_STILLN, S_ZUPT, S_RI, S_RN, S_PEND):
+        state[i] = 0.0
+    state[S_RSUM:S_RSUM + RING_STRIDE] = 0.0
+    state[S_HSUM:S_HSUM + 3] = 0.0
+    request_tare(state)
+    state[S_PERSIST] = float(int(state[S_PERSIST]) | _flags.RECONNECTED)
+
+
+def load_calibration(state, params) -> np.ndarray:
+    """The state to go on with under new ``params`` (a new calibration): a new tare follows
+    (the elbow axis defines the heading); a fresh state when ``state`` is None or does not
+    fit ``params``' window."""
+    if state is None or len(state) != S_RING + RING_STRIDE * int(params[P_NWIN]):
+        return new_state(params)
+    request_tare(state)
+    return state
+
+
+def tares(state) -> int:
+    """Tares completed."""
+    return int(state[S_NTARES])
+
+
+def summary(state) -> dict:
+    """JSON-able counters: tare state ("none" | "in_tare" | "tared"), tares, samples, stills,
+    retares, heading_fallback."""
+    return {"tare": ("none", "in_tare", "tared")[int(state[S_TARE])], "tares": tares(state),
+            "samples": int(state[S_NSAMP]), "stills": int(state[S_NSTILL]),
+            "retares": int(state[S_NRETARE]),
+            "heading_fallback": bool(int(state[S_PERSIST]) & HEADING_FALLBACK)}
 
 
 @njit(cache=True, nogil=True)
 def _tare_frame(E, f, e, fallback):
-    """E (row-major, 9) from the mean specific force f (sensor frame) and the elbow axis e
+    """E (3, 3) from the mean specific force f (sensor frame) and the elbow axis e
     (sensor frame, unit): rows x', y', z' = the world axes in sensor coordinates, z' = f/|f|;
     x' along z' x (horizontal part of e), or with ``fallback`` along the horizontal part of the
     sensor's i axis (its j axis if i is vertical)."""
@@ -268,9 +253,9 @@ def _tare_frame(E, f, e, fallback):
         x0, x1, x2 = z1 * u2 - z2 * u1, z2 * u0 - z0 * u2, z0 * u1 - z1 * u0
     nx = math.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
     x0, x1, x2 = x0 / nx, x1 / nx, x2 / nx
-    E[0], E[1], E[2] = x0, x1, x2
-    E[3], E[4], E[5] = z1 * x2 - z2 * x1, z2 * x0 - z0 * x2, z0 * x1 - z1 * x0
-    E[6], E[7], E[8] = z0, z1, z2
+    E[0, 0], E[0, 1], E[0, 2] = x0, x1, x2
+    E[1, 0], E[1, 1], E[1, 2] = z1 * x2 - z2 * x1, z2 * x0 - z0 * x2, z0 * x1 - z1 * x0
+    E[2, 0], E[2, 1], E[2, 2] = z0, z1, z2
 
 
 @njit(cache=True, nogil=True)
@@ -279,29 +264,6 @@ def _horizontal_sin(f, e):
     nf = math.sqrt(f[0] * f[0] + f[1] * f[1] + f[2] * f[2])
     d = (e[0] * f[0] + e[1] * f[1] + e[2] * f[2]) / nf
     return math.sqrt(max(0.0, 1.0 - d * d))
-
-
-@njit(cache=True, nogil=True)
-def _level(E, f):
-    """Re-tare tilt, heading kept: E <- R E, R the smallest rotation taking E f / |E f| onto +z."""
-    u0 = E[0] * f[0] + E[1] * f[1] + E[2] * f[2]
-    u1 = E[3] * f[0] + E[4] * f[1] + E[5] * f[2]
-    u2 = E[6] * f[0] + E[7] * f[1] + E[8] * f[2]
-    nu = math.sqrt(u0 * u0 + u1 * u1 + u2 * u2)
-    u0, u1, u2 = u0 / nu, u1 / nu, u2 / nu
-    if u2 <= -0.999999:
-        return
-    # a = u x z, R = I + [a]x + [a]x^2 / (1 + u.z)
-    a0, a1 = u1, -u0
-    q = 1.0 / (1.0 + u2)
-    R00, R01, R02 = 1.0 - q * a1 * a1, q * a0 * a1, a1
-    R10, R11, R12 = q * a0 * a1, 1.0 - q * a0 * a0, -a0
-    R20, R21, R22 = -a1, a0, 1.0 - q * (a0 * a0 + a1 * a1)
-    for j in range(3):
-        x, y, z = E[j], E[3 + j], E[6 + j]
-        E[j] = R00 * x + R01 * y + R02 * z
-        E[3 + j] = R10 * x + R11 * y + R12 * z
-        E[6 + j] = R20 * x + R21 * y + R22 * z
 
 
 @njit(cache=True, nogil=True)
@@ -365,8 +327,10 @@ def integrate(t, dseq, gyro, acc, part_flags, params, state, out):
     e2 = params[P_E2:P_E2 + 3]
     L1 = params[P_L1:P_L1 + 3]
     L2 = params[P_L2:P_L2 + 3]
-    E1 = state[S_E1:S_E1 + 9]
-    E2 = state[S_E2:S_E2 + 9]
+    arm = params[P_ARM] != 0.0
+    E1 = state[S_E1:S_E1 + 9].reshape((3, 3))
+    E2 = state[S_E2:S_E2 + 9].reshape((3, 3))
+    M = np.empty((3, 3))
     wa = np.empty(3)
     wb = np.empty(3)
     wc = np.empty(3)
@@ -419,12 +383,11 @@ def integrate(t, dseq, gyro, acc, part_flags, params, state, out):
                     o = 3 * s + j
                     state[base + o] = gyro[k, s, j]
                     state[base + 6 + o] = acc[k, s, j]
-            for j in range(3):
-                state[base + 12 + j] = 0.0
-                if tare == TARE_DONE:
-                    state[base + 12 + j] = (E1[3 * j] * acc[k, 0, 0] + E1[3 * j + 1] * acc[k, 0, 1]
-                                            + E1[3 * j + 2] * acc[k, 0, 2])
-            state[base + 14] -= G if tare == TARE_DONE else 0.0
+            if tare == TARE_DONE:
+                a0, a1, a2 = mat_vec(E1, acc[k, 0, 0], acc[k, 0, 1], acc[k, 0, 2])
+                state[base + 12], state[base + 13], state[base + 14] = a0, a1, a2 - G
+            else:
+                state[base + 12] = state[base + 13] = state[base + 14] = 0.0
             for o in range(RING_STRIDE):
                 state[S_RSUM + o] += state[base + o]
             if half >= 1:
@@ -445,24 +408,21 @@ def integrate(t, dseq, gyro, acc, part_flags, params, state, out):
             calm = True
             irn = 1.0 / state[S_RN]
             for s in range(2):
-                q = 0.0
-                for j in range(3):
-                    if tare == TARE_DONE:
-                        v = gyro[k, s, j] - state[S_BIAS + 3 * s + j]
-                    else:
-                        v = gyro[k, s, j] - state[S_RSUM + 3 * s + j] * irn
-                    q += v * v
-                if q >= gthr2:
+                o = 3 * s
+                if tare == TARE_DONE:
+                    b0, b1, b2 = state[S_BIAS + o], state[S_BIAS + o + 1], state[S_BIAS + o + 2]
+                else:
+                    b0, b1, b2 = (state[S_RSUM + o] * irn, state[S_RSUM + o + 1] * irn,
+                                  state[S_RSUM + o + 2] * irn)
+                if not rate_calm(gyro[k, s, 0] - b0, gyro[k, s, 1] - b1, gyro[k, s, 2] - b2,
+                                 gthr2):
                     calm = False
             state[S_CALM] = state[S_CALM] + 1.0 if calm else 0.0
             if state[S_CALM] >= nwin and state[S_RN] >= nwin:
                 still = True
                 for s in range(2):
-                    q = 0.0
-                    for j in range(3):
-                        v = state[S_RSUM + 6 + 3 * s + j] / nwin
-                        q += v * v
-                    if abs(math.sqrt(q) - G) >= athr:
+                    o = S_RSUM + 6 + 3 * s
+                    if not gravity_level(state[o], state[o + 1], state[o + 2], nwin, G, athr):
                         still = False
                 if tare == TARE_DONE and half >= 1:
                     q = 0.0
@@ -484,11 +444,12 @@ def integrate(t, dseq, gyro, acc, part_flags, params, state, out):
                         wa[j] = state[S_W2 + 3 * s + j] - bj
                         wb[j] = state[S_W1 + 3 * s + j] - bj
                         wc[j] = gyro[k, s, j] - bj
-                    r0, r1, r2 = _rotvec(wa, wb, wc, h, ih, ihp, iden, quadratic)
-                    _rotate_body(E1 if s == 0 else E2, r0, r1, r2)
+                    r0, r1, r2 = rotvec(wa, wb, wc, h, ih, ihp, iden, quadratic)
+                    expmap(r0, r1, r2, M)
+                    mul_right(E1 if s == 0 else E2, M)
                 if int(state[S_NSAMP]) % ORTHO_EVERY == 0:
-                    _orthonormalize(E1)
-                    _orthonormalize(E2)
+                    orthonormalize(E1, M)
+                    orthonormalize(E2, M)
             for o in range(6):
                 state[S_W2 + o] = state[S_W1 + o]
                 state[S_W1 + o] = gyro[k, o // 3, o % 3]
@@ -548,9 +509,10 @@ def integrate(t, dseq, gyro, acc, part_flags, params, state, out):
                 for j in range(3):
                     f1[j] = state[S_TSUM + 6 + j] / nt
                     f2[j] = state[S_TSUM + 9 + j] / nt
-                fallback = _horizontal_sin(f1, e1) < FALLBACK_SIN or _horizontal_sin(f2, e2) < FALLBACK_SIN
-                _tare_frame(E1, f1, e1, fallback)
-                _tare_frame(E2, f2, e2, fallback)
+                fallback = arm and (_horizontal_sin(f1, e1) < FALLBACK_SIN
+                                    or _horizontal_sin(f2, e2) < FALLBACK_SIN)
+                _tare_frame(E1, f1, e1, fallback or not arm)
+                _tare_frame(E2, f2, e2, fallback or not arm)
                 state[S_PERSIST] = HEADING_FALLBACK if fallback else 0.0
                 tare = TARE_DONE
                 tared_now = True
@@ -579,17 +541,15 @@ def integrate(t, dseq, gyro, acc, part_flags, params, state, out):
                 sn = state[S_SCOUNT]
                 for j in range(3):
                     fm[j] = state[S_SSUM + j] / sn
-                _level(E1, fm)
+                level(E1, fm, M)
                 for j in range(3):
                     fm[j] = state[S_SSUM + 3 + j] / sn
-                _level(E2, fm)
+                level(E2, fm, M)
                 state[S_MOVED] = 0.0
                 state[S_NRETARE] += 1.0
                 fl |= RETARE
-            fx, fy, fz = acc[k, 0, 0], acc[k, 0, 1], acc[k, 0, 2]
-            ax = E1[0] * fx + E1[1] * fy + E1[2] * fz
-            ay = E1[3] * fx + E1[4] * fy + E1[5] * fz
-            az = E1[6] * fx + E1[7] * fy + E1[8] * fz - G
+            ax, ay, az = mat_vec(E1, acc[k, 0, 0], acc[k, 0, 1], acc[k, 0, 2])
+            az -= G
             if tared_now:
                 for j in range(3):
                     state[S_POS + j] = 0.0
@@ -610,23 +570,34 @@ def integrate(t, dseq, gyro, acc, part_flags, params, state, out):
             state[S_ACC] = ax
             state[S_ACC + 1] = ay
             state[S_ACC + 2] = az
-        _write_pose(row, E1, E2, L1, L2, e1, state[S_POS:S_POS + 3], l1, l2, d1)
+        _write_pose(row, E1, E2, L1, L2, e1, state[S_POS:S_POS + 3], l1, l2, d1, arm,
+                    fl & INVALID)
         row[C_FLAGS] = fl
     return out
 
 
 @njit(cache=True, nogil=True, inline='always')
-def _write_pose(row, E1, E2, L1, L2, e1, p, l1, l2, d1):
-    """Vectors, positions, elbow angle and frame matrices of one pose row."""
-    u0 = E1[0] * L1[0] + E1[1] * L1[1] + E1[2] * L1[2]
-    u1 = E1[3] * L1[0] + E1[4] * L1[1] + E1[5] * L1[2]
-    u2 = E1[6] * L1[0] + E1[7] * L1[1] + E1[8] * L1[2]
-    f0 = E2[0] * L2[0] + E2[1] * L2[1] + E2[2] * L2[2]
-    f1 = E2[3] * L2[0] + E2[4] * L2[1] + E2[5] * L2[2]
-    f2 = E2[6] * L2[0] + E2[7] * L2[1] + E2[8] * L2[2]
-    x0 = E1[0] * e1[0] + E1[1] * e1[1] + E1[2] * e1[2]
-    x1 = E1[3] * e1[0] + E1[4] * e1[1] + E1[5] * e1[2]
-    x2 = E1[6] * e1[0] + E1[7] * e1[1] + E1[8] * e1[2]
+def _write_pose(row, E1, E2, L1, L2, e1, p, l1, l2, d1, arm, invalid):
+    """Orientations (nan if ``invalid``), frame matrices and, with ``arm``, the link vectors,
+    positions and elbow angle of one pose row (else nan)."""
+    if invalid:
+        for c in range(4):
+            row[C_Q1 + c] = np.nan
+            row[C_Q2 + c] = np.nan
+    else:
+        row[C_Q1], row[C_Q1 + 1], row[C_Q1 + 2], row[C_Q1 + 3] = quaternion(E1)
+        row[C_Q2], row[C_Q2 + 1], row[C_Q2 + 2], row[C_Q2 + 3] = quaternion(E2)
+    for i in range(3):
+        for j in range(3):
+            row[C_E1 + 3 * i + j] = E1[i, j]
+            row[C_E2 + 3 * i + j] = E2[i, j]
+    if not arm:
+        for c in C_ARM:
+            row[c] = np.nan
+        return
+    u0, u1, u2 = mat_vec(E1, L1[0], L1[1], L1[2])
+    f0, f1, f2 = mat_vec(E2, L2[0], L2[1], L2[2])
+    x0, x1, x2 = mat_vec(E1, e1[0], e1[1], e1[2])
     c0, c1, c2 = u1 * f2 - u2 * f1, u2 * f0 - u0 * f2, u0 * f1 - u1 * f0
     ang = math.degrees(math.atan2(math.sqrt(c0 * c0 + c1 * c1 + c2 * c2), u0 * f0 + u1 * f1 + u2 * f2))
     row[C_ELBOW] = ang if c0 * x0 + c1 * x1 + c2 * x2 >= 0.0 else -ang
@@ -639,9 +610,6 @@ def _write_pose(row, E1, E2, L1, L2, e1, p, l1, l2, d1):
         row[C_SHOULDER + j] = sh
         row[C_ELBOW_POS + j] = sh + l1 * uj
         row[C_WRIST + j] = sh + l1 * uj + l2 * row[C_FORE + j]
-    for c in range(9):
-        row[C_E1 + c] = E1[c]
-        row[C_E2 + c] = E2[c]
 
 
 def warm():
@@ -654,37 +622,3 @@ def warm():
     state = new_state(params)
     integrate(np.arange(n) / 1000.0, np.ones(n, np.int64), np.zeros((n, 2, 3)), acc,
               np.zeros((n, 2), np.uint16), params, state, np.empty((n, WIDTH)))
-
-
-@njit(cache=True, nogil=True)
-def integrate_frames(E0, gyro, dt):
-    """One sensor's frame matrices E[k] (n, 3, 3) from E0 (3, 3) at sample 0 and the rates gyro
-    (n, 3) rad/s in its frame (bias already removed), samples dt s apart: the estimator's own
-    step (the second-order Magnus expansion of the quadratic through the last three rates, the
-    line through the first two; the exact exponential map; re-orthonormalised every ORTHO_EVERY
-    samples). ``w_world = E[k] @ w_sensor``."""
-    n = gyro.shape[0]
-    out = np.empty((n, 3, 3))
-    E = np.empty(9)
-    for i in range(3):
-        for j in range(3):
-            E[3 * i + j] = E0[i, j]
-    wa = np.empty(3)
-    wb = np.empty(3)
-    wc = np.empty(3)
-    ih = 1.0 / dt
-    iden = 1.0 / (2.0 * dt)
-    for k in range(n):
-        if k >= 1:
-            for j in range(3):
-                wa[j] = gyro[k - 2, j] if k >= 2 else 0.0
-                wb[j] = gyro[k - 1, j]
-                wc[j] = gyro[k, j]
-            r0, r1, r2 = _rotvec(wa, wb, wc, dt, ih, ih, iden, k >= 2)
-            _rotate_body(E, r0, r1, r2)
-            if k % ORTHO_EVERY == 0:
-                _orthonormalize(E)
-        for i in range(3):
-            for j in range(3):
-                out[k, i, j] = E[3 * i + j]
-    return out

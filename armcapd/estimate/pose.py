@@ -1,10 +1,12 @@
 """The pose row: one float64 row per sample, shared by the kernel, POSE.csv and the stream.
 
 Columns (world frame of the tare: z up, x where the hand moves when the elbow flexes; m, deg):
-the POSE.csv contract first, then the frame matrices E1, E2 (sensor to world, row-major).
+the POSE.csv contract first (the arm's columns, then each sensor's orientation q1, q2: sensor
+frame to world, Hamilton (w, x, y, z), unit, w >= 0), then the frame matrices E1, E2 (sensor to
+world, row-major).
 """
 
-CSV_COLUMNS = [
+ARM_COLUMNS = [
     "t", "elbow_deg",
     "upper_x", "upper_y", "upper_z",        # unit vector shoulder -> elbow
     "fore_x", "fore_y", "fore_z",           # unit vector elbow -> wrist
@@ -14,6 +16,8 @@ CSV_COLUMNS = [
     "wrist_x", "wrist_y", "wrist_z",
     "flags",                                # armcapd.flags bit mask (integer)
 ]
+Q_COLUMNS = [f"q{s}_{c}" for s in (1, 2) for c in "wxyz"]
+CSV_COLUMNS = ARM_COLUMNS + Q_COLUMNS
 E_COLUMNS = [f"E{s}_{r}{c}" for s in (1, 2) for r in range(3) for c in range(3)]
 COLUMNS = CSV_COLUMNS + E_COLUMNS
 WIDTH = len(COLUMNS)
@@ -27,6 +31,8 @@ SENSOR1 = slice(COL["sensor1_x"], COL["sensor1_x"] + 3)
 SHOULDER = slice(COL["shoulder_x"], COL["shoulder_x"] + 3)
 ELBOW_POS = slice(COL["elbow_x"], COL["elbow_x"] + 3)
 WRIST = slice(COL["wrist_x"], COL["wrist_x"] + 3)
+Q1 = slice(COL["q1_w"], COL["q1_w"] + 4)
+Q2 = slice(COL["q2_w"], COL["q2_w"] + 4)
 E1 = slice(COL["E1_00"], COL["E1_00"] + 9)
 E2 = slice(COL["E2_00"], COL["E2_00"] + 9)
 
