@@ -106,7 +106,8 @@ def compare(rows, truth):
     t_truth = truth["t"]
     idx = np.clip(np.searchsorted(t_truth, rows[:, P.T] - 1e-9), 0, len(t_truth) - 1)
     ok = np.isfinite(rows[:, P.ELBOW])
-    i0, idx, r = idx[0], idx[ok], rows[ok]
+    idx, r = idx[ok], rows[ok]
+    i0 = idx[0]                       # the tare (process writes rows from the trial's start)
     up, fo = r[:, P.UPPER], r[:, P.FORE]
     yaw = yaw_fit(np.vstack([up, fo]), np.vstack([truth["upper"][idx], truth["fore"][idx]]))
     Rz = rot_z(yaw)

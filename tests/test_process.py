@@ -3,6 +3,7 @@ look-ahead, rows from the tare's first sample, the POSE.csv contract end to end.
 
 from __future__ import annotations
 
+import os
 import re
 import subprocess
 import sys
@@ -82,7 +83,7 @@ def errors(s, rows):
     yaw = yaw_fit(np.vstack([r[:, P.UPPER], r[:, P.FORE]]),
                   np.vstack([s.truth["upper"][k], s.truth["fore"][k]]))
     Rz = rot_z(yaw)
-    ref = s.truth["sensor1"][k] - s.truth["sensor1"][np.searchsorted(s.t, rows[0, P.T] - 1e-9)]
+    ref = s.truth["sensor1"][k] - s.truth["sensor1"][k[0]]     # from the tare (a still)
     pos = r[:, P.SENSOR1] @ Rz.T
     return {
         "yaw_deg": np.degrees(yaw),
@@ -131,25 +132,32 @@ def test_a_whole_session_of_throws(paper):
     assert len(res2.info["error_model"]) == len(s.info["windows"]["throws"])
 
 
-def test_rows_start_at_the_tare(paper):
+def test_one_row_per_sample_from_the_start(paper):
     s, cal = paper
     start, end = trial(s)
     res = offline.process(_Dump(s), s.config, cal, start, end)
-    assert abs(res.rows[0, P.T] - start) <= 1.5 / s.rate_hz
-    assert res.rows[-1, P.T] <= end + 1e-9
+    i0, i1 = np.searchsorted(s.t, [start - 1e-9, end + 1e-9])
+    np.testing.assert_array_equal(res.rows[:, P.T], s.t[i0:i1])   # every sample, in order
+    k0 = res.info["tare_row"]
+    assert abs(res.rows[k0, P.T] - start) <= 1.5 / s.rate_hz
     # starting mid-throw: the tare is the first still that begins after it, not the momentary
     # pause of the rotation at the top of the wind-up (1.2 s in) while the shoulder moves on
     for into in (1.0, 1.6):
         t_mid = s.info["windows"]["throws"][0][0] + into
         res = offline.process(_Dump(s), s.config, cal, t_mid, end)
         next_still = min(a for a, b in s.info["windows"]["stills"] if a > t_mid)
-        assert next_still - 0.2 <= res.rows[0, P.T] <= next_still + 0.3, into
-        # the rows hold one tare, the one that completed, and poses from its end on
+        k0 = res.info["tare_row"]
+        assert abs(res.rows[0, P.T] - t_mid) <= 1.5 / s.rate_hz, into
+        assert next_still - 0.2 <= res.rows[k0, P.T] <= next_still + 0.3, into
+        # before the tare: nan and flagged; then one tare, the one that completed, and poses
+        # from its end on
         fl = res.rows[:, P.FLAGS].astype(int)
+        assert np.all(fl[:k0] & (F.NO_TARE | F.IN_TARE)) and np.isnan(res.rows[:k0, :P.FLAGS]).all()
+        fl = fl[k0:]
         in_tare = np.flatnonzero(fl & F.IN_TARE)
         assert len(in_tare) and np.all(np.diff(in_tare) == 1), into
         assert not np.any(fl[in_tare[-1] + 1:] & (F.NO_TARE | F.IN_TARE)), into
-    assert res.info["tare_start_s"] == res.rows[0, P.T]
+    assert res.info["tare_start_s"] == res.rows[res.info["tare_row"], P.T]
 
 
 def test_positions_are_exact_on_true_inputs(paper):
@@ -235,3 +243,68 @@ def test_cli_end_to_end(tmp_path):
     r = run("process", d / "dump.armcap", "-c", d / "config.toml", "--calibration", d / "nope.json",
             "-o", d / "x.csv")
     assert r.returncode == 2 and "nope.json" in r.stderr and "Traceback" not in r.stderr
+
+
+def _matrix(q):
+    """Rotation matrices (n, 3, 3) of unit quaternions (n, 4) (w, x, y, z), Hamilton."""
+    w, x, y, z = q.T
+    return np.stack([np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+                     np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+                     np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1)],
+                    axis=1)
+
+
+def _q_error_deg(q, E_true):
+    """RMS angle (deg) between the rotations of q (n, 4) and E_true (n, 3, 3), one heading
+    (from the first sample) taken out; and that heading's tilt (deg)."""
+    R = _matrix(q)
+    H = R[0] @ E_true[0].T
+    err = np.degrees(np.arccos(np.clip((np.einsum("kij,kij->k", R, H @ E_true) - 1) / 2, -1, 1)))
+    return np.sqrt(np.mean(err ** 2)), np.degrees(np.arccos(min(H[2, 2], 1.0)))
+
+
+def test_orientations_with_a_calibration_match_the_truth(paper):
+    """q1, q2 of a calibrated trial: the true orientations up to one heading, unit, w >= 0,
+    nan exactly where the pose is (before the tare)."""
+    s, cal = paper
+    start, end = trial(s)
+    rows = offline.process(_Dump(s), s.config, cal, start, end).rows
+    i0 = np.searchsorted(s.t, start - 1e-9)
+    ok = np.isfinite(rows[:, P.ELBOW])
+    assert np.array_equal(ok, np.isfinite(rows[:, P.Q1.start])) and ok.sum() > 0.9 * len(ok)
+    k = np.flatnonzero(ok) + i0
+    for q, E_true in ((rows[ok, P.Q1], s.truth["E1"][k]), (rows[ok, P.Q2], s.truth["E2"][k])):
+        assert np.allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-12) and (q[:, 0] >= 0).all()
+        rms, tilt = _q_error_deg(q, E_true)
+        assert rms <= 0.75 and tilt <= 0.5, (rms, tilt)
+
+
+def test_orientation_only_without_a_calibration_against_the_truth():
+    """No calibration: one row per sample, the arm's columns nan, q1 and q2 from the tare on;
+    each is the simulator's true orientation up to one heading, and sensor 1's x axis is
+    horizontal along the world's +x at the tare."""
+    s = synthesize("paper", seed=0)
+    start, end = trial(s)
+    res = offline.process(_Dump(s), s.config, None, start, end)
+    i0, i1 = np.searchsorted(s.t, [start - 1e-9, end + 1e-9])
+    rows = res.rows
+    np.testing.assert_array_equal(rows[:, P.T], s.t[i0:i1])
+    k0 = np.flatnonzero(np.isfinite(rows[:, P.Q1.start]))[0]
+    assert np.isfinite(rows[k0:, P.Q1]).all() and np.isfinite(rows[k0:, P.Q2]).all()
+    assert np.isnan(rows[:k0, P.Q1]).all() and np.isnan(rows[:, P.ELBOW:P.FLAGS]).all()
+    for q, E_true in ((rows[k0:, P.Q1], s.truth["E1"][i0 + k0:i1]),
+                      (rows[k0:, P.Q2], s.truth["E2"][i0 + k0:i1])):
+        assert np.allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-12) and (q[:, 0] >= 0).all()
+        R = _matrix(q)
+        H = R[0] @ E_true[0].T                       # the heading between the two worlds
+        # about z only, but for the tilt the uncalibrated sensors leave (their accelerometer's
+        # axes off the gyro's by up to ~2 deg in the simulator; no corrections without CAL.json)
+        assert H[2, 2] > np.cos(np.radians(3.0)), H
+        err = np.degrees(np.arccos(np.clip((np.einsum("kij,kij->k", R, H @ E_true) - 1) / 2, -1, 1)))
+        assert np.sqrt(np.mean(err ** 2)) < 3.0, np.sqrt(np.mean(err ** 2))   # uncalibrated
+    x1 = _matrix(rows[k0:k0 + 1, P.Q1])[0][:, 0]      # sensor 1's x axis in the world at the tare
+    assert abs(x1[1]) < 1e-9 and x1[0] > 0
+    with open(os.devnull, "w") as f:                  # every POSE.csv cell a number or nan
+        P.write_csv(f, rows)
+    for r in rows[[0, k0, -1]]:
+        assert all(CELL.match(c) or c.isdigit() for c in P.format_csv_row(r).split(","))

@@ -1,6 +1,7 @@
-"""``armcapd process DUMP -c CFG --calibration CAL.json [--start S] [--end S]
-[--final-position X Y Z] -o POSE.csv``: a dump to poses, orientation causal as live,
-positions with look-ahead (:mod:`armcapd.estimate.offline`)."""
+"""``armcapd process DUMP -c CFG [--calibration CAL.json] [--start S] [--end S]
+[--final-position X Y Z] -o POSE.csv``: a dump to poses, one row per sample, orientation causal
+as live, positions with look-ahead (:mod:`armcapd.estimate.offline`); without a calibration the
+orientations only (the arm's columns nan)."""
 
 from __future__ import annotations
 
@@ -12,7 +13,9 @@ def register(sub):
     p = sub.add_parser("process", help="estimate the arm's poses over a dump into POSE.csv")
     p.add_argument("dump", help="the dump (.armcap or .csv)")
     p.add_argument("-c", "--config", help="config TOML (default: the one in the dump's header)")
-    p.add_argument("--calibration", required=True, metavar="CAL.json")
+    p.add_argument("--calibration", metavar="CAL.json",
+                   help="without it only each sensor's orientation is estimated (q1, q2; world x "
+                        "the sensor's x axis made horizontal at the tare)")
     p.add_argument("--start", type=float, metavar="S", help="trial start, s on the dump's clock")
     p.add_argument("--end", type=float, metavar="S", help="trial end, s on the dump's clock")
     p.add_argument("--final-position", type=float, nargs=3, metavar=("X", "Y", "Z"),
@@ -29,9 +32,9 @@ def run(args):
     if args.start is not None and args.end is not None and args.end <= args.start:
         raise ArmcapError(f"--end ({args.end:g}) must be after --start ({args.start:g})")
     d, cfg = _dump.read_with_config(args.dump, args.config)
-    cal = Calibration.load(args.calibration)
+    cal = None if args.calibration is None else Calibration.load(args.calibration)
     res = offline.process(d, cfg, cal, args.start, args.end, args.final_position)
     with open(args.output, "w", encoding="utf-8") as f:
         pose.write_csv(f, res.rows)
-    print(f"{args.dump}: {len(res.rows)} rows from the tare at {res.info['tare_start_s']:.3f} s "
-          f"to {args.output}")
+    print(f"{args.dump}: {len(res.rows)} rows (the tare at {res.info['tare_start_s']:.3f} s"
+          f"{'' if cal else ', orientations only'}) to {args.output}")

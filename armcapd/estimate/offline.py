@@ -36,7 +36,8 @@ from .windows import runs
 
 @dataclass
 class Result:
-    """Pose rows (n, pose.WIDTH) from the tare's first sample to the end, and a report."""
+    """Pose rows (n, pose.WIDTH), one per sample of the range in order (nan before the tare),
+    and a report."""
 
     rows: np.ndarray
     info: dict = field(default_factory=dict)
@@ -233,18 +234,22 @@ def _range(t, start, end):
 
 def process(dump, config, cal, start=None, end=None, final_position=None) -> Result:
     """Run the estimator over ``dump`` (armcapd.dump.Dump) from ``start`` to ``end`` (s, on
-    the dump's clock) with the calibration ``cal``, and return the rows from the tare's first
-    sample on, positions recomputed with look-ahead (see the module's doc)."""
+    the dump's clock) with the calibration ``cal``, and return one row per sample of that
+    range, positions recomputed with look-ahead from the tare on (see the module's doc).
+    ``cal`` None: the orientations only (the estimator's orientation-only mode), no positions."""
     from .estimator import Estimator
 
-    fusion = Fusion(config, Matching.from_dict(cal.matching) if cal.matching else None,
-                    Corrections.from_dict(cal.corrections) if cal.corrections else None)
+    if cal is None and final_position is not None:
+        raise ArmcapError("--final-position needs --calibration (without one only the "
+                          "orientations are estimated)")
+    fusion = Fusion(config, Matching.from_dict(cal.matching) if cal and cal.matching else None,
+                    Corrections.from_dict(cal.corrections) if cal and cal.corrections else None)
     t = np.asarray(dump.t, dtype=np.float64)
     i0, i1 = _range(t, start, end)
     fu = fusion.convert(dump.counts[i0:i1])
     seq = np.asarray(dump.seq[i0:i1], dtype=np.int64)
     dseq = np.concatenate([[1], np.diff(seq)]).astype(np.int64)
-    est = Estimator(config, cal)
+    est = Estimator(config, cal, orientation_only=cal is None)
     rows = est.update(t[i0:i1], dseq, fu.gyro, fu.acc, fu.flags)
     fl = rows[:, P.FLAGS].astype(np.int64)
     done = np.flatnonzero((fl & (F.NO_TARE | F.IN_TARE)) == 0)
@@ -257,12 +262,14 @@ def process(dump, config, cal, start=None, end=None, final_position=None) -> Res
     first = int(waiting[-1]) + 1 if len(waiting) else 0
     nwin = max(int(round(config.section("still")["window_s"] * config.rate_hz)), 1)
     k0 = max(first - (nwin - 1), 0)
-    rows, fl = rows[k0:], fl[k0:]
-    E1 = rows[:, P.E1].reshape(-1, 3, 3)
-    p, info = positions(rows[:, P.T], E1, fu.acc[k0:, 0], fu.gyro[k0:, 0],
-                        (fl & F.STILL) != 0, (fl & F.RETARE) != 0, final_position)
-    shift = p - rows[:, P.SENSOR1]
-    for sl in (P.SENSOR1, P.SHOULDER, P.ELBOW_POS, P.WRIST):
-        rows[:, sl] += shift
-    info.update({"tare_start_s": float(rows[0, P.T]), "rows": int(len(rows))})
+    info = {}
+    if cal is not None:
+        tr, fl = rows[k0:], fl[k0:]
+        E1 = tr[:, P.E1].reshape(-1, 3, 3)
+        p, info = positions(tr[:, P.T], E1, fu.acc[k0:, 0], fu.gyro[k0:, 0],
+                            (fl & F.STILL) != 0, (fl & F.RETARE) != 0, final_position)
+        shift = p - tr[:, P.SENSOR1]
+        for sl in (P.SENSOR1, P.SHOULDER, P.ELBOW_POS, P.WRIST):
+            tr[:, sl] += shift
+    info.update({"tare_start_s": float(rows[k0, P.T]), "tare_row": int(k0), "rows": int(len(rows))})
     return Result(rows, info)

@@ -1,6 +1,6 @@
 """Read POSE.csv (the contract ``armcapd process`` writes): a header of column names, then one row per sample.
 
-Columns: :data:`armcapd.estimate.pose.CSV_COLUMNS` (more may follow, and ``#`` lines are comments):
+Columns read: :data:`armcapd.estimate.pose.ARM_COLUMNS` (the orientations and more may follow, and ``#`` lines are comments):
 ``t`` s on the dump's clock, unit vectors ``upper`` (shoulder -> elbow) and ``fore`` (elbow -> wrist)
 and positions in m in the world frame (z up), ``nan`` where undefined, ``flags`` a bit mask.
 """
@@ -14,7 +14,7 @@ import numpy as np
 
 from armcapd import flags as F
 from armcapd.errors import DataError
-from armcapd.estimate.pose import CSV_COLUMNS
+from armcapd.estimate.pose import ARM_COLUMNS
 
 NO_POSE = F.NO_TARE | F.IN_TARE | F.INVALID
 VECTORS = ("upper", "fore", "sensor1", "shoulder", "elbow", "wrist")
@@ -51,10 +51,10 @@ def read(path) -> Pose:
     if head is None:
         raise DataError(f"{path}: empty (expected a header line of column names)")
     names = [c.strip() for c in lines[head].split(",")]
-    missing = [c for c in CSV_COLUMNS if c not in names]
+    missing = [c for c in ARM_COLUMNS if c not in names]
     if missing:
         raise DataError(f"{path}: line {head + 1}: missing column(s) {', '.join(missing)}")
-    col = {c: names.index(c) for c in CSV_COLUMNS}
+    col = {c: names.index(c) for c in ARM_COLUMNS}
     rows = []
     for i in range(head + 1, len(lines)):
         line = lines[i]
@@ -64,13 +64,13 @@ def read(path) -> Pose:
         if len(cells) != len(names):
             raise DataError(f"{path}: line {i + 1}: {len(cells)} cells, the header has {len(names)}")
         try:
-            rows.append([float(cells[col[c]]) for c in CSV_COLUMNS])
+            rows.append([float(cells[col[c]]) for c in ARM_COLUMNS])
         except ValueError:
             raise DataError(f"{path}: line {i + 1}: a cell is not a number") from None
     if len(rows) < 2:
         raise DataError(f"{path}: fewer than two pose rows")
     a = np.array(rows)
-    j = {c: k for k, c in enumerate(CSV_COLUMNS)}
+    j = {c: k for k, c in enumerate(ARM_COLUMNS)}
     t = a[:, j["t"]]
     if not np.all(np.diff(t) > 0):
         bad = int(np.argmax(np.diff(t) <= 0)) + 1

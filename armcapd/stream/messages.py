@@ -9,7 +9,8 @@ The ``pose`` map (world frame of the tare: z up, x where the hand moves when the
 m, deg, s): ``seq``, ``t`` (s, the stream's clock), ``t_mono_ns`` (host CLOCK_MONOTONIC when the
 sample's block arrived), ``elbow_deg``, ``upper``, ``fore`` (unit link vectors), ``sensor1``,
 ``shoulder``, ``elbow``, ``wrist`` (positions, m; 3 floats each), ``E1``, ``E2`` (sensor to world,
-9 floats row-major) and ``flags`` (:mod:`armcapd.flags` bits). Undefined values are nan.
+9 floats row-major), ``q1``, ``q2`` (each sensor's orientation, sensor to world, Hamilton
+(w, x, y, z), unit; 4 floats) and ``flags`` (:mod:`armcapd.flags` bits). Undefined values are nan.
 """
 
 from __future__ import annotations
@@ -36,7 +37,7 @@ assert not any(a != b and b.startswith(a) for a in TOPICS for b in TOPICS), "a t
 #: pose-map key -> the pose row's column(s) (armcapd.estimate.pose layout)
 POSE_VECTORS = {
     "upper": pose.UPPER, "fore": pose.FORE, "sensor1": pose.SENSOR1, "shoulder": pose.SHOULDER,
-    "elbow": pose.ELBOW_POS, "wrist": pose.WRIST, "E1": pose.E1, "E2": pose.E2,
+    "elbow": pose.ELBOW_POS, "wrist": pose.WRIST, "E1": pose.E1, "E2": pose.E2, "q1": pose.Q1, "q2": pose.Q2,
 }
 POSE_KEYS = ("v", "seq", "t", "t_mono_ns", "elbow_deg", *POSE_VECTORS, "flags")
 
@@ -208,6 +209,8 @@ def _channels() -> list[dict]:
     for s, name in ((1, "upper_arm sensor"), (2, "forearm sensor")):
         ch += [{"label": f"E{s}_{r}{c}", "marker": name, "type": "OrientationMatrix",
                 "unit": "normalized"} for r in range(3) for c in range(3)]
+        ch += [{"label": f"q{s}_{c}", "marker": name, "type": f"Quat{c.upper()}",
+                "unit": "normalized"} for c in "wxyz"]
     ch.append({"label": "flags", "marker": "", "type": "Flags", "unit": "bitmask"})
     return ch
 
