@@ -67,12 +67,13 @@ def test_pose_map_keys_and_round_trip():
     packed = messages.pack_poses(41, t, 123456789, r)
     maps = [msgpack.unpackb(b) for b in packed]
     assert set(maps[0]) == {"v", "seq", "t", "t_mono_ns", "elbow_deg", "upper", "fore", "sensor1",
-                            "shoulder", "elbow", "wrist", "E1", "E2", "flags"}
+                            "shoulder", "elbow", "wrist", "E1", "E2", "q1", "q2", "flags"}
     assert [m["seq"] for m in maps] == [41, 42, 43]
     assert [m["t"] for m in maps] == t.tolist()
     assert all(m["t_mono_ns"] == 123456789 and m["v"] == messages.SCHEMA_VERSION for m in maps)
     assert maps[1]["flags"] == flags.NO_TARE and isinstance(maps[1]["flags"], int)
-    assert len(maps[0]["E1"]) == 9 and len(maps[0]["wrist"]) == 3
+    assert len(maps[0]["E1"]) == 9 and len(maps[0]["wrist"]) == 3 and len(maps[0]["q2"]) == 4
+    assert maps[0]["q1"] == r[0, pose.Q1].tolist()
     assert maps[0]["E2"] == r[0, pose.E2].tolist()     # row-major, as the row holds it
     back = np.array([messages.pose_row(m) for m in maps])
     expect = r.copy()
@@ -92,12 +93,18 @@ def test_csv_row_format():
     r[pose.T] = 1.25
     r[pose.WRIST] = np.nan
     r[pose.FLAGS] = flags.NO_TARE | flags.GAP
+    r[pose.Q2] = np.nan
     line = pose.format_csv_row(r)
     cells = line.split(",")
     assert pose.CSV_HEADER.split(",") == pose.CSV_COLUMNS
+    assert pose.CSV_COLUMNS[pose.FLAGS + 1:] == ["q1_w", "q1_x", "q1_y", "q1_z",
+                                                 "q2_w", "q2_x", "q2_y", "q2_z"]
     assert len(cells) == len(pose.CSV_COLUMNS)
-    assert cells[-1] == str(flags.NO_TARE | flags.GAP)
-    for name, cell in zip(pose.CSV_COLUMNS[:-1], cells[:-1]):
+    fi = pose.FLAGS
+    assert cells[fi] == str(flags.NO_TARE | flags.GAP)
+    for name, cell in zip(pose.CSV_COLUMNS, cells):
+        if name == "flags":
+            continue
         assert re.fullmatch(r"-?\d+\.\d{6}|nan", cell), (name, cell)
         v = r[pose.COL[name]]
         assert (cell == "nan") == np.isnan(v)

@@ -63,11 +63,12 @@ def _fixstr(key: str) -> bytes:
 
 
 class _PoseTemplate:
-    """The pose map as fixed msgpack bytes (keys in POSE_KEYS order; integers as uint64 0xcf,
+    """The pose map as fixed msgpack bytes (a map16 in POSE_KEYS order; integers as uint64 0xcf,
     floats as float64 0xcb, vectors as fixarrays), filled for a whole block with numpy."""
 
     def __init__(self):
-        out = bytearray([0x80 | len(POSE_KEYS)])
+        n = len(POSE_KEYS)        # a fixmap holds up to 15 pairs, a map16 up to 65535
+        out = bytearray([0x80 | n] if n < 16 else [0xDE, n >> 8, n & 0xFF])
         floats = []                # (byte offset, row column)
         ints = {}                  # key -> byte offset
         for key in POSE_KEYS:
