@@ -168,8 +168,9 @@ def test_run_replay_exits_zero_at_the_end(tmp_path, rig):
     for line in lines[1:]:
         cells = line.split(",")
         assert len(cells) == len(pose.CSV_COLUMNS)
-        assert all(c == "nan" or len(c.split(".")[1]) == 6 for c in cells[:-1])
-        assert int(cells[-1]) >= 0
+        flags_cell = cells.pop(pose.FLAGS)
+        assert all(c == "nan" or len(c.split(".")[1]) == 6 for c in cells)
+        assert int(flags_cell) >= 0
 
 
 def test_sigint_stops_cleanly_with_recording_and_control(tmp_path, rig):
