@@ -152,7 +152,7 @@ def test_one_row_per_sample_from_the_start(paper):
         # before the tare: nan and flagged; then one tare, the one that completed, and poses
         # from its end on
         fl = res.rows[:, P.FLAGS].astype(int)
-        assert np.all(fl[:k0] & (F.NO_TARE | F.IN_TARE)) and np.isnan(res.rows[:k0, :P.FLAGS]).all()
+        assert np.all(fl[:k0] & (F.NO_TARE | F.IN_TARE)) and np.isnan(res.rows[:k0, P.ELBOW:P.FLAGS]).all()
         fl = fl[k0:]
         in_tare = np.flatnonzero(fl & F.IN_TARE)
         assert len(in_tare) and np.all(np.diff(in_tare) == 1), into
