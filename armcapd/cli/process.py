@@ -1,6 +1,7 @@
-"""``armcapd process DUMP -c CFG --calibration CAL.json [--start S] [--end S]
-[--final-position X Y Z] -o POSE.csv``: a dump to poses, orientation causal as live,
-positions with look-ahead (:mod:`armcapd.estimate.offline`)."""
+"""``armcapd process DUMP -c CFG [--calibration CAL.json] [--start S] [--end S]
+[--final-position X Y Z] -o POSE.csv``: a dump to poses, one row per sample, orientation causal
+as live, positions with look-ahead (:mod:`armcapd.estimate.offline`); without a calibration the
+orientations only (the arm's columns nan)."""
 
 from __future__ import annotations
 
@@ -14,7 +15,9 @@ def register(sub):
     p.add_argument("dump", help="the dump (.armcap or .csv), or a CSV in physical units "
                                 "(a config with [input] format = \"imu-csv\")")
     p.add_argument("-c", "--config", help="config TOML (default: the one in the dump's header)")
-    p.add_argument("--calibration", required=True, metavar="CAL.json")
+    p.add_argument("--calibration", metavar="CAL.json",
+                   help="without it only each sensor's orientation is estimated (q1, q2; world x "
+                        "the sensor's x axis made horizontal at the tare)")
     p.add_argument("--start", type=float, metavar="S", help="trial start, s on the dump's clock")
     p.add_argument("--end", type=float, metavar="S", help="trial end, s on the dump's clock")
     p.add_argument("--final-position", type=float, nargs=3, metavar=("X", "Y", "Z"),
@@ -32,12 +35,12 @@ def run(args):
         raise ArmcapError(f"--end ({args.end:g}) must be after --start ({args.start:g})")
     d, cfg = inputs.read(args.dump, args.config)
     inputs.warn(d, cfg)
-    cal = Calibration.load(args.calibration)
-    if cfg.physical and (cal.matching or cal.corrections):
+    cal = None if args.calibration is None else Calibration.load(args.calibration)
+    if cal is not None and cfg.physical and (cal.matching or cal.corrections):
         print(f"note: {args.calibration}: its matching and corrections are for ADC counts, "
               f"not applied to the physical-unit input")
     res = offline.process(d, cfg, cal, args.start, args.end, args.final_position)
     with open(args.output, "w", encoding="utf-8") as f:
         pose.write_csv(f, res.rows)
-    print(f"{args.dump}: {len(res.rows)} rows from the tare at {res.info['tare_start_s']:.3f} s "
-          f"to {args.output}")
+    print(f"{args.dump}: {len(res.rows)} rows (the tare at {res.info['tare_start_s']:.3f} s"
+          f"{'' if cal else ', orientations only'}) to {args.output}")

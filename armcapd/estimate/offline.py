@@ -43,7 +43,8 @@ from .windows import runs
 
 @dataclass
 class Result:
-    """Pose rows (n, pose.WIDTH) from the tare's first sample to the end, and a report."""
+    """Pose rows (n, pose.WIDTH), one per sample of the range in order (nan before the tare),
+    and a report."""
 
     rows: np.ndarray
     info: dict = field(default_factory=dict)
@@ -245,18 +246,22 @@ def _range(t, start, end):
 def process(dump, config, cal, start=None, end=None, final_position=None) -> Result:
     """Run the estimator over ``dump`` (an armcapd.dumps.Dump, or an imu-csv file's
     armcapd.dumps.imu_csv.ImuCsv for a physical config) from ``start`` to ``end`` (s, on the
-    dump's clock) with the calibration ``cal``, and return the rows from the tare's first
-    sample on, positions recomputed with look-ahead (see the module's doc)."""
+    dump's clock) with the calibration ``cal``, and return one row per sample of that range,
+    positions recomputed with look-ahead from the tare on (see the module's doc). ``cal`` None:
+    the orientations only (the estimator's orientation-only mode), no positions."""
+    if cal is None and final_position is not None:
+        raise ArmcapError("--final-position needs --calibration (without one only the "
+                          "orientations are estimated)")
     if config.physical:   # SI already: the calibration's matching and corrections are for counts
         fusion, payload = SiFusion(), dump.samples()
     else:
-        fusion = Fusion(config, Matching.from_dict(cal.matching) if cal.matching else None,
-                        Corrections.from_dict(cal.corrections) if cal.corrections else None)
+        fusion = Fusion(config, Matching.from_dict(cal.matching) if cal and cal.matching else None,
+                        Corrections.from_dict(cal.corrections) if cal and cal.corrections else None)
         payload = dump.counts
     t = np.asarray(dump.t, dtype=np.float64)
     i0, i1 = _range(t, start, end)
     seq = np.asarray(dump.seq, dtype=np.int64)
-    pipeline = Pipeline(fusion, Estimator(config, cal))
+    pipeline = Pipeline(fusion, Estimator(config, cal, orientation_only=cal is None))
     # the live path's step over each run of consecutive samples, at the dump's own t
     steps = [pipeline.estimate(Block(int(seq[i0 + a]), 0, payload[i0 + a:i0 + b],
                                      t=t[i0 + a:i0 + b]))
@@ -274,12 +279,14 @@ def process(dump, config, cal, start=None, end=None, final_position=None) -> Res
     first = int(waiting[-1]) + 1 if len(waiting) else 0
     nwin = max(int(round(config.section("still")["window_s"] * config.rate_hz)), 1)
     k0 = max(first - (nwin - 1), 0)
-    rows, fl = rows[k0:], fl[k0:]
-    E1 = rows[:, P.E1].reshape(-1, 3, 3)
-    p, info = positions(rows[:, P.T], E1, acc1[k0:], gyro1[k0:],
-                        (fl & F.STILL) != 0, (fl & F.RETARE) != 0, final_position)
-    shift = p - rows[:, P.SENSOR1]
-    for sl in (P.SENSOR1, P.SHOULDER, P.ELBOW_POS, P.WRIST):
-        rows[:, sl] += shift
-    info.update({"tare_start_s": float(rows[0, P.T]), "rows": int(len(rows))})
+    info = {}
+    if cal is not None:
+        tr, fl = rows[k0:], fl[k0:]
+        E1 = tr[:, P.E1].reshape(-1, 3, 3)
+        p, info = positions(tr[:, P.T], E1, acc1[k0:], gyro1[k0:],
+                            (fl & F.STILL) != 0, (fl & F.RETARE) != 0, final_position)
+        shift = p - tr[:, P.SENSOR1]
+        for sl in (P.SENSOR1, P.SHOULDER, P.ELBOW_POS, P.WRIST):
+            tr[:, sl] += shift
+    info.update({"tare_start_s": float(rows[k0, P.T]), "tare_row": int(k0), "rows": int(len(rows))})
     return Result(rows, info)
