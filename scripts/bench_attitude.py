@@ -16,7 +16,7 @@ import time
 import numpy as np
 
 from armcapd.estimate import attitude as A
-from armcapd.estimate.kernels import integrate_frames
+from armcapd.estimate.rotation import integrate_frames
 from armcapd.units import G
 
 

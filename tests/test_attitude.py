@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from armcapd.estimate import attitude as A
-from armcapd.estimate.kernels import integrate_frames
+from armcapd.estimate.rotation import integrate_frames
 from armcapd.units import G
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -16,7 +16,7 @@ Per sample, in this order (:func:`orientations` is the batch driver):
    the bias moves toward the raw rate with gain ``dt / (W + dt)``, ``W`` the seconds of rest the
    estimate is worth: it grows by dt at rest up to ``bias_tau_s`` and decays in motion with
    ``bias_forget_s`` (the bias drifts). Cost: ~15 flops.
-2. the strapdown step (kernels' ``_rotvec``/``_rotate_body``, the rates less the bias): always.
+2. the strapdown step (rotation's ``rotvec``/``rotate_flat``, the rates less the bias): always.
 3. :func:`gate_step` - the hold: for ``fresh_s`` after a rest ends (a motion that short, a
    throw, is better integrated from the rest than corrected), and in fast motion, ``|w| >
    fast_dps`` or ``||f| - g| > fast_acc``, until ``fast_hold_s`` after it: no correction, the
@@ -48,7 +48,10 @@ from numba import njit
 
 from armcapd.units import G
 
-from .kernels import ORTHO_EVERY, _orthonormalize, _rotate_body, _rotvec
+from .rotation import ORTHO_EVERY
+from .rotation import orthonormalize_flat as _orthonormalize
+from .rotation import rotate_flat as _rotate_body
+from .rotation import rotvec as _rotvec
 
 # --- params layout (make_params) -------------------------------------------------------------
 P_AIDED = 0        # 1: stages 1, 3, 4 on; 0: strapdown (the tare's bias, pure integration)

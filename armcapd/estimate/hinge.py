@@ -31,7 +31,11 @@ import math
 import numpy as np
 from numba import njit
 
-from .kernels import _orthonormalize, _rotate_body, _rotvec, _tare_frame, ORTHO_EVERY
+from .kernels import _tare_frame
+from .rotation import ORTHO_EVERY
+from .rotation import orthonormalize_flat as _orthonormalize
+from .rotation import rotate_flat as _rotate_body
+from .rotation import rotvec as _rotvec
 
 G = 9.80665
 
@@ -287,8 +291,8 @@ def run_batch(gyro, acc, rate, p, n_tare):
         for j in range(6):
             fm[j] += acc[k, j // 3, j % 3] / min(n_tare, n)
     e = np.zeros(3)
-    _tare_frame(E1, fm[0:3], e, True)
-    _tare_frame(E2, fm[3:6], e, True)
+    _tare_frame(E1.reshape((3, 3)), fm[0:3], e, True)
+    _tare_frame(E2.reshape((3, 3)), fm[3:6], e, True)
     s = np.zeros(HS_SIZE)
     h = 1.0 / rate
     ih = rate

@@ -184,3 +184,18 @@ def integrate_frames(E0, gyro, dt):
                 orthonormalize(E, R)
         out[k] = E
     return out
+
+
+@njit(cache=True, nogil=True, inline='always')
+def rotate_flat(E, r0, r1, r2):
+    """E <- E exp([r]x) for a frame kept row-major in 9 floats of a state vector (a view of it
+    as (3, 3) is rotated in place); r the body-frame rotation vector, rad."""
+    R = np.empty((3, 3))
+    expmap(r0, r1, r2, R)
+    mul_right(E.reshape((3, 3)), R)
+
+
+@njit(cache=True, nogil=True, inline='always')
+def orthonormalize_flat(E):
+    """:func:`orthonormalize` of a frame kept row-major in 9 floats."""
+    orthonormalize(E.reshape((3, 3)), np.empty((3, 3)))
