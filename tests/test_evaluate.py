@@ -54,7 +54,7 @@ def write_pose(path, t, est, flags=None):
     rows[:, 0], rows[:, 1] = t, est["elbow_deg"]
     for k, v in enumerate(posefile.VECTORS):
         rows[:, 2 + 3 * k:5 + 3 * k] = est[v]
-    rows[:, -1] = 0 if flags is None else flags
+    rows[:, P.CSV_COLUMNS.index("flags")] = 0 if flags is None else flags
     with open(path, "w") as f:
         P.write_csv(f, rows)
 
@@ -323,7 +323,7 @@ def test_errors_are_clear(tmp_path, capsys):
     assert "knee" in capsys.readouterr().err
     assert main(base + ["--vicon-start", "100"]) == 2
     assert "does not overlap" in capsys.readouterr().err
-    (tmp_path / "short.csv").write_text(",".join(P.CSV_COLUMNS[:-1]) + "\n")
+    (tmp_path / "short.csv").write_text(",".join(c for c in P.CSV_COLUMNS if c != "flags") + "\n")
     assert main(["evaluate", str(tmp_path / "short.csv")] + base[2:]) == 2
     err = capsys.readouterr().err
     assert "short.csv" in err and "flags" in err

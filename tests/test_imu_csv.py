@@ -235,7 +235,7 @@ def test_process_still_arm_missing_value_is_invalid_and_a_time_step_is_a_gap(tmp
     k0 = len(t) - len(rows)              # process writes from the tare's first sample on
     assert 0 <= k0 < 0.3 * RATE
     np.testing.assert_allclose(rows[:, 0], t[k0:], atol=1e-6)     # the file's own t
-    fl = rows[:, -1].astype(np.int64)
+    fl = rows[:, P.CSV_COLUMNS.index("flags")].astype(np.int64)
     k = np.arange(k0, len(t))
     assert np.all((fl[k == 250] & F.INVALID) != 0)
     assert not np.any(fl[k != 250] & F.INVALID)
@@ -263,7 +263,7 @@ def test_without_a_time_column_rows_are_consecutive(tmp_path, still_cal):
     assert r.returncode == 0, r.stderr
     rows = read_pose(out)
     np.testing.assert_allclose(rows[:, 0], np.arange(300 - len(rows), 300) / RATE, atol=1e-6)
-    assert not np.any(rows[:, -1].astype(np.int64) & (F.GAP | F.INVALID))
+    assert not np.any(rows[:, P.CSV_COLUMNS.index("flags")].astype(np.int64) & (F.GAP | F.INVALID))
 
 
 # --- run --replay ---------------------------------------------------------------------------
