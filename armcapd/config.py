@@ -496,17 +496,21 @@ def load(path) -> Config:
     """Read and validate a TOML config file."""
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8")
+        text = path.read_text(encoding="utf-8-sig")   # past a byte-order mark
     except OSError as e:
         raise ConfigError(path, [f"cannot read: {e.strerror}"]) from None
+    except UnicodeDecodeError as e:
+        raise ConfigError(path, [f"not a TOML file (not UTF-8 text at byte {e.start})"]) from None
     return loads(text, path)
 
 
 def loads(text: str, path="<config>") -> Config:
     try:
-        data = tomllib.loads(text)
+        data = tomllib.loads(text.removeprefix("\ufeff"))
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(path, [f"not valid TOML: {e}"]) from None
+    except RecursionError:
+        raise ConfigError(path, ["not a config: nested too deeply"]) from None
     return from_dict(data, path)
 
 

@@ -2,7 +2,8 @@
 
 Each module in ``COMMANDS`` has ``register(subparsers)``, which adds its parser and sets
 ``func`` to the function that runs it. A user error (:class:`armcapd.errors.ArmcapError`)
-prints its message, without a traceback, and exits 2.
+prints its message, without a traceback, and exits 2; so does an OS error on a file the user
+named. A reader that closes the pipe (``armcapd ctl status | head -1``) ends the command quietly.
 """
 
 from __future__ import annotations
@@ -10,10 +11,11 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import os
 import sys
 
 from armcapd import __version__
-from armcapd.errors import ArmcapError
+from armcapd.errors import ArmcapError, ConfigError
 
 #: subcommand modules, in the order ``armcapd --help`` lists them.
 COMMANDS = [
@@ -33,12 +35,19 @@ COMMANDS = [
 ]
 
 
+class Parser(argparse.ArgumentParser):
+    """An ArgumentParser whose usage errors are one line (where to find the usage) and exit 2."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="armcapd", description="Real-time 3D arm motion from two body-mounted inertial sensors.")
     parser.add_argument("--version", action="version", version=f"armcapd {__version__}")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug log lines")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True, parser_class=Parser)
     for name in COMMANDS:
         importlib.import_module(name).register(sub)
     return parser
@@ -51,7 +60,18 @@ def main(argv=None) -> int:
     try:
         return args.func(args) or 0
     except ArmcapError as e:
-        print(f"armcapd: error: {e}", file=sys.stderr)
+        one = isinstance(e, ConfigError) and len(e.problems) == 1   # one problem: one line
+        print(f"armcapd: error: {e.path}: {e.problems[0]}" if one else f"armcapd: error: {e}",
+              file=sys.stderr)
         return e.exit_code
     except KeyboardInterrupt:
         return 130
+    except BrokenPipeError:
+        # the reader left: no more output, and none at exit (stdout's flush would raise again)
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
+    except OSError as e:
+        if e.filename is None:
+            raise
+        print(f"armcapd: error: {e.filename}: {e.strerror}", file=sys.stderr)
+        return 2

@@ -14,10 +14,11 @@ from __future__ import annotations
 import numpy as np
 
 from armcapd import config as _config
+from armcapd import dumps as _dump
 from armcapd.config import SCHEMA
 from armcapd.errors import ArmcapError
 
-from . import inputs
+from . import inputs, outputs, values
 
 WINDOWS = ("static_hanging", "locked_elbow", "elbow_flexion")
 
@@ -34,6 +35,7 @@ def register(sub):
         p.add_argument(f"--{w.replace('_', '-')}", metavar="A:B",
                        help="the window, seconds on the dump's clock (found in the data if left out)")
     p.add_argument("-o", "--output", required=True, help="CAL.json to write")
+    outputs.add_force(p)
     f = p.add_argument_group("from free motion")
     f.add_argument("--free-motion", action="store_true", help="the elbow axis (and what the data "
                    "determine of E12, L1, L2) from arbitrary motion of both segments")
@@ -78,6 +80,7 @@ def run(args):
     live_only = [o for o in ("endpoint", "ctl", "record") if getattr(args, o) is not None]
     if live_only or args.yes:
         raise ArmcapError(f"--{', --'.join(live_only + (['yes'] if args.yes else []))}: only with --live")
+    outputs.check_file(args.output, (args.dump, args.config), args.force)
     if args.free_motion:
         return run_free_motion(args)
     if args.start is not None or args.end is not None:
@@ -127,6 +130,7 @@ def run_free_motion(args):
     if wins:
         raise ArmcapError(f"{', '.join(wins)}: not with --free-motion (use --start, --end)")
     d, cfg = _dump.read_with_config(args.dump, args.config)
+    inputs.agrees(d, cfg, args.dump)
     t = np.asarray(d.t, dtype=np.float64)
     a = 0 if args.start is None else int(np.searchsorted(t, args.start))
     b = len(t) if args.end is None else int(np.searchsorted(t, args.end))
@@ -173,6 +177,11 @@ def run_live(args):
         raise ArmcapError(f"{', '.join(wins)}: not with --live (the steps find the windows)")
     if args.attempts < 1:
         raise ArmcapError(f"--attempts must be at least 1, got {args.attempts}")
+    outputs.check_file(args.output, (args.config, args.record), args.force)
+    for flag in ("endpoint", "ctl"):
+        if getattr(args, flag) is not None:
+            values.endpoint(getattr(args, flag), f"--{flag}")
+    values.finite(args.timeout, "--timeout", 0, low_open=True)
     cfg = _config.load(args.config) if args.config else None
     stream = cfg.section("stream") if cfg else {k: v.default for k, v in SCHEMA["stream"].items()}
     guided.run(args.endpoint or stream["pub"], args.ctl or stream["ctl"], args.output,

@@ -6,6 +6,8 @@ import os
 from armcapd.config import SCHEMA
 from armcapd.stream import control
 
+from . import values
+
 DEFAULT_CTL = SCHEMA["stream"]["ctl"].default
 
 def register(sub):
@@ -25,6 +27,8 @@ def register(sub):
 
 
 def run(args):
+    values.endpoint(args.endpoint)
+    values.finite(args.timeout, "--timeout", 0)
     command = args.ctl_command
     kw = {}
     for arg in command.args:

@@ -7,7 +7,12 @@ import logging
 from armcapd import config
 from armcapd.errors import ArmcapError
 
+from . import outputs
+
 log = logging.getLogger("armcapd.evaluate")
+
+#: the widest --search, s: the offset is searched on a 2 ms grid
+SEARCH_MAX_S = 600.0
 
 
 def register(sub):
@@ -23,7 +28,8 @@ def register(sub):
     p.add_argument("--vicon-start", type=float, default=0.0, metavar="S",
                    help="the take's first frame is at S on the dump's clock, nominally (default 0)")
     p.add_argument("--search", type=float, default=1.0, metavar="S",
-                   help="search the time offset within +-S of --vicon-start (default 1 s)")
+                   help="search the time offset within +-S of --vicon-start (default 1 s, at most "
+                        f"{SEARCH_MAX_S:g})")
     p.add_argument("--max-gap", type=float, default=0.05, metavar="S",
                    help="bridge occlusions up to S, leave longer ones out (default 0.05 s)")
     p.add_argument("-o", "--out", required=True, metavar="DIR", help="output folder")
@@ -50,8 +56,12 @@ def run(args):
 
     markers = parse_markers(args.markers)
     cfg = config.load(args.config) if args.config else config.load_default()
-    if args.search <= 0 or args.max_gap < 0:
-        raise ArmcapError("--search must be positive and --max-gap not negative")
+    if not 0 < args.search <= SEARCH_MAX_S or not 0 <= args.max_gap < float("inf"):
+        raise ArmcapError(f"--search must be above 0 and at most {SEARCH_MAX_S:g} s, --max-gap "
+                          f"finite and not negative")
+    if not abs(args.vicon_start) < float("inf"):
+        raise ArmcapError(f"--vicon-start: expected a finite number, got {args.vicon_start}")
+    outputs.check_folder(args.out, (args.pose, args.vicon, args.config), flag="-o")
     pose = posefile.read(args.pose)
     if abs(pose.rate_hz - cfg.rate_hz) > 0.01 * cfg.rate_hz:
         log.warning("%s: pose rows at %.1f Hz, the config says %g Hz", args.pose, pose.rate_hz, cfg.rate_hz)

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from armcapd.errors import ArmcapError
 
-from . import inputs
+from . import inputs, outputs, values
 
 
 def register(sub):
@@ -21,6 +21,7 @@ def register(sub):
                    help="the upper-arm sensor's measured displacement from the tare at the end, "
                         "world frame, m")
     p.add_argument("-o", "--output", required=True, metavar="POSE.csv")
+    outputs.add_force(p)
     p.set_defaults(func=run)
 
 
@@ -30,6 +31,11 @@ def run(args):
 
     if args.start is not None and args.end is not None and args.end <= args.start:
         raise ArmcapError(f"--end ({args.end:g}) must be after --start ({args.start:g})")
+    for flag in ("start", "end"):
+        values.finite(getattr(args, flag), f"--{flag}")
+    for x in args.final_position or ():
+        values.finite(x, "--final-position")
+    outputs.check_file(args.output, (args.dump, args.config, args.calibration), args.force)
     d, cfg = inputs.read(args.dump, args.config)
     inputs.warn(d, cfg)
     cal = Calibration.load(args.calibration)

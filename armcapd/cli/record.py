@@ -8,7 +8,7 @@ from armcapd.drivers import base
 from armcapd.drivers.base import EndOfStream
 from armcapd.record import Recorder
 
-from . import inputs
+from . import inputs, outputs, values
 
 
 def register(sub):
@@ -22,8 +22,11 @@ def register(sub):
 
 
 def run(args):
+    values.finite(args.duration, "--duration", 0, low_open=True)
+    outputs.check_file(args.file, (args.config,), flag="FILE")
     cfg = _config.load(args.config) if args.config else _config.load_default()
     inputs.refuse_physical(cfg, "record")
+    inputs.acquirable(cfg)
     stop = []
     handler = lambda signum, frame: stop.append(signum)  # noqa: E731
     old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}

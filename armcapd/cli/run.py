@@ -12,6 +12,8 @@ from armcapd import daemon
 from armcapd.drivers import base
 from armcapd.errors import ArmcapError
 
+from . import inputs, outputs
+
 #: the replay flags: short forms of the sim driver's options of these names
 REPLAY_FLAGS = ("speed", "start", "end", "loop")
 
@@ -74,6 +76,11 @@ def driver_choice(args):
 def run(args):
     if args.uncalibrated and args.calibration:
         raise ArmcapError("--uncalibrated and --calibration exclude each other")
+    if args.wait_subscribers is not None and args.wait_subscribers < 0:
+        raise ArmcapError(f"--wait-subscribers: must be 0 or more, got {args.wait_subscribers}")
+    if args.record:
+        outputs.check_file(args.record, (args.config, args.calibration, args.replay), flag="--record")
+    inputs.acquirable(_config.load(args.config) if args.config else _config.load_default())
     name, options, replay = driver_choice(args)
     d = daemon.open_daemon(config_path=args.config, calibration_path=args.calibration,
                            replay=replay, record=args.record, uncalibrated=args.uncalibrated,

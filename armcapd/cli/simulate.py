@@ -11,6 +11,10 @@ from __future__ import annotations
 
 import argparse
 
+from armcapd.errors import ArmcapError
+
+from . import outputs
+
 def _vicon_take(session, outdir, args):
     """vicon.csv and vicon.json: a lab's optical take of the truth (armcapd.sim.vicon)."""
     from armcapd.sim.vicon import write_simulated
@@ -43,6 +47,9 @@ def register(sub):
 def run(args):
     from armcapd.sim import synthesize, write_session
 
+    outputs.check_folder(args.outdir)
+    if not 0 <= args.seed < 2**63:
+        raise ArmcapError(f"--seed: expected 0 to 2^63-1, got {args.seed}")
     s = synthesize(scenario=args.scenario, seed=args.seed)
     paths = write_session(s, args.outdir, overwrite=args.force)
     for w in EXTRA_WRITERS:

@@ -10,6 +10,8 @@ from armcapd.estimate import pose
 from armcapd.stream import messages
 from armcapd.stream.client import DEFAULT_PUB, Subscriber
 
+from . import values
+
 log = logging.getLogger("armcapd.tail")
 
 TOPICS = [t.decode() for t in messages.TOPICS]
@@ -43,6 +45,7 @@ def run(args):
         raise ArmcapError(f"--format csv is the POSE.csv format, for --topic pose only (got {args.topic})")
     if args.count is not None and args.count < 1:
         raise ArmcapError(f"--count must be at least 1, got {args.count}")
+    values.endpoint(args.endpoint)
     out = sys.stdout
     n = 0
     warned = False

@@ -77,6 +77,38 @@ def make_header(config, driver: str, t0: float = 0.0, **extra) -> dict:
     return header
 
 
+#: header fields: (the types they may have, a check of the value, what the check asks)
+_FIELDS = {
+    "version": ((int,), lambda v: v >= 1, "a version number from 1"),
+    "rate_hz": ((int, float), lambda v: 0 < v <= 1e7, "a rate in Hz above 0, at most 1e7"),
+    "channels": ((int,), lambda v: 1 <= v <= 1024, "a channel count from 1 to 1024"),
+    "bits": ((int,), lambda v: 1 <= v <= 32, "a bit count from 1 to 32"),
+    "t0": ((int, float), lambda v: abs(v) < 1e15, "a finite time in s"),
+    "origin_t": ((int, float), lambda v: abs(v) < 1e15, "a finite time in s"),
+    "origin_seq": ((int,), lambda v: abs(v) < 2**62, "a sample number"),
+    "seq_first": ((int,), lambda v: abs(v) < 2**62, "a sample number"),
+}
+
+
+def check_header(header, where: str, required=("version", "rate_hz", "channels", "bits")) -> None:
+    """DataError naming ``where`` (the file and the place of its header) for a header field of
+    the wrong type or out of range, a missing ``required`` one, ``origin_seq`` without
+    ``origin_t``, or a ``config`` that is not a table."""
+    missing = [k for k in required if k not in header]
+    if "origin_seq" in header and "origin_t" not in header:
+        missing.append("origin_t (with origin_seq)")
+    if missing:
+        raise DataError(f"{where}: header without {', '.join(missing)}")
+    for key, (types, ok, what) in _FIELDS.items():
+        if key not in header:
+            continue
+        v = header[key]
+        if isinstance(v, bool) or not isinstance(v, types) or v != v or not ok(v):
+            raise DataError(f"{where}: header {key} = {v!r}: expected {what}")
+    if header.get("config") is not None and not isinstance(header["config"], dict):
+        raise DataError(f"{where}: header config: expected a table, got {type(header['config']).__name__}")
+
+
 def config_of(header, path, warn: list):
     """The header's config as a Config, or None (with a warning when it does not validate).
     Its driver's options are not checked: they are those of the driver the file was made with."""

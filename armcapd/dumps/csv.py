@@ -17,8 +17,8 @@ from pathlib import Path
 import numpy as np
 from numba import njit
 
-from armcapd.dumps.base import (FORMAT, VERSION, Dump, config_of, count_dtype, fit_counts, memory_dtype,
-                                stored_dtype, width_fields)
+from armcapd.dumps.base import (FORMAT, VERSION, Dump, check_header, config_of, count_dtype,
+                                fit_counts, memory_dtype, stored_dtype, width_fields)
 from armcapd.errors import ArmcapError, DataError
 
 SUFFIX = ".csv"
@@ -99,8 +99,8 @@ def read(path, config=None) -> Dump:
         raise DataError(f"{path}: cannot read: {e.strerror}") from None
     warn: list[str] = []
     header: dict = {}
-    # leading comments and the header line
-    pos, line_no, cols = 0, 0, None
+    # leading comments and the header line (after a UTF-8 byte-order mark, if any)
+    pos, line_no, cols = (3 if data.startswith(b"\xef\xbb\xbf") else 0), 0, None
     while pos < len(data):
         end = data.find(b"\n", pos)
         end = len(data) if end < 0 else end
@@ -115,6 +115,9 @@ def read(path, config=None) -> Dump:
                 except json.JSONDecodeError as e:
                     raise DataError(f"{path}: line {line_no}: armcapd header comment is not valid "
                                     f"JSON: {e}") from None
+                if not isinstance(header, dict):
+                    raise DataError(f"{path}: line {line_no}: armcapd header comment is not a JSON object")
+                check_header(header, f"{path}: line {line_no}", required=())
             continue
         cols = line.decode("utf-8", "replace").split(",")
         break

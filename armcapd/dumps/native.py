@@ -16,8 +16,8 @@ from pathlib import Path
 import msgpack
 import numpy as np
 
-from armcapd.dumps.base import (FORMAT, VERSION, Dump, block_bounds, canonical_t, config_of,
-                                fit_counts, memory_dtype, stored_dtype)
+from armcapd.dumps.base import (FORMAT, VERSION, Dump, block_bounds, canonical_t, check_header,
+                                config_of, fit_counts, memory_dtype, stored_dtype)
 from armcapd.errors import ArmcapError, DataError
 
 SUFFIX = ".armcap"
@@ -144,9 +144,7 @@ def read(path, config=None) -> Dump:
         raise DataError(f"{path}: byte 0: not an armcapd native dump (no msgpack header)") from None
     if not isinstance(header, dict) or header.get("format") != FORMAT or header.get("type") != "header":
         raise DataError(f"{path}: byte 0: not an armcapd native dump (no {FORMAT} header)")
-    missing = [k for k in ("version", "rate_hz", "channels", "bits") if not isinstance(header.get(k), (int, float))]
-    if missing:
-        raise DataError(f"{path}: byte 0: header without {', '.join(missing)}")
+    check_header(header, f"{path}: byte 0")
     if header["version"] > VERSION:
         raise DataError(f"{path}: format version {header['version']} is newer than this "
                         f"armcapd reads ({VERSION})")

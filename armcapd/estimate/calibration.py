@@ -22,6 +22,7 @@ from armcapd.errors import ArmcapError
 
 UNIT_TOL = 1e-3      # |v| of a unit vector within this of 1
 ROTATION_TOL = 1e-3  # |E12^T E12 - I| and |det - 1| within this
+GAIN_MIN_SV = 0.1    # a gain (SI to SI, near identity) with a singular value below this is refused
 
 
 class CalibrationError(ArmcapError):
@@ -76,6 +77,7 @@ class Calibration:
             if v is not None and not isinstance(v, dict):
                 raise CalibrationError(f"{path}: {k}: expected an object, got {type(v).__name__}")
             tables[k] = v
+        _check_gains(tables, path)
         return cls(E12=E12, **vecs, **tables)
 
     @classmethod
@@ -83,9 +85,11 @@ class Calibration:
         """Read and validate CAL.json."""
         path = Path(path)
         try:
-            text = path.read_text(encoding="utf-8")
+            text = path.read_text(encoding="utf-8-sig")
         except OSError as e:
             raise CalibrationError(f"{path}: cannot read: {e.strerror}") from None
+        except UnicodeDecodeError as e:
+            raise CalibrationError(f"{path}: not a CAL.json (not UTF-8 text at byte {e.start})") from None
         try:
             data = json.loads(text)
         except json.JSONDecodeError as e:
@@ -120,6 +124,27 @@ def _matrix(value, path):
         raise CalibrationError(f"{path}: E12: not a rotation (max |E12^T E12 - I| = {err:.3g}, "
                                f"det = {det:.6g})")
     return M
+
+
+def _check_gains(tables, path):
+    """The fusion tables read as fusion will (finite numbers, shapes), each gain invertible."""
+    from armcapd.fusion import KINDS, SENSORS, Corrections, Matching
+
+    for key, kind, gains in (("matching", Matching, lambda t: t.M),
+                             ("corrections", Corrections, lambda t: t.gain)):
+        if tables[key] is None:
+            continue
+        try:
+            g = gains(kind.from_dict(tables[key], str(path)))
+        except ArmcapError as e:
+            raise CalibrationError(str(e)) from None
+        for si, s in enumerate(SENSORS):
+            for ki, k in enumerate(KINDS):
+                sv = float(np.linalg.svd(g[si, ki], compute_uv=False).min())
+                if sv < GAIN_MIN_SV:
+                    name = "M" if key == "matching" else f"{k}_gain"
+                    raise CalibrationError(f"{path}: {key}.{s}: {name} is zero or singular "
+                                           f"(smallest singular value {sv:.3g})")
 
 
 def load(path) -> Calibration:

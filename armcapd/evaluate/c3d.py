@@ -22,7 +22,7 @@ import numpy as np
 
 from armcapd.errors import ArmcapError, DataError
 
-from .take import UNIT_M, Take, bare, unique_names
+from .take import UNIT_M, Take, bare, rate_problem, unique_names
 
 FORMAT = "c3d"
 OUTPUT_GROUPS = ("ANGLES", "FORCES", "MOMENTS", "POWERS", "SCALARS", "REACTIONS")
@@ -105,8 +105,8 @@ def read(path) -> Take:
         raise DataError(f"{path}: no frames")
     rate = _first(point, "RATE")
     rate = float(c["header"]["points"]["frame_rate"] if rate is None else rate)
-    if not rate > 0:
-        raise DataError(f"{path}: POINT:RATE is {rate:g}: the frame rate must be positive")
+    if rate_problem(rate):
+        raise DataError(f"{path}: POINT:RATE: {rate_problem(rate)}")
     notes = []
     unit = _first(point, "UNITS")
     if unit is None or not str(unit).strip():

@@ -25,7 +25,7 @@ import numpy as np
 
 from armcapd.errors import DataError
 
-from .take import UNIT_M, Take, bare, unique_names
+from .take import UNIT_M, Take, bare, rate_problem, span_problem, unique_names
 
 FORMAT = "nexus-csv"
 OUTPUT_NAME = re.compile(r"(Angles?|Forces?|Moments?|Powers?)$")
@@ -129,8 +129,8 @@ def _trajectories(lines: _Lines, path, rate_row):
     """Read the section from its rate line; returns (the take, the line that ended it or None)."""
     at = lines.no
     rate = lines.number(rate_row[0])
-    if not rate > 0:
-        raise DataError(f"{path}: line {at}: the frame rate must be positive, got {rate_row[0].strip()!r}")
+    if rate_problem(rate):
+        raise DataError(f"{path}: line {at}: {rate_problem(rate)} ({rate_row[0].strip()!r})")
     name_row, axis_row = lines.row(), lines.row()
     if name_row is None or axis_row is None:
         raise DataError(f"{path}: line {at}: the Trajectories section ends inside its header")
@@ -171,6 +171,9 @@ def _trajectories(lines: _Lines, path, rate_row):
     if not frames:
         raise DataError(f"{path}: line {lines.no}: the Trajectories section has no frames")
     frames = np.asarray(frames)
+    if span_problem(int(frames[0]), int(frames[-1]), len(frames)):
+        raise DataError(f"{path}: line {lines.no}: "
+                        f"{span_problem(int(frames[0]), int(frames[-1]), len(frames))}")
     n = frames[-1] - frames[0] + 1
     names = unique_names([name for name, _ in columns])
     markers = {}

@@ -26,6 +26,27 @@ DEFAULT_MARKERS = {"shoulder": "SHO", "elbow": "ELB", "wrist": "WRI", "sensor1":
 
 UNIT_M = {"mm": 1e-3, "cm": 1e-2, "m": 1.0}
 
+#: the frame rates a reader takes (Hz): optical capture runs at tens to a few thousand Hz
+RATE_MAX_HZ = 1e5
+#: the most frames a take may span beyond those it holds (gaps), times the frames it holds
+SPAN_MAX_RATIO = 100
+
+
+def rate_problem(rate) -> str | None:
+    """What is wrong with a take's frame rate (Hz), or None."""
+    if not 0 < rate <= RATE_MAX_HZ:   # false for nan too
+        return f"the frame rate must be above 0 and at most {RATE_MAX_HZ:g} Hz, got {rate:g}"
+    return None
+
+
+def span_problem(first: int, last: int, held: int) -> str | None:
+    """What is wrong with frame numbers from ``first`` to ``last`` for ``held`` frames, or None."""
+    span = last - first + 1
+    if span > SPAN_MAX_RATIO * held + 10_000:
+        return (f"the frame numbers span {first} to {last} ({span} frames) for {held} frames "
+                f"held: a frame number jumps")
+    return None
+
 
 def bare(label: str) -> str:
     """The label without its ``Subject:`` prefix."""
