@@ -492,15 +492,24 @@ def from_dict(data: dict, path="<config>", check_driver=True) -> Config:
     return Config(str(path), v, sensors)
 
 
+class UnreadableConfig(ConfigError):
+    """A config file that is not TOML text at all (cannot be read, binary, nested past what a
+    parser takes): one problem, said in one line."""
+
+    def __init__(self, path, problem):
+        super().__init__(path, [problem])
+        self.args = (f"{path}: {problem}",)
+
+
 def load(path) -> Config:
     """Read and validate a TOML config file."""
     path = Path(path)
     try:
         text = path.read_text(encoding="utf-8-sig")   # past a byte-order mark
     except OSError as e:
-        raise ConfigError(path, [f"cannot read: {e.strerror}"]) from None
+        raise UnreadableConfig(path, f"cannot read: {e.strerror}") from None
     except UnicodeDecodeError as e:
-        raise ConfigError(path, [f"not a TOML file (not UTF-8 text at byte {e.start})"]) from None
+        raise UnreadableConfig(path, f"not a TOML file (not UTF-8 text at byte {e.start})") from None
     return loads(text, path)
 
 
@@ -510,7 +519,7 @@ def loads(text: str, path="<config>") -> Config:
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(path, [f"not valid TOML: {e}"]) from None
     except RecursionError:
-        raise ConfigError(path, ["not a config: nested too deeply"]) from None
+        raise UnreadableConfig(path, "not a config: nested too deeply") from None
     return from_dict(data, path)
 
 

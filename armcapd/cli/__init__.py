@@ -15,7 +15,7 @@ import os
 import sys
 
 from armcapd import __version__
-from armcapd.errors import ArmcapError, ConfigError
+from armcapd.errors import ArmcapError
 
 #: subcommand modules, in the order ``armcapd --help`` lists them.
 COMMANDS = [
@@ -60,9 +60,7 @@ def main(argv=None) -> int:
     try:
         return args.func(args) or 0
     except ArmcapError as e:
-        one = isinstance(e, ConfigError) and len(e.problems) == 1   # one problem: one line
-        print(f"armcapd: error: {e.path}: {e.problems[0]}" if one else f"armcapd: error: {e}",
-              file=sys.stderr)
+        print(f"armcapd: error: {e}", file=sys.stderr)
         return e.exit_code
     except KeyboardInterrupt:
         return 130

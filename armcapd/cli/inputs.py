@@ -49,9 +49,9 @@ HWM_MAX = 2**31 - 1
 def acquirable(cfg):
     """An error naming the key for a config that acquisition cannot run with (a rate of nan,
     inf, 1e300 or 1e-300 Hz; a high-water mark ZeroMQ cannot hold)."""
-    rate = cfg.raw["adc"]["rate_hz"]
+    rate = (cfg.raw.get("adc") or {}).get("rate_hz")   # none in a config of physical units
     lo, hi = RATE_RANGE
-    if not lo <= rate <= hi:   # false for nan too
+    if rate is not None and not lo <= rate <= hi:   # false for nan too
         raise ArmcapError(f"{cfg.path}: adc.rate_hz = {rate}: expected {lo:g} to {hi:g} Hz")
     hwm = cfg.section("stream").get("hwm")
     if hwm is not None and not 0 <= hwm <= HWM_MAX:

@@ -35,7 +35,7 @@ SPAN_MAX_RATIO = 100
 def rate_problem(rate) -> str | None:
     """What is wrong with a take's frame rate (Hz), or None."""
     if not 0 < rate <= RATE_MAX_HZ:   # false for nan too
-        return f"the frame rate must be above 0 and at most {RATE_MAX_HZ:g} Hz, got {rate:g}"
+        return f"the frame rate must be positive and at most {RATE_MAX_HZ:g} Hz, got {rate:g}"
     return None
 
 
