@@ -10,6 +10,7 @@ first block arrives; the writer flushes every 100 ms and fsyncs every second.
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 from armcapd import dumps
@@ -35,6 +36,11 @@ class Recorder:
             raise ArmcapError(f"{self.path}: a recording must end in {dumps.NATIVE_EXT}")
         if self.path.exists():
             raise ArmcapError(f"{self.path}: exists (armcapd never overwrites a recording)")
+        folder = self.path.parent
+        if not folder.is_dir():
+            raise ArmcapError(f"{self.path}: no folder {folder}")
+        if not os.access(folder, os.W_OK | os.X_OK):
+            raise ArmcapError(f"{self.path}: folder {folder} is not writable")
         sec = config.section("record")
         self.rotate_bytes = 1e6 * (sec["rotate_mb"] if rotate_mb is None else rotate_mb)
         self.rotate_s = sec["rotate_s"] if rotate_s is None else rotate_s

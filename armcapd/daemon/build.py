@@ -4,6 +4,8 @@ chosen, the pipeline and the :class:`~.loop.Daemon` made."""
 from __future__ import annotations
 
 import logging
+import os
+import stat
 import time
 
 import numpy as np
@@ -40,6 +42,23 @@ def make_fusion(config, cal):
         return Fusion(config)
     return Fusion(config, Matching.from_dict(cal.matching) if cal.matching else None,
                   Corrections.from_dict(cal.corrections) if cal.corrections else None)
+
+
+#: the largest CAL.json ``load_calibration`` reads, bytes
+MAX_CALIBRATION_BYTES = 1_000_000
+
+
+def check_calibration_file(path):
+    """Refuse, without opening it, a path that is not a regular file or is over
+    MAX_CALIBRATION_BYTES: a FIFO or a device would block or flood the acquisition loop."""
+    try:
+        st = os.stat(path)
+    except OSError as e:
+        raise ArmcapError(f"{path}: {e.strerror}") from None
+    if not stat.S_ISREG(st.st_mode):
+        raise ArmcapError(f"{path}: not a regular file")
+    if st.st_size > MAX_CALIBRATION_BYTES:
+        raise ArmcapError(f"{path}: {st.st_size} bytes, over the {MAX_CALIBRATION_BYTES} a CAL.json may have")
 
 
 def open_daemon(config_path=None, calibration_path=None, replay=None, speed=None, start=None,
@@ -93,6 +112,7 @@ def open_daemon(config_path=None, calibration_path=None, replay=None, speed=None
                  driver.name, time.monotonic() - t0, source)
 
         def load_calibration(path):
+            check_calibration_file(path)
             c = Calibration.load(path)
             return {**c.to_dict(), "source": str(path)}, c, make_fusion(cfg, c)
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import logging
 
-from armcapd.stream.control import COMMANDS
+from armcapd.stream.control import COMMANDS, short
 
 log = logging.getLogger("armcapd.daemon")
 
@@ -51,7 +51,7 @@ def _load_calibration(d, path) -> dict:
     d.calibration, cal, fusion = d.load_calibration(path)
     d.pipeline.load_calibration(cal, fusion)
     d.pub.set_meta(d.meta())
-    log.info("calibration loaded from %s", path)
+    log.info("calibration loaded from %s", short(path))
     return {"calibration": d.calibration}
 
 

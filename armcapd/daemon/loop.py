@@ -167,9 +167,14 @@ class Daemon:
                                  source_id=f"armcapd-{os.uname().nodename}-{self.driver.name}")
 
     def status(self) -> dict:
-        """The ``status`` map: rates (Hz), driver counters, saturated samples, subscribers, CPU
-        (% of one core), ``publish_lag_ms`` (a block's arrival to its poses sent: mean and max
-        over the last period), calibration, tare and estimator state, recording, markers."""
+        """The ``status`` map: rates (Hz; ``rate_hz`` over the last ~10 s of blocks, see
+        :meth:`.status.Monitor.period`), driver counters, ``saturations`` (samples with any
+        part beyond its range: a low-range part past its range, the high part then used, counts
+        too, and the synthetic rig's fast throws do pass ±5 g and ±300 deg/s; the pose's
+        ``INVALID`` flag marks a high-range one), subscribers, CPU (% of one core),
+        ``publish_lag_ms`` (a block's arrival to its poses sent: mean and max over the last
+        period), calibration, tare and estimator state, ``recording`` (its file or None),
+        ``recording_error`` (why the last recording stopped early, or None), markers."""
         m, st = self.monitor, self.driver.stats
         est = self.pipeline.estimator.summary()
         return {
@@ -184,7 +189,8 @@ class Daemon:
             "calibration": {"source": self.calibration["source"],
                             "quality": self.calibration.get("quality", {})},
             "tare": est["tare"], "estimator": est, "flags": m.last_flags,
-            "recording": self.recording.path, "markers": self.recording.markers,
+            "recording": self.recording.path, "recording_error": self.recording.error,
+            "markers": self.recording.markers,
         }
 
     def _status(self, now):

@@ -1,10 +1,14 @@
-"""The control socket (REP) and its client.
+"""The control socket (ROUTER) and its client (REQ).
 
 A request is a msgpack map ``{"cmd": NAME, ...arguments}``; the reply is a map with ``ok``
 (true, and the command's results) or ``ok: false`` and ``error`` (a sentence). The commands and
 their arguments are :data:`COMMANDS`, the one table the daemon (a handler per command) and
 ``armcapd ctl`` (a subcommand per command) are built from. A malformed request gets an error
-reply; it never stops the daemon. With CURVE (a non-loopback endpoint, see
+reply; it never stops the daemon. The server is a ROUTER answering each request by its
+sender's identity, never blocking: a peer that sends garbage, hangs up or never reads its
+reply costs no other client its reply (a REP socket can be left waiting on such a peer).
+Requests over MAX_REQUEST_BYTES are answered with an error unread; a message over
+MAX_MESSAGE_BYTES drops its connection. With CURVE (a non-loopback endpoint, see
 :mod:`armcapd.stream.security`) the client gives its keys (``request(..., keys=DIR)``).
 """
 
@@ -22,6 +26,19 @@ from .publish import bind
 from .security import client_keys
 
 log = logging.getLogger("armcapd.control")
+
+#: the largest request the daemon reads, bytes (a larger one is refused before unpacking)
+MAX_REQUEST_BYTES = 64 * 1024
+#: a connection sending a larger message is dropped by ZeroMQ before it is held, bytes
+MAX_MESSAGE_BYTES = 16 * 1024 * 1024
+#: strings from a request are cut to this many characters in the log
+LOG_CHARS = 200
+
+
+def short(text) -> str:
+    """``text`` for the log: cut to LOG_CHARS characters."""
+    text = str(text)
+    return text if len(text) <= LOG_CHARS else f"{text[:LOG_CHARS]}... ({len(text)} characters)"
 
 
 @dataclass(frozen=True)
@@ -77,21 +94,22 @@ def check_request(req: dict) -> tuple[str, dict]:
     spec = COMMANDS[cmd].args
     for a in spec:
         if (a.required or a.name in args) and not isinstance(args.get(a.name), a.type):
-            raise ControlError(f"{cmd}: needs {a.name!r} ({a.type.__name__}), got {args.get(a.name)!r}")
+            raise ControlError(f"needs {a.name!r} ({a.type.__name__}), got {args.get(a.name)!r}")
     extra = set(args) - {a.name for a in spec}
     if extra:
-        raise ControlError(f"{cmd}: unknown argument(s) {', '.join(sorted(map(str, extra)))}")
+        raise ControlError(f"unknown argument(s) {', '.join(sorted(map(str, extra)))}")
     return cmd, args
 
 
 class ControlServer:
-    """REP bound to ``endpoint``; ``handler(cmd, **args) -> dict`` runs a checked request;
+    """ROUTER bound to ``endpoint`` (for REQ clients); ``handler(cmd, **args) -> dict`` runs a checked request;
     ``curve``: the daemon's :class:`~armcapd.stream.security.CurveServer` or None."""
 
     def __init__(self, endpoint: str, handler, context=None, curve=None):
         self.context = context or zmq.Context.instance()
-        sock = self.context.socket(zmq.REP)
+        sock = self.context.socket(zmq.ROUTER)
         sock.setsockopt(zmq.LINGER, 0)
+        sock.setsockopt(zmq.MAXMSGSIZE, MAX_MESSAGE_BYTES)
         self._curve = bind(sock, endpoint, "control", curve)
         self.sock = sock
         self.handler = handler
@@ -104,13 +122,23 @@ class ControlServer:
         """Answer every request waiting now; never blocks."""
         sock = self.sock
         while sock.getsockopt(zmq.EVENTS) & zmq.POLLIN:
-            frames = sock.recv_multipart()
-            sock.send(messages.packb(self._answer(frames)))
+            frames = sock.recv_multipart(zmq.NOBLOCK)
+            try:                    # REQ's envelope: identity, empty delimiter, the request
+                split = frames.index(b"", 1)
+            except ValueError:
+                continue            # not a REQ peer: nobody to answer
+            reply = messages.packb(self._answer(frames[split + 1:]))
+            try:
+                sock.send_multipart([*frames[:split + 1], reply], zmq.NOBLOCK)
+            except zmq.Again:
+                pass                # a peer that does not read its replies loses them
 
     def _answer(self, frames) -> dict:
         try:
             if len(frames) != 1:
                 raise ControlError(f"expected one frame, got {len(frames)}")
+            if len(frames[0]) > MAX_REQUEST_BYTES:
+                raise ControlError(f"request of {len(frames[0])} bytes, over the {MAX_REQUEST_BYTES} allowed")
             try:
                 req = messages.unpackb(frames[0])
             except ValueError as e:
