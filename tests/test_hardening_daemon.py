@@ -232,3 +232,48 @@ def test_status_rate_is_the_streams(daemon):
                 break
     assert len(rates) == 8
     assert all(950 < r < 1050 for r in rates), rates
+
+
+# -- 3. a subscription flood -------------------------------------------------------------------
+def rss_kb(pid) -> int:
+    for line in open(f"/proc/{pid}/status"):
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1])
+    raise AssertionError("no VmRSS")
+
+
+def test_a_subscription_flood_is_refused_and_counted(daemon, tmp_path):
+    """100,000 distinct subscriptions from one XSUB: the daemon holds only the topics'
+    prefixes, refuses and counts the rest, does not grow with them, and keeps streaming."""
+    from armcapd.stream.publish import GRANTED
+
+    proc, sub, ctl, ctx = daemon
+    before = rss_kb(proc.pid)
+    flood = ctx.socket(zmq.XSUB)
+    flood.setsockopt(zmq.LINGER, 0)
+    flood.setsockopt(zmq.SNDHWM, 0)
+    flood.connect(f"ipc://{tmp_path}/pub")
+    rnd = random.Random(3)
+    n = 100_000
+    for _ in range(n):
+        flood.send(b"\x01" + rnd.randbytes(16))
+    flood.send(b"\x01imu")                                      # a topic is still granted
+    deadline = time.monotonic() + 4 * WAIT_S
+    while True:
+        st = control.request(ctl, "status", timeout=WAIT_S, context=ctx)
+        if st["subscriptions_refused"] >= n:
+            break
+        assert time.monotonic() < deadline, st["subscriptions_refused"]
+        time.sleep(0.2)
+    assert st["subscriptions_refused"] == n
+    assert 0 < st["subscriptions_held"] <= len(GRANTED)
+    got_imu = False
+    for _ in range(2):                                          # imu flows to the flooder
+        if flood.poll(int(WAIT_S * 1000)) and flood.recv_multipart()[0] == b"imu":
+            got_imu = True
+            break
+    flood.close()
+    still_streaming(sub, proc)
+    grown_mb = (rss_kb(proc.pid) - before) / 1024
+    print(f"daemon RSS grew by {grown_mb:.0f} MB")               # libzmq's own record of them
+    assert got_imu

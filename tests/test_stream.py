@@ -378,7 +378,7 @@ def test_wait_meta_gives_up_while_poses_flow(ctx):
     p = Publisher(ANY, context=ctx)          # no meta to give
     try:
         with Subscriber(p.last_endpoint, context=ctx) as sub:
-            assert pump(p, lambda: p.subscribers == 1)
+            assert pump(p, lambda: p.subscribers == 1 and p.wanted(messages.POSE))   # granted
             for k in range(20):
                 p.send_many(messages.POSE, messages.pack_poses(100 * k, np.zeros(100), 0, rows(100)))
             assert sub.sock.poll(30000)      # poses are waiting (not read): they flow

@@ -2,10 +2,15 @@
 
 Messages are ``[topic, msgpack map]``. Every subscription message that covers ``meta`` (a
 subscription to ``meta`` or to everything) is answered at once with the cached ``meta``, so a
-late subscriber has it before its first pose, with no sleeps. The prefixes subscribed are
-tracked (XPUB passes every subscription and, once nobody holds a prefix any more, its
-unsubscription, a disconnect included), so a topic nobody wants need not be packed
-(:meth:`Publisher.wanted`). Send queues are bounded (SNDHWM):
+late subscriber has it before its first pose, with no sleeps. The socket takes only the
+subscriptions the publisher grants (XPUB_MANUAL): a topic of :data:`messages.TOPICS` or a
+prefix of one (the empty one too); any other matches nothing we send and is refused, counted
+(:attr:`Publisher.refused`); the matching of messages to subscribers works on those few
+prefixes only however many a subscriber sends (libzmq still keeps its own record of each
+peer's subscriptions until the peer goes: ~1 kB each for random ones). At most POLL_MAX subscription messages are read per
+:meth:`Publisher.poll`, so a flood is spread between blocks. The prefixes granted are
+tracked (XPUB passes their unsubscriptions once nobody holds them, a disconnect included), so
+a topic nobody wants need not be packed (:meth:`Publisher.wanted`). Send queues are bounded (SNDHWM):
 a subscriber that stops reading loses messages (it sees the gap in ``seq``); publishing never
 blocks. Connected subscribers are counted from the socket's monitor events. A non-loopback
 endpoint needs CURVE (``curve``, :mod:`armcapd.stream.security`).
@@ -24,6 +29,11 @@ from . import messages
 from .security import secure
 
 log = logging.getLogger("armcapd.stream")
+
+#: the subscriptions granted: every prefix of every topic (b"" is everything)
+GRANTED = frozenset(t[:k] for t in messages.TOPICS for k in range(len(t) + 1))
+#: subscription messages read per poll at most
+POLL_MAX = 200
 
 
 class StreamError(ArmcapError):
@@ -64,6 +74,7 @@ class Publisher:
         sock = self.context.socket(zmq.XPUB)
         sock.setsockopt(zmq.SNDHWM, hwm)
         sock.setsockopt(zmq.XPUB_VERBOSE, 1)   # every subscription message, repeats too
+        sock.setsockopt(zmq.XPUB_MANUAL, 1)    # a subscription holds only once granted
         sock.setsockopt(zmq.LINGER, 0)
         self._monitor = sock.get_monitor_socket(zmq.EVENT_ACCEPTED | zmq.EVENT_DISCONNECTED)
         try:
@@ -74,7 +85,10 @@ class Publisher:
         self.sock = sock
         self.subscribers = 0
         self.meta_served = 0     # subscriptions answered with the cached meta
-        self._prefixes: set[bytes] = set()   # prefixes some subscriber holds
+        self.refused = 0         # subscription messages refused (not a topic's prefix)
+        #: granted prefix -> subscriptions minus unsubscriptions seen (in manual mode XPUB
+        #: passes each peer's own, and a disconnect's once nobody holds the prefix any more)
+        self._prefixes: dict[bytes, int] = {}
         self._wanted: dict[bytes, bool] = {}
         self._meta: bytes | None = None
         if meta is not None:
@@ -101,6 +115,11 @@ class Publisher:
             send(topic, more)
             send(body, last)
 
+    @property
+    def held(self) -> int:
+        """Distinct subscription prefixes held now (at most ``len(GRANTED)``)."""
+        return len(self._prefixes)
+
     def wanted(self, topic: bytes) -> bool:
         """Whether some subscriber's subscription covers ``topic``."""
         w = self._wanted.get(topic)
@@ -111,17 +130,28 @@ class Publisher:
     def poll(self):
         """Serve subscription messages and monitor events that are waiting; never blocks."""
         sock, events, pollin = self.sock, zmq.EVENTS, zmq.POLLIN
-        while sock.getsockopt(events) & pollin:
+        for _ in range(POLL_MAX):
+            if not sock.getsockopt(events) & pollin:
+                break
             msg = sock.recv()
             kind, prefix = msg[:1], msg[1:]
+            if kind not in (b"\x00", b"\x01"):
+                continue         # not a subscription message: XPUB passes it on, nothing to do
+            if prefix not in GRANTED:
+                self.refused += 1
+                continue
             if kind == b"\x01":
-                self._prefixes.add(prefix)
+                sock.setsockopt(zmq.SUBSCRIBE, prefix)    # for the peer it came from
+                self._prefixes[prefix] = self._prefixes.get(prefix, 0) + 1
                 self._wanted.clear()
                 if messages.META.startswith(prefix) and self._meta is not None:
                     self.send(messages.META, self._meta)
                     self.meta_served += 1
-            elif kind == b"\x00":
-                self._prefixes.discard(prefix)
+            else:
+                sock.setsockopt(zmq.UNSUBSCRIBE, prefix)
+                n = self._prefixes.pop(prefix, 0) - 1
+                if n > 0:
+                    self._prefixes[prefix] = n
                 self._wanted.clear()
         while self._monitor.getsockopt(events) & pollin:
             ev = parse_monitor_message(self._monitor.recv_multipart())["event"]
