@@ -85,7 +85,7 @@ class Publisher:
         self.sock = sock
         self.subscribers = 0
         self.meta_served = 0     # subscriptions answered with the cached meta
-        self.refused = 0         # subscription messages refused (not a topic's prefix)
+        self.refused = 0         # subscriptions refused (not a topic's prefix)
         #: granted prefix -> subscriptions minus unsubscriptions seen (in manual mode XPUB
         #: passes each peer's own, and a disconnect's once nobody holds the prefix any more)
         self._prefixes: dict[bytes, int] = {}
@@ -138,7 +138,7 @@ class Publisher:
             if kind not in (b"\x00", b"\x01"):
                 continue         # not a subscription message: XPUB passes it on, nothing to do
             if prefix not in GRANTED:
-                self.refused += 1
+                self.refused += kind == b"\x01"   # (a refused one's unsubscription: not again)
                 continue
             if kind == b"\x01":
                 sock.setsockopt(zmq.SUBSCRIBE, prefix)    # for the peer it came from
