@@ -79,6 +79,7 @@ CASES = [
     ("evaluate pose.csv --vicon vinf.csv -o pose.csv", "pose.csv"),
     ("vicon info vinf.csv", "rate"),
     ("vicon info vjump.csv", "jump"),
+    ("view --port 99999", "port"),
     ("record -c ratenan.toml --duration 1 r.armcap", "rate_hz"),
     ("record -c rateinf.toml --duration 1 r.armcap", "rate_hz"),
     ("record -c rate1e300.toml --duration 1 r.armcap", "rate_hz"),
