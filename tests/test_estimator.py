@@ -9,6 +9,7 @@ import pytest
 
 from armcapd import config as C
 from armcapd import flags as F
+from armcapd.fusion import Corrections
 from armcapd.errors import ArmcapError
 from armcapd.estimate import pose as P
 from armcapd.estimate.calibration import Calibration, CalibrationError, load
@@ -178,7 +179,7 @@ def test_still_config_is_honoured(paper):
 def test_calibration_round_trip(tmp_path, paper):
     cal = session_calibration(paper)
     cal.quality = {"E12_residual_deg": 0.1}
-    cal.corrections = {"upper_arm": {"gyro_bias_rad_s": [0.0, 0.0, 0.0]}}
+    cal.corrections = Corrections().to_dict()     # as calibrate writes them (identity tables)
     p = tmp_path / "CAL.json"
     cal.save(p)
     data = json.loads(p.read_text())

@@ -127,7 +127,9 @@ def test_run_record_into_a_missing_folder_exits_2_before_streaming(tmp_path, rig
             proc.kill()
     err = proc.stderr.read()
     assert rc == 2, err
-    assert "Traceback" not in err and "no folder" in err and "streaming on" not in err
+    # refused by the command's output check before the daemon is built (the folder named)
+    assert "Traceback" not in err and "streaming on" not in err
+    assert f"the folder {tmp_path / 'missing'} does not exist" in err
 
 
 def _limit_file_size():
