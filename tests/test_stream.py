@@ -307,16 +307,16 @@ def test_one_command_table_for_protocol_daemon_and_ctl(monkeypatch):
     assert set(HANDLERS) == set(control.COMMANDS)
     assert [c.cli_name for c in control.COMMANDS.values()] == [
         "status", "tare", "reset-position", "load-calibration", "record-start", "record-stop",
-        "marker", "shutdown"]
-    extra = control.Command("trial_start", "a trial begins", (control.Arg("label", required=False),))
-    monkeypatch.setitem(control.COMMANDS, "trial_start", extra)
-    assert control.check_request({"cmd": "trial_start"}) == ("trial_start", {})
-    assert control.check_request({"cmd": "trial_start", "label": "a"}) == ("trial_start", {"label": "a"})
+        "marker", "trial-start", "trial-stop", "shutdown"]
+    extra = control.Command("lap_start", "a lap begins", (control.Arg("label", required=False),))
+    monkeypatch.setitem(control.COMMANDS, "lap_start", extra)
+    assert control.check_request({"cmd": "lap_start"}) == ("lap_start", {})
+    assert control.check_request({"cmd": "lap_start", "label": "a"}) == ("lap_start", {"label": "a"})
     with pytest.raises(control.ControlError, match="needs 'label' \\(str\\), got 3"):
-        control.check_request({"cmd": "trial_start", "label": 3})
+        control.check_request({"cmd": "lap_start", "label": 3})
     parser = build_parser()
-    assert parser.parse_args(["ctl", "trial-start"]).ctl_command is extra
-    assert parser.parse_args(["ctl", "trial-start", "x"]).label == "x"
+    assert parser.parse_args(["ctl", "lap-start"]).ctl_command is extra
+    assert parser.parse_args(["ctl", "lap-start", "x"]).label == "x"
     args = parser.parse_args(["ctl", "record-start", "a.armcap"])
     assert args.ctl_command.name == "record_start" and args.file == "a.armcap"
 
