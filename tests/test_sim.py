@@ -456,7 +456,7 @@ def test_high_range_parts_are_much_noisier():
 # --- files and the command ---------------------------------------------------------------------
 
 def test_write_session_and_cli(tmp_path, capsys):
-    out = tmp_path / "new" / "sess"
+    out = tmp_path / "sess"   # simulate makes OUTDIR; its parent must exist (issue 14)
     assert main(["simulate", str(out), "--scenario", "rough", "--seed", "3"]) == 0
     printed = capsys.readouterr().out
     names = {"dump.armcap", "config.toml", "truth.npz", "truth.json"}
