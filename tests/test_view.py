@@ -158,10 +158,12 @@ def test_the_page_follows_the_daemon_and_its_return(tmp_path, flexion):
         b.wait_for("window.armcapdView && window.armcapdView.connected", timeout=90)
         seen = follow(lambda seen: len(seen) >= 30 and swing(seen) > 50)
         assert len(seen) >= 30, seen
-        for shown, elbow, fl, chips, _ in seen:
+        for shown, elbow, fl, chips, rate in seen:
             assert shown == ("—" if np.isnan(elbow) else f"{elbow:.1f}°")
             assert ("no tare: hold the arm still" in chips) == bool(fl & flags.NO_TARE)
-            assert "calibrated" in chips
+            if rate.endswith("Hz of 1000"):          # the calibration chip comes with a status
+                assert "calibrated" in chips
+        assert any("calibrated" in chips for *_, chips, _ in seen)
         assert swing(seen) > 50                                    # it follows the flexions
         assert len({shown for shown, *_ in seen}) >= 10
         assert any(r.endswith("Hz of 1000") for *_, r in seen)
