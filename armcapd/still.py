@@ -5,7 +5,8 @@ A sensor is still at a sample over a window of ``nwin`` samples when every rate 
 within ``gthr`` of what it reads at rest, ``|w - b| < gthr`` (rad/s), and the mean specific force
 over the window is ``g_ref`` in magnitude within ``athr``, ``||mean f| - g_ref| < athr``
 (m/s^2). The rest levels ``b`` (gyro bias) and ``g_ref`` are the caller's: the estimator's
-tare (before it, the window's own mean rate), or :func:`rest_levels` on uncalibrated data.
+tare (before it, the window's own mean rate), or
+:func:`armcapd.estimate.windows.rest_levels` on uncalibrated data.
 
 - trailing: the window ends at the sample, ``k - nwin + 1 .. k``; the first ``nwin - 1``
   samples have no full window and are not still;
@@ -98,32 +99,3 @@ def centred(gyro, acc, nwin, gthr, athr, bias=None, g_ref=G) -> np.ndarray:
     out = np.zeros_like(tr)
     out[:len(tr) - sh] = tr[sh:]
     return out
-
-
-def moving_mean(x: np.ndarray, width: int) -> np.ndarray:
-    """Centred moving mean along axis 0 (edges use the samples available)."""
-    width = max(int(width), 1)
-    c = np.cumsum(np.concatenate([np.zeros((1,) + x.shape[1:]), x], axis=0), axis=0)
-    n = len(x)
-    lo = np.clip(np.arange(n) - width // 2, 0, n)
-    hi = np.clip(np.arange(n) + (width - width // 2), 0, n)
-    return (c[hi] - c[lo]) / (hi - lo).reshape((-1,) + (1,) * (x.ndim - 1))
-
-
-def rest_levels(gyro, acc, rate_hz, window_s=0.1):
-    """What the sensors read at rest, before any calibration: the gyro bias (2, 3) rad/s and
-    |f| (2,) m/s^2, as medians over the samples whose signals barely vary (each gyro axis'
-    and |f|'s moving standard deviation within twice its 10th percentile)."""
-    w = max(int(round(window_s * rate_hz)), 2)
-
-    def mstd(x):
-        return np.sqrt(np.maximum(moving_mean(x * x, w) - moving_mean(x, w) ** 2, 0.0))
-
-    an = np.linalg.norm(acc, axis=2)
-    sg = mstd(gyro).max(axis=2)             # (n, 2)
-    sa = mstd(an)
-    calm = np.all(sg <= 2 * np.percentile(sg, 10, axis=0), axis=1) & np.all(
-        sa <= 2 * np.percentile(sa, 10, axis=0), axis=1)
-    if calm.sum() < w:
-        return np.zeros((2, 3)), np.full(2, G)
-    return np.median(gyro[calm], axis=0), np.median(an[calm], axis=0)
