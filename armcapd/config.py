@@ -218,6 +218,14 @@ SCHEMA: dict[str, Any] = {
         "tare_s": Num(default=0.5, positive=True, doc="the tare averages this long, s"),
         "retare": Bool(default=True, doc="re-tare tilt and zero velocity in stills after motion"),
     },
+    "estimator": {   # the models behind the pose; each key's default is today's behaviour
+        "attitude": Str(default="aided", choices=("aided", "strapdown"),
+                        doc="aided: gravity-aided tilt and gyro bias in motion (rest, gates); "
+                            "strapdown: gyro integration from the tare, tilt corrected in stills"),
+        "shoulder": Str(default="free", choices=("free", "fixed"),
+                        doc="free: the upper-arm sensor's position double-integrated; fixed: the "
+                            "shoulder held at the world origin, positions from the orientations"),
+    },
     "guided": {
         "hang_s": Num(default=3.0, positive=True, doc="calibrate --live: the hanging still lasts this, s"),
         "still_s": Num(default=1.5, positive=True, doc="calibrate --live: each still between motions, s"),
