@@ -11,6 +11,7 @@ column names (:data:`INPUT_SCHEMA`), with the sensors' geometry only.
 
 from __future__ import annotations
 
+import math
 import re
 import tomllib
 from dataclasses import dataclass, field
@@ -20,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from . import endpoints
 from .drivers import base as drivers
 from .errors import ConfigError
 from .units import DEG, G
@@ -48,6 +50,10 @@ def _is_num(v):
     return isinstance(v, (int, float)) and not isinstance(v, bool)
 
 
+def _not_finite(v) -> bool:
+    return isinstance(v, float) and not math.isfinite(v)
+
+
 class Num(Field):
     def __init__(self, *, integer=False, positive=False, minimum=None, maximum=None, **kw):
         super().__init__(**kw)
@@ -57,6 +63,9 @@ class Num(Field):
         kind = "an integer" if self.integer else "a number"
         if not _is_num(value) or (self.integer and not isinstance(value, int)):
             problems.append(f"{path}: expected {kind}, got {_show(value)}")
+            return None
+        if _not_finite(value):
+            problems.append(f"{path}: must be a finite number, got {value}")
             return None
         if self.positive and value <= 0:
             problems.append(f"{path}: must be positive, got {value}")
@@ -84,6 +93,9 @@ class Vec3(Field):
             return None
         if not all(_is_num(v) for v in vals):
             problems.append(f"{path}: expected a number or 3 numbers [x, y, z], got {_show(value)}")
+            return None
+        if any(_not_finite(v) for v in vals):
+            problems.append(f"{path}: must be finite numbers, got {_show(value)}")
             return None
         if self.positive:
             bad = [f"{AXES[i]}={v}" for i, v in enumerate(vals) if v <= 0]
@@ -116,6 +128,9 @@ class Pair(Field):
         if not isinstance(value, list) or len(value) != 2 or not all(_is_num(v) for v in value):
             problems.append(f"{path}: expected 2 numbers [low, high], got {_show(value)}")
             return None
+        if any(_not_finite(v) for v in value):
+            problems.append(f"{path}: must be finite numbers, got {value}")
+            return None
         if not value[0] < value[1]:
             problems.append(f"{path}: low must be below high, got {value}")
             return None
@@ -136,6 +151,20 @@ class Str(Field):
             return None
         if self.pattern and not re.fullmatch(self.pattern, value):
             problems.append(f"{path}: {value!r} is not of the form {self.pattern}")
+            return None
+        return value
+
+
+class Endpoint(Field):
+    """A ZeroMQ endpoint to bind (:func:`armcapd.endpoints.problem`)."""
+
+    def check(self, value, path, problems):
+        if not isinstance(value, str):
+            problems.append(f"{path}: expected a string, got {_show(value)}")
+            return None
+        why = endpoints.problem(value)
+        if why:
+            problems.append(f"{path}: {why}")
             return None
         return value
 
@@ -175,16 +204,24 @@ def _show(v):
     return f"{name} ({v!r})" if not isinstance(v, dict) else name
 
 
+MIN_RATE_HZ, MAX_RATE_HZ = 1.0, 1e6   # a sample rate an IMU recording can have, Hz
+MAX_LINK_M = 3.0                      # longer than any arm segment (or bench rig), m
+MAX_HWM = 10_000_000                  # messages; libzmq holds the high-water mark in an int
+
 PART_SCHEMA = {
     "channels": Channels(required=True, doc="ADC channel of the x, y, z axis"),
     "zero_v": Vec3(required=True, doc="output at zero input, V"),
     "v_per_unit": Vec3(required=True, positive=True, doc="sensitivity, V per g or per deg/s"),
-    "range": Num(required=True, positive=True, doc="the part saturates beyond +-range"),
+    "range": Num(required=True, positive=True, maximum=1e6,
+                 doc="the part saturates beyond +-range (g or deg/s)"),
 }
 
 SENSOR_SCHEMA = {
-    "link_length_m": Num(required=True, positive=True),
-    "sensor_distance_m": Num(required=True, minimum=0.0),
+    "link_length_m": Num(required=True, positive=True, maximum=MAX_LINK_M,
+                         doc="the segment's length (upper arm: shoulder to elbow), m"),
+    "sensor_distance_m": Num(required=True, minimum=0.0,
+                             doc="the sensor's distance from the segment's proximal joint, m "
+                                 "(at most the link's length)"),
     **{p: dict(PART_SCHEMA) for p in PARTS},
 }
 
@@ -193,7 +230,7 @@ SCHEMA: dict[str, Any] = {
         "channels": Num(required=True, integer=True, positive=True, maximum=1024),
         "bits": Num(required=True, integer=True, minimum=8, maximum=24),
         "volts": Pair(required=True),
-        "rate_hz": Num(required=True, positive=True),
+        "rate_hz": Num(required=True, positive=True, minimum=MIN_RATE_HZ, maximum=MAX_RATE_HZ),
     },
     "sensors": {s: SENSOR_SCHEMA for s in SENSORS},
     "driver": {
@@ -236,9 +273,10 @@ SCHEMA: dict[str, Any] = {
                              doc="calibrate --live: the elbow flexes through this at least, deg"),
     },
     "stream": {
-        "pub": Str(default="tcp://127.0.0.1:5555", pattern=r"(tcp|ipc|inproc)://.+"),
-        "ctl": Str(default="tcp://127.0.0.1:5556", pattern=r"(tcp|ipc|inproc)://.+"),
-        "hwm": Num(default=10000, integer=True, positive=True, doc="messages queued per subscriber"),
+        "pub": Endpoint(default="tcp://127.0.0.1:5555", doc="the pose stream's endpoint (XPUB bind)"),
+        "ctl": Endpoint(default="tcp://127.0.0.1:5556", doc="the control endpoint (ROUTER bind)"),
+        "hwm": Num(default=10000, integer=True, positive=True, maximum=MAX_HWM,
+                   doc="messages queued per subscriber"),
         "curve": Str(default="auto", choices=("auto", "always"),
                      doc="CURVE on the sockets bound to a non-loopback address (auto) or on all"),
         "keys_dir": Str(default="", doc="CURVE keys from `armcapd keys generate DIR` (relative: to "
@@ -285,7 +323,8 @@ INPUT_SENSOR_SCHEMA = {
 
 INPUT_SCHEMA = {
     "format": Str(default="counts", choices=INPUT_FORMATS),
-    "rate_hz": Num(required=True, positive=True, doc="rows are consecutive samples at this rate"),
+    "rate_hz": Num(required=True, positive=True, minimum=MIN_RATE_HZ, maximum=MAX_RATE_HZ,
+                   doc="rows are consecutive samples at this rate, Hz"),
     "time": Str(default="", doc="the time column, s (optional; checked against rate_hz)"),
     **{s: INPUT_SENSOR_SCHEMA for s in SENSORS},
 }
@@ -412,6 +451,31 @@ def _cross_check(v, problems):
                 problems.append(f"{path}.zero_v: {zero} lies outside adc.volts {volts}")
 
 
+def _check_geometry(v, problems):
+    for s in SENSORS:
+        sv = v.get("sensors", {}).get(s, {})
+        link, dist = sv.get("link_length_m"), sv.get("sensor_distance_m")
+        if link is not None and dist is not None and dist > link:
+            problems.append(f"sensors.{s}.sensor_distance_m: {dist:g} m is beyond the link "
+                            f"(link_length_m = {link:g} m)")
+
+
+def _check_binds(stream, problems):
+    """What ``run`` would refuse: a bind beyond loopback (or ``curve = "always"``) without keys."""
+    if not stream or stream.get("keys_dir"):
+        return
+    for key in ("pub", "ctl"):
+        ep = stream.get(key)
+        if ep is None:
+            continue
+        if stream.get("curve") == "always":
+            problems.append(f"stream.{key}: curve = \"always\" needs CURVE keys, and "
+                            f"stream.keys_dir is not set (`armcapd keys generate DIR`)")
+        elif not endpoints.is_local(ep):
+            problems.append(f"stream.{key}: {ep} is not a loopback address: binding it needs CURVE "
+                            f"keys, and stream.keys_dir is not set (`armcapd keys generate DIR`)")
+
+
 def _check_driver_options(section, problems):
     """``[driver.options]`` against the options the driver declares (when it can be had: an
     unknown driver, or one whose dependency is missing, is the business of whoever opens it)."""
@@ -483,6 +547,12 @@ class Config:
     def section(self, name) -> dict:
         return self.raw[name]
 
+    def with_section(self, name: str, values: dict) -> "Config":
+        """This config with ``values`` over section ``name`` (``run --pub E``), validated again
+        (ConfigError naming the key)."""
+        raw = {**self.raw, name: {**self.raw.get(name, {}), **values}}
+        return from_dict(raw, self.path, check_driver=False)
+
 
 def from_dict(data: dict, path="<config>", check_driver=True) -> Config:
     """Validate a parsed TOML dict; raises ConfigError listing every problem. ``check_driver``:
@@ -494,6 +564,8 @@ def from_dict(data: dict, path="<config>", check_driver=True) -> Config:
         v["input"] = inp
     if "adc" in schema:
         _cross_check(v, problems)
+    _check_geometry(v, problems)
+    _check_binds(v.get("stream"), problems)
     if check_driver and "driver" in v:
         _check_driver_options(v["driver"], problems)
     if problems:

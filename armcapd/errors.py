@@ -8,13 +8,17 @@ class ArmcapError(Exception):
 
 
 class ConfigError(ArmcapError):
-    """A config file that does not validate; ``problems`` lists every one, each with its key path."""
+    """A config file that does not validate; ``problems`` lists every one, each with its key path
+    (one problem: one line; more: a count, then one line each)."""
 
     def __init__(self, path, problems):
         self.path = str(path)
         self.problems = list(problems)
+        if len(self.problems) == 1:
+            super().__init__(f"{self.path}: {self.problems[0]}")
+            return
         lines = "\n".join(f"  {self.path}: {p}" for p in self.problems)
-        super().__init__(f"{self.path}: {len(self.problems)} problem(s) in the config\n{lines}")
+        super().__init__(f"{self.path}: {len(self.problems)} problems in the config\n{lines}")
 
 
 class DataError(ArmcapError):

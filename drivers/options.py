@@ -7,6 +7,7 @@ parses ``armcapd run -o KEY=VALUE``; a plug-in driver declares its options the s
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -26,8 +27,10 @@ class Option:
 
     type: bool, int, float or str. default: the value when not given (None: unset).
     minimum / maximum: inclusive limits, ``above``: an exclusive lower limit (numbers only).
-    words: strings accepted besides the type (``speed = "max"``). hex: an int may also be given
-    as a hexadecimal string (``vid = "1209"``, ``"0x1209"``). required: must be given.
+    words: strings accepted besides the type (``speed = "max"``). choices: the only strings a str
+    option takes (empty: any), or a function returning them (read when a value is checked, so
+    a driver's import stays light). hex: an int may also be given as a hexadecimal string
+    (``vid = "1209"``, ``"0x1209"``). required: must be given.
     """
 
     type: type
@@ -38,12 +41,15 @@ class Option:
     maximum: float | None = None
     above: float | None = None
     words: tuple = ()
+    choices: tuple | Callable[[], tuple] = ()
     hex: bool = False
     required: bool = False
 
     def expected(self) -> str:
         """What a value must be, in words (``an integer in 1..255``)."""
         kind = _TYPE_WORD[self.type]
+        if self.choices:
+            return "one of " + ", ".join(self._choices())
         lower = self.minimum if self.type is int else self.above
         if lower == (1 if self.type is int else 0) and self.maximum is None and not self.hex:
             return f"a positive {kind.split()[1]}" + "".join(f" or {w!r}" for w in self.words)
@@ -61,6 +67,9 @@ class Option:
         words = "".join(f" or {w!r}" for w in self.words)
         return " ".join([kind] + limits) + words
 
+    def _choices(self) -> tuple:
+        return self.choices() if callable(self.choices) else self.choices
+
     def _show(self, v) -> str:
         return f"{v:#x}" if self.hex else repr(v)
 
@@ -76,7 +85,7 @@ class Option:
                 value = int(value, 16)
             except ValueError:
                 raise ValueError(f"expected {self.expected()}, got {_show(value)}") from None
-        if not _is_a(value, self.type):
+        if not _is_a(value, self.type) or (self.choices and value not in self._choices()):
             raise ValueError(f"expected {self.expected()}, got {_show(value)}")
         if self.type in (int, float):
             number = self.type(value)

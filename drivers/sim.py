@@ -26,6 +26,11 @@ from armcapd.drivers.options import Option
 DEFAULT_BLOCK = 5
 
 
+def _scenarios() -> tuple:
+    from armcapd.sim import SCENARIOS   # the synthetic rig: imported only when asked for
+    return tuple(SCENARIOS)
+
+
 class SimDriver(Driver):
     """Synthetic rig or dump replay (see the module docstring). ``config`` may be None for a
     replay (the dump's own config is used) or for the synthetic rig (the scenario's)."""
@@ -34,7 +39,8 @@ class SimDriver(Driver):
     OPTIONS = {
         "source": Option(str, "synthetic", "", "'synthetic' (the synthetic rig) or the path of a "
                          "dump to replay (.armcap or .csv)"),
-        "scenario": Option(str, "paper", "", "the synthetic rig's scenario (`armcapd devices` lists them)"),
+        "scenario": Option(str, "paper", "", "the synthetic rig's scenario (`armcapd devices` lists them)",
+                           choices=_scenarios),
         "seed": Option(int, 0, "", "the synthetic rig's random seed", minimum=0),
         "speed": Option(float, 1.0, "x real time", "pace of the samples, or 'max': as fast as read",
                         above=0, words=("max",)),

@@ -35,6 +35,8 @@ def _files(d: Path) -> None:
         assert lines != text.splitlines(), key
         (d / f"{name}.toml").write_text("\n".join(lines) + "\n", encoding="utf-8")
     (d / "hwm.toml").write_text(f"{text}\n[stream]\nhwm = {2**63 - 1}\n", encoding="utf-8")
+    (d / "absurd.toml").write_text(text.replace("link_length_m = 0.60", "link_length_m = 1e308", 1),
+                                   encoding="utf-8")
     (d / "binary.toml").write_bytes(bytes(range(256)) * 4)
     (d / "deep.toml").write_text("a = " + "[" * 50_000 + "]" * 50_000 + "\n", encoding="utf-8")
     (d / "binary.json").write_bytes(bytes(range(256)) * 4)
@@ -122,6 +124,9 @@ CASES = [
     ("run -c rateinf.toml", "rate_hz"),
     ("run --wait-subscribers -1", "--wait-subscribers"),
     ("run --record missing/r.armcap", "missing"),
+    ("run --pub foo://bar", "--pub"),
+    ("run --ctl tcp://127.0.0.1:99999", "port"),
+    ("config check absurd.toml", "link_length_m"),
     ("tail --endpoint foo://bar", "--endpoint"),
     ("tail --endpoint tcp://127.0.0.1:99999", "port"),
     ("ctl --endpoint foo://bar status", "--endpoint"),

@@ -178,7 +178,7 @@ def test_cli_check_names_each_bad_driver_option_on_one_line(tmp_path):
     res = run_cli("config", "check", str(bad))
     assert res.returncode == 2 and "Traceback" not in res.stderr
     lines = res.stderr.splitlines()
-    assert lines[0] == f"armcapd: error: {bad}: 3 problem(s) in the config"
+    assert lines[0] == f"armcapd: error: {bad}: 3 problems in the config"
     assert lines[1:] == [
         f"  {bad}: driver.options.parity: unknown option (known: port, baudrate, backoff_s, backoff_max_s)",
         f"  {bad}: driver.options.baudrate: expected a positive integer, got a string ('fast')",
@@ -209,4 +209,54 @@ def test_cli_check_names_an_unknown_driver(tmp_path):
     bad.write_text(CONTRACT + '[driver]\nname = "nosuch"\n[driver.options]\nx = 1\n')
     res = run_cli("config", "check", str(bad))
     assert res.returncode == 2 and "Traceback" not in res.stderr
-    assert res.stderr.splitlines()[1] == f"  {bad}: driver.name: unknown driver 'nosuch' (known: serial, sim, usb)"
+    assert res.stderr.splitlines() == [
+        f"armcapd: error: {bad}: driver.name: unknown driver 'nosuch' (known: serial, sim, usb)"]
+
+
+#: (what to append or replace in the contract config, the key path the one problem names)
+ABSURD = [
+    (("rate_hz = 1000", "rate_hz = 1e300"), "adc.rate_hz"),
+    (("rate_hz = 1000", "rate_hz = 1e-300"), "adc.rate_hz"),
+    (("rate_hz = 1000", "rate_hz = nan"), "adc.rate_hz"),
+    (("range = 5.0", "range = inf"), "sensors.upper_arm.acc_low.range"),
+    (("link_length_m = 0.60", "link_length_m = 1e308"), "sensors.upper_arm.link_length_m"),
+    (("sensor_distance_m = 0.30", "sensor_distance_m = 5.0"), "sensors.upper_arm.sensor_distance_m"),
+    (("zero_v = 1.50", "zero_v = nan"), "sensors.upper_arm.acc_low.zero_v"),
+    (("volts = [0.0, 5.0]", "volts = [0.0, inf]"), "adc.volts"),
+    ("[stream]\nhwm = 9223372036854775807\n", "stream.hwm"),
+    ("[fusion]\nmargin = nan\n", "fusion.margin"),
+    ('[stream]\npub = "tcp://127.0.0.1:99999"\n', "stream.pub"),
+    ('[stream]\nctl = "tcp://127.0.0.1:0"\n', "stream.ctl"),
+    ('[stream]\npub = "udp://127.0.0.1:5555"\n', "stream.pub"),
+    ('[stream]\npub = "tcp://0.0.0.0:5555"\n', "stream.pub"),
+    ('[stream]\nctl = "tcp://[::]:5556"\n', "stream.ctl"),
+    ('[stream]\ncurve = "always"\n', "stream.pub"),
+    ('[driver]\nname = "sim"\n[driver.options]\nscenario = "nosuch"\n', "driver.options.scenario"),
+    ('[driver]\nname = "sim"\n[driver.options]\nspeed = -1.0\n', "driver.options.speed"),
+]
+
+
+@pytest.mark.parametrize("change, key", ABSURD, ids=[k for _, k in ABSURD])
+def test_check_refuses_what_run_would_refuse(change, key):
+    """Every absurd number, port, bind and driver value: `config check` names its key."""
+    if isinstance(change, tuple):
+        assert change[0] in CONTRACT, change
+        text = CONTRACT.replace(change[0], change[1], 1)
+    else:
+        text = CONTRACT + change
+    with pytest.raises(ConfigError) as info:
+        config.loads(text)
+    assert any(p.startswith(key + ":") for p in info.value.problems), info.value.problems
+
+
+@pytest.mark.parametrize("endpoint", ["tcp://127.0.0.1:5555", "tcp://127.8.9.10:5555",
+                                      "tcp://[::1]:5555", "tcp://[::ffff:127.0.0.1]:5555",
+                                      "tcp://localhost:5555", "ipc:///tmp/a.pub", "tcp://127.0.0.1:*"])
+def test_loopback_binds_need_no_keys(endpoint):
+    cfg = config.loads(CONTRACT + f'[stream]\npub = "{endpoint}"\n')
+    assert cfg.section("stream")["pub"] == endpoint
+
+
+def test_a_bind_beyond_loopback_with_keys_passes_the_check():
+    cfg = config.loads(CONTRACT + '[stream]\npub = "tcp://0.0.0.0:5555"\nkeys_dir = "keys"\n')
+    assert cfg.section("stream")["pub"] == "tcp://0.0.0.0:5555"

@@ -15,6 +15,7 @@ import pytest
 import zmq
 
 from armcapd import config as C
+from armcapd import endpoints
 from armcapd import dumps as dump
 from armcapd import flags
 from armcapd.estimate.calibration import Calibration
@@ -75,9 +76,11 @@ def pump(pub, subs, seconds, until=None, wait=60.0):
     ("inproc://armcapd", True), ("tcp://0.0.0.0:5555", False), ("tcp://*:5555", False),
     ("tcp://[::]:5555", False), ("tcp://192.168.1.20:5555", False), ("tcp://eth0:5555", False),
     ("tcp://lab-laptop:5555", False), ("tcp://*:*", False),
+    ("tcp://[::ffff:127.0.0.1]:5555", True), ("tcp://127.255.255.254:5555", True),
+    ("tcp://[::ffff:10.0.0.1]:5555", False), ("tcp://128.0.0.1:5555", False),
 ])
 def test_is_local(endpoint, local):
-    assert security.is_local(endpoint) is local
+    assert endpoints.is_local(endpoint) is local
 
 
 def test_generate_writes_valid_keypairs_safely(tmp_path):
@@ -327,3 +330,34 @@ def test_daemon_with_curve_serves_only_clients_with_keys(tmp_path, rig, keys):
         for s in (good, wrong, plain):
             s.close()
         ctx.destroy(linger=0)
+
+
+def test_run_pub_and_ctl_flags_bind_over_the_config(tmp_path, rig, ctx):
+    """`run --pub E --ctl E`: a second rig on other endpoints without copying the config; the
+    config's own endpoints stay unbound, and the flags are held to the config's rules."""
+    raw, path, cal = rig
+    cfg_pub, cfg_ctl = f"tcp://127.0.0.1:{free_port()}", f"tcp://127.0.0.1:{free_port()}"
+    cfg = write_config(tmp_path, raw, pub=cfg_pub, ctl=cfg_ctl)
+    pub, ctl = f"tcp://127.0.0.1:{free_port()}", f"ipc://{tmp_path}/ctl"
+    refused = subprocess.run([PY, "-m", "armcapd", "run", "-c", str(cfg), "--calibration", str(cal),
+                              "--replay", str(path), "--pub", f"tcp://0.0.0.0:{free_port()}"],
+                             capture_output=True, text=True, timeout=300)
+    assert refused.returncode == 2 and "stream.pub" in refused.stderr and "loopback" in refused.stderr
+    assert len(refused.stderr.splitlines()) == 1 and "Traceback" not in refused.stderr
+    sub = Subscriber(pub, context=ctx)
+    other = Subscriber(cfg_pub, context=ctx)
+    proc = armcapd(tmp_path, "run", "-c", cfg, "--calibration", cal, "--replay", path, "--loop",
+                   "--pub", pub, "--ctl", ctl)
+    try:
+        assert sub.wait_meta(timeout=180.0) is not None, proc.stderr.read() if proc.poll() is not None else "no meta"
+        ok = subprocess.run([PY, "-m", "armcapd", "ctl", "--endpoint", ctl, "--timeout", "60", "status"],
+                            capture_output=True, text=True, timeout=120)
+        assert ok.returncode == 0 and "samples:" in ok.stdout, ok.stderr
+        assert other.recv(timeout=0.5) is None and other.meta is None   # the config's pub is not bound
+        control.request(ctl, "shutdown", context=ctx)
+        assert proc.wait(timeout=60) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        sub.close()
+        other.close()

@@ -8,7 +8,7 @@ options (over the config's ``[driver]``); ``--replay FILE`` is short for
 """
 
 from armcapd import config as _config
-from armcapd import daemon
+from armcapd import daemon, endpoints
 from armcapd.drivers import base
 from armcapd.errors import ArmcapError
 
@@ -44,6 +44,9 @@ def register(sub):
     p.add_argument("--wait-subscribers", type=int, metavar="N", help="start acquiring (or the "
                    "replay) once N subscribers have joined: each gets every sample from the first")
     p.add_argument("--record", metavar="FILE", help="record the raw blocks to FILE (.armcap)")
+    p.add_argument("--pub", metavar="E", help="the pose stream's endpoint, over the config's "
+                   "[stream] pub (e.g. tcp://127.0.0.1:5565 for a second rig)")
+    p.add_argument("--ctl", metavar="E", help="the control endpoint, over the config's [stream] ctl")
     p.add_argument("--lsl", action="store_true", help="publish the poses and markers over Lab "
                    "Streaming Layer too (as [lsl] enabled = true; needs the extra `lsl`)")
     p.set_defaults(func=run)
@@ -83,9 +86,14 @@ def run(args):
     if args.record:
         outputs.check_file(args.record, (args.config, args.calibration, args.replay), flag="--record")
     inputs.acquirable(_config.load(args.config) if args.config else _config.load_default())
+    stream = {k: getattr(args, k) for k in ("pub", "ctl") if getattr(args, k) is not None}
+    for k, ep in stream.items():
+        why = endpoints.problem(ep)
+        if why:
+            raise ArmcapError(f"--{k}: {why}")
     name, options, replay = driver_choice(args)
     d = daemon.open_daemon(config_path=args.config, calibration_path=args.calibration,
                            replay=replay, record=args.record, uncalibrated=args.uncalibrated,
                            wait_subscribers=args.wait_subscribers or 0, driver=name,
-                           driver_options=options, lsl=args.lsl)
+                           driver_options=options, lsl=args.lsl, stream=stream)
     return d.run()

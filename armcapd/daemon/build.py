@@ -63,7 +63,7 @@ def check_calibration_file(path):
 
 def open_daemon(config_path=None, calibration_path=None, replay=None, speed=None, start=None,
                 end=None, loop=False, record=None, context=None, uncalibrated=False,
-                wait_subscribers=0, driver=None, driver_options=None, lsl=False) -> Daemon:
+                wait_subscribers=0, driver=None, driver_options=None, lsl=False, stream=None) -> Daemon:
     """Warm the kernels, open the driver (or the replay), and make the :class:`Daemon`.
 
     Config: ``config_path``, else for a replay the dump's own, else the shipped one. Calibration:
@@ -71,7 +71,8 @@ def open_daemon(config_path=None, calibration_path=None, replay=None, speed=None
     none (poses nan and NO_TARE until ``load_calibration``) with ``uncalibrated`` or for a live
     device. Driver: ``driver`` (default the config's) with ``driver_options`` over the config's
     (for a replay: more options of the sim driver). LSL outlets with ``lsl`` or ``[lsl] enabled``
-    (pylsl missing: a clear error before anything is opened).
+    (pylsl missing: a clear error before anything is opened). ``stream``: endpoints over the
+    config's ``[stream]`` (``{"pub": E, "ctl": E}``, from ``run --pub/--ctl``).
     """
     t0 = time.monotonic()
     cfg = _config.load(config_path) if config_path else None
@@ -98,7 +99,7 @@ def open_daemon(config_path=None, calibration_path=None, replay=None, speed=None
     else:
         driver = base.open_driver(cfg or _config.load_default(), driver, **(driver_options or {}))
     try:
-        cfg = driver.config
+        cfg = driver.config.with_section("stream", stream) if stream else driver.config
         if cal is None and (uncalibrated or not getattr(driver, "synthetic", False)):
             source = None
             log.warning("no calibration: poses are nan (NO_TARE) until one is loaded "

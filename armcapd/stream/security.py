@@ -1,9 +1,8 @@
 """CURVE security of the stream and control sockets (ZeroMQ's own CURVE and ZAP, via pyzmq).
 
-Policy: a socket bound to a loopback address (``tcp://127.x.x.x``, ``tcp://[::1]``,
-``tcp://localhost``, ``tcp://lo``) or to an ``ipc://`` / ``inproc://`` endpoint may go without
-CURVE; any other bind (``tcp://*``, ``0.0.0.0``, an interface or host name, another IP) needs the
-server's CURVE keys, and is refused without them. ``[stream] curve = "always"`` puts CURVE on
+Policy: a socket bound to a local endpoint (:func:`armcapd.endpoints.is_local`: loopback tcp,
+``ipc://``, ``inproc://``) may go without CURVE; any other bind (``tcp://*``, ``0.0.0.0``, an
+interface or host name, another IP) needs the server's CURVE keys, and is refused without them. ``[stream] curve = "always"`` puts CURVE on
 every socket.
 
 A keys directory, as ``armcapd keys generate DIR`` writes it (Z85 certificates, pyzmq's format)::
@@ -16,7 +15,6 @@ A keys directory, as ``armcapd keys generate DIR`` writes it (Z85 certificates, 
 
 from __future__ import annotations
 
-import ipaddress
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,32 +23,16 @@ import zmq
 import zmq.auth
 from zmq.auth.thread import ThreadAuthenticator
 
+from armcapd.endpoints import is_local
 from armcapd.errors import ArmcapError
 
 SERVER = "server"
 CLIENT = "client"
 CLIENTS_DIR = "clients"
-LOCAL_HOSTS = {"localhost", "lo"}   # ZeroMQ also binds to an interface by its name
-LOCAL_TRANSPORTS = ("ipc://", "inproc://")
 
 
 class SecurityError(ArmcapError):
     """Missing or unreadable keys, or a non-loopback bind without them; names the endpoint or file."""
-
-
-def is_local(endpoint: str) -> bool:
-    """True for an endpoint that only this machine can reach (loopback tcp, ipc, inproc)."""
-    if endpoint.startswith(LOCAL_TRANSPORTS):
-        return True
-    if not endpoint.startswith("tcp://"):
-        return False
-    host = endpoint[len("tcp://"):].rsplit(":", 1)[0].strip("[]")
-    if host in LOCAL_HOSTS:
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
 
 
 def _load(path: Path, secret: bool) -> tuple[bytes, bytes | None]:
