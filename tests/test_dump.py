@@ -197,6 +197,39 @@ def test_convert_cli_csv_to_native_and_back_same_bytes(tmp_path):
     assert r.returncode == 2 and "exists" in r.stderr and "Traceback" not in r.stderr
 
 
+def test_convert_keeps_markers_both_ways(tmp_path):
+    """A recording's markers survive native -> CSV -> native, as `#` lines before the column
+    row (the header row and the data rows as without markers)."""
+    seq, counts = _data(n=1200, gap_at=600, gap=5)
+    marks = [(int(seq[0]) - 3, "before"), (int(seq[100]), "throw 1"), (int(seq[100]), 'say "go",\nnow'),
+             (int(seq[-1]), "last"), (int(seq[-1]) + 50, "after")]
+    _native(tmp_path / "a.armcap", seq, counts, t0=1.0, markers=marks)
+    _native(tmp_path / "plain.armcap", seq, counts, t0=1.0)
+    run = lambda *a: subprocess.run([sys.executable, "-m", "armcapd", "convert", *a],  # noqa: E731
+                                    cwd=tmp_path, capture_output=True, text=True)
+    for a, b in (("a.armcap", "a.csv"), ("a.csv", "b.armcap"), ("b.armcap", "b.csv"),
+                 ("plain.armcap", "plain.csv")):
+        r = run(a, b)
+        assert r.returncode == 0, r.stderr
+    assert "5 markers" in run("b.armcap", "c.csv").stdout
+    for name in ("a.armcap", "a.csv", "b.armcap", "b.csv"):
+        d = dumps.read(tmp_path / name)
+        assert d.markers == marks, name
+        np.testing.assert_array_equal(d.counts, counts)
+        np.testing.assert_array_equal(d.seq, seq)
+    with_m = (tmp_path / "a.csv").read_text().splitlines()
+    without = (tmp_path / "plain.csv").read_text().splitlines()
+    assert [ln for ln in with_m if not ln.startswith("# armcapd-marker: ")][1:] == without[1:]  # header: own start_time
+    assert sum(ln.startswith("# armcapd-marker: ") for ln in with_m[1:6]) == 5
+    assert (tmp_path / "a.csv").read_bytes() == (tmp_path / "b.csv").read_bytes()
+
+
+def test_csv_marker_comment_that_is_not_a_marker_names_its_line(tmp_path):
+    p, _ = _csv(tmp_path, GOOD, comments=("# made by a test", '# armcapd-marker: {"seq": "x"}'))
+    with pytest.raises(DataError, match=r"x\.csv: line 2: armcapd marker comment"):
+        dumps.read(p)
+
+
 def _csv(tmp_path, rows, comments=("# made by a test",), name="x.csv", end="\n"):
     head = list(comments) + ["t,ch0,ch1,ch2"]
     p = tmp_path / name

@@ -1,5 +1,6 @@
 """``armcapd convert IN OUT``: native (.armcap) <-> CSV (.csv), told by extension; bit-exact
-(counts, seq, t and the header with its config, carried in CSV by a ``#`` comment)."""
+(counts, seq, t, the markers, and the header with its config; CSV carries the header and the
+markers in ``#`` comment lines)."""
 
 from pathlib import Path
 
@@ -26,7 +27,7 @@ def convert(src, dst):
                             f"read as it is by calibrate, process and run --replay with its "
                             f"config)") from None
         raise
-    dumps.write(dst, d.header, d.seq, d.counts, d.t)
+    dumps.write(dst, d.header, d.seq, d.counts, d.t, d.markers)
     return d
 
 
@@ -34,4 +35,5 @@ def run(args):
     d = convert(args.input, args.output)
     for w in d.warnings:
         print(f"warning: {w}")
-    print(f"{args.output}: {len(d)} samples x {d.n_channels} channels from {args.input}")
+    marks = f", {len(d.markers)} markers" if d.markers else ""
+    print(f"{args.output}: {len(d)} samples x {d.n_channels} channels{marks} from {args.input}")

@@ -28,7 +28,7 @@ __all__ = ["FORMAT", "VERSION", "NATIVE_EXT", "CSV_EXT", "Dump", "NativeWriter",
 NATIVE_EXT = native.SUFFIX
 CSV_EXT = csv.SUFFIX
 #: suffix -> the module that reads (``read(path, config)``) and writes
-#: (``write(path, header, seq, counts, t)``) ADC dumps of that format
+#: (``write(path, header, seq, counts, t, markers)``) ADC dumps of that format
 ADC_FORMATS = {NATIVE_EXT: native, CSV_EXT: csv}
 #: ``[input] format`` -> module path (imported when asked for) with ``read(path, config)``
 INPUT_FORMATS = {"counts": __name__, "imu-csv": "armcapd.dumps.imu_csv"}
@@ -65,9 +65,10 @@ def read_with_config(path, config_path=None):
     return d, cfg
 
 
-def write(path, header, seq, counts, t=None) -> None:
+def write(path, header, seq, counts, t=None, markers=()) -> None:
     """Write a whole dump, native or CSV by suffix. ``seq``: (n,) int64, or the first seq
-    (consecutive); ``t``: (n,) s, default the header's clock (:func:`canonical_t`). The header
+    (consecutive); ``t``: (n,) s, default the header's clock (:func:`canonical_t`); ``markers``:
+    [(seq, label)], as :class:`Dump` holds them. The header
     gets ``seq_first`` and ``t0`` of the first sample, and ``count_dtype`` when its bits exceed 16
     and it has none (counts are stored wide, never wrapped)."""
     fmt = _format_of(path)
@@ -81,4 +82,4 @@ def write(path, header, seq, counts, t=None) -> None:
     header = {**width_fields(int(header["bits"])), **header}
     if len(seq):
         header["seq_first"], header["t0"] = int(seq[0]), float(t[0])
-    fmt.write(path, header, seq, counts, t)
+    fmt.write(path, header, seq, counts, t, [(int(s), str(label)) for s, label in markers])

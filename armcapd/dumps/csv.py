@@ -1,6 +1,7 @@
 """The CSV dump (a contract, docs/dump-format.md): ``t,ch0,...,chN-1``, one row per sample,
 ``t`` in seconds, counts as decimal integers; ``#`` lines are comments (armcapd writes its
-header as one: ``# armcapd-header: {json}``).
+header as one: ``# armcapd-header: {json}``, then each marker as one before the column row:
+``# armcapd-marker: {"seq": N, "label": "..."}``).
 
 One grammar reads every row: :func:`_parse_body` (compiled) accepts a row or says which field
 broke which rule; the messages below only put its finding into words. ``t`` is a decimal number
@@ -23,6 +24,7 @@ from armcapd.errors import ArmcapError, DataError
 
 SUFFIX = ".csv"
 HEADER_TAG = "# armcapd-header: "
+MARKER_TAG = "# armcapd-marker: "
 #: rows formatted at once by the writer
 WRITE_ROWS = 100_000
 
@@ -63,9 +65,9 @@ def _count_cells(c: np.ndarray):
     return cells.reshape(*c.shape, 11), lens.reshape(c.shape)
 
 
-def write(path, header, seq, counts, t):
+def write(path, header, seq, counts, t, markers=()):
     """Rows gathered from byte cells and masked to their lengths (vectorised); ``seq`` is carried
-    by the header's ``seq_first`` and the t column."""
+    by the header's ``seq_first`` and the t column; markers [(seq, label)] as comment lines."""
     n, ch = counts.shape
     counts = fit_counts(counts, memory_dtype(stored_dtype(header, path)), path)
     try:
@@ -74,6 +76,8 @@ def write(path, header, seq, counts, t):
         raise ArmcapError(f"{path}: cannot create: {e.strerror}") from None
     with f:
         f.write((HEADER_TAG + json.dumps(header, separators=(",", ":")) + "\n").encode())
+        for s, label in markers:
+            f.write((MARKER_TAG + json.dumps({"seq": s, "label": label}) + "\n").encode())
         f.write(("t," + ",".join(f"ch{i}" for i in range(ch)) + "\n").encode())
         for a in range(0, n, WRITE_ROWS):
             b = min(n, a + WRITE_ROWS)
@@ -99,6 +103,7 @@ def read(path, config=None) -> Dump:
         raise DataError(f"{path}: cannot read: {e.strerror}") from None
     warn: list[str] = []
     header: dict = {}
+    markers: list = []
     # leading comments and the header line (after a UTF-8 byte-order mark, if any)
     pos, line_no, cols = (3 if data.startswith(b"\xef\xbb\xbf") else 0), 0, None
     while pos < len(data):
@@ -118,6 +123,8 @@ def read(path, config=None) -> Dump:
                 if not isinstance(header, dict):
                     raise DataError(f"{path}: line {line_no}: armcapd header comment is not a JSON object")
                 check_header(header, f"{path}: line {line_no}", required=())
+            elif text.startswith(MARKER_TAG):
+                markers.append(_marker(text[len(MARKER_TAG):], f"{path}: line {line_no}"))
             continue
         cols = line.decode("utf-8", "replace").split(",")
         break
@@ -174,7 +181,19 @@ def read(path, config=None) -> Dump:
                   **width_fields(bits)}
     header = dict(header, rate_hz=rate, t0=t0, seq_first=int(seq[0]) if len(seq) else 0)
     cfg = config_of(header, path, warn)
-    return Dump(str(path), header, seq, counts, t, None, [], warn, dropped, cfg)
+    return Dump(str(path), header, seq, counts, t, None, markers, warn, dropped, cfg)
+
+
+def _marker(text: str, where: str) -> tuple[int, str]:
+    """(seq, label) of a marker comment's JSON; DataError naming ``where`` otherwise."""
+    try:
+        m = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise DataError(f"{where}: armcapd marker comment is not valid JSON: {e}") from None
+    if (not isinstance(m, dict) or not isinstance(m.get("seq"), int) or isinstance(m.get("seq"), bool)
+            or not isinstance(m.get("label"), str)):
+        raise DataError(f"{where}: armcapd marker comment must be {{\"seq\": integer, \"label\": string}}")
+    return m["seq"], m["label"]
 
 
 @njit(inline="always", nogil=True)

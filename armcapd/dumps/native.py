@@ -122,13 +122,19 @@ class NativeWriter:
         self.close()
 
 
-def write(path, header, seq, counts, t):
+def write(path, header, seq, counts, t, markers=()):
     """A whole dump: blocks of up to WRITE_BLOCK samples split at gaps; t stored per block only
-    where it is off the header's clock."""
+    where it is off the header's clock; each marker [(seq, label)] after the block holding its
+    seq (before the first block if it is earlier), in the order given."""
     own_t = None if np.array_equal(canonical_t(header, seq), t) else t
+    pending = list(markers)
     with NativeWriter(path, header) as w:
         for a, b in block_bounds(seq, WRITE_BLOCK):
+            while pending and pending[0][0] < seq[a]:
+                w.write_marker(*pending.pop(0))
             w.write_block(int(seq[a]), 0, counts[a:b], None if own_t is None else own_t[a:b])
+        for m in pending:
+            w.write_marker(*m)
 
 
 def read(path, config=None) -> Dump:
