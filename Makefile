@@ -22,8 +22,16 @@ chromium:
 test: setup chromium
 	$(BIN)/python -m pytest -q
 
+# every benchmark; one whose data are absent (../shared/data, not in the repo) exits 77: it is
+# named as skipped and the rest go on; any other failure fails the target at the end
 bench: setup
 	$(BIN)/pip install -q -e '.[bench]'
-	for s in scripts/bench_*.py; do $(BIN)/python $$s || exit 1; done
+	@failed=""; skipped=""; \
+	for s in scripts/bench_*.py; do \
+	  echo "== $$s"; $(BIN)/python $$s; rc=$$?; \
+	  if [ $$rc -eq 77 ]; then skipped="$$skipped $$s"; elif [ $$rc -ne 0 ]; then failed="$$failed $$s"; fi; \
+	done; \
+	[ -z "$$skipped" ] || echo "skipped (their data are absent):$$skipped"; \
+	[ -z "$$failed" ] || { echo "FAILED:$$failed"; exit 1; }
 
 .PHONY: setup run test bench chromium

@@ -227,10 +227,13 @@ SENSOR_SCHEMA = {
 
 SCHEMA: dict[str, Any] = {
     "adc": {
-        "channels": Num(required=True, integer=True, positive=True, maximum=1024),
-        "bits": Num(required=True, integer=True, minimum=8, maximum=24),
-        "volts": Pair(required=True),
-        "rate_hz": Num(required=True, positive=True, minimum=MIN_RATE_HZ, maximum=MAX_RATE_HZ),
+        "channels": Num(required=True, integer=True, positive=True, maximum=1024,
+                        doc="the converter's channels (each sample carries all of them)"),
+        "bits": Num(required=True, integer=True, minimum=8, maximum=24,
+                    doc="counts per sample are 0 .. 2^bits - 1"),
+        "volts": Pair(required=True, doc="input range [low, high], V, mapped to counts 0 .. 2^bits - 1"),
+        "rate_hz": Num(required=True, positive=True, minimum=MIN_RATE_HZ, maximum=MAX_RATE_HZ,
+                       doc="samples per second per channel, Hz"),
     },
     "sensors": {s: SENSOR_SCHEMA for s in SENSORS},
     "driver": {
@@ -317,12 +320,13 @@ GYRO_UNITS = {"rad/s": 1.0, "deg/s": DEG}   # SI (rad/s) per unit
 INPUT_SENSOR_SCHEMA = {
     "acc": Columns(required=True, doc="columns of the specific force (+1 g up at rest), x, y, z"),
     "gyro": Columns(required=True, doc="columns of the angular rate, x, y, z"),
-    "acc_unit": Str(required=True, choices=tuple(ACC_UNITS)),
-    "gyro_unit": Str(required=True, choices=tuple(GYRO_UNITS)),
+    "acc_unit": Str(required=True, choices=tuple(ACC_UNITS), doc=" or ".join(ACC_UNITS)),
+    "gyro_unit": Str(required=True, choices=tuple(GYRO_UNITS), doc=" or ".join(GYRO_UNITS)),
 }
 
 INPUT_SCHEMA = {
-    "format": Str(default="counts", choices=INPUT_FORMATS),
+    "format": Str(default="counts", choices=INPUT_FORMATS,
+                  doc="counts: the ADC dump of [adc]; imu-csv: a CSV in physical units"),
     "rate_hz": Num(required=True, positive=True, minimum=MIN_RATE_HZ, maximum=MAX_RATE_HZ,
                    doc="rows are consecutive samples at this rate, Hz"),
     "time": Str(default="", doc="the time column, s (optional; checked against rate_hz)"),
@@ -636,9 +640,14 @@ def _toml_value(v):
     raise TypeError(f"cannot write {type(v).__name__} to TOML")
 
 
-def dumps(data: dict, _prefix="") -> str:
-    """Write a dict of tables, scalars and lists as TOML (what ``loads`` reads back)."""
-    scalars = [f"{k} = {_toml_value(v)}" for k, v in data.items() if not isinstance(v, dict)]
+def dumps(data: dict, _prefix="", schema=None) -> str:
+    """Write a dict of tables, scalars and lists as TOML (what ``loads`` reads back); with a
+    ``schema`` (a dict of :class:`Field` and sub-dicts), each key's doc as a ``#`` comment."""
+    def doc(k):
+        f = schema.get(k) if isinstance(schema, dict) else None
+        return f"   # {f.doc}" if isinstance(f, Field) and f.doc else ""
+
+    scalars = [f"{k} = {_toml_value(v)}{doc(k)}" for k, v in data.items() if not isinstance(v, dict)]
     tables = [(k, v) for k, v in data.items() if isinstance(v, dict)]
     out = []
     if _prefix and (scalars or not tables):
@@ -647,5 +656,12 @@ def dumps(data: dict, _prefix="") -> str:
     if out:
         out.append("")
     for k, v in tables:
-        out.append(dumps(v, f"{_prefix}.{k}" if _prefix else k))
+        sub = schema.get(k) if isinstance(schema, dict) else None
+        out.append(dumps(v, f"{_prefix}.{k}" if _prefix else k, sub if isinstance(sub, dict) else None))
     return "\n".join(out)
+
+
+def documented(cfg: Config) -> str:
+    """The whole normalised config (every section, defaults filled) as TOML, each key's doc as
+    a comment: what ``armcapd config show`` prints."""
+    return dumps(cfg.raw, schema={**SCHEMA, "input": INPUT_SCHEMA})

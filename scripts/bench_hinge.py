@@ -52,6 +52,7 @@ from armcapd.estimate import hinge as hg  # noqa: E402
 from armcapd.estimate.windows import rest_levels  # noqa: E402
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "hinge"
+SKIPPED = 77   # the exit status of a benchmark whose data are absent (`make bench` goes on)
 GLITCH_DPS = 100.0
 DRIFT_DPS = 0.3
 
@@ -227,6 +228,10 @@ def main(argv=None):
     ap.add_argument("--sim", action="store_true", help="also the simulated rig's tables")
     ap.add_argument("--seed", type=int, default=0)
     a = ap.parse_args(argv)
+    if not a.data.is_dir():   # a clone without ../shared: `make bench` goes on
+        print(f"skipped: {a.data}: no such folder (the real recordings are not in the repo)",
+              file=sys.stderr)
+        return (0 if sim_tables(a.seed) else 1) if a.sim else SKIPPED
     files = sorted(a.data.glob("*.csv"))
     if not files:
         print(f"{a.data}: no CSV files", file=sys.stderr)

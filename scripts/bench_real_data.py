@@ -41,6 +41,7 @@ from __future__ import annotations
 import argparse
 import io
 import re
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -52,6 +53,7 @@ from armcapd.estimate.fit import fit_elbow_axis, integrate_rotation
 from armcapd.estimate.rotation import integrate_frames
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+SKIPPED = 77   # the exit status of a benchmark whose data are absent (`make bench` goes on)
 MAX_LAG = 6  # samples searched either way for the reference's time offset
 
 
@@ -526,8 +528,10 @@ def main(argv=None):
                     help="print the BROAD summary table (aided, strapdown, vqf 6D, imufusion) only")
     args = ap.parse_args(argv)
     for sub in ("broad", "hinge"):
-        if not (args.data / sub).is_dir():
-            raise SystemExit(f"{args.data / sub}: no such folder (the real recordings)")
+        if not (args.data / sub).is_dir():   # a clone without ../shared: `make bench` goes on
+            print(f"skipped: {args.data / sub}: no such folder (the real recordings are not in "
+                  f"the repo)", file=sys.stderr)
+            raise SystemExit(SKIPPED)
     print_summary(summary_table(sorted((args.data / "broad").glob("*.csv"))))
     if args.summary:
         return

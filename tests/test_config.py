@@ -260,3 +260,19 @@ def test_loopback_binds_need_no_keys(endpoint):
 def test_a_bind_beyond_loopback_with_keys_passes_the_check():
     cfg = config.loads(CONTRACT + '[stream]\npub = "tcp://0.0.0.0:5555"\nkeys_dir = "keys"\n')
     assert cfg.section("stream")["pub"] == "tcp://0.0.0.0:5555"
+
+
+def test_show_prints_every_section_with_defaults_and_reads_back(tmp_path):
+    """`config show` (shipped or FILE): every section of the schema, defaults filled in, each
+    key's meaning as a comment; what it prints loads back to the same config."""
+    res = run_cli("config", "show")
+    assert res.returncode == 0, res.stderr
+    shown = tomllib.loads(res.stdout)
+    assert set(config.SCHEMA) <= set(shown)
+    assert shown == config.load_default().raw
+    assert "hwm = 10000   # messages queued per subscriber" in res.stdout.splitlines()
+    path = tmp_path / "mine.toml"
+    path.write_text(CONTRACT)
+    res = run_cli("config", "show", str(path))
+    assert res.returncode == 0 and config.loads(res.stdout).raw == config.loads(CONTRACT).raw
+    assert res.stdout.splitlines()[0] == f"# {path}, every key (defaults filled in)"

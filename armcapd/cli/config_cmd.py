@@ -6,13 +6,14 @@ from armcapd.errors import ConfigError
 
 
 def register(sub):
-    p = sub.add_parser("config", help="check a config file")
+    p = sub.add_parser("config", help="check a config file, or show one with every default")
     csub = p.add_subparsers(dest="config_command", metavar="ACTION", required=True)
     c = csub.add_parser("check", help="validate FILE; exit 2 listing every problem")
-    c.add_argument("file")
+    c.add_argument("file", help="the config file (TOML)")
     c.set_defaults(func=check)
-    s = csub.add_parser("show", help="print the shipped default config (or FILE, normalised)")
-    s.add_argument("file", nargs="?")
+    s = csub.add_parser("show", help="print the config, every section with its defaults filled in "
+                        "and each key's meaning (default: the shipped one)")
+    s.add_argument("file", nargs="?", help="the config to show (default: the shipped one)")
     s.set_defaults(func=show)
 
 
@@ -33,7 +34,6 @@ def check(args):
 
 
 def show(args):
-    if args.file:
-        print(config.dumps(config.load(args.file).raw), end="")
-    else:
-        print(config.default_path().read_text(), end="")
+    cfg = config.load(args.file) if args.file else config.load_default()
+    print(f"# {cfg.path}, every key (defaults filled in)\n")
+    print(config.documented(cfg), end="")

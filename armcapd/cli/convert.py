@@ -10,8 +10,8 @@ from armcapd.errors import ArmcapError, DataError
 
 def register(sub):
     p = sub.add_parser("convert", help="convert a dump between native .armcap and .csv")
-    p.add_argument("input")
-    p.add_argument("output", help="never overwritten")
+    p.add_argument("input", help="the dump to read (.armcap or .csv)")
+    p.add_argument("output", help="the dump to write, its format by suffix (never overwritten)")
     p.set_defaults(func=run)
 
 

@@ -21,7 +21,8 @@ def register(sub):
     for command in control.COMMANDS.values():   # the one table of the protocol and the daemon
         a = csub.add_parser(command.cli_name, help=command.help)
         for arg in command.args:
-            a.add_argument(arg.name, metavar=arg.name.upper(), nargs=None if arg.required else "?")
+            a.add_argument(arg.name, metavar=arg.name.upper(), nargs=None if arg.required else "?",
+                           help=arg.help)
         a.set_defaults(ctl_command=command)
     p.set_defaults(func=run)
 

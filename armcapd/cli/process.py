@@ -23,7 +23,9 @@ def register(sub):
     p.add_argument("--final-position", type=float, nargs=3, metavar=("X", "Y", "Z"),
                    help="the upper-arm sensor's measured displacement from the tare at the end, "
                         "world frame, m")
-    p.add_argument("-o", "--output", required=True, metavar="POSE.csv")
+    p.add_argument("-o", "--output", required=True, metavar="POSE.csv",
+                   help="the poses, one row per input sample (never one of the inputs; an existing "
+                        "file only with --force)")
     outputs.add_force(p)
     p.set_defaults(func=run)
 

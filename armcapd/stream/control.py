@@ -44,12 +44,13 @@ def short(text) -> str:
 @dataclass(frozen=True)
 class Arg:
     """A request's argument: its key and type; ``required`` (else it may be left out);
-    ``path``: a file name, which ``armcapd ctl`` sends absolute."""
+    ``path``: a file name, which ``armcapd ctl`` sends absolute; ``help``: one line."""
 
     name: str
     type: type = str
     required: bool = True
     path: bool = False
+    help: str = ""
 
 
 @dataclass(frozen=True)
@@ -71,12 +72,12 @@ COMMANDS = {c.name: c for c in (
     Command("status", "the daemon's status"),
     Command("tare", "tare now (hold the arm still)"),
     Command("reset_position", "zero the position and velocity"),
-    Command("load_calibration", "load CAL.json into the daemon", (Arg("path", path=True),)),
-    Command("record_start", "start recording to FILE", (Arg("file", path=True),)),
+    Command("load_calibration", "load CAL.json into the daemon", (Arg("path", path=True, help="the CAL.json (a regular file of at most 1 MB)"),)),
+    Command("record_start", "start recording to FILE", (Arg("file", path=True, help="the new .armcap recording (its folder must exist; never overwritten)"),)),
     Command("record_stop", "stop recording"),
-    Command("marker", "put a labelled marker into the recording", (Arg("label"),)),
+    Command("marker", "put a labelled marker into the recording", (Arg("label", help="the marker's text (cut to 200 characters in the log)"),)),
     Command("trial_start", "start a trial: the marker trial-start:LABEL (LABEL optional)",
-            (Arg("label", required=False),)),
+            (Arg("label", required=False, help="the trial's name (optional)"),)),
     Command("trial_stop", "end the trial: the marker trial-stop"),
     Command("shutdown", "stop the daemon"),
 )}
