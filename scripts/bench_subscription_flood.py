@@ -90,6 +90,7 @@ def main():
           f"({flooded / quiet:.1f}x quiet), after {1e3 * after:.1f}")
     print(f"daemon RSS, MB: before {rss0:.0f}, after the flood {rss1:.0f}, its sender gone {rss2:.0f}")
     print(f"status: subscriptions_held {st.get('subscriptions_held')}, "
+          f"subscribers_dropped {st.get('subscribers_dropped')}, "
           f"subscriptions_refused {st.get('subscriptions_refused')}, lost {st['lost']}")
 
 

@@ -244,10 +244,12 @@ def rss_kb(pid) -> int:
     raise AssertionError("no VmRSS")
 
 
-def test_a_subscription_flood_is_refused_and_counted(daemon, tmp_path):
+def test_a_subscription_flood_is_refused_counted_and_its_sender_dropped(daemon, tmp_path):
     """100,000 distinct subscriptions from one XSUB: the daemon holds only the topics'
-    prefixes, refuses and counts the rest, does not grow with them, and keeps streaming."""
-    from armcapd.stream.publish import GRANTED
+    prefixes, refuses and counts the rest, shuts the flooding connection down (libzmq keeps a
+    record of every subscription a peer sends: what one connection can make it hold is
+    bounded), does not grow with them, and keeps streaming to a subscriber that joins meanwhile."""
+    from armcapd.stream.publish import GRANTED, REFUSED_PER_PEER
 
     proc, sub, ctl, ctx = daemon
     before = rss_kb(proc.pid)
@@ -259,23 +261,23 @@ def test_a_subscription_flood_is_refused_and_counted(daemon, tmp_path):
     n = 100_000
     for _ in range(n):
         flood.send(b"\x01" + rnd.randbytes(16))
-    flood.send(b"\x01imu")                                      # a topic is still granted
     deadline = time.monotonic() + 4 * WAIT_S
     while True:
         st = control.request(ctl, "status", timeout=WAIT_S, context=ctx)
-        if st["subscriptions_refused"] >= n:
+        if st["subscribers_dropped"] >= 1:
             break
-        assert time.monotonic() < deadline, st["subscriptions_refused"]
+        assert time.monotonic() < deadline, st
         time.sleep(0.2)
-    assert st["subscriptions_refused"] == n
+    assert st["subscriptions_refused"] > REFUSED_PER_PEER
     assert 0 < st["subscriptions_held"] <= len(GRANTED)
-    got_imu = False
-    for _ in range(2):                                          # imu flows to the flooder
-        if flood.poll(int(WAIT_S * 1000)) and flood.recv_multipart()[0] == b"imu":
-            got_imu = True
-            break
+    late = Subscriber(f"ipc://{tmp_path}/pub", context=ctx)    # joins while the flooder retries
+    try:
+        assert late.wait_meta(timeout=WAIT_S) is not None
+        assert late.recv(timeout=WAIT_S) is not None
+    finally:
+        late.close()
+    still_streaming(sub, proc)
     flood.close()
     still_streaming(sub, proc)
     grown_mb = (rss_kb(proc.pid) - before) / 1024
-    print(f"daemon RSS grew by {grown_mb:.0f} MB")               # libzmq's own record of them
-    assert got_imu
+    assert grown_mb < 30, f"the daemon grew by {grown_mb:.0f} MB"     # 95 MB when it held them all

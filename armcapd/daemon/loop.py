@@ -177,7 +177,8 @@ class Daemon:
         part beyond its range: a low-range part past its range, the high part then used, counts
         too, and the synthetic rig's fast throws do pass ±5 g and ±300 deg/s; the pose's
         ``INVALID`` flag marks a high-range one), subscribers, ``subscriptions_held`` and
-        ``subscriptions_refused`` (:class:`armcapd.stream.publish.Publisher`), CPU (% of one core),
+        ``subscriptions_refused``, ``subscribers_dropped`` (connections shut down for a flood of
+        refused subscriptions; :class:`armcapd.stream.publish.Publisher`), CPU (% of one core),
         ``publish_lag_ms`` (a block's arrival to its poses sent: mean and max over the last
         period), calibration, tare and estimator state, ``recording`` (its file or None),
         ``recording_error`` (why the last recording stopped early, or None), markers."""
@@ -192,6 +193,7 @@ class Daemon:
             "driver": self.driver.name, "driver_state": st.state,
             "saturations": m.saturations, "subscribers": self.pub.subscribers,
             "subscriptions_held": self.pub.held, "subscriptions_refused": self.pub.refused,
+            "subscribers_dropped": self.pub.dropped,
             "cpu_percent": m.cpu, "publish_lag_ms": m.lag_ms, "realtime_priority": self.realtime,
             "calibration": {"source": self.calibration["source"],
                             "quality": self.calibration.get("quality", {})},

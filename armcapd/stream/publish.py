@@ -6,9 +6,13 @@ late subscriber has it before its first pose, with no sleeps. The socket takes o
 subscriptions the publisher grants (XPUB_MANUAL): a topic of :data:`messages.TOPICS` or a
 prefix of one (the empty one too); any other matches nothing we send and is refused, counted
 (:attr:`Publisher.refused`); the matching of messages to subscribers works on those few
-prefixes only however many a subscriber sends (libzmq still keeps its own record of each
-peer's subscriptions until the peer goes: ~1 kB each for random ones). At most POLL_MAX subscription messages are read per
-:meth:`Publisher.poll`, so a flood is spread between blocks. The prefixes granted are
+prefixes only however many a subscriber sends. libzmq itself keeps a record of every
+subscription a peer sends until that peer goes (~1 kB each for random ones, taken in the
+socket's thread: 100,000 of them held 95 MB and stalled the loop for seconds), so a peer past
+REFUSED_PER_PEER refused subscriptions is disconnected (its connection shut down, found by the
+message's source fd; :attr:`Publisher.dropped` counts them) and the inbound queue per peer is
+short (SUB_HWM): what one connection can make the daemon hold is bounded. At most POLL_MAX
+subscription messages are read per :meth:`Publisher.poll`, so a flood is spread between blocks. The prefixes granted are
 tracked (XPUB passes their unsubscriptions once nobody holds them, a disconnect included), so
 a topic nobody wants need not be packed (:meth:`Publisher.wanted`). Send queues are bounded (SNDHWM):
 a subscriber that stops reading loses messages (it sees the gap in ``seq``); publishing never
@@ -19,6 +23,8 @@ endpoint needs CURVE (``curve``, :mod:`armcapd.stream.security`).
 from __future__ import annotations
 
 import logging
+import os
+import socket
 
 import zmq
 from zmq.utils.monitor import parse_monitor_message
@@ -34,6 +40,11 @@ log = logging.getLogger("armcapd.stream")
 GRANTED = frozenset(t[:k] for t in messages.TOPICS for k in range(len(t) + 1))
 #: subscription messages read per poll at most
 POLL_MAX = 200
+#: subscription messages queued per peer before libzmq stops reading its connection
+SUB_HWM = 100
+#: refused subscriptions one connection may send; past them it is disconnected (a client
+#: subscribes to a few topics: this many that name none is a flood)
+REFUSED_PER_PEER = 100
 
 
 class StreamError(ArmcapError):
@@ -73,10 +84,12 @@ class Publisher:
         self.endpoint = endpoint
         sock = self.context.socket(zmq.XPUB)
         sock.setsockopt(zmq.SNDHWM, hwm)
+        sock.setsockopt(zmq.RCVHWM, SUB_HWM)
         sock.setsockopt(zmq.XPUB_VERBOSE, 1)   # every subscription message, repeats too
         sock.setsockopt(zmq.XPUB_MANUAL, 1)    # a subscription holds only once granted
         sock.setsockopt(zmq.LINGER, 0)
-        self._monitor = sock.get_monitor_socket(zmq.EVENT_ACCEPTED | zmq.EVENT_DISCONNECTED)
+        self._monitor = sock.get_monitor_socket(zmq.EVENT_ACCEPTED | zmq.EVENT_DISCONNECTED
+                                                | zmq.EVENT_CLOSED)
         try:
             self._curve = bind(sock, endpoint, "stream", curve)
         except ArmcapError:
@@ -86,6 +99,8 @@ class Publisher:
         self.subscribers = 0
         self.meta_served = 0     # subscriptions answered with the cached meta
         self.refused = 0         # subscriptions refused (not a topic's prefix)
+        self.dropped = 0         # connections shut down for sending too many of those
+        self._strikes: dict[int, int] = {}   # connection fd -> its refused subscriptions
         #: granted prefix -> subscriptions minus unsubscriptions seen (in manual mode XPUB
         #: passes each peer's own, and a disconnect's once nobody holds the prefix any more)
         self._prefixes: dict[bytes, int] = {}
@@ -131,14 +146,18 @@ class Publisher:
         """Serve subscription messages and monitor events that are waiting; never blocks."""
         sock, events, pollin = self.sock, zmq.EVENTS, zmq.POLLIN
         for _ in range(POLL_MAX):
-            if not sock.getsockopt(events) & pollin:
+            try:
+                frame = sock.recv(zmq.NOBLOCK, copy=False)
+            except zmq.Again:
                 break
-            msg = sock.recv()
+            msg = frame.bytes
             kind, prefix = msg[:1], msg[1:]
             if kind not in (b"\x00", b"\x01"):
                 continue         # not a subscription message: XPUB passes it on, nothing to do
             if prefix not in GRANTED:
-                self.refused += kind == b"\x01"   # (a refused one's unsubscription: not again)
+                if kind == b"\x01":                # (a refused one's unsubscription: not again)
+                    self.refused += 1
+                    self._strike(frame)
                 continue
             if kind == b"\x01":
                 sock.setsockopt(zmq.SUBSCRIBE, prefix)    # for the peer it came from
@@ -154,11 +173,33 @@ class Publisher:
                     self._prefixes[prefix] = n
                 self._wanted.clear()
         while self._monitor.getsockopt(events) & pollin:
-            ev = parse_monitor_message(self._monitor.recv_multipart())["event"]
-            if ev == zmq.EVENT_ACCEPTED:
+            ev = parse_monitor_message(self._monitor.recv_multipart())
+            if ev["event"] == zmq.EVENT_ACCEPTED:
                 self.subscribers += 1
-            elif ev == zmq.EVENT_DISCONNECTED:
-                self.subscribers = max(0, self.subscribers - 1)
+                self._strikes.pop(ev["value"], None)      # a new connection on a reused fd
+            elif ev["event"] in (zmq.EVENT_DISCONNECTED, zmq.EVENT_CLOSED):
+                self.subscribers = max(0, self.subscribers - (ev["event"] == zmq.EVENT_DISCONNECTED))
+                self._strikes.pop(ev["value"], None)
+
+    def _strike(self, frame):
+        """Count a refused subscription against its connection; shut the connection down past
+        REFUSED_PER_PEER (libzmq then drops the peer and everything it held for it)."""
+        fd = frame.get(zmq.SRCFD)
+        if fd < 0:
+            return
+        n = self._strikes.get(fd, 0) + 1
+        if n <= REFUSED_PER_PEER:
+            self._strikes[fd] = n
+            return
+        self._strikes.pop(fd, None)
+        try:
+            with socket.socket(fileno=os.dup(fd)) as s:
+                s.shutdown(socket.SHUT_RDWR)
+        except OSError:
+            return               # already gone
+        self.dropped += 1
+        log.warning("a subscriber sent over %d subscriptions to no topic: disconnected (%d so far)",
+                    REFUSED_PER_PEER, self.dropped)
 
     def close(self, linger_ms: int = 0):
         """Close; messages still queued are sent for up to ``linger_ms`` (while the context lives)."""
