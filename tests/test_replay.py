@@ -226,5 +226,6 @@ def test_synthetic_is_paced_in_real_time(on_time):
 
 
 def test_unknown_scenario_is_a_driver_error():
-    with pytest.raises(DriverError, match="unknown scenario 'nope'"):
+    """Refused when the driver is made, naming the option and the scenarios there are."""
+    with pytest.raises(DriverError, match=r"scenario: expected one of paper, .*long.*got a string \('nope'\)"):
         SimDriver(CFG, scenario="nope").open()
