@@ -19,8 +19,9 @@ import numpy as np
 from numba import njit
 
 from armcapd import flags as F
+from armcapd import pose
 from armcapd.config import load_default
-from armcapd.estimate import kernels, pose
+from armcapd.estimate import kernels
 from armcapd.estimate.kernels import integrate
 from armcapd.fusion import Fusion
 from armcapd.fusion_kernels import fuse

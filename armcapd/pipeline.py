@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from armcapd.estimate import pose
+from armcapd import pose
 from armcapd.live_kernel import SATURATED, live_block
 from armcapd.stream import messages
 
@@ -26,7 +26,7 @@ GIVEN_TIMES = (0.0, 0, 1.0, 0.0)
 class Poses:
     """One block's results, each of n rows: ``t`` (s), ``dseq`` (samples since the previous
     one), fused ``acc`` (m/s^2) and ``gyro`` (rad/s) per sensor and axis in each sensor's frame,
-    ``part_flags``, pose ``rows`` (:mod:`armcapd.estimate.pose`) and, packed, ``bodies`` (the
+    ``part_flags``, pose ``rows`` (:mod:`armcapd.pose`) and, packed, ``bodies`` (the
     pose messages, memoryviews); ``seq0`` (published), ``t_mono_ns`` (the block's arrival),
     ``saturated`` (samples with a part saturated), ``flags`` (the last pose's).
 

@@ -3,7 +3,7 @@
     .venv/bin/python scripts/bench_accuracy.py [--scenarios paper arbitrary fast rough] [--seeds 0 1 2]
 
 Per scenario and seed it runs ``armcapd simulate`` and ``armcapd calibrate`` (windows found in
-the data), then processes (:func:`armcapd.estimate.offline.process`, what ``armcapd process``
+the data), then processes (:func:`armcapd.offline.process`, what ``armcapd process``
 runs) each **trial** as the paper evaluates it and a lab would process it: one throw, from the
 start of the still before it to the end of the still after it (``--start S --end E``, the spans
 from the simulator's ``windows``), with and without ``--final-position`` (the truth's
@@ -101,7 +101,7 @@ def spans(info):
 
 def compare(rows, truth):
     """The metrics of pose rows against the truth (upper-arm sensor displacement from the tare)."""
-    from armcapd.estimate import pose as P
+    from armcapd import pose as P
 
     t_truth = truth["t"]
     idx = np.clip(np.searchsorted(t_truth, rows[:, P.T] - 1e-9), 0, len(t_truth) - 1)
@@ -147,7 +147,7 @@ def run_one(scenario, seed, work):
     """(calibration errors, {span: metrics}) of one simulated session."""
     from armcapd import config as _config
     from armcapd import dumps as _dump
-    from armcapd.estimate import offline
+    from armcapd import offline
     from armcapd.estimate.calibration import Calibration
 
     d = Path(work) / f"{scenario}-{seed}"

@@ -32,7 +32,7 @@ import numpy as np
 from armcapd.estimate import kernels as K
 from armcapd.estimate.calibration import Calibration
 from armcapd.estimate.estimator import Estimator
-from armcapd.estimate.pose import WIDTH
+from armcapd.pose import WIDTH
 from armcapd.sim import synthesize
 
 

@@ -15,7 +15,7 @@ import zmq
 from armcapd import config as C
 from armcapd import dumps as dump
 from armcapd import flags
-from armcapd.estimate import pose
+from armcapd import pose
 from armcapd.estimate.calibration import Calibration
 from armcapd.stream import control
 from armcapd.stream.client import Subscriber

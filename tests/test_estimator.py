@@ -9,11 +9,11 @@ import pytest
 
 from armcapd import config as C
 from armcapd import flags as F
-from armcapd.fusion import Corrections
+from armcapd import pose as P
 from armcapd.errors import ArmcapError
-from armcapd.estimate import pose as P
 from armcapd.estimate.calibration import Calibration, CalibrationError, load
 from armcapd.estimate.estimator import Estimator, EstimatorInputError
+from armcapd.fusion import Corrections
 
 import analytic_arm as A
 

@@ -14,8 +14,8 @@ import pytest
 from matplotlib.image import imread
 
 from armcapd import flags as F
+from armcapd import pose as P
 from armcapd.errors import DataError
-from armcapd.estimate import pose as P
 from armcapd.evaluate import align, metrics, nexus_csv, posefile, report, resample, run, takes
 from armcapd.evaluate.take import Take
 from armcapd.sim import vicon as sim_vicon

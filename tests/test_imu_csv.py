@@ -17,8 +17,8 @@ import zmq
 
 from armcapd import config as C
 from armcapd import flags as F
+from armcapd import pose as P
 from armcapd.errors import ArmcapError
-from armcapd.estimate import pose as P
 from armcapd.estimate.calibration import Calibration
 from armcapd.units import DEG, G
 

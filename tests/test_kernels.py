@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from armcapd import flags as F
+from armcapd import pose as P
 from armcapd.estimate import kernels as K
-from armcapd.estimate import pose as P
 
 import analytic_arm as A
 

@@ -18,12 +18,12 @@ import zmq
 
 from armcapd import config as C
 from armcapd import live_kernel, sim
+from armcapd import pose
 from armcapd.daemon import make_fusion, open_daemon, true_calibration
-from armcapd.estimate import pose
+from armcapd.drivers.base import Block, Clock
 from armcapd.estimate.calibration import Calibration
 from armcapd.estimate.estimator import Estimator
 from armcapd.live_kernel import SATURATED, live_block
-from armcapd.drivers.base import Block, Clock
 from armcapd.pipeline import Pipeline, Poses
 from armcapd.stream import messages
 from armcapd.stream.client import Subscriber

@@ -22,7 +22,7 @@ pylsl = pytest.importorskip("pylsl", reason="the optional extra lsl (pylsl) is n
 
 from armcapd import config as C   # noqa: E402
 from armcapd import dumps, flags   # noqa: E402
-from armcapd.estimate import pose   # noqa: E402
+from armcapd import pose   # noqa: E402
 from armcapd.stream import control   # noqa: E402
 from armcapd.stream.client import Subscriber   # noqa: E402
 

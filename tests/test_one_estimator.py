@@ -13,7 +13,7 @@ import numpy as np
 from armcapd import config as C
 from armcapd import dumps as dump
 from armcapd import flags
-from armcapd.estimate import pose
+from armcapd import pose
 
 PY = sys.executable
 #: a subprocess's wait, s: long enough for a busy machine (it ends when the process does)

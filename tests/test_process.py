@@ -13,9 +13,10 @@ import pytest
 
 from armcapd import dumps as _dump
 from armcapd import flags as F
+from armcapd import offline
+from armcapd import pose as P
 from armcapd.errors import ArmcapError
-from armcapd.estimate import fit, offline
-from armcapd.estimate import pose as P
+from armcapd.estimate import fit
 from armcapd.estimate.calibration import Calibration
 from armcapd.sim import synthesize
 

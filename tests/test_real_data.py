@@ -20,8 +20,8 @@ DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 if not DATA.is_dir():
     pytest.skip("../shared/data is absent", allow_module_level=True)
 
+from armcapd import pose  # noqa: E402
 from armcapd.estimate import kernels as K  # noqa: E402
-from armcapd.estimate import pose  # noqa: E402
 from armcapd.estimate.fit import integrate_rotation  # noqa: E402
 from armcapd.estimate.rotation import integrate_frames  # noqa: E402
 

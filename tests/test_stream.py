@@ -11,8 +11,8 @@ import pytest
 import zmq
 
 from armcapd import flags
+from armcapd import pose
 from armcapd.errors import ArmcapError
-from armcapd.estimate import pose
 from armcapd.stream import control, messages
 from armcapd.stream.client import Subscriber
 from armcapd.stream.publish import Publisher, StreamError

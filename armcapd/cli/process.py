@@ -1,6 +1,6 @@
 """``armcapd process DUMP -c CFG [--calibration CAL.json] [--start S] [--end S]
 [--final-position X Y Z] -o POSE.csv``: a dump to poses, one row per sample, orientation causal
-as live, positions with look-ahead (:mod:`armcapd.estimate.offline`); without a calibration the
+as live, positions with look-ahead (:mod:`armcapd.offline`); without a calibration the
 orientations only (the arm's columns nan)."""
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ def register(sub):
 
 
 def run(args):
-    from armcapd.estimate import offline, pose
+    from armcapd import offline, pose
     from armcapd.estimate.calibration import Calibration
 
     if args.start is not None and args.end is not None and args.end <= args.start:

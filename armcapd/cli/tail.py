@@ -6,7 +6,7 @@ import math
 import sys
 
 from armcapd.errors import ArmcapError
-from armcapd.estimate import pose
+from armcapd import pose
 from armcapd.stream import messages
 from armcapd.stream.client import DEFAULT_PUB, Subscriber
 

@@ -4,7 +4,7 @@
 Holds the kernel's params and state (:mod:`armcapd.estimate.kernels`) and feeds it blocks; the
 result does not depend on how the stream is cut into blocks. Inputs SI in each sensor's frame
 (sensor 0 upper arm): gyro rad/s, acc (specific force) m/s^2; output rows per
-:mod:`armcapd.estimate.pose` in the world frame of the tare.
+:mod:`armcapd.pose` in the world frame of the tare.
 """
 
 from __future__ import annotations
@@ -15,10 +15,10 @@ import numpy as np
 
 from armcapd import flags as F
 from armcapd.errors import ArmcapError
+from armcapd.pose import FLAGS, T, WIDTH
 
 from . import kernels as K
 from .calibration import Calibration
-from .pose import FLAGS, T, WIDTH
 
 log = logging.getLogger("armcapd.estimate")
 

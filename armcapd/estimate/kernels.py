@@ -57,7 +57,7 @@ import numpy as np
 from numba import njit
 
 from armcapd import flags as _flags
-from armcapd.estimate import pose as _pose
+from armcapd import pose as _pose
 from armcapd.estimate.rotation import (ORTHO_EVERY, expmap, level, mat_vec, mul_right,
                                        orthonormalize, quaternion, rotvec)
 from armcapd.still import gravity_level, rate_calm

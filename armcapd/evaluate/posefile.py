@@ -1,6 +1,6 @@
 """Read POSE.csv (the contract ``armcapd process`` writes): a header of column names, then one row per sample.
 
-Columns read: :data:`armcapd.estimate.pose.ARM_COLUMNS` (the orientations and more may follow, and ``#`` lines are comments):
+Columns read: :data:`armcapd.pose.ARM_COLUMNS` (the orientations and more may follow, and ``#`` lines are comments):
 ``t`` s on the dump's clock, unit vectors ``upper`` (shoulder -> elbow) and ``fore`` (elbow -> wrist)
 and positions in m in the world frame (z up), ``nan`` where undefined, ``flags`` a bit mask.
 """
@@ -14,7 +14,7 @@ import numpy as np
 
 from armcapd import flags as F
 from armcapd.errors import DataError
-from armcapd.estimate.pose import ARM_COLUMNS
+from armcapd.pose import ARM_COLUMNS
 
 NO_POSE = F.NO_TARE | F.IN_TARE | F.INVALID
 VECTORS = ("upper", "fore", "sensor1", "shoulder", "elbow", "wrist")

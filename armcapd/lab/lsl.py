@@ -22,7 +22,7 @@ import time
 import numpy as np
 
 from armcapd.errors import ArmcapError
-from armcapd.estimate import pose
+from armcapd import pose
 from armcapd.stream import messages
 
 INSTALL_HINT = "pip install 'armcapd[lsl]' (in a checkout: .venv/bin/pip install -e '.[lsl]')"

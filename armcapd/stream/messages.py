@@ -23,7 +23,7 @@ from numba import njit
 
 from armcapd import flags
 from armcapd.config import AXES, SENSORS
-from armcapd.estimate import pose
+from armcapd import pose
 
 SCHEMA_VERSION = 1
 
@@ -34,7 +34,7 @@ META = b"meta"
 TOPICS = (POSE, IMU, STATUS, META)
 assert not any(a != b and b.startswith(a) for a in TOPICS for b in TOPICS), "a topic prefixes another"
 
-#: pose-map key -> the pose row's column(s) (armcapd.estimate.pose layout)
+#: pose-map key -> the pose row's column(s) (armcapd.pose layout)
 POSE_VECTORS = {
     "upper": pose.UPPER, "fore": pose.FORE, "sensor1": pose.SENSOR1, "shoulder": pose.SHOULDER,
     "elbow": pose.ELBOW_POS, "wrist": pose.WRIST, "E1": pose.E1, "E2": pose.E2, "q1": pose.Q1, "q2": pose.Q2,

@@ -28,21 +28,19 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from armcapd import dumps as _dump
-from armcapd import flags as F
+from armcapd import flags, pose
 from armcapd.drivers.base import Block
-from armcapd.errors import ArmcapError
 from armcapd.dumps.imu_csv import SiFusion
+from armcapd.errors import ArmcapError
+from armcapd.estimate.estimator import Estimator
+from armcapd.estimate.windows import runs
 from armcapd.fusion import Corrections, Fusion, Matching
 from armcapd.pipeline import Pipeline
 from armcapd.units import G
 
-from . import pose as P
-from .estimator import Estimator
-from .windows import runs
-
 
 @dataclass
-class Result:
+class Processed:
     """Pose rows (n, pose.WIDTH), one per sample of the range in order (nan before the tare),
     and a report."""
 
@@ -243,7 +241,7 @@ def _range(t, start, end):
     return i0, i1
 
 
-def process(dump, config, cal, start=None, end=None, final_position=None) -> Result:
+def process(dump, config, cal, start=None, end=None, final_position=None) -> Processed:
     """Run the estimator over ``dump`` (an armcapd.dumps.Dump, or an imu-csv file's
     armcapd.dumps.imu_csv.ImuCsv for a physical config) from ``start`` to ``end`` (s, on the
     dump's clock) with the calibration ``cal``, and return one row per sample of that range,
@@ -268,25 +266,25 @@ def process(dump, config, cal, start=None, end=None, final_position=None) -> Res
              for a, b in _dump.block_bounds(seq[i0:i1], i1 - i0)]
     rows = np.concatenate([p.rows for p in steps])
     acc1, gyro1 = (np.concatenate([getattr(p, k)[:, 0] for p in steps]) for k in ("acc", "gyro"))
-    fl = rows[:, P.FLAGS].astype(np.int64)
-    done = np.flatnonzero((fl & (F.NO_TARE | F.IN_TARE)) == 0)
+    fl = rows[:, pose.FLAGS].astype(np.int64)
+    done = np.flatnonzero((fl & (flags.NO_TARE | flags.IN_TARE)) == 0)
     if len(done) == 0:
         raise ArmcapError(f"no still for the tare from {t[i0]:g} s on: the arm never rests "
                           f"for {config.section('still')['tare_s']:g} s")
     # the tare: the run of IN_TARE rows that completed (earlier ones were broken off); its
     # still began a still window before it was detected
-    waiting = np.flatnonzero((fl[:done[0]] & F.IN_TARE) == 0)
+    waiting = np.flatnonzero((fl[:done[0]] & flags.IN_TARE) == 0)
     first = int(waiting[-1]) + 1 if len(waiting) else 0
     nwin = max(int(round(config.section("still")["window_s"] * config.rate_hz)), 1)
     k0 = max(first - (nwin - 1), 0)
     info = {}
     if cal is not None:
         tr, fl = rows[k0:], fl[k0:]
-        E1 = tr[:, P.E1].reshape(-1, 3, 3)
-        p, info = positions(tr[:, P.T], E1, acc1[k0:], gyro1[k0:],
-                            (fl & F.STILL) != 0, (fl & F.RETARE) != 0, final_position)
-        shift = p - tr[:, P.SENSOR1]
-        for sl in (P.SENSOR1, P.SHOULDER, P.ELBOW_POS, P.WRIST):
+        E1 = tr[:, pose.E1].reshape(-1, 3, 3)
+        p, info = positions(tr[:, pose.T], E1, acc1[k0:], gyro1[k0:],
+                            (fl & flags.STILL) != 0, (fl & flags.RETARE) != 0, final_position)
+        shift = p - tr[:, pose.SENSOR1]
+        for sl in (pose.SENSOR1, pose.SHOULDER, pose.ELBOW_POS, pose.WRIST):
             tr[:, sl] += shift
-    info.update({"tare_start_s": float(rows[k0, P.T]), "tare_row": int(k0), "rows": int(len(rows))})
-    return Result(rows, info)
+    info.update({"tare_start_s": float(rows[k0, pose.T]), "tare_row": int(k0), "rows": int(len(rows))})
+    return Processed(rows, info)
