@@ -11,7 +11,7 @@ from armcapd import config as C
 from armcapd import flags as F
 from armcapd import pose as P
 from armcapd.errors import ArmcapError
-from armcapd.estimate.calibration import Calibration, CalibrationError, load
+from armcapd.estimate.calibration import Calibration, CalFileError, load
 from armcapd.estimate.estimator import Estimator, EstimatorInputError
 from armcapd.fusion import Corrections
 
@@ -208,22 +208,22 @@ def test_calibration_errors_name_the_file_and_the_key(tmp_path, edit, message):
     edit(d)
     p = tmp_path / "CAL.json"
     p.write_text(json.dumps(d))
-    with pytest.raises(CalibrationError) as e:
+    with pytest.raises(CalFileError) as e:
         Calibration.load(p)
     assert str(p) in str(e.value) and message in str(e.value), str(e.value)
 
 
 def test_calibration_file_errors(tmp_path):
-    with pytest.raises(CalibrationError, match="cannot read"):
+    with pytest.raises(CalFileError, match="cannot read"):
         load(tmp_path / "nope.json")
     p = tmp_path / "CAL.json"
     p.write_text("{ not json")
-    with pytest.raises(CalibrationError, match=r"CAL.json: not valid JSON: line 1"):
+    with pytest.raises(CalFileError, match=r"CAL.json: not valid JSON: line 1"):
         load(p)
     p.write_text("[1, 2]")
-    with pytest.raises(CalibrationError, match="top level"):
+    with pytest.raises(CalFileError, match="top level"):
         load(p)
-    assert issubclass(CalibrationError, ArmcapError)
+    assert issubclass(CalFileError, ArmcapError)
 
 
 def test_heading_fallback_is_reported_and_warned(caplog):

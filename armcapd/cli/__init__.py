@@ -4,6 +4,8 @@ Each module in ``COMMANDS`` has ``register(subparsers)``, which adds its parser 
 ``func`` to the function that runs it. A user error (:class:`armcapd.errors.ArmcapError`)
 prints its message, without a traceback, and exits 2; so does an OS error on a file the user
 named. A reader that closes the pipe (``armcapd ctl status | head -1``) ends the command quietly.
+A subcommand imports the heavy parts (numba's kernels, the daemon, matplotlib) inside the
+function that runs it, so that ``armcapd --help`` and the light commands start at once.
 """
 
 from __future__ import annotations

@@ -7,9 +7,12 @@ determine of E12, L1, L2 (null where they do not); a joint that is not a hinge, 
 excitation, is refused (exit 2, nothing written).
 
 ``armcapd calibrate --live [--endpoint E] [--ctl E] [--yes] -o CAL.json``: the same, guided
-step by step with the running daemon (:mod:`armcapd.estimate.guided`), loaded into it at the end."""
+step by step with the running daemon (:mod:`armcapd.cli.guided`), loaded into it at the end."""
 
 from __future__ import annotations
+
+import json
+from pathlib import Path
 
 import numpy as np
 
@@ -146,9 +149,6 @@ def run_free_motion(args):
 
 def write_free_motion(fit, matching, output, what):
     """Print the fit's summary and write CAL.json (null where not determined)."""
-    import json
-    from pathlib import Path
-
     from armcapd.estimate import free_motion
 
     q = fit.quality
@@ -168,7 +168,7 @@ def write_free_motion(fit, matching, output, what):
 
 
 def run_live(args):
-    from armcapd.estimate import guided
+    from . import guided
 
     if args.dump is not None:
         raise ArmcapError(f"--live calibrates from the daemon's stream, not from {args.dump}")

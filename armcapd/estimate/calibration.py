@@ -19,13 +19,14 @@ from pathlib import Path
 import numpy as np
 
 from armcapd.errors import ArmcapError
+from armcapd.fusion import KINDS, SENSORS, Corrections, Matching
 
 UNIT_TOL = 1e-3      # |v| of a unit vector within this of 1
 ROTATION_TOL = 1e-3  # |E12^T E12 - I| and |det - 1| within this
 GAIN_MIN_SV = 0.1    # a gain (SI to SI, near identity) with a singular value below this is refused
 
 
-class CalibrationError(ArmcapError):
+class CalFileError(ArmcapError):
     """A CAL.json that cannot be used; the message names the file and the key."""
 
 
@@ -63,19 +64,19 @@ class Calibration:
 
     @classmethod
     def from_dict(cls, data, path="<calibration>") -> Calibration:
-        """Validate a parsed CAL.json; raises CalibrationError naming ``path`` and the key."""
+        """Validate a parsed CAL.json; raises CalFileError naming ``path`` and the key."""
         if not isinstance(data, dict):
-            raise CalibrationError(f"{path}: expected a JSON object at the top level")
+            raise CalFileError(f"{path}: expected a JSON object at the top level")
         missing = [k for k in ("E12", "e1", "e2", "L1", "L2") if k not in data]
         if missing:
-            raise CalibrationError(f"{path}: missing key(s) {', '.join(missing)}")
+            raise CalFileError(f"{path}: missing key(s) {', '.join(missing)}")
         E12 = _matrix(data["E12"], path)
         vecs = {k: _unit(data[k], path, k) for k in ("e1", "e2", "L1", "L2")}
         tables = {}
         for k in ("quality", "matching", "corrections"):
             v = data.get(k, {} if k == "quality" else None)
             if v is not None and not isinstance(v, dict):
-                raise CalibrationError(f"{path}: {k}: expected an object, got {type(v).__name__}")
+                raise CalFileError(f"{path}: {k}: expected an object, got {type(v).__name__}")
             tables[k] = v
         _check_gains(tables, path)
         return cls(E12=E12, **vecs, **tables)
@@ -87,22 +88,22 @@ class Calibration:
         try:
             text = path.read_text(encoding="utf-8-sig")
         except OSError as e:
-            raise CalibrationError(f"{path}: cannot read: {e.strerror}") from None
+            raise CalFileError(f"{path}: cannot read: {e.strerror}") from None
         except UnicodeDecodeError as e:
-            raise CalibrationError(f"{path}: not a CAL.json (not UTF-8 text at byte {e.start})") from None
+            raise CalFileError(f"{path}: not a CAL.json (not UTF-8 text at byte {e.start})") from None
         try:
             data = json.loads(text)
         except json.JSONDecodeError as e:
-            raise CalibrationError(f"{path}: not valid JSON: line {e.lineno}: {e.msg}") from None
+            raise CalFileError(f"{path}: not valid JSON: line {e.lineno}: {e.msg}") from None
         return cls.from_dict(data, path)
 
 
 def _numbers(value, path, key, n):
     if (not isinstance(value, list) or len(value) != n
             or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)):
-        raise CalibrationError(f"{path}: {key}: expected {n} numbers, got {json.dumps(value)}")
+        raise CalFileError(f"{path}: {key}: expected {n} numbers, got {json.dumps(value)}")
     if not all(math.isfinite(v) for v in value):
-        raise CalibrationError(f"{path}: {key}: values must be finite, got {value}")
+        raise CalFileError(f"{path}: {key}: values must be finite, got {value}")
     return np.array(value, dtype=float)
 
 
@@ -110,26 +111,24 @@ def _unit(value, path, key):
     v = _numbers(value, path, key, 3)
     norm = float(np.linalg.norm(v))
     if abs(norm - 1.0) > UNIT_TOL:
-        raise CalibrationError(f"{path}: {key}: expected a unit vector, |{key}| = {norm:.6g}")
+        raise CalFileError(f"{path}: {key}: expected a unit vector, |{key}| = {norm:.6g}")
     return v / norm
 
 
 def _matrix(value, path):
     if not isinstance(value, list) or len(value) != 3:
-        raise CalibrationError(f"{path}: E12: expected 3 rows of 3 numbers, got {json.dumps(value)}")
+        raise CalFileError(f"{path}: E12: expected 3 rows of 3 numbers, got {json.dumps(value)}")
     M = np.array([_numbers(row, path, f"E12[{i}]", 3) for i, row in enumerate(value)])
     err = float(np.abs(M.T @ M - np.eye(3)).max())
     det = float(np.linalg.det(M))
     if err > ROTATION_TOL or abs(det - 1.0) > ROTATION_TOL:
-        raise CalibrationError(f"{path}: E12: not a rotation (max |E12^T E12 - I| = {err:.3g}, "
+        raise CalFileError(f"{path}: E12: not a rotation (max |E12^T E12 - I| = {err:.3g}, "
                                f"det = {det:.6g})")
     return M
 
 
 def _check_gains(tables, path):
     """The fusion tables read as fusion will (finite numbers, shapes), each gain invertible."""
-    from armcapd.fusion import KINDS, SENSORS, Corrections, Matching
-
     for key, kind, gains in (("matching", Matching, lambda t: t.M),
                              ("corrections", Corrections, lambda t: t.gain)):
         if tables[key] is None:
@@ -137,13 +136,13 @@ def _check_gains(tables, path):
         try:
             g = gains(kind.from_dict(tables[key], str(path)))
         except ArmcapError as e:
-            raise CalibrationError(str(e)) from None
+            raise CalFileError(str(e)) from None
         for si, s in enumerate(SENSORS):
             for ki, k in enumerate(KINDS):
                 sv = float(np.linalg.svd(g[si, ki], compute_uv=False).min())
                 if sv < GAIN_MIN_SV:
                     name = "M" if key == "matching" else f"{k}_gain"
-                    raise CalibrationError(f"{path}: {key}.{s}: {name} is zero or singular "
+                    raise CalFileError(f"{path}: {key}.{s}: {name} is zero or singular "
                                            f"(smallest singular value {sv:.3g})")
 
 

@@ -1,40 +1,31 @@
-"""Guided calibration with the live daemon (``armcapd calibrate --live``).
+"""Guided calibration's steps (``armcapd calibrate --live``), on samples from any ``imu`` source.
 
 The protocol's steps, in order: the arm hanging still; the shoulder rotated with the elbow
 locked; still; the elbow flexed and extended with the shoulder still; still. Each step is
 detected on the daemon's ``imu`` stream (fused SI per sensor, each in its own frame) and timed
 on the stream's ``t`` (s); each is checked at once with the checks the fit uses
 (:func:`windows.classify`, :func:`fit.fit_e12`, :func:`fit.fit_elbow_axis`) and a weak one is
-asked again. Meanwhile the daemon records the raw blocks (control ``record_start``); at the end
-the offline fit (:func:`fit.calibrate`) runs on that recording with the windows the steps
-found, CAL.json is written and loaded into the daemon (control ``load_calibration``).
+asked again. The fit (:func:`fit.calibrate`) then runs on the session's recording with the
+windows the steps found (:func:`fit_recording`). The daemon's side (its stream and control, the
+recording, CAL.json loaded into it) and the console are :mod:`armcapd.cli.guided`'s.
 
 Step lengths come from the config's ``[guided]`` table, still thresholds from ``[still]``.
 """
 
 from __future__ import annotations
 
-import os
-import sys
-import time
 from dataclasses import dataclass
 
 import numpy as np
 
-from armcapd import config as _config
 from armcapd import dumps as _dump
 from armcapd.errors import ArmcapError
-from armcapd.stream import control
-from armcapd.stream.client import Subscriber
 from armcapd.units import DEG, G
 
-from . import fit
-from . import windows as W
-from .calibration import Calibration
+from . import fit, windows
 
 REST_EVERY_S = 0.5   # before the hanging still is found, the rest levels are re-estimated this often, s
 REST_KEEP_S = 10.0   # ... over this much of the latest data, s
-BAR = 30             # progress bar width, characters
 
 
 class GuidedError(ArmcapError):
@@ -140,91 +131,29 @@ class Samples:
         return np.all(mean[:, :2] < self.gthr, axis=1) & np.all(mean[:, 2:] < self.athr, axis=1)
 
 
-class Console:
-    """Prompts, progress bars (on a terminal) or plain lines (otherwise) on ``out``; Enter
-    read from ``stdin``."""
+class Guide:
+    """The protocol's steps, each checked as it comes and asked again when weak.
 
-    def __init__(self, out=None, yes=False, stdin=None):
-        self.out = out or sys.stdout
-        self.stdin = stdin or sys.stdin
-        self.tty = self.out.isatty()
-        self.yes = yes
-        self._bar = None
-
-    def line(self, text):
-        self._end_bar()
-        print(text, file=self.out, flush=True)
-
-    def ready(self):
-        """Wait for Enter (unless ``yes``)."""
-        if not self.yes:
-            self._end_bar()
-            self.out.write("  press Enter when ready ")
-            self.out.flush()
-            if not self.stdin.readline():
-                raise GuidedError("no answer on stdin (closed): give --yes to go on without "
-                                  "waiting for Enter")
-
-    def progress(self, frac, text):
-        if not self.tty:
-            return
-        n = int(round(BAR * min(max(frac, 0.0), 1.0)))
-        self._bar = f"\r  [{'#' * n}{'.' * (BAR - n)}] {text}"
-        self.out.write(self._bar + "\x1b[K")
-        self.out.flush()
-
-    def _end_bar(self):
-        if self._bar is not None:
-            self.out.write("\n")
-            self._bar = None
-
-
-class Session:
-    """A guided calibration against the daemon whose stream is ``pub`` and control ``ctl``.
-
-    ``config``: the config (default: the daemon's, from its ``meta``); ``attempts``: tries per
-    step before giving up; ``timeout`` (s): the longest wait for the daemon's stream or reply.
+    ``cfg``: the config of the stream (``[guided]`` step lengths, ``[still]`` thresholds);
+    ``source``: where the ``imu`` maps come from (``imu()``: the next map, raising GuidedError
+    when none comes; ``drain()``: drop what is queued); ``ui``: the console (``line(text)``,
+    ``ready()``, ``progress(frac, text)``, ``yes``); ``attempts``: tries per step before giving up.
     """
 
-    def __init__(self, pub, ctl, console, config=None, attempts=3, timeout=10.0, context=None):
-        self.pub, self.ctl, self.ui = pub, ctl, console
-        self.attempts, self.timeout, self.context = attempts, timeout, context
-        self.sub = Subscriber(pub, topics=("imu",), context=context)
-        meta = self.sub.wait_meta(timeout)
-        if meta is None:
-            self.sub.close()
-            raise GuidedError(f"no stream from the daemon at {pub} within {timeout:g} s "
-                              f"(is `armcapd run` running?)")
-        self.cfg = config or _config.from_dict(meta["config"], f"the daemon's config ({pub})")
+    def __init__(self, cfg, source, ui, attempts=3):
+        self.cfg, self.source, self.ui, self.attempts = cfg, source, ui, attempts
         self.g = self.cfg.section("guided")
         self.rate = self.cfg.rate_hz
         self.min_still = self.cfg.section("still")["min_s"]
-        self.after_seq = -1
         self.rest = None      # (bias (2, 3), |f| (2,)) from the hanging still
         self.E12 = None
         self.windows = {}     # kind -> (seq_start, seq_stop)
         self.stills = []      # (seq_start, seq_stop) of each still step
 
-    def request(self, cmd, **args):
-        return control.request(self.ctl, cmd, timeout=self.timeout, context=self.context, **args)
-
     # -- the stream ---------------------------------------------------------------------------
     def _samples(self, buf):
         """Wait for the next ``imu`` message into ``buf``; returns the samples added."""
-        while True:
-            got = self.sub.recv(timeout=self.timeout)
-            if got is None:
-                raise GuidedError(f"no imu from the daemon at {self.pub} for {self.timeout:g} s")
-            topic, m = got
-            if topic != "imu":
-                continue
-            if m["seq"] + m["n"] - 1 <= self.after_seq:    # sent before the recording began
-                continue
-            return buf.add(m)
-
-    def _drain(self):
-        while self.sub.recv(timeout=0) is not None:
-            pass
+        return buf.add(self.source.imu())
 
     def _buffer(self):
         buf = Samples(self.cfg)
@@ -244,7 +173,7 @@ class Session:
                 # is ready (nothing before that counts)
                 if buf is None or (not step.still and not self.ui.yes):
                     self.ui.ready()
-                    self._drain()
+                    self.source.drain()
                     buf = self._buffer()
                 ok, why, buf = (self._still_step if step.still else self._motion_step)(step, buf)
                 if ok:
@@ -266,7 +195,7 @@ class Session:
                 # before the hanging still, what the sensors read at rest is estimated as it comes
                 rest_at = buf.t[-1] + REST_EVERY_S
                 buf.keep_from(len(buf) - int(REST_KEEP_S * self.rate))
-                buf.set_rest(*W.rest_levels(buf.gyro, buf.acc, self.rate))
+                buf.set_rest(*windows.rest_levels(buf.gyro, buf.acc, self.rate))
                 start = None
             st = buf.still
             moving = np.flatnonzero(~st)
@@ -343,12 +272,12 @@ class Session:
         what = f"the {step.title} at {buf.t[a]:.2f}:{buf.t[b - 1]:.2f} s"
         if span < need:
             return False, f"too short: {span:.1f} s, at least {need:g} s"
-        kinds = W.classify(gyro, self.rate, lock_min_s=need)
+        kinds = windows.classify(gyro, self.rate, lock_min_s=need)
         if step.key == "rotation":
             lock = [(c, d) for kind, c, d in kinds if kind == "locked_elbow"]
             if not lock:
                 n1, n2 = (np.linalg.norm(gyro[:, i], axis=1) for i in (0, 1))
-                same = float(np.mean(np.abs(n1 - n2) < np.radians(W.LOCK_DPS)))
+                same = float(np.mean(np.abs(n1 - n2) < np.radians(windows.LOCK_DPS)))
                 return False, (f"the elbow did not stay locked for {need:g} s (both sensors turned "
                                f"alike {same:.0%} of the time) or the arm hardly turned: keep the "
                                f"elbow locked and turn the arm about the shoulder")
@@ -376,10 +305,6 @@ class Session:
         return True, (f"{span:.1f} s, excursion {q['excursion_deg']:.0f} deg, axis spread "
                       f"{q['spread_deg']:.1f} deg")
 
-    def close(self):
-        self.sub.close()
-
-
 def fit_recording(cfg, path, windows, stills):
     """:func:`fit.calibrate` over the recording ``path`` from the hanging still to the end of
     the last still step, with the steps' windows (kind -> (seq_start, seq_stop)); returns
@@ -399,41 +324,3 @@ def fit_recording(cfg, path, windows, stills):
         given[kind] = (i, j)
     t0 = float(d.t[c0])
     return fit.calibrate(cfg, d.counts[c0:c1], given, t0=t0), t0
-
-
-def run(pub, ctl, output, record=None, config=None, attempts=3, yes=False, timeout=10.0,
-        out=None, context=None) -> Calibration:
-    """The whole guided calibration (see the module's doc): writes ``output`` (CAL.json) and
-    loads it into the daemon; ``record``: the recording's path (default beside ``output``,
-    ``CAL-session-<local time>.armcap``)."""
-    ui = Console(out, yes)
-    output = os.path.abspath(output)
-    if record is None:
-        record = f"{os.path.splitext(output)[0]}-session-{time.strftime('%Y%m%dT%H%M%S')}.armcap"
-    record = os.path.abspath(record)
-    s = Session(pub, ctl, ui, config, attempts, timeout, context)
-    try:
-        s.request("record_start", file=record)
-        try:
-            seq = s.request("status")["seq"]
-            s.after_seq = -1 if seq is None else int(seq)
-            ui.line(f"recording the session to {record}")
-            s.run_steps()
-        finally:
-            s.request("record_stop")
-    finally:
-        s.close()
-    ui.line("fitting the calibration to the recording")
-    res, t0 = fit_recording(s.cfg, record, s.windows, s.stills)
-    q = res.quality
-    ui.line(f"  E12: rotation {q['E12']['angle_deg']:.2f} deg, residual {q['E12']['residual_dps']:.2f} "
-            f"deg/s; elbow axis spread {q['elbow_axis']['spread_deg']:.2f} deg; mount angles "
-            f"{q['mount_angle_deg']['upper_arm']:.1f}, {q['mount_angle_deg']['forearm']:.1f} deg")
-    cal = Calibration(E12=res.E12, e1=res.e1, e2=res.e2, L1=res.L1, L2=res.L2,
-                      matching=res.matching.to_dict(), corrections=res.corrections.to_dict(),
-                      quality=q)
-    cal.save(output)
-    ui.line(f"wrote {output}")
-    reply = s.request("load_calibration", path=output)
-    ui.line(f"loaded into the daemon: {reply['calibration']['source']}")
-    return cal
