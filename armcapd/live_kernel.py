@@ -3,7 +3,7 @@ call (:class:`armcapd.pipeline.Pipeline` chooses it, or the checked step, per bl
 
 It runs, in order and on the same arrays, what :meth:`armcapd.fusion.Fusion.convert_into`,
 :meth:`armcapd.estimate.estimator.Estimator.update_into` and
-:meth:`armcapd.stream.messages.PoseBuffer.fill` run one call each, so the live poses are the
+:meth:`armcapd.stream.packing.PoseBuffer.fill` run one call each, so the live poses are the
 offline ones (``armcapd process``) by construction. One call instead of a dozen Python steps
 matters because a block finds the core cold (it idled since the previous one, ~5 ms): each
 Python step then costs several times its warm cost, and that time is the stream's latency.
@@ -25,7 +25,7 @@ from armcapd.estimate import kernels
 from armcapd.estimate.kernels import integrate
 from armcapd.fusion import Fusion
 from armcapd.fusion_kernels import fuse
-from armcapd.stream.messages import POSE_PACKER, fill_poses, pack_poses
+from armcapd.stream.packing import POSE_PACKER, fill_poses, pack_poses
 
 SATURATED = F.ACC_LOW_SAT | F.ACC_HIGH_SAT | F.GYRO_LOW_SAT | F.GYRO_HIGH_SAT
 FLAGS_COL = pose.FLAGS

@@ -17,7 +17,7 @@ import numpy as np
 
 from armcapd import pose
 from armcapd.live_kernel import SATURATED, live_block
-from armcapd.stream import messages
+from armcapd.stream import packing
 
 #: live_block's clock argument when the block brings its samples' times
 GIVEN_TIMES = (0.0, 0, 1.0, 0.0)
@@ -41,7 +41,7 @@ class Poses:
         self.gyro = np.empty((n, 2, 3))
         self.part_flags = np.empty((n, 2), np.uint16)
         self.rows = np.empty((n, pose.WIDTH))
-        self.packed = messages.PoseBuffer(n) if packed else None
+        self.packed = packing.PoseBuffer(n) if packed else None
         self.bodies = self.packed.bodies if packed else []
         #: live_block's work tuple
         self.arrays = (self.t, self.dseq, self.acc, self.gyro, self.part_flags, self.rows,
@@ -93,7 +93,7 @@ class Pipeline:
                 p.t[:] = block.t
             p.saturated, p.flags = live_block(counts, fusion.kernel_args, clock, block.seq0, dseq0,
                                               block.t_mono_ns, est.params, est.state, p.arrays,
-                                              messages.POSE_PACKER)
+                                              packing.POSE_PACKER)
         else:   # uncalibrated, or counts to check (a clear error on bad ones) and convert
             self._checked(block, dseq0, p)
             p.packed.fill(block.seq0, p.t, block.t_mono_ns, p.rows)

@@ -25,7 +25,7 @@ from armcapd.estimate.calibration import Calibration
 from armcapd.estimate.estimator import Estimator
 from armcapd.live_kernel import SATURATED, live_block
 from armcapd.pipeline import Pipeline, Poses
-from armcapd.stream import messages
+from armcapd.stream import messages, packing
 from armcapd.stream.client import Subscriber
 
 
@@ -39,7 +39,7 @@ def test_pose_buffer_packs_the_rows_it_is_given():
     """Blocks of several sizes (one past the initial capacity): each body decodes to the row's
     values, its seq and t, the block's t_mono_ns; the bytes are pack_poses' own."""
     rng = np.random.default_rng(1)
-    buf = messages.PoseBuffer(4)
+    buf = packing.PoseBuffer(4)
     for seq0, n in ((7, 3), (10, 1), (11, 9), (20, 4)):
         rows = rng.normal(size=(n, pose.WIDTH))
         rows[:, pose.FLAGS] = rng.integers(0, 1 << 12, n)
@@ -54,7 +54,7 @@ def test_pose_buffer_packs_the_rows_it_is_given():
         expect = rows.copy()
         expect[:, pose.T] = t
         np.testing.assert_array_equal([messages.pose_row(m) for m in maps], expect)
-        assert [bytes(b) for b in bodies] == messages.pack_poses(seq0, t, 123_456_789_012, rows)
+        assert [bytes(b) for b in bodies] == packing.pack_poses(seq0, t, 123_456_789_012, rows)
 
 
 def test_live_block_is_fusion_estimator_and_packing_in_one_call():
@@ -93,8 +93,8 @@ def test_live_block_is_fusion_estimator_and_packing_in_one_call():
         seq0 = int(seqs[i])
         got_sat, flags = live_block(counts[seq0:seq0 + n], fusion.kernel_args,
                                     (t0, 0, rate, 1.0 if linear else 0.0), seq0, int(dseq[i]),
-                                    77, est.params, est.state, w.arrays, messages.POSE_PACKER)
-        assert [bytes(b) for b in w.bodies] == messages.pack_poses(
+                                    77, est.params, est.state, w.arrays, packing.POSE_PACKER)
+        assert [bytes(b) for b in w.bodies] == packing.pack_poses(
             seq0, t_all[i:i + n], 77, expect[i:i + n]), f"block {j} at seq {seq0}"
         assert got_sat == int(sat_expect[i:i + n].sum())
         assert flags == int(expect[i + n - 1, pose.FLAGS])
@@ -136,7 +136,7 @@ def test_pipeline_step_compiled_and_checked_give_the_same_poses(caplog):
             src = counts if j % 4 < 2 else strided
             block = Block(seq0, 77, src[seq0:seq0 + n], clock, None if j % 2 else t_all[i:i + n])
             p = live.step(block)
-            assert [bytes(x) for x in p.bodies] == messages.pack_poses(
+            assert [bytes(x) for x in p.bodies] == packing.pack_poses(
                 seq0, t_all[i:i + n], 77, expect[i:i + n]), f"block {j} at seq {seq0}"
             assert p.saturated == int(sat_expect[i:i + n].sum())
             assert p.flags == int(expect[i + n - 1, pose.FLAGS]) and p.seq0 == seq0
@@ -178,12 +178,12 @@ def test_warm_covers_the_converters_count_dtype():
     counts = (np.ascontiguousarray(rig.counts[:n], np.uint32) << 8)   # the same volts, 24 bits
     w = Poses(n)
     live_block(counts, fusion.kernel_args, (0.0, 0, cfg.rate_hz, 1.0), 0, 1, 9, est.params,
-               est.state, w.arrays, messages.POSE_PACKER)
+               est.state, w.arrays, packing.POSE_PACKER)
     assert len(live_block.signatures) == compiled
     f = fusion.convert(counts)
     t = np.arange(n) / cfg.rate_hz
     expect = Estimator(cfg, cal).update(t, np.ones(n, np.int64), f.gyro, f.acc, f.flags)
-    assert [bytes(b) for b in w.bodies] == messages.pack_poses(0, t, 9, expect)
+    assert [bytes(b) for b in w.bodies] == packing.pack_poses(0, t, 9, expect)
 
 
 def _config(tmp_path, **daemon):

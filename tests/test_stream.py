@@ -13,7 +13,7 @@ import zmq
 from armcapd import flags
 from armcapd import pose
 from armcapd.errors import ArmcapError
-from armcapd.stream import control, messages
+from armcapd.stream import control, messages, packing
 from armcapd.stream.client import Subscriber
 from armcapd.stream.publish import Publisher, StreamError
 
@@ -64,7 +64,7 @@ def test_pose_map_keys_and_round_trip():
     r[1, pose.SENSOR1] = np.nan
     r[1, pose.FLAGS] = flags.NO_TARE
     t = np.array([10.0, 10.001, 10.002])
-    packed = messages.pack_poses(41, t, 123456789, r)
+    packed = packing.pack_poses(41, t, 123456789, r)
     maps = [msgpack.unpackb(b) for b in packed]
     assert set(maps[0]) == {"v", "seq", "t", "t_mono_ns", "elbow_deg", "upper", "fore", "sensor1",
                             "shoulder", "elbow", "wrist", "E1", "E2", "q1", "q2", "flags"}
@@ -84,7 +84,7 @@ def test_pose_map_keys_and_round_trip():
 def test_pose_integers_exact_beyond_float_precision():
     """seq and t_mono_ns are packed as exact integers, also past 2**53 (a long uptime in ns)."""
     big_seq, big_ns = 2**53 + 1, 2**62 + 3
-    (m,) = [msgpack.unpackb(b) for b in messages.pack_poses(big_seq, np.zeros(1), big_ns, rows(1))]
+    (m,) = [msgpack.unpackb(b) for b in packing.pack_poses(big_seq, np.zeros(1), big_ns, rows(1))]
     assert m["seq"] == big_seq and m["t_mono_ns"] == big_ns
 
 
@@ -171,7 +171,7 @@ def test_ipc_endpoint(ctx, tmp_path):
     try:
         with Subscriber(p.endpoint, context=ctx) as sub:
             assert pump(p, lambda: sub.meta is not None, subs=[sub])
-            p.send_many(messages.POSE, messages.pack_poses(0, np.zeros(5), 1, rows(5)))
+            p.send_many(messages.POSE, packing.pack_poses(0, np.zeros(5), 1, rows(5)))
             got = [m["seq"] for m in sub.poses(timeout=1.0)]
             assert got == [0, 1, 2, 3, 4]
     finally:
@@ -202,7 +202,7 @@ def test_stalled_subscriber_never_slows_publishing(ctx, tmp_path):
         r = rows(batch)
         for k in range(batches):      # each batch is below the HWM; the active side drains it
             seq0 = k * batch
-            p.send_many(messages.POSE, messages.pack_poses(seq0, np.zeros(batch), 0, r))
+            p.send_many(messages.POSE, packing.pack_poses(seq0, np.zeros(batch), 0, r))
             while active.last_seq != seq0 + batch - 1:
                 assert active.recv(timeout=10.0) is not None, "the active subscriber starved"
         n = batch * batches
@@ -211,7 +211,7 @@ def test_stalled_subscriber_never_slows_publishing(ctx, tmp_path):
         deadline = time.monotonic() + 60
         while not got or got[-1] < n:   # drain what the stalled one holds, then the probe
             assert time.monotonic() < deadline, "the probe never reached the stalled subscriber"
-            p.send_many(messages.POSE, messages.pack_poses(n, np.zeros(1), 0, rows(1)))
+            p.send_many(messages.POSE, packing.pack_poses(n, np.zeros(1), 0, rows(1)))
             for m in stalled.poses(timeout=0.2):
                 got.append(m["seq"])
                 if m["seq"] >= n:
@@ -229,7 +229,7 @@ def test_client_counts_drops_and_restarts(ctx, pub):
     with Subscriber(pub.last_endpoint, context=ctx) as sub:
         assert pump(pub, lambda: sub.meta is not None, subs=[sub])
         for seq0, n in ((100, 50), (160, 40), (0, 10)):   # 10 lost, then a restarted daemon
-            pub.send_many(messages.POSE, messages.pack_poses(seq0, np.zeros(n), 0, rows(n)))
+            pub.send_many(messages.POSE, packing.pack_poses(seq0, np.zeros(n), 0, rows(n)))
         arrays = list(sub.poses(timeout=0.5, as_array=True))
         assert len(arrays) == 100 and arrays[0].shape == (pose.WIDTH,)
         assert sub.received == 100 and sub.lost == 10 and sub.restarts == 1
@@ -387,7 +387,7 @@ def test_wait_meta_gives_up_while_poses_flow(ctx):
         with Subscriber(p.last_endpoint, context=ctx) as sub:
             assert pump(p, lambda: p.subscribers == 1 and p.wanted(messages.POSE))   # granted
             for k in range(20):
-                p.send_many(messages.POSE, messages.pack_poses(100 * k, np.zeros(100), 0, rows(100)))
+                p.send_many(messages.POSE, packing.pack_poses(100 * k, np.zeros(100), 0, rows(100)))
             assert sub.sock.poll(30000)      # poses are waiting (not read): they flow
             t0 = time.monotonic()
             assert sub.wait_meta(timeout=0.2) is None

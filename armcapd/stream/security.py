@@ -12,6 +12,10 @@ A keys directory, as ``armcapd keys generate DIR`` writes it (Z85 certificates, 
     DIR/server.key_secret     the server's keypair (mode 0600): stays with the daemon
     DIR/client.key_secret     a client's keypair: give it to that client (with server.key)
     DIR/clients/client.key    the public keys of the clients allowed in (one *.key each)
+
+pyzmq's ``zmq.auth`` (certificates, the ZAP authenticator thread and its asyncio) is imported
+when keys are used (:func:`_zmq_auth`), not with this module: a client without CURVE starts
+without it.
 """
 
 from __future__ import annotations
@@ -22,8 +26,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import zmq
-import zmq.auth
-from zmq.auth.thread import ThreadAuthenticator
 
 from armcapd.errors import ArmcapError
 
@@ -53,11 +55,18 @@ def is_local(endpoint: str) -> bool:
         return False
 
 
+def _zmq_auth():
+    """pyzmq's ``zmq.auth`` with its ``thread`` (imported on the first use of keys)."""
+    import zmq.auth.thread
+
+    return zmq.auth
+
+
 def _load(path: Path, secret: bool) -> tuple[bytes, bytes | None]:
     if not path.is_file():
         raise SecurityError(f"{path}: missing (`armcapd keys generate {path.parent}` makes the keys)")
     try:
-        public, secret_key = zmq.auth.load_certificate(path)
+        public, secret_key = _zmq_auth().load_certificate(path)
     except (OSError, ValueError) as e:
         raise SecurityError(f"{path}: not a readable CURVE certificate: {e}") from None
     if secret and not secret_key:
@@ -108,16 +117,17 @@ class CurveServer:
                  context=None):
         self.public, self.secret, self.clients_dir, self.always = public, secret, clients_dir, always
         self.context = context or zmq.Context.instance()
-        self._auth: ThreadAuthenticator | None = None
+        self._auth = None   # the zmq.auth.thread.ThreadAuthenticator while a socket uses the keys
         self._users = 0
 
     def apply(self, sock: zmq.Socket):
         """Make ``sock`` a CURVE server (before it binds); starts the authenticator if needed."""
         if self._auth is None:
-            auth = ThreadAuthenticator(self.context)
+            zauth = _zmq_auth()
+            auth = zauth.thread.ThreadAuthenticator(self.context)
             auth.start()
             auth.configure_curve(domain="*", location=str(self.clients_dir) if self.clients_dir
-                                 else zmq.auth.CURVE_ALLOW_ANY)
+                                 else zauth.CURVE_ALLOW_ANY)
             self._auth = auth
         self._users += 1
         sock.curve_secretkey = self.secret
@@ -201,7 +211,7 @@ def generate(keys_dir, force: bool = False) -> dict[str, Path]:
         old = os.umask(0o077)        # the secret files are never readable by others, not even briefly
         try:
             for name in (SERVER, CLIENT):
-                zmq.auth.create_certificates(d, name)
+                _zmq_auth().create_certificates(d, name)
         finally:
             os.umask(old)
         for name in (SERVER, CLIENT):
