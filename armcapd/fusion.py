@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import flags as F
+from . import flags
 from .config import SENSORS
 from .errors import ConfigError, DataError
 from .fusion_kernels import (BIT_HI, BIT_LO, CH_HI, CH_LO, MAT_G, MAT_M, N_INT, N_PAR, OF_HI,
@@ -35,7 +35,7 @@ log = logging.getLogger("armcapd.fusion")
 KINDS = ("acc", "gyro")
 SI = {"acc": G, "gyro": DEG}                   # SI per g, per deg/s
 SI_UNIT = {"acc": "m/s^2", "gyro": "rad/s"}
-BITS = {"acc": (F.ACC_LOW_SAT, F.ACC_HIGH_SAT), "gyro": (F.GYRO_LOW_SAT, F.GYRO_HIGH_SAT)}
+BITS = {"acc": (flags.ACC_LOW_SAT, flags.ACC_HIGH_SAT), "gyro": (flags.GYRO_LOW_SAT, flags.GYRO_HIGH_SAT)}
 
 # Matching.fit: the gain fit needs this many samples, this excitation (the weakest direction's
 # standard deviation, as a fraction of the low part's range) and this standard error of M;

@@ -18,8 +18,7 @@ import threading
 import numpy as np
 from numba import njit
 
-from armcapd import flags as F
-from armcapd import pose
+from armcapd import flags, pose
 from armcapd.config import load_default
 from armcapd.estimate import kernels
 from armcapd.estimate.kernels import integrate
@@ -27,8 +26,7 @@ from armcapd.fusion import Fusion
 from armcapd.fusion_kernels import fuse
 from armcapd.stream.packing import POSE_PACKER, fill_poses, pack_poses
 
-SATURATED = F.ACC_LOW_SAT | F.ACC_HIGH_SAT | F.GYRO_LOW_SAT | F.GYRO_HIGH_SAT
-FLAGS_COL = pose.FLAGS
+SATURATED = flags.ACC_LOW_SAT | flags.ACC_HIGH_SAT | flags.GYRO_LOW_SAT | flags.GYRO_HIGH_SAT
 
 
 @njit(cache=True, nogil=True)
@@ -60,7 +58,7 @@ def live_block(counts, fz, clock, seq0, dseq0, t_mono_ns, params, state, work, p
     for k in range(n):
         if (pflags[k, 0] | pflags[k, 1]) & SATURATED:
             saturated += 1
-    return saturated, int(rows[n - 1, FLAGS_COL])
+    return saturated, int(rows[n - 1, pose.FLAGS])
 
 
 def warm(config=None, parts_in_child: bool = False):

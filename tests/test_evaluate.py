@@ -16,7 +16,7 @@ from matplotlib.image import imread
 from armcapd import flags as F
 from armcapd import pose as P
 from armcapd.errors import DataError
-from armcapd.evaluate import align, metrics, nexus_csv, posefile, report, resample, run, takes
+from armcapd.evaluate import align, evaluation, metrics, nexus_csv, posefile, report, resample, takes
 from armcapd.evaluate.take import Take
 from armcapd.sim import vicon as sim_vicon
 
@@ -62,7 +62,7 @@ def write_pose(path, t, est, flags=None):
 def turned(truth, yaw_deg, shift=(0.0, 0.0, 0.0)):
     """The truth seen in a world frame whose heading differs by yaw_deg."""
     R = align.rot_z(yaw_deg)
-    out = {k: (v @ R.T + (shift if k in run.KEYS else 0.0)) for k, v in truth.items() if k != "elbow_deg"}
+    out = {k: (v @ R.T + (shift if k in evaluation.KEYS else 0.0)) for k, v in truth.items() if k != "elbow_deg"}
     out["elbow_deg"] = truth["elbow_deg"].copy()
     return out
 
@@ -70,7 +70,7 @@ def turned(truth, yaw_deg, shift=(0.0, 0.0, 0.0)):
 def evaluate_files(tmp_path, t, est, take, **kw):
     write_pose(tmp_path / "pose.csv", t, est)
     nexus_csv.write(tmp_path / "vicon.csv", take, VICON_RATE)
-    return run.evaluate(posefile.read(tmp_path / "pose.csv"), takes.read(tmp_path / "vicon.csv"), **kw)
+    return evaluation.evaluate(posefile.read(tmp_path / "pose.csv"), takes.read(tmp_path / "vicon.csv"), **kw)
 
 
 # --- Vicon files -----------------------------------------------------------------------
@@ -273,7 +273,7 @@ def test_rows_without_a_pose_are_left_out(tmp_path):
     take, _ = sim_vicon.synthesize(truth, RATE, offset_s=0.0, noise_m=1e-4, occlusions=0)
     write_pose(tmp_path / "pose.csv", t, est, flags)
     nexus_csv.write(tmp_path / "vicon.csv", take, VICON_RATE)
-    m = run.evaluate(posefile.read(tmp_path / "pose.csv"), takes.read(tmp_path / "vicon.csv")).metrics
+    m = evaluation.evaluate(posefile.read(tmp_path / "pose.csv"), takes.read(tmp_path / "vicon.csv")).metrics
     assert m["n_pose_rows"] == len(t) - 2000
     assert m["upper_rms_deg"] < 0.05 and m["pos_rms_m"] < 1e-3
 
@@ -342,12 +342,12 @@ def test_simulated_paper_session(tmp_path):
     est["upper"] = rodrigues(est["upper"], np.tile([1.0, 0.0, 0.0], (len(t), 1)), np.full(len(t), tilt))
     upper_err = np.degrees(2 * np.arcsin(np.sqrt(1 - est["upper"][:, 0] ** 2) * np.sin(tilt / 2)))
     drift = np.outer((t / t[-1]) ** 2, [0.03, -0.02, 0.01])          # m, as double integration drifts
-    for k in run.KEYS:
+    for k in evaluation.KEYS:
         est[k] = est[k] + drift
     take, _ = sim_vicon.synthesize(truth, s.rate_hz, yaw_deg=12.5, offset_s=0.0371, noise_m=2e-4, occlusions=4, seed=7)
     write_pose(tmp_path / "pose.csv", t, est, flags)
     nexus_csv.write(tmp_path / "vicon.csv", take, VICON_RATE)
-    ev = run.evaluate(posefile.read(tmp_path / "pose.csv"), takes.read(tmp_path / "vicon.csv"))
+    ev = evaluation.evaluate(posefile.read(tmp_path / "pose.csv"), takes.read(tmp_path / "vicon.csv"))
     m = ev.metrics
     assert abs(m["yaw_deg"] - 32.5) < 0.05 and abs(m["offset_s"] - 0.0371) < 0.5e-3
     seen = np.isfinite(ev.ref["upper"]).all(axis=1) & (flags == 0)
@@ -405,7 +405,7 @@ def test_c3d_without_ezc3d_says_what_to_install(tmp_path):
 def test_a_pose_without_positions_still_gets_its_angles(tmp_path):
     t, truth = arm(T=5.0)
     est = turned(truth, 10.0)
-    for k in run.KEYS:
+    for k in evaluation.KEYS:
         est[k] = np.full_like(est[k], np.nan)
     take, _ = sim_vicon.synthesize(truth, RATE, yaw_deg=-5.0, offset_s=0.031, noise_m=1e-4, occlusions=0)
     ev = evaluate_files(tmp_path, t, est, take)
@@ -499,7 +499,7 @@ def test_a_poor_sync_is_warned(tmp_path):
     t, truth, _ = take_files(tmp_path)
     warped = t + 0.8 * np.sin(2 * np.pi * 0.15 * t)          # the same arm, its timing warped by up to 0.8 s
     other = {k: np.stack([np.interp(warped, t, v[:, i]) for i in range(3)], 1) for k, v in truth.items()
-             if k in run.KEYS}
+             if k in evaluation.KEYS}
     take, _ = sim_vicon.synthesize(other, RATE, offset_s=0.0, noise_m=5e-4, occlusions=0)
     r = evaluate_cli(tmp_path, take)
     m = json.loads((tmp_path / "out" / "metrics.json").read_text())

@@ -37,7 +37,7 @@ def register(sub):
 
 
 def parse_markers(text: str) -> dict[str, str]:
-    from armcapd.evaluate.run import KEYS
+    from armcapd.evaluate.evaluation import KEYS
 
     out = {}
     for item in filter(None, (s.strip() for s in text.split(","))):
@@ -52,7 +52,7 @@ def parse_markers(text: str) -> dict[str, str]:
 
 def run(args):
     from armcapd.evaluate import posefile, report, takes
-    from armcapd.evaluate.run import evaluate
+    from armcapd.evaluate.evaluation import evaluate
 
     markers = parse_markers(args.markers)
     cfg = config.load(args.config) if args.config else config.load_default()

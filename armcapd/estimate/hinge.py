@@ -31,13 +31,13 @@ import math
 import numpy as np
 from numba import njit
 
+from armcapd.units import G
+
 from .kernels import _tare_frame
 from .rotation import ORTHO_EVERY
 from .rotation import orthonormalize_flat as _orthonormalize
 from .rotation import rotate_flat as _rotate_body
 from .rotation import rotvec as _rotvec
-
-G = 9.80665
 
 # --- params layout (float64) -------------------------------------------------------------------
 HP_E1 = 0        # hinge axis in sensor 1's frame (3), unit

@@ -14,7 +14,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from .metrics import angle_deg  # noqa: E402
-from .run import Evaluation  # noqa: E402
+from .evaluation import Evaluation  # noqa: E402
 
 EST, REF = "tab:blue", "tab:orange"
 DPI = 110

@@ -12,11 +12,11 @@ from pathlib import Path
 
 import numpy as np
 
-from armcapd import flags as F
+from armcapd import flags
 from armcapd.errors import DataError
 from armcapd.pose import ARM_COLUMNS
 
-NO_POSE = F.NO_TARE | F.IN_TARE | F.INVALID
+NO_POSE = flags.NO_TARE | flags.IN_TARE | flags.INVALID
 VECTORS = ("upper", "fore", "sensor1", "shoulder", "elbow", "wrist")
 
 

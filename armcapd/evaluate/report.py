@@ -12,7 +12,7 @@ import math
 from pathlib import Path
 
 from . import figures
-from .run import Evaluation
+from .evaluation import Evaluation
 
 CONTRACT = ("elbow_rms_deg", "elbow_r", "upper_rms_deg", "fore_rms_deg", "pos_r", "pos_rms_m",
             "yaw_deg", "offset_s", "sync_r", "sync_warning")

@@ -15,7 +15,7 @@ import time
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from importlib import resources
 
-from armcapd import flags as F
+from armcapd import flags
 from armcapd.errors import ArmcapError
 
 from .feed import Feed
@@ -25,7 +25,7 @@ HOST = "127.0.0.1"
 STATIC = {"/": ("index.html", "text/html; charset=utf-8"),
           "/view.js": ("view.js", "text/javascript; charset=utf-8")}
 #: the flag names the page shows (armcapd.flags)
-FLAG_BITS = {name: bit for bit, name in F.NAMES.items()}
+FLAG_BITS = {name: bit for bit, name in flags.NAMES.items()}
 
 
 def _finite(obj):
