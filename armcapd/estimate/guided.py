@@ -22,7 +22,8 @@ from armcapd import dumps as _dump
 from armcapd.errors import ArmcapError
 from armcapd.units import DEG, G
 
-from . import fit, windows
+from . import fit
+from .windows import LOCK_DPS, classify, rest_levels
 
 REST_EVERY_S = 0.5   # before the hanging still is found, the rest levels are re-estimated this often, s
 REST_KEEP_S = 10.0   # ... over this much of the latest data, s
@@ -195,7 +196,7 @@ class Guide:
                 # before the hanging still, what the sensors read at rest is estimated as it comes
                 rest_at = buf.t[-1] + REST_EVERY_S
                 buf.keep_from(len(buf) - int(REST_KEEP_S * self.rate))
-                buf.set_rest(*windows.rest_levels(buf.gyro, buf.acc, self.rate))
+                buf.set_rest(*rest_levels(buf.gyro, buf.acc, self.rate))
                 start = None
             st = buf.still
             moving = np.flatnonzero(~st)
@@ -272,12 +273,12 @@ class Guide:
         what = f"the {step.title} at {buf.t[a]:.2f}:{buf.t[b - 1]:.2f} s"
         if span < need:
             return False, f"too short: {span:.1f} s, at least {need:g} s"
-        kinds = windows.classify(gyro, self.rate, lock_min_s=need)
+        kinds = classify(gyro, self.rate, lock_min_s=need)
         if step.key == "rotation":
             lock = [(c, d) for kind, c, d in kinds if kind == "locked_elbow"]
             if not lock:
                 n1, n2 = (np.linalg.norm(gyro[:, i], axis=1) for i in (0, 1))
-                same = float(np.mean(np.abs(n1 - n2) < np.radians(windows.LOCK_DPS)))
+                same = float(np.mean(np.abs(n1 - n2) < np.radians(LOCK_DPS)))
                 return False, (f"the elbow did not stay locked for {need:g} s (both sensors turned "
                                f"alike {same:.0%} of the time) or the arm hardly turned: keep the "
                                f"elbow locked and turn the arm about the shoulder")
