@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from armcapd import config as _config
+from armcapd import dumps as _dump
 from armcapd.errors import ArmcapError
 from armcapd.units import G
 
@@ -153,8 +154,6 @@ def write_session(s: Session, outdir, overwrite=False) -> dict:
     """Write ``dump.armcap``, ``config.toml``, ``truth.npz`` and ``truth.json`` into ``outdir``
     (created if missing); returns {what: path}. Existing files are an error (nothing is
     written) unless ``overwrite``."""
-    from armcapd import dumps as dump
-
     out = Path(outdir)
     paths = {what: out / name for what, name in FILES.items()}
     there = [p for p in paths.values() if p.exists()]
@@ -164,8 +163,8 @@ def write_session(s: Session, outdir, overwrite=False) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     for p in there:
         p.unlink()
-    header = dump.make_header(s.config, "sim", t0=0.0, scenario=s.info["scenario"], seed=s.info["seed"])
-    dump.write(paths["dump"], header, 0, s.counts)
+    header = _dump.make_header(s.config, "sim", t0=0.0, scenario=s.info["scenario"], seed=s.info["seed"])
+    _dump.write(paths["dump"], header, 0, s.counts)
     paths["config"].write_text(_config.dumps(s.config_raw), encoding="utf-8")
     np.savez_compressed(paths["truth"], t=s.t, **s.truth)
     paths["info"].write_text(json.dumps(s.info, indent=1) + "\n", encoding="utf-8")
