@@ -3,7 +3,7 @@ call (:class:`armcapd.pipeline.Pipeline` chooses it, or the checked step, per bl
 
 It runs, in order and on the same arrays, what :meth:`armcapd.fusion.Fusion.convert_into`,
 :meth:`armcapd.estimate.estimator.Estimator.update_into` and
-:meth:`armcapd.stream.messages.PoseBuffer.fill` run one call each, so the live poses are the
+:meth:`armcapd.stream.packing.PoseBuffer.fill` run one call each, so the live poses are the
 offline ones (``armcapd process``) by construction. One call instead of a dozen Python steps
 matters because a block finds the core cold (it idled since the previous one, ~5 ms): each
 Python step then costs several times its warm cost, and that time is the stream's latency.
@@ -18,16 +18,15 @@ import threading
 import numpy as np
 from numba import njit
 
-from armcapd import flags as F
+from armcapd import flags, pose
 from armcapd.config import load_default
-from armcapd.estimate import kernels, pose
+from armcapd.estimate import kernels
 from armcapd.estimate.kernels import integrate
 from armcapd.fusion import Fusion
 from armcapd.fusion_kernels import fuse
-from armcapd.stream.messages import POSE_PACKER, fill_poses, pack_poses
+from armcapd.stream.packing import POSE_PACKER, fill_poses, pack_poses
 
-SATURATED = F.ACC_LOW_SAT | F.ACC_HIGH_SAT | F.GYRO_LOW_SAT | F.GYRO_HIGH_SAT
-FLAGS_COL = pose.FLAGS
+SATURATED = flags.ACC_LOW_SAT | flags.ACC_HIGH_SAT | flags.GYRO_LOW_SAT | flags.GYRO_HIGH_SAT
 
 
 @njit(cache=True, nogil=True)
@@ -59,7 +58,7 @@ def live_block(counts, fz, clock, seq0, dseq0, t_mono_ns, params, state, work, p
     for k in range(n):
         if (pflags[k, 0] | pflags[k, 1]) & SATURATED:
             saturated += 1
-    return saturated, int(rows[n - 1, FLAGS_COL])
+    return saturated, int(rows[n - 1, pose.FLAGS])
 
 
 def warm(config=None, parts_in_child: bool = False):
