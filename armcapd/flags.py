@@ -19,6 +19,9 @@ GAP = 1 << 8             # samples were missing before this one (integrated over
 HEADING_FALLBACK = 1 << 9  # elbow axis near vertical at the tare: the paper's heading rule was used
 INVALID = 1 << 10        # a high-range part saturated: the pose is not to be trusted
 RECONNECTED = 1 << 11    # the device was reopened: a re-tare is required
+PROVISIONAL = 1 << 12    # the position will still be revised: a later `motion` message carries
+#                          this sample's corrected one (set from the first row of motion after the
+#                          tare, cleared in the still whose motion's correction has been applied)
 
 SATURATION_INVALID = ACC_HIGH_SAT | GYRO_HIGH_SAT
 

@@ -10,7 +10,13 @@ message per millisecond to the same kind of subscriber.
 Required (issue 4): median over the windows of p99 <= 1 ms and of p99.9 <= 3 ms, CPU <= 10 %
 of one core, nothing lost.
 
+Motions (issue 13): the daemon runs twice, with its motions corrected and published (the
+default, ``[estimator] shoulder = "free"``) and without (``"fixed"``: nothing to correct), the
+same windows each; the latency figures of both and their ratio, and how late each ``motion``
+message comes after the still that closed it began (its first STILL pose's arrival).
+
     .venv/bin/python scripts/bench_latency.py                 # 3 x 20 s windows, 10 min in all
+                                                              # (half with motions, half without)
     .venv/bin/python scripts/bench_latency.py --minutes 1     # a quick look
     .venv/bin/python scripts/bench_latency.py --realtime-priority 10   # daemon SCHED_FIFO
 
@@ -42,6 +48,7 @@ import zmq
 
 from armcapd import config as C
 from armcapd.drivers.sim import DEFAULT_BLOCK
+from armcapd.flags import STILL
 
 REQ_P99_MS, REQ_P999_MS, REQ_CPU = 1.0, 3.0, 10.0
 
@@ -81,10 +88,13 @@ def show(label, f):
           f"p99.9 {f['p99.9']:.3f} ms  max {f['max']:.3f} ms", flush=True)
 
 
-def collect(sub, seconds, on_msg=None):
+def collect(sub, seconds, on_msg=None, motions=None):
     """Latencies (ns) of the pose messages received over ``seconds``; (lat, seqs). Each message
     is stamped as it comes off the socket; the messages waiting (a block's poses arrive
-    together) are all taken before any is decoded."""
+    together) are all taken before any is decoded. ``motions``: a list to which each motion
+    message's lateness (s) after its still's first STILL pose is appended."""
+    still_since = None    # (seq, arrival ns) of the first STILL pose of the still under way
+    starts = []
     lat = np.empty(int(seconds * 1200) + 1000, np.int64)
     seqs = np.empty_like(lat)
     k = 0
@@ -98,6 +108,12 @@ def collect(sub, seconds, on_msg=None):
         except zmq.Again:   # RCVTIMEO, or nothing more waiting
             pass
         for topic, body, t in got:
+            if topic == b"motion" and motions is not None:
+                seq1 = msgpack.unpackb(body)["seq1"]
+                began = [ts for s, ts in starts if s <= seq1]
+                if began:
+                    motions.append((t - began[-1]) / 1e9)
+                continue
             if topic != b"pose":
                 if topic == b"status" and on_msg is not None:
                     on_msg(msgpack.unpackb(body))
@@ -107,6 +123,12 @@ def collect(sub, seconds, on_msg=None):
                 lat, seqs = np.resize(lat, 2 * k), np.resize(seqs, 2 * k)
             lat[k], seqs[k] = t - m["t_mono_ns"], m["seq"]
             k += 1
+            if m["flags"] & STILL:
+                if still_since is None:
+                    still_since = (m["seq"], t)
+                    starts = starts[-20:] + [still_since]
+            else:
+                still_since = None
         got.clear()
     return lat[:k], seqs[:k]
 
@@ -116,7 +138,7 @@ def subscriber(ctx, endpoint):
     s.setsockopt(zmq.LINGER, 0)
     s.setsockopt(zmq.RCVHWM, 100000)
     s.setsockopt(zmq.RCVTIMEO, 100)
-    for topic in (b"pose", b"status", b"meta"):
+    for topic in (b"pose", b"status", b"meta", b"motion"):
         s.setsockopt(zmq.SUBSCRIBE, topic)
     s.connect(endpoint)
     return s
@@ -134,16 +156,19 @@ def baseline(ctx, seconds):
     return figures(lat[200:])   # the first 0.2 s: connection set-up
 
 
-def start_daemon(ctx, tmp: Path, env: dict, realtime: int = 0, block: int | None = None):
+def start_daemon(ctx, tmp: Path, env: dict, realtime: int = 0, block: int | None = None,
+                 shoulder: str = "free"):
     """``armcapd run`` on the synthetic rig on free loopback ports, ``realtime`` its
-    ``[daemon] realtime_priority``, ``block`` the sim driver's block (None: its default):
+    ``[daemon] realtime_priority``, ``block`` the sim driver's block (None: its default),
+    ``shoulder`` its ``[estimator] shoulder`` ("fixed": no motions):
     (process, SUB socket, seconds from the spawn to the first pose)."""
     raw = C.load_default().raw
     pub_ep, ctl_ep = f"tcp://127.0.0.1:{free_port()}", f"tcp://127.0.0.1:{free_port()}"
     opts = {**raw["driver"]["options"], **({"block": block} if block else {})}
     raw = {**raw, "stream": {**raw["stream"], "pub": pub_ep, "ctl": ctl_ep},
            "daemon": {**raw["daemon"], "realtime_priority": realtime},
-           "driver": {**raw["driver"], "options": opts}}
+           "driver": {**raw["driver"], "options": opts},
+           "estimator": {**raw.get("estimator", {}), "shoulder": shoulder}}
     cfg = tmp / "bench.toml"
     cfg.write_text(C.dumps(raw))
     sub = subscriber(ctx, pub_ep)
@@ -205,12 +230,50 @@ def main():
     stop_daemon(daemon, sub)
     print(f"cold start: first pose {cold_first:.2f} s after `armcapd run` started, with an empty "
           f"NUMBA_CACHE_DIR (required <= 10 s)", flush=True)
-    daemon, sub, first = start_daemon(ctx, tmp, {}, args.realtime_priority, args.block)
+    runs = {}
+    for shoulder in ("free", "fixed"):
+        runs[shoulder] = measure(ctx, tmp, args, shoulder)
+    ctx.term()
+    ok = cold_first <= 10.0
+    for shoulder, r in runs.items():
+        what = "with motions" if shoulder == "free" else "without motions (shoulder fixed)"
+        print(f"\nsummary {what}, over {r['wall']:.0f} s ({r['n']} poses, seq {r['seq0']}..{r['seq1']}):")
+        print(f"  median p99   {r['p99']:.3f} ms (required <= {REQ_P99_MS} ms; "
+              f"{r['p99'] / base['p99']:.1f}x zmq alone)")
+        print(f"  median p99.9 {r['p999']:.3f} ms (required <= {REQ_P999_MS} ms; "
+              f"{r['p999'] / base['p99.9']:.1f}x zmq alone)")
+        print(f"  max          {r['max']:.3f} ms")
+        print(f"  daemon CPU   {r['cpu']:.1f} % of one core (required <= {REQ_CPU} %)")
+        print(f"  lost         {r['lost']} samples, seq going back {r['back']} times (required: 0)")
+        print(f"  daemon exit  {r['rc']} (SIGINT)")
+        ok = ok and r["p99"] <= REQ_P99_MS and r["p999"] <= REQ_P999_MS and r["cpu"] <= REQ_CPU \
+            and r["lost"] == 0 and r["back"] == 0 and r["rc"] == 0
+    on, off = runs["free"], runs["fixed"]
+    late = np.array(on["late"])
+    print(f"\nwith / without motions: median p99 {on['p99'] / off['p99']:.2f}x, median p99.9 "
+          f"{on['p999'] / off['p999']:.2f}x, CPU {on['cpu'] / max(off['cpu'], 1e-9):.2f}x")
+    if len(late):
+        print(f"motion messages: {len(late)}, each after its still began by: median "
+              f"{np.median(late):.3f} s, max {late.max():.3f} s (" +
+              ", ".join(f"{x:.2f}" for x in late[:12]) + ")")
+    else:
+        print("motion messages: none received")
+        ok = False
+    print(f"  cold start   {cold_first:.2f} s to the first pose (required <= 10 s)")
+    print("PASS" if ok else "FAIL")
+    return 0 if ok else 1
+
+
+def measure(ctx, tmp, args, shoulder):
+    """One daemon's windows and loss run (``shoulder``: its [estimator] shoulder)."""
+    daemon, sub, first = start_daemon(ctx, tmp, {}, args.realtime_priority, args.block, shoulder)
     block = args.block or DEFAULT_BLOCK
     print(f"daemon: `armcapd run` (synthetic rig, 1000 Hz, blocks of {block}, realtime_priority "
-          f"{args.realtime_priority}), first pose {first:.2f} s after start (warm cache)", flush=True)
+          f"{args.realtime_priority}, shoulder {shoulder}), first pose {first:.2f} s after start "
+          f"(warm cache)", flush=True)
     proc = psutil.Process(daemon.pid)
     total = args.minutes * 60.0
+    late = []
     try:
         cpu0, wall0 = sum(proc.cpu_times()[:2]), time.monotonic()
         rows, all_seqs = [], []
@@ -218,7 +281,8 @@ def main():
             c0, t0 = sum(proc.cpu_times()[:2]), time.monotonic()
             lags, rt = [], set()
             lat, seqs = collect(sub, args.window, lambda st: (lags.append(st["publish_lag_ms"]),
-                                                              rt.add(st.get("realtime_priority"))))
+                                                              rt.add(st.get("realtime_priority"))),
+                                late)
             cpu = 100.0 * (sum(proc.cpu_times()[:2]) - c0) / (time.monotonic() - t0)
             f = figures(lat)
             f["cpu"] = cpu
@@ -229,37 +293,22 @@ def main():
                       f"{max(x['max'] for x in lags):.3f} ms" if lags else "n/a")
             print(f"  {'':<12} daemon CPU {cpu:.1f} % of one core; in the daemon (block arrival "
                   f"-> poses sent): {inside}; SCHED_FIFO in force: {sorted(rt, key=str)}", flush=True)
-        rest = total - (time.monotonic() - wall0)
+        rest = total / 2 - (time.monotonic() - wall0)
         if rest > 0:
             print(f"loss run: {rest:.0f} s more", flush=True)
-            _, seqs = collect(sub, rest)
+            _, seqs = collect(sub, rest, None, late)
             all_seqs.append(seqs)
         cpu_all = 100.0 * (sum(proc.cpu_times()[:2]) - cpu0) / (time.monotonic() - wall0)
         wall = time.monotonic() - wall0
     finally:
         rc = stop_daemon(daemon, sub)
-        ctx.term()
     seqs = np.concatenate(all_seqs)
     d = np.diff(seqs)
-    lost = int(np.sum(d[d > 1] - 1))
-    back = int(np.sum(d < 1))
-    med_p99 = float(np.median([r["p99"] for r in rows]))
-    med_p999 = float(np.median([r["p99.9"] for r in rows]))
-    worst = max(r["max"] for r in rows)
-    print(f"\nsummary over {wall:.0f} s ({len(seqs)} poses, seq {seqs[0]}..{seqs[-1]}):")
-    print(f"  median p99   {med_p99:.3f} ms (required <= {REQ_P99_MS} ms; "
-          f"{med_p99 / base['p99']:.1f}x zmq alone)")
-    print(f"  median p99.9 {med_p999:.3f} ms (required <= {REQ_P999_MS} ms; "
-          f"{med_p999 / base['p99.9']:.1f}x zmq alone)")
-    print(f"  max          {worst:.3f} ms")
-    print(f"  daemon CPU   {cpu_all:.1f} % of one core (required <= {REQ_CPU} %)")
-    print(f"  lost         {lost} samples, seq going back {back} times (required: 0)")
-    print(f"  daemon exit  {rc} (SIGINT)")
-    print(f"  cold start   {cold_first:.2f} s to the first pose (required <= 10 s)")
-    ok = med_p99 <= REQ_P99_MS and med_p999 <= REQ_P999_MS and cpu_all <= REQ_CPU and lost == 0 \
-        and back == 0 and rc == 0 and cold_first <= 10.0
-    print("PASS" if ok else "FAIL")
-    return 0 if ok else 1
+    return {"p99": float(np.median([r["p99"] for r in rows])),
+            "p999": float(np.median([r["p99.9"] for r in rows])),
+            "max": max(r["max"] for r in rows), "cpu": cpu_all, "wall": wall, "n": len(seqs),
+            "seq0": int(seqs[0]), "seq1": int(seqs[-1]), "lost": int(np.sum(d[d > 1] - 1)),
+            "back": int(np.sum(d < 1)), "rc": rc, "late": late}
 
 
 if __name__ == "__main__":

@@ -74,8 +74,9 @@ def test_replay_through_the_daemon_gives_the_poses_of_process(tmp_path):
     k0 = t_live.index(offline[0][0])             # process's rows start at the tare
     live_rows = live[k0:]
     assert [r[0] for r in live_rows] == [r[0] for r in offline]          # the same rows, same t
-    fl_live = np.array([int(r[col["flags"]]) for r in live_rows])
-    fl_off = np.array([int(r[col["flags"]]) for r in offline])
+    # (PROVISIONAL is the live stream's own: offline positions are corrected)
+    fl_live = np.array([int(r[col["flags"]]) for r in live_rows]) & ~flags.PROVISIONAL
+    fl_off = np.array([int(r[col["flags"]]) for r in offline]) & ~flags.PROVISIONAL
     np.testing.assert_array_equal(fl_live, fl_off)                       # tare, re-tares, stills
     assert ((fl_off & flags.RETARE) != 0).sum() >= 3                     # the stills between throws
     before = np.array([int(r[col["flags"]]) for r in live[:k0]], dtype=np.int64)

@@ -55,7 +55,7 @@ def rows(n, seed=0):
 
 def test_topics_none_a_prefix_of_another():
     names = [t.decode() for t in messages.TOPICS]
-    assert sorted(names) == ["imu", "meta", "pose", "status"]
+    assert sorted(names) == ["imu", "meta", "motion", "pose", "status"]
     assert not any(a != b and b.startswith(a) for a in names for b in names)
 
 

@@ -27,9 +27,12 @@ log = logging.getLogger("armcapd.daemon")
 
 
 def true_calibration(driver):
-    """The synthetic rig's own calibration (of the open sim driver's scenario and seed)."""
+    """The synthetic rig's own whole calibration (of the open sim driver's scenario and seed):
+    the arm's geometry and the fusion tables that undo its parts' true errors."""
     truth = driver.rig_calibration
-    return Calibration.from_dict({k: np.asarray(truth[k]).tolist() for k in ("E12", "e1", "e2", "L1", "L2")},
+    return Calibration.from_dict({**{k: np.asarray(truth[k]).tolist()
+                                     for k in ("E12", "e1", "e2", "L1", "L2")},
+                                  "matching": truth["matching"], "corrections": truth["corrections"]},
                                  f"the synthetic rig's {driver.scenario!r} (seed {driver.seed})")
 
 

@@ -3,10 +3,11 @@
 Per driver block (:meth:`Daemon.process`): the published seq continued
 (:mod:`.sequence`), :meth:`armcapd.pipeline.Pipeline.step`, the block's poses sent at once,
 then every per-block sink in :attr:`Daemon.sinks` (``sink(block, poses)``: the ``imu``
-message while somebody subscribes to it, the recording, whatever a caller appends), then the
-figures (:mod:`.status`). Between blocks (never blocking): subscription messages (the
-``meta`` cache), control requests (:mod:`.commands`), the recorder's flush, and a ``status``
-once a second. SIGINT and SIGTERM stop the loop; the recording is closed on the way out.
+message while somebody subscribes to it, the recording, the motions' worker (:mod:`.motions`),
+whatever a caller appends), then the figures (:mod:`.status`). Between blocks (never
+blocking): subscription messages (the ``meta`` cache), control requests (:mod:`.commands`),
+the motions corrected meanwhile (published, the live position carried on from them), the
+recorder's flush, and a ``status`` once a second. SIGINT and SIGTERM stop the loop; the recording is closed on the way out.
 ``[daemon] realtime_priority`` (0: off) runs the acquisition thread and ZeroMQ's I/O thread
 SCHED_FIFO where that is permitted (:mod:`.realtime`).
 """
@@ -30,6 +31,7 @@ from armcapd.stream.publish import Publisher
 from armcapd.stream.security import server_curve
 
 from .commands import HANDLERS
+from .motions import MotionWorker
 from .realtime import Scheduling, realtime
 from .recording import Recording
 from .sequence import Continuation
@@ -90,7 +92,9 @@ class Daemon:
         #: per-block sinks, ``sink(block, poses)``: block the driver's as it came, poses the
         #: pipeline's (:class:`armcapd.pipeline.Poses`, valid during the call)
         self.outlets = list(outlets)
-        self.sinks = [self._send_imu, self.recording.write, *sinks, *self.outlets]
+        #: the ``motion`` topic (its worker thread corrects each motion off this path)
+        self.motions = MotionWorker(pipeline, config.rate_hz)
+        self.sinks = [self._send_imu, self.recording.write, self.motions, *sinks, *self.outlets]
         self.last_marker: dict | None = None   # {"label", "seq"} of the last marker
         self.trial: dict | None = None         # {"label", "seq"} of the trial under way
 
@@ -104,8 +108,8 @@ class Daemon:
         log.info("streaming on %s, control on %s, %s driver at %g Hz",
                  self.pub.last_endpoint, self.ctl.last_endpoint, self.driver.name, self.config.rate_hz)
         self.notifier.notify(ready=1, status=f"streaming on {self.pub.last_endpoint}")
-        recv, pub, ctl, monitor, recording = (self.driver.recv, self.pub, self.ctl, self.monitor,
-                                              self.recording)
+        recv, pub, ctl, monitor, recording, motions = (self.driver.recv, self.pub, self.ctl,
+                                                       self.monitor, self.recording, self.motions)
         try:
             with Scheduling(self.realtime):
                 self._hold()
@@ -119,6 +123,7 @@ class Daemon:
                         self.process(block)
                     pub.poll()
                     ctl.poll()
+                    motions.poll(pub)
                     now = time.monotonic()
                     if monitor.due(now):
                         self._status(now)
@@ -222,6 +227,7 @@ class Daemon:
     def close(self):
         """Close the recording (flushed), the sockets and the driver."""
         self.notifier.notify(stopping=1)
+        self.motions.close(self.pub)
         try:
             self.recording.close()
         finally:

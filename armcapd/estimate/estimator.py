@@ -53,7 +53,14 @@ class Estimator:
             return K.orientation_params(c.rate_hz, *still)
         up, fore = c.sensors["upper_arm"], c.sensors["forearm"]
         return K.make_params(c.rate_hz, cal.e1, cal.e2, cal.L1, cal.L2, up.link_length_m,
-                             fore.link_length_m, up.sensor_distance_m, *still)
+                             fore.link_length_m, up.sensor_distance_m, *still,
+                             fixed_shoulder=self.fixed_shoulder)
+
+    @property
+    def fixed_shoulder(self) -> bool:
+        """``[estimator] shoulder = "fixed"``: the shoulder at the world origin, positions from
+        the orientations and the link geometry (nothing integrated, nothing to correct)."""
+        return self.config.section("estimator")["shoulder"] == "fixed"
 
     @property
     def calibration(self) -> Calibration:

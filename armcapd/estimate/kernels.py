@@ -17,7 +17,8 @@ nan).
 Orientation: :mod:`armcapd.estimate.rotation`'s integrator on the bias-corrected rates. A gap
 of k-1 missing samples (``dseq = k``) is one step of k sample periods on the same interpolation.
 
-Position: the upper-arm sensor's specific force rotated into the world plus ``(0, 0, -g)``,
+Position (``[estimator] shoulder = "fixed"``: the sensor at d1 along the upper arm from the shoulder,
+held at the world origin, nothing integrated; else): the upper-arm sensor's specific force rotated into the world plus ``(0, 0, -g)``,
 integrated twice by the trapezoid rule. The velocity is held at zero in a still once it has
 lasted two windows, if the velocity is below V_ZUPT then, else once it has lasted ``n_min`` (a
 pause of the arm while the body carries it looks still for a moment), and when such a still ends it restarts from the integral of the acceleration over
@@ -43,7 +44,8 @@ Flags (armcapd.flags), per row: both sensors' part bits ORed; INVALID where a hi
 saturated or a value was not finite; GAP after missing samples; STILL; RETARE; NO_TARE before a
 tare is under way, IN_TARE during it (both with nan values); HEADING_FALLBACK on every row of a
 tare that used the paper's heading rule; RECONNECTED (set by :func:`reconnect`) until the next
-tare. The orientations q1, q2 are nan before and during the tare and on INVALID rows.
+tare; PROVISIONAL (free shoulder) from the first row of motion after the tare on, until
+:func:`set_motion_end` settles it (the motion corrected, the arm still). The orientations q1, q2 are nan before and during the tare and on INVALID rows.
 
 Layouts: ``params`` (float64, :func:`make_params`) and ``state`` (float64, :func:`new_state`) are
 indexed by the ``P_*`` and ``S_*`` offsets below; frame matrices are stored row-major.
@@ -79,7 +81,8 @@ P_NMIN = 19     # a still this long (samples) after motion re-tares
 P_NTARE = 20    # the tare averages this many samples
 P_RETARE = 21   # 1: re-tare in stills after motion, 0: never
 P_NZUPT = 22    # the velocity is held at zero once a still has lasted this many samples
-P_ARM = 23      # 1: a calibration (the arm; heading from the elbow axis), 0: orientations only
+P_ARM = 23      # 1: a calibration (the arm; heading from the elbow axis), 0: orientations only,
+                # ARM_FIXED_SHOULDER: the arm with the shoulder held at the world origin
 P_SIZE = 24
 
 # --- state layout --------------------------------------------------------------------------
@@ -118,6 +121,7 @@ S_RING = 98     # ring of the last ``window`` samples, RING_STRIDE values each: 
 RING_STRIDE = 15
 
 TARE_NONE, TARE_RUNNING, TARE_DONE = 0, 1, 2
+ARM_FIXED_SHOULDER = 2.0   # P_ARM: positions from the orientations, no integration
 V_ZUPT = 0.1     # m/s: a still younger than n_min holds the velocity at zero only from below this
 FALLBACK_SIN = math.sin(math.radians(10.0))  # elbow axis within 10 deg of vertical
 
@@ -130,6 +134,7 @@ GAP = _flags.GAP
 HEADING_FALLBACK = _flags.HEADING_FALLBACK
 INVALID = _flags.INVALID
 RECONNECTED = _flags.RECONNECTED
+PROVISIONAL = _flags.PROVISIONAL
 SATURATION_INVALID = _flags.SATURATION_INVALID
 WIDTH = _pose.WIDTH
 C_T = _pose.T
@@ -150,11 +155,12 @@ C_ARM = tuple(c for c in range(_pose.ELBOW, _pose.FLAGS))
 
 
 def make_params(rate, e1, e2, L1, L2, l1, l2, d1, gyro_dps, acc_g, window_s, min_s, tare_s,
-                retare, arm=True) -> np.ndarray:
+                retare, arm=True, fixed_shoulder=False) -> np.ndarray:
     """The params array: rate Hz; e1, e2, L1, L2 unit vectors in their sensors' frames; l1, l2, d1
     m; still thresholds deg/s and g, durations s (rounded to samples; the tare and the re-tare
     still last at least the window); retare bool; ``arm`` False: orientations only (see
-    :func:`orientation_params`)."""
+    :func:`orientation_params`); ``fixed_shoulder``: the shoulder held at the world origin, the
+    upper-arm sensor at ``d1`` along the upper arm's link from it (no double integration)."""
     p = np.zeros(P_SIZE)
     p[P_RATE] = rate
     for off, v in ((P_E1, e1), (P_E2, e2), (P_L1, L1), (P_L2, L2)):
@@ -169,7 +175,7 @@ def make_params(rate, e1, e2, L1, L2, l1, l2, d1, gyro_dps, acc_g, window_s, min
     p[P_NTARE] = max(nwin, round(tare_s * rate))
     p[P_RETARE] = 1.0 if retare else 0.0
     p[P_NZUPT] = 2 * nwin
-    p[P_ARM] = 1.0 if arm else 0.0
+    p[P_ARM] = (ARM_FIXED_SHOULDER if fixed_shoulder else 1.0) if arm else 0.0
     return p
 
 
@@ -198,6 +204,16 @@ def reset_position(state):
     """Make the upper-arm sensor's current position the origin, velocity zero."""
     state[S_POS:S_POS + 3] = 0.0
     state[S_VEL:S_VEL + 3] = 0.0
+
+
+def set_motion_end(state, p, v, settled):
+    """Go on from the upper-arm sensor's position ``p`` (3,) m and velocity ``v`` (3,) m/s
+    (a corrected motion's end carried to now); ``settled``: the arm is still, its position is
+    no longer provisional (PROVISIONAL off until it moves again)."""
+    state[S_POS:S_POS + 3] = p
+    state[S_VEL:S_VEL + 3] = v
+    if settled:
+        state[S_PERSIST] = float(int(state[S_PERSIST]) & ~PROVISIONAL)
 
 
 def reconnect(state):
@@ -328,6 +344,7 @@ def integrate(t, dseq, gyro, acc, part_flags, params, state, out):
     L1 = params[P_L1:P_L1 + 3]
     L2 = params[P_L2:P_L2 + 3]
     arm = params[P_ARM] != 0.0
+    fixed = params[P_ARM] == ARM_FIXED_SHOULDER
     E1 = state[S_E1:S_E1 + 9].reshape((3, 3))
     E2 = state[S_E2:S_E2 + 9].reshape((3, 3))
     M = np.empty((3, 3))
@@ -519,6 +536,8 @@ def integrate(t, dseq, gyro, acc, part_flags, params, state, out):
                 state[S_NTARES] += 1.0
                 state[S_MOVED] = 0.0
         state[S_TARE] = tare
+        if tare == TARE_DONE and not still and not fixed:   # revised once the motion is corrected
+            state[S_PERSIST] = float(int(state[S_PERSIST]) | PROVISIONAL)
         persist = int(state[S_PERSIST])
         fl |= persist
         if still:
@@ -550,7 +569,10 @@ def integrate(t, dseq, gyro, acc, part_flags, params, state, out):
                 fl |= RETARE
             ax, ay, az = mat_vec(E1, acc[k, 0, 0], acc[k, 0, 1], acc[k, 0, 2])
             az -= G
-            if tared_now:
+            if fixed:
+                u0, u1, u2 = mat_vec(E1, L1[0], L1[1], L1[2])
+                state[S_POS], state[S_POS + 1], state[S_POS + 2] = d1 * u0, d1 * u1, d1 * u2
+            elif tared_now:
                 for j in range(3):
                     state[S_POS + j] = 0.0
                     state[S_VEL + j] = 0.0

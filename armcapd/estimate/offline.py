@@ -8,11 +8,14 @@ knowing the whole trial (:func:`positions`):
 
 1. the trial is cut at its stills' anchors (a still's re-tare, else its middle) into spans
    over which the frame matrices are continuous;
-2. per span, a small model of the upper-arm sensor's errors (gyro gain and bias: a tilt that
+2. per span (a motion: from one still's anchor to the next's), a small model of the upper-arm sensor's errors (gyro gain and bias: a tilt that
    grows with the motion; accelerometer bias and gain; a tilt at the anchor) is fitted by
    least squares with a prior of the size calibration leaves, to what the trial shows of it:
    the world acceleration in the stills at both ends (zero in truth), the velocity at the
-   motion's end (zero), and, given, the measured final displacement; it is taken out;
+   motion's end (zero), and, given, the measured final displacement; it is taken out.
+   Without a final displacement each span is corrected on its own, from the position the
+   previous one ended at, as soon as its end still is anchored: the daemon's ``motion`` topic
+   (:mod:`armcapd.estimate.motions`) is this same correction, live;
 3. the velocity is zero in the stills and integrated over each motion from a margin into the
    still before to one into the still after; what is left at its end is removed as a constant
    acceleration; what is left of the final displacement is spread over the motions with a
@@ -34,11 +37,11 @@ from armcapd.errors import ArmcapError
 from armcapd.dumps.imu_csv import SiFusion
 from armcapd.fusion import Corrections, Fusion, Matching
 from armcapd.pipeline import Pipeline
-from armcapd.units import G
 
+from . import motions as M
 from . import pose as P
 from .estimator import Estimator
-from .windows import runs
+from .motions import EDGE_S, MIN_STILL_S, Motions, inputs_ok
 
 
 @dataclass
@@ -50,85 +53,8 @@ class Result:
     info: dict = field(default_factory=dict)
 
 
-def _velocity(t, spans, acc):
-    """Velocity (n, 3) integrated over each span ``(c, d, closed)`` from rest at c, of the
-    acceleration acc (n, 3); a closed span ends at rest too: what is left there is removed as a
-    constant acceleration. Returns v and the closed spans' drifts."""
-    v = np.zeros((len(t), 3))
-    drifts = []
-    for c, d, closed in spans:
-        seg = _trapezoid(acc[c:d + 1], np.diff(t[c:d + 1]))
-        if closed:
-            drift = seg[-1].copy()
-            seg -= drift[None, :] * ((t[c:d + 1] - t[c]) / (t[d] - t[c]))[:, None]
-            drifts.append(drift)
-        v[c:d + 1] = seg
-    return v, drifts
-
-
-def _trapezoid(x, dt):
-    """Running trapezoid integral of x (n, ...) over steps dt (n-1,), starting at 0."""
-    out = np.zeros_like(x)
-    out[1:] = np.cumsum(0.5 * (x[1:] + x[:-1]) * dt.reshape((-1,) + (1,) * (x.ndim - 1)), axis=0)
-    return out
-
-
-#: The error model's prior standard deviations (what calibration leaves, per sensor axis) and
-#: the observations' noise; SI (rad/s, m/s^2, rad, m/s, m), gains as fractions. In the
-#: report (``info["error_model"]``, per span) biases are deg/s and mg, tilts deg.
-PRIOR = {"gyro_gain": 3e-3, "gyro_bias": np.radians(0.05), "acc_bias": 2e-3 * G,
-         "acc_gain": 3e-3, "tilt": np.radians(0.5)}
-NOISE = {"still_acc": 1e-3 * G, "velocity": 0.005, "position": 0.002}
-_SYM = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
-#: the error model's parameters per span: (name, count)
-PARAMS = (("gyro_gain", 6), ("gyro_bias", 3), ("acc_bias", 3), ("acc_gain", 9), ("tilt", 2))
-
-
-def _basis(t, E1, f1, w1, fw, spans):
-    """The world acceleration error (K, n, 3) per unit of each parameter of the upper-arm
-    sensor's error model, and the parameters' prior standard deviations (K,).
-
-    Per span (each its own: biases drift, and a span the model does not explain must not
-    distort the others), ``PARAMS`` in order: gyro gain (symmetric, 6) and bias (3), whose
-    tilt error ``dtheta`` grows from the span's anchor as the integral of E1 times the rate
-    error and acts as ``dtheta x f_world``; accelerometer bias (3) and gain (3x3), acting as
-    ``E1 (b + A f)``; a tilt at the anchor (about x and y)."""
-    n = len(t)
-    dt = np.diff(t)
-    out, sigma = [], []
-    for c, d, _ in spans:
-        sl = slice(c, d + 1)
-        E, f, w, fs = E1[sl], f1[sl], w1[sl], fw[sl]
-        rates = []                               # body-frame rate error per parameter
-        for i, j in _SYM:
-            r = np.zeros_like(w)
-            r[:, i] += w[:, j]
-            if i != j:
-                r[:, j] += w[:, i]
-            rates.append(r)
-        rates += [np.broadcast_to(np.eye(3)[j], w.shape) for j in range(3)]
-        terms = [np.cross(_trapezoid(np.einsum("kij,kj->ki", E, r), dt[c:d]), fs) for r in rates]
-        terms += [E[:, :, j] for j in range(3)]
-        terms += [E[:, :, i] * f[:, j:j + 1] for i in range(3) for j in range(3)]
-        terms += [np.cross(np.eye(3)[ax], fs) for ax in range(2)]
-        for term in terms:
-            full = np.zeros((n, 3))
-            full[sl] = term
-            out.append(full)
-        sigma += [PRIOR[k] for k, m in PARAMS for _ in range(m)]
-    return np.stack(out), np.array(sigma)
-
-
-def _fit_errors(B, sigma, obs):
-    """The error parameters' posterior mean (K,) given linear observations ``obs``: a list of
-    (H (m, K), y (m,), noise sd): a ridge (Gaussian prior) least squares."""
-    H = np.vstack([h / s for h, _, s in obs] + [np.diag(1.0 / sigma)])
-    y = np.concatenate([yy / s for _, yy, s in obs] + [np.zeros(len(sigma))])
-    return np.linalg.lstsq(H, y, rcond=None)[0]
-
-
-def positions(t, E1, f1, w1, still, retare, final_displacement=None, min_still_s=0.5,
-              edge_s=0.25):
+def positions(t, E1, f1, w1, still, retare, final_displacement=None, min_still_s=MIN_STILL_S,
+              edge_s=EDGE_S):
     """Look-ahead positions (n, 3) of the upper-arm sensor, and a report.
 
     t (n,) s; E1 (n, 3, 3) sensor-to-world frame matrices (nan where undefined); f1 (n, 3)
@@ -139,95 +65,90 @@ def positions(t, E1, f1, w1, still, retare, final_displacement=None, min_still_s
     value: an imu-csv file's empty cell), get nan.
     ``final_displacement`` (3,) m: the sensor's measured displacement at the end.
 
-    The method is the module's (steps 1-3); ``info`` reports each motion ("stretches": its
-    span and the velocity drift left after the model) and the fitted model per span
-    ("error_model"), and the final-position correction left for step 3.
+    Without it, motion by motion (:class:`armcapd.estimate.motions.Motions`, the daemon's
+    ``motion`` topic). With it, the error models of all motions are fitted together with the
+    final displacement as one more observation, and what is left of it is spread over the
+    motions (step 3). ``info`` reports each motion ("stretches": its span and the velocity
+    drift left after the model) and the fitted model per span ("error_model"), and the
+    final-position correction left for step 3.
     """
     n = len(t)
-    ok = (np.all(np.isfinite(E1.reshape(n, 9)), axis=1) & np.all(np.isfinite(f1), axis=1)
-          & np.all(np.isfinite(w1), axis=1))
-    E1 = np.where(ok[:, None, None], E1, 0.0)
-    f1 = np.where(ok[:, None], f1, 0.0)
-    w1 = np.where(ok[:, None], w1, 0.0)
-    fw = np.einsum("kij,kj->ki", E1, f1)
-    acc = fw - np.array([0.0, 0.0, G])
-    acc[~ok] = 0.0
-    still = still & ok
-    st = [(a, b) for a, b in runs(still) if t[b - 1] - t[a] >= min_still_s]
-    if not st:
+    tracker = Motions(min_still_s, edge_s)
+    moves = tracker.feed(t, E1, f1, w1, still, retare) + tracker.finish()
+    if tracker.bias is None:
         raise ArmcapError("no still in the trial to anchor the positions on")
-    a0, b0 = st[0]
-    w = w1 - w1[a0:b0][ok[a0:b0]].mean(axis=0)
-    w[~ok] = 0.0
-    dt = np.diff(t)
-    info = {"stretches": []}
-    anchor = []
-    for a, b in st:
-        k = np.flatnonzero(retare[a:b])
-        anchor.append(a + int(k[0]) if len(k) else (a + b) // 2)
-    m = int(np.searchsorted(t, t[0] + edge_s))
-    weights = np.zeros(n)
-    spans, views, motions = [], [], []
-    # spans (c, d, closed): anchor to anchor (the tilt model restarts at each); per closed span
-    # the two stills' views of the acceleration error; motions (u, e, closed): where the
-    # velocity is integrated, from a margin into the still before to one into the still after
-    # (zero elsewhere: the arm is still there)
-    for i, (a, b) in enumerate(st):
-        c = anchor[i]
-        last = i + 1 == len(st)
-        d = n - 1 if last else anchor[i + 1]
-        if d <= c:
-            continue
-        u = min(max(c, b - m), d)
-        if last:
-            if b < n:          # the trial ends moving
-                motions.append((u, n - 1, False))
-            continue
-        a2 = st[i + 1][0]
-        spans.append((c, d, True))
-        views.append(((c, max(b - m, c + 1)), (min(a2 + m, d - 1), d)))
-        motions.append((u, max(min(a2 + m, d), u + 1), True))
-        m0, m1 = b, a2                                # the motion between the stills
-        tau = (t[m0:m1] - t[m0 - 1]) / (t[m1] - t[m0 - 1])
-        weights[m0:m1] = np.sin(np.pi * tau) ** 2 * (t[m1] - t[m0 - 1])
-        info["stretches"].append({"start_s": float(t[m0]), "stop_s": float(t[m1])})
-    if spans:
-        B, sigma = _basis(t, E1, f1, w, fw, spans)
-        K = len(sigma)
-        obs = []
-        for ((p0, q0), (p1, q1)), (u, e, _) in zip(views, motions):
-            for p, q in ((p0, q0), (p1, q1)):
-                obs.append((B[:, p:q].mean(axis=1).T, acc[p:q].mean(axis=0), NOISE["still_acc"]))
-            vb = np.einsum("k,pkj->pj", np.r_[0.5 * dt[u:e], 0] + np.r_[0, 0.5 * dt[u:e]],
-                           B[:, u:e + 1])
-            obs.append((vb.T, np.trapezoid(acc[u:e + 1], t[u:e + 1], axis=0), NOISE["velocity"]))
-        if final_displacement is not None:
-            end = lambda a: _trapezoid(_velocity(t, motions, a)[0], dt)[-1]
-            Hp = np.stack([end(B[k]) for k in range(K)], axis=1)
-            obs.append((Hp, end(acc) - np.asarray(final_displacement, float), NOISE["position"]))
-        x = _fit_errors(B, sigma, obs)
-        acc = acc - np.einsum("k,kij->ij", x, B)
-        per = x.reshape(len(spans), -1)
-        scale = {"gyro_bias": np.degrees(1.0), "acc_bias": 1e3 / G, "tilt": np.degrees(1.0)}
-        info["error_model"] = []
-        for row in per:
-            split = np.split(row, np.cumsum([m for _, m in PARAMS])[:-1])
-            info["error_model"].append({k: (v * scale.get(k, 1.0)).tolist()
-                                        for (k, _), v in zip(PARAMS, split)})
-    v, drifts = _velocity(t, motions, acc)
-    for st_info, drift in zip(info["stretches"], drifts):
-        st_info["velocity_drift_ms"] = drift.tolist()
-    p = _trapezoid(v, dt)
+    ok = inputs_ok(E1, f1, w1)
     if final_displacement is not None:
-        if weights.sum() == 0:
+        moves = _with_final(t, E1, f1, w1 - tracker.bias, ok, moves, tracker, final_displacement)
+    p = np.zeros((n, 3))
+    for mv in moves:
+        p[mv.i0:mv.i1 + 1] = mv.p
+    tail, c = tracker.tail()
+    if tail is not None:
+        p[c:] = tail
+    info = {"stretches": [{k: mv.info[k] for k in ("start_s", "stop_s", "velocity_drift_ms")}
+                          for mv in moves],
+            "error_model": [mv.info["error_model"] for mv in moves]}
+    if not moves:
+        del info["error_model"]
+    if final_displacement is not None:
+        if not moves:
             raise ArmcapError("--final-position: the trial has no motion between two stills to "
                               "spread the correction over")
+        weights = np.zeros(n)
+        for mv in moves:
+            m0, m1 = mv.geometry["stretch"]
+            tau = (t[m0:m1] - t[m0 - 1]) / (t[m1] - t[m0 - 1])
+            weights[m0:m1] = np.sin(np.pi * tau) ** 2 * (t[m1] - t[m0 - 1])
         delta = np.asarray(final_displacement, dtype=np.float64) - p[-1]
         h = np.cumsum(weights) / weights.sum()
         p = p + h[:, None] * delta[None, :]
         info["final_position_correction_m"] = delta.tolist()
     p[~ok] = np.nan
     return p, info
+
+
+def _with_final(t, E1, f1, w, ok, moves, tracker, final_displacement):
+    """The motions again, their error models fitted together with the measured final
+    displacement (m) as one more observation (the whole trial's end position)."""
+    K = sum(k for _, k in M.PARAMS)
+    acc = M.world_acc(E1, f1, ok)
+    Es, fs = np.where(ok[:, None, None], E1, 0.0), np.where(ok[:, None], f1, 0.0)
+    blocks, obs, end_H = [], [], []
+    for i, mv in enumerate(moves):
+        sl = slice(mv.i0, mv.i1 + 1)
+        tl, El, fl = t[sl], Es[sl], fs[sl]
+        B, sigma = M.basis(tl, El, fl, w[sl] * ok[sl, None], np.einsum("kij,kj->ki", El, fl))
+        blocks.append((B, sigma, sl))
+        g = mv.geometry
+        for H, y, s in M.still_obs(B, acc[sl], g["views"], g["motion"], tl):
+            full = np.zeros((len(y), K * len(moves)))
+            full[:, K * i:K * (i + 1)] = H
+            obs.append((full, y, s))
+        dtl = np.diff(tl)
+        end_H.append(np.stack([M.trapezoid(M.closed_velocity(tl, B[k], *g["motion"])[0], dtl)[-1]
+                               for k in range(K)], axis=1))
+    end = lambda mv, a: M.trapezoid(M.closed_velocity(t[mv.i0:mv.i1 + 1], a[mv.i0:mv.i1 + 1],
+                                                      *mv.geometry["motion"])[0],
+                                    np.diff(t[mv.i0:mv.i1 + 1]))[-1]
+    tail, c = tracker.tail()
+    p_end = sum(end(mv, acc) for mv in moves) + (tail[-1] - tail[0] if tail is not None else 0.0)
+    obs.append((np.hstack(end_H), p_end - np.asarray(final_displacement, float),
+                M.NOISE["position"]))
+    sigma = np.concatenate([s for _, s, _ in blocks])
+    x = M.fit_errors(None, sigma, obs)
+    out, p0 = [], np.zeros(3)
+    for i, (mv, (B, _, sl)) in enumerate(zip(moves, blocks)):
+        xi = x[K * i:K * (i + 1)]
+        a = acc[sl] - np.einsum("k,kij->ij", xi, B)
+        v, drift = M.closed_velocity(t[sl], a, *mv.geometry["motion"])
+        p = p0[None, :] + M.trapezoid(v, np.diff(t[sl]))
+        p0 = p[-1].copy()
+        out.append(M.Motion(mv.i0, mv.i1, p, v, {**mv.info, "velocity_drift_ms": drift.tolist(),
+                                                  "error_model": M.report(xi)}, mv.geometry))
+    if tail is not None:   # the tail goes on from the new end
+        tracker.p_end = p0
+    return out
 
 
 def _range(t, start, end):
@@ -247,8 +168,9 @@ def process(dump, config, cal, start=None, end=None, final_position=None) -> Res
     """Run the estimator over ``dump`` (an armcapd.dumps.Dump, or an imu-csv file's
     armcapd.dumps.imu_csv.ImuCsv for a physical config) from ``start`` to ``end`` (s, on the
     dump's clock) with the calibration ``cal``, and return one row per sample of that range,
-    positions recomputed with look-ahead from the tare on (see the module's doc). ``cal`` None:
-    the orientations only (the estimator's orientation-only mode), no positions."""
+    positions recomputed with look-ahead from the tare on (see the module's doc; with
+    ``[estimator] shoulder = "fixed"`` the estimator's own, from the orientations). ``cal``
+    None: the orientations only (the estimator's orientation-only mode), no positions."""
     if cal is None and final_position is not None:
         raise ArmcapError("--final-position needs --calibration (without one only the "
                           "orientations are estimated)")
@@ -262,6 +184,9 @@ def process(dump, config, cal, start=None, end=None, final_position=None) -> Res
     i0, i1 = _range(t, start, end)
     seq = np.asarray(dump.seq, dtype=np.int64)
     pipeline = Pipeline(fusion, Estimator(config, cal, orientation_only=cal is None))
+    if final_position is not None and pipeline.estimator.fixed_shoulder:
+        raise ArmcapError(f"--final-position: {config.path}: estimator.shoulder is \"fixed\" "
+                          f"(positions from the orientations: nothing integrated to correct)")
     # the live path's step over each run of consecutive samples, at the dump's own t
     steps = [pipeline.estimate(Block(int(seq[i0 + a]), 0, payload[i0 + a:i0 + b],
                                      t=t[i0 + a:i0 + b]))
@@ -280,7 +205,7 @@ def process(dump, config, cal, start=None, end=None, final_position=None) -> Res
     nwin = max(int(round(config.section("still")["window_s"] * config.rate_hz)), 1)
     k0 = max(first - (nwin - 1), 0)
     info = {}
-    if cal is not None:
+    if cal is not None and not pipeline.estimator.fixed_shoulder:
         tr, fl = rows[k0:], fl[k0:]
         E1 = tr[:, P.E1].reshape(-1, 3, 3)
         p, info = positions(tr[:, P.T], E1, acc1[k0:], gyro1[k0:],
@@ -288,5 +213,10 @@ def process(dump, config, cal, start=None, end=None, final_position=None) -> Res
         shift = p - tr[:, P.SENSOR1]
         for sl in (P.SENSOR1, P.SHOULDER, P.ELBOW_POS, P.WRIST):
             tr[:, sl] += shift
+        # corrected: nothing is provisional up to the last still (a trial that ends moving
+        # keeps the bit on its uncorrected end)
+        last = np.flatnonzero(fl & F.STILL)
+        if len(last):
+            tr[:last[-1] + 1, P.FLAGS] = fl[:last[-1] + 1] & ~F.PROVISIONAL
     info.update({"tare_start_s": float(rows[k0, P.T]), "tare_row": int(k0), "rows": int(len(rows))})
     return Result(rows, info)

@@ -19,6 +19,10 @@ exact bounds are in ``Session.info["windows"]`` and ``["phases"]``):
    also ends turned 10 deg about the vertical);
 7. final still (4 s).
 
+``seated`` (the shoulder never moves: ``[estimator] shoulder = "fixed"``) puts four reaches
+(the arm raised forward, or turned sideways, the elbow flexing; 2 s still between them) in
+place of 6.
+
 ``long`` puts between 5. and 6. ``free_s`` seconds of continuous arbitrary motion (phase
 ``free``), no stills: each shoulder angle a sum of two sinusoids of incommensurate frequencies
 (0.1-0.45 Hz, 10-40 deg), the elbow flexed to ~60 deg and swinging 0-120 deg the same way
@@ -55,6 +59,7 @@ class Scenario:
     error_factor: float = 1.0    # multiplies every part error and the noise
     throws: int = 3
     free_s: float = 0.0          # continuous arbitrary arm motion after the protocol, s
+    reaches: int = 0             # seated reaches (the shoulder fixed) after the protocol
 
 
 CATALOG = {s.name: s for s in [
@@ -66,6 +71,9 @@ CATALOG = {s.name: s for s in [
              "~90 g): far past the low-range parts", pace="fast"),
     Scenario("rough", "the paper's rig and pace with noisier parts: every error and the "
              "noise doubled", error_factor=2.0),
+    Scenario("seated", "the paper's rig, seated: the shoulder never moves (the protocol, then "
+             "four reaches forward, sideways and up with the elbow, 2 s still between them; no "
+             "throws)", throws=0, reaches=4),
     Scenario("long", "the paper's rig: the protocol, then 10 minutes of continuous arbitrary "
              "arm motion (shoulder, elbow and shoulder position all moving, no stills), one "
              "throw", throws=1, free_s=600.0),
@@ -172,6 +180,16 @@ def build(scenario: Scenario, config, rng, mount_override=None):
         phases.append(("still", end, end + 2.0))
         t = end + 2.0
 
+    # -- seated reaches ---------------------------------------------------------------------------
+    for k in range(scenario.reaches):
+        end = _add_reach(arm, t, k, rng)
+        phases.append(("reach", t, end))
+        phases.append(("still" if k < scenario.reaches - 1 else "final_still", end, end + 2.0))
+        t = end + 2.0
+    if scenario.reaches:
+        phases[-1] = ("final_still", phases[-1][1], phases[-1][1] + 4.0)
+        return arm, phases, locked
+
     # -- throws ---------------------------------------------------------------------------------
     pace = PACES[scenario.pace]
     for k in range(scenario.throws):
@@ -207,6 +225,23 @@ def _add_free(arm: Arm, t0: float, T: float, rng) -> float:
     for sig, f in zip(arm.shoulder_pos, (0.07, 0.09, 0.05)):
         sig.add(Osc(t0, t0 + T, 0.04, f * rng.uniform(0.95, 1.05), rng.uniform(0, 2 * np.pi), ramp=r))
     return t0 + T
+
+
+def _add_reach(arm: Arm, t0: float, k: int, rng) -> float:
+    """Add one seated reach from t0 (hanging, still; the shoulder's position untouched): the
+    arm raised forward (and, by k, turned sideways) while the elbow flexes then extends, held,
+    and back to hanging; returns when it has ended."""
+    q1, q2, q3 = arm.shoulder_angles
+    lift = rng.uniform(50.0, 80.0) * D * -1.0          # - about y: the arm forward and up
+    turn = (-30.0, 0.0, 30.0, 15.0)[k % 4] * D
+    side = (0.0, 15.0, 0.0, -10.0)[k % 4] * D
+    flex = rng.uniform(40.0, 80.0) * D
+    up, hold, down = 1.2, 0.4, 1.2
+    t1, t2 = t0 + up, t0 + up + hold
+    for sig, amp in ((q2, lift), (q1, turn), (q3, side)):
+        sig.add(Step(t0, t1, amp), Step(t2, t2 + down, -amp))
+    arm.elbow.add(Bump(t0, t0 + up, flex), Bump(t2, t2 + down, 0.6 * flex))
+    return t2 + down
 
 
 def _add_throw(arm: Arm, t0: float, p: Pace, rng, last=False) -> float:

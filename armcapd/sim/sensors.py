@@ -204,3 +204,25 @@ def measure(config, parts, inputs, rng) -> np.ndarray:
             v = m.volts(inputs[s][m.kind], noise, drift)
             counts[:, config.sensors[s].parts[p].channels] = counts_from_volts(v, adc)
     return counts
+
+
+def true_tables(parts) -> tuple[dict, dict]:
+    """The fusion tables that undo the parts' true errors at t = 0 (bias, scale, axes; not
+    the drift or the noise): (matching, corrections) as a CAL.json holds them (SI,
+    :class:`armcapd.fusion.Matching` and :class:`armcapd.fusion.Corrections`). With
+    ``low = b_lo + D_lo A_lo x`` and ``high = b_hi + D_hi A_hi x`` (D = 1 + scale): matching
+    ``M = D_lo A_lo (D_hi A_hi)^-1``, ``b = b_lo - M b_hi``; corrections ``gain = (D_lo
+    A_lo)^-1``, ``bias = b_lo``."""
+    from armcapd.fusion import KINDS, SI, Corrections, Matching
+    M, b = np.empty((2, 2, 3, 3)), np.empty((2, 2, 3))
+    gain, bias = np.empty((2, 2, 3, 3)), np.empty((2, 2, 3))
+    for si, s in enumerate(SENSORS):
+        for ki, k in enumerate(KINDS):
+            lo, hi = parts[s][f"{k}_low"], parts[s][f"{k}_high"]
+            T_lo = np.diag(1.0 + lo.scale) @ lo.A
+            T_hi = np.diag(1.0 + hi.scale) @ hi.A
+            M[si, ki] = T_lo @ np.linalg.inv(T_hi)
+            b[si, ki] = SI[k] * (lo.bias - M[si, ki] @ hi.bias)
+            gain[si, ki] = np.linalg.inv(T_lo)
+            bias[si, ki] = SI[k] * lo.bias
+    return Matching(M, b).to_dict(), Corrections(gain, bias).to_dict()

@@ -16,7 +16,7 @@ from armcapd.units import G
 
 from . import scenarios as _scn
 from .arm import Arm, mount_angle_deg
-from .sensors import make_parts, measure
+from .sensors import make_parts, measure, true_tables
 
 TRUTH_KEYS = ("E1", "E2", "upper", "fore", "elbow_deg", "sensor1", "sensor2", "shoulder", "elbow",
               "wrist", "gyro", "acc")
@@ -96,6 +96,7 @@ def synthesize(scenario: str = "paper", seed: int = 0, config=None, mounts=None)
     counts = measure(cfg, parts, inputs, r_noise)
 
     cal = arm.calibration(locked)
+    matching, corrections = true_tables(parts)
     info = {
         "scenario": scenario, "seed": int(seed), "description": scn.description,
         "rate_hz": float(rate), "samples": n, "duration_s": n / rate,
@@ -103,7 +104,8 @@ def synthesize(scenario: str = "paper", seed: int = 0, config=None, mounts=None)
         "phases": [[k, a, b] for k, a, b in phases],
         "calibration": {**{k: np.asarray(v).tolist() for k, v in cal.items()},
                         "locked_elbow_deg": round(float(np.degrees(locked)), 9),
-                        "mount_angle_deg": [mount_angle_deg(arm.mount1), mount_angle_deg(arm.mount2)]},
+                        "mount_angle_deg": [mount_angle_deg(arm.mount1), mount_angle_deg(arm.mount2)],
+                        "matching": matching, "corrections": corrections},
         "parts": {s: {p: m.info() for p, m in ps.items()} for s, ps in parts.items()},
         "peaks": _peaks(full, phases),
         "frames": ("world: z up, x where the hand moves when the elbow flexes from the tare "
@@ -124,6 +126,7 @@ def _windows(phases) -> dict:
         "elbow_flexion": first["elbow_flexion"],
         "stills": [[a, b] for k, a, b in phases if k in ("static_hanging", "still", "final_still")],
         "throws": [[a, b] for k, a, b in phases if k == "throw"],
+        "reaches": [[a, b] for k, a, b in phases if k == "reach"],
         "free": [[a, b] for k, a, b in phases if k == "free"],
         "final_still": first["final_still"],
     }
@@ -132,7 +135,7 @@ def _windows(phases) -> dict:
 def _peaks(full, phases) -> dict:
     """Peak |rate| (deg/s) and |specific force| (g) per sensor, overall and in the protocol."""
     t = full["t"]
-    first_throw = next(a for k, a, b in phases if k in ("throw", "free"))
+    first_throw = next(a for k, a, b in phases if k in ("throw", "free", "reach"))
     proto = t < first_throw
     out = {}
     for i, s in enumerate(("upper_arm", "forearm")):

@@ -3,7 +3,7 @@
 Every message has two frames, ``[topic, msgpack map]``; every map carries ``v`` (the schema
 version). Topics: ``pose`` (one per sample), ``imu`` (one per driver block, while somebody
 subscribes to it), ``status`` (once a second), ``meta`` (the last-value cache a new subscriber
-gets at once).
+gets at once), ``motion`` (once per motion, when the still after it is anchored).
 
 The ``pose`` map (world frame of the tare: z up, x where the hand moves when the elbow flexes;
 m, deg, s): ``seq``, ``t`` (s, the stream's clock), ``t_mono_ns`` (host CLOCK_MONOTONIC when the
@@ -11,6 +11,12 @@ sample's block arrived), ``elbow_deg``, ``upper``, ``fore`` (unit link vectors),
 ``shoulder``, ``elbow``, ``wrist`` (positions, m; 3 floats each), ``E1``, ``E2`` (sensor to world,
 9 floats row-major), ``q1``, ``q2`` (each sensor's orientation, sensor to world, Hamilton
 (w, x, y, z), unit; 4 floats) and ``flags`` (:mod:`armcapd.flags` bits). Undefined values are nan.
+
+The ``motion`` map: one motion corrected with look-ahead to the still after it, as ``armcapd
+process`` corrects it (:mod:`armcapd.estimate.motions`): ``seq0``, ``seq1`` (its first and last
+sample, inclusive), ``t`` (the samples' times, s, as in ``pose``), ``sensor1``, ``shoulder``,
+``elbow``, ``wrist`` (per sample ``[x, y, z]``, world frame, m; all numbers). Live poses whose
+position such a message will still revise carry ``flags.PROVISIONAL``.
 """
 
 from __future__ import annotations
@@ -31,7 +37,8 @@ POSE = b"pose"
 IMU = b"imu"
 STATUS = b"status"
 META = b"meta"
-TOPICS = (POSE, IMU, STATUS, META)
+MOTION = b"motion"
+TOPICS = (POSE, IMU, STATUS, META, MOTION)
 assert not any(a != b and b.startswith(a) for a in TOPICS for b in TOPICS), "a topic prefixes another"
 
 #: pose-map key -> the pose row's column(s) (armcapd.estimate.pose layout)
@@ -172,6 +179,51 @@ def pack_poses(seq0: int, t, t_mono_ns: int, rows: np.ndarray) -> list[bytes]:
     return _POSE_TEMPLATE.pack(int(seq0), np.ascontiguousarray(t, np.float64), int(t_mono_ns), rows)
 
 
+MOTION_KEYS = ("v", "seq0", "seq1", "t", "sensor1", "shoulder", "elbow", "wrist")
+MOTION_VECTORS = MOTION_KEYS[4:]
+
+
+def _float_array(x) -> bytes:
+    """A msgpack array32 of float64 (0xcb, big-endian) built from x (n,) or, for x (n, 3), of
+    fixarrays of 3: numpy only, no Python object per value (packed off the pose path, it must
+    not hold the interpreter long)."""
+    x = np.ascontiguousarray(x, dtype=">f8")
+    n = x.shape[0]
+    per = 1 if x.ndim == 1 else x.shape[1]
+    cell = np.empty((n, per, 9), np.uint8)
+    cell[:, :, 0] = 0xCB
+    cell[:, :, 1:] = x.reshape(n, per, 1).view(np.uint8).reshape(n, per, 8)
+    if x.ndim == 1:
+        body = cell.reshape(n, 9)
+    else:
+        body = np.empty((n, 1 + 9 * per), np.uint8)
+        body[:, 0] = 0x90 | per
+        body[:, 1:] = cell.reshape(n, 9 * per)
+    return b"\xdd" + n.to_bytes(4, "big") + body.tobytes()
+
+
+def pack_motion(seq0: int, seq1: int, t, positions: dict) -> bytes:
+    """The ``motion`` map's bytes: ``t`` (n,) s, ``positions`` {MOTION_VECTORS key: (n, 3) m},
+    n = seq1 - seq0 + 1 (standard msgpack, what :func:`unpackb` reads)."""
+    out = [bytes([0x80 | len(MOTION_KEYS)]), _fixstr("v"), bytes([SCHEMA_VERSION])]
+    for key, value in (("seq0", seq0), ("seq1", seq1)):
+        out += [_fixstr(key), b"\xcf", int(value).to_bytes(8, "big")]
+    out += [_fixstr("t"), _float_array(t)]
+    for key in MOTION_VECTORS:
+        out += [_fixstr(key), _float_array(positions[key])]
+    return b"".join(out)
+
+
+def motion_rows(m: dict) -> np.ndarray:
+    """A ``motion`` map as pose rows (n, pose.WIDTH): its t and positions, nan elsewhere (the
+    flags too)."""
+    rows = np.full((len(m["t"]), pose.WIDTH), np.nan)
+    rows[:, pose.T] = m["t"]
+    for key in MOTION_VECTORS:
+        rows[:, POSE_VECTORS[key]] = m[key]
+    return rows
+
+
 def pose_row(m: dict) -> np.ndarray:
     """A pose map back into a float64 row of the pose.py layout (``pose.WIDTH``)."""
     row = np.empty(pose.WIDTH)
@@ -224,12 +276,14 @@ def meta_map(config, calibration: dict, *, source_id: str, driver: str) -> dict:
         "name": "armcapd", "type": "MoCap", "source_id": source_id,
         "nominal_srate": config.rate_hz, "channel_format": "float64",
         "topics": [t.decode() for t in TOPICS],
-        "pose_keys": list(POSE_KEYS),
+        "pose_keys": list(POSE_KEYS), "motion_keys": list(MOTION_KEYS),
         "channels": pose_channels(), "channel_count": len(pose_channels()),
         "csv_columns": list(pose.CSV_COLUMNS),
         "imu": {"sensors": list(SENSORS), "axes": list(AXES), "acc_unit": "m/s^2", "gyro_unit": "rad/s",
                 "frame": "sensor (its low-range gyroscope's axes)"},
         "flags": {name: bit for bit, name in sorted(flags.NAMES.items())},
+        "flag_notes": {"PROVISIONAL": "the position will still be revised: a later `motion` "
+                                      "message carries this sample's corrected one"},
         "frame_convention": FRAME_CONVENTION,
         "setup": {"markers": [{"label": m} for _, m in _POS],
                   "links": {s: {"length_m": config.sensors[s].link_length_m,
