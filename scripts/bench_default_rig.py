@@ -95,7 +95,14 @@ def main(argv=None):
     n = len(session.t)
     print(f"{k} poses ({k / rate / 60:.2f} min of stream, {time.monotonic() - t0:.0f} s wall), "
           f"lost {sub.lost}; the session: {n / rate:.1f} s, ends turned {yaw:.2f} deg")
+    settled = tared & ((fl & F.PROVISIONAL) == 0)
+    print(f"rows not PROVISIONAL (corrected, or stills after a correction): "
+          f"{settled.sum() / max(tared.sum(), 1):.0%} of the tared ones")
     for name, ref in (("per session", per), ("continuing", cont)):
+        es = np.linalg.norm(pos - ref, axis=1)[settled]
+        if len(es):
+            print(f"sensor1 not PROVISIONAL vs the truth {name}: max {es.max():.3f} m, "
+                  f"RMS {np.sqrt(np.mean(es ** 2)):.3f} m")
         e = np.linalg.norm(pos - ref, axis=1)[tared]
         first = np.linalg.norm(pos - ref, axis=1)[tared & (seq < n)]
         print(f"sensor1 vs the truth {name}: max {e.max():.3f} m (first session {first.max():.3f} m),"

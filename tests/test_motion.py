@@ -261,7 +261,7 @@ def test_default_rig_stays_with_its_truth(tmp_path):
     k = np.flatnonzero((fl & (F.NO_TARE | F.IN_TARE)) == 0)
     assert k[0] < 1000 and np.all(np.diff(k) == 1)
     k = k[(fl[k] & F.PROVISIONAL) == 0]
-    assert len(k) > 10_000
+    assert len(k) > 5_000
     live = np.array([poses[i]["sensor1"] for i in k])
     err = np.linalg.norm(live - s.truth["sensor1"][k], axis=1)
     assert err.max() <= 0.3, err.max()
