@@ -123,7 +123,7 @@ def collect(sub, seconds, on_msg=None, motions=None):
                 lat, seqs = np.resize(lat, 2 * k), np.resize(seqs, 2 * k)
             lat[k], seqs[k] = t - m["t_mono_ns"], m["seq"]
             k += 1
-            if m["flags"] & STILL:
+            if m.get("flags", 0) & STILL:
                 if still_since is None:
                     still_since = (m["seq"], t)
                     starts = starts[-20:] + [still_since]
@@ -204,6 +204,8 @@ def main():
     ap.add_argument("--block", type=int, help="samples per block of the sim driver (default: its own)")
     ap.add_argument("--subscriber-realtime", type=int, default=0, metavar="N",
                     help="diagnostic: run this subscriber SCHED_FIFO N as well (0: ordinary)")
+    ap.add_argument("--skip-cold-start", action="store_true",
+                    help="no cold start (an empty numba cache) first: a loaded machine's takes minutes")
     ap.add_argument("--bare-publisher", nargs=2, metavar=("ENDPOINT", "SECONDS"), help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.bare_publisher:
@@ -226,15 +228,17 @@ def main():
     tmp = Path(tempfile.mkdtemp(prefix="bench_latency_"))
     cold = tmp / "numba-cache"
     cold.mkdir()
-    daemon, sub, cold_first = start_daemon(ctx, tmp, {"NUMBA_CACHE_DIR": str(cold)})
-    stop_daemon(daemon, sub)
-    print(f"cold start: first pose {cold_first:.2f} s after `armcapd run` started, with an empty "
-          f"NUMBA_CACHE_DIR (required <= 10 s)", flush=True)
+    cold_first = float("nan")
+    if not args.skip_cold_start:
+        daemon, sub, cold_first = start_daemon(ctx, tmp, {"NUMBA_CACHE_DIR": str(cold)})
+        stop_daemon(daemon, sub)
+        print(f"cold start: first pose {cold_first:.2f} s after `armcapd run` started, with an "
+              f"empty NUMBA_CACHE_DIR (required <= 10 s)", flush=True)
     runs = {}
     for shoulder in ("free", "fixed"):
         runs[shoulder] = measure(ctx, tmp, args, shoulder)
     ctx.term()
-    ok = cold_first <= 10.0
+    ok = args.skip_cold_start or cold_first <= 10.0
     for shoulder, r in runs.items():
         what = "with motions" if shoulder == "free" else "without motions (shoulder fixed)"
         print(f"\nsummary {what}, over {r['wall']:.0f} s ({r['n']} poses, seq {r['seq0']}..{r['seq1']}):")

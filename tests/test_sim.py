@@ -213,7 +213,7 @@ def test_world_frame_contract_at_the_tare(scenario):
     np.testing.assert_allclose(tr["sensor2"] - tr["elbow"], 0.3 * tr["fore"], atol=1e-12)
 
 
-@pytest.mark.parametrize("scenario", SHORT)
+@pytest.mark.parametrize("scenario", sorted(set(SHORT) - {"seated"}))   # reaches: test_motion.py
 def test_protocol_windows(scenario):
     s = session(scenario)
     w, tr = s.info["windows"], s.truth

@@ -17,9 +17,9 @@ nan).
 Orientation: :mod:`armcapd.estimate.rotation`'s integrator on the bias-corrected rates. A gap
 of k-1 missing samples (``dseq = k``) is one step of k sample periods on the same interpolation.
 
-Position (``[estimator] shoulder = "fixed"``: the sensor at d1 along the upper arm from the shoulder,
-held at the world origin, nothing integrated; else): the upper-arm sensor's specific force rotated into the world plus ``(0, 0, -g)``,
-integrated twice by the trapezoid rule. The velocity is held at zero in a still once it has
+Position (``[estimator] shoulder = "fixed"``: the sensor at d1 along the upper arm from the
+shoulder, held at the world origin, nothing integrated; else): the upper-arm sensor's specific
+force rotated into the world plus ``(0, 0, -g)``, integrated twice by the trapezoid rule. The velocity is held at zero in a still once it has
 lasted two windows, if the velocity is below V_ZUPT then, else once it has lasted ``n_min`` (a
 pause of the arm while the body carries it looks still for a moment), and when such a still ends it restarts from the integral of the acceleration over
 the window (the motion may have begun there, below the thresholds).
@@ -45,7 +45,8 @@ saturated or a value was not finite; GAP after missing samples; STILL; RETARE; N
 tare is under way, IN_TARE during it (both with nan values); HEADING_FALLBACK on every row of a
 tare that used the paper's heading rule; RECONNECTED (set by :func:`reconnect`) until the next
 tare; PROVISIONAL (free shoulder) from the first row of motion after the tare on, until
-:func:`set_motion_end` settles it (the motion corrected, the arm still). The orientations q1, q2 are nan before and during the tare and on INVALID rows.
+:func:`set_motion_end` settles it (the motion corrected, the arm still). The orientations q1, q2
+are nan before and during the tare and on INVALID rows.
 
 Layouts: ``params`` (float64, :func:`make_params`) and ``state`` (float64, :func:`new_state`) are
 indexed by the ``P_*`` and ``S_*`` offsets below; frame matrices are stored row-major.
