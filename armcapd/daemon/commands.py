@@ -42,6 +42,7 @@ def _tare(d) -> dict:
 @handles("reset_position")
 def _reset_position(d) -> dict:
     d.pipeline.estimator.reset_position()
+    d.motions.rebase()   # the motions after it go on from the new origin
     log.info("position reset")
     return {}
 

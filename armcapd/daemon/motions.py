@@ -86,6 +86,12 @@ class MotionWorker:
             K.set_motion_end(state, state[K.S_POS:K.S_POS + 3] + delta,
                              v_end if settled else state[K.S_VEL:K.S_VEL + 3].copy(), settled)
 
+    def rebase(self):
+        """The live position was reset (``reset-position``): the motions start afresh, from
+        the live position at their first still."""
+        self._gen += 1
+        self._in.put(-self._gen)
+
     def close(self, pub, timeout_s: float = 30.0):
         """Correct what is queued (up to ``timeout_s``), publish it, stop the worker."""
         self._in.put(_STOP)
@@ -94,23 +100,26 @@ class MotionWorker:
 
     # -- the worker thread ----------------------------------------------------------------------
     def _work(self):
-        gen, tracker = self._gen, Motions()
+        gen, tracker, offset = self._gen, Motions(), np.zeros(3)
         while True:
             item = self._in.get()
             if item is _STOP:
                 return
-            if isinstance(item, int):
-                gen, tracker = item, Motions()
+            if isinstance(item, int):   # a new tare (from the origin), or a rebase (-gen)
+                gen, tracker, offset = abs(item), Motions(), (np.zeros(3) if item > 0 else None)
                 continue
             try:
                 for mv in self._feed(tracker, *item):
+                    if offset is None:   # rebased: from the live position at the first anchor
+                        offset = mv.extra[0, 2:5] - mv.p[0]
+                    mv.p = mv.p + offset
                     self._out.put((gen, *self._pack(mv)))
                 if tracker.held > self.max_rows:
                     log.warning("a motion longer than %g s: not corrected", MAX_MOTION_S)
-                    tracker = Motions()
+                    tracker, offset = Motions(), None
             except Exception:   # never the daemon's end: the live stream goes on uncorrected
                 log.exception("motion correction failed; starting afresh")
-                tracker = Motions()
+                tracker, offset = Motions(), None
 
     @staticmethod
     def _feed(tracker, seq0, rows, f1, w1):
