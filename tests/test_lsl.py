@@ -21,7 +21,7 @@ os.environ["LSLAPICFG"] = str(Path(__file__).with_name("lsl_api.cfg"))   # befor
 pylsl = pytest.importorskip("pylsl", reason="the optional extra lsl (pylsl) is not installed")
 
 from armcapd import config as C   # noqa: E402
-from armcapd import dumps, flags   # noqa: E402
+from armcapd import dumps   # noqa: E402
 from armcapd import pose   # noqa: E402
 from armcapd.stream import control   # noqa: E402
 from armcapd.stream.client import Subscriber   # noqa: E402

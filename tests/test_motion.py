@@ -16,9 +16,7 @@ import pytest
 import zmq
 
 from armcapd import config as C
-from armcapd import dumps
 from armcapd import flags as F
-from armcapd import offline
 from armcapd import pose as P
 from armcapd.estimate.calibration import Calibration
 from armcapd.stream import messages
@@ -92,7 +90,6 @@ def test_motions_are_process_and_live_positions_follow_them(tmp_path, paper):
     tail = subprocess.Popen([PY, "-m", "armcapd", "tail", "--topic", "motion", "--format", "csv",
                              "--count", "3", "--endpoint", pub], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, env=env)
-    time.sleep(3.0)   # tail subscribed before the first motion (they come > 10 s in)
     proc = subprocess.Popen([PY, "-m", "armcapd", "run", "-c", str(cfg_path), "--calibration",
                              str(out / "cal.json"), "--replay", str(out / "dump.armcap"),
                              "--wait-subscribers", "2"],

@@ -61,6 +61,13 @@ def unpackb(data: bytes) -> dict:
     return obj
 
 
+def fixstr(key: str) -> bytes:
+    """A msgpack fixstr of ``key`` (under 32 bytes)."""
+    b = key.encode()
+    assert len(b) < 32
+    return bytes([0xA0 | len(b)]) + b
+
+
 MOTION_KEYS = ("v", "seq0", "seq1", "t", "sensor1", "shoulder", "elbow", "wrist")
 MOTION_VECTORS = MOTION_KEYS[4:]
 
@@ -87,12 +94,12 @@ def _float_array(x) -> bytes:
 def pack_motion(seq0: int, seq1: int, t, positions: dict) -> bytes:
     """The ``motion`` map's bytes: ``t`` (n,) s, ``positions`` {MOTION_VECTORS key: (n, 3) m},
     n = seq1 - seq0 + 1 (standard msgpack, what :func:`unpackb` reads)."""
-    out = [bytes([0x80 | len(MOTION_KEYS)]), _fixstr("v"), bytes([SCHEMA_VERSION])]
+    out = [bytes([0x80 | len(MOTION_KEYS)]), fixstr("v"), bytes([SCHEMA_VERSION])]
     for key, value in (("seq0", seq0), ("seq1", seq1)):
-        out += [_fixstr(key), b"\xcf", int(value).to_bytes(8, "big")]
-    out += [_fixstr("t"), _float_array(t)]
+        out += [fixstr(key), b"\xcf", int(value).to_bytes(8, "big")]
+    out += [fixstr("t"), _float_array(t)]
     for key in MOTION_VECTORS:
-        out += [_fixstr(key), _float_array(positions[key])]
+        out += [fixstr(key), _float_array(positions[key])]
     return b"".join(out)
 
 

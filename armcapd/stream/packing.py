@@ -14,13 +14,7 @@ from numba import njit
 
 from armcapd import pose
 
-from .messages import POSE_KEYS, POSE_VECTORS, SCHEMA_VERSION
-
-
-def _fixstr(key: str) -> bytes:
-    b = key.encode()
-    assert len(b) < 32
-    return bytes([0xA0 | len(b)]) + b
+from .messages import POSE_KEYS, POSE_VECTORS, SCHEMA_VERSION, fixstr
 
 
 class _PoseTemplate:
@@ -33,7 +27,7 @@ class _PoseTemplate:
         floats = []                # (byte offset, row column)
         ints = {}                  # key -> byte offset
         for key in POSE_KEYS:
-            out += _fixstr(key)
+            out += fixstr(key)
             if key == "v":
                 out.append(SCHEMA_VERSION)
             elif key in ("seq", "t_mono_ns", "flags"):
