@@ -405,6 +405,41 @@ def test_fast_targets_hold_for_other_seeds():
         assert pk["gyro_axis_dps"] < 3700 and pk["acc_axis_g"] < 110
 
 
+def test_pitch_twists_the_upper_arm_past_the_converter_rails():
+    """The pitch: humeral rotation to ~7000 deg/s with the elbow nearly extended, forearm
+    60-100 g; the high-range gyroscope linear past its +-4000 deg/s until the converter's rails
+    (~5000 deg/s on the shipped wiring) clip it, in every throw."""
+    cmax = (1 << 16) - 1
+    for seed in (0, 1, 2):
+        s = session("pitch", seed)
+        pk = s.info["peaks"]
+        assert 6500 <= pk["upper_arm"]["gyro_dps"] <= 7700, pk
+        assert 60 <= pk["forearm"]["acc_g"] <= 100 and pk["forearm"]["acc_axis_g"] < 110, pk
+        w1 = s.truth["gyro"][:, 0]
+        k = np.argmax(np.linalg.norm(w1, axis=1))
+        link = s.truth["E1"][k].T @ s.truth["upper"][k]          # the link in the sensor frame
+        assert abs(np.degrees(w1[k] @ link)) > 6500              # a twist about the link itself
+        assert s.truth["elbow_deg"][k] < 10.0                    # ... with the elbow nearly straight
+        for sensor in SENSORS:
+            m = s.parts[sensor]["gyro_high"]
+            pc = s.config.sensors[sensor].parts["gyro_high"]
+            along = _inputs(s, sensor, "gyro") @ m.A.T
+            c = s.counts[:, pc.channels]
+            rail = (c == 0) | (c == cmax)
+            for a, b in s.info["windows"]["throws"]:
+                k = mask(s, (a, b))
+                assert 8 <= rail[k].any(axis=1).sum() <= 40        # ms on a rail per throw
+            assert not rail[s.t < s.info["windows"]["throws"][0][0]].any()
+            # between the part's nominal range and the rails it still reads the input
+            lin = (np.abs(along) > 4200) & (np.abs(along) < 4700)
+            assert lin.sum() >= 6
+            got = m.along_axes(_volts(s, pc))
+            err = (got - along - m.drift_path / (1 + m.scale))[lin]
+            assert np.abs(err).max() < 6 * m.noise[0] + 1.0
+            # ... and on a rail it reads less than the input
+            assert np.all(np.abs(got[rail]) < np.abs(along[rail]))
+
+
 def test_paper_pace_is_a_few_hundred_deg_per_second():
     pk = session("paper").info["peaks"]
     assert 300 < pk["forearm"]["gyro_dps"] < 1000

@@ -101,8 +101,10 @@ def mount_angle_deg(mount):
 class Arm:
     """The two-link arm and its motion; :meth:`evaluate` gives the ground truth at any times.
 
-    ``shoulder_angles``: Signals (rad) of the chain Rz(q1) Ry(q2) Rx(q3); ``elbow``: Signal (rad),
-    the hinge angle; ``shoulder_pos``: Signals (m) of the shoulder's world x, y, z.
+    ``shoulder_angles``: Signals (rad) of the chain Rz(q1) Ry(q2) Rx(q3); ``humeral``: Signal
+    (rad), the upper arm's twist about its own link after that chain (humeral rotation, + about
+    ``LINK``; it turns the elbow's hinge axis with it); ``elbow``: Signal (rad), the hinge angle;
+    ``shoulder_pos``: Signals (m) of the shoulder's world x, y, z.
     """
 
     l1: float
@@ -112,11 +114,12 @@ class Arm:
     mount1: np.ndarray
     mount2: np.ndarray
     shoulder_angles: list = field(default_factory=lambda: [Signal(), Signal(), Signal()])
+    humeral: Signal = field(default_factory=Signal)
     elbow: Signal = field(default_factory=Signal)
     shoulder_pos: list = field(default_factory=lambda: [Signal(), Signal(), Signal()])
 
     def end(self) -> float:
-        sigs = [*self.shoulder_angles, self.elbow, *self.shoulder_pos]
+        sigs = [*self.shoulder_angles, self.humeral, self.elbow, *self.shoulder_pos]
         return max(s.end() for s in sigs)
 
     def evaluate(self, t) -> dict:
@@ -128,7 +131,7 @@ class Arm:
         R = np.broadcast_to(np.eye(3), (n, 3, 3)).copy()
         w = np.zeros((n, 3))
         al = np.zeros((n, 3))
-        for axis, sig in zip(SHOULDER_AXES, self.shoulder_angles):
+        for axis, sig in (*zip(SHOULDER_AXES, self.shoulder_angles), (LINK, self.humeral)):
             q, dq, ddq = sig(t)
             z = R @ axis
             al = al + z * ddq[:, None] + np.cross(w, z) * dq[:, None]

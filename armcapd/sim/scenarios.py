@@ -29,7 +29,13 @@ per sample to synthesize than a short one.
 Paces (peaks at the forearm sensor over seeds): ``paper``, a few hundred deg/s (forearm
 ~650-710 deg/s and ~4.3-5 g, upper arm ~340-390 deg/s); ``fast``, pitching-like (forearm
 ~3000-3300 deg/s and ~80-95 g, upper arm ~1450-1650 deg/s and ~20-26 g), far past the
-low-range parts but within the high-range ones (< 3100 deg/s and < 80 g on any axis).
+low-range parts but within the high-range ones (< 3100 deg/s and < 80 g on any axis);
+``pitch``, the ``fast`` throw with a sharper elbow extension and the upper arm twisting about
+its link (humeral rotation: 160 deg +-4 % outward in the wind-up, back in 50 ms centred 85 % into
+the forward swing, the elbow extended by then): both sensors ~7050-7250 deg/s (the twist
+shows ~6600-6800 deg/s on the sensors' x axes, beyond the high-range gyroscopes' converter
+rails near 5000 deg/s for ~15 ms per throw), forearm ~88-90 g (~65 g on an axis), upper arm
+~25 g.
 """
 
 from __future__ import annotations
@@ -69,6 +75,9 @@ CATALOG = {s.name: s for s in [
     Scenario("long", "the paper's rig: the protocol, then 10 minutes of continuous arbitrary "
              "arm motion (shoulder, elbow and shoulder position all moving, no stills), one "
              "throw", throws=1, free_s=600.0),
+    Scenario("pitch", "the paper's mounts, pitches: the fast throws with the upper arm twisting "
+             "(humeral rotation, elbow nearly extended) to ~7000 deg/s near release, past the "
+             "high-range gyroscopes' rails; forearm ~60-100 g", pace="pitch"),
 ]}
 
 #: scenario name -> one-line description (for --help).
@@ -88,6 +97,9 @@ class Pace:
     elbow_flex: float  # elbow flexion during the wind-up
     ext_start: float   # elbow extension starts this fraction into the forward swing
     ext_time: float    # ... and lasts this long
+    twist: float = 0.0       # humeral rotation: external in the wind-up, back internally near release
+    twist_at: float = 0.0    # the internal rotation's middle, this fraction into the forward swing
+    twist_time: float = 0.0  # ... and its duration, s
 
 
 PACES = {
@@ -95,6 +107,9 @@ PACES = {
                   elbow_flex=100.0, ext_start=0.35, ext_time=0.55),
     "fast": Pace(wind=1.0, hold=0.10, forward=0.2, follow=1.0, q2_top=150.0, q2_release=285.0,
                  elbow_flex=100.0, ext_start=0.45, ext_time=0.1),
+    "pitch": Pace(wind=1.0, hold=0.10, forward=0.2, follow=1.0, q2_top=150.0, q2_release=285.0,
+                  elbow_flex=100.0, ext_start=0.35, ext_time=0.07, twist=160.0, twist_at=0.85,
+                  twist_time=0.05),
 }
 
 
@@ -231,6 +246,11 @@ def _add_throw(arm: Arm, t0: float, p: Pace, rng, last=False) -> float:
     flex = v(p.elbow_flex)
     ext0 = ta + p.ext_start * p.forward
     el.add(Step(t0 + 0.25 * p.wind, t0 + p.wind, flex * D), Step(ext0, ext0 + p.ext_time, -flex * D))
+    if p.twist:
+        # humeral rotation: out (external) in the wind-up, back hard near release
+        tw, tm = v(p.twist), ta + p.twist_at * p.forward
+        arm.humeral.add(Step(t0 + 0.25 * p.wind, t0 + p.wind, tw * D),
+                        Step(tm - 0.5 * p.twist_time, tm + 0.5 * p.twist_time, -tw * D))
     # shoulder about z (turn back, then forward) and about x (sideways), back to 0 (the last
     # throw ends turned by 10 deg about the vertical)
     yaw_back, yaw_fwd = v(-25.0, 0.1), v(40.0, 0.1)

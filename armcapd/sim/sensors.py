@@ -9,7 +9,10 @@ sensor frame). Its output, in its unit as read with the NOMINAL sensitivity, is
     u_j = clip(b_j + d_j(t) + (1 + s_j) a_j.x + n_j(t),  b_j - (1 + s_j) R,  b_j + (1 + s_j) R)
 
 b the bias, s the scale error, d a random-walk bias drift (0 at t = 0), n white noise, R the
-part's range (the output pins at its rails where the input along an axis is beyond +-R). The
+part's range times its headroom (the output pins at its rails where the input along an axis is
+beyond them: +-range for every part but the high-range gyroscope, whose output stays linear
+past its nominal +-4000 deg/s up to beyond the converter's rails, which it meets near
++-5000 deg/s on the shipped wiring: there the converter clips it). The
 converter sees ``volts = zero_v + v_per_unit * u`` (nominal zero_v and v_per_unit), which is the
 same as the part's TRUE zero ``zero_v + b v_per_unit`` and TRUE sensitivity ``v_per_unit (1 + s)``
 applied to the input; volts are clipped to ``adc.volts`` and quantised to ``adc.bits``:
@@ -68,6 +71,7 @@ class Magnitude:
     nonorth_deg: float   # each axis tilted on its own by up to this, deg
     noise: float         # white noise, rms per sample, part unit
     drift: float         # bias random walk, part unit per sqrt(s)
+    headroom: float = 1.0   # the output is linear up to headroom * range (then the part's rails)
 
 
 #: the table above, per part name.
@@ -75,7 +79,7 @@ MAGNITUDES = {
     "acc_low": Magnitude((0.010, 0.020), (0.01, 0.02), (0.8, 1.2), "gyro_low", 0.2, 0.007, 5e-5),
     "acc_high": Magnitude((0.15, 0.40), (0.01, 0.02), (1.0, 2.0), "acc_low", 0.3, 0.10, 2e-3),
     "gyro_low": Magnitude((2.0, 5.0), (0.01, 0.02), (0.0, 0.0), None, 0.0, 0.3, 0.01),
-    "gyro_high": Magnitude((5.0, 15.0), (0.01, 0.02), (1.0, 2.0), "gyro_low", 0.3, 2.0, 0.1),
+    "gyro_high": Magnitude((5.0, 15.0), (0.01, 0.02), (1.0, 2.0), "gyro_low", 0.3, 2.0, 0.1, 1.3),
 }
 _ORDER = ("gyro_low", "gyro_high", "acc_low", "acc_high")   # references before the parts using them
 
@@ -88,7 +92,7 @@ class PartModel:
     name: str
     kind: str               # "acc" | "gyro"
     unit: str
-    range: float
+    range: float            # nominal (the config's)
     A: np.ndarray           # (3, 3) rows: the part's axes in the sensor frame
     bias: np.ndarray        # (3,) at t = 0
     scale: np.ndarray       # (3,) true sensitivity = nominal * (1 + scale)
@@ -96,6 +100,7 @@ class PartModel:
     drift: np.ndarray       # (3,) random walk, per sqrt(s)
     zero_v_nominal: np.ndarray
     v_per_unit_nominal: np.ndarray
+    headroom: float = 1.0
     drift_path: np.ndarray | None = None   # (n, 3) the realised drift (set by measure)
 
     @property
@@ -112,7 +117,7 @@ class PartModel:
         """The part's output in its unit (nominal sensitivity), saturated: x (n, 3) the input
         in the sensor frame, noise and drift (n, 3)."""
         u = self.bias + drift + (1.0 + self.scale) * (x @ self.A.T) + noise
-        rail = (1.0 + self.scale) * self.range
+        rail = (1.0 + self.scale) * self.range * self.headroom
         return np.clip(u, self.bias - rail, self.bias + rail)
 
     def volts(self, x, noise, drift):
@@ -165,6 +170,7 @@ def make_parts(config, rng, factor=1.0) -> dict:
                 sensor=s, name=p, kind=nominal.kind, unit=nominal.unit, range=float(nominal.range),
                 A=A, bias=_signed(rng, *m.bias) * factor, scale=_signed(rng, *m.scale) * factor,
                 noise=np.full(3, m.noise * factor), drift=np.full(3, m.drift * factor),
+                headroom=m.headroom,
                 zero_v_nominal=np.asarray(nominal.zero_v, float),
                 v_per_unit_nominal=np.asarray(nominal.v_per_unit, float))
         out[s] = {p: models[p] for p in PARTS}
