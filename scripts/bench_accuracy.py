@@ -1,6 +1,6 @@
 """Accuracy against the synthetic rig's truth: simulate, calibrate, process, compare.
 
-    .venv/bin/python scripts/bench_accuracy.py [--scenarios paper arbitrary fast rough] [--seeds 0 1 2]
+    .venv/bin/python scripts/bench_accuracy.py [--scenarios paper arbitrary fast rough pitch] [--seeds 0 1 2]
 
 Per scenario and seed it runs ``armcapd simulate`` and ``armcapd calibrate`` (windows found in
 the data), then processes (:func:`armcapd.estimate.offline.process`, what ``armcapd process``
@@ -212,7 +212,7 @@ def table(title, cols, rows):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--scenarios", nargs="+", default=["paper", "arbitrary", "fast", "rough"])
+    ap.add_argument("--scenarios", nargs="+", default=["paper", "arbitrary", "fast", "rough", "pitch"])
     ap.add_argument("--seeds", nargs="+", type=int, default=[0])
     ap.add_argument("--json", help="write the figures to this file too")
     args = ap.parse_args(argv)

@@ -184,3 +184,72 @@ def test_locked_window_reaching_into_the_elbow_move_is_cut():
     assert res.windows["locked_elbow"][0] > int((a - 1.2) * r)
     assert res.quality["E12"]["residual_dps"] < 3.0
     assert _within_limits(_errors(s, res)), _errors(s, res)
+
+
+# --- saturated and clipped samples are left out of every fit --------------------------------
+
+@pytest.fixture(scope="module")
+def pitch():
+    """The pitch session (seed 0), calibrated from the whole of it and from it cut before the
+    first throw."""
+    s = synthesize("pitch", seed=0)
+    cut = int(round(s.info["windows"]["throws"][0][0] * s.rate_hz))
+    return s, fit.calibrate(s.config, s.counts), fit.calibrate(s.config, s.counts[:cut])
+
+
+def test_a_session_with_clipping_throws_calibrates_as_well_as_one_without(pitch):
+    """Every throw of the pitch clips the high-range gyroscopes at the converter's rails: the
+    whole session calibrates within the limits, as well as the session cut before its throws,
+    and says what it left out: each clipped sample (the truth's rate past the rails), and the
+    still-to-still rotation over each throw."""
+    s, whole, cut = pitch
+    e_whole, e_cut = _errors(s, whole), _errors(s, cut)
+    assert _within_limits(e_whole), e_whole
+    for k in ("E12", "e1", "e2"):
+        assert e_whole[k] <= e_cut[k] + 0.1, (k, e_whole, e_cut)
+    for k in ("L1", "L2"):
+        assert e_whole[k] <= e_cut[k] + 0.2, (k, e_whole, e_cut)
+    lo = whole.quality["left_out"]
+    # the truth: samples where a high-range gyroscope's input along one of its axes is past
+    # what the fusion trusts (fusion.saturation of its range) or its converter's rails
+    over = np.zeros(len(s.t), bool)
+    for i, sensor in enumerate(("upper_arm", "forearm")):
+        m = s.parts[sensor]["gyro_high"]
+        along = np.degrees(s.truth["gyro"][:, i]) @ m.A.T
+        over |= np.any(np.abs(along) > 0.95 * m.range, axis=1)
+    assert over.sum() > 0
+    assert abs(lo["saturated_samples"] - over.sum()) <= 0.1 * over.sum() + 6, (lo, over.sum())
+    assert lo["untrusted_samples"] > lo["saturated_samples"]
+    assert lo["still_to_still"] == {"upper_arm": 3, "forearm": 3}
+    assert lo["stills"] == 0 and not any(lo["windows"].values())
+    assert not any(lo["pivot_segments"].values())
+    assert cut.quality["left_out"]["saturated_samples"] == 0
+    assert cut.quality["left_out"]["still_to_still"] == {"upper_arm": 0, "forearm": 0}
+    json.dumps(whole.quality)   # goes into CAL.json as it is
+
+
+def test_a_clip_inside_the_calibration_windows_is_left_out():
+    """The paper's session with both gyroscopes of the upper arm pinned to a rail for 30 ms in
+    the middle of the locked-elbow rotation and of the flexion (a knock): those windows are
+    cut to their longest clean run, the matching leaves the samples out, and the calibration
+    stays within the limits: the fits of the geometry leave out the clip's samples, the pivot
+    fits integrate over each window's longest clean run."""
+    s = synthesize("paper", seed=0)
+    counts = s.counts.copy()
+    chans = np.concatenate([s.config.sensors["upper_arm"].parts[p].channels
+                            for p in ("gyro_low", "gyro_high")])
+    for kind in ("locked_elbow", "elbow_flexion"):
+        a, b = s.info["windows"][kind]
+        k = int(round((0.6 * a + 0.4 * b) * s.rate_hz))
+        counts[k:k + 30, chans] = 65535
+    res = fit.calibrate(s.config, counts)
+    lo = res.quality["left_out"]
+    assert lo["saturated_samples"] == 60
+    pad = int(round(fit.UNTRUSTED_PAD_S * s.rate_hz))
+    assert lo["untrusted_samples"] == 2 * (30 + 2 * pad)
+    for kind in ("locked_elbow", "elbow_flexion"):
+        assert lo["windows"][kind] == 30 + 2 * pad
+        assert lo["pivot_segments"][kind] > 0.3 * (res.windows[kind][1] - res.windows[kind][0])
+    assert lo["windows"]["static_hanging"] == 0
+    assert sum(lo["matching"]["upper_arm"].values()) > 0
+    assert _within_limits(_errors(s, res)), _errors(s, res)

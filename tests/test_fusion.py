@@ -13,6 +13,7 @@ from armcapd import config as C
 from armcapd import flags as F
 from armcapd import sim
 from armcapd.errors import ConfigError, DataError
+from armcapd.estimate import matching
 from armcapd.fusion import KINDS, Corrections, Fusion, Matching
 from armcapd.units import DEG, G
 
@@ -223,7 +224,7 @@ def _matching_rig(kind, axes=3, seed=0):
 @pytest.mark.parametrize("kind", ["gyro", "acc"])
 def test_matching_recovers_a_known_misalignment_and_offset(kind):
     counts, truth, A, c, still, fast, b_sigma = _matching_rig(kind)
-    m = Matching.fit(CFG, counts, still_mask=still)
+    m = matching.fit(CFG, counts, still_mask=still)
     ki = 0 if kind == "acc" else 1
     M_true = np.linalg.inv(A)
     b_true = -M_true @ c * SI[kind]
@@ -246,7 +247,7 @@ def test_matching_recovers_a_known_misalignment_and_offset(kind):
 
 def test_matching_refuses_the_gain_without_excitation_and_still_matches_the_offset():
     counts, truth, A, c, still, fast, b_sigma = _matching_rig("gyro", axes=1)
-    m = Matching.fit(CFG, counts, still_mask=still)
+    m = matching.fit(CFG, counts, still_mask=still)
     q = m.quality["forearm"]["gyro"]
     assert not q["gain_fitted"] and "excitation" in q["reason"]
     assert np.array_equal(m.M[1, 1], np.eye(3))
@@ -255,7 +256,7 @@ def test_matching_refuses_the_gain_without_excitation_and_still_matches_the_offs
 
 def test_matching_finds_the_stills_itself():
     counts, truth, A, c, still, fast, b_sigma = _matching_rig("gyro")
-    m = Matching.fit(CFG, counts)
+    m = matching.fit(CFG, counts)
     q = m.quality["upper_arm"]["gyro"]
     assert 1000 <= q["still_samples"] <= 1600 and q["offset_from"] == "still"
     assert np.abs(m.b[0, 1] + np.linalg.inv(A) @ c * DEG).max() < 5 * b_sigma * DEG
@@ -291,7 +292,7 @@ def test_corrections_apply_gain_after_bias_per_sensor():
 
 def test_matching_and_corrections_round_trip_through_json():
     counts, *_ = _matching_rig("gyro")
-    m = Matching.fit(CFG, counts)
+    m = matching.fit(CFG, counts)
     m2 = Matching.from_dict(json.loads(json.dumps(m.to_dict())))
     assert np.array_equal(m.M, m2.M) and np.array_equal(m.b, m2.b) and m2.quality == m.quality
     cor = Corrections(np.random.default_rng(4).normal(size=(2, 2, 3, 3)), np.ones((2, 2, 3)))
@@ -349,7 +350,7 @@ def session(sessions, scenario, config=None, key=None):
     key = key or scenario
     if key not in sessions:
         s = sim.synthesize(scenario, seed=0, config=config)
-        sessions[key] = (s, Matching.fit(s.config, s.counts))
+        sessions[key] = (s, matching.fit(s.config, s.counts))
     return sessions[key]
 
 

@@ -22,12 +22,13 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from numba import njit
 
+from armcapd import flags as F
 from armcapd.errors import ArmcapError
 from armcapd.units import DEG, G
 
-from .windows import moving_mean
+from .rotation import integrate_frames
+from .windows import moving_mean, runs
 
 #: E12 is refused when the second-strongest rotation direction has less rms rate than this
 #: (deg/s) or than this fraction of the strongest.
@@ -40,6 +41,8 @@ STILL_EDGE_S = 0.25
 #: a pivot fit whose gyro or accelerometer gain is off 1 by more than this (fraction, along any
 #: direction) has not converged: real parts are a few percent off.
 MAX_GAIN_ERROR = 0.1
+#: samples this near (s) one where a part saturated or clipped are left out of the fits too.
+UNTRUSTED_PAD_S = 0.1
 
 
 class CalibrationError(ArmcapError):
@@ -47,51 +50,6 @@ class CalibrationError(ArmcapError):
 
 
 # --- rotations ---------------------------------------------------------------------------
-
-@njit(cache=True, nogil=True)
-def integrate_rotation(w, dt):
-    """R[k] (n, 3, 3): the sensor's attitude at sample k relative to sample 0, from rates
-    w (n, 3) rad/s in the sensor frame, each held over dt s (exact exponential map)."""
-    n = w.shape[0]
-    R = np.empty((n, 3, 3))
-    C = np.eye(3)
-    D = np.empty((3, 3))
-    N = np.empty((3, 3))
-    for k in range(n):
-        R[k] = C
-        x, y, z = w[k, 0] * dt, w[k, 1] * dt, w[k, 2] * dt
-        th2 = x * x + y * y + z * z
-        if th2 < 1e-12:
-            a, b = 1.0 - th2 / 6.0, 0.5 - th2 / 24.0
-        else:
-            th = np.sqrt(th2)
-            a, b = np.sin(th) / th, (1.0 - np.cos(th)) / th2
-        # D = I + a K + b K^2, K = [w dt]x; K^2 = v v^T - th2 I
-        v = (x, y, z)
-        for i in range(3):
-            for j in range(3):
-                D[i, j] = b * v[i] * v[j] + ((1.0 - b * th2) if i == j else 0.0)
-        D[0, 1] -= a * z
-        D[1, 0] += a * z
-        D[0, 2] += a * y
-        D[2, 0] -= a * y
-        D[1, 2] -= a * x
-        D[2, 1] += a * x
-        for i in range(3):
-            for j in range(3):
-                N[i, j] = C[i, 0] * D[0, j] + C[i, 1] * D[1, j] + C[i, 2] * D[2, j]
-        # keep C orthonormal: Gram-Schmidt on its columns
-        for j in range(3):
-            for m in range(j):
-                d = N[0, j] * N[0, m] + N[1, j] * N[1, m] + N[2, j] * N[2, m]
-                for i in range(3):
-                    N[i, j] -= d * N[i, m]
-            s = np.sqrt(N[0, j] ** 2 + N[1, j] ** 2 + N[2, j] ** 2)
-            for i in range(3):
-                N[i, j] /= s
-        C[:, :] = N
-    return R
-
 
 def angle_deg(a, b) -> float:
     """Angle between two vectors, deg."""
@@ -128,17 +86,22 @@ def _sym(p):
 
 class _PivotProblem:
     """Residuals of the pivot model over decimated samples, of |f| = g in the stills, and of
-    the gravity direction carried by the gyro from each still to the next; parameters
-    [gyro gain sym (6), acc gain (9), acc bias (3), then per segment lever r (3), up u0 (3)]."""
+    the gravity direction carried by the gyro from each still to the next (but over an
+    ``untrusted`` sample, (n,) bool); parameters [gyro gain sym (6), acc gain (9), acc bias (3),
+    then per segment lever r (3), up u0 (3)]."""
 
-    def __init__(self, gyro, acc, rate_hz, bias, segments, stills, smooth_s, step):
+    def __init__(self, gyro, acc, rate_hz, bias, segments, stills, smooth_s, step, untrusted):
         self.dt = 1.0 / rate_hz
         # still to still: the rates in between (bias: the two stills' mean), both stills' mean f
         self.transits = []
+        self.transits_left_out = 0
         for sa, sb in zip(stills[:-1], stills[1:]):
             a, b = (sa.start + sa.stop) // 2, (sb.start + sb.stop) // 2
+            if untrusted[a:b + 1].any():        # the rotation over a clip is unknown
+                self.transits_left_out += 1
+                continue
             wb = 0.5 * (gyro[sa].mean(axis=0) + gyro[sb].mean(axis=0))
-            wm = np.concatenate([gyro[a:b] - wb, np.zeros((1, 3))])
+            wm = gyro[a:b + 1] - wb
             wgt = G * np.sqrt(min(sa.stop - sa.start, sb.stop - sb.start) / step)
             self.transits.append((wm, acc[sa].mean(axis=0), acc[sb].mean(axis=0), wgt))
         self.width = max(int(round(smooth_s * rate_hz)), 1)
@@ -158,9 +121,9 @@ class _PivotProblem:
         """Each segment's attitudes (n, 3, 3) and each transit's whole rotation (3, 3)."""
         key = Gc.tobytes()
         if self._cache[0] != key:
-            segs = [integrate_rotation(np.ascontiguousarray(wm @ Gc.T), self.dt)
+            segs = [integrate_frames(np.eye(3), np.ascontiguousarray(wm @ Gc.T), self.dt)
                     for wm, _, _ in self.seg]
-            trans = [integrate_rotation(np.ascontiguousarray(wm @ Gc.T), self.dt)[-1]
+            trans = [integrate_frames(np.eye(3), np.ascontiguousarray(wm @ Gc.T), self.dt)[-1]
                      for wm, _, _, _ in self.transits]
             self._cache = (key, (segs, trans))
         return self._cache[1]
@@ -247,16 +210,21 @@ def _embed(p0, held, q):
     return p
 
 
-def fit_pivot(gyro, acc, rate_hz, segments, stills, smooth_s=0.05, step=10) -> PivotFit:
+def fit_pivot(gyro, acc, rate_hz, segments, stills, smooth_s=0.05, step=10,
+              untrusted=None) -> PivotFit:
     """One sensor's gyro gain (symmetric: scale and cross-axis; its rotation is the frame's
     definition), accelerometer gain (3x3, onto the gyro's axes) and bias, gyro bias.
 
     gyro, acc (n, 3) fused SI in the sensor frame; ``segments``: slices over which the sensor
     turns about a fixed pivot (each with its own lever and starting tilt); ``stills``: slices
-    where it is still (gyro bias, and |f| = g there).
+    where it is still (gyro bias, and |f| = g there); ``untrusted`` (n,) bool: samples where a
+    part saturated or clipped (no still-to-still rotation is carried across one; the segments
+    and stills are the caller's to keep clear of them).
     """
+    if untrusted is None:
+        untrusted = np.zeros(len(gyro), bool)
     bias = np.mean(np.concatenate([gyro[sl] for sl in stills]), axis=0)
-    prob = _PivotProblem(gyro, acc, rate_hz, bias, segments, stills, smooth_s, step)
+    prob = _PivotProblem(gyro, acc, rate_hz, bias, segments, stills, smooth_s, step, untrusted)
     # Two stages: the gyro's nominal gain held while the levers, tilts and accelerometer settle,
     # then all free. Freed at once, the first steps (levers 0, tilt from one sample) can trade
     # the gyro's scale for lever and tilt and sink into a minimum with the scale near 0.
@@ -277,6 +245,7 @@ def fit_pivot(gyro, acc, rate_hz, segments, stills, smooth_s=0.05, step=10) -> P
         "gyro_scale": np.linalg.eigvalsh(Gc).tolist(),
         "acc_axes_rotation_deg": rotation_angle_deg(_polar(A)),
         "segments": len(segments), "stills": len(stills),
+        "still_to_still_left_out": prob.transits_left_out,
     }
     gains = np.concatenate([np.linalg.eigvalsh(Gc), np.linalg.svd(A, compute_uv=False)])
     q["converged"] = bool(np.all(np.abs(gains - 1.0) <= MAX_GAIN_ERROR))
@@ -383,29 +352,79 @@ class Result:
     found: list
 
 
+def untrusted(flags, rate_hz, pad_s=UNTRUSTED_PAD_S) -> np.ndarray:
+    """(n,) bool: the samples no fit may learn from, where a part of either sensor saturated or
+    clipped (fused flags (n, 2), :data:`armcapd.flags.SATURATION_INVALID`), and ``pad_s`` either
+    side of them (the fits' smoothing and derivatives reach that far)."""
+    bad = np.any(np.asarray(flags) & F.SATURATION_INVALID, axis=1)
+    pad = int(round(pad_s * rate_hz))
+    if not bad.any() or pad <= 0:
+        return bad
+    c = np.concatenate([[0], np.cumsum(bad)])
+    k = np.arange(len(bad))
+    return c[np.minimum(k + pad + 1, len(bad))] - c[np.maximum(k - pad, 0)] > 0
+
+
+def _clean(window, bad):
+    """``window`` (start, stop) cut to its longest run free of ``bad`` samples, and how many of
+    its samples that leaves out."""
+    a, b = window
+    if not bad[a:b].any():
+        return window, 0
+    best = max(runs(~bad[a:b]), key=lambda r: r[1] - r[0], default=(0, 0))
+    return (a + best[0], a + best[1]), (b - a) - (best[1] - best[0])
+
+
 def calibrate(config, counts, given=None, t0=0.0) -> Result:
     """Calibrate from a dump's counts (n, ch). ``given``: kind -> (start, stop) samples for any
     of ``WINDOW_KINDS``; the others are found in the data (:func:`windows.find`). A given
     hanging window is cut to the still it overlaps (:func:`windows.still_part`), a given
     locked-elbow window to where both sensors turn together (:func:`windows.locked_part`).
-    ``t0`` (s): the time of sample 0, for the messages and the report."""
-    from armcapd.fusion import Corrections, Fusion, Matching
+    ``t0`` (s): the time of sample 0, for the messages and the report.
+
+    No fit learns from a sample where a part saturated or clipped (:func:`untrusted`): the
+    matching leaves them out, the windows are cut to their longest run without one, stills
+    holding one are dropped and no still-to-still rotation is carried across one;
+    ``quality["left_out"]`` counts what was left out."""
+    from armcapd.fusion import Corrections, Fusion
+
+    from . import matching as _matching
 
     rate = config.rate_hz
     fu0 = Fusion(config).convert(counts)
-    use, found, still_runs, mask = _windows(config, fu0.gyro, fu0.acc, given, t0)
-    matching = Matching.fit(config, counts, still_mask=mask)
+    bad = untrusted(fu0.flags, rate)
+    use, found, still_runs, mask = _windows(config, fu0.gyro, fu0.acc, given, t0, bad)
+    kept = [r for r in still_runs if not bad[r[0]:r[1]].any()]
+    left_out = {"saturated_samples": int(np.any(fu0.flags & F.SATURATION_INVALID, axis=1).sum()),
+                "untrusted_samples": int(bad.sum()), "stills": len(still_runs) - len(kept)}
+    if len(kept) < len(still_runs):
+        still_runs = kept
+        mask[:] = False
+        for a, b in kept:
+            mask[a:b] = True
+    matching = _matching.fit(config, counts, still_mask=mask, exclude=bad)
+    left_out["matching"] = {s: {k: q["left_out"] for k, q in qs.items()}
+                            for s, qs in matching.quality.items()}
     fu1 = Fusion(config, matching).convert(counts)
     _settle(use, given, fu1.gyro - fu1.gyro[mask].mean(axis=0), still_runs, rate)
-    hang, lock, flex = (slice(*use[k]) for k in WINDOW_KINDS)
+    lock, ok = slice(*use["locked_elbow"]), ~bad
+    left_out["windows"] = {k: int(bad[slice(*use[k])].sum()) for k in WINDOW_KINDS}
+    # the pivot integrates the rates through its segments: each its longest run without a clip
+    seg = {k: _clean(use[k], bad) for k in ("locked_elbow", "elbow_flexion")}
+    left_out["pivot_segments"] = {k: n for k, (_, n) in seg.items()}
+    segs = {k: slice(*w) for k, (w, _) in seg.items()}
     stills = [slice(a, b) for a, b in still_runs]
     # a locked-elbow motion that cannot give E12 is refused before anything is fitted to it
-    fit_e12(fu1.gyro[lock, 0], fu1.gyro[lock, 1], _what("locked-elbow", use, rate, t0))
+    fit_e12(fu1.gyro[lock, 0][ok[lock]], fu1.gyro[lock, 1][ok[lock]],
+            _what("locked-elbow", use, rate, t0))
     # each sensor's gains and biases: both turn about the shoulder in the locked-elbow motion,
     # the forearm about the elbow in the flexion
     gain, bias, qs = np.tile(np.eye(3), (2, 2, 1, 1)), np.zeros((2, 2, 3)), {}
-    for s, segs in ((0, [lock]), (1, [lock, flex])):
-        pf = fit_pivot(fu1.gyro[:, s], fu1.acc[:, s], rate, segs, stills)
+    left_out["still_to_still"] = {}
+    for s, over in ((0, [segs["locked_elbow"]]), (1, [segs["locked_elbow"], segs["elbow_flexion"]])):
+        pf = fit_pivot(fu1.gyro[:, s], fu1.acc[:, s], rate, over, stills, untrusted=bad)
+        name = ("upper_arm", "forearm")[s]
+        left_out["still_to_still"][name] = pf.quality["still_to_still_left_out"]
         if not pf.quality["converged"]:
             names = ("locked-elbow",) if s == 0 else ("locked-elbow", "elbow-flexion")
             raise CalibrationError(
@@ -415,10 +434,11 @@ def calibrate(config, counts, given=None, t0=0.0) -> Result:
                 f"than {MAX_GAIN_ERROR:.0%} off 1): check that the elbow was locked, and the "
                 f"upper arm still, over those windows")
         gain[s, 0], bias[s, 0], gain[s, 1], bias[s, 1] = pf.acc_gain, pf.acc_bias, pf.gyro_gain, pf.gyro_bias
-        qs[("upper_arm", "forearm")[s]] = pf.quality
+        qs[name] = pf.quality
     corrections = Corrections(gain, bias)
     fu = Fusion(config, matching, corrections).convert(counts)
-    est, quality = _geometry(fu.gyro, fu.acc, use, rate, t0, {"sensor_errors": qs})
+    est, quality = _geometry(fu.gyro, fu.acc, use, rate, t0,
+                             {"sensor_errors": qs, "left_out": left_out}, ok)
     return Result(*est, matching, corrections, quality, use, found)
 
 
@@ -447,14 +467,16 @@ def calibrate_si(config, gyro, acc, given=None, t0=0.0) -> Result:
     return Result(*est, None, None, quality, use, found)
 
 
-def _windows(config, gyro, acc, given, t0):
+def _windows(config, gyro, acc, given, t0, untrusted=None):
     """The protocol's windows to use (kind -> (start, stop)), every window found, the still
-    runs less their edges, and their mask (n,), from fused SI samples (n, 2, 3)."""
+    runs less their edges, and their mask (n,), from fused SI samples (n, 2, 3) (``untrusted``
+    (n,) bool: samples where a part saturated or clipped, see :func:`windows.find`)."""
     from . import windows as W
 
     rate = config.rate_hz
     st = config.section("still")
-    found = W.find(gyro, acc, rate, st["gyro_dps"], st["acc_g"], st["window_s"], st["min_s"])
+    found = W.find(gyro, acc, rate, st["gyro_dps"], st["acc_g"], st["window_s"], st["min_s"],
+                   untrusted=untrusted)
     use = {}
     for kind in WINDOW_KINDS:
         if given and given.get(kind) is not None:
@@ -495,15 +517,21 @@ def _settle(use, given, gyro, still_runs, rate):
         use["static_hanging"] = W.still_part(use["static_hanging"], still_runs, int(0.5 * rate))
 
 
-def _geometry(gyro, acc, use, rate, t0, more):
-    """(E12, e1, e2, L1, L2) from (corrected) SI samples (n, 2, 3) over the windows ``use``,
-    and the quality figures (with ``more`` before the windows)."""
-    hang, lock, flex = (slice(*use[k]) for k in WINDOW_KINDS)
-    E12, q12 = fit_e12(gyro[lock, 0], gyro[lock, 1], _what("locked-elbow", use, rate, t0))
-    e1, e2, qe = fit_elbow_axis(gyro[flex, 0], gyro[flex, 1], E12, rate,
+def _geometry(gyro, acc, use, rate, t0, more, ok=None):
+    """(E12, e1, e2, L1, L2) from (corrected) SI samples (n, 2, 3) over the windows ``use``
+    (their samples where ``ok`` (n,) bool, default all), and the quality figures (with
+    ``more`` before the windows)."""
+    def part(x, kind):
+        sl = slice(*use[kind])
+        return x[sl] if ok is None else x[sl][ok[sl]]
+
+    g_lock, g_flex = part(gyro, "locked_elbow"), part(gyro, "elbow_flexion")
+    g_hang, a_hang = part(gyro, "static_hanging"), part(acc, "static_hanging")
+    E12, q12 = fit_e12(g_lock[:, 0], g_lock[:, 1], _what("locked-elbow", use, rate, t0))
+    e1, e2, qe = fit_elbow_axis(g_flex[:, 0], g_flex[:, 1], E12, rate,
                                 _what("elbow-flexion", use, rate, t0))
-    L1, q1 = fit_link(acc[hang, 0], gyro[hang, 0])
-    L2, q2 = fit_link(acc[hang, 1], gyro[hang, 1])
+    L1, q1 = fit_link(a_hang[:, 0], g_hang[:, 0])
+    L2, q2 = fit_link(a_hang[:, 1], g_hang[:, 1])
     return (E12, e1, e2, L1, L2), {
         "E12": {**q12, "angle_deg": rotation_angle_deg(E12)},
         "elbow_axis": qe,

@@ -455,7 +455,9 @@ def calibrate_counts(config, counts, start=None, stop=None, what="the dump"):
     fused as the protocol's calibration fuses them (high-to-low matching fitted with the
     stills, :class:`armcapd.fusion.Matching`), gyro biases the mean over the stills (else the
     sensors' rest levels). Returns (HingeFit, Matching)."""
-    from armcapd.fusion import Fusion, Matching
+    from armcapd.fusion import Fusion
+
+    from . import matching as _matching
 
     from . import windows as W
 
@@ -469,7 +471,7 @@ def calibrate_counts(config, counts, start=None, stop=None, what="the dump"):
     still = np.zeros(len(counts), bool)
     for a, b in runs:
         still[a:b] = True
-    matching = Matching.fit(config, counts, still_mask=still if runs else None)
+    matching = _matching.fit(config, counts, still_mask=still if runs else None)
     fu = Fusion(config, matching).convert(counts)
     bias = fu.gyro[still].mean(axis=0) if runs else W.rest_levels(fu.gyro, fu.acc, rate, st["window_s"])[0]
     sl = slice(start, stop)

@@ -100,15 +100,18 @@ def stills(mask, rate_hz, min_s=1.0) -> list[tuple[int, int]]:
     return [(a, b) for a, b in runs(mask) if (b - a) >= min_s * rate_hz]
 
 
-def _together(gyro, rate_hz):
+def _together(gyro, rate_hz, bad=None):
     """The longest run ``(a, b)`` (indices into ``gyro`` (n, 2, 3) rad/s, biases removed) over
     which both sensors turn at the same rate (their |w| within ``LOCK_DPS`` of each other,
-    smoothed over 0.2 s), and the upper arm's smoothed |w| (n,)."""
+    smoothed over 0.2 s; ``bad`` (n,) samples, untrusted, do not break a run), and the upper
+    arm's smoothed |w| (n,)."""
     w = max(int(0.2 * rate_hz), 1)
     n1 = moving_mean(np.linalg.norm(gyro[:, 0], axis=1), w)
     n2 = moving_mean(np.linalg.norm(gyro[:, 1], axis=1), w)
-    best = max(runs(np.abs(n1 - n2) < np.radians(LOCK_DPS)), key=lambda r: r[1] - r[0],
-               default=None)
+    same = np.abs(n1 - n2) < np.radians(LOCK_DPS)
+    if bad is not None:
+        same |= bad
+    best = max(runs(same), key=lambda r: r[1] - r[0], default=None)
     return best, n1
 
 
@@ -124,47 +127,57 @@ def locked_part(gyro, rate_hz, window, min_s=2.0):
     return a + best[0], a + best[1]
 
 
-def _locked_run(gyro, rate_hz, min_s):
+def _locked_run(gyro, rate_hz, min_s, bad):
     """The longest run ``(a, b)`` (indices into ``gyro``) over which both sensors turn at the
     same rate (:func:`_together`) and the arm turns, less ``LOCK_TRIM_S`` at both ends; None
     if shorter than ``min_s``."""
-    best, n1 = _together(gyro, rate_hz)
-    if best is None or best[1] - best[0] < min_s * rate_hz or \
-            np.sqrt(np.mean(n1[best[0]:best[1]] ** 2)) < np.radians(MOVING_DPS):
+    best, n1 = _together(gyro, rate_hz, bad)
+    if best is None or best[1] - best[0] < min_s * rate_hz:
+        return None
+    turning = n1[best[0]:best[1]][~bad[best[0]:best[1]]]
+    if not len(turning) or np.sqrt(np.mean(turning ** 2)) < np.radians(MOVING_DPS):
         return None
     trim = int(LOCK_TRIM_S * rate_hz)    # the elbow may still be settling at the ends
     return best[0] + trim, best[1] - trim
 
 
-def classify(gyro, rate_hz, lock_min_s=4.0) -> list[tuple[str, int, int]]:
+def classify(gyro, rate_hz, lock_min_s=4.0, untrusted=None) -> list[tuple[str, int, int]]:
     """The kind of one moving stretch, from its gyro data (n, 2, 3) rad/s, biases removed:
     ``[(kind, a, b)]`` with indices into the stretch. A locked-elbow rotation is the stretch's
     longest run with both sensors at the same rate, at least ``lock_min_s`` long (the elbow
-    may move into and out of its locked angle around it)."""
-    n1 = np.linalg.norm(gyro[:, 0], axis=1)
-    n2 = np.linalg.norm(gyro[:, 1], axis=1)
+    may move into and out of its locked angle around it). ``untrusted`` (n,) bool: samples
+    where a part saturated or clipped, left out of every figure (all of them: a throw)."""
+    bad = np.zeros(len(gyro), bool) if untrusted is None else np.asarray(untrusted, bool)
+    good = gyro[~bad]
+    if not len(good):
+        return [("throw", 0, len(gyro))]
+    n1 = np.linalg.norm(good[:, 0], axis=1)
+    n2 = np.linalg.norm(good[:, 1], axis=1)
     r1, r2 = np.sqrt(np.mean(n1 ** 2)), np.sqrt(np.mean(n2 ** 2))
     if r2 > 0 and r1 < 0.15 * r2:
-        s = np.linalg.svd(gyro[:, 1], compute_uv=False)
+        s = np.linalg.svd(good[:, 1], compute_uv=False)
         if s[1] < 0.2 * s[0]:
             return [("elbow_flexion", 0, len(gyro))]
-    lock = _locked_run(gyro, rate_hz, lock_min_s)
+    lock = _locked_run(gyro, rate_hz, lock_min_s, bad)
     if lock is not None:
         return [("locked_elbow", *lock)]
     return [("throw", 0, len(gyro))]
 
 
 def find(gyro, acc, rate_hz, gyro_dps=6.0, acc_g=0.05, window_s=0.1, min_s=1.0,
-         min_motion_s=0.3) -> list[Window]:
+         min_motion_s=0.3, untrusted=None) -> list[Window]:
     """Every still and every moving stretch between stills, classified, in time order; the
     first still is the hanging one (the protocol starts with it).
 
     The sensors' rest levels (:func:`rest_levels`) are taken out first, so the thresholds
     apply to uncalibrated data. A moving stretch shorter than ``min_motion_s`` is left out (a twitch, not a motion).
+    ``untrusted`` (n,) bool: samples where a part saturated or clipped, never still and left
+    out of the classification.
     """
     bias, g_ref = rest_levels(gyro, acc, rate_hz, window_s)
     mask = still_mask(gyro, acc, rate_hz, gyro_dps, acc_g, window_s, bias, g_ref)
-    st = stills(mask, rate_hz, min_s)
+    bad = np.zeros(len(gyro), bool) if untrusted is None else np.asarray(untrusted, bool)
+    st = stills(mask & ~bad, rate_hz, min_s)
     if not st:
         return []
     out: list[Window] = []
@@ -172,7 +185,8 @@ def find(gyro, acc, rate_hz, gyro_dps=6.0, acc_g=0.05, window_s=0.1, min_s=1.0,
         out.append(Window("static_hanging" if i == 0 else "still", a, b))
         if i + 1 < len(st) and st[i + 1][0] - b >= min_motion_s * rate_hz:
             stop = st[i + 1][0]
-            out.extend(Window(k, b + c, b + d) for k, c, d in classify(gyro[b:stop] - bias, rate_hz))
+            out.extend(Window(k, b + c, b + d) for k, c, d in
+                       classify(gyro[b:stop] - bias, rate_hz, untrusted=bad[b:stop]))
     return out
 
 
