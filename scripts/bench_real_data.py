@@ -5,8 +5,8 @@ mean rate over the initial rest (``movement == 0`` before the movement phase); t
 is the rest's mean specific force for the tilt and heading 0 (the optical reference is NOT used
 to start: a constant heading offset is removed in the metric anyway); then the whole trial is
 integrated with armcapd's estimator step (:func:`armcapd.estimate.kernels.integrate_frames`), with
-the first-order exponential map (:func:`armcapd.estimate.fit.integrate_rotation`, the rate of one
-sample held over its period), with vqf (6D and 9D, its own bias estimation, raw gyro) and with
+the first-order exponential map (:func:`first_order`, the rate of one sample held over its
+period; a baseline here only), with vqf (6D and 9D, its own bias estimation, raw gyro) and with
 imufusion (Ahrs, no magnetometer, raw gyro). Errors over the movement phase against the reference
 moved by the lag at which its finite-difference body rate best matches the gyro (found per trial:
 -1 sample on all five, i.e. the CSV's reference LEADS by one sample, not lags by 2 as the data's
@@ -48,8 +48,9 @@ import numpy as np
 
 from armcapd.errors import DataError
 from armcapd.estimate import attitude
-from armcapd.estimate.fit import fit_elbow_axis, integrate_rotation
+from armcapd.estimate.fit import fit_elbow_axis
 from armcapd.estimate.rotation import integrate_frames
+from armcapd.sim.arm import expm_so3
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 MAX_LAG = 6  # samples searched either way for the reference's time offset
@@ -109,6 +110,18 @@ def quat_to_matrix(q):
         np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
         np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
         np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1)], 1)
+
+
+def first_order(w, dt):
+    """The baseline integrator: R[k] (n, 3, 3) relative to sample 0, each sample's rate w (n, 3)
+    rad/s held over its period dt s (the exact map of that constant rate)."""
+    steps = expm_so3(np.asarray(w, float) * dt)
+    R = np.empty_like(steps)
+    C = np.eye(3)
+    for k in range(len(steps)):
+        R[k] = C
+        C = C @ steps[k]
+    return R
 
 
 def rot_angle(R):
@@ -221,7 +234,7 @@ def broad_estimates(b: Broad, with_filters=True):
     E0 = tilt_frame(b.acc[b.rest].mean(axis=0))
     w = np.ascontiguousarray(b.gyro - bias)
     out = {"armcapd": integrate_frames(E0, w, b.dt),
-           "first-order": E0 @ integrate_rotation(w, b.dt),
+           "first-order": E0 @ first_order(w, b.dt),
            "armcapd, no bias": integrate_frames(E0, b.gyro, b.dt)}
     if not with_filters:
         return out

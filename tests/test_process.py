@@ -17,6 +17,7 @@ from armcapd.errors import ArmcapError
 from armcapd.estimate import fit, offline
 from armcapd.estimate import pose as P
 from armcapd.estimate.calibration import Calibration
+from armcapd.estimate.rotation import integrate_frames
 from armcapd.sim import synthesize
 
 
@@ -187,7 +188,7 @@ def test_positions_remove_the_sensor_errors(paper):
         i0, i1 = np.searchsorted(s.t, [start, end])
         t = s.t[i0:i1]
         w = s.truth["gyro"][i0:i1, 0] @ np.diag([1.003, 0.998, 1.002]) + np.radians([0.03, -0.02, 0.02])
-        E = np.einsum("ij,kjl->kil", s.truth["E1"][i0], fit.integrate_rotation(w, dt))
+        E = np.einsum("ij,kjl->kil", s.truth["E1"][i0], integrate_frames(np.eye(3), w, dt))
         f = s.truth["acc"][i0:i1, 0] @ np.diag([1.002, 0.999, 1.001]) + [0.02, -0.01, 0.015]
         still = np.zeros(len(t), bool)
         for a, b in s.info["windows"]["stills"]:

@@ -22,7 +22,6 @@ if not DATA.is_dir():
 
 from armcapd.estimate import kernels as K  # noqa: E402
 from armcapd.estimate import pose  # noqa: E402
-from armcapd.estimate.fit import integrate_rotation  # noqa: E402
 from armcapd.estimate.rotation import integrate_frames  # noqa: E402
 
 _spec = importlib.util.spec_from_file_location(
@@ -49,7 +48,7 @@ def test_integrate_frames_on_an_analytic_rotation():
                       np.stack([[[1, 0, 0], [0, ci, -si], [0, si, ci]] for ci, si in zip(c, s)]))
     E = integrate_frames(np.eye(3), w, dt)
     err = np.degrees(B.rot_angle(np.einsum("kji,kjl->kil", truth, E))).max()
-    E1 = integrate_rotation(w, dt)
+    E1 = B.first_order(w, dt)
     err1 = np.degrees(B.rot_angle(np.einsum("kji,kjl->kil", truth, E1))).max()
     assert err < 1e-3
     assert err1 > 100 * err
