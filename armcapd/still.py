@@ -1,5 +1,5 @@
-"""The still statistic: one test, trailing (causal: the estimator, guided calibration) or
-centred (offline: the protocol's windows, the high/low matching fit).
+"""The still statistic: one test, trailing (causal: the estimator kernel) or centred (offline:
+the protocol's windows, the high/low matching fit, the free-motion calibration's stills).
 
 A sensor is still at a sample over a window of ``nwin`` samples when every rate in the window is
 within ``gthr`` of what it reads at rest, ``|w - b| < gthr`` (rad/s), and the mean specific force

@@ -14,7 +14,10 @@ import numpy as np
 
 from armcapd.config import SENSORS
 from armcapd.fusion import KINDS, SI, SI_UNIT, Fusion, Matching
+from armcapd.still import centred
 from armcapd.units import DEG, G
+
+from .windows import rest_levels
 
 log = logging.getLogger("armcapd.matching")
 
@@ -169,31 +172,10 @@ def _rails(config, counts):
 
 
 def _still(config, parts):
-    """(n, 2) bool: each sensor still by its low parts, over ``still.window_s``: the gyroscope's
-    spread and its mean (less its bias: the median over the quiet samples) below
-    ``still.gyro_dps``, and ||a| - 1 g| below ``still.acc_g``."""
+    """(n, 2) bool: each sensor still by its low parts, :func:`armcapd.still.centred` with the
+    config's ``[still]`` thresholds about the rest levels :func:`.windows.rest_levels` finds."""
     st = config.section("still")
-    win = max(1, int(round(st["window_s"] * config.rate_hz)))
-
-    def mean(x):                                   # centred moving mean along axis 0, edges held
-        n, h = len(x), win // 2
-        if n < win:
-            return np.broadcast_to(x.mean(axis=0), x.shape)
-        c = np.concatenate([np.zeros((1,) + x.shape[1:]), np.cumsum(x, axis=0)])
-        out = np.empty_like(x)
-        out[h:n - win + h + 1] = (c[win:] - c[:-win]) / win
-        out[:h] = out[h]
-        out[n - win + h + 1:] = out[n - win + h]
-        return out
-
-    w = parts["gyro_low"]
-    spread = np.sqrt(np.maximum(mean(w ** 2) - mean(w) ** 2, 0.0).sum(axis=2))
-    quiet = ((spread < 0.5 * st["gyro_dps"] * DEG)
-             & (mean(np.abs(np.linalg.norm(parts["acc_low"], axis=2) - G)) < st["acc_g"] * G))
-    still = np.zeros_like(quiet)
-    for i in range(2):
-        if quiet[:, i].any():
-            bias = np.median(w[quiet[:, i], i], axis=0)
-            still[:, i] = quiet[:, i] & (np.linalg.norm(mean(w[:, i] - bias), axis=1)
-                                         < st["gyro_dps"] * DEG)
-    return still
+    nwin = max(1, int(round(st["window_s"] * config.rate_hz)))
+    gyro, acc = parts["gyro_low"], parts["acc_low"]
+    bias, g_ref = rest_levels(gyro, acc, config.rate_hz, st["window_s"])
+    return centred(gyro, acc, nwin, st["gyro_dps"] * DEG, st["acc_g"] * G, bias, g_ref)

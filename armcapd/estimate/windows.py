@@ -1,4 +1,4 @@
-"""Still detection and the protocol's windows in a dump.
+"""The protocol's windows in a dump, and the rest levels its still test needs.
 
 Works on fused SI data, (n, 2, 3) arrays in each sensor's frame (sensor 0 = upper arm):
 gyro in rad/s, acc (specific force) in m/s^2. Windows are half-open sample ranges
@@ -21,6 +21,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
+from armcapd.still import centred
 
 G0 = 9.80665  # m/s^2
 
@@ -60,14 +62,11 @@ def moving_mean(x: np.ndarray, width: int) -> np.ndarray:
 
 def still_mask(gyro, acc, rate_hz, gyro_dps=6.0, acc_g=0.05, window_s=0.1, gyro_bias=None,
                g_ref=G0):
-    """True where both sensors are still: over a centred window of ``window_s`` the mean |w|
-    stays below ``gyro_dps`` and the mean ||a| - g_ref| below ``acc_g`` (gyro rad/s, acc m/s^2;
-    ``gyro_bias`` (2, 3) and ``g_ref`` (scalar or (2,)) what a still sensor reads)."""
-    g = gyro if gyro_bias is None else gyro - gyro_bias
-    w = int(round(window_s * rate_hz))
-    wn = moving_mean(np.linalg.norm(g, axis=2), w)
-    an = moving_mean(np.abs(np.linalg.norm(acc, axis=2) - g_ref), w)
-    return np.all(wn < np.radians(gyro_dps), axis=1) & np.all(an < acc_g * G0, axis=1)
+    """True where both sensors are still by :func:`armcapd.still.centred` over ``window_s``
+    (gyro (n, 2, 3) rad/s, acc m/s^2; thresholds deg/s and g; ``gyro_bias`` (2, 3) and
+    ``g_ref`` (scalar or (2,)) what a still sensor reads)."""
+    nwin = max(int(round(window_s * rate_hz)), 1)
+    return centred(gyro, acc, nwin, np.radians(gyro_dps), acc_g * G0, gyro_bias, g_ref).all(axis=1)
 
 
 def rest_levels(gyro, acc, rate_hz, window_s=0.1):
