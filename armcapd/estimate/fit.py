@@ -352,11 +352,11 @@ class Result:
     found: list
 
 
-def untrusted(flags, rate_hz, pad_s=UNTRUSTED_PAD_S) -> np.ndarray:
+def untrusted(part_flags, rate_hz, pad_s=UNTRUSTED_PAD_S) -> np.ndarray:
     """(n,) bool: the samples no fit may learn from, where a part of either sensor saturated or
     clipped (fused flags (n, 2), :data:`armcapd.flags.SATURATION_INVALID`), and ``pad_s`` either
     side of them (the fits' smoothing and derivatives reach that far)."""
-    bad = np.any(np.asarray(flags) & flags.SATURATION_INVALID, axis=1)
+    bad = np.any(np.asarray(part_flags) & flags.SATURATION_INVALID, axis=1)
     pad = int(round(pad_s * rate_hz))
     if not bad.any() or pad <= 0:
         return bad
