@@ -209,6 +209,9 @@ SCHEMA: dict[str, Any] = {
         "saturation": Num(default=0.95, positive=True, maximum=1.0,
                           doc="a high-range axis past this fraction of its range is saturated "
                               "(its clip level moves with its scale and bias error)"),
+        "reconstruct": Bool(default=True, doc="reconstruct a fused axis while its high-range "
+                            "part is saturated (flag RECONSTRUCTED), from the rate's smoothness "
+                            "across the clip; false: those samples stay INVALID"),
     },
     "still": {
         "gyro_dps": Num(default=6.0, positive=True, doc="|w| below this is still, deg/s"),

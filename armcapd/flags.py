@@ -20,6 +20,11 @@ HEADING_FALLBACK = 1 << 9  # elbow axis near vertical at the tare: the paper's h
 INVALID = 1 << 10        # a high-range part saturated: the pose is not to be trusted
 RECONNECTED = 1 << 11    # the device was reopened: a re-tare is required
 
+# parts (the reconstruction after fusion, armcapd.reconstruct), per sensor; kept apart from the
+# pose bits above so that bits 12-14 stay free for the estimator
+RECONSTRUCTED = 1 << 15  # a part was beyond its range: its values here are reconstructed (the
+                         # sample's *_HIGH_SAT bit cleared), or carry the clip's catch-up
+
 SATURATION_INVALID = ACC_HIGH_SAT | GYRO_HIGH_SAT
 
 NAMES = {v: k for k, v in dict(globals()).items() if k.isupper() and isinstance(v, int)

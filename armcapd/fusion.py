@@ -28,6 +28,7 @@ from .errors import ConfigError, DataError
 from .fusion_kernels import (BIT_HI, BIT_LO, CH_HI, CH_LO, MAT_G, MAT_M, N_INT, N_PAR, OF_HI,
                              OF_LO, RNG_HI, RNG_LO, SC_HI, SC_LO, VEC_B, VEC_BIAS, convert_parts,
                              fuse)
+from . import reconstruct as _rec
 from .units import DEG, G
 
 log = logging.getLogger("armcapd.fusion")
@@ -372,8 +373,14 @@ class Fusion:
             offset = np.array([(v0 - q.zero_v) / q.v_per_unit * si for q in parts])
             self._lin[p] = (chans, scale, offset)
         self.ints, self.par = self._pack()
-        #: fuse()'s arguments between the counts and the outputs
-        self.kernel_args = (self.ints, self.par, self.lo_frac, self.hi_frac, self.sat_frac, self.cmax)
+        #: the reconstruction's parameters and its state (carried over the blocks :meth:`step`
+        #: fuses: one Fusion per stream of samples)
+        self.rpar = _rec.make_params(self.par[:, :, RNG_HI] * self.sat_frac * _rec.CLIP_LEVEL,
+                                     _rec.MAX_GAP if fu["reconstruct"] else 0)
+        self.rstate = _rec.new_state()
+        #: fuse()'s arguments between the counts and the outputs, then reconstruct()'s last two
+        self.kernel_args = (self.ints, self.par, self.lo_frac, self.hi_frac, self.sat_frac, self.cmax,
+                            self.rpar, self.rstate)
 
     def _pack(self):
         ints = np.zeros((2, 2, N_INT), dtype=np.int64)
@@ -424,10 +431,17 @@ class Fusion:
             j.result()
         return out
 
+    def step(self, counts) -> Fused:
+        """:meth:`convert`, then the reconstruction of clipped samples (:mod:`armcapd.reconstruct`),
+        in stream order: the pipeline's fusion stage, for consecutive blocks of one stream."""
+        f = self.convert(counts)
+        _rec.reconstruct(f.acc, f.gyro, f.flags, self.rpar, self.rstate)
+        return f
+
     def convert_into(self, counts, acc, gyro, flags):
         """Fuse counts (n, ch) of ``count_dtype``, C-contiguous, into preallocated acc, gyro (>= n, 2, 3)
         float64 and flags (>= n, 2) uint16, without checks or allocation (the live path)."""
-        fuse(counts, *self.kernel_args, acc, gyro, flags)
+        fuse(counts, *self.kernel_args[:6], acc, gyro, flags)
 
     def parts(self, counts) -> dict:
         """Each part's physical values, SI, in its own axes (no matching, blending or

@@ -1,7 +1,7 @@
 """The compiled block step: a driver block's raw counts to its packed pose messages in one
 call (:class:`armcapd.pipeline.Pipeline` chooses it, or the checked step, per block).
 
-It runs, in order and on the same arrays, what :meth:`armcapd.fusion.Fusion.convert_into`,
+It runs, in order and on the same arrays, what :meth:`armcapd.fusion.Fusion.step`,
 :meth:`armcapd.estimate.estimator.Estimator.update_into` and
 :meth:`armcapd.stream.messages.PoseBuffer.fill` run one call each, so the live poses are the
 offline ones (``armcapd process``) by construction. One call instead of a dozen Python steps
@@ -24,6 +24,7 @@ from armcapd.estimate import kernels, pose
 from armcapd.estimate.kernels import integrate
 from armcapd.fusion import Fusion
 from armcapd.fusion_kernels import fuse
+from armcapd.reconstruct import reconstruct
 from armcapd.stream.messages import POSE_PACKER, fill_poses, pack_poses
 
 SATURATED = F.ACC_LOW_SAT | F.ACC_HIGH_SAT | F.GYRO_LOW_SAT | F.GYRO_HIGH_SAT
@@ -36,7 +37,7 @@ def live_block(counts, fz, clock, seq0, dseq0, t_mono_ns, params, state, work, p
     pose's flags).
 
     counts (n, ch) raw ADC counts (the fusion's count dtype); fz the fusion's (ints, par, lo_frac, hi_frac, sat_frac,
-    cmax); clock (t0 s, seq_origin, rate Hz, linear): when linear (> 0), t[k] = t0 + (seq0 + k -
+    cmax, rpar, rstate: its kernel_args, the reconstruction's state updated); clock (t0 s, seq_origin, rate Hz, linear): when linear (> 0), t[k] = t0 + (seq0 + k -
     seq_origin) / rate, else work's t holds the samples' times already; seq0 the first sample's
     published seq, dseq0 the samples since the previous one (>= 1); t_mono_ns its arrival (host
     CLOCK_MONOTONIC, ns); params, state the estimator's; work, each of n rows: t (s), dseq
@@ -53,6 +54,7 @@ def live_block(counts, fz, clock, seq0, dseq0, t_mono_ns, params, state, work, p
             t[k] = t0 + (seq0 + k - origin) / rate
     dseq[0] = dseq0
     fuse(counts, fz[0], fz[1], fz[2], fz[3], fz[4], fz[5], acc, gyro, pflags)
+    reconstruct(acc, gyro, pflags, fz[6], fz[7])
     integrate(t, dseq, gyro, acc, pflags, params, state, rows)
     fill_poses(packer[0], packer[1], packer[2], packer[3], rows, t, seq0, t_mono_ns, buf)
     saturated = 0

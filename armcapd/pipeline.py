@@ -117,7 +117,7 @@ class Pipeline:
 
     def _checked(self, block, dseq0, p):
         """The step one call each: fusion with its checks, the estimator (also uncalibrated)."""
-        f = self.fusion.convert(block.counts)
+        f = self.fusion.step(block.counts)
         p.acc[:], p.gyro[:], p.part_flags[:] = f.acc, f.gyro, f.flags
         p.t[:] = block.times()
         p.dseq[0] = dseq0

@@ -76,6 +76,8 @@ class SiFusion:
         return Fused(np.ascontiguousarray(samples["acc"]), np.ascontiguousarray(samples["gyro"]),
                      np.ascontiguousarray(samples["flags"]))
 
+    step = convert   # the pipeline's stage: nothing to reconstruct in SI samples
+
 
 def column_rate(t) -> float:
     """A time column's rate (Hz): from its mean step when no step exceeds 1.5 times the median
