@@ -375,7 +375,7 @@ class Fusion:
         self.ints, self.par = self._pack()
         #: the reconstruction's parameters and its state (carried over the blocks :meth:`step`
         #: fuses: one Fusion per stream of samples)
-        self.rpar = _rec.make_params(self.par[:, :, RNG_HI] * self.sat_frac * _rec.CLIP_LEVEL,
+        self.rpar = _rec.make_params(self.corrections.gain @ self.matching.M,
                                      _rec.MAX_GAP if fu["reconstruct"] else 0)
         self.rstate = _rec.new_state()
         #: fuse()'s arguments between the counts and the outputs, then reconstruct()'s last two
@@ -434,8 +434,10 @@ class Fusion:
     def step(self, counts) -> Fused:
         """:meth:`convert`, then the reconstruction of clipped samples (:mod:`armcapd.reconstruct`),
         in stream order: the pipeline's fusion stage, for consecutive blocks of one stream."""
+        counts = self._check(counts)
         f = self.convert(counts)
-        _rec.reconstruct(f.acc, f.gyro, f.flags, self.rpar, self.rstate)
+        _rec.reconstruct(counts, *self.kernel_args[:2], self.sat_frac, self.cmax, f.acc, f.gyro,
+                         f.flags, self.rpar, self.rstate)
         return f
 
     def convert_into(self, counts, acc, gyro, flags):

@@ -54,7 +54,7 @@ def live_block(counts, fz, clock, seq0, dseq0, t_mono_ns, params, state, work, p
             t[k] = t0 + (seq0 + k - origin) / rate
     dseq[0] = dseq0
     fuse(counts, fz[0], fz[1], fz[2], fz[3], fz[4], fz[5], acc, gyro, pflags)
-    reconstruct(acc, gyro, pflags, fz[6], fz[7])
+    reconstruct(counts, fz[0], fz[1], fz[4], fz[5], acc, gyro, pflags, fz[6], fz[7])
     integrate(t, dseq, gyro, acc, pflags, params, state, rows)
     fill_poses(packer[0], packer[1], packer[2], packer[3], rows, t, seq0, t_mono_ns, buf)
     saturated = 0

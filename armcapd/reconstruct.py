@@ -1,32 +1,38 @@
-"""Through a clip: the fused rate (and specific force) of an axis while its high-range part is
-beyond its range, reconstructed from the rate's smoothness across the clip, causally.
+"""Through a clip: a part's fused value (rate, specific force) while one of its high-range axes
+is beyond its range, reconstructed causally from what is still known.
 
 A stage between fusion and the estimator (:meth:`armcapd.fusion.Fusion.step`, and the live
 kernel), streaming sample by sample with its own state, so that any cut of a recording into
-blocks gives the same output. Each of the 12 streams (sensor s, kind acc/gyro, axis j of the
-fused value in the sensor's frame; m/s^2 or rad/s) is clipped on a sample where its part's
-``*_HIGH_SAT`` bit is set and ``|value| >= level`` (``CLIP_LEVEL`` of ``fusion.saturation *
-range_high``: the axes that drove the bit, matching and gain errors allowed for).
+blocks gives the same output. A part (sensor s, kind acc/gyro; m/s^2 or rad/s, the fused
+value in the sensor's frame) is clipped on a sample where fusion set its ``*_HIGH_SAT`` bit;
+its clipped high-range axes are those fusion found saturated (``fusion.saturation * range`` or
+an ADC rail). A clipped raw axis j is wrong by an unknown amount delta_j along a known
+direction of the fused value, ``d_j = G @ M[:, j]`` (the matching onto the low part and the
+corrections: the raw axis leaks into every fused one).
 
-Per clip of a stream (the method and its reasons: docs/method.md, "Through a clip"):
+Per clip of a part (the method and its reasons: docs/method.md, "Through a clip"):
 
-1. entry: a quadratic fitted to the last ``PRE`` samples before it gives the value, slope and
-   curvature at the last good sample; while the clip lasts each clipped sample is that quadratic
-   extrapolated, never below the measured magnitude (the truth is beyond it): what the pose sees
-   at once;
-2. exit: once ``POST`` good samples have followed, a quadratic fitted to them gives the same at
-   the first of them; a quintic Hermite joining both ends (values, slopes, curvatures) is the
-   reconstruction of every clipped sample (again never below the measured magnitude);
-3. catch-up: what the reconstruction integrates to beyond what was output during the clip is
-   added to the sample that completed the exit (rad/s or m/s^2 times samples, over one sample),
-   so that the integrated rotation and velocity after the clip are the reconstruction's.
+1. while the clip lasts, the part's samples are output as measured (held at the rails), with
+   RECONSTRUCTED set: the pose lags by what the rails cut off;
+2. exit: once ``POST`` good samples have followed, quadratics fitted to the ``PRE`` good
+   samples before the clip and to those after give each fused axis's value, slope and
+   curvature at both ends. The fast event's direction f is what rose into the clip and fell
+   out of it (the slopes' difference); the value less its part along f is slow, and is
+   interpolated across the clip by quintic Hermites (values, slopes, curvatures at both ends).
+   Per clipped sample, the measured value plus sum_j delta_j d_j must equal alpha f plus that
+   slow part: three equations for alpha and the delta_j (delta_j never on the rails' wrong
+   side), a weak prior tying alpha to the Hermite of the whole value where they are not
+   separable;
+3. catch-up: what the reconstruction adds over the clip (sum of delta_j d_j) is added to the
+   sample that completed the exit (value x samples over one sample), so that the integrated
+   rotation and velocity after the clip are the reconstruction's.
 
-Flags: on every reconstructed sample and on the catch-up sample the sensor's
+Flags: on every clipped sample of a reconstructed clip and on its catch-up sample the sensor's
 :data:`~armcapd.flags.RECONSTRUCTED` bit is set and its kind's ``*_HIGH_SAT`` bit cleared (the
 pose is not INVALID there). A clip longer than ``max_gap`` samples, or one without ``PRE_MIN``
-good samples before it, is not reconstructed: its samples keep their measured values and
-``*_HIGH_SAT`` (INVALID in the pose), from the sample where that became known on. Time is counted
-in samples (a gap in the sequence is not seen here).
+good samples before it, is not reconstructed: its samples keep ``*_HIGH_SAT`` (INVALID in the
+pose) from the sample where that became known on. Time is counted in samples (a gap in the
+sequence is not seen here).
 """
 
 from __future__ import annotations
@@ -35,22 +41,23 @@ import numpy as np
 from numba import njit
 
 from . import flags as F
+from .fusion_kernels import CH_HI, OF_HI, RNG_HI, SC_HI
 
 PRE = 20          # good samples fitted before a clip
 PRE_MIN = 3       # at least this many, else the clip is not reconstructed
-POST = 12          # good samples fitted after a clip (the catch-up's delay)
+POST = 12         # good samples fitted after a clip (the catch-up's delay)
 MAX_GAP = 256     # the longest clip the state can hold, samples
-CLIP_LEVEL = 0.9  # a stream is clipped at |value| >= this * saturation * range_high
+LAMBDA = 1e-4     # weight of the prior alpha ~ the Hermite of the whole value, against the data
 
 HIGH_BITS = (F.ACC_HIGH_SAT, F.GYRO_HIGH_SAT)
 RECONSTRUCTED = F.RECONSTRUCTED
 
-# rpar: per stream (s, k) the clip level; then max_gap (samples)
-R_LEVEL = 0                      # (2, 2) -> 4 values
-R_MAX_GAP = 4
-N_RPAR = 5
+# rpar: per part (s, k) the directions d_j (3 x 3, column j = d_j), then max_gap (samples)
+R_DIR = 0                        # (2, 2, 3, 3) -> 36 values
+R_MAX_GAP = 36
+N_RPAR = 37
 
-# per-part state, rstate[s, k, :] (a part: sensor s, kind k, its three fused axes)
+# per-part state, rstate[s, k, :]
 T_MODE = 0            # 0 normal, 1 in a clip (or its exit), 2 given up (until good again)
 T_HN = 1              # good samples in the history (<= PRE)
 T_HPOS = 2            # next slot of the history ring
@@ -60,11 +67,9 @@ T_V0, T_S0, T_C0 = 5, 8, 11   # the entry's quadratics (3 axes each, at the last
 T_HIST = 14                                 # PRE x 3 values
 T_POSTV = T_HIST + 3 * PRE                  # POST x 3 values
 N_GAP = MAX_GAP + POST                      # a clip and its exit
-T_OUT = T_POSTV + 3 * POST                  # N_GAP x 3: what was output in the clip
-T_MEAS = T_OUT + 3 * N_GAP                  # N_GAP x 3: what was measured
-T_MASK = T_MEAS + 3 * N_GAP                 # N_GAP: the clipped axes (bit j)
+T_MEAS = T_POSTV + 3 * POST                 # N_GAP x 3: what was measured (and output)
+T_MASK = T_MEAS + 3 * N_GAP                 # N_GAP: bit j raw axis j clipped, bit 3 + j negative
 N_STATE = T_MASK + N_GAP
-LAMBDA = 1e-4     # weight of the clipped axes' own smooth interpolation against the others'
 
 
 def new_state() -> np.ndarray:
@@ -72,13 +77,14 @@ def new_state() -> np.ndarray:
     return np.zeros((2, 2, N_STATE))
 
 
-def make_params(levels, max_gap: int) -> np.ndarray:
-    """rpar from levels (2 sensors, 2 kinds acc/gyro; SI, m/s^2 or rad/s) and max_gap
-    (samples, at most MAX_GAP; 0 turns the reconstruction off)."""
+def make_params(directions, max_gap: int) -> np.ndarray:
+    """rpar from directions (2 sensors, 2 kinds acc/gyro, 3, 3: column j the fused value's change
+    per unit of raw high-range axis j, i.e. corrections gain @ matching M) and max_gap (samples,
+    at most MAX_GAP; 0 turns the reconstruction off)."""
     if not 0 <= max_gap <= MAX_GAP:
         raise ValueError(f"max_gap must be within 0..{MAX_GAP} samples, got {max_gap}")
     p = np.zeros(N_RPAR)
-    p[R_LEVEL:R_LEVEL + 4] = np.asarray(levels, dtype=np.float64).ravel()
+    p[R_DIR:R_DIR + 36] = np.asarray(directions, dtype=np.float64).ravel()
     p[R_MAX_GAP] = max_gap
     return p
 
@@ -143,9 +149,37 @@ def _off(f, v):
 
 
 @njit(cache=True, nogil=True)
-def _exit(st, g, buf):
+def _solve(A, b, n):
+    """Solve A[:n, :n] x = b[:n] by Gaussian elimination with partial pivoting (in place);
+    returns False where singular."""
+    for c in range(n):
+        p = c
+        for r in range(c + 1, n):
+            if abs(A[r, c]) > abs(A[p, c]):
+                p = r
+        if abs(A[p, c]) < 1e-300:
+            return False
+        if p != c:
+            for k in range(n):
+                A[c, k], A[p, k] = A[p, k], A[c, k]
+            b[c], b[p] = b[p], b[c]
+        for r in range(c + 1, n):
+            m = A[r, c] / A[c, c]
+            for k in range(c, n):
+                A[r, k] -= m * A[c, k]
+            b[r] -= m * b[c]
+    for c in range(n - 1, -1, -1):
+        x = b[c]
+        for k in range(c + 1, n):
+            x -= A[c, k] * b[k]
+        b[c] = x / A[c, c]
+    return True
+
+
+@njit(cache=True, nogil=True)
+def _exit(st, g, dirs, buf):
     """The reconstruction of the clip's samples 0 .. g - POST (in st's records), once its POST
-    good samples are in: returns each axis's catch-up (value x samples)."""
+    good samples are in: returns the catch-up (3,), value x samples."""
     v0, s0, c0 = st[T_V0:T_V0 + 3], st[T_S0:T_S0 + 3], st[T_C0:T_C0 + 3]
     v1, s1, c1 = np.empty(3), np.empty(3), np.empty(3)
     for j in range(3):
@@ -162,53 +196,65 @@ def _exit(st, g, buf):
         nf = np.sqrt(f[0] * f[0] + f[1] * f[1] + f[2] * f[2])
     if nf > 0.0:
         f /= nf
-    # the ends projected off f: the slow part, interpolated on its own
-    p0, ps0, pc0 = _off(f, v0), _off(f, s0), _off(f, c0)
+    p0, ps0, pc0 = _off(f, v0), _off(f, s0), _off(f, c0)   # the slow part at both ends
     p1, ps1, pc1 = _off(f, v1), _off(f, s1), _off(f, c1)
     catch = np.zeros(3)
-    h = np.empty(3)
-    pp = np.empty(3)
+    A = np.empty((4, 4))
+    b = np.empty(4)
+    col = np.empty((4, 3))                           # the unknowns' directions: f, d_j...
+    which = np.empty(3, np.int64)
     for m in range(g + 1 - POST):
         mask = int(st[T_MASK + m])
-        if mask == 0:
+        if mask & 7 == 0:
             continue
         tau = m + 1.0
-        num = 0.0
-        den = 0.0
+        r = np.empty(3)                              # slow part - measured
+        ah = 0.0                                     # alpha from the whole value's Hermite
         for j in range(3):
-            pp[j] = hermite5(p0[j], ps0[j], pc0[j], p1[j], ps1[j], pc1[j], H, tau)
-            meas = st[T_MEAS + 3 * m + j]
-            if mask & (1 << j):
-                h[j] = hermite5(v0[j], s0[j], c0[j], v1[j], s1[j], c1[j], H, tau)
-                num += LAMBDA * f[j] * (h[j] - pp[j])
-                den += LAMBDA * f[j] * f[j]
-            else:
-                num += f[j] * (meas - pp[j])
-                den += f[j] * f[j]
-        alpha = num / den if den > 0.0 else 0.0
+            pp = hermite5(p0[j], ps0[j], pc0[j], p1[j], ps1[j], pc1[j], H, tau)
+            r[j] = pp - st[T_MEAS + 3 * m + j]
+            ah += f[j] * (hermite5(v0[j], s0[j], c0[j], v1[j], s1[j], c1[j], H, tau) - pp)
+        n = 1
         for j in range(3):
-            if mask & (1 << j):
-                meas = st[T_MEAS + 3 * m + j]
-                r = alpha * f[j] + pp[j] if den > 0.0 else h[j]
-                sign = 1.0 if meas >= 0.0 else -1.0
-                r = sign * max(sign * r, sign * meas)    # the truth is beyond the reading
-                catch[j] += r - st[T_OUT + 3 * m + j]
+            col[0, j] = -f[j]
+        for a in range(3):
+            if mask & (1 << a):
+                for j in range(3):
+                    col[n, j] = dirs[j, a]
+                which[n - 1] = a
+                n += 1
+        for u in range(n):                           # normal equations, the prior on alpha
+            for w in range(n):
+                A[u, w] = col[u, 0] * col[w, 0] + col[u, 1] * col[w, 1] + col[u, 2] * col[w, 2]
+            b[u] = col[u, 0] * r[0] + col[u, 1] * r[1] + col[u, 2] * r[2]
+        A[0, 0] += LAMBDA
+        b[0] += LAMBDA * ah
+        if not _solve(A, b, n):
+            continue
+        for u in range(1, n):
+            a = which[u - 1]
+            sign = -1.0 if mask & (8 << a) else 1.0
+            delta = sign * max(sign * b[u], 0.0)     # the truth is beyond the rail
+            for j in range(3):
+                catch[j] += delta * dirs[j, a]
     return catch
 
 
 @njit(cache=True, nogil=True)
-def _part(st, v, mask, max_gap, buf):
-    """One sample of one part, v (3,) in place, mask its clipped axes (bit j): returns 0
-    untouched, 1 reconstructed (or carrying the catch-up), 2 not reconstructable."""
+def _part(st, v, mask, dirs, max_gap, buf):
+    """One sample of one part, v (3,) in place, mask its clipped raw axes (bit j, bit 3 + j
+    where negative): returns 0 untouched, 1 reconstructed (or carrying the catch-up), 2 not
+    reconstructable."""
+    clipped = mask & 7
     mode = st[T_MODE]
     if mode == 2.0:                                   # given up: wait for good samples
-        if mask:
+        if clipped:
             return 2
         st[T_MODE] = 0.0
         st[T_HN] = 0.0
         mode = 0.0
     if mode == 0.0:
-        if not mask:
+        if not clipped:
             _push(st, v)
             return 0
         hn = int(st[T_HN])
@@ -226,20 +272,19 @@ def _part(st, v, mask, max_gap, buf):
         st[T_POST] = 0.0
         st[T_MODE] = 1.0
     g = int(st[T_GAP])
-    if mask and g >= max_gap:                        # too long: not reconstructed
+    if clipped and g >= max_gap:                     # too long: not reconstructed
         st[T_MODE] = 2.0
         return 2
-    if not mask and g >= max_gap + POST - 1:
+    if not clipped and g >= max_gap + POST - 1:
         st[T_MODE] = 0.0
         st[T_HN] = 0.0
         _push(st, v)
         return 0
     for j in range(3):
-        st[T_OUT + 3 * g + j] = v[j]
         st[T_MEAS + 3 * g + j] = v[j]
     st[T_MASK + g] = mask
     st[T_GAP] = g + 1.0
-    if mask:
+    if clipped:
         st[T_POST] = 0.0
         return 1
     npost = int(st[T_POST])
@@ -248,7 +293,7 @@ def _part(st, v, mask, max_gap, buf):
     st[T_POST] = npost + 1.0
     if npost + 1 < POST:
         return 0
-    catch = _exit(st, g, buf)                        # the exit: reconstruction, catch-up
+    catch = _exit(st, g, dirs, buf)                  # the exit: reconstruction, catch-up
     for j in range(3):
         v[j] += catch[j]
     st[T_MODE] = 0.0
@@ -260,27 +305,35 @@ def _part(st, v, mask, max_gap, buf):
 
 
 @njit(cache=True, nogil=True)
-def reconstruct(acc, gyro, flags, rpar, rstate):
-    """Reconstruct clipped samples of one block in place: acc (n, 2, 3) m/s^2, gyro (n, 2, 3)
-    rad/s (fused, each sensor's frame), flags (n, 2) uint16 part bits; rpar from
-    :func:`make_params`, rstate from :func:`new_state` (carried from block to block)."""
+def reconstruct(counts, ints, par, sat_frac, cmax, acc, gyro, flags, rpar, rstate):
+    """Reconstruct the clipped samples of one block in place.
+
+    counts (n, ch) the block's ADC counts and ints, par, sat_frac, cmax fusion's (see
+    :mod:`armcapd.fusion_kernels`: which high-range axes clipped); acc (n, 2, 3) m/s^2 and gyro
+    (n, 2, 3) rad/s fused, each sensor's frame; flags (n, 2) uint16 part bits; rpar from
+    :func:`make_params`, rstate from :func:`new_state` (carried from block to block).
+    """
     n = acc.shape[0]
     max_gap = int(rpar[R_MAX_GAP])
-    buf = np.empty(PRE)
-    high = (np.int64(HIGH_BITS[0]), np.int64(HIGH_BITS[1]))
+    buf = np.empty(max(PRE, POST))
+    dirs = rpar[R_DIR:R_DIR + 36].reshape((2, 2, 3, 3))
     for i in range(n):
         for s in range(2):
             fl = np.int64(flags[i, s])
             for k in range(2):
                 x = acc if k == 0 else gyro
-                hb = high[k]
-                level = rpar[R_LEVEL + 2 * s + k]
+                hb = np.int64(HIGH_BITS[k])
                 mask = 0
                 if fl & hb:
+                    lim = sat_frac * par[s, k, RNG_HI]
                     for j in range(3):
-                        if abs(x[i, s, j]) >= level:
+                        c = counts[i, ints[s, k, CH_HI + j]]
+                        h = c * par[s, k, SC_HI + j] + par[s, k, OF_HI + j]
+                        if c == 0 or c == cmax or abs(h) >= lim:
                             mask |= 1 << j
-                how = _part(rstate[s, k], x[i, s], mask, max_gap, buf)
+                            if h < 0.0:
+                                mask |= 8 << j
+                how = _part(rstate[s, k], x[i, s], mask, dirs[s, k], max_gap, buf)
                 if how == 1:
                     fl |= RECONSTRUCTED
                     if mask:
