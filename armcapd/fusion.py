@@ -376,7 +376,7 @@ class Fusion:
         #: the reconstruction's parameters and its state (carried over the blocks :meth:`step`
         #: fuses: one Fusion per stream of samples)
         self.rpar = _rec.make_params(self.corrections.gain @ self.matching.M,
-                                     _rec.MAX_GAP if fu["reconstruct"] else 0)
+                                     _rec.MAX_GAP if fu["reconstruct"] else 0, config.rate_hz)
         self.rstate = _rec.new_state()
         #: fuse()'s arguments between the counts and the outputs, then reconstruct()'s last two
         self.kernel_args = (self.ints, self.par, self.lo_frac, self.hi_frac, self.sat_frac, self.cmax,

@@ -55,7 +55,8 @@ RECONSTRUCTED = F.RECONSTRUCTED
 # rpar: per part (s, k) the directions d_j (3 x 3, column j = d_j), then max_gap (samples)
 R_DIR = 0                        # (2, 2, 3, 3) -> 36 values
 R_MAX_GAP = 36
-N_RPAR = 37
+R_DT = 37                        # the sample period, s
+N_RPAR = 38
 
 # per-part state, rstate[s, k, :]
 T_MODE = 0            # 0 normal, 1 in a clip (or its exit), 2 given up (until good again)
@@ -77,15 +78,16 @@ def new_state() -> np.ndarray:
     return np.zeros((2, 2, N_STATE))
 
 
-def make_params(directions, max_gap: int) -> np.ndarray:
+def make_params(directions, max_gap: int, rate_hz: float) -> np.ndarray:
     """rpar from directions (2 sensors, 2 kinds acc/gyro, 3, 3: column j the fused value's change
     per unit of raw high-range axis j, i.e. corrections gain @ matching M) and max_gap (samples,
-    at most MAX_GAP; 0 turns the reconstruction off)."""
+    at most MAX_GAP; 0 turns the reconstruction off) and the sampling rate (Hz)."""
     if not 0 <= max_gap <= MAX_GAP:
         raise ValueError(f"max_gap must be within 0..{MAX_GAP} samples, got {max_gap}")
     p = np.zeros(N_RPAR)
     p[R_DIR:R_DIR + 36] = np.asarray(directions, dtype=np.float64).ravel()
     p[R_MAX_GAP] = max_gap
+    p[R_DT] = 1.0 / rate_hz
     return p
 
 
@@ -177,9 +179,58 @@ def _solve(A, b, n):
 
 
 @njit(cache=True, nogil=True)
-def _exit(st, g, dirs, buf):
+def _cross(a, b):
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
+@njit(cache=True, nogil=True)
+def _turn(f, v, th):
+    """v (3,) turned by th (rad) about the unit f."""
+    c, s = np.cos(th), np.sin(th)
+    return v * c + _cross(f, v) * s + f * ((f[0] * v[0] + f[1] * v[1] + f[2] * v[2]) * (1.0 - c))
+
+
+@njit(cache=True, nogil=True)
+def _unspun(f, p, ps, pc, w, dw, th):
+    """The slow part's value, slope and curvature (per sample) in the frame not spun by the fast
+    rotation: p, ps, pc those in the sensor's frame, w, dw the spin per sample and its change
+    per sample (rad), th the spin so far (rad)."""
+    fp = _cross(f, p)
+    q = _turn(f, p, th)
+    qs = _turn(f, ps + w * fp, th)
+    qc = _turn(f, pc + 2.0 * w * _cross(f, ps) + dw * fp + w * w * _cross(f, fp), th)
+    return q, qs, qc
+
+
+@njit(cache=True, nogil=True)
+def _sample(mask, meas, pp, ah, f, dirs, A, b, col, which):
+    """Solve one clipped sample: meas (3,) + sum_j delta_j d_j = alpha f + pp, the prior
+    alpha ~ ah; returns n (the unknowns, 0 if singular), the solution in b (alpha, delta...),
+    the raw axes in which."""
+    n = 1
+    for j in range(3):
+        col[0, j] = -f[j]
+    for a in range(3):
+        if mask & (1 << a):
+            for j in range(3):
+                col[n, j] = dirs[j, a]
+            which[n - 1] = a
+            n += 1
+    for u in range(n):                               # normal equations, the prior on alpha
+        for w in range(n):
+            A[u, w] = col[u, 0] * col[w, 0] + col[u, 1] * col[w, 1] + col[u, 2] * col[w, 2]
+        b[u] = (col[u, 0] * (pp[0] - meas[0]) + col[u, 1] * (pp[1] - meas[1])
+                + col[u, 2] * (pp[2] - meas[2]))
+    A[0, 0] += LAMBDA
+    b[0] += LAMBDA * ah
+    return n if _solve(A, b, n) else 0
+
+
+@njit(cache=True, nogil=True)
+def _exit(st, g, dirs, spin_dt, buf):
     """The reconstruction of the clip's samples 0 .. g - POST (in st's records), once its POST
-    good samples are in: returns the catch-up (3,), value x samples."""
+    good samples are in: returns the catch-up (3,), value x samples. ``spin_dt``: the sample
+    period (s) for a gyroscope (the slow part spins with the fast rotation), 0 otherwise."""
     v0, s0, c0 = st[T_V0:T_V0 + 3], st[T_S0:T_S0 + 3], st[T_C0:T_C0 + 3]
     v1, s1, c1 = np.empty(3), np.empty(3), np.empty(3)
     for j in range(3):
@@ -187,6 +238,7 @@ def _exit(st, g, dirs, buf):
             buf[i] = st[T_POSTV + 3 * i + j]
         v1[j], s1[j], c1[j] = quad_end(buf, POST)
     H = g + 2.0 - POST                               # the first post sample's tau
+    ng = g + 1 - POST                                # the clip's samples (tau = 1 .. H - 1)
     # the fast event's direction: what rises into the clip and falls out of it (else the
     # ends' mean direction)
     f = s0 - s1
@@ -198,50 +250,75 @@ def _exit(st, g, dirs, buf):
         f /= nf
     p0, ps0, pc0 = _off(f, v0), _off(f, s0), _off(f, c0)   # the slow part at both ends
     p1, ps1, pc1 = _off(f, v1), _off(f, s1), _off(f, c1)
-    catch = np.zeros(3)
+    fv0, fs0 = f[0] * v0[0] + f[1] * v0[1] + f[2] * v0[2], f[0] * s0[0] + f[1] * s0[1] + f[2] * s0[2]
+    fv1, fs1 = f[0] * v1[0] + f[1] * v1[1] + f[2] * v1[2], f[0] * s1[0] + f[1] * s1[1] + f[2] * s1[2]
     A = np.empty((4, 4))
     b = np.empty(4)
-    col = np.empty((4, 3))                           # the unknowns' directions: f, d_j...
+    col = np.empty((4, 3))
     which = np.empty(3, np.int64)
-    for m in range(g + 1 - POST):
-        mask = int(st[T_MASK + m])
-        if mask & 7 == 0:
-            continue
-        tau = m + 1.0
-        r = np.empty(3)                              # slow part - measured
-        ah = 0.0                                     # alpha from the whole value's Hermite
-        for j in range(3):
-            pp = hermite5(p0[j], ps0[j], pc0[j], p1[j], ps1[j], pc1[j], H, tau)
-            r[j] = pp - st[T_MEAS + 3 * m + j]
-            ah += f[j] * (hermite5(v0[j], s0[j], c0[j], v1[j], s1[j], c1[j], H, tau) - pp)
-        n = 1
-        for j in range(3):
-            col[0, j] = -f[j]
-        for a in range(3):
-            if mask & (1 << a):
-                for j in range(3):
-                    col[n, j] = dirs[j, a]
-                which[n - 1] = a
-                n += 1
-        for u in range(n):                           # normal equations, the prior on alpha
-            for w in range(n):
-                A[u, w] = col[u, 0] * col[w, 0] + col[u, 1] * col[w, 1] + col[u, 2] * col[w, 2]
-            b[u] = col[u, 0] * r[0] + col[u, 1] * r[1] + col[u, 2] * r[2]
-        A[0, 0] += LAMBDA
-        b[0] += LAMBDA * ah
-        if not _solve(A, b, n):
-            continue
-        for u in range(1, n):
-            a = which[u - 1]
-            sign = -1.0 if mask & (8 << a) else 1.0
-            delta = sign * max(sign * b[u], 0.0)     # the truth is beyond the rail
+    alpha = np.empty(ng + 2)                         # the fast rate at tau = 0 .. H
+    phi = np.zeros(ng + 2)                           # the spin at tau (rad)
+    delta = np.zeros((ng, 3))
+    alpha[0], alpha[ng + 1] = fv0, fv1
+    for m in range(ng):
+        alpha[m + 1] = (f[0] * st[T_MEAS + 3 * m] + f[1] * st[T_MEAS + 3 * m + 1]
+                        + f[2] * st[T_MEAS + 3 * m + 2])
+    passes = 3 if spin_dt > 0.0 else 1
+    for it in range(passes):
+        if spin_dt > 0.0:
+            for m in range(1, ng + 2):
+                phi[m] = phi[m - 1] + 0.5 * (alpha[m - 1] + alpha[m]) * spin_dt
+        q0, qs0, qc0 = _unspun(f, p0, ps0, pc0, fv0 * spin_dt, fs0 * spin_dt, 0.0)
+        q1, qs1, qc1 = _unspun(f, p1, ps1, pc1, fv1 * spin_dt, fs1 * spin_dt, phi[ng + 1])
+        for m in range(ng):
+            mask = int(st[T_MASK + m])
+            if mask & 7 == 0:
+                continue
+            tau = m + 1.0
+            q = np.empty(3)
             for j in range(3):
-                catch[j] += delta * dirs[j, a]
+                q[j] = hermite5(q0[j], qs0[j], qc0[j], q1[j], qs1[j], qc1[j], H, tau)
+            pp = _turn(f, q, -phi[m + 1])
+            ah = 0.0                                 # alpha from the whole value's Hermite
+            for j in range(3):
+                ah += f[j] * hermite5(v0[j], s0[j], c0[j], v1[j], s1[j], c1[j], H, tau)
+            n = _sample(mask, st[T_MEAS + 3 * m:T_MEAS + 3 * m + 3], pp, ah, f, dirs, A, b,
+                        col, which)
+            if n == 0:
+                continue
+            for j in range(3):
+                delta[m, j] = 0.0
+            for u in range(1, n):
+                a = which[u - 1]
+                sign = -1.0 if mask & (8 << a) else 1.0
+                delta[m, a] = sign * max(sign * b[u], 0.0)   # the truth is beyond the rail
+            r = 0.0
+            for j in range(3):
+                x = st[T_MEAS + 3 * m + j]
+                for a in range(3):
+                    x += delta[m, a] * dirs[j, a]
+                r += f[j] * x
+            alpha[m + 1] = r
+    # the spin from the first post sample to this one (the catch-up's): each sample's missing
+    # rate is carried there, turned back by the spin between (rotations about different axes
+    # do not commute)
+    phic = phi[ng + 1]
+    for m in range(ng + 1, g + 1):
+        a0 = (f[0] * st[T_MEAS + 3 * (m - 1)] + f[1] * st[T_MEAS + 3 * (m - 1) + 1]
+              + f[2] * st[T_MEAS + 3 * (m - 1) + 2])
+        a1 = f[0] * st[T_MEAS + 3 * m] + f[1] * st[T_MEAS + 3 * m + 1] + f[2] * st[T_MEAS + 3 * m + 2]
+        phic += 0.5 * (a0 + a1) * spin_dt
+    catch = np.zeros(3)
+    miss = np.empty(3)
+    for m in range(ng):
+        for j in range(3):
+            miss[j] = delta[m, 0] * dirs[j, 0] + delta[m, 1] * dirs[j, 1] + delta[m, 2] * dirs[j, 2]
+        catch += _turn(f, miss, phi[m + 1] - phic)
     return catch
 
 
 @njit(cache=True, nogil=True)
-def _part(st, v, mask, dirs, max_gap, buf):
+def _part(st, v, mask, dirs, max_gap, spin_dt, buf):
     """One sample of one part, v (3,) in place, mask its clipped raw axes (bit j, bit 3 + j
     where negative): returns 0 untouched, 1 reconstructed (or carrying the catch-up), 2 not
     reconstructable."""
@@ -293,7 +370,7 @@ def _part(st, v, mask, dirs, max_gap, buf):
     st[T_POST] = npost + 1.0
     if npost + 1 < POST:
         return 0
-    catch = _exit(st, g, dirs, buf)                  # the exit: reconstruction, catch-up
+    catch = _exit(st, g, dirs, spin_dt, buf)                  # the exit: reconstruction, catch-up
     for j in range(3):
         v[j] += catch[j]
     st[T_MODE] = 0.0
@@ -315,6 +392,7 @@ def reconstruct(counts, ints, par, sat_frac, cmax, acc, gyro, flags, rpar, rstat
     """
     n = acc.shape[0]
     max_gap = int(rpar[R_MAX_GAP])
+    dt = rpar[R_DT]
     buf = np.empty(max(PRE, POST))
     dirs = rpar[R_DIR:R_DIR + 36].reshape((2, 2, 3, 3))
     for i in range(n):
@@ -333,7 +411,7 @@ def reconstruct(counts, ints, par, sat_frac, cmax, acc, gyro, flags, rpar, rstat
                             mask |= 1 << j
                             if h < 0.0:
                                 mask |= 8 << j
-                how = _part(rstate[s, k], x[i, s], mask, dirs[s, k], max_gap, buf)
+                how = _part(rstate[s, k], x[i, s], mask, dirs[s, k], max_gap, dt if k else 0.0, buf)
                 if how == 1:
                     fl |= RECONSTRUCTED
                     if mask:
