@@ -1,6 +1,7 @@
 """Accuracy against the synthetic rig's truth: simulate, calibrate, process, compare.
 
     .venv/bin/python scripts/bench_accuracy.py [--scenarios paper arbitrary fast rough pitch] [--seeds 0 1 2]
+                                               [--no-reconstruct]
 
 Per scenario and seed it runs ``armcapd simulate`` and ``armcapd calibrate`` (windows found in
 the data), then processes (:func:`armcapd.estimate.offline.process`, what ``armcapd process``
@@ -9,7 +10,9 @@ start of the still before it to the end of the still after it (``--start S --end
 from the simulator's ``windows``), with and without ``--final-position`` (the truth's
 displacement of the upper-arm sensor at the trial's end, turned into the estimator's world by
 the fitted yaw). It also reports the whole **session** of throws (the still before the first to
-the end of the final still) as one span.
+the end of the final still) as one span. ``--no-reconstruct`` processes with ``[fusion]
+reconstruct = false`` (clipped samples left as they are, INVALID), for the figures without the
+reconstruction through a clip.
 
 Figures per run: position RMS (upper-arm sensor, cm) with and without ``--final-position``, R per
 axis (with it) and their minimum over the axes that move >= 10 cm, the rotation about vertical
@@ -143,8 +146,9 @@ def cal_errors(cal, truth_cal):
     return err
 
 
-def run_one(scenario, seed, work):
-    """(calibration errors, {span: metrics}) of one simulated session."""
+def run_one(scenario, seed, work, reconstruct=True):
+    """(calibration errors, {span: metrics}) of one simulated session; ``reconstruct`` False:
+    processed with ``[fusion] reconstruct = false``."""
     from armcapd import config as _config
     from armcapd import dumps as _dump
     from armcapd.estimate import offline
@@ -159,6 +163,9 @@ def run_one(scenario, seed, work):
     cal = Calibration.load(d / "cal.json")
     cfg = _config.load(d / "config.toml")
     dump = _dump.read(d / "dump.armcap", config=cfg)
+    if not reconstruct:
+        cfg = _config.from_dict({**cfg.raw, "fusion": {**cfg.raw.get("fusion", {}),
+                                                       "reconstruct": False}}, cfg.path)
     out = {}
     for name, (start, end) in spans(info).items():
         free = compare(offline.process(dump, cfg, cal, start, end).rows, truth)
@@ -215,12 +222,14 @@ def main(argv=None):
     ap.add_argument("--scenarios", nargs="+", default=["paper", "arbitrary", "fast", "rough", "pitch"])
     ap.add_argument("--seeds", nargs="+", type=int, default=[0])
     ap.add_argument("--json", help="write the figures to this file too")
+    ap.add_argument("--no-reconstruct", action="store_true",
+                    help="process with [fusion] reconstruct = false (clipped samples INVALID)")
     args = ap.parse_args(argv)
     cals, trials = {}, {}
     with tempfile.TemporaryDirectory() as work:
         for sc in args.scenarios:
             for seed in args.seeds:
-                cals[f"{sc}/{seed}"], per = run_one(sc, seed, work)
+                cals[f"{sc}/{seed}"], per = run_one(sc, seed, work, not args.no_reconstruct)
                 for name, res in per.items():
                     trials[f"{sc}/{seed}/{name}"] = res
     keys = [k for k in trials if not k.endswith("/session")]
