@@ -4,8 +4,8 @@ twist swept in peak rate, the error after each clip and over each throw, with an
     .venv/bin/python scripts/bench_clip.py [--twists 110 130 160 200 240 280] [--seed 0]
 
 Per twist (the internal rotation's amplitude, deg, over the pitch pace's 50 ms: peak rate
-~ 2.19 x twist / 0.05 s; the ``pitch`` scenario's is 160 deg, ~7000 deg/s) a pitch session of
-the same parts and protocol is synthesized; the calibration is fitted once, from the protocol
+~ 2.19 x twist / 0.05 s; the ``pitch`` scenario's is 160 deg, ~7000 deg/s) the ``pitch`` session
+of the seed is synthesized with that twist (the same parts, protocol and throws otherwise); the calibration is fitted once, from the protocol
 (the session cut before its first throw: what the whole session's calibration does is
 ``bench_accuracy``'s). Figures per twist, worst over the three throws and both sensors:
 
@@ -22,7 +22,6 @@ the same parts and protocol is synthesized; the calibration is fitted once, from
 from __future__ import annotations
 
 import argparse
-import copy
 import dataclasses
 import sys
 import tempfile
@@ -52,13 +51,17 @@ def angle(A, B_):
 
 
 def session(twist, seed):
+    """The ``pitch`` session of ``seed`` (its parts, protocol and throws) with the twist's
+    amplitude replaced (this process's copy of the pace table, restored after)."""
     from armcapd.sim import scenarios as scn
     from armcapd.sim import synthesize
 
-    scn.PACES["pitch-sweep"] = dataclasses.replace(scn.PACES["pitch"], twist=float(twist))
-    scn.CATALOG["pitch-sweep"] = dataclasses.replace(scn.CATALOG["pitch"], name="pitch-sweep",
-                                                     pace="pitch-sweep")
-    return synthesize("pitch-sweep", seed)
+    pace = scn.PACES["pitch"]
+    scn.PACES["pitch"] = dataclasses.replace(pace, twist=float(twist))
+    try:
+        return synthesize("pitch", seed)
+    finally:
+        scn.PACES["pitch"] = pace
 
 
 def calibrate(s):
