@@ -17,15 +17,18 @@ Per clip of a part (the method and its reasons: docs/method.md, "Through a clip"
 2. exit: once ``POST`` good samples have followed, quadratics fitted to the ``PRE`` good
    samples before the clip and to those after give each fused axis's value, slope and
    curvature at both ends. The fast event's direction f is what rose into the clip and fell
-   out of it (the slopes' difference); the value less its part along f is slow, and is
-   interpolated across the clip by quintic Hermites (values, slopes, curvatures at both ends).
+   out of it (the slopes' difference); the value less its part along f is slow but, for a
+   gyroscope, turns with the spin in the sensor's frame: it is interpolated across the clip by
+   quintic Hermites (values, slopes, curvatures at both ends) in the frame the spin does not
+   turn (the spin's angle from the reconstructed rate, ``SPIN_PASSES`` times in turn).
    Per clipped sample, the measured value plus sum_j delta_j d_j must equal alpha f plus that
    slow part: three equations for alpha and the delta_j (delta_j never on the rails' wrong
    side), a weak prior tying alpha to the Hermite of the whole value where they are not
    separable;
-3. catch-up: what the reconstruction adds over the clip (sum of delta_j d_j) is added to the
-   sample that completed the exit (value x samples over one sample), so that the integrated
-   rotation and velocity after the clip are the reconstruction's.
+3. catch-up: what the reconstruction adds over the clip (delta_j d_j per sample) is added to the
+   sample that completed the exit (value x samples over one sample), each sample's share turned
+   back by the body's rotation from it to that sample (a gyroscope's reconstructed rates), so
+   that the integrated rotation and velocity after the clip are the reconstruction's.
 
 Flags: on every clipped sample of a reconstructed clip and on its catch-up sample the sensor's
 :data:`~armcapd.flags.RECONSTRUCTED` bit is set and its kind's ``*_HIGH_SAT`` bit cleared (the
@@ -48,6 +51,7 @@ PRE_MIN = 3       # at least this many, else the clip is not reconstructed
 POST = 12         # good samples fitted after a clip (the catch-up's delay)
 MAX_GAP = 256     # the longest clip the state can hold, samples
 LAMBDA = 1e-4     # weight of the prior alpha ~ the Hermite of the whole value, against the data
+SPIN_PASSES = 3   # the spin's angle and the rate it turns, solved in turn this many times
 
 HIGH_BITS = (F.ACC_HIGH_SAT, F.GYRO_HIGH_SAT)
 RECONSTRUCTED = F.RECONSTRUCTED
@@ -191,6 +195,26 @@ def _turn(f, v, th):
 
 
 @njit(cache=True, nogil=True)
+def _expm(v):
+    """The rotation matrix of the rotation vector v (3,) (rad)."""
+    th = np.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+    K = np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+    if th < 1e-12:
+        return np.eye(3) + K
+    return np.eye(3) + (np.sin(th) / th) * K + ((1.0 - np.cos(th)) / (th * th)) * _mat(K, K)
+
+
+@njit(cache=True, nogil=True)
+def _mat(A, B):
+    """A @ B for 3x3 arrays."""
+    C = np.zeros((3, 3))
+    for i in range(3):
+        for j in range(3):
+            C[i, j] = A[i, 0] * B[0, j] + A[i, 1] * B[1, j] + A[i, 2] * B[2, j]
+    return C
+
+
+@njit(cache=True, nogil=True)
 def _unspun(f, p, ps, pc, w, dw, th):
     """The slow part's value, slope and curvature (per sample) in the frame not spun by the fast
     rotation: p, ps, pc those in the sensor's frame, w, dw the spin per sample and its change
@@ -263,7 +287,7 @@ def _exit(st, g, dirs, spin_dt, buf):
     for m in range(ng):
         alpha[m + 1] = (f[0] * st[T_MEAS + 3 * m] + f[1] * st[T_MEAS + 3 * m + 1]
                         + f[2] * st[T_MEAS + 3 * m + 2])
-    passes = 3 if spin_dt > 0.0 else 1
+    passes = SPIN_PASSES if spin_dt > 0.0 else 1
     for it in range(passes):
         if spin_dt > 0.0:
             for m in range(1, ng + 2):
@@ -299,21 +323,26 @@ def _exit(st, g, dirs, spin_dt, buf):
                     x += delta[m, a] * dirs[j, a]
                 r += f[j] * x
             alpha[m + 1] = r
-    # the spin from the first post sample to this one (the catch-up's): each sample's missing
-    # rate is carried there, turned back by the spin between (rotations about different axes
-    # do not commute)
-    phic = phi[ng + 1]
-    for m in range(ng + 1, g + 1):
-        a0 = (f[0] * st[T_MEAS + 3 * (m - 1)] + f[1] * st[T_MEAS + 3 * (m - 1) + 1]
-              + f[2] * st[T_MEAS + 3 * (m - 1) + 2])
-        a1 = f[0] * st[T_MEAS + 3 * m] + f[1] * st[T_MEAS + 3 * m + 1] + f[2] * st[T_MEAS + 3 * m + 2]
-        phic += 0.5 * (a0 + a1) * spin_dt
+    # each sample's missing rate carried to the catch-up's sample c, turned back by the body's
+    # rotation between them (rotations about different axes do not commute): Q_m, the product
+    # of the rates' steps m + 1 .. c, built backwards (for a gyroscope; else not turned)
     catch = np.zeros(3)
     miss = np.empty(3)
-    for m in range(ng):
-        for j in range(3):
-            miss[j] = delta[m, 0] * dirs[j, 0] + delta[m, 1] * dirs[j, 1] + delta[m, 2] * dirs[j, 2]
-        catch += _turn(f, miss, phi[m + 1] - phic)
+    Q = np.eye(3)
+    w = np.empty(3)
+    for m in range(g, -1, -1):
+        if m < ng:
+            for j in range(3):
+                miss[j] = (delta[m, 0] * dirs[j, 0] + delta[m, 1] * dirs[j, 1]
+                           + delta[m, 2] * dirs[j, 2])
+            for j in range(3):                       # += Q^T miss
+                catch[j] += Q[0, j] * miss[0] + Q[1, j] * miss[1] + Q[2, j] * miss[2]
+        if spin_dt > 0.0:
+            for j in range(3):
+                w[j] = st[T_MEAS + 3 * m + j] * spin_dt
+                if m < ng:
+                    w[j] += miss[j] * spin_dt
+            Q = _mat(_expm(w), Q)
     return catch
 
 
