@@ -23,6 +23,11 @@ PROVISIONAL = 1 << 12    # the position will still be revised: a later `motion` 
 #                          this sample's corrected one (set from the first row of motion after the
 #                          tare, cleared in the still whose motion's correction has been applied)
 
+# parts (the reconstruction after fusion, armcapd.reconstruct), per sensor; kept apart from the
+# pose bits above so that bits 12-14 stay free for the estimator
+RECONSTRUCTED = 1 << 15  # a part was beyond its range: its values here are reconstructed (the
+                         # sample's *_HIGH_SAT bit cleared), or carry the clip's catch-up
+
 SATURATION_INVALID = ACC_HIGH_SAT | GYRO_HIGH_SAT
 
 NAMES = {v: k for k, v in dict(globals()).items() if k.isupper() and isinstance(v, int)

@@ -20,7 +20,7 @@ ROOMS = [
               "armcapd.wire", "armcapd.sdnotify", "armcapd.still", "armcapd.endpoints"]),
     ("driver contract", ["armcapd.drivers.__init__", "armcapd.drivers.base", "armcapd.drivers.options"]),
     ("config", ["armcapd.config"]),
-    ("fusion", ["armcapd.fusion", "armcapd.fusion_kernels"]),
+    ("fusion", ["armcapd.fusion", "armcapd.fusion_kernels", "armcapd.reconstruct"]),
     ("dumps", ["armcapd.dumps", "armcapd.record"]),
     ("synthetic rig", ["armcapd.sim"]),
     ("drivers", ["armcapd.drivers"]),
