@@ -1,10 +1,12 @@
 """The free-motion hinge calibration and the hinge-held elbow angle on real two-IMU recordings.
 
 Every CSV in ../shared/data/hinge/ (50 Hz, two IMUs across a joint, optical orientation of both,
-IMU frame -> lab): gyro biases from the sensors' rest levels (:func:`armcapd.estimate.windows.
-rest_levels`, no optics), then :func:`armcapd.estimate.free_motion.calibrate` over the whole
-trial and :func:`armcapd.estimate.hinge.run_batch` (both sensors integrated with the estimator's
-step plus the hinge stage) for the elbow angle. The optics are used only to score:
+IMU frame -> lab), read as ``armcapd calibrate --free-motion`` reads it: an ``[input] format =
+"imu-csv"`` config mapping its columns (:func:`imu_csv_config`), :mod:`armcapd.dumps.imu_csv`,
+then :func:`armcapd.estimate.free_motion.calibrate_si` over the whole trial (gyro biases from
+its stills, no optics); the elbow angle from :func:`armcapd.estimate.hinge.run_batch` (both
+sensors integrated with the estimator's step plus the hinge stage: the kernel does not carry the
+hinge yet, so not through ``armcapd process``). The optics are used only to score:
 
 - axis: the principal axis of the rotation vectors of R12(0)^T R12(t), R12 = R1^T R2 (in IMU
   2's frame; in IMU 1's, R12(0) times it); error = angle to e1 / e2 up to sign;
@@ -47,13 +49,27 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_real_data import load, quat_to_matrix  # noqa: E402
 
+from armcapd import config as C  # noqa: E402
+from armcapd.dumps import imu_csv  # noqa: E402
 from armcapd.estimate import free_motion as fm  # noqa: E402
 from armcapd.estimate import hinge as hg  # noqa: E402
-from armcapd.estimate.windows import rest_levels  # noqa: E402
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "hinge"
 GLITCH_DPS = 100.0
 DRIFT_DPS = 0.3
+
+
+def imu_csv_config(path, rate_hz=50.0):
+    """Write the imu-csv config (TOML) of the hinge recordings' columns to ``path``: IMU 1 the
+    upper arm, IMU 2 the forearm, SI units, time column ``t`` (the geometry a placeholder)."""
+    def sensor(i):
+        return {"acc": [f"acc{i}_{a}" for a in "xyz"], "gyro": [f"gyr{i}_{a}" for a in "xyz"],
+                "acc_unit": "m/s^2", "gyro_unit": "rad/s"}
+    raw = {"input": {"format": "imu-csv", "rate_hz": rate_hz, "time": "t",
+                     "upper_arm": sensor(1), "forearm": sensor(2)},
+           "sensors": {k: {"link_length_m": 0.3, "sensor_distance_m": 0.15} for k in C.SENSORS}}
+    Path(path).write_text(C.dumps(raw))
+    return path
 
 
 def columns(tr):
@@ -106,18 +122,23 @@ def palindrome(x, k, negate=False):
 
 
 def trial(path, long_k):
+    import tempfile
+
     tr = load(path)
-    gyro, acc, R12 = columns(tr)
+    _, _, R12 = columns(tr)
     rate = tr.rate
-    bias, _ = rest_levels(gyro, acc, rate)
-    g = gyro - bias
+    with tempfile.TemporaryDirectory() as tmp:
+        cfg = C.load(imu_csv_config(Path(tmp) / "hinge.toml", rate))
+    d = imu_csv.read(path, cfg)
+    gyro, acc = d.gyro, d.acc
     try:
-        fit = fm.calibrate(g[:, 0], acc[:, 0], g[:, 1], acc[:, 1], rate, path.name)
+        fit = fm.calibrate_si(cfg, gyro, acc, d.seq, what=path.name)
     except fm.FreeMotionError as e:
         return {"name": tr.name, "refused": f"{type(e).__name__}: {e}"}
+    g = gyro - np.asarray(fit.quality["gyro_bias_rad_s"])
     j1, j2, th_ref = optical_axis(R12)
     sign = 1.0 if fit.e2 @ j2 >= 0 else -1.0
-    p = hg.make_params(fit.e1, fit.e2, fit.E12, fit.r1, fit.r2)
+    p = hg.params_for(fit.e1, fit.e2, fit.E12, fit.L1, fit.L2, fit.r1, fit.r2)
     elbow, _, _ = hg.run_batch(np.ascontiguousarray(g), np.ascontiguousarray(acc), rate, p,
                                max(1, int(0.5 * rate)))
     ref = sign * th_ref

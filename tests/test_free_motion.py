@@ -12,7 +12,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from armcapd import config as C
 from armcapd import dumps
+from armcapd import flags as F
+from armcapd.estimate import pose as P
 from armcapd.estimate import fit as protocol
 from armcapd.estimate import free_motion as fm
 from armcapd.estimate import hinge as hg
@@ -37,7 +40,7 @@ def angle(a, b):
 
 # --- the simulated rig ---------------------------------------------------------------------------
 
-@pytest.mark.parametrize("scenario", ["paper", "arbitrary", "rough"])
+@pytest.mark.parametrize("scenario", ["paper", "arbitrary", "fast", "rough"])
 def test_axis_from_the_whole_session_within_1_deg(scenario):
     s = synthesize(scenario, seed=0)   # rough, seed 1: 1.02 deg (the gyro scales' prior)
     f, _ = fm.calibrate_counts(s.config, s.counts, what=scenario)
@@ -248,3 +251,111 @@ def test_real_2dof_joint_refused_as_not_a_hinge():
     r = bench_hinge.trial(HINGE / "data_2D_01.csv", long_k=1)
     assert r.get("refused", "").startswith("NotAHinge")
     assert "not a hinge" in r["refused"] and "deg" in r["refused"]
+
+
+@needs_data
+def test_cli_free_motion_on_a_physical_units_csv_whatever_its_name(tmp_path):
+    """A hinge recording through an imu-csv config, under a name without .csv: the axes within
+    2 deg of the optics' in both frames, a CAL.json the loader takes; the 2-DOF file refused."""
+    cfg = bench_hinge.imu_csv_config(tmp_path / "hinge.toml")
+    src = tmp_path / "session.dat"
+    src.write_bytes((HINGE / "data_1D_02.csv").read_bytes())
+    cal = tmp_path / "CAL.json"
+    r = cli("calibrate", str(src), "-c", str(cfg), "--free-motion", "-o", str(cal))
+    assert r.returncode == 0, r.stderr
+    d = json.loads(cal.read_text())
+    assert "matching" not in d and d["quality"]["method"] == "free_motion"
+    _, _, R12 = bench_hinge.columns(bench_hinge.load(HINGE / "data_1D_02.csv"))
+    j1, j2, _ = bench_hinge.optical_axis(R12)
+    e1, e2 = np.array(d["e1"]), np.array(d["e2"])
+    assert bench_hinge.axis_err(e1, j1) <= 2.0 and bench_hinge.axis_err(e2, j2) <= 2.0
+    assert np.sign(e1 @ j1) == np.sign(e2 @ j2)      # the signs consistent with each other
+    Calibration.load(cal)
+    two = tmp_path / "joint2"
+    two.write_bytes((HINGE / "data_2D_01.csv").read_bytes())
+    bad = tmp_path / "bad.json"
+    r = cli("calibrate", str(two), "-c", str(cfg), "--free-motion", "-o", str(bad))
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 1, r.stderr
+    assert "not a hinge" in lines[0] and "deg" in lines[0] and "Traceback" not in r.stderr
+    assert not bad.exists()
+
+
+def test_cli_free_motion_csv_with_one_axis_is_too_little_excitation(tmp_path):
+    """An imu-csv of both segments turning about one axis only: exit 2, one line naming the
+    missing excitation of both segments, never "not a hinge"; nothing written."""
+    rate, n = 100.0, 3000
+    t = np.arange(n) / rate
+    w = np.outer(np.sin(2 * np.pi * 0.5 * t) * 2.0, [0, 0, 1.0])
+    acc = np.tile([0, 0, 9.81], (n, 1))
+    path = tmp_path / "one_axis.txt"
+    with open(path, "w") as f:
+        f.write("t,a1x,a1y,a1z,g1x,g1y,g1z,a2x,a2y,a2z,g2x,g2y,g2z\n")
+        np.savetxt(f, np.column_stack([t, acc, w, acc, w]), delimiter=",", fmt="%.9g")
+
+    def sensor(i):
+        return {"acc": [f"a{i}{a}" for a in "xyz"], "gyro": [f"g{i}{a}" for a in "xyz"],
+                "acc_unit": "m/s^2", "gyro_unit": "rad/s"}
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(C.dumps({"input": {"format": "imu-csv", "rate_hz": rate, "time": "t",
+                                      "upper_arm": sensor(1), "forearm": sensor(2)},
+                            "sensors": {k: {"link_length_m": 0.3, "sensor_distance_m": 0.15}
+                                        for k in C.SENSORS}}))
+    cal = tmp_path / "CAL.json"
+    r = cli("calibrate", str(path), "-c", str(cfg), "--free-motion", "-o", str(cal))
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 1, r.stderr
+    assert "excitation" in lines[0] and "upper arm" in lines[0] and "forearm" in lines[0]
+    assert "not a hinge" not in lines[0] and not cal.exists()
+
+
+# --- a CAL.json with E12, L1, L2 null --------------------------------------------------------------
+
+def _hinge_angle(R, e):
+    """The angle (deg) of the rotation R (3, 3) about its axis e (unit), signed by e."""
+    v = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]) / 2
+    return np.degrees(np.arctan2(v @ e, (np.trace(R) - 1) / 2))
+
+
+@pytest.fixture(scope="module")
+def arbitrary(tmp_path_factory):
+    out = tmp_path_factory.mktemp("arbitrary")
+    s = synthesize("arbitrary", seed=1)
+    write_session(s, out)
+    return s, out, protocol.calibrate(s.config, s.counts)   # its fusion tables and axes
+
+
+@pytest.mark.parametrize("with_e12", [False, True])
+def test_process_takes_null_links_elbow_about_the_documented_zero(arbitrary, with_e12):
+    """The protocol's calibration with L1, L2 (and E12) made null: process runs; elbow_deg on
+    every row after the tare is the true elbow less the documented zero (E12's angle, the
+    locked 30 deg, else the smallest rotation taking e2 onto e1, found here from the true
+    mounts); the link and joint columns nan, the upper-arm sensor's position a number."""
+    s, out, pr = arbitrary
+    tr = s.info["calibration"]
+    e1, e2 = pr.e1, pr.e2
+    d = {"E12": pr.E12.tolist() if with_e12 else None, "e1": e1.tolist(), "e2": e2.tolist(),
+         "L1": None, "L2": None, "quality": {}, "matching": pr.matching.to_dict(),
+         "corrections": pr.corrections.to_dict()}
+    cal = out / f"null-{with_e12}.json"
+    cal.write_text(json.dumps(d))
+    assert Calibration.load(cal).L1 is None
+    straight = np.asarray(tr["mount1"]).T @ np.asarray(tr["mount2"])   # R12 at elbow 0
+    if with_e12:
+        zero = 30.0      # the scenario's locked elbow
+    else:
+        from armcapd.estimate.calibration import _smallest_rotation
+        zero = _hinge_angle(straight.T @ _smallest_rotation(e2, e1), np.asarray(tr["e2"]))
+    pose = out / f"pose-{with_e12}.csv"
+    r = cli("process", str(out / "dump.armcap"), "--calibration", str(cal), "-o", str(pose))
+    assert r.returncode == 0, r.stderr
+    rows = np.loadtxt(pose, delimiter=",", skiprows=1)
+    tared = (rows[:, P.FLAGS].astype(int) & (F.NO_TARE | F.IN_TARE)) == 0
+    assert tared.mean() > 0.9
+    k = np.searchsorted(s.t, rows[tared, P.T] - 1e-9)
+    el = rows[tared, P.ELBOW]
+    assert np.isfinite(el).all()
+    err = (el - (s.truth["elbow_deg"][k] - zero) + 180.0) % 360.0 - 180.0   # within +-180
+    assert np.sqrt(np.mean(err ** 2)) <= 1.0, np.sqrt(np.mean(err ** 2))
+    assert np.isnan(rows[tared][:, P.UPPER]).all() and np.isnan(rows[tared][:, P.WRIST]).all()
+    assert np.isfinite(rows[tared][:, P.SENSOR1]).all()

@@ -14,7 +14,6 @@ from __future__ import annotations
 import numpy as np
 
 from armcapd import config as _config
-from armcapd import dumps as _dump
 from armcapd.config import SCHEMA
 from armcapd.errors import ArmcapError
 
@@ -129,8 +128,8 @@ def run_free_motion(args):
     wins = [f"--{w.replace('_', '-')}" for w in WINDOWS if getattr(args, w) is not None]
     if wins:
         raise ArmcapError(f"{', '.join(wins)}: not with --free-motion (use --start, --end)")
-    d, cfg = _dump.read_with_config(args.dump, args.config)
-    inputs.agrees(d, cfg, args.dump)
+    d, cfg = inputs.read(args.dump, args.config)
+    inputs.warn(d, cfg)
     t = np.asarray(d.t, dtype=np.float64)
     a = 0 if args.start is None else int(np.searchsorted(t, args.start))
     b = len(t) if args.end is None else int(np.searchsorted(t, args.end))
@@ -140,7 +139,10 @@ def run_free_motion(args):
         raise ArmcapError(f"--end {args.end:g}: must lie after --start and the dump's start "
                           f"({t[0]:g}:{t[-1]:g} s)")
     what = f"{args.dump} {t[a]:.2f}:{t[b - 1]:.2f} s"
-    fit, matching = free_motion.calibrate_counts(cfg, d.counts, a, b, what)
+    if cfg.physical:
+        fit, matching = free_motion.calibrate_si(cfg, d.gyro, d.acc, d.seq, a, b, what), None
+    else:
+        fit, matching = free_motion.calibrate_counts(cfg, d.counts, a, b, what)
     write_free_motion(fit, matching, args.output, what)
 
 

@@ -7,6 +7,10 @@ elbow and elbow to wrist, unit, each in its own sensor's frame), ``quality`` (a 
 estimate), and optionally ``matching`` and ``corrections`` (tables for fusion: high-to-low part
 matching; gyro biases, accelerometer bias and gain, gyro scale). Frames: each sensor's low-range
 gyroscope's axes.
+
+``E12``, and ``L1`` with ``L2``, may be null: what a free-motion calibration could not determine
+(:mod:`armcapd.estimate.free_motion`); the keys are still required. What the estimator then
+does: :class:`armcapd.estimate.estimator.Estimator` (and docs/method.md).
 """
 
 from __future__ import annotations
@@ -31,26 +35,55 @@ class CalibrationError(ArmcapError):
 
 @dataclass
 class Calibration:
-    """E12 (3, 3); e1, e2, L1, L2 (3,) unit vectors in their sensors' frames; optional fusion
-    tables ``matching`` and ``corrections``; ``quality``: figures of merit (JSON-able)."""
+    """E12 (3, 3); e1, e2, L1, L2 (3,) unit vectors in their sensors' frames (E12, and L1 with
+    L2, None where not determined); optional fusion tables ``matching`` and ``corrections``;
+    ``quality``: figures of merit (JSON-able)."""
 
-    E12: np.ndarray
+    E12: np.ndarray | None
     e1: np.ndarray
     e2: np.ndarray
-    L1: np.ndarray
-    L2: np.ndarray
+    L1: np.ndarray | None
+    L2: np.ndarray | None
     quality: dict = field(default_factory=dict)
     matching: dict | None = None
     corrections: dict | None = None
 
     def __post_init__(self):
-        self.E12 = np.asarray(self.E12, dtype=float).reshape(3, 3)
+        if (self.L1 is None) != (self.L2 is None):
+            raise ValueError("L1 and L2 are both known or both None")
+        if self.E12 is not None:
+            self.E12 = np.asarray(self.E12, dtype=float).reshape(3, 3)
         for name in ("e1", "e2", "L1", "L2"):
-            setattr(self, name, np.asarray(getattr(self, name), dtype=float).reshape(3))
+            if getattr(self, name) is not None:
+                setattr(self, name, np.asarray(getattr(self, name), dtype=float).reshape(3))
+
+    @property
+    def links_known(self) -> bool:
+        """L1, L2 determined (else the arm's link directions and joint positions are unknown)."""
+        return self.L1 is not None
+
+    def elbow_reference(self):
+        """(a1, a2): unit vectors off the axis (a1 in sensor 1's frame, a2 in sensor 2's) that
+        coincide when the elbow is at zero: L1 and L2 when they are known (the straight arm);
+        else a2 the unit vector off e2 nearest the sensor's axis (x, or y when e2 is near x) and
+        a1 = R a2, R the relative orientation at zero: E12 (the protocol's locked elbow) when it
+        is known, else the smallest rotation taking e2 onto e1. The elbow angle is the signed
+        angle from E1 a1 to E2 a2 about the axis (flexion positive)."""
+        if self.links_known:
+            return self.L1, self.L2
+        e1, e2 = self.e1, self.e2
+        a2 = np.array([1.0, 0, 0]) if abs(e2[0]) < 0.9 else np.array([0, 1.0, 0])
+        a2 = a2 - (a2 @ e2) * e2
+        a2 /= np.linalg.norm(a2)
+        a1 = (self.E12 if self.E12 is not None else _smallest_rotation(e2, e1)) @ a2
+        a1 = a1 - (a1 @ e1) * e1
+        return a1 / np.linalg.norm(a1), a2
 
     def to_dict(self) -> dict:
-        d = {"E12": self.E12.tolist(), "e1": self.e1.tolist(), "e2": self.e2.tolist(),
-             "L1": self.L1.tolist(), "L2": self.L2.tolist(), "quality": self.quality}
+        def v(x):
+            return None if x is None else x.tolist()
+        d = {"E12": v(self.E12), "e1": self.e1.tolist(), "e2": self.e2.tolist(),
+             "L1": v(self.L1), "L2": v(self.L2), "quality": self.quality}
         if self.matching is not None:
             d["matching"] = self.matching
         if self.corrections is not None:
@@ -69,8 +102,14 @@ class Calibration:
         missing = [k for k in ("E12", "e1", "e2", "L1", "L2") if k not in data]
         if missing:
             raise CalibrationError(f"{path}: missing key(s) {', '.join(missing)}")
-        E12 = _matrix(data["E12"], path)
-        vecs = {k: _unit(data[k], path, k) for k in ("e1", "e2", "L1", "L2")}
+        E12 = None if data["E12"] is None else _matrix(data["E12"], path)
+        vecs = {k: _unit(data[k], path, k) for k in ("e1", "e2")}
+        if (data["L1"] is None) != (data["L2"] is None):
+            k = "L1" if data["L1"] is None else "L2"
+            raise CalibrationError(f"{path}: {k}: null while {'L2' if k == 'L1' else 'L1'} is "
+                                   f"not (the links are both known or both null)")
+        for k in ("L1", "L2"):
+            vecs[k] = None if data[k] is None else _unit(data[k], path, k)
         tables = {}
         for k in ("quality", "matching", "corrections"):
             v = data.get(k, {} if k == "quality" else None)
@@ -95,6 +134,17 @@ class Calibration:
         except json.JSONDecodeError as e:
             raise CalibrationError(f"{path}: not valid JSON: line {e.lineno}: {e.msg}") from None
         return cls.from_dict(data, path)
+
+
+def _smallest_rotation(a, b):
+    """The rotation (3, 3) of least angle taking the unit a onto the unit b."""
+    v, c = np.cross(a, b), float(a @ b)
+    if c < -1.0 + 1e-12:   # opposite: half a turn about any axis off a
+        u = np.cross(a, [1.0, 0, 0] if abs(a[0]) < 0.9 else [0, 1.0, 0])
+        u /= np.linalg.norm(u)
+        return 2 * np.outer(u, u) - np.eye(3)
+    K = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+    return np.eye(3) + K + K @ K / (1 + c)
 
 
 def _numbers(value, path, key, n):

@@ -32,7 +32,8 @@ class Estimator:
     pose nan and flagged NO_TARE until :meth:`load_calibration`; with ``orientation_only``
     (and no calibration) only each sensor's orientation is estimated, from the tare on, the
     world's x axis the sensor's own x axis made horizontal at the tare (the arm's columns
-    nan)."""
+    nan). A calibration with L1, L2 null (free motion, joint centre not determined):
+    elbow_deg from :meth:`Calibration.elbow_reference`, the link and joint columns nan."""
 
     def __init__(self, config, calibration: Calibration | None, orientation_only: bool = False):
         if orientation_only and calibration is not None:
@@ -52,8 +53,10 @@ class Estimator:
         if cal is None:
             return K.orientation_params(c.rate_hz, *still)
         up, fore = c.sensors["upper_arm"], c.sensors["forearm"]
-        return K.make_params(c.rate_hz, cal.e1, cal.e2, cal.L1, cal.L2, up.link_length_m,
-                             fore.link_length_m, up.sensor_distance_m, *still)
+        lengths = (up.link_length_m, fore.link_length_m, up.sensor_distance_m)
+        if not cal.links_known:   # the elbow about its reference; links and joints nan
+            lengths = (np.nan,) * 3
+        return K.make_params(c.rate_hz, cal.e1, cal.e2, *cal.elbow_reference(), *lengths, *still)
 
     @property
     def calibration(self) -> Calibration:

@@ -21,9 +21,10 @@ rate ``rate_hz`` (biases removed as well as known). Outputs in the same frames.
    L2). Not determined (None, written as null) when the joint centre is not. The axes' common
    sign: flexion positive, taken as the side of the straight arm the elbow spends its time on
    (a real elbow flexes, it barely hyperextends); without L1, L2 the sign is arbitrary.
-   ``process`` needs L1, L2 today: a CAL.json with them null is refused (exit 2, naming the key)
-   until the estimator runs the hinge stage (:mod:`.hinge`), whose elbow is then zero at the
-   smallest rotation taking e2 onto e1 (:func:`armcapd.estimate.hinge.params_for`).
+   With them null ``process`` gives the elbow about the hinge, zero where the forearm's
+   orientation relative to the upper arm is the smallest rotation taking e2 onto e1 (E12's when
+   E12 is known), and no link directions or joint positions
+   (:meth:`armcapd.estimate.calibration.Calibration.elbow_reference`).
 
 Refusals (:class:`FreeMotionError`): :class:`NotAHinge` with the residual figure that decided
 it; :class:`TooLittleExcitation` naming the axes that did not turn (never worded as the first).
@@ -450,6 +451,31 @@ def _acc_angles(f1, f2, G1, G2, r1, r2, e1, e2, E12):
 
 # --- from a dump of the rig -------------------------------------------------------------------
 
+def _stills(config, gyro, acc):
+    """The still runs (:func:`armcapd.estimate.windows.stills`, thresholds of ``[still]``) of
+    fused samples gyro, acc (n, 2, 3) rad/s, m/s^2 (finite), and their mask (n,)."""
+    from . import windows as W
+
+    rate = config.rate_hz
+    st = config.section("still")
+    bias0, g_ref = W.rest_levels(gyro, acc, rate, st["window_s"])
+    mask = W.still_mask(gyro, acc, rate, st["gyro_dps"], st["acc_g"], st["window_s"], bias0, g_ref)
+    runs = W.stills(mask, rate, st["min_s"])
+    still = np.zeros(len(gyro), bool)
+    for a, b in runs:
+        still[a:b] = True
+    return runs, still
+
+
+def _gyro_bias(config, gyro, acc, runs, still):
+    """The gyro biases (2, 3) rad/s: the mean over the stills, else the rest levels."""
+    from . import windows as W
+
+    if runs:
+        return gyro[still].mean(axis=0)
+    return W.rest_levels(gyro, acc, config.rate_hz, config.section("still")["window_s"])[0]
+
+
 def calibrate_counts(config, counts, start=None, stop=None, what="the dump"):
     """The free-motion calibration from a dump's counts (n, ch) over samples [start, stop):
     fused as the protocol's calibration fuses them (high-to-low matching fitted with the
@@ -457,27 +483,50 @@ def calibrate_counts(config, counts, start=None, stop=None, what="the dump"):
     sensors' rest levels). Returns (HingeFit, Matching)."""
     from armcapd.fusion import Fusion, Matching
 
-    from . import windows as W
-
-    rate = config.rate_hz
-    st = config.section("still")
     fu0 = Fusion(config).convert(counts)
-    bias0, g_ref = W.rest_levels(fu0.gyro, fu0.acc, rate, st["window_s"])
-    mask = W.still_mask(fu0.gyro, fu0.acc, rate, st["gyro_dps"], st["acc_g"], st["window_s"],
-                        bias0, g_ref)
-    runs = W.stills(mask, rate, st["min_s"])
-    still = np.zeros(len(counts), bool)
-    for a, b in runs:
-        still[a:b] = True
+    runs, still = _stills(config, fu0.gyro, fu0.acc)
     matching = Matching.fit(config, counts, still_mask=still if runs else None)
     fu = Fusion(config, matching).convert(counts)
-    bias = fu.gyro[still].mean(axis=0) if runs else W.rest_levels(fu.gyro, fu.acc, rate, st["window_s"])[0]
+    bias = _gyro_bias(config, fu.gyro, fu.acc, runs, still)
     sl = slice(start, stop)
     g = fu.gyro[sl] - bias
-    fit = calibrate(g[:, 0], fu.acc[sl, 0], g[:, 1], fu.acc[sl, 1], rate, what)
+    fit = calibrate(g[:, 0], fu.acc[sl, 0], g[:, 1], fu.acc[sl, 1], config.rate_hz, what)
     fit.quality["gyro_bias_rad_s"] = np.asarray(bias).tolist()
     fit.quality["stills"] = len(runs)
     return fit, matching
+
+
+def calibrate_si(config, gyro, acc, seq, start=None, stop=None, what="the file"):
+    """The free-motion calibration from samples in SI (an imu-csv file: gyro, acc (n, 2, 3)
+    rad/s, m/s^2, each sensor's frame; seq (n,) sample numbers, a gap where they jump) over
+    rows [start, stop). Missing values and gaps are left out of the fits (with the samples
+    next to them); gyro biases the mean over the stills, else the rest levels (both found on
+    the samples with every value, the missing ones interpolated). Returns a HingeFit."""
+    gyro, acc = np.asarray(gyro, np.float64), np.asarray(acc, np.float64)
+    seq = np.asarray(seq, np.int64)
+    ok = np.isfinite(gyro).all(axis=(1, 2)) & np.isfinite(acc).all(axis=(1, 2))
+    if not ok.any():
+        raise FreeMotionError(f"{what}: every sample has a missing value")
+    filled = []
+    for x in (gyro, acc):   # for the stills and the biases only
+        flat = x.reshape(len(x), -1).copy()
+        k = np.arange(len(x))
+        for c in range(flat.shape[1]):
+            flat[~ok, c] = np.interp(k[~ok], k[ok], flat[ok, c])
+        filled.append(flat.reshape(x.shape))
+    runs, still = _stills(config, *filled)
+    bias = _gyro_bias(config, *filled, runs, still)
+    sl = slice(start, stop)
+    s = seq[sl] - seq[sl][0]
+    grid = np.full((int(s[-1]) + 1, 2, 2, 3), np.nan)   # the rows on their sample grid
+    grid[s, 0] = gyro[sl] - bias
+    grid[s, 1] = acc[sl]
+    g, a = grid[:, 0], grid[:, 1]
+    fit = calibrate(g[:, 0], a[:, 0], g[:, 1], a[:, 1], config.rate_hz, what)
+    fit.quality["gyro_bias_rad_s"] = np.asarray(bias).tolist()
+    fit.quality["stills"] = len(runs)
+    fit.quality["missing_samples"] = int((~ok[sl]).sum() + len(grid) - len(s))
+    return fit
 
 
 def cal_dict(fit: HingeFit, matching=None) -> dict:

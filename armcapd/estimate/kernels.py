@@ -601,6 +601,8 @@ def _write_pose(row, E1, E2, L1, L2, e1, p, l1, l2, d1, arm, invalid):
     c0, c1, c2 = u1 * f2 - u2 * f1, u2 * f0 - u0 * f2, u0 * f1 - u1 * f0
     ang = math.degrees(math.atan2(math.sqrt(c0 * c0 + c1 * c1 + c2 * c2), u0 * f0 + u1 * f1 + u2 * f2))
     row[C_ELBOW] = ang if c0 * x0 + c1 * x1 + c2 * x2 >= 0.0 else -ang
+    if l1 != l1:   # links unknown (nan lengths): L1, L2 are only the elbow's reference
+        u0 = u1 = u2 = f0 = f1 = f2 = np.nan
     row[C_UPPER], row[C_UPPER + 1], row[C_UPPER + 2] = u0, u1, u2
     row[C_FORE], row[C_FORE + 1], row[C_FORE + 2] = f0, f1, f2
     for j in range(3):
