@@ -32,8 +32,10 @@ continuous motion, no offset removed, with the free-motion and with the protocol
 (each with its own fusion tables; the protocol's from the session's protocol part, before the
 continuous motion; the free motion's from the whole session; joint centre from the rig's geometry, ``r1 = (l1 - d1) L1``,
 ``r2 = -d2 L2``; gyro biases from the hanging still), beside the same driver with the hinge hold
-off (``k_theta = k_rel = 0``: the gyros' relative rate integrated). Required: last <= 1.5x first
-and both <= 1 deg with the hold on.
+off (``k_theta = k_rel = 0``: the gyros' relative rate integrated), and the free-motion axes and
+E12 with the protocol's fusion tables (``fm+pr tables``: what the accelerometers' gains, which
+free motion does not fit, are worth). Required: last <= 1.5x first and both <= 1 deg with the
+hold on.
 
 Run: ``.venv/bin/python scripts/bench_hinge.py [--data DIR] [--long K] [--sim] [--seed N]``.
 """
@@ -226,14 +228,19 @@ def sim_tables(seed):
     f, m = fm.calibrate_counts(s.config, s.counts, what="long")
     pr = protocol.calibrate(s.config, s.counts[:int(fa * rate)])   # the protocol part of it
     cals = {"free-motion": (f.e1, f.e2, f.E12, f.L1, f.L2, m, None),
-            "protocol": (pr.e1, pr.e2, pr.E12, pr.L1, pr.L2, pr.matching, pr.corrections)}
+            "protocol": (pr.e1, pr.e2, pr.E12, pr.L1, pr.L2, pr.matching, pr.corrections),
+            "fm+pr tables": (f.e1, f.e2, f.E12, f.L1, f.L2, pr.matching, pr.corrections)}
     for label, c in cals.items():
         for hold in (True, False):
             err = sim_elbow(s, *c, hold=hold) - s.truth["elbow_deg"]
             r1, r2 = (float(np.sqrt(np.mean(err[x] ** 2))) for x in (first, last))
             print(f"{label:12s} {'on' if hold else 'off':>5s} {r1:7.2f} {r2:7.2f} {r2 / r1:6.2f}")
-            if hold:
+            if hold and label != "fm+pr tables":
                 ok &= r2 <= 1.5 * r1 and max(r1, r2) <= 1.0
+    R = np.asarray(s.info["calibration"]["E12"]).T @ f.E12
+    print(f"long's free-motion straight arm (E12): {np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))):.2f} "
+          f"deg off the truth; fm+pr tables: the free-motion axes and E12 with the protocol's "
+          f"fusion tables (accelerometer gains)")
     a1, a2 = axis_vs_truth(f.e1, f.e2, s.info["calibration"])
     print(f"long's free-motion axis: {a1:.2f}, {a2:.2f} deg off the truth")
     print(f"required (axes within 1 deg; long: last <= 1.5x first, both <= 1 deg): "

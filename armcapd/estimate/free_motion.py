@@ -14,7 +14,11 @@ rate ``rate_hz`` (biases removed as well as known). Outputs in the same frames.
    ``|g1| = |g2|``; r1, r2 (sensor to joint, m) minimise the differences. A hinge leaves the shift
    along the axis free: the point nearest both sensors is taken.
 3. Sign: both axes point the same way when the joint centre's force has the same component
-   along them (``g1 . e1 = g2 . e2``, a rotation about the axis leaves it alone).
+   along them (``g1 . e1 = g2 . e2``, a rotation about the axis leaves it alone). With the signs
+   known, the joint centre is fitted again with that equation beside the magnitudes' (a hinge
+   keeps both; in slow motion the magnitude alone takes the accelerometers' gain and axis errors
+   for lever arms: on 10 minutes of slow simulated motion the straight arm moved from 2.0 to
+   0.5 deg off).
 4. What follows: L1 (shoulder -> elbow) along the joint centre seen from sensor 1 off the axis,
    L2 (elbow -> wrist) away from it seen from sensor 2, both exact for sensors on their link's
    line (the paper's rig); E12 the rotation about the hinge that makes the arm straight (L1 onto
@@ -253,10 +257,12 @@ def _gamma(w, dw):
     return D + K @ K
 
 
-def _centre_gn(f1, f2, G1, G2, B1, B2, prior, iters=20):
+def _centre_gn(f1, f2, G1, G2, B1, B2, prior, axes=None, iters=20):
     """Gauss-Newton for r_i = B_i p_i (off the axes) and, with ``prior`` (residual per unit of
     bias; None: no biases), the accelerometer biases b_i, each held toward 0 by ``prior * b_i``
-    rows. Returns p (4 or 10), residual (n,), Jacobian (n, 4 or 10; without the prior rows)."""
+    rows; the residuals |g1| - |g2| and, with ``axes`` (e1, e2, signs consistent), also
+    g1 . e1 - g2 . e2. Returns p (4 or 10), residual (n or 2n,), Jacobian (its rows, 4 or 10
+    columns; without the prior rows)."""
     k = 4 if prior is None else 10
     p = np.zeros(k)
     done = False
@@ -271,6 +277,13 @@ def _centre_gn(f1, f2, G1, G2, B1, B2, prior, iters=20):
         if k == 10:
             cols += [-u1, u2]
         J = np.column_stack(cols)
+        if axes is not None:   # the axial part: one number seen from both sides of a hinge
+            e1, e2 = axes
+            cols = [(e1 @ G1) @ B1.T, -((e2 @ G2) @ B2.T)]
+            if k == 10:
+                cols += [np.tile(-e1, (len(res), 1)), np.tile(e2, (len(res), 1))]
+            res = np.concatenate([res, g1 @ e1 - g2 @ e2])
+            J = np.vstack([J, np.column_stack(cols)])
         if done or it == iters:
             break
         if k == 10:
@@ -284,16 +297,22 @@ def _centre_gn(f1, f2, G1, G2, B1, B2, prior, iters=20):
     return p, res, J
 
 
-def fit_centre(f1, f2, G1, G2, e1, e2):
-    """r1, r2 (m) with |f1 - b1 + G1 r1| = |f2 - b2 + G2 r2| (least squares; r only off the axes:
-    a hinge leaves the shift along them free, the point nearest both sensors is taken), b_i the
-    accelerometers' biases (m/s^2, held toward 0 by a prior of ACC_BIAS_PRIOR: in slow motion a
-    bias of 0.1 m/s^2 weighs as much as the centripetal term of a lever's few cm); the
-    uncertainty (m) of r off the axes."""
+def fit_centre(f1, f2, G1, G2, e1, e2, axial=False):
+    """r1, r2 (m) with g1 = f1 - b1 + G1 r1 and g2 = f2 - b2 + G2 r2 the same vector seen from
+    both sides: |g1| = |g2| and, with ``axial`` (e1, e2 of consistent signs), g1 . e1 = g2 . e2
+    (least squares; r only off the axes: a hinge leaves the shift along them free, the point
+    nearest both sensors is taken), b_i the accelerometers' biases (m/s^2, held toward 0 by a
+    prior of ACC_BIAS_PRIOR: in slow motion a bias of 0.1 m/s^2 weighs as much as the
+    centripetal term of a lever's few cm); the uncertainty (m) of r off the axes.
+
+    The axial equation matters in slow motion: there gravity dominates g, and the magnitude
+    alone is as sensitive to the accelerometers' gain and axis errors (1-2 %, ~1 deg) as to
+    the levers, while the axial part adds what the magnitude does not see of them."""
     B1, B2 = _tangent(e1), _tangent(e2)
-    _, res0, _ = _centre_gn(f1, f2, G1, G2, B1, B2, None)
+    axes = (e1, e2) if axial else None
+    _, res0, _ = _centre_gn(f1, f2, G1, G2, B1, B2, None, axes)
     prior = np.sqrt(np.mean(res0 ** 2)) / ACC_BIAS_PRIOR
-    p, res, J = _centre_gn(f1, f2, G1, G2, B1, B2, prior)
+    p, res, J = _centre_gn(f1, f2, G1, G2, B1, B2, prior, axes)
     r1, r2 = p[:2] @ B1, p[2:4] @ B2
     g1 = f1 - p[4:7] + np.einsum("nij,j->ni", G1, r1)
     g2 = f2 - p[7:10] + np.einsum("nij,j->ni", G2, r2)
@@ -390,6 +409,7 @@ def calibrate(gyro1, acc1, gyro2, acc2, rate_hz, what="the free motion") -> Hing
     corr = float(np.sum((g1 @ e1) * (g2 @ e2)))
     if corr < 0:
         e2 = -e2
+    r1, r2, g1, g2, qc = fit_centre(f1, f2, G1, G2, e1, e2, axial=True)
     axial = np.abs(g1 @ e1) + np.abs(g2 @ e2)
     qc["axial_agreement_ms2"] = float(np.sqrt(np.mean((g1 @ e1 - g2 @ e2) ** 2)))
     qc["axial_rms_ms2"] = float(np.sqrt(np.mean(axial ** 2)) / 2)
