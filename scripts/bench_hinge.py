@@ -1,10 +1,12 @@
 """The free-motion hinge calibration and the hinge-held elbow angle on real two-IMU recordings.
 
 Every CSV in ../shared/data/hinge/ (50 Hz, two IMUs across a joint, optical orientation of both,
-IMU frame -> lab): gyro biases from the sensors' rest levels (:func:`armcapd.estimate.windows.
-rest_levels`, no optics), then :func:`armcapd.estimate.free_motion.calibrate` over the whole
-trial and :func:`armcapd.estimate.hinge.run_batch` (both sensors integrated with the estimator's
-step plus the hinge stage) for the elbow angle. The optics are used only to score:
+IMU frame -> lab), read as ``armcapd calibrate --free-motion`` reads it: an ``[input] format =
+"imu-csv"`` config mapping its columns (:func:`imu_csv_config`), :mod:`armcapd.dumps.imu_csv`,
+then :func:`armcapd.estimate.free_motion.calibrate_si` over the whole trial (gyro biases from
+its stills, no optics); the elbow angle from :func:`armcapd.estimate.hinge.run_batch` (both
+sensors integrated with the estimator's step plus the hinge stage: the kernel does not carry the
+hinge yet, so not through ``armcapd process``). The optics are used only to score:
 
 - axis: the principal axis of the rotation vectors of R12(0)^T R12(t), R12 = R1^T R2 (in IMU
   2's frame; in IMU 1's, R12(0) times it); error = angle to e1 / e2 up to sign;
@@ -30,8 +32,10 @@ continuous motion, no offset removed, with the free-motion and with the protocol
 (each with its own fusion tables; the protocol's from the session's protocol part, before the
 continuous motion; the free motion's from the whole session; joint centre from the rig's geometry, ``r1 = (l1 - d1) L1``,
 ``r2 = -d2 L2``; gyro biases from the hanging still), beside the same driver with the hinge hold
-off (``k_theta = k_rel = 0``: the gyros' relative rate integrated). Required: last <= 1.5x first
-and both <= 1 deg with the hold on.
+off (``k_theta = k_rel = 0``: the gyros' relative rate integrated), and the free-motion axes and
+E12 with the protocol's fusion tables (``fm+pr tables``: what the accelerometers' gains, which
+free motion does not fit, are worth). Required: last <= 1.5x first and both <= 1 deg with the
+hold on.
 
 Run: ``.venv/bin/python scripts/bench_hinge.py [--data DIR] [--long K] [--sim] [--seed N]``.
 """
@@ -47,14 +51,28 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_real_data import load, quat_to_matrix  # noqa: E402
 
+from armcapd import config as C  # noqa: E402
+from armcapd.dumps import imu_csv  # noqa: E402
 from armcapd.estimate import free_motion as fm  # noqa: E402
 from armcapd.estimate import hinge as hg  # noqa: E402
-from armcapd.estimate.windows import rest_levels  # noqa: E402
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "hinge"
 SKIPPED = 77   # the exit status of a benchmark whose data are absent (`make bench` goes on)
 GLITCH_DPS = 100.0
 DRIFT_DPS = 0.3
+
+
+def imu_csv_config(path, rate_hz=50.0):
+    """Write the imu-csv config (TOML) of the hinge recordings' columns to ``path``: IMU 1 the
+    upper arm, IMU 2 the forearm, SI units, time column ``t`` (the geometry a placeholder)."""
+    def sensor(i):
+        return {"acc": [f"acc{i}_{a}" for a in "xyz"], "gyro": [f"gyr{i}_{a}" for a in "xyz"],
+                "acc_unit": "m/s^2", "gyro_unit": "rad/s"}
+    raw = {"input": {"format": "imu-csv", "rate_hz": rate_hz, "time": "t",
+                     "upper_arm": sensor(1), "forearm": sensor(2)},
+           "sensors": {k: {"link_length_m": 0.3, "sensor_distance_m": 0.15} for k in C.SENSORS}}
+    Path(path).write_text(C.dumps(raw))
+    return path
 
 
 def columns(tr):
@@ -107,18 +125,23 @@ def palindrome(x, k, negate=False):
 
 
 def trial(path, long_k):
+    import tempfile
+
     tr = load(path)
-    gyro, acc, R12 = columns(tr)
+    _, _, R12 = columns(tr)
     rate = tr.rate
-    bias, _ = rest_levels(gyro, acc, rate)
-    g = gyro - bias
+    with tempfile.TemporaryDirectory() as tmp:
+        cfg = C.load(imu_csv_config(Path(tmp) / "hinge.toml", rate))
+    d = imu_csv.read(path, cfg)
+    gyro, acc = d.gyro, d.acc
     try:
-        fit = fm.calibrate(g[:, 0], acc[:, 0], g[:, 1], acc[:, 1], rate, path.name)
+        fit = fm.calibrate_si(cfg, gyro, acc, d.seq, what=path.name)
     except fm.FreeMotionError as e:
         return {"name": tr.name, "refused": f"{type(e).__name__}: {e}"}
+    g = gyro - np.asarray(fit.quality["gyro_bias_rad_s"])
     j1, j2, th_ref = optical_axis(R12)
     sign = 1.0 if fit.e2 @ j2 >= 0 else -1.0
-    p = hg.make_params(fit.e1, fit.e2, fit.E12, fit.r1, fit.r2)
+    p = hg.params_for(fit.e1, fit.e2, fit.E12, fit.L1, fit.L2, fit.r1, fit.r2)
     elbow, _, _ = hg.run_batch(np.ascontiguousarray(g), np.ascontiguousarray(acc), rate, p,
                                max(1, int(0.5 * rate)))
     ref = sign * th_ref
@@ -206,14 +229,19 @@ def sim_tables(seed):
     f, m = fm.calibrate_counts(s.config, s.counts, what="long")
     pr = protocol.calibrate(s.config, s.counts[:int(fa * rate)])   # the protocol part of it
     cals = {"free-motion": (f.e1, f.e2, f.E12, f.L1, f.L2, m, None),
-            "protocol": (pr.e1, pr.e2, pr.E12, pr.L1, pr.L2, pr.matching, pr.corrections)}
+            "protocol": (pr.e1, pr.e2, pr.E12, pr.L1, pr.L2, pr.matching, pr.corrections),
+            "fm+pr tables": (f.e1, f.e2, f.E12, f.L1, f.L2, pr.matching, pr.corrections)}
     for label, c in cals.items():
         for hold in (True, False):
             err = sim_elbow(s, *c, hold=hold) - s.truth["elbow_deg"]
             r1, r2 = (float(np.sqrt(np.mean(err[x] ** 2))) for x in (first, last))
             print(f"{label:12s} {'on' if hold else 'off':>5s} {r1:7.2f} {r2:7.2f} {r2 / r1:6.2f}")
-            if hold:
+            if hold and label != "fm+pr tables":
                 ok &= r2 <= 1.5 * r1 and max(r1, r2) <= 1.0
+    R = np.asarray(s.info["calibration"]["E12"]).T @ f.E12
+    print(f"long's free-motion straight arm (E12): {np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))):.2f} "
+          f"deg off the truth; fm+pr tables: the free-motion axes and E12 with the protocol's "
+          f"fusion tables (accelerometer gains)")
     a1, a2 = axis_vs_truth(f.e1, f.e2, s.info["calibration"])
     print(f"long's free-motion axis: {a1:.2f}, {a2:.2f} deg off the truth")
     print(f"required (axes within 1 deg; long: last <= 1.5x first, both <= 1 deg): "

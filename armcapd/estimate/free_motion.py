@@ -14,16 +14,21 @@ rate ``rate_hz`` (biases removed as well as known). Outputs in the same frames.
    ``|g1| = |g2|``; r1, r2 (sensor to joint, m) minimise the differences. A hinge leaves the shift
    along the axis free: the point nearest both sensors is taken.
 3. Sign: both axes point the same way when the joint centre's force has the same component
-   along them (``g1 . e1 = g2 . e2``, a rotation about the axis leaves it alone).
+   along them (``g1 . e1 = g2 . e2``, a rotation about the axis leaves it alone). With the signs
+   known, the joint centre is fitted again with that equation beside the magnitudes' (a hinge
+   keeps both; in slow motion the magnitude alone takes the accelerometers' gain and axis errors
+   for lever arms: on 10 minutes of slow simulated motion the straight arm moved from 2.0 to
+   0.5 deg off).
 4. What follows: L1 (shoulder -> elbow) along the joint centre seen from sensor 1 off the axis,
    L2 (elbow -> wrist) away from it seen from sensor 2, both exact for sensors on their link's
    line (the paper's rig); E12 the rotation about the hinge that makes the arm straight (L1 onto
    L2). Not determined (None, written as null) when the joint centre is not. The axes' common
    sign: flexion positive, taken as the side of the straight arm the elbow spends its time on
    (a real elbow flexes, it barely hyperextends); without L1, L2 the sign is arbitrary.
-   ``process`` needs L1, L2 today: a CAL.json with them null is refused (exit 2, naming the key)
-   until the estimator runs the hinge stage (:mod:`.hinge`), whose elbow is then zero at the
-   smallest rotation taking e2 onto e1 (:func:`armcapd.estimate.hinge.params_for`).
+   With them null ``process`` gives the elbow about the hinge, zero where the forearm's
+   orientation relative to the upper arm is the smallest rotation taking e2 onto e1 (E12's when
+   E12 is known), and no link directions or joint positions
+   (:meth:`armcapd.estimate.calibration.Calibration.elbow_reference`).
 
 Refusals (:class:`FreeMotionError`): :class:`NotAHinge` with the residual figure that decided
 it; :class:`TooLittleExcitation` naming the axes that did not turn (never worded as the first).
@@ -252,10 +257,12 @@ def _gamma(w, dw):
     return D + K @ K
 
 
-def _centre_gn(f1, f2, G1, G2, B1, B2, prior, iters=20):
+def _centre_gn(f1, f2, G1, G2, B1, B2, prior, axes=None, iters=20):
     """Gauss-Newton for r_i = B_i p_i (off the axes) and, with ``prior`` (residual per unit of
     bias; None: no biases), the accelerometer biases b_i, each held toward 0 by ``prior * b_i``
-    rows. Returns p (4 or 10), residual (n,), Jacobian (n, 4 or 10; without the prior rows)."""
+    rows; the residuals |g1| - |g2| and, with ``axes`` (e1, e2, signs consistent), also
+    g1 . e1 - g2 . e2. Returns p (4 or 10), residual (n or 2n,), Jacobian (its rows, 4 or 10
+    columns; without the prior rows)."""
     k = 4 if prior is None else 10
     p = np.zeros(k)
     done = False
@@ -270,6 +277,13 @@ def _centre_gn(f1, f2, G1, G2, B1, B2, prior, iters=20):
         if k == 10:
             cols += [-u1, u2]
         J = np.column_stack(cols)
+        if axes is not None:   # the axial part: one number seen from both sides of a hinge
+            e1, e2 = axes
+            cols = [(e1 @ G1) @ B1.T, -((e2 @ G2) @ B2.T)]
+            if k == 10:
+                cols += [np.tile(-e1, (len(res), 1)), np.tile(e2, (len(res), 1))]
+            res = np.concatenate([res, g1 @ e1 - g2 @ e2])
+            J = np.vstack([J, np.column_stack(cols)])
         if done or it == iters:
             break
         if k == 10:
@@ -283,16 +297,22 @@ def _centre_gn(f1, f2, G1, G2, B1, B2, prior, iters=20):
     return p, res, J
 
 
-def fit_centre(f1, f2, G1, G2, e1, e2):
-    """r1, r2 (m) with |f1 - b1 + G1 r1| = |f2 - b2 + G2 r2| (least squares; r only off the axes:
-    a hinge leaves the shift along them free, the point nearest both sensors is taken), b_i the
-    accelerometers' biases (m/s^2, held toward 0 by a prior of ACC_BIAS_PRIOR: in slow motion a
-    bias of 0.1 m/s^2 weighs as much as the centripetal term of a lever's few cm); the
-    uncertainty (m) of r off the axes."""
+def fit_centre(f1, f2, G1, G2, e1, e2, axial=False):
+    """r1, r2 (m) with g1 = f1 - b1 + G1 r1 and g2 = f2 - b2 + G2 r2 the same vector seen from
+    both sides: |g1| = |g2| and, with ``axial`` (e1, e2 of consistent signs), g1 . e1 = g2 . e2
+    (least squares; r only off the axes: a hinge leaves the shift along them free, the point
+    nearest both sensors is taken), b_i the accelerometers' biases (m/s^2, held toward 0 by a
+    prior of ACC_BIAS_PRIOR: in slow motion a bias of 0.1 m/s^2 weighs as much as the
+    centripetal term of a lever's few cm); the uncertainty (m) of r off the axes.
+
+    The axial equation matters in slow motion: there gravity dominates g, and the magnitude
+    alone is as sensitive to the accelerometers' gain and axis errors (1-2 %, ~1 deg) as to
+    the levers, while the axial part adds what the magnitude does not see of them."""
     B1, B2 = _tangent(e1), _tangent(e2)
-    _, res0, _ = _centre_gn(f1, f2, G1, G2, B1, B2, None)
+    axes = (e1, e2) if axial else None
+    _, res0, _ = _centre_gn(f1, f2, G1, G2, B1, B2, None, axes)
     prior = np.sqrt(np.mean(res0 ** 2)) / ACC_BIAS_PRIOR
-    p, res, J = _centre_gn(f1, f2, G1, G2, B1, B2, prior)
+    p, res, J = _centre_gn(f1, f2, G1, G2, B1, B2, prior, axes)
     r1, r2 = p[:2] @ B1, p[2:4] @ B2
     g1 = f1 - p[4:7] + np.einsum("nij,j->ni", G1, r1)
     g2 = f2 - p[7:10] + np.einsum("nij,j->ni", G2, r2)
@@ -389,6 +409,7 @@ def calibrate(gyro1, acc1, gyro2, acc2, rate_hz, what="the free motion") -> Hing
     corr = float(np.sum((g1 @ e1) * (g2 @ e2)))
     if corr < 0:
         e2 = -e2
+    r1, r2, g1, g2, qc = fit_centre(f1, f2, G1, G2, e1, e2, axial=True)
     axial = np.abs(g1 @ e1) + np.abs(g2 @ e2)
     qc["axial_agreement_ms2"] = float(np.sqrt(np.mean((g1 @ e1 - g2 @ e2) ** 2)))
     qc["axial_rms_ms2"] = float(np.sqrt(np.mean(axial ** 2)) / 2)
@@ -450,6 +471,31 @@ def _acc_angles(f1, f2, G1, G2, r1, r2, e1, e2, E12):
 
 # --- from a dump of the rig -------------------------------------------------------------------
 
+def _stills(config, gyro, acc):
+    """The still runs (:func:`armcapd.estimate.windows.stills`, thresholds of ``[still]``) of
+    fused samples gyro, acc (n, 2, 3) rad/s, m/s^2 (finite), and their mask (n,)."""
+    from . import windows as W
+
+    rate = config.rate_hz
+    st = config.section("still")
+    bias0, g_ref = W.rest_levels(gyro, acc, rate, st["window_s"])
+    mask = W.still_mask(gyro, acc, rate, st["gyro_dps"], st["acc_g"], st["window_s"], bias0, g_ref)
+    runs = W.stills(mask, rate, st["min_s"])
+    still = np.zeros(len(gyro), bool)
+    for a, b in runs:
+        still[a:b] = True
+    return runs, still
+
+
+def _gyro_bias(config, gyro, acc, runs, still):
+    """The gyro biases (2, 3) rad/s: the mean over the stills, else the rest levels."""
+    from . import windows as W
+
+    if runs:
+        return gyro[still].mean(axis=0)
+    return W.rest_levels(gyro, acc, config.rate_hz, config.section("still")["window_s"])[0]
+
+
 def calibrate_counts(config, counts, start=None, stop=None, what="the dump"):
     """The free-motion calibration from a dump's counts (n, ch) over samples [start, stop):
     fused as the protocol's calibration fuses them (high-to-low matching fitted with the
@@ -459,27 +505,50 @@ def calibrate_counts(config, counts, start=None, stop=None, what="the dump"):
 
     from . import matching as _matching
 
-    from . import windows as W
-
-    rate = config.rate_hz
-    st = config.section("still")
     fu0 = Fusion(config).convert(counts)
-    bias0, g_ref = W.rest_levels(fu0.gyro, fu0.acc, rate, st["window_s"])
-    mask = W.still_mask(fu0.gyro, fu0.acc, rate, st["gyro_dps"], st["acc_g"], st["window_s"],
-                        bias0, g_ref)
-    runs = W.stills(mask, rate, st["min_s"])
-    still = np.zeros(len(counts), bool)
-    for a, b in runs:
-        still[a:b] = True
+    runs, still = _stills(config, fu0.gyro, fu0.acc)
     matching = _matching.fit(config, counts, still_mask=still if runs else None)
     fu = Fusion(config, matching).convert(counts)
-    bias = fu.gyro[still].mean(axis=0) if runs else W.rest_levels(fu.gyro, fu.acc, rate, st["window_s"])[0]
+    bias = _gyro_bias(config, fu.gyro, fu.acc, runs, still)
     sl = slice(start, stop)
     g = fu.gyro[sl] - bias
-    fit = calibrate(g[:, 0], fu.acc[sl, 0], g[:, 1], fu.acc[sl, 1], rate, what)
+    fit = calibrate(g[:, 0], fu.acc[sl, 0], g[:, 1], fu.acc[sl, 1], config.rate_hz, what)
     fit.quality["gyro_bias_rad_s"] = np.asarray(bias).tolist()
     fit.quality["stills"] = len(runs)
     return fit, matching
+
+
+def calibrate_si(config, gyro, acc, seq, start=None, stop=None, what="the file"):
+    """The free-motion calibration from samples in SI (an imu-csv file: gyro, acc (n, 2, 3)
+    rad/s, m/s^2, each sensor's frame; seq (n,) sample numbers, a gap where they jump) over
+    rows [start, stop). Missing values and gaps are left out of the fits (with the samples
+    next to them); gyro biases the mean over the stills, else the rest levels (both found on
+    the samples with every value, the missing ones interpolated). Returns a HingeFit."""
+    gyro, acc = np.asarray(gyro, np.float64), np.asarray(acc, np.float64)
+    seq = np.asarray(seq, np.int64)
+    ok = np.isfinite(gyro).all(axis=(1, 2)) & np.isfinite(acc).all(axis=(1, 2))
+    if not ok.any():
+        raise FreeMotionError(f"{what}: every sample has a missing value")
+    filled = []
+    for x in (gyro, acc):   # for the stills and the biases only
+        flat = x.reshape(len(x), -1).copy()
+        k = np.arange(len(x))
+        for c in range(flat.shape[1]):
+            flat[~ok, c] = np.interp(k[~ok], k[ok], flat[ok, c])
+        filled.append(flat.reshape(x.shape))
+    runs, still = _stills(config, *filled)
+    bias = _gyro_bias(config, *filled, runs, still)
+    sl = slice(start, stop)
+    s = seq[sl] - seq[sl][0]
+    grid = np.full((int(s[-1]) + 1, 2, 2, 3), np.nan)   # the rows on their sample grid
+    grid[s, 0] = gyro[sl] - bias
+    grid[s, 1] = acc[sl]
+    g, a = grid[:, 0], grid[:, 1]
+    fit = calibrate(g[:, 0], a[:, 0], g[:, 1], a[:, 1], config.rate_hz, what)
+    fit.quality["gyro_bias_rad_s"] = np.asarray(bias).tolist()
+    fit.quality["stills"] = len(runs)
+    fit.quality["missing_samples"] = int((~ok[sl]).sum() + len(grid) - len(s))
+    return fit
 
 
 def cal_dict(fit: HingeFit, matching=None) -> dict:
