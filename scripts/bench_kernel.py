@@ -14,13 +14,19 @@ its exact rates and specific forces in SI. Measured, best of ``--repeat``:
 - a fresh process with a warm numba cache: ``python -c "from armcapd.estimate import kernels;
   kernels.warm()"``, wall time.
 
-Run: ``.venv/bin/python scripts/bench_kernel.py [--seconds S] [--repeat R]``. The kernel, fusion and vqf
-runs are interleaved and their medians reported (with the load average: the machine may be shared).
+With ``--compare FILE`` (another version of ``armcapd/estimate/kernels.py``, e.g. ``git show
+cbe2a03:armcapd/estimate/kernels.py > /tmp/kernels_base.py``; it imports this tree's helpers) that
+kernel runs interleaved with this one on the same data, and their ratio is printed.
+
+Run: ``.venv/bin/python scripts/bench_kernel.py [--seconds S] [--repeat R] [--compare FILE]``. The
+kernel, fusion and vqf runs are interleaved and their medians reported (with the load average: the
+machine may be shared).
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import math
 import os
 import subprocess
@@ -37,19 +43,37 @@ from armcapd.sim import synthesize
 
 
 def interleaved(fns, repeat):
-    """{name: sorted wall times (s)} of each callable, run in turns ``repeat`` times (on a
-    shared machine every contender sees the same load)."""
+    """{name: wall times (s), in turn order} of each callable, run in turns ``repeat`` times (on
+    a shared machine every contender sees the same load)."""
     times = {name: [] for name in fns}
     for _ in range(repeat):
         for name, fn in fns.items():
             t0 = time.perf_counter()
             fn()
             times[name].append(time.perf_counter() - t0)
-    return {name: sorted(v) for name, v in times.items()}
+    return times
 
 
 def best_of(fn, repeat):
-    return interleaved({"": fn}, repeat)[""][0]
+    return min(interleaved({"": fn}, repeat)[""])
+
+
+def load_kernels(path):
+    """The kernels module of the file ``path``, imported under its own name."""
+    spec = importlib.util.spec_from_file_location("bench_kernels_compare", path)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod     # numba's cache finds the module by name
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def kernel_params(mod, config, cal):
+    """``mod.make_params`` for this config and calibration, as the Estimator builds them."""
+    st = config.section("still")
+    up, fore = config.sensors["upper_arm"], config.sensors["forearm"]
+    return mod.make_params(config.rate_hz, cal.e1, cal.e2, cal.L1, cal.L2, up.link_length_m,
+                           fore.link_length_m, up.sensor_distance_m, st["gyro_dps"], st["acc_g"],
+                           st["window_s"], st["min_s"], st["tare_s"], st["retare"])
 
 
 def numpy_loop(t, gyro, acc, E0):
@@ -85,6 +109,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=300.0, help="data length, s (default 300)")
     ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--compare", metavar="FILE", help="another kernels.py to run beside this one")
     args = ap.parse_args(argv)
 
     s = synthesize("paper", 0)
@@ -117,6 +142,16 @@ def main(argv=None):
         K.integrate(t, dseq, f.gyro, f.acc, f.flags, est.params, K.new_state(est.params), out)
 
     fns = {"kernel": kernel, "fusion": lambda: fusion.convert(counts), "fused": fused}
+    if args.compare:
+        base = load_kernels(args.compare)
+        base.warm()
+        bparams = kernel_params(base, s.config, cal)
+        out_b = np.empty((n, WIDTH))
+
+        def compare():
+            base.integrate(t, dseq, gyro, acc, pf, bparams, base.new_state(bparams), out_b)
+
+        fns["compare"] = compare
     try:
         from vqf import VQF
         g0 = [np.ascontiguousarray(gyro[:, i]) for i in range(2)]
@@ -131,11 +166,12 @@ def main(argv=None):
         print("vqf not installed: skipped")
     times = interleaved(fns, args.repeat)
     med = {k: n / float(np.median(v)) for k, v in times.items()}      # rows/s, median run
-    best = {k: n / v[0] for k, v in times.items()}
+    best = {k: n / min(v) for k, v in times.items()}
     labels = {"kernel": "armcapd kernel, whole array (pose per sample)",
               "fusion": "Fusion.convert alone, whole array",
               "fused": "Fusion.convert + kernel, whole array",
-              "vqf": "vqf VQF.updateBatch (full 6D filter, C++), both sensors"}
+              "vqf": "vqf VQF.updateBatch (full 6D filter, C++), both sensors",
+              "compare": f"the --compare kernel ({args.compare})"}
     rows = [(labels[k], med[k], best[k]) for k in times]
     k_rate, fu_rate, vqf_rate = med["kernel"], med["fused"], med.get("vqf")
 
@@ -204,6 +240,12 @@ def main(argv=None):
 
     print("\nratios (medians; samples/s per sensor):")
     print(f"  kernel / numpy loop: {k_rate / np_rate:8.1f}x")
+    if args.compare:
+        r = np.array(times["compare"]) / np.array(times["kernel"])   # per interleaved turn
+        same = np.array_equal(out, out_b, equal_nan=True)
+        print(f"  kernel / --compare kernel: {k_rate / med['compare']:8.3f}x (per turn: median "
+              f"{np.median(r):.3f}, min {r.min():.3f}, max {r.max():.3f}); pose rows "
+              f"{'identical' if same else 'DIFFER'}")
     if vqf_rate:
         print(f"  kernel / vqf updateBatch: {k_rate / vqf_rate:8.1f}x")
         print(f"  fusion + kernel / vqf updateBatch: {fu_rate / vqf_rate:8.1f}x (required >= 2)")

@@ -46,7 +46,16 @@ tare that used the paper's heading rule; RECONNECTED (set by :func:`reconnect`) 
 tare. The orientations q1, q2 are nan before and during the tare and on INVALID rows.
 
 Layouts: ``params`` (float64, :func:`make_params`) and ``state`` (float64, :func:`new_state`) are
-indexed by the ``P_*`` and ``S_*`` offsets below; frame matrices are stored row-major.
+generated from the tables :data:`PARAMS` and :data:`STATE` (:class:`~armcapd.estimate.layout.Layout`)
+as the module's ``P_*`` and ``S_*`` offsets; frame matrices are stored row-major; counters and
+enums are whole numbers stored as floats. Every change of the state between blocks (a tare
+request, a position reset, a reconnect, a new calibration) is a function of this module.
+
+The kernel, :func:`integrate`, is one loop over the samples whose sections are its stages in
+turn (ring, still test, orientation, the still's count, tare, re-tare and position, pose row).
+They are written out in the loop rather than as ``inline='always'`` functions: measured with
+``scripts/bench_kernel.py --compare``, every stage split out (in place on the state, scalars
+returned) cost 5-20 % of the throughput, all of them ~35 %.
 """
 
 from __future__ import annotations
@@ -58,64 +67,73 @@ from numba import njit
 
 from armcapd import flags as _flags
 from armcapd.estimate import pose as _pose
-from armcapd.estimate.rotation import (ORTHO_EVERY, expmap, level, mat_vec, mul_right,
-                                       orthonormalize, quaternion, rotvec)
+from armcapd.estimate.layout import Layout
+from armcapd.estimate.rotation import (ORTHO_EVERY, cross, dot, expmap, level, mat_vec,
+                                       mul_right, orthonormalize, quaternion, rotvec)
 from armcapd.still import gravity_level, rate_calm
 from armcapd.units import G
 
-# --- params layout -------------------------------------------------------------------------
-P_RATE = 0      # sample rate, Hz
-P_E1 = 1        # elbow axis in sensor 1's frame (3), unit
-P_E2 = 4        # elbow axis in sensor 2's frame (3), unit
-P_L1 = 7        # upper-arm link direction (shoulder -> elbow) in sensor 1's frame (3), unit
-P_L2 = 10       # forearm link direction (elbow -> wrist) in sensor 2's frame (3), unit
-P_LEN1 = 13     # upper-arm link length l1, m
-P_LEN2 = 14     # forearm link length l2, m
-P_D1 = 15       # distance of the upper-arm sensor from the shoulder, m
-P_GYRO = 16     # still threshold on |w|, rad/s
-P_ACC = 17      # still threshold on ||mean f| - g|, m/s^2
-P_NWIN = 18     # still window, samples
-P_NMIN = 19     # a still this long (samples) after motion re-tares
-P_NTARE = 20    # the tare averages this many samples
-P_RETARE = 21   # 1: re-tare in stills after motion, 0: never
-P_NZUPT = 22    # the velocity is held at zero once a still has lasted this many samples
-P_ARM = 23      # 1: a calibration (the arm; heading from the elbow axis), 0: orientations only
-P_SIZE = 24
 
-# --- state layout --------------------------------------------------------------------------
-S_E1 = 0        # E1, row-major (9)
-S_E2 = 9        # E2, row-major (9)
-S_W1 = 18       # raw rates of the previous sample, both sensors (6)
-S_W2 = 24       # raw rates of the sample before that (6)
-S_HP = 30       # length of the previous step, s
-S_NHIST = 31    # previous samples available to the interpolation (0, 1, 2)
-S_BIAS = 32     # gyro biases from the tare, both sensors (6), rad/s
-S_POS = 38      # upper-arm sensor position (3), m
-S_VEL = 41      # its velocity (3), m/s
-S_ACC = 44      # its acceleration at the previous sample (3), m/s^2
-S_TARE = 47     # 0: waiting for a still, 1: tare under way, 2: tared
-S_TAREN = 48    # samples averaged so far in the tare
-S_TSUM = 49     # tare sums: raw rates (6), specific forces (6)
-S_CALM = 61     # consecutive samples whose rates are below the threshold
-S_STILLN = 62   # samples in the current still, counted from its beginning (0: not still)
-S_MOVED = 63    # 1: motion since the last tare or re-tare
-S_SSUM = 64     # sums of the specific forces over the re-tare's part of the current still (6)
-S_PERSIST = 70  # flags set on every row until the next tare (RECONNECTED, HEADING_FALLBACK)
-S_PEND = 71     # sample periods of skipped (non-finite) samples not yet integrated
-S_RI = 72       # next write index of the ring
-S_RN = 73       # samples in the ring
-S_NSAMP = 74    # samples seen
-S_NSTILL = 75   # stills begun
-S_NRETARE = 76  # re-tares applied
-S_NTARES = 77   # tares done
-S_SCOUNT = 78   # samples in those sums
-S_RSUM = 79     # sums over the ring (RING_STRIDE)
-S_HSUM = 94     # sum of the world accelerations (ring values 12..14) over its newest half (3)
-S_ZUPT = 97     # 1: the velocity was held at zero at the previous sample
-S_RING = 98     # ring of the last ``window`` samples, RING_STRIDE values each: raw rates (6),
-                # specific forces (6), the upper-arm sensor's acceleration in the world (3; 0
-                # before the tare)
+#: params (float64): one row per block, (name, size, unit, meaning)
+PARAMS = Layout("P_", (
+    ("RATE", 1, "Hz", "sample rate"),
+    ("E1", 3, "unit", "elbow axis in sensor 1's frame"),
+    ("E2", 3, "unit", "elbow axis in sensor 2's frame"),
+    ("L1", 3, "unit", "upper-arm link direction (shoulder -> elbow) in sensor 1's frame"),
+    ("L2", 3, "unit", "forearm link direction (elbow -> wrist) in sensor 2's frame"),
+    ("LEN1", 1, "m", "upper-arm link length l1"),
+    ("LEN2", 1, "m", "forearm link length l2"),
+    ("D1", 1, "m", "distance of the upper-arm sensor from the shoulder"),
+    ("GYRO", 1, "rad/s", "still threshold on |w|"),
+    ("ACC", 1, "m/s^2", "still threshold on ||mean f| - g|"),
+    ("NWIN", 1, "samples", "still window"),
+    ("NMIN", 1, "samples", "a still this long after motion re-tares"),
+    ("NTARE", 1, "samples", "the tare averages this many samples"),
+    ("RETARE", 1, "0/1", "1: re-tare in stills after motion"),
+    ("NZUPT", 1, "samples", "the velocity is held at zero once a still has lasted this long"),
+    ("ARM", 1, "0/1", "1: a calibration (the arm; heading from the elbow axis), 0: orientations only"),
+))
+
+#: state (float64): one row per block; the ring (RING_STRIDE values per sample, ``window``
+#: samples: raw rates (6), specific forces (6), the upper-arm sensor's acceleration in the world
+#: (3; 0 before the tare)) follows at S_RING
+STATE = Layout("S_", (
+    ("E1", 9, "1", "E1, row-major"),
+    ("E2", 9, "1", "E2, row-major"),
+    ("W1", 6, "rad/s", "raw rates of the previous sample, both sensors"),
+    ("W2", 6, "rad/s", "raw rates of the sample before that"),
+    ("HP", 1, "s", "length of the previous step"),
+    ("NHIST", 1, "count", "previous samples available to the interpolation (0, 1, 2)"),
+    ("BIAS", 6, "rad/s", "gyro biases from the tare, both sensors"),
+    ("POS", 3, "m", "upper-arm sensor position"),
+    ("VEL", 3, "m/s", "its velocity"),
+    ("ACC", 3, "m/s^2", "its acceleration at the previous sample"),
+    ("TARE", 1, "enum", "TARE_NONE: waiting for a still, TARE_RUNNING, TARE_DONE"),
+    ("TAREN", 1, "count", "samples averaged so far in the tare"),
+    ("TSUM", 12, "SI", "tare sums: raw rates (6), specific forces (6)"),
+    ("CALM", 1, "count", "consecutive samples whose rates are below the threshold"),
+    ("STILLN", 1, "count", "samples in the current still, from its beginning (0: not still)"),
+    ("MOVED", 1, "0/1", "1: motion since the last tare or re-tare"),
+    ("SSUM", 6, "m/s^2", "sums of the specific forces over the re-tare's part of the still"),
+    ("PERSIST", 1, "bits", "flags set on every row until the next tare"),
+    ("PEND", 1, "samples", "sample periods of skipped (non-finite) samples not yet integrated"),
+    ("RI", 1, "index", "next write index of the ring"),
+    ("RN", 1, "count", "samples in the ring"),
+    ("NSAMP", 1, "count", "samples seen"),
+    ("NSTILL", 1, "count", "stills begun"),
+    ("NRETARE", 1, "count", "re-tares applied"),
+    ("NTARES", 1, "count", "tares done"),
+    ("SCOUNT", 1, "count", "samples in the SSUM sums"),
+    ("RSUM", 15, "SI", "sums over the ring (RING_STRIDE)"),
+    ("HSUM", 3, "m/s^2", "sum of the ring's world accelerations over its newest half"),
+    ("ZUPT", 1, "0/1", "1: the velocity was held at zero at the previous sample"),
+))
 RING_STRIDE = 15
+S_RING = STATE.size
+globals().update(PARAMS.constants())
+globals().update(STATE.constants())
+__doc__ += ("\nparams (offset, size, name, unit, meaning):\n\n" + PARAMS.table()
+            + "\n\nstate:\n\n" + STATE.table() + f"\n    {S_RING:3d}      S_RING     the ring\n")
 
 TARE_NONE, TARE_RUNNING, TARE_DONE = 0, 1, 2
 V_ZUPT = 0.1     # m/s: a still younger than n_min holds the velocity at zero only from below this
@@ -182,9 +200,14 @@ def orientation_params(rate, gyro_dps, acc_g, window_s, min_s, tare_s, retare) -
                        retare, arm=False)
 
 
+def state_size(params) -> int:
+    """The length of a state for ``params`` (the ring's depends on the window)."""
+    return S_RING + RING_STRIDE * int(params[P_NWIN])
+
+
 def new_state(params) -> np.ndarray:
     """A fresh state for ``params``: no tare, no history."""
-    return np.zeros(S_RING + RING_STRIDE * int(params[P_NWIN]))
+    return np.zeros(state_size(params))
 
 
 # --- what the estimator does to the state between blocks -------------------------------------
@@ -207,14 +230,14 @@ def reconnect(state):
     state[S_RSUM:S_RSUM + RING_STRIDE] = 0.0
     state[S_HSUM:S_HSUM + 3] = 0.0
     request_tare(state)
-    state[S_PERSIST] = float(int(state[S_PERSIST]) | _flags.RECONNECTED)
+    state[S_PERSIST] = float(int(state[S_PERSIST]) | RECONNECTED)
 
 
 def load_calibration(state, params) -> np.ndarray:
     """The state to go on with under new ``params`` (a new calibration): a new tare follows
     (the elbow axis defines the heading); a fresh state when ``state`` is None or does not
     fit ``params``' window."""
-    if state is None or len(state) != S_RING + RING_STRIDE * int(params[P_NWIN]):
+    if state is None or len(state) != state_size(params):
         return new_state(params)
     request_tare(state)
     return state
@@ -234,13 +257,15 @@ def summary(state) -> dict:
             "heading_fallback": bool(int(state[S_PERSIST]) & HEADING_FALLBACK)}
 
 
+# --- helpers ------------------------------------------------------------------------------------
+
 @njit(cache=True, nogil=True)
 def _tare_frame(E, f, e, fallback):
     """E (3, 3) from the mean specific force f (sensor frame) and the elbow axis e
     (sensor frame, unit): rows x', y', z' = the world axes in sensor coordinates, z' = f/|f|;
     x' along z' x (horizontal part of e), or with ``fallback`` along the horizontal part of the
     sensor's i axis (its j axis if i is vertical)."""
-    nf = math.sqrt(f[0] * f[0] + f[1] * f[1] + f[2] * f[2])
+    nf = math.sqrt(dot(f[0], f[1], f[2], f[0], f[1], f[2]))
     z0, z1, z2 = f[0] / nf, f[1] / nf, f[2] / nf
     if fallback:
         if abs(z0) < 0.999:
@@ -248,21 +273,20 @@ def _tare_frame(E, f, e, fallback):
         else:
             x0, x1, x2 = -z1 * z0, 1.0 - z1 * z1, -z1 * z2
     else:
-        d = e[0] * z0 + e[1] * z1 + e[2] * z2
-        u0, u1, u2 = e[0] - d * z0, e[1] - d * z1, e[2] - d * z2
-        x0, x1, x2 = z1 * u2 - z2 * u1, z2 * u0 - z0 * u2, z0 * u1 - z1 * u0
-    nx = math.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
+        d = dot(e[0], e[1], e[2], z0, z1, z2)
+        x0, x1, x2 = cross(z0, z1, z2, e[0] - d * z0, e[1] - d * z1, e[2] - d * z2)
+    nx = math.sqrt(dot(x0, x1, x2, x0, x1, x2))
     x0, x1, x2 = x0 / nx, x1 / nx, x2 / nx
     E[0, 0], E[0, 1], E[0, 2] = x0, x1, x2
-    E[1, 0], E[1, 1], E[1, 2] = z1 * x2 - z2 * x1, z2 * x0 - z0 * x2, z0 * x1 - z1 * x0
+    E[1, 0], E[1, 1], E[1, 2] = cross(z0, z1, z2, x0, x1, x2)
     E[2, 0], E[2, 1], E[2, 2] = z0, z1, z2
 
 
 @njit(cache=True, nogil=True)
 def _horizontal_sin(f, e):
     """|horizontal part| of the unit axis e, vertical along f (both in the sensor frame)."""
-    nf = math.sqrt(f[0] * f[0] + f[1] * f[1] + f[2] * f[2])
-    d = (e[0] * f[0] + e[1] * f[1] + e[2] * f[2]) / nf
+    nf = math.sqrt(dot(f[0], f[1], f[2], f[0], f[1], f[2]))
+    d = dot(e[0], e[1], e[2], f[0], f[1], f[2]) / nf
     return math.sqrt(max(0.0, 1.0 - d * d))
 
 
@@ -300,6 +324,44 @@ def _tare_quiet(state, nwin, gthr2, athr):
         if qg >= gthr2 or qa >= athr * athr:
             return False
     return True
+
+
+@njit(cache=True, nogil=True, inline='always')
+def _write_pose(row, E1, E2, L1, L2, e1, state, l1, l2, d1, arm, invalid):
+    """Orientations (nan if ``invalid``), frame matrices and, with ``arm``, the link vectors,
+    positions and elbow angle of one pose row (else nan)."""
+    if invalid:
+        for c in range(4):
+            row[C_Q1 + c] = np.nan
+            row[C_Q2 + c] = np.nan
+    else:
+        row[C_Q1], row[C_Q1 + 1], row[C_Q1 + 2], row[C_Q1 + 3] = quaternion(E1)
+        row[C_Q2], row[C_Q2 + 1], row[C_Q2 + 2], row[C_Q2 + 3] = quaternion(E2)
+    for i in range(3):
+        for j in range(3):
+            row[C_E1 + 3 * i + j] = E1[i, j]
+            row[C_E2 + 3 * i + j] = E2[i, j]
+    if not arm:
+        for c in C_ARM:
+            row[c] = np.nan
+        return
+    u0, u1, u2 = mat_vec(E1, L1[0], L1[1], L1[2])
+    f0, f1, f2 = mat_vec(E2, L2[0], L2[1], L2[2])
+    x0, x1, x2 = mat_vec(E1, e1[0], e1[1], e1[2])
+    c0, c1, c2 = cross(u0, u1, u2, f0, f1, f2)
+    ang = math.degrees(math.atan2(math.sqrt(dot(c0, c1, c2, c0, c1, c2)),
+                                  dot(u0, u1, u2, f0, f1, f2)))
+    row[C_ELBOW] = ang if dot(c0, c1, c2, x0, x1, x2) >= 0.0 else -ang
+    row[C_UPPER], row[C_UPPER + 1], row[C_UPPER + 2] = u0, u1, u2
+    row[C_FORE], row[C_FORE + 1], row[C_FORE + 2] = f0, f1, f2
+    for j in range(3):
+        uj = row[C_UPPER + j]
+        p = state[S_POS + j]
+        row[C_SENSOR1 + j] = p
+        sh = p - d1 * uj
+        row[C_SHOULDER + j] = sh
+        row[C_ELBOW_POS + j] = sh + l1 * uj
+        row[C_WRIST + j] = sh + l1 * uj + l2 * row[C_FORE + j]
 
 
 @njit(cache=True, nogil=True)
@@ -570,46 +632,9 @@ def integrate(t, dseq, gyro, acc, part_flags, params, state, out):
             state[S_ACC] = ax
             state[S_ACC + 1] = ay
             state[S_ACC + 2] = az
-        _write_pose(row, E1, E2, L1, L2, e1, state[S_POS:S_POS + 3], l1, l2, d1, arm,
-                    fl & INVALID)
+        _write_pose(row, E1, E2, L1, L2, e1, state, l1, l2, d1, arm, fl & INVALID)
         row[C_FLAGS] = fl
     return out
-
-
-@njit(cache=True, nogil=True, inline='always')
-def _write_pose(row, E1, E2, L1, L2, e1, p, l1, l2, d1, arm, invalid):
-    """Orientations (nan if ``invalid``), frame matrices and, with ``arm``, the link vectors,
-    positions and elbow angle of one pose row (else nan)."""
-    if invalid:
-        for c in range(4):
-            row[C_Q1 + c] = np.nan
-            row[C_Q2 + c] = np.nan
-    else:
-        row[C_Q1], row[C_Q1 + 1], row[C_Q1 + 2], row[C_Q1 + 3] = quaternion(E1)
-        row[C_Q2], row[C_Q2 + 1], row[C_Q2 + 2], row[C_Q2 + 3] = quaternion(E2)
-    for i in range(3):
-        for j in range(3):
-            row[C_E1 + 3 * i + j] = E1[i, j]
-            row[C_E2 + 3 * i + j] = E2[i, j]
-    if not arm:
-        for c in C_ARM:
-            row[c] = np.nan
-        return
-    u0, u1, u2 = mat_vec(E1, L1[0], L1[1], L1[2])
-    f0, f1, f2 = mat_vec(E2, L2[0], L2[1], L2[2])
-    x0, x1, x2 = mat_vec(E1, e1[0], e1[1], e1[2])
-    c0, c1, c2 = u1 * f2 - u2 * f1, u2 * f0 - u0 * f2, u0 * f1 - u1 * f0
-    ang = math.degrees(math.atan2(math.sqrt(c0 * c0 + c1 * c1 + c2 * c2), u0 * f0 + u1 * f1 + u2 * f2))
-    row[C_ELBOW] = ang if c0 * x0 + c1 * x1 + c2 * x2 >= 0.0 else -ang
-    row[C_UPPER], row[C_UPPER + 1], row[C_UPPER + 2] = u0, u1, u2
-    row[C_FORE], row[C_FORE + 1], row[C_FORE + 2] = f0, f1, f2
-    for j in range(3):
-        uj = row[C_UPPER + j]
-        row[C_SENSOR1 + j] = p[j]
-        sh = p[j] - d1 * uj
-        row[C_SHOULDER + j] = sh
-        row[C_ELBOW_POS + j] = sh + l1 * uj
-        row[C_WRIST + j] = sh + l1 * uj + l2 * row[C_FORE + j]
 
 
 def warm():

@@ -34,6 +34,18 @@ def mat_vec(M, x, y, z):
 
 
 @njit(cache=True, nogil=True, inline='always')
+def dot(a0, a1, a2, b0, b1, b2):
+    """a . b of two 3-vectors given by their components."""
+    return a0 * b0 + a1 * b1 + a2 * b2
+
+
+@njit(cache=True, nogil=True, inline='always')
+def cross(a0, a1, a2, b0, b1, b2):
+    """a x b of two 3-vectors given by their components, as a tuple."""
+    return a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
+
+
+@njit(cache=True, nogil=True, inline='always')
 def mul_right(E, R):
     """E <- E @ R, in place (R another (3, 3) array)."""
     for i in range(3):
