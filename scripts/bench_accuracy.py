@@ -143,8 +143,9 @@ def cal_errors(cal, truth_cal):
     return err
 
 
-def run_one(scenario, seed, work):
-    """(calibration errors, {span: metrics}) of one simulated session."""
+def run_one(scenario, seed, work, attitude=None):
+    """(calibration errors, {span: metrics}) of one simulated session; ``attitude`` (aided |
+    strapdown) overrides the config's ``[estimator] attitude``."""
     from armcapd import config as _config
     from armcapd import dumps as _dump
     from armcapd.estimate import offline
@@ -158,6 +159,8 @@ def run_one(scenario, seed, work):
     cal_raw = json.loads((d / "cal.json").read_text())
     cal = Calibration.load(d / "cal.json")
     cfg = _config.load(d / "config.toml")
+    if attitude:
+        cfg.raw["estimator"] = {**cfg.section("estimator"), "attitude": attitude}
     dump = _dump.read(d / "dump.armcap", config=cfg)
     out = {}
     for name, (start, end) in spans(info).items():
@@ -215,12 +218,14 @@ def main(argv=None):
     ap.add_argument("--scenarios", nargs="+", default=["paper", "arbitrary", "fast", "rough"])
     ap.add_argument("--seeds", nargs="+", type=int, default=[0])
     ap.add_argument("--json", help="write the figures to this file too")
+    ap.add_argument("--attitude", choices=("aided", "strapdown"),
+                    help="the estimator's attitude (default: the config's, aided)")
     args = ap.parse_args(argv)
     cals, trials = {}, {}
     with tempfile.TemporaryDirectory() as work:
         for sc in args.scenarios:
             for seed in args.seeds:
-                cals[f"{sc}/{seed}"], per = run_one(sc, seed, work)
+                cals[f"{sc}/{seed}"], per = run_one(sc, seed, work, args.attitude)
                 for name, res in per.items():
                     trials[f"{sc}/{seed}/{name}"] = res
     keys = [k for k in trials if not k.endswith("/session")]

@@ -67,13 +67,14 @@ def load_kernels(path):
     return mod
 
 
-def kernel_params(mod, config, cal):
-    """``mod.make_params`` for this config and calibration, as the Estimator builds them."""
+def kernel_params(mod, config, cal, **kw):
+    """``mod.make_params`` for this config and calibration, as the Estimator builds them (``kw``:
+    its keyword options, e.g. ``attitude``)."""
     st = config.section("still")
     up, fore = config.sensors["upper_arm"], config.sensors["forearm"]
     return mod.make_params(config.rate_hz, cal.e1, cal.e2, cal.L1, cal.L2, up.link_length_m,
                            fore.link_length_m, up.sensor_distance_m, st["gyro_dps"], st["acc_g"],
-                           st["window_s"], st["min_s"], st["tare_s"], st["retare"])
+                           st["window_s"], st["min_s"], st["tare_s"], st["retare"], **kw)
 
 
 def numpy_loop(t, gyro, acc, E0):
@@ -141,7 +142,14 @@ def main(argv=None):
         f = fusion.convert(counts)
         K.integrate(t, dseq, f.gyro, f.acc, f.flags, est.params, K.new_state(est.params), out)
 
-    fns = {"kernel": kernel, "fusion": lambda: fusion.convert(counts), "fused": fused}
+    sparams = kernel_params(K, s.config, cal, attitude="strapdown")
+    out_s = np.empty((n, WIDTH))
+
+    def strapdown():
+        K.integrate(t, dseq, gyro, acc, pf, sparams, K.new_state(sparams), out_s)
+
+    fns = {"kernel": kernel, "strapdown": strapdown, "fusion": lambda: fusion.convert(counts),
+           "fused": fused}
     if args.compare:
         base = load_kernels(args.compare)
         base.warm()
@@ -167,7 +175,8 @@ def main(argv=None):
     times = interleaved(fns, args.repeat)
     med = {k: n / float(np.median(v)) for k, v in times.items()}      # rows/s, median run
     best = {k: n / min(v) for k, v in times.items()}
-    labels = {"kernel": "armcapd kernel, whole array (pose per sample)",
+    labels = {"kernel": f"armcapd kernel ({s.config.section('estimator')['attitude']}), whole array",
+              "strapdown": "armcapd kernel, attitude = strapdown",
               "fusion": "Fusion.convert alone, whole array",
               "fused": "Fusion.convert + kernel, whole array",
               "vqf": "vqf VQF.updateBatch (full 6D filter, C++), both sensors",
@@ -241,11 +250,14 @@ def main(argv=None):
     print("\nratios (medians; samples/s per sensor):")
     print(f"  kernel / numpy loop: {k_rate / np_rate:8.1f}x")
     if args.compare:
-        r = np.array(times["compare"]) / np.array(times["kernel"])   # per interleaved turn
-        same = np.array_equal(out, out_b, equal_nan=True)
+        same = np.array_equal(out_s, out_b, equal_nan=True)   # ratios per interleaved turn
+        r = np.array(times["compare"]) / np.array(times["strapdown"])
+        print(f"  strapdown kernel / --compare kernel: {med['strapdown'] / med['compare']:8.3f}x "
+              f"(per turn: median {np.median(r):.3f}, min {r.min():.3f}, max {r.max():.3f}); "
+              f"pose rows {'identical' if same else 'DIFFER'}")
+        r = np.array(times["compare"]) / np.array(times["kernel"])
         print(f"  kernel / --compare kernel: {k_rate / med['compare']:8.3f}x (per turn: median "
-              f"{np.median(r):.3f}, min {r.min():.3f}, max {r.max():.3f}); pose rows "
-              f"{'identical' if same else 'DIFFER'}")
+              f"{np.median(r):.3f}, min {r.min():.3f}, max {r.max():.3f})")
     if vqf_rate:
         print(f"  kernel / vqf updateBatch: {k_rate / vqf_rate:8.1f}x")
         print(f"  fusion + kernel / vqf updateBatch: {fu_rate / vqf_rate:8.1f}x (required >= 2)")

@@ -28,8 +28,10 @@ R21(t) from the optics at every sample (axis only). Truth: the principal axis of
 vectors of R12(0)^T R12(t), R12 = R1^T R2 from the optics (its own spread in the ``truth`` row).
 
 The summary table (``--summary`` prints it alone): per BROAD trial, each method's quaternions
-(:func:`armcapd.estimate.attitude.orientations` aided and strapdown, both from a 0.5 s tare at
-the trial's start; vqf 6D; imufusion), the total-error RMS over the movement phase after one
+(armcapd aided and strapdown: q1 of ``armcapd process`` through the physical-units input, the
+estimator kernel with ``[estimator] attitude`` set, tared at its first still; the batch driver
+:func:`armcapd.estimate.attitude.orientations` aided from a 0.5 s tare at the trial's start, for
+reference; vqf 6D; imufusion), the total-error RMS over the movement phase after one
 constant heading offset, the reference's time offset searched over +-3 samples per method (the
 best kept); the mean and median over the trials. Required: aided no worse than vqf 6D on both.
 
@@ -41,6 +43,9 @@ from __future__ import annotations
 import argparse
 import io
 import re
+import subprocess
+import sys
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -255,16 +260,39 @@ def broad_table(b: Broad, estimates):
 
 
 SUMMARY_LAG = 3  # samples searched either way per method in the summary table
-SUMMARY = ("armcapd aided", "armcapd strapdown", "vqf 6D", "imufusion")
+SUMMARY = ("armcapd aided", "armcapd strapdown", "batch driver aided", "vqf 6D", "imufusion")
+ROOT = Path(__file__).resolve().parents[1]
 
 
-def summary_quaternions(b: Broad):
+def process_quaternions(path, n, attitude_mode, work):
+    """q1 (n, 4) of ``armcapd process`` on the BROAD CSV ``path`` (n samples) through the
+    physical-units input (docs/imu-csv.md's config, one IMU as both sensors, no calibration)
+    with ``[estimator] attitude = attitude_mode``; nan before the first row written."""
+    toml = re.search(r"```toml\n(.*?)```", (ROOT / "docs" / "imu-csv.md").read_text(), re.S)
+    cfg = Path(work) / f"broad-{attitude_mode}.toml"
+    cfg.write_text(toml.group(1) + f'\n[estimator]\nattitude = "{attitude_mode}"\n')
+    out = Path(work) / f"pose-{attitude_mode}.csv"
+    r = subprocess.run([sys.executable, "-m", "armcapd", "process", str(path), "-c", str(cfg),
+                        "-o", str(out)], capture_output=True, text=True)
+    if r.returncode != 0:
+        raise DataError(f"armcapd process {path}: {r.stderr.strip()}")
+    names = out.read_text().splitlines()[0].split(",")
+    rows = np.loadtxt(out, delimiter=",", skiprows=1, ndmin=2)
+    q = np.full((n, 4), np.nan)
+    cols = [names.index(c) for c in ("q1_w", "q1_x", "q1_y", "q1_z")]
+    q[n - len(rows):] = rows[:, cols]
+    return q
+
+
+def summary_quaternions(b: Broad, path):
     """name -> quaternions (n, 4), sensor -> world, for the summary's methods (vqf and
-    imufusion only where installed); armcapd's from a tare over the trial's first 0.5 s."""
+    imufusion only where installed): armcapd's through ``armcapd process`` (its tare at the first
+    still), and attitude.py's batch driver from a tare over the trial's first 0.5 s."""
     rate = 1.0 / b.dt
-    out = {"armcapd aided": attitude.orientations(rate, b.gyro, b.acc, attitude.make_params()),
-           "armcapd strapdown": attitude.orientations(rate, b.gyro, b.acc,
-                                                      attitude.make_params(aided=False))}
+    with tempfile.TemporaryDirectory() as work:
+        out = {f"armcapd {m}": process_quaternions(path, len(b.gyro), m, work)
+               for m in ("aided", "strapdown")}
+    out["batch driver aided"] = attitude.orientations(rate, b.gyro, b.acc, attitude.make_params())
     try:
         from vqf import VQF
         out["vqf 6D"] = VQF(b.dt).updateBatch(b.gyro, b.acc)["quat6D"]
@@ -303,7 +331,7 @@ def summary_table(paths):
     rows = {}
     for path in paths:
         b = broad_trial(path, 0)
-        rows[b.name] = {k: summary_error(b, q) for k, q in summary_quaternions(b).items()}
+        rows[b.name] = {k: summary_error(b, q) for k, q in summary_quaternions(b, path).items()}
     return rows
 
 

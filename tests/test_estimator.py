@@ -2,6 +2,7 @@
 simulator's ground truth, the control calls (tare, reset, reconnect, calibration), input checks,
 CAL.json reading and writing."""
 
+import copy
 import json
 
 import numpy as np
@@ -42,14 +43,23 @@ def paper():
     return synthesize("paper", 0)
 
 
+def strapdown(config):
+    """A copy of ``config`` with ``[estimator] attitude = "strapdown"``."""
+    cfg = copy.deepcopy(config)
+    cfg.raw["estimator"] = {**cfg.section("estimator"), "attitude": "strapdown"}
+    return cfg
+
+
 @pytest.mark.parametrize("scenario", ["paper", "fast"])
 def test_truth_rates_and_forces_reproduce_the_truth(scenario, paper):
     """Fed the simulator's exact rates and specific forces, with its true calibration, in
-    random blocks: orientation, elbow angle and positions follow the truth."""
+    random blocks, ``attitude = "strapdown"`` (the integration alone; the aided tilt filter
+    leaks the body's acceleration by design): orientation, elbow angle and positions follow the
+    truth."""
     from armcapd.sim import synthesize
     s = paper if scenario == "paper" else synthesize(scenario, 0)
     tr = s.truth
-    est = Estimator(s.config, session_calibration(s))
+    est = Estimator(strapdown(s.config), session_calibration(s))
     rng = np.random.default_rng(0)
     n = len(s.t)
     cuts = np.unique(np.concatenate([[0, n], rng.integers(0, n, 300)]))
@@ -75,9 +85,10 @@ def test_truth_rates_and_forces_reproduce_the_truth(scenario, paper):
 
 
 def test_tare_request_reset_position_and_reconnect(paper):
+    """The control calls on the strapdown attitude (the frames compared exactly across tares)."""
     s = paper
     tr = s.truth
-    est = Estimator(s.config, session_calibration(s))
+    est = Estimator(strapdown(s.config), session_calibration(s))
     assert est.summary()["tare"] == "none"
     i_tare = int(0.3 * s.rate_hz)
     a = feed(est, s.t[:i_tare], tr["gyro"][:i_tare], tr["acc"][:i_tare])

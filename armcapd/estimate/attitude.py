@@ -173,11 +173,31 @@ def make_params(aided=True, rest_tau_s=0.5, rest_gyro_dps=3.0, rest_acc=0.7, res
 def new_state(bias=(0.0, 0.0, 0.0), worth_s=0.0) -> np.ndarray:
     """A fresh state: the tare's bias (3, rad/s), worth ``worth_s`` seconds of rest."""
     s = np.zeros(S_SIZE)
-    s[S_BIAS:S_BIAS + 3] = bias
-    s[S_WORTH] = worth_s
-    for j in range(3):
-        s[S_P + 4 * j] = (0.5 * math.pi / 180.0) ** 2   # a tare's bias: ~0.5 deg/s unknown
+    b = np.asarray(bias, dtype=np.float64)
+    reset(s, b[0], b[1], b[2], worth_s)
     return s
+
+
+@njit(cache=True, nogil=True)
+def reset(state, b0, b1, b2, worth_s):
+    """``state`` (S_SIZE, e.g. a block of the estimator kernel's state) made fresh in place:
+    the tare's bias (b0, b1, b2) rad/s, worth ``worth_s`` seconds of rest."""
+    for j in range(S_SIZE):
+        state[j] = 0.0
+    state[S_BIAS], state[S_BIAS + 1], state[S_BIAS + 2] = b0, b1, b2
+    state[S_WORTH] = worth_s
+    for j in range(3):
+        state[S_P + 4 * j] = (0.5 * math.pi / 180.0) ** 2   # a tare's bias: ~0.5 deg/s unknown
+
+
+@njit(cache=True, nogil=True)
+def turn_world(state, R):
+    """The world-stored tilt filter turned with the frame: v <- R v for its output and its two
+    state vectors (R (3, 3), the rotation applied to E from the left, e.g. a re-tare's)."""
+    for o in (S_LPY, S_LPZ1, S_LPZ2):
+        x, y, z = state[o], state[o + 1], state[o + 2]
+        for i in range(3):
+            state[o + i] = R[i, 0] * x + R[i, 1] * y + R[i, 2] * z
 
 
 @njit(cache=True, nogil=True)

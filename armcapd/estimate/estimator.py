@@ -28,7 +28,7 @@ class EstimatorInputError(ArmcapError):
 
 class Estimator:
     """``Estimator(config, calibration)``: config an :class:`armcapd.config.Config` (rate, link
-    geometry, ``[still]``), calibration a :class:`Calibration`, or None: uncalibrated, every
+    geometry, ``[still]``, ``[estimator] attitude``), calibration a :class:`Calibration`, or None: uncalibrated, every
     pose nan and flagged NO_TARE until :meth:`load_calibration`; with ``orientation_only``
     (and no calibration) only each sensor's orientation is estimated, from the tare on, the
     world's x axis the sensor's own x axis made horizontal at the tare (the arm's columns
@@ -49,11 +49,12 @@ class Estimator:
         st = c.section("still")
         still = (st["gyro_dps"], st["acc_g"], st["window_s"], st["min_s"], st["tare_s"],
                  st["retare"])
+        attitude = c.section("estimator")["attitude"]
         if cal is None:
-            return K.orientation_params(c.rate_hz, *still)
+            return K.orientation_params(c.rate_hz, *still, attitude=attitude)
         up, fore = c.sensors["upper_arm"], c.sensors["forearm"]
         return K.make_params(c.rate_hz, cal.e1, cal.e2, cal.L1, cal.L2, up.link_length_m,
-                             fore.link_length_m, up.sensor_distance_m, *still)
+                             fore.link_length_m, up.sensor_distance_m, *still, attitude=attitude)
 
     @property
     def calibration(self) -> Calibration:

@@ -66,6 +66,7 @@ import numpy as np
 from numba import njit
 
 from armcapd import flags as _flags
+from armcapd.estimate import attitude as _att
 from armcapd.estimate import pose as _pose
 from armcapd.estimate.layout import Layout
 from armcapd.estimate.rotation import (ORTHO_EVERY, cross, dot, expmap, level, mat_vec,
@@ -92,6 +93,8 @@ PARAMS = Layout("P_", (
     ("RETARE", 1, "0/1", "1: re-tare in stills after motion"),
     ("NZUPT", 1, "samples", "the velocity is held at zero once a still has lasted this long"),
     ("ARM", 1, "0/1", "1: a calibration (the arm; heading from the elbow axis), 0: orientations only"),
+    ("AIDED", 1, "0/1", "1: attitude aided (attitude.py's stages per sensor), 0: strapdown"),
+    ("ATT", _att.P_SIZE, "SI", "the aided attitude's params (attitude.make_params)"),
 ))
 
 #: state (float64): one row per block; the ring (RING_STRIDE values per sample, ``window``
@@ -127,6 +130,8 @@ STATE = Layout("S_", (
     ("RSUM", 15, "SI", "sums over the ring (RING_STRIDE)"),
     ("HSUM", 3, "m/s^2", "sum of the ring's world accelerations over its newest half"),
     ("ZUPT", 1, "0/1", "1: the velocity was held at zero at the previous sample"),
+    ("ATT1", _att.S_SIZE, "SI", "sensor 1's aided attitude state (attitude.py's S_* within)"),
+    ("ATT2", _att.S_SIZE, "SI", "sensor 2's"),
 ))
 RING_STRIDE = 15
 S_RING = STATE.size
@@ -168,11 +173,14 @@ C_ARM = tuple(c for c in range(_pose.ELBOW, _pose.FLAGS))
 
 
 def make_params(rate, e1, e2, L1, L2, l1, l2, d1, gyro_dps, acc_g, window_s, min_s, tare_s,
-                retare, arm=True) -> np.ndarray:
+                retare, arm=True, attitude="strapdown") -> np.ndarray:
     """The params array: rate Hz; e1, e2, L1, L2 unit vectors in their sensors' frames; l1, l2, d1
     m; still thresholds deg/s and g, durations s (rounded to samples; the tare and the re-tare
     still last at least the window); retare bool; ``arm`` False: orientations only (see
-    :func:`orientation_params`)."""
+    :func:`orientation_params`); ``attitude`` "aided" (attitude.py's stages on each sensor, its
+    default settings) or "strapdown" (integration from the tare, tilt re-tared in stills)."""
+    if attitude not in ("aided", "strapdown"):
+        raise ValueError(f"attitude must be 'aided' or 'strapdown', got {attitude!r}")
     p = np.zeros(P_SIZE)
     p[P_RATE] = rate
     for off, v in ((P_E1, e1), (P_E2, e2), (P_L1, L1), (P_L2, L2)):
@@ -188,16 +196,19 @@ def make_params(rate, e1, e2, L1, L2, l1, l2, d1, gyro_dps, acc_g, window_s, min
     p[P_RETARE] = 1.0 if retare else 0.0
     p[P_NZUPT] = 2 * nwin
     p[P_ARM] = 1.0 if arm else 0.0
+    p[P_AIDED] = 1.0 if attitude == "aided" else 0.0
+    p[P_ATT:P_ATT + _att.P_SIZE] = _att.make_params(aided=attitude == "aided")
     return p
 
 
-def orientation_params(rate, gyro_dps, acc_g, window_s, min_s, tare_s, retare) -> np.ndarray:
+def orientation_params(rate, gyro_dps, acc_g, window_s, min_s, tare_s, retare,
+                       attitude="strapdown") -> np.ndarray:
     """Params without a calibration: each sensor's orientation from the tare on, the world's x
     axis the sensor's own x axis made horizontal at the tare (its y axis if x is vertical); the
     arm's columns nan."""
     x = (1.0, 0.0, 0.0)
     return make_params(rate, x, x, x, x, 0.0, 0.0, 0.0, gyro_dps, acc_g, window_s, min_s, tare_s,
-                       retare, arm=False)
+                       retare, arm=False, attitude=attitude)
 
 
 def state_size(params) -> int:
@@ -390,8 +401,16 @@ def integrate(t, dseq, gyro, acc, part_flags, params, state, out):
     L1 = params[P_L1:P_L1 + 3]
     L2 = params[P_L2:P_L2 + 3]
     arm = params[P_ARM] != 0.0
-    E1 = state[S_E1:S_E1 + 9].reshape((3, 3))
-    E2 = state[S_E2:S_E2 + 9].reshape((3, 3))
+    aided = params[P_AIDED] != 0.0
+    ap = params[P_ATT:P_ATT + _att.P_SIZE]
+    A1 = state[S_ATT1:S_ATT1 + _att.S_SIZE]
+    A2 = state[S_ATT2:S_ATT2 + _att.S_SIZE]
+    F1 = state[S_E1:S_E1 + 9]
+    F2 = state[S_E2:S_E2 + 9]
+    E1 = F1.reshape((3, 3))
+    E2 = F2.reshape((3, 3))
+    wv = np.empty(3)
+    fv = np.empty(3)
     M = np.empty((3, 3))
     wa = np.empty(3)
     wb = np.empty(3)
@@ -494,7 +513,16 @@ def integrate(t, dseq, gyro, acc, part_flags, params, state, out):
                         q += v * v
                     if q >= athr * athr:
                         still = False
-            # orientation
+            # orientation; aided: each sensor's rest and bias first (the bias the integration's)
+            if aided and tare == TARE_DONE and state[S_NHIST] >= 1:
+                for s in range(2):
+                    for j in range(3):
+                        wv[j] = gyro[k, s, j]
+                        fv[j] = acc[k, s, j]
+                    a = A1 if s == 0 else A2
+                    _att.rest_step(a, ap, wv, fv, h)
+                    for j in range(3):
+                        state[S_BIAS + 3 * s + j] = a[_att.S_BIAS + j]
             if tare == TARE_DONE and state[S_NHIST] >= 1:
                 quadratic = state[S_NHIST] >= 2
                 ih = 1.0 / h
@@ -512,6 +540,20 @@ def integrate(t, dseq, gyro, acc, part_flags, params, state, out):
                 if int(state[S_NSAMP]) % ORTHO_EVERY == 0:
                     orthonormalize(E1, M)
                     orthonormalize(E2, M)
+                if aided:   # the hold, else the gravity-aided tilt (and the bias in motion)
+                    for s in range(2):
+                        a = A1 if s == 0 else A2
+                        F = F1 if s == 0 else F2
+                        for j in range(3):
+                            wv[j] = gyro[k, s, j] - state[S_BIAS + 3 * s + j]
+                            fv[j] = acc[k, s, j]
+                        a[_att.S_CORR] = 0.0
+                        a[_att.S_HELD] = 0.0
+                        if _att.gate_step(a, ap, wv, fv, h) and a[_att.S_LPN] != 0.0:
+                            _att.hold_step(F, a, fv, h)
+                            a[_att.S_HELD] = 1.0
+                        else:
+                            a[_att.S_CORR] = _att.tilt_step(F, a, ap, fv, h)
             for o in range(6):
                 state[S_W2 + o] = state[S_W1 + o]
                 state[S_W1 + o] = gyro[k, o // 3, o % 3]
@@ -576,6 +618,9 @@ def integrate(t, dseq, gyro, acc, part_flags, params, state, out):
                 _tare_frame(E1, f1, e1, fallback or not arm)
                 _tare_frame(E2, f2, e2, fallback or not arm)
                 state[S_PERSIST] = HEADING_FALLBACK if fallback else 0.0
+                worth = min(nt / rate, ap[_att.P_BIAS_TAU])
+                _att.reset(A1, state[S_BIAS], state[S_BIAS + 1], state[S_BIAS + 2], worth)
+                _att.reset(A2, state[S_BIAS + 3], state[S_BIAS + 4], state[S_BIAS + 5], worth)
                 tare = TARE_DONE
                 tared_now = True
                 state[S_NTARES] += 1.0
@@ -604,9 +649,13 @@ def integrate(t, dseq, gyro, acc, part_flags, params, state, out):
                 for j in range(3):
                     fm[j] = state[S_SSUM + j] / sn
                 level(E1, fm, M)
+                if aided:
+                    _att.turn_world(A1, M)
                 for j in range(3):
                     fm[j] = state[S_SSUM + 3 + j] / sn
                 level(E2, fm, M)
+                if aided:
+                    _att.turn_world(A2, M)
                 state[S_MOVED] = 0.0
                 state[S_NRETARE] += 1.0
                 fl |= RETARE
