@@ -219,7 +219,7 @@ SCHEMA: dict[str, Any] = {
         "retare": Bool(default=True, doc="re-tare tilt and zero velocity in stills after motion"),
     },
     "estimator": {   # the models behind the pose; each key's default is today's behaviour
-        "attitude": Str(default="aided", choices=("aided", "strapdown"),
+        "attitude": Str(default="strapdown", choices=("aided", "strapdown"),
                         doc="aided: gravity-aided tilt and gyro bias in motion (rest, gates); "
                             "strapdown: gyro integration from the tare, tilt corrected in stills"),
         "shoulder": Str(default="free", choices=("free", "fixed"),

@@ -127,12 +127,13 @@ def main(argv=None):
     print(f"data: the 'paper' session tiled to {n} samples ({n / s.rate_hz:.0f} s at "
           f"{s.rate_hz:g} Hz), 2 sensors")
 
-    est = Estimator(s.config, cal)
     K.warm()
     out = np.empty((n, WIDTH))
 
+    kparams = kernel_params(K, s.config, cal, attitude="aided")
+
     def kernel():
-        K.integrate(t, dseq, gyro, acc, pf, est.params, K.new_state(est.params), out)
+        K.integrate(t, dseq, gyro, acc, pf, kparams, K.new_state(kparams), out)
 
     from armcapd.fusion import Fusion
     fusion = Fusion(s.config)
@@ -140,7 +141,7 @@ def main(argv=None):
 
     def fused():
         f = fusion.convert(counts)
-        K.integrate(t, dseq, f.gyro, f.acc, f.flags, est.params, K.new_state(est.params), out)
+        K.integrate(t, dseq, f.gyro, f.acc, f.flags, kparams, K.new_state(kparams), out)
 
     sparams = kernel_params(K, s.config, cal, attitude="strapdown")
     out_s = np.empty((n, WIDTH))
@@ -175,7 +176,7 @@ def main(argv=None):
     times = interleaved(fns, args.repeat)
     med = {k: n / float(np.median(v)) for k, v in times.items()}      # rows/s, median run
     best = {k: n / min(v) for k, v in times.items()}
-    labels = {"kernel": f"armcapd kernel ({s.config.section('estimator')['attitude']}), whole array",
+    labels = {"kernel": "armcapd kernel, attitude = aided, whole array",
               "strapdown": "armcapd kernel, attitude = strapdown",
               "fusion": "Fusion.convert alone, whole array",
               "fused": "Fusion.convert + kernel, whole array",

@@ -451,3 +451,36 @@ def test_tare_waits_for_a_still_that_is_quiet_throughout(motion):
     up = f[-1] / np.linalg.norm(f[-1])
     tilt = np.degrees(np.arccos(np.clip(E1[2] @ up, -1, 1)))
     assert tilt < (1e-6 if motion == "steady_rotation" else 1.0), tilt
+
+
+# --- the aided attitude (attitude = "aided") ---------------------------------------------------
+
+def test_aided_tracks_a_bias_change_at_rest_and_strapdown_keeps_the_tare():
+    """Both sensors at rest (z up) for 40 s; each gyro's bias steps by 0.3 deg/s after 2 s. The
+    aided kernel's bias follows it at rest (within 0.05 deg/s at the end) and its heading drifts
+    less than the strapdown's, which keeps the tare's bias and turns at the full 0.3 deg/s."""
+    n = int(40 * RATE)
+    t = np.arange(n) / RATE
+    b0 = np.radians([0.2, -0.1, 0.05])
+    step = np.radians([0.3, 0.0, -0.3]) / np.sqrt(2)
+    gyro = np.tile(b0, (n, 2, 1))
+    gyro[int(2 * RATE):] += step
+    acc = np.zeros((n, 2, 3))
+    acc[:, :, 2] = 9.80665
+    heading = {}
+    for mode in ("aided", "strapdown"):
+        p = K.make_params(RATE, (0, 1, 0), (0, 1, 0), (1, 0, 0), (1, 0, 0), 0.3, 0.3, 0.15,
+                          6.0, 0.05, 0.1, 1.0, 0.5, True, attitude=mode)
+        rows, st = run(p, t, gyro, acc)
+        bias = st[K.S_BIAS:K.S_BIAS + 6].reshape(2, 3)
+        if mode == "aided":
+            assert np.degrees(np.abs(bias - (b0 + step)).max()) < 0.05, np.degrees(bias)
+        else:
+            assert np.degrees(np.abs(bias - b0).max()) < 1e-9
+        tared = np.flatnonzero(~np.isnan(rows[:, P.ELBOW]))
+        E = E_of(rows[[tared[0], -1]], 1)
+        yaw = np.degrees(np.arctan2(E[:, 1, 0], E[:, 0, 0]))
+        heading[mode] = abs(yaw[1] - yaw[0])
+    # strapdown: the z rate error 0.21 deg/s over ~38 s; aided: only until the bias is learnt
+    assert heading["strapdown"] > 6.0
+    assert heading["aided"] < 0.5 * heading["strapdown"], heading
