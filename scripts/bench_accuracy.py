@@ -146,9 +146,10 @@ def cal_errors(cal, truth_cal):
     return err
 
 
-def run_one(scenario, seed, work, reconstruct=True):
+def run_one(scenario, seed, work, reconstruct=True, attitude=None):
     """(calibration errors, {span: metrics}) of one simulated session; ``reconstruct`` False:
-    processed with ``[fusion] reconstruct = false``."""
+    processed with ``[fusion] reconstruct = false``; ``attitude`` (aided | strapdown) overrides
+    the config's ``[estimator] attitude``."""
     from armcapd import config as _config
     from armcapd import dumps as _dump
     from armcapd import offline
@@ -162,6 +163,8 @@ def run_one(scenario, seed, work, reconstruct=True):
     cal_raw = json.loads((d / "cal.json").read_text())
     cal = Calibration.load(d / "cal.json")
     cfg = _config.load(d / "config.toml")
+    if attitude:
+        cfg.raw["estimator"] = {**cfg.section("estimator"), "attitude": attitude}
     dump = _dump.read(d / "dump.armcap", config=cfg)
     if not reconstruct:
         cfg = _config.from_dict({**cfg.raw, "fusion": {**cfg.raw.get("fusion", {}),
@@ -224,12 +227,15 @@ def main(argv=None):
     ap.add_argument("--json", help="write the figures to this file too")
     ap.add_argument("--no-reconstruct", action="store_true",
                     help="process with [fusion] reconstruct = false (clipped samples INVALID)")
+    ap.add_argument("--attitude", choices=("aided", "strapdown"),
+                    help="the estimator's attitude (default: the config's)")
     args = ap.parse_args(argv)
     cals, trials = {}, {}
     with tempfile.TemporaryDirectory() as work:
         for sc in args.scenarios:
             for seed in args.seeds:
-                cals[f"{sc}/{seed}"], per = run_one(sc, seed, work, not args.no_reconstruct)
+                cals[f"{sc}/{seed}"], per = run_one(sc, seed, work, not args.no_reconstruct,
+                                                    args.attitude)
                 for name, res in per.items():
                     trials[f"{sc}/{seed}/{name}"] = res
     keys = [k for k in trials if not k.endswith("/session")]

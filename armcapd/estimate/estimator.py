@@ -28,7 +28,7 @@ class EstimatorInputError(ArmcapError):
 
 class Estimator:
     """``Estimator(config, calibration)``: config an :class:`armcapd.config.Config` (rate, link
-    geometry, ``[still]``), calibration a :class:`Calibration`, or None: uncalibrated, every
+    geometry, ``[still]``, ``[estimator] attitude``), calibration a :class:`Calibration`, or None: uncalibrated, every
     pose nan and flagged NO_TARE until :meth:`load_calibration`; with ``orientation_only``
     (and no calibration) only each sensor's orientation is estimated, from the tare on, the
     world's x axis the sensor's own x axis made horizontal at the tare (the arm's columns
@@ -50,14 +50,15 @@ class Estimator:
         st = c.section("still")
         still = (st["gyro_dps"], st["acc_g"], st["window_s"], st["min_s"], st["tare_s"],
                  st["retare"])
+        attitude = c.section("estimator")["attitude"]
         if cal is None:
-            return K.orientation_params(c.rate_hz, *still)
+            return K.orientation_params(c.rate_hz, *still, attitude=attitude)
         up, fore = c.sensors["upper_arm"], c.sensors["forearm"]
         lengths = (up.link_length_m, fore.link_length_m, up.sensor_distance_m)
         if not cal.links_known:   # the elbow about its reference; links and joints nan
             lengths = (np.nan,) * 3
         return K.make_params(c.rate_hz, cal.e1, cal.e2, *cal.elbow_reference(), *lengths, *still,
-                             fixed_shoulder=self.fixed_shoulder)
+                             attitude=attitude, fixed_shoulder=self.fixed_shoulder)
 
     @property
     def fixed_shoulder(self) -> bool:

@@ -41,7 +41,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from armcapd.errors import ArmcapError
-from armcapd.units import DEG, G
+from armcapd.units import DEG
 
 #: samples turning slower than this (deg/s, either sensor) are left out of the fits.
 MIN_RATE_DPS = 10.0
