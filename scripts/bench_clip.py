@@ -80,7 +80,7 @@ def measure(s, cal, work):
     from armcapd import flags as F
     from armcapd import reconstruct as R
     from armcapd.daemon import make_fusion
-    from armcapd.estimate import offline
+    from armcapd import offline
     from armcapd.sim.session import write_session
 
     cfg_on = s.config

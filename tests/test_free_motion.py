@@ -15,7 +15,7 @@ import pytest
 from armcapd import config as C
 from armcapd import dumps
 from armcapd import flags as F
-from armcapd.estimate import pose as P
+from armcapd import pose as P
 from armcapd.estimate import fit as protocol
 from armcapd.estimate import free_motion as fm
 from armcapd.estimate import hinge as hg

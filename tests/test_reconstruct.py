@@ -16,8 +16,9 @@ from armcapd import flags as F
 from armcapd import reconstruct as R
 from armcapd.daemon import make_fusion
 from armcapd.drivers.base import Block, Clock
-from armcapd.estimate import fit, offline
-from armcapd.estimate import pose as P
+from armcapd import offline
+from armcapd.estimate import fit
+from armcapd import pose as P
 from armcapd.estimate.calibration import Calibration
 from armcapd.estimate.estimator import Estimator
 from armcapd.pipeline import Pipeline
