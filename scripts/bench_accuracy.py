@@ -1,7 +1,7 @@
 """Accuracy against the synthetic rig's truth: simulate, calibrate, process, compare.
 
     .venv/bin/python scripts/bench_accuracy.py [--scenarios paper arbitrary fast rough pitch] [--seeds 0 1 2]
-                                               [--no-reconstruct]
+                                               [--no-reconstruct] [--attitude aided|strapdown]
 
 Per scenario and seed it runs ``armcapd simulate`` and ``armcapd calibrate`` (windows found in
 the data), then processes (:func:`armcapd.offline.process`, what ``armcapd process``
@@ -18,7 +18,9 @@ Figures per run: position RMS (upper-arm sensor, cm) with and without ``--final-
 axis (with it) and their minimum over the axes that move >= 10 cm, the rotation about vertical
 that best aligns the estimate with the truth, RMS angle of the upper-arm and forearm vectors
 after it, elbow RMS and R; per scenario and seed the calibration's axis errors (deg). Every
-required limit is checked on every trial; the worst case over all runs is printed last.
+required limit is checked on every trial (a pitch's throw against SCENARIO_LIMITS: elbow 1 deg,
+segments 1.5 deg, positions 3 / 10 cm, R 0.99; its calibration against the others' limits); the
+worst case over all runs is printed last. ``--attitude`` picks ``[estimator] attitude``.
 """
 
 from __future__ import annotations
@@ -46,6 +48,11 @@ LIMITS = {  # name: (limit, "<=" | ">=" | "abs<=")
     "L1_err_deg": (2.0, "<="), "L2_err_deg": (2.0, "<="), "yaw_deg": (3.0, "abs<="),
     "pos_rms_cm_final": (1.5, "<="), "R_min_final": (0.995, ">="), "pos_rms_cm_free": (6.0, "<="),
 }
+#: issue 17's limits over a pitch's throw (its calibration is held to LIMITS like the others')
+SCENARIO_LIMITS = {"pitch": {
+    "elbow_rms_deg": (1.0, "<="), "upper_rms_deg": (1.5, "<="), "fore_rms_deg": (1.5, "<="),
+    "pos_rms_cm_final": (3.0, "<="), "R_min_final": (0.99, ">="), "pos_rms_cm_free": (10.0, "<="),
+}}
 TRIAL_COLS = [  # (header, key, paper)
     ("RMS final (cm)", "pos_rms_cm_final", None), ("R min", "R_min_final", None),
     ("RMS free (cm)", "pos_rms_cm_free", None), ("R x", "R_x", PAPER["R_x"]),
@@ -183,10 +190,17 @@ def run_one(scenario, seed, work, reconstruct=True, attitude=None):
     return cal_errors(cal_raw, info["calibration"]), out
 
 
-def check(name, value):
-    if name not in LIMITS or not np.isfinite(value):
+def limits(label) -> dict:
+    """The limits of a row (``pitch/0/throw 1``, ``worst pitch``, ``pitch/0``): its scenario's."""
+    scenario = label.removeprefix("worst ").split("/")[0]
+    return {**LIMITS, **SCENARIO_LIMITS.get(scenario, {})}
+
+
+def check(name, value, label=""):
+    lim_of = limits(label)
+    if name not in lim_of or not np.isfinite(value):
         return ""
-    lim, op = LIMITS[name]
+    lim, op = lim_of[name]
     ok = abs(value) <= lim if op == "abs<=" else (value <= lim if op == "<=" else value >= lim)
     return "" if ok else " FAIL"
 
@@ -213,7 +227,7 @@ def table(title, cols, rows):
     for label, vals in rows:
         cells = []
         for _, k, _ in cols:
-            mark = check(k, vals[k])
+            mark = check(k, vals[k], label if cols is TRIAL_COLS else "")
             fails += bool(mark)
             cells.append(fmt(vals[k]) + mark)
         print(f"| {label} | " + " | ".join(cells) + " |")
