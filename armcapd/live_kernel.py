@@ -96,10 +96,10 @@ def warm(config=None, parts_in_child: bool = False):
     return fusion.count_dtype
 
 
-#: the child process of ``warm(parts_in_child=True)``, at the lowest priority: it only takes a
-#: core nobody else wants, never the daemon's
-WARM_PARTS_CHILD = [sys.executable, "-c",
-                    "import os; os.nice(19); from armcapd.live_kernel import warm_parts; warm_parts()"]
+#: what the child of ``warm(parts_in_child=True)`` runs
+WARM_PARTS_CODE = "from armcapd.live_kernel import warm_parts; warm_parts()"
+#: that child, at the lowest priority: it only takes a core nobody else wants, never the daemon's
+WARM_PARTS_CHILD = [sys.executable, "-c", "import os; os.nice(19); " + WARM_PARTS_CODE]
 
 
 def warm_parts(config=None):

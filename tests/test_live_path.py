@@ -152,10 +152,14 @@ def test_pipeline_step_compiled_and_checked_give_the_same_poses(caplog):
 
 
 def test_the_warm_child_fills_the_cache(tmp_path):
-    """warm(parts_in_child=True)'s child, run on an empty numba cache, leaves the pose packer
-    and the fusion kernel in it: a later process loads both instead of compiling them."""
+    """warm(parts_in_child=True)'s child's code, run on an empty numba cache, leaves the pose
+    packer and the fusion kernel in it: a later process loads both instead of compiling them.
+    (Run here at normal priority: the child itself runs at nice 19, which on a machine whose
+    cores are both busy gets almost no CPU, by design; nothing waits for it.)"""
+    assert live_kernel.WARM_PARTS_CHILD[-1].endswith(live_kernel.WARM_PARTS_CODE)
     env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path)}
-    subprocess.run(live_kernel.WARM_PARTS_CHILD, env=env, check=True, timeout=300)
+    subprocess.run([sys.executable, "-c", live_kernel.WARM_PARTS_CODE], env=env, check=True,
+                   timeout=1800)
     probe = ("from armcapd import live_kernel as L; L.warm_parts(); "
              "print(sum(L.fill_poses.stats.cache_hits.values()), sum(L.fuse.stats.cache_hits.values()), "
              "sum(L.fill_poses.stats.cache_misses.values()) + sum(L.fuse.stats.cache_misses.values()))")
