@@ -33,14 +33,19 @@ def add_force(parser) -> None:
                         help="replace an existing output file (never one of the inputs)")
 
 
+def _not_an_input(out: Path, inputs, what: str, why: str = "") -> None:
+    """Refuse ``out`` if it is one of ``inputs`` (the same file, also through links)."""
+    for src in filter(None, inputs):
+        if out.exists() and _same(out, Path(src)):
+            raise ArmcapError(f"{what}: is the input {src}{why}")
+
+
 def check_file(output, inputs=(), force=False, flag="-o") -> None:
     """Refuse ``output`` if it is one of ``inputs`` (paths; None ignored), a folder, an existing
     file without ``force``, or in a folder that is missing or read-only."""
     out = Path(output)
     what = f"{flag} {output}"
-    for src in filter(None, inputs):
-        if out.exists() and _same(out, Path(src)):
-            raise ArmcapError(f"{what}: is the input {src} (refusing to overwrite an input)")
+    _not_an_input(out, inputs, what, " (refusing to overwrite an input)")
     if out.is_dir():
         raise ArmcapError(f"{what}: is a folder, expected a file")
     if out.exists() and not force:
@@ -53,9 +58,7 @@ def check_folder(outdir, inputs=(), flag="OUTDIR") -> None:
     written (its parent must exist when it does not)."""
     out = Path(outdir)
     what = f"{flag} {outdir}"
-    for src in filter(None, inputs):
-        if out.exists() and _same(out, Path(src)):
-            raise ArmcapError(f"{what}: is the input {src}")
+    _not_an_input(out, inputs, what)
     if out.exists():
         if not out.is_dir():
             raise ArmcapError(f"{what}: is a file, expected a folder")
