@@ -24,12 +24,11 @@ import numpy as np
 from . import endpoints
 from .drivers import base as drivers
 from .errors import ConfigError
+from .pose import AXES, SENSORS
 from .units import DEG, G
 
-SENSORS = ("upper_arm", "forearm")
 PARTS = ("acc_low", "acc_high", "gyro_low", "gyro_high")
 PART_UNIT = {"acc": "g", "gyro": "deg/s"}
-AXES = "xyz"
 
 
 # --- schema --------------------------------------------------------------------------
@@ -279,8 +278,8 @@ SCHEMA: dict[str, Any] = {
                              doc="calibrate --live: the elbow flexes through this at least, deg"),
     },
     "stream": {
-        "pub": Endpoint(default="tcp://127.0.0.1:5555", doc="the pose stream's endpoint (XPUB bind)"),
-        "ctl": Endpoint(default="tcp://127.0.0.1:5556", doc="the control endpoint (ROUTER bind)"),
+        "pub": Endpoint(default=endpoints.DEFAULT_PUB, doc="the pose stream's endpoint (XPUB bind)"),
+        "ctl": Endpoint(default=endpoints.DEFAULT_CTL, doc="the control endpoint (ROUTER bind)"),
         "hwm": Num(default=10000, integer=True, positive=True, maximum=MAX_HWM,
                    doc="messages queued per subscriber"),
         "curve": Str(default="auto", choices=("auto", "always"),

@@ -10,6 +10,9 @@ from __future__ import annotations
 
 import ipaddress
 
+DEFAULT_PUB = "tcp://127.0.0.1:5555"   # the pose stream (the daemon's XPUB binds it)
+DEFAULT_CTL = "tcp://127.0.0.1:5556"   # control (the daemon's ROUTER binds it)
+
 TRANSPORTS = ("tcp://", "ipc://", "inproc://")
 LOCAL_HOSTS = {"localhost", "lo"}   # ZeroMQ also binds to an interface by its name
 LOCAL_TRANSPORTS = ("ipc://", "inproc://")

@@ -6,6 +6,11 @@ frame to world, Hamilton (w, x, y, z), unit, w >= 0), then the frame matrices E1
 world, row-major).
 """
 
+#: the sensors in order (sensor 1 on the upper arm, sensor 2 on the forearm) and their axes, as
+#: the config, the dumps and the stream's meta name them
+SENSORS = ("upper_arm", "forearm")
+AXES = "xyz"
+
 ARM_COLUMNS = [
     "t", "elbow_deg",
     "upper_x", "upper_y", "upper_z",        # unit vector shoulder -> elbow

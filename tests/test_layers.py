@@ -3,8 +3,8 @@
 Every module of ``armcapd`` (and ``drivers/``, installed as ``armcapd.drivers``) belongs to one
 room of ``ROOMS``; a module may import its own room and any room listed before it, never one
 after it: every import counts, also one inside a function. docs/architecture.md draws the same
-rooms. ``import armcapd.client`` (a subscriber's program) brings in neither numba nor pyzmq's
-ZAP machinery (``zmq.auth``).
+rooms. ``import armcapd.client`` (a subscriber's program) brings in neither numba, numpy, the
+config nor pyzmq's ZAP machinery (``zmq.auth``): they are most of its start-up time.
 """
 
 import ast
@@ -123,10 +123,10 @@ def test_relative_imports_resolve():
     assert "armcapd.drivers.options" in {t for _, t in g["armcapd.drivers.base"]}
 
 
-def test_the_client_imports_neither_numba_nor_zmq_auth():
+def test_the_client_imports_neither_numba_numpy_nor_zmq_auth():
     probe = ("import sys, armcapd.client; "
-             "print(' '.join(m for m in ('numba', 'zmq.auth', 'armcapd.estimate', 'armcapd.fusion') "
-             "if m in sys.modules))")
+             "print(' '.join(m for m in ('numba', 'numpy', 'zmq.auth', 'armcapd.config', "
+             "'armcapd.estimate', 'armcapd.fusion') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=120,
                          check=True)
     assert out.stdout.strip() == ""

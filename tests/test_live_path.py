@@ -25,7 +25,7 @@ from armcapd.estimate.calibration import Calibration
 from armcapd.estimate.estimator import Estimator
 from armcapd.live_kernel import SATURATED, live_block
 from armcapd.pipeline import Pipeline, Poses
-from armcapd.stream import messages, packing
+from armcapd.stream import arrays, packing
 from armcapd.stream.client import Subscriber
 
 
@@ -53,7 +53,7 @@ def test_pose_buffer_packs_the_rows_it_is_given():
         assert {m["t_mono_ns"] for m in maps} == {123_456_789_012}
         expect = rows.copy()
         expect[:, pose.T] = t
-        np.testing.assert_array_equal([messages.pose_row(m) for m in maps], expect)
+        np.testing.assert_array_equal([arrays.pose_row(m) for m in maps], expect)
         assert [bytes(b) for b in bodies] == packing.pack_poses(seq0, t, 123_456_789_012, rows)
 
 
@@ -258,7 +258,7 @@ def test_synthetic_stream_is_the_estimator_over_the_same_samples(tmp_path):
     f = make_fusion(cfg, cal).convert(np.ascontiguousarray(counts, np.uint16))
     expect = Estimator(cfg, cal).update(seq / cfg.rate_hz, np.ones(n, np.int64), f.gyro, f.acc,
                                         f.flags)
-    got = np.array([messages.pose_row(m) for m in poses])
+    got = np.array([arrays.pose_row(m) for m in poses])
     assert not np.isnan(expect[-1, pose.ELBOW])                  # the tare came within the run
     np.testing.assert_array_equal(got, expect)
 

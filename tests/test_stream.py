@@ -13,7 +13,7 @@ import zmq
 from armcapd import flags
 from armcapd import pose
 from armcapd.errors import ArmcapError
-from armcapd.stream import control, messages, packing
+from armcapd.stream import arrays, control, messages, packing
 from armcapd.stream.client import Subscriber
 from armcapd.stream.publish import Publisher, StreamError
 
@@ -75,7 +75,7 @@ def test_pose_map_keys_and_round_trip():
     assert len(maps[0]["E1"]) == 9 and len(maps[0]["wrist"]) == 3 and len(maps[0]["q2"]) == 4
     assert maps[0]["q1"] == r[0, pose.Q1].tolist()
     assert maps[0]["E2"] == r[0, pose.E2].tolist()     # row-major, as the row holds it
-    back = np.array([messages.pose_row(m) for m in maps])
+    back = np.array([arrays.pose_row(m) for m in maps])
     expect = r.copy()
     expect[:, pose.T] = t
     np.testing.assert_array_equal(back, expect)       # nan compares equal here
@@ -230,8 +230,8 @@ def test_client_counts_drops_and_restarts(ctx, pub):
         assert pump(pub, lambda: sub.meta is not None, subs=[sub])
         for seq0, n in ((100, 50), (160, 40), (0, 10)):   # 10 lost, then a restarted daemon
             pub.send_many(messages.POSE, packing.pack_poses(seq0, np.zeros(n), 0, rows(n)))
-        arrays = list(sub.poses(timeout=0.5, as_array=True))
-        assert len(arrays) == 100 and arrays[0].shape == (pose.WIDTH,)
+        got = list(sub.poses(timeout=0.5, as_array=True))
+        assert len(got) == 100 and got[0].shape == (pose.WIDTH,)
         assert sub.received == 100 and sub.lost == 10 and sub.restarts == 1
 
 

@@ -3,12 +3,11 @@
 import json
 import os
 
-from armcapd.config import SCHEMA
+from armcapd.endpoints import DEFAULT_CTL
 from armcapd.stream import control
 
 from . import values
 
-DEFAULT_CTL = SCHEMA["stream"]["ctl"].default
 
 def register(sub):
     p = sub.add_parser("ctl", help="control the running daemon (status, tare, record, ...)")

@@ -10,7 +10,7 @@ import sys
 
 from armcapd.errors import ArmcapError
 from armcapd import pose
-from armcapd.stream import messages
+from armcapd.stream import arrays, messages
 from armcapd.stream.client import DEFAULT_PUB, Subscriber
 
 from . import values
@@ -82,9 +82,9 @@ def run(args):
             if topic != args.topic:
                 continue
             if args.format == "csv" and topic == "motion":
-                out.writelines(_motion_line(r) + "\n" for r in messages.motion_rows(m))
+                out.writelines(_motion_line(r) + "\n" for r in arrays.motion_rows(m))
             elif args.format == "csv":
-                out.write(pose.format_csv_row(messages.pose_row(m)) + "\n")
+                out.write(pose.format_csv_row(arrays.pose_row(m)) + "\n")
             else:
                 out.write(json.dumps(_json_safe(m), separators=(",", ":")) + "\n")
             out.flush()

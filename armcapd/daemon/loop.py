@@ -25,7 +25,7 @@ import zmq
 from armcapd.drivers.base import EndOfStream
 from armcapd.errors import ArmcapError
 from armcapd.sdnotify import Notifier
-from armcapd.stream import messages
+from armcapd.stream import arrays, messages
 from armcapd.stream.control import ControlServer
 from armcapd.stream.publish import Publisher
 from armcapd.stream.security import server_curve
@@ -168,7 +168,7 @@ class Daemon:
 
     def _send_imu(self, block, poses):
         if self.pub.wanted(messages.IMU):
-            self.pub.send(messages.IMU, messages.packb(messages.imu_map(
+            self.pub.send(messages.IMU, messages.packb(arrays.imu_map(
                 poses.seq0, poses.t, poses.t_mono_ns, poses.acc, poses.gyro, poses.part_flags)))
 
     # -- meta, status, control --------------------------------------------------------------

@@ -23,7 +23,7 @@ import numpy as np
 from armcapd import flags, pose
 from armcapd.estimate import kernels
 from armcapd.estimate.motions import Motions
-from armcapd.stream import messages
+from armcapd.stream import arrays, messages
 
 log = logging.getLogger("armcapd.daemon")
 
@@ -134,5 +134,5 @@ class MotionWorker:
         seq, t, live = mv.extra[:, 0], mv.extra[:, 1], mv.extra[:, 2:].reshape(-1, 4, 3)
         shift = mv.p - live[:, 0]
         pos = {key: live[1:, i] + shift[1:] for i, key in enumerate(messages.MOTION_VECTORS)}
-        body = messages.pack_motion(int(seq[1]), int(seq[-1]), t[1:], pos)
+        body = arrays.pack_motion(int(seq[1]), int(seq[-1]), t[1:], pos)
         return body, int(seq[-1]), shift[-1].copy(), mv.v[-1].copy()

@@ -21,13 +21,12 @@ import time
 
 import zmq
 
-from armcapd.config import SCHEMA
+from armcapd.endpoints import DEFAULT_PUB
 from armcapd.errors import ArmcapError
 
 from . import messages
 from .security import client_keys
 
-DEFAULT_PUB = SCHEMA["stream"]["pub"].default
 
 
 class Subscriber:
@@ -96,8 +95,12 @@ class Subscriber:
     def poses(self, timeout: float | None = None, as_array: bool = False):
         """Pose maps, or float64 rows in the pose.py layout (``as_array``), until ``timeout``
         s pass without one."""
-        for _, m in self.messages("pose", timeout):
-            yield messages.pose_row(m) if as_array else m
+        if as_array:
+            from . import arrays   # numpy: loaded by the programs that want arrays only
+            for _, m in self.messages("pose", timeout):
+                yield arrays.pose_row(m)
+        else:
+            yield from (m for _, m in self.messages("pose", timeout))
 
     def wait_meta(self, timeout: float = 1.0) -> dict | None:
         """The stream's ``meta`` (sent to every new subscriber at once), or None."""
