@@ -20,8 +20,8 @@ without it.
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import zmq
 
@@ -56,9 +56,9 @@ def _load(path: Path, secret: bool) -> tuple[bytes, bytes | None]:
     return public, secret_key
 
 
-@dataclass(frozen=True)
-class ClientKeys:
-    """What a CURVE client needs: the server's public key and its own keypair (Z85 bytes)."""
+class ClientKeys(NamedTuple):
+    """What a CURVE client needs: the server's public key and its own keypair (Z85 bytes).
+    (A NamedTuple, not a dataclass: ``dataclasses`` alone is a third of a client's import time.)"""
 
     server_public: bytes
     public: bytes
