@@ -30,7 +30,7 @@ from .fusion_kernels import (BIT_HI, BIT_LO, CH_HI, CH_LO, MAT_G, MAT_M, N_INT, 
 from . import reconstruct as _rec
 from .units import DEG, G
 
-KINDS = ("acc", "gyro")
+QUANTITIES = ("acc", "gyro")           # what each sensor measures, a low- and a high-range part each
 SI = {"acc": G, "gyro": DEG}                   # SI per g, per deg/s
 SI_UNIT = {"acc": "m/s^2", "gyro": "rad/s"}
 BITS = {"acc": (flags.ACC_LOW_SAT, flags.ACC_HIGH_SAT), "gyro": (flags.GYRO_LOW_SAT, flags.GYRO_HIGH_SAT)}
@@ -88,7 +88,7 @@ class Matching:
         out = {"units": dict(SI_UNIT)}
         for si, s in enumerate(SENSORS):
             out[s] = {}
-            for ki, k in enumerate(KINDS):
+            for ki, k in enumerate(QUANTITIES):
                 out[s][k] = {"M": self.M[si, ki].tolist(), "b": self.b[si, ki].tolist()}
                 if s in self.quality and k in self.quality[s]:
                     out[s][k]["quality"] = self.quality[s][k]
@@ -100,7 +100,7 @@ class Matching:
         M, b, quality = np.empty((2, 2, 3, 3)), np.empty((2, 2, 3)), {}
         for si, s in enumerate(SENSORS):
             ts = _sensor_table(d, s, source, "matching")
-            for ki, k in enumerate(KINDS):
+            for ki, k in enumerate(QUANTITIES):
                 tk = _sensor_table(ts, k, source, f"matching.{s}")
                 M[si, ki] = _array(tk, "M", (3, 3), f"matching.{s}.{k}", source)
                 b[si, ki] = _array(tk, "b", (3,), f"matching.{s}.{k}", source)
@@ -132,7 +132,7 @@ class Corrections:
         out = {"units": {"acc_bias": "m/s^2", "gyro_bias": "rad/s"}}
         for si, s in enumerate(SENSORS):
             out[s] = {}
-            for ki, k in enumerate(KINDS):
+            for ki, k in enumerate(QUANTITIES):
                 gk, bk = self.KEYS[k]
                 out[s][gk] = self.gain[si, ki].tolist()
                 out[s][bk] = self.bias[si, ki].tolist()
@@ -144,7 +144,7 @@ class Corrections:
         gain, bias = np.empty((2, 2, 3, 3)), np.empty((2, 2, 3))
         for si, s in enumerate(SENSORS):
             ts = _sensor_table(d, s, source, "corrections")
-            for ki, k in enumerate(KINDS):
+            for ki, k in enumerate(QUANTITIES):
                 gk, bk = cls.KEYS[k]
                 gain[si, ki] = _array(ts, gk, (3, 3), f"corrections.{s}", source)
                 bias[si, ki] = _array(ts, bk, (3,), f"corrections.{s}", source)
@@ -210,7 +210,7 @@ class Fusion:
         ints = np.zeros((2, 2, N_INT), dtype=np.int64)
         par = np.zeros((2, 2, N_PAR))
         for si, s in enumerate(SENSORS):
-            for ki, k in enumerate(KINDS):
+            for ki, k in enumerate(QUANTITIES):
                 parts = self.config.sensors[s].parts
                 for pname, ch, sc, of, rg in ((f"{k}_low", CH_LO, SC_LO, OF_LO, RNG_LO),
                                               (f"{k}_high", CH_HI, SC_HI, OF_HI, RNG_HI)):

@@ -14,7 +14,7 @@ from armcapd import flags as F
 from armcapd import sim
 from armcapd.errors import ConfigError, DataError
 from armcapd.estimate import matching
-from armcapd.fusion import KINDS, Corrections, Fusion, Matching
+from armcapd.fusion import QUANTITIES, Corrections, Fusion, Matching
 from armcapd.units import DEG, G
 
 SI = {"acc": G, "gyro": DEG}
@@ -395,7 +395,7 @@ def test_sim_fast_matching_brings_the_high_parts_onto_the_low_parts(sessions, ki
         # M against the true one, low = D_lo A_lo (D_hi A_hi)^-1 (high - bias_hi) + bias_lo
         lo, hi = s.parts[sname][f"{kind}_low"], s.parts[sname][f"{kind}_high"]
         M_true = np.diag(1 + lo.scale) @ lo.A @ np.linalg.inv(np.diag(1 + hi.scale) @ hi.A)
-        assert np.abs(m.M[i, KINDS.index(kind)] - M_true).max() < 4 * q["gain_se"]
+        assert np.abs(m.M[i, QUANTITIES.index(kind)] - M_true).max() < 4 * q["gain_se"]
         used = (after.flags[:, i] & bit).astype(bool)
         assert used.sum() > 100                                   # the high part carries the throws
         want = reading(s, f"{kind}_low", i)[used]

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from armcapd.errors import ArmcapError
-from armcapd.fusion import KINDS, SENSORS, Corrections, Matching
+from armcapd.fusion import QUANTITIES, SENSORS, Corrections, Matching
 
 UNIT_TOL = 1e-3      # |v| of a unit vector within this of 1
 ROTATION_TOL = 1e-3  # |E12^T E12 - I| and |det - 1| within this
@@ -188,7 +188,7 @@ def _check_gains(tables, path):
         except ArmcapError as e:
             raise CalFileError(str(e)) from None
         for si, s in enumerate(SENSORS):
-            for ki, k in enumerate(KINDS):
+            for ki, k in enumerate(QUANTITIES):
                 sv = float(np.linalg.svd(g[si, ki], compute_uv=False).min())
                 if sv < GAIN_MIN_SV:
                     name = "M" if key == "matching" else f"{k}_gain"

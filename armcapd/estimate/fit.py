@@ -25,8 +25,11 @@ import numpy as np
 
 from armcapd import flags
 from armcapd.errors import ArmcapError
+from armcapd.fusion import Corrections, Fusion
 from armcapd.units import DEG, G
 
+from . import matching as _matching
+from . import windows
 from .rotation import integrate_frames
 from .windows import moving_mean, runs
 
@@ -386,10 +389,6 @@ def calibrate(config, counts, given=None, t0=0.0) -> Result:
     matching leaves them out, the windows are cut to their longest run without one, stills
     holding one are dropped and no still-to-still rotation is carried across one;
     ``quality["left_out"]`` counts what was left out."""
-    from armcapd.fusion import Corrections, Fusion
-
-    from . import matching as _matching
-
     rate = config.rate_hz
     fu0 = Fusion(config).convert(counts)
     bad = untrusted(fu0.flags, rate)
@@ -471,18 +470,16 @@ def _windows(config, gyro, acc, given, t0, untrusted=None):
     """The protocol's windows to use (kind -> (start, stop)), every window found, the still
     runs less their edges, and their mask (n,), from fused SI samples (n, 2, 3) (``untrusted``
     (n,) bool: samples where a part saturated or clipped, see :func:`windows.find`)."""
-    from . import windows as W
-
     rate = config.rate_hz
     st = config.section("still")
-    found = W.find(gyro, acc, rate, st["gyro_dps"], st["acc_g"], st["window_s"], st["min_s"],
+    found = windows.find(gyro, acc, rate, st["gyro_dps"], st["acc_g"], st["window_s"], st["min_s"],
                    untrusted=untrusted)
     use = {}
     for kind in WINDOW_KINDS:
         if given and given.get(kind) is not None:
             use[kind] = tuple(given[kind])
         else:
-            w = W.first(found, kind)
+            w = windows.first(found, kind)
             if w is None:
                 raise CalibrationError(f"no {kind.replace('_', '-')} window given and none found in "
                                        f"the data (found: {describe(found, rate, t0) or 'nothing'}); "
@@ -505,16 +502,14 @@ def _settle(use, given, gyro, still_runs, rate):
     """Cut the windows in ``use`` (in place) to their usable part: a given locked-elbow window
     to where both sensors turn together (gyro (n, 2, 3) rad/s, biases removed); the hanging
     window to its still part (a found one less the still test's edges)."""
-    from . import windows as W
-
     edge = int(STILL_EDGE_S * rate)
     if given and given.get("locked_elbow") is not None:
-        use["locked_elbow"] = W.locked_part(gyro, rate, use["locked_elbow"])
+        use["locked_elbow"] = windows.locked_part(gyro, rate, use["locked_elbow"])
     if not (given and given.get("static_hanging") is not None):
         a, b = use["static_hanging"]
         use["static_hanging"] = (a + edge, b - edge) if b - a > 4 * edge else (a, b)
     else:   # a given window that runs into the motion next to it: its still part only
-        use["static_hanging"] = W.still_part(use["static_hanging"], still_runs, int(0.5 * rate))
+        use["static_hanging"] = windows.still_part(use["static_hanging"], still_runs, int(0.5 * rate))
 
 
 def _geometry(gyro, acc, use, rate, t0, more, ok=None):

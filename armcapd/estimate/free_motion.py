@@ -41,7 +41,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from armcapd.errors import ArmcapError
+from armcapd.fusion import Fusion
 from armcapd.units import DEG
+
+from . import matching as _matching
+from . import windows
 
 #: samples turning slower than this (deg/s, either sensor) are left out of the fits.
 MIN_RATE_DPS = 10.0
@@ -474,13 +478,11 @@ def _acc_angles(f1, f2, G1, G2, r1, r2, e1, e2, E12):
 def _stills(config, gyro, acc):
     """The still runs (:func:`armcapd.estimate.windows.stills`, thresholds of ``[still]``) of
     fused samples gyro, acc (n, 2, 3) rad/s, m/s^2 (finite), and their mask (n,)."""
-    from . import windows as W
-
     rate = config.rate_hz
     st = config.section("still")
-    bias0, g_ref = W.rest_levels(gyro, acc, rate, st["window_s"])
-    mask = W.still_mask(gyro, acc, rate, st["gyro_dps"], st["acc_g"], st["window_s"], bias0, g_ref)
-    runs = W.stills(mask, rate, st["min_s"])
+    bias0, g_ref = windows.rest_levels(gyro, acc, rate, st["window_s"])
+    mask = windows.still_mask(gyro, acc, rate, st["gyro_dps"], st["acc_g"], st["window_s"], bias0, g_ref)
+    runs = windows.stills(mask, rate, st["min_s"])
     still = np.zeros(len(gyro), bool)
     for a, b in runs:
         still[a:b] = True
@@ -489,11 +491,9 @@ def _stills(config, gyro, acc):
 
 def _gyro_bias(config, gyro, acc, runs, still):
     """The gyro biases (2, 3) rad/s: the mean over the stills, else the rest levels."""
-    from . import windows as W
-
     if runs:
         return gyro[still].mean(axis=0)
-    return W.rest_levels(gyro, acc, config.rate_hz, config.section("still")["window_s"])[0]
+    return windows.rest_levels(gyro, acc, config.rate_hz, config.section("still")["window_s"])[0]
 
 
 def calibrate_counts(config, counts, start=None, stop=None, what="the dump"):
@@ -501,10 +501,6 @@ def calibrate_counts(config, counts, start=None, stop=None, what="the dump"):
     fused as the protocol's calibration fuses them (high-to-low matching fitted with the
     stills, :class:`armcapd.fusion.Matching`), gyro biases the mean over the stills (else the
     sensors' rest levels). Returns (HingeFit, Matching)."""
-    from armcapd.fusion import Fusion
-
-    from . import matching as _matching
-
     fu0 = Fusion(config).convert(counts)
     runs, still = _stills(config, fu0.gyro, fu0.acc)
     matching = _matching.fit(config, counts, still_mask=still if runs else None)

@@ -13,7 +13,7 @@ import logging
 import numpy as np
 
 from armcapd.config import SENSORS
-from armcapd.fusion import KINDS, SI, SI_UNIT, Fusion, Matching
+from armcapd.fusion import QUANTITIES, SI, SI_UNIT, Fusion, Matching
 from armcapd.still import centred
 from armcapd.units import DEG, G
 
@@ -60,7 +60,7 @@ def fit(config, counts, still_mask=None, exclude=None) -> Matching:
     t = np.arange(n) / config.rate_hz
     M, b, quality = np.tile(np.eye(3), (2, 2, 1, 1)), np.zeros((2, 2, 3)), {}
     for si, s in enumerate(SENSORS):
-        for ki, k in enumerate(KINDS):
+        for ki, k in enumerate(QUANTITIES):
             sens = config.sensors[s].parts
             low, high = parts[f"{k}_low"][:, si], parts[f"{k}_high"][:, si]
             r_lo = sens[f"{k}_low"].range * SI[k]

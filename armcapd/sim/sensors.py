@@ -58,6 +58,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from armcapd.config import PARTS, SENSORS
+from armcapd.fusion import QUANTITIES, SI, Corrections, Matching
 
 from .arm import random_rotation
 
@@ -219,11 +220,10 @@ def true_tables(parts) -> tuple[dict, dict]:
     ``low = b_lo + D_lo A_lo x`` and ``high = b_hi + D_hi A_hi x`` (D = 1 + scale): matching
     ``M = D_lo A_lo (D_hi A_hi)^-1``, ``b = b_lo - M b_hi``; corrections ``gain = (D_lo
     A_lo)^-1``, ``bias = b_lo``."""
-    from armcapd.fusion import KINDS, SI, Corrections, Matching
     M, b = np.empty((2, 2, 3, 3)), np.empty((2, 2, 3))
     gain, bias = np.empty((2, 2, 3, 3)), np.empty((2, 2, 3))
     for si, s in enumerate(SENSORS):
-        for ki, k in enumerate(KINDS):
+        for ki, k in enumerate(QUANTITIES):
             lo, hi = parts[s][f"{k}_low"], parts[s][f"{k}_high"]
             T_lo = np.diag(1.0 + lo.scale) @ lo.A
             T_hi = np.diag(1.0 + hi.scale) @ hi.A
