@@ -2,7 +2,9 @@
 
 - ``source="synthetic"`` (default): the synthetic rig (:func:`armcapd.sim.synthesize` of
   ``scenario``, ``seed``, with the driver's config as its channel map), its session repeated
-  until stopped, seq continuing across repeats, paced like a replay (``speed``).
+  until stopped, seq continuing across repeats, paced like a replay (``speed``). Each repeat
+  is the session measured again by the same parts (:func:`armcapd.sim.played_again`: their
+  bias drift walking on, new noise), computed on a worker thread while the one before plays.
 - ``source=PATH``: replay of a native (``.armcap``) or CSV dump (or, for an imu-csv config, of
   a CSV in physical units: its blocks hold :data:`armcapd.dumps.imu_csv.SAMPLE` records, SI,
   in place of counts), paced against absolute
@@ -16,6 +18,7 @@ Gaps in a file come out as gaps; at the end :class:`EndOfStream` is raised.
 from __future__ import annotations
 
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
@@ -63,6 +66,7 @@ class SimDriver(Driver):
         self._counts = None    # (n, ch) uint16 (uint32 beyond 16 bits): the samples played
         self._rate = None
         self.rig_calibration = None   # the synthetic rig's true E12, e1, e2, L1, L2 (once open)
+        self._again = None     # the synthetic rig's next repeats (played_again), being computed
 
     @property
     def synthetic(self) -> bool:
@@ -112,6 +116,7 @@ class SimDriver(Driver):
         self._adopt(s.config, s.rate_hz, counts.shape[1], f"scenario {self.scenario!r}")
         self.rig_calibration = s.info["calibration"]
         self._counts = counts
+        self._again = _Repeats(sim.played_again(s))
         n = len(counts)
         self._bounds = [(a, min(a + self.block, n)) for a in range(0, n, self.block)]
         self._span_seq = n
@@ -145,6 +150,9 @@ class SimDriver(Driver):
 
     def _close(self):
         self._pending = None
+        if self._again is not None:
+            self._again.close()
+            self._again = None
 
     # -- data -------------------------------------------------------------------------------
     def _next(self):
@@ -156,6 +164,8 @@ class SimDriver(Driver):
                 raise EndOfStream(self.source)
             self._j = 0
             self._loop_i += 1
+            if self.synthetic:
+                self._counts = self._again.next()
         a, b = self._bounds[self._j]
         self._j += 1
         t = None
@@ -191,3 +201,25 @@ class SimDriver(Driver):
         from armcapd import sim
         return [Device({"source": "synthetic", "scenario": name}, device=f"synthetic:{name}", about=about)
                 for name, about in sim.SCENARIOS.items()]
+
+
+class _Repeats:
+    """The synthetic rig's repeats (an iterator of counts), each computed on a worker thread
+    while the one before plays (~0.15 s for the paper session: not on the pacing path)."""
+
+    def __init__(self, counts_iter):
+        self._it = counts_iter
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="sim-repeats")
+        self._future = self._pool.submit(self._make)
+
+    def _make(self):
+        return np.ascontiguousarray(next(self._it))
+
+    def next(self) -> np.ndarray:
+        counts = self._future.result()
+        self._future = self._pool.submit(self._make)
+        return counts
+
+    def close(self):
+        self._future.cancel()
+        self._pool.shutdown(wait=False)

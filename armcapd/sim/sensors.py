@@ -43,7 +43,9 @@ Sources and reasoning:
 - Axes: the sensor frame IS the low gyroscope's axes (identity, orthonormal); the accelerometer
   die sits ~1 deg off the gyroscope's on a hand-made board, each high part 1-2 deg off its low
   partner (a separate package); each axis then tilts by up to the non-orthogonality on its own.
-- Drift: random walk, zero at t = 0 (the tare), so ``bias`` is the value at the session's start.
+- Drift: random walk, zero at t = 0 (the tare), so ``bias`` is the value at the session's start;
+  a session played again by the same parts (the synthetic rig's repeats) walks on from where it
+  ended (:func:`measure` with ``go_on``): the parts do not know the session started over.
 - Not modelled (documented simplifications): the parts' bandwidth (no low-pass), nonlinearity,
   temperature, the accelerometers' few-mm offset from the gyroscope, converter noise.
 
@@ -190,10 +192,11 @@ def volts_from_counts(counts, adc) -> np.ndarray:
     return v0 + np.asarray(counts, float) * ((v1 - v0) / ((1 << adc["bits"]) - 1))
 
 
-def measure(config, parts, inputs, rng) -> np.ndarray:
+def measure(config, parts, inputs, rng, go_on=False) -> np.ndarray:
     """Counts (n, adc.channels) of the parts measuring ``inputs``: {sensor: {"acc": (n, 3) g,
     "gyro": (n, 3) deg/s}} in each sensor's frame. Unused channels sit at mid-scale. Sets each
-    part's ``drift_path``."""
+    part's ``drift_path``: from 0 at the first sample, or with ``go_on`` continuing the walk from
+    the end of the part's ``drift_path`` so far (the samples after those it was measured on)."""
     adc = config.adc
     n = len(next(iter(inputs.values()))["acc"])
     dt = 1.0 / config.rate_hz
@@ -204,7 +207,10 @@ def measure(config, parts, inputs, rng) -> np.ndarray:
             m = parts[s][p]
             noise = rng.standard_normal((n, 3)) * m.noise
             steps = rng.standard_normal((n, 3)) * (m.drift * np.sqrt(dt))
-            steps[0] = 0.0
+            if go_on:
+                steps[0] += m.drift_path[-1]
+            else:
+                steps[0] = 0.0
             drift = np.cumsum(steps, axis=0)
             m.drift_path = drift
             v = m.volts(inputs[s][m.kind], noise, drift)

@@ -117,6 +117,24 @@ def synthesize(scenario: str = "paper", seed: int = 0, config=None, mounts=None)
     return Session(cfg, cfg.raw, float(rate), t, counts, truth, info, arm, parts)
 
 
+def played_again(s: Session):
+    """The counts of ``s``'s session played again and again by the same parts (the synthetic
+    rig's repeats): an iterator of (n, adc.channels) arrays, repeat 1, 2, ... The arm's motion
+    is the session's (it starts as the last repeat ended, at rest, turned about the vertical,
+    which the sensors cannot tell), the parts' bias drift walks on from where the last repeat
+    left it (:func:`~.sensors.measure` with ``go_on``), the noise is new; deterministic for the
+    session's scenario and seed. ``s`` itself is not changed."""
+    parts = copy.deepcopy(s.parts)
+    inputs = {sensor: {"acc": s.truth["acc"][:, i] / G, "gyro": np.degrees(s.truth["gyro"][:, i])}
+              for i, sensor in enumerate(("upper_arm", "forearm"))}
+    crc = zlib.crc32(s.info["scenario"].encode())
+    repeat = 0
+    while True:
+        repeat += 1
+        rng = np.random.default_rng(np.random.SeedSequence([crc, s.info["seed"], repeat]))
+        yield measure(s.config, parts, inputs, rng, go_on=True)
+
+
 def _windows(phases) -> dict:
     first = {}
     for kind, a, b in phases:
