@@ -262,3 +262,68 @@ def test_default_rig_stays_with_its_truth(tmp_path):
     live = np.array([poses[i]["sensor1"] for i in k])
     err = np.linalg.norm(live - s.truth["sensor1"][k], axis=1)
     assert err.max() <= 0.3, err.max()
+
+
+def continued_truth(s, seq):
+    """The synthetic rig's sensor1 (len(seq), 3) with its session repeated: each repeat starts
+    where the one before ended, turned about the vertical as it ended (the sensors, at rest,
+    cannot tell the two apart)."""
+    tr = s.truth["sensor1"]
+    n = len(tr)
+    R = s.truth["E1"][-1] @ s.truth["E1"][0].T
+    yaw = np.arctan2(R[1, 0], R[0, 0])
+    rz = lambda a: np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0],
+                             [0.0, 0.0, 1.0]])
+    starts = [np.zeros(3)]
+    for L in range(1, int(seq.max() // n) + 1):
+        starts.append(starts[-1] + rz((L - 1) * yaw) @ tr[-1])
+    return np.array([starts[k // n] + rz((k // n) * yaw) @ tr[k % n] for k in seq])
+
+
+def test_default_rig_repeats_stay_with_their_truth(tmp_path):
+    """The default rig over its first two sessions (90 s of the rig, at twice real time): the
+    parts' drift walks on across the repeat (the simulator does not start it over), and the
+    estimator takes the gyro biases afresh at each re-tare, so each motion's correction holds:
+    the rows not PROVISIONAL within 0.2 m of the truth continued across the repeat (seed 0:
+    0.13 m; before: the first motion of the repeat corrected 0.29 m off, 0.59 m by 90 s)."""
+    from armcapd import sim
+    from armcapd.daemon import open_daemon
+
+    cfg = C.load_default()
+    raw = {**cfg.raw, "stream": {**cfg.raw["stream"], "pub": "tcp://127.0.0.1:*",
+                                 "ctl": "tcp://127.0.0.1:*", "hwm": 1_000_000}}
+    path = tmp_path / "default.toml"
+    path.write_text(C.dumps(raw))
+    s = sim.synthesize("paper", 0)
+    total = 90_000
+    ctx = zmq.Context()
+    d = open_daemon(config_path=path, context=ctx, driver_options={"speed": 2.0})
+    sub = Subscriber(d.pub.last_endpoint, topics=("pose",), context=ctx, rcvhwm=1_000_000)
+    got = []
+    try:
+        deadline = time.monotonic() + WAIT_S
+        while sub.meta is None and time.monotonic() < deadline:
+            d.pub.poll()
+            sub.recv(timeout=0.01)
+
+        def read():
+            got.extend(collect(sub, lambda g: g and g[-1][1]["seq"] >= total - 1, WAIT_S * 4))
+            d.stopping = True
+        reader = threading.Thread(target=read)
+        reader.start()
+        assert d.run() == 0
+        reader.join()
+    finally:
+        sub.close()
+        ctx.destroy(linger=0)
+    poses = [m for _, m in got][:total]
+    seq = np.array([m["seq"] for m in poses])
+    assert len(poses) == total and (seq == np.arange(total)).all()
+    fl = np.array([m["flags"] for m in poses])
+    tared = (fl & (F.NO_TARE | F.IN_TARE)) == 0
+    assert np.flatnonzero(tared)[0] < 1000 and tared[np.flatnonzero(tared)[0]:].all()
+    settled = np.flatnonzero(tared & ((fl & F.PROVISIONAL) == 0))
+    assert (settled > len(s.t)).sum() > 5_000          # the second session's too
+    live = np.array([poses[i]["sensor1"] for i in settled])
+    err = np.linalg.norm(live - continued_truth(s, settled), axis=1)
+    assert err.max() <= 0.2, err.max()

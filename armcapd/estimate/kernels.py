@@ -38,7 +38,9 @@ detected. The tare is the first still met while waiting for one (at the start, a
 the rates (gyro bias) and specific forces (tilt) over the still's first ``n_tare`` samples, and the
 rows up to its last sample are nan. A still that reaches ``n_min`` samples after motion re-tares
 each sensor's tilt (heading kept) from its mean specific force over the still's last ``n_tare``
-samples (the whole still when it is shorter than ``n_tare + window``), flag RETARE.
+samples (the whole still when it is shorter than ``n_tare + window``), flag RETARE; strapdown,
+it also takes each sensor's gyro biases from its mean raw rates over the same samples (within
+``ZARU_MAX`` of the biases it had: the parts' biases drift, the tare's would not hold for long).
 
 Flags (armcapd.flags), per row: both sensors' part bits ORed; INVALID where a high-range part
 saturated or a value was not finite; GAP after missing samples; STILL; RETARE; NO_TARE before a
@@ -121,7 +123,8 @@ STATE = Layout("S_", (
     ("CALM", 1, "count", "consecutive samples whose rates are below the threshold"),
     ("STILLN", 1, "count", "samples in the current still, from its beginning (0: not still)"),
     ("MOVED", 1, "0/1", "1: motion since the last tare or re-tare"),
-    ("SSUM", 6, "m/s^2", "sums of the specific forces over the re-tare's part of the still"),
+    ("SSUM", 12, "SI", "sums over the re-tare's part of the still: specific forces (6, m/s^2), "
+                       "raw rates (6, rad/s)"),
     ("PERSIST", 1, "bits", "flags set on every row until the next tare"),
     ("PEND", 1, "samples", "sample periods of skipped (non-finite) samples not yet integrated"),
     ("RI", 1, "index", "next write index of the ring"),
@@ -147,6 +150,9 @@ __doc__ += ("\nparams (offset, size, name, unit, meaning):\n\n" + PARAMS.table()
 TARE_NONE, TARE_RUNNING, TARE_DONE = 0, 1, 2
 ARM_FIXED_SHOULDER = 2.0   # P_ARM: positions from the orientations, no integration
 V_ZUPT = 0.1     # m/s: a still younger than n_min holds the velocity at zero only from below this
+#: rad/s: a re-tare (strapdown) takes a sensor's gyro biases from the still's mean raw rates when
+#: they are within this of the biases it has (a slow turn passing for a still is not a bias)
+ZARU_MAX = math.radians(0.5)
 FALLBACK_SIN = math.sin(math.radians(10.0))  # elbow axis within 10 deg of vertical
 
 # flag bits and pose columns as compile-time constants
@@ -590,15 +596,17 @@ def integrate(t, dseq, gyro, acc, part_flags, params, state, out):
                     state[S_SCOUNT] = nwin
                     for o in range(6):
                         state[S_SSUM + o] = state[S_RSUM + 6 + o]
+                        state[S_SSUM + 6 + o] = state[S_RSUM + o]
                 else:
                     state[S_STILLN] += 1.0
                     if state[S_STILLN] == nmin - ntare + 1:  # the re-tare's part begins
                         state[S_SCOUNT] = 0.0
-                        for o in range(6):
+                        for o in range(12):
                             state[S_SSUM + o] = 0.0
                     state[S_SCOUNT] += 1.0
                     for o in range(6):
                         state[S_SSUM + o] += acc[k, o // 3, o % 3]
+                        state[S_SSUM + 6 + o] += gyro[k, o // 3, o % 3]
             else:
                 state[S_STILLN] = 0.0
                 state[S_MOVED] = 1.0
@@ -679,6 +687,15 @@ def integrate(t, dseq, gyro, acc, part_flags, params, state, out):
                 level(E2, fm, M)
                 if aided:
                     _att.turn_world(A2, M)
+                else:   # the gyro biases too, from the same samples (the rates are zero at rest)
+                    for s in range(2):
+                        q = 0.0
+                        for j in range(3):
+                            d = state[S_SSUM + 6 + 3 * s + j] / sn - state[S_BIAS + 3 * s + j]
+                            q += d * d
+                        if q < ZARU_MAX * ZARU_MAX:
+                            for j in range(3):
+                                state[S_BIAS + 3 * s + j] = state[S_SSUM + 6 + 3 * s + j] / sn
                 state[S_MOVED] = 0.0
                 state[S_NRETARE] += 1.0
                 fl |= RETARE
