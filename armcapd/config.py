@@ -264,7 +264,7 @@ SCHEMA: dict[str, Any] = {
     "estimator": {   # the models behind the pose; each key's default is today's behaviour
         "attitude": Str(default="strapdown", choices=("aided", "strapdown"),
                         doc="aided: gravity-aided tilt and gyro bias in motion (rest, gates); "
-                            "strapdown: gyro integration from the tare, tilt corrected in stills"),
+                            "strapdown: gyro integration from the tare, tilt and gyro biases re-tared in stills"),
         "shoulder": Str(default="free", choices=("free", "fixed"),
                         doc="free: the upper-arm sensor's position double-integrated; fixed: the "
                             "shoulder held at the world origin, positions from the orientations"),
