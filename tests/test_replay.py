@@ -211,7 +211,13 @@ def test_synthetic_repeats_its_session_with_seq_continuing():
     np.testing.assert_array_equal(seq, np.arange(len(seq)))
     assert all(b.t is None for b in got)                       # the rig's clock: t = seq / rate
     np.testing.assert_array_equal(np.concatenate([b.times() for b in got]), seq / s.rate_hz)
-    np.testing.assert_array_equal(np.concatenate([b.counts for b in got]), s.counts[seq % n])
+    counts = np.concatenate([b.counts for b in got])
+    np.testing.assert_array_equal(counts[:n], s.counts)
+    # the repeat: the same session measured again by the same parts (their drift walking on,
+    # new noise), not the first pass's counts over again
+    again = next(sim.played_again(s))
+    np.testing.assert_array_equal(counts[n:], again[:len(seq) - n])
+    assert not np.array_equal(counts[n:], s.counts[:len(seq) - n])
 
 
 def test_synthetic_is_paced_in_real_time(on_time):

@@ -547,3 +547,23 @@ def test_config_and_mounts_are_configurable():
     np.testing.assert_allclose(c["L2"], turned.T @ [0, 0, -1.0], atol=1e-15)
     with pytest.raises(ValueError, match="rotation"):
         synthesize("paper", 0, mounts=(np.eye(3), 2 * np.eye(3)))
+
+
+def test_repeats_carry_the_parts_drift_on():
+    """The synthetic rig's repeats (``played_again``): the low-range gyroscope's output at rest
+    at the start of the next repeat is where the session left it (the drift walks on; before,
+    it jumped back by the whole session's drift, 0.16 deg/s on one axis for seed 0)."""
+    from armcapd.sim import played_again
+    from armcapd.sim.sensors import volts_from_counts
+    s = synthesize("paper", 0)
+    part = s.config.sensors["upper_arm"].parts["gyro_low"]
+
+    def rate(counts):   # deg/s, nominal: mean over 2 s at rest
+        v = volts_from_counts(counts[:, part.channels], s.config.adc).mean(axis=0)
+        return (v - np.asarray(part.zero_v)) / np.asarray(part.v_per_unit)
+
+    end, start = rate(s.counts[-2000:]), rate(s.counts[:2000])
+    assert np.abs(end - start).max() > 0.1          # the session's drift, at rest both times
+    again = next(played_again(s))
+    assert np.abs(rate(again[:2000]) - end).max() < 0.05   # noise, and 2 s of drift
+    np.testing.assert_array_equal(s.counts, synthesize("paper", 0).counts)   # s left alone
