@@ -3,7 +3,7 @@
 Runs ``armcapd run`` (the synthetic rig, real time) in its own process and subscribes from
 this one. Latency: host CLOCK_MONOTONIC at receipt minus the pose's ``t_mono_ns`` (its block's
 arrival from the driver), as p50/p99/p99.9/max per window. CPU: the daemon's user+system time
-over the run, as a percentage of one core. Loss: samples missing from ``seq`` over the whole run.
+over the run (with its motion worker process's), as a percentage of one core. Loss: samples missing from ``seq`` over the whole run.
 Baseline, measured first in the same run: a bare ZeroMQ publisher process sending one small
 message per millisecond to the same kind of subscriber.
 
@@ -156,6 +156,17 @@ def baseline(ctx, seconds):
     return figures(lat[200:])   # the first 0.2 s: connection set-up
 
 
+def cpu_s(proc) -> float:
+    """User+system CPU seconds of ``proc`` and its running children (the motion worker)."""
+    total = 0.0
+    for p in [proc, *proc.children(recursive=True)]:
+        try:
+            total += sum(p.cpu_times()[:2])
+        except psutil.NoSuchProcess:
+            pass
+    return total
+
+
 def start_daemon(ctx, tmp: Path, env: dict, realtime: int = 0, block: int | None = None,
                  shoulder: str = "free"):
     """``armcapd run`` on the synthetic rig on free loopback ports, ``realtime`` its
@@ -250,13 +261,17 @@ def main():
         print(f"  daemon CPU   {r['cpu']:.1f} % of one core (required <= {REQ_CPU} %)")
         print(f"  lost         {r['lost']} samples, seq going back {r['back']} times (required: 0)")
         print(f"  daemon exit  {r['rc']} (SIGINT)")
+        if r["worker"]:   # the daemon's status: its motion worker process
+            w = r["worker"]
+            print(f"  motion worker {w.get('worker')}, {w.get('restarts')} restarts, "
+                  f"{w.get('published')} motions published, {w.get('dropped_blocks')} blocks dropped")
         ok = ok and r["p99"] <= REQ_P99_MS and r["p999"] <= REQ_P999_MS and r["cpu"] <= REQ_CPU \
             and r["lost"] == 0 and r["back"] == 0 and r["rc"] == 0
     on, off = runs["free"], runs["fixed"]
     late = np.array(on["late"])
     print(f"\nwith / without motions: median p99 {on['p99'] / off['p99']:.2f}x, median p99.9 "
           f"{on['p999'] / off['p999']:.2f}x, CPU {on['cpu'] / max(off['cpu'], 1e-9):.2f}x")
-    if len(late):
+    if len(late):   # the still's first STILL pose received -> its motion message received
         print(f"motion messages: {len(late)}, each after its still began by: median "
               f"{np.median(late):.3f} s, max {late.max():.3f} s (" +
               ", ".join(f"{x:.2f}" for x in late[:12]) + ")")
@@ -277,17 +292,18 @@ def measure(ctx, tmp, args, shoulder):
           f"(warm cache)", flush=True)
     proc = psutil.Process(daemon.pid)
     total = args.minutes * 60.0
-    late = []
+    late, worker = [], {}
     try:
-        cpu0, wall0 = sum(proc.cpu_times()[:2]), time.monotonic()
+        cpu0, wall0 = cpu_s(proc), time.monotonic()
         rows, all_seqs = [], []
         for w in range(args.windows):
-            c0, t0 = sum(proc.cpu_times()[:2]), time.monotonic()
+            c0, t0 = cpu_s(proc), time.monotonic()
             lags, rt = [], set()
             lat, seqs = collect(sub, args.window, lambda st: (lags.append(st["publish_lag_ms"]),
-                                                              rt.add(st.get("realtime_priority"))),
+                                                              rt.add(st.get("realtime_priority")),
+                                                              worker.update(st.get("motions") or {})),
                                 late)
-            cpu = 100.0 * (sum(proc.cpu_times()[:2]) - c0) / (time.monotonic() - t0)
+            cpu = 100.0 * (cpu_s(proc) - c0) / (time.monotonic() - t0)
             f = figures(lat)
             f["cpu"] = cpu
             rows.append(f)
@@ -302,7 +318,7 @@ def measure(ctx, tmp, args, shoulder):
             print(f"loss run: {rest:.0f} s more", flush=True)
             _, seqs = collect(sub, rest, None, late)
             all_seqs.append(seqs)
-        cpu_all = 100.0 * (sum(proc.cpu_times()[:2]) - cpu0) / (time.monotonic() - wall0)
+        cpu_all = 100.0 * (cpu_s(proc) - cpu0) / (time.monotonic() - wall0)
         wall = time.monotonic() - wall0
     finally:
         rc = stop_daemon(daemon, sub)
@@ -312,7 +328,7 @@ def measure(ctx, tmp, args, shoulder):
             "p999": float(np.median([r["p99.9"] for r in rows])),
             "max": max(r["max"] for r in rows), "cpu": cpu_all, "wall": wall, "n": len(seqs),
             "seq0": int(seqs[0]), "seq1": int(seqs[-1]), "lost": int(np.sum(d[d > 1] - 1)),
-            "back": int(np.sum(d < 1)), "rc": rc, "late": late}
+            "back": int(np.sum(d < 1)), "rc": rc, "late": late, "worker": worker}
 
 
 if __name__ == "__main__":

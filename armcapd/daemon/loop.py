@@ -3,7 +3,7 @@
 Per driver block (:meth:`Daemon.process`): the published seq continued
 (:mod:`.sequence`), :meth:`armcapd.pipeline.Pipeline.step`, the block's poses sent at once,
 then every per-block sink in :attr:`Daemon.sinks` (``sink(block, poses)``: the ``imu``
-message while somebody subscribes to it, the recording, the motions' worker (:mod:`.motions`),
+message while somebody subscribes to it, the recording, the motions' worker process (:mod:`.motions`),
 whatever a caller appends), then the figures (:mod:`.status`). Between blocks (never
 blocking): subscription messages (the ``meta`` cache), control requests (:mod:`.commands`),
 the motions corrected meanwhile (published, the live position carried on from them), the
@@ -92,8 +92,8 @@ class Daemon:
         #: per-block sinks, ``sink(block, poses)``: block the driver's as it came, poses the
         #: pipeline's (:class:`armcapd.pipeline.Poses`, valid during the call)
         self.outlets = list(outlets)
-        #: the ``motion`` topic (its worker thread corrects each motion off this path)
-        self.motions = MotionWorker(pipeline, config.rate_hz)
+        #: the ``motion`` topic (its worker process corrects each motion off this path)
+        self.motions = MotionWorker(pipeline, config.rate_hz, context)
         self.sinks = [self._send_imu, self.recording.write, self.motions, *sinks, *self.outlets]
         self.last_marker: dict | None = None   # {"label", "seq"} of the last marker
         self.trial: dict | None = None         # {"label", "seq"} of the trial under way
@@ -186,7 +186,8 @@ class Daemon:
         refused subscriptions; :class:`armcapd.stream.publish.Publisher`), CPU (% of one core),
         ``publish_lag_ms`` (a block's arrival to its poses sent: mean and max over the last
         period), calibration, tare and estimator state, ``recording`` (its file or None),
-        ``recording_error`` (why the last recording stopped early, or None), markers."""
+        ``recording_error`` (why the last recording stopped early, or None), markers,
+        ``motions`` (the motion worker: :meth:`.motions.MotionWorker.summary`)."""
         m, st = self.monitor, self.driver.stats
         est = self.pipeline.estimator.summary()
         return {
@@ -205,6 +206,7 @@ class Daemon:
             "tare": est["tare"], "estimator": est, "flags": m.last_flags,
             "recording": self.recording.path, "recording_error": self.recording.error,
             "markers": self.recording.markers, "last_marker": self.last_marker, "trial": self.trial,
+            "motions": self.motions.summary(),
         }
 
     def mark(self, label: str) -> dict:

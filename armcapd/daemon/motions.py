@@ -1,52 +1,136 @@
-"""The ``motion`` topic: each motion corrected off the publishing path, and the live position
+"""The ``motion`` topic: each motion corrected in a process of its own, and the live position
 carried on from the correction.
 
-:class:`MotionWorker` is a per-block sink (on the loop thread it only copies the block's
-few columns into a queue) and a worker thread that feeds them to
-:class:`armcapd.estimate.motions.Motions`, the correction ``armcapd process`` makes. A closed
-motion comes back packed; between blocks (:meth:`MotionWorker.poll`, on the loop thread) it is
-published and the estimator's position is moved by what the correction changed at the motion's
-end (:func:`armcapd.estimate.kernels.set_motion_end`): the live stream goes on from the
-corrected end position and velocity, and its PROVISIONAL bit is cleared while the arm is still
-in the still that anchored it. A new tare (or reconnect) starts the motions afresh; with
+:class:`MotionWorker` is a per-block sink: on the loop thread it only hands the block's tared
+rows, as raw float64 buffers, to a ZeroMQ PAIR socket (never blocking: ZeroMQ's I/O thread
+carries them) to the worker process (:mod:`.motion_worker`), which runs
+:class:`armcapd.estimate.motions.Motions`, the correction ``armcapd process`` makes, and
+answers each closed motion with the ``motion`` map's bytes. Between blocks
+(:meth:`MotionWorker.poll`, on the loop thread) they are published and the estimator's
+position is moved by what the correction changed at the motion's end
+(:func:`armcapd.estimate.kernels.set_motion_end`): the live stream goes on from the corrected
+end position and velocity, and its PROVISIONAL bit is cleared while the arm is still in the
+still that anchored it. A new tare (or reconnect) starts the motions afresh; with
 ``[estimator] shoulder = "fixed"`` (nothing integrated) there are no motions.
+
+A worker that exits (killed, crashed) is restarted (after 1 s, doubling up to 60 s while it
+keeps dying young); meanwhile the blocks are not corrected (``dropped_blocks``) and the pose
+stream goes on as ever; the new worker starts afresh from the live position at its first
+still. The daemon's end stops it (and a worker whose daemon is gone stops by itself).
 """
 
 from __future__ import annotations
 
 import logging
-import queue
-import threading
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
 
 import numpy as np
+import zmq
 
 from armcapd import flags, pose
 from armcapd.estimate import kernels
-from armcapd.estimate.motions import Motions
 from armcapd.stream import messages
+
+from . import motion_worker as W
 
 log = logging.getLogger("armcapd.daemon")
 
 #: a motion longer than this (s) is not corrected (its rows are dropped; the live stream goes on)
 MAX_MOTION_S = 120.0
-_EXTRA = (pose.SENSOR1, pose.SHOULDER, pose.ELBOW_POS, pose.WRIST)
-_STOP = object()
+#: the worker's life is checked this often (s); a dead one is restarted after a delay of
+#: RESTART_S, doubled at each death within LIVED_S of its start, up to RESTART_MAX_S
+CHECK_S, RESTART_S, RESTART_MAX_S, LIVED_S = 0.5, 1.0, 60.0, 60.0
+#: blocks held for a worker that is behind (or starting) before they are dropped
+HWM = 200_000
+STOP_S = 5.0   # a worker told to stop (or whose input closed) gets this long before it is killed
 
 
 class MotionWorker:
-    """``MotionWorker(pipeline, rate_hz)``: call it with every block (a sink), :meth:`poll`
-    between blocks with the publisher, :meth:`close` at the end."""
+    """``MotionWorker(pipeline, rate_hz, context)``: call it with every block (a sink),
+    :meth:`poll` between blocks with the publisher, :meth:`close` at the end."""
 
-    def __init__(self, pipeline, rate_hz: float):
+    def __init__(self, pipeline, rate_hz: float, context=None):
         self.pipeline = pipeline
         self.max_rows = int(MAX_MOTION_S * rate_hz)
-        self._in: queue.SimpleQueue = queue.SimpleQueue()
-        self._out: queue.SimpleQueue = queue.SimpleQueue()
-        self._gen = 0                 # bumped at each new tare: older results are stale
+        self.ctx = context or zmq.Context.instance()
+        self._dir = tempfile.mkdtemp(prefix="armcapd-motions-")
+        self._gen = 0                 # bumped at each new tare or rebase: older results are stale
         self._last_moving = -1        # seq of the last tared row not still
         self.published = 0
-        self._thread = threading.Thread(target=self._work, name="armcapd-motions", daemon=True)
-        self._thread.start()
+        self.restarts = 0
+        self.dropped = 0              # blocks not corrected: the worker down, or far behind
+        self.state = "down"           # "starting" (spawned), "running" (warm), "down"
+        self._resync = False          # rows were lost: the worker must start afresh
+        self._spawns, self._delay, self._restart_at, self._next_check = 0, RESTART_S, 0.0, 0.0
+        self._proc = self._sock = None
+        self._spawn()
+
+    # -- the worker process --------------------------------------------------------------------
+    def _spawn(self):
+        self._spawns += 1
+        endpoint = f"ipc://{self._dir}/worker-{self._spawns}"
+        sock = self.ctx.socket(zmq.PAIR)
+        sock.setsockopt(zmq.LINGER, 0)
+        sock.setsockopt(zmq.SNDHWM, HWM)
+        sock.setsockopt(zmq.RCVHWM, 0)
+        sock.connect(endpoint)   # the connecting side queues until the worker has bound
+        self._sock = sock
+        self._proc = subprocess.Popen([sys.executable, "-m", "armcapd.daemon.motion_worker",
+                                       endpoint, str(self.max_rows)], stdin=subprocess.PIPE)
+        self._t_spawn = time.monotonic()
+        self._bye = False
+        self.state = "starting"
+        log.info("motion worker started (pid %d)", self._proc.pid)
+
+    def _end_worker(self):
+        """Close its socket and its input (it stops), reap it (killed if it lingers)."""
+        if self._proc is None:
+            return
+        self._sock.close(linger=0)
+        self._proc.stdin.close()
+        try:
+            self._proc.wait(timeout=STOP_S)
+        except subprocess.TimeoutExpired:
+            log.warning("motion worker (pid %d) still running: killed", self._proc.pid)
+            self._proc.kill()
+            self._proc.wait()
+        self._proc = self._sock = None
+        self.state = "down"
+
+    def _check(self, now):
+        if self._proc is not None:
+            rc = self._proc.poll()
+            if rc is None:
+                return
+            lived = now - self._t_spawn
+            self._delay = RESTART_S if lived >= LIVED_S else min(2 * self._delay, RESTART_MAX_S)
+            log.warning("motion worker (pid %d) exited (%s) after %.1f s: motions not corrected; "
+                        "restarting it in %g s", self._proc.pid, rc, lived, self._delay)
+            self._end_worker()
+            self._restart_at = now + self._delay
+        elif now >= self._restart_at:
+            self.restarts += 1
+            self._resync = True
+            self._spawn()
+
+    def _send(self, *frames) -> bool:
+        if self._sock is None:
+            return False
+        try:
+            self._sock.send_multipart(frames, zmq.NOBLOCK, copy=True)
+            return True
+        except zmq.Again:
+            return False
+
+    def _restart(self, kind) -> bool:
+        self._gen += 1
+        ok = self._send(kind, W.ints(self._gen))
+        self._resync = not ok
+        return ok
 
     # -- the loop thread ------------------------------------------------------------------------
     def __call__(self, block, poses):
@@ -58,81 +142,83 @@ class MotionWorker:
         untared = np.flatnonzero(fl & (flags.NO_TARE | flags.IN_TARE))
         k = 0
         if len(untared):
-            self._gen += 1
-            self._in.put(self._gen)
+            self._restart(W.TARE)
             k = int(untared[-1]) + 1
             if k == len(rows):
                 return
         moving = np.flatnonzero((fl[k:] & flags.STILL) == 0)
         if len(moving):
             self._last_moving = poses.seq0 + k + int(moving[-1])
-        self._in.put((poses.seq0 + k, rows[k:].copy(), poses.acc[k:, 0].copy(),
-                      poses.gyro[k:, 0].copy()))
+        if self._resync and not self._restart(W.REBASE):
+            self.dropped += 1
+            return
+        if not self._send(W.ROWS, W.ints(poses.seq0 + k, len(rows) - k), rows[k:],
+                          np.ascontiguousarray(poses.acc[k:, 0]),
+                          np.ascontiguousarray(poses.gyro[k:, 0])):
+            self.dropped += 1
+            self._resync = True
 
     def poll(self, pub):
-        """Publish the motions corrected meanwhile and carry the live position on from them."""
-        while True:
+        """Publish the motions corrected meanwhile and carry the live position on from them;
+        restart a worker that died."""
+        now = time.monotonic()
+        if now >= self._next_check:
+            self._next_check = now + CHECK_S
+            self._check(now)
+        self._drain(pub)
+
+    def _drain(self, pub):
+        while self._sock is not None:
             try:
-                gen, body, seq1, delta, v_end = self._out.get_nowait()
-            except queue.Empty:
+                frames = self._sock.recv_multipart(zmq.NOBLOCK)
+            except zmq.Again:
                 return
-            pub.send(messages.MOTION, body)
+            self._answer(frames, pub)
+
+    def _answer(self, frames, pub):
+        kind = frames[0]
+        if kind == W.READY:
+            self.state = "running"
+            log.info("motion worker ready (pid %d, %.1f s)", self._proc.pid,
+                     time.monotonic() - self._t_spawn)
+        elif kind == W.BYE:
+            self._bye = True
+        elif kind == W.MOTION:
+            gen, seq1 = (int(x) for x in np.frombuffer(frames[1], np.int64))
+            end = np.frombuffer(frames[3], np.float64)
+            pub.send(messages.MOTION, frames[2])
             self.published += 1
             state = self.pipeline.estimator.state
             if gen != self._gen or state is None:
-                continue
+                return
             settled = self._last_moving < seq1
-            kernels.set_motion_end(state, state[kernels.S_POS:kernels.S_POS + 3] + delta,
-                             v_end if settled else state[kernels.S_VEL:kernels.S_VEL + 3].copy(), settled)
+            kernels.set_motion_end(state, state[kernels.S_POS:kernels.S_POS + 3] + end[:3],
+                                   end[3:].copy() if settled else state[kernels.S_VEL:kernels.S_VEL + 3].copy(),
+                                   settled)
 
     def rebase(self):
         """The live position was reset (``reset-position``): the motions start afresh, from
         the live position at their first still."""
-        self._gen += 1
-        self._in.put(-self._gen)
+        self._restart(W.REBASE)
+
+    def summary(self) -> dict:
+        """For ``status``: the worker's state and pid, its restarts, motions published, blocks
+        not corrected."""
+        return {"worker": self.state, "pid": self._proc.pid if self._proc else None,
+                "restarts": self.restarts, "published": self.published,
+                "dropped_blocks": self.dropped}
 
     def close(self, pub, timeout_s: float = 30.0):
         """Correct what is queued (up to ``timeout_s``), publish it, stop the worker."""
-        self._in.put(_STOP)
-        self._thread.join(timeout=timeout_s)
-        self.poll(pub)
-
-    # -- the worker thread ----------------------------------------------------------------------
-    def _work(self):
-        gen, tracker, offset = self._gen, Motions(), np.zeros(3)
-        while True:
-            item = self._in.get()
-            if item is _STOP:
-                return
-            if isinstance(item, int):   # a new tare (from the origin), or a rebase (-gen)
-                gen, tracker, offset = abs(item), Motions(), (np.zeros(3) if item > 0 else None)
-                continue
-            try:
-                for mv in self._feed(tracker, *item):
-                    if offset is None:   # rebased: from the live position at the first anchor
-                        offset = mv.extra[0, 2:5] - mv.p[0]
-                    mv.p = mv.p + offset
-                    self._out.put((gen, *self._pack(mv)))
-                if tracker.held > self.max_rows:
-                    log.warning("a motion longer than %g s: not corrected", MAX_MOTION_S)
-                    tracker, offset = Motions(), None
-            except Exception:   # never the daemon's end: the live stream goes on uncorrected
-                log.exception("motion correction failed; starting afresh")
-                tracker, offset = Motions(), None
-
-    @staticmethod
-    def _feed(tracker, seq0, rows, f1, w1):
-        fl = rows[:, pose.FLAGS].astype(np.int64)
-        seq = seq0 + np.arange(len(rows), dtype=np.float64)
-        extra = np.column_stack([seq, rows[:, pose.T]] + [rows[:, sl] for sl in _EXTRA])
-        return tracker.feed(rows[:, pose.T], rows[:, pose.E1].reshape(-1, 3, 3), f1, w1,
-                            (fl & flags.STILL) != 0, (fl & flags.RETARE) != 0, extra)
-
-    @staticmethod
-    def _pack(mv):
-        """(body, the anchor's seq, the position change there (3,), the end velocity (3,))."""
-        seq, t, live = mv.extra[:, 0], mv.extra[:, 1], mv.extra[:, 2:].reshape(-1, 4, 3)
-        shift = mv.p - live[:, 0]
-        pos = {key: live[1:, i] + shift[1:] for i, key in enumerate(messages.MOTION_VECTORS)}
-        body = messages.pack_motion(int(seq[1]), int(seq[-1]), t[1:], pos)
-        return body, int(seq[-1]), shift[-1].copy(), mv.v[-1].copy()
+        try:
+            if self._send(W.STOP):
+                deadline = time.monotonic() + timeout_s
+                while not self._bye and self._proc.poll() is None and time.monotonic() < deadline:
+                    if self._sock.poll(100):
+                        self._drain(pub)
+                self._drain(pub)
+        except Exception:   # the daemon's end goes on
+            log.exception("the last motions were not published")
+        finally:
+            self._end_worker()
+            shutil.rmtree(self._dir, ignore_errors=True)
