@@ -1,7 +1,8 @@
 """The motion worker process, for real: ``armcapd run`` on the synthetic rig (real time) in a
 subprocess, a subscriber in this one. Its worker killed with SIGKILL: the pose stream goes on
 without a gap, the worker is restarted (``status``'s ``motions``) and corrects the motions after
-it; SIGINT stops the daemon and its worker; a daemon killed outright leaves no worker behind."""
+it; ``reset-position`` still rebases the motions on the live position; SIGINT stops the daemon
+and its worker; a daemon killed outright leaves no worker behind."""
 
 import os
 import signal
@@ -14,7 +15,7 @@ import numpy as np
 import zmq
 
 from armcapd import config as C
-from armcapd.stream import messages
+from armcapd.stream import control, messages
 from armcapd.stream.client import Subscriber
 
 PY = sys.executable
@@ -40,7 +41,7 @@ def start(tmp_path):
     log = open(tmp_path / "daemon.log", "w")
     proc = subprocess.Popen([PY, "-m", "armcapd", "run", "-c", str(cfg)], stderr=log,
                             stdout=subprocess.DEVNULL, env={**os.environ, "PYTHONUNBUFFERED": "1"})
-    return proc, pub
+    return proc, pub, ctl
 
 
 class Reader:
@@ -48,7 +49,7 @@ class Reader:
     motions."""
 
     def __init__(self, sub):
-        self.sub, self.seqs, self.motions, self.status = sub, [], [], None
+        self.sub, self.seqs, self.motions, self.status, self.sensor1 = sub, [], [], None, {}
 
     def until(self, cond, timeout):
         deadline = time.monotonic() + timeout
@@ -61,6 +62,7 @@ class Reader:
             topic, body = m
             if topic == "pose":
                 self.seqs.append(body["seq"])
+                self.sensor1[body["seq"]] = body["sensor1"]
             elif topic == "motion":
                 self.motions.append(body)
             elif topic == "status":
@@ -73,7 +75,7 @@ def worker(r):
 
 
 def test_a_killed_worker_is_restarted_and_the_stream_goes_on(tmp_path):
-    proc, pub = start(tmp_path)
+    proc, pub, ctl = start(tmp_path)
     ctx = zmq.Context()
     sub = Subscriber(pub, topics=("pose", "motion", "status"), context=ctx, rcvhwm=1_000_000)
     r = Reader(sub)
@@ -101,6 +103,16 @@ def test_a_killed_worker_is_restarted_and_the_stream_goes_on(tmp_path):
         for key in messages.MOTION_VECTORS:
             x = np.array(m[key], float)
             assert x.shape == (m["seq1"] - m["seq0"] + 1, 3) and np.isfinite(x).all()
+        # reset-position: the live position starts again at the origin (at seq k), and the
+        # first motion after it goes on from the live position at its still's anchor, not from
+        # the corrections before
+        control.request(ctl, "reset_position", timeout=WAIT_S, context=ctx)
+        reset_at = r.seqs[-1]
+        assert r.until(lambda: r.motions[-1]["seq0"] > reset_at + 3000, 2 * WAIT_S), worker(r)
+        k = next(k for k in range(reset_at + 1, reset_at + 3000)
+                 if np.linalg.norm(r.sensor1[k]) < 1e-3)   # the origin again
+        m = next(m for m in r.motions if m["seq0"] - 1 >= k)
+        np.testing.assert_allclose(m["sensor1"][0], r.sensor1[m["seq0"] - 1], atol=0.01)
         proc.send_signal(signal.SIGINT)
         assert proc.wait(timeout=WAIT_S) == 0, log.read_text()
     finally:
@@ -115,7 +127,7 @@ def test_a_killed_worker_is_restarted_and_the_stream_goes_on(tmp_path):
 
 
 def test_a_killed_daemon_leaves_no_worker(tmp_path):
-    proc, pub = start(tmp_path)
+    proc, pub, _ = start(tmp_path)
     ctx = zmq.Context()
     sub = Subscriber(pub, topics=("status",), context=ctx)
     r = Reader(sub)
