@@ -88,6 +88,19 @@ def show(label, f):
           f"p99.9 {f['p99.9']:.3f} ms  max {f['max']:.3f} ms", flush=True)
 
 
+def motion_seq1(body: bytes) -> int:
+    """A ``motion`` map's ``seq1``, its arrays skipped: decoding a motion of several seconds
+    whole takes this subscriber tens of ms (0.25 s on a loaded machine), a stall that the
+    poses waiting behind it would count as latency."""
+    u = msgpack.Unpacker()
+    u.feed(body)
+    for _ in range(u.read_map_header()):
+        if u.unpack() == "seq1":
+            return u.unpack()
+        u.skip()
+    raise KeyError("seq1")
+
+
 def collect(sub, seconds, on_msg=None, motions=None):
     """Latencies (ns) of the pose messages received over ``seconds``; (lat, seqs). Each message
     is stamped as it comes off the socket; the messages waiting (a block's poses arrive
@@ -109,7 +122,7 @@ def collect(sub, seconds, on_msg=None, motions=None):
             pass
         for topic, body, t in got:
             if topic == b"motion" and motions is not None:
-                seq1 = msgpack.unpackb(body)["seq1"]
+                seq1 = motion_seq1(body)
                 began = [ts for s, ts in starts if s <= seq1]
                 if began:
                     motions.append((t - began[-1]) / 1e9)
