@@ -1,8 +1,8 @@
 """The motion worker process, for real: ``armcapd run`` on the synthetic rig (real time) in a
 subprocess, a subscriber in this one. Its worker killed with SIGKILL: the pose stream goes on
 without a gap, the worker is restarted (``status``'s ``motions``) and corrects the motions after
-it; ``reset-position`` still rebases the motions on the live position; SIGINT stops the daemon
-and its worker; a daemon killed outright leaves no worker behind."""
+it; ``reset-position`` still rebases the motions on the live position; SIGINT to the process group
+(Ctrl-C) stops the daemon and its worker cleanly; a daemon killed outright leaves no worker behind."""
 
 import os
 import signal
@@ -40,7 +40,8 @@ def start(tmp_path):
     cfg.write_text(C.dumps(raw))
     log = open(tmp_path / "daemon.log", "w")
     proc = subprocess.Popen([PY, "-m", "armcapd", "run", "-c", str(cfg)], stderr=log,
-                            stdout=subprocess.DEVNULL, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+                            stdout=subprocess.DEVNULL, env={**os.environ, "PYTHONUNBUFFERED": "1"},
+                            start_new_session=True)   # its own process group, as in a terminal
     return proc, pub, ctl
 
 
@@ -113,7 +114,7 @@ def test_a_killed_worker_is_restarted_and_the_stream_goes_on(tmp_path):
                  if np.linalg.norm(r.sensor1[k]) < 1e-3)   # the origin again
         m = next(m for m in r.motions if m["seq0"] - 1 >= k)
         np.testing.assert_allclose(m["sensor1"][0], r.sensor1[m["seq0"] - 1], atol=0.01)
-        proc.send_signal(signal.SIGINT)
+        os.killpg(proc.pid, signal.SIGINT)   # Ctrl-C: the daemon and its worker alike
         assert proc.wait(timeout=WAIT_S) == 0, log.read_text()
     finally:
         if proc.poll() is None:
@@ -123,6 +124,7 @@ def test_a_killed_worker_is_restarted_and_the_stream_goes_on(tmp_path):
         ctx.destroy(linger=0)
     text = log.read_text()
     assert "motion worker (pid %d) exited (-9)" % first in text
+    assert "Traceback" not in text
     assert not alive(second), "the daemon's end left its motion worker running"
 
 

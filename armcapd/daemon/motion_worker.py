@@ -7,7 +7,8 @@ binds a ZeroMQ PAIR socket at ``ENDPOINT`` (``ipc://``, a private folder) and fe
 gets to :class:`armcapd.estimate.motions.Motions`; each closed motion goes back as the
 ``motion`` map's bytes ready to publish. It runs at ordinary scheduling, niced by :data:`NICE`,
 and ends when told (:data:`STOP`, after answering what came before) or when its standard input
-closes (the daemon gone, even killed). Its warnings go to its standard error (the daemon's).
+closes (the daemon gone, even killed); SIGINT (Ctrl-C in the daemon's terminal reaches both) is
+the daemon's to act on. Its warnings go to its standard error (the daemon's).
 
 The wire, every number native float64/int64 raw bytes (nothing pickled):
 
@@ -25,6 +26,7 @@ from __future__ import annotations
 
 import logging
 import os
+import signal
 import sys
 
 import numpy as np
@@ -155,6 +157,7 @@ def main(argv=None) -> int:
     except OSError:
         pass
     os.nice(NICE)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     return serve(argv[0], int(argv[1]), sys.stdin.fileno())
 
 
