@@ -2,7 +2,7 @@
 subprocess, a subscriber in this one. Its worker killed with SIGKILL: the pose stream goes on
 without a gap, the worker is restarted (``status``'s ``motions``) and corrects the motions after
 it; ``reset-position`` still rebases the motions on the live position; SIGINT to the process group
-(Ctrl-C) stops the daemon and its worker cleanly; a daemon killed outright leaves no worker behind."""
+(Ctrl-C) stops the daemon and its worker cleanly; a daemon killed outright leaves no worker (nor its endpoints' folder) behind."""
 
 import os
 import signal
@@ -138,6 +138,10 @@ def test_a_killed_daemon_leaves_no_worker(tmp_path):
             (tmp_path / "daemon.log").read_text()
         pid = worker(r)["pid"]
         assert alive(pid)
+        args = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+        folder = Path(args[args.index(b"armcapd.daemon.motion_worker") + 1].decode()
+                      .removeprefix("ipc://")).parent
+        assert folder.is_dir()
         proc.kill()
         proc.wait()
     finally:
@@ -150,3 +154,4 @@ def test_a_killed_daemon_leaves_no_worker(tmp_path):
     while alive(pid) and time.monotonic() < deadline:
         time.sleep(0.1)
     assert not alive(pid), "a motion worker outlived its daemon"
+    assert not folder.exists()   # the daemon's endpoints, removed by its worker

@@ -7,7 +7,7 @@ binds a ZeroMQ PAIR socket at ``ENDPOINT`` (``ipc://``, a private folder) and fe
 gets to :class:`armcapd.estimate.motions.Motions`; each closed motion goes back as the
 ``motion`` map's bytes ready to publish. It runs at ordinary scheduling, niced by :data:`NICE`,
 and ends when told (:data:`STOP`, after answering what came before) or when its standard input
-closes (the daemon gone, even killed); SIGINT (Ctrl-C in the daemon's terminal reaches both) is
+closes (the daemon gone, even killed: then it removes the daemon's folder of endpoints); SIGINT (Ctrl-C in the daemon's terminal reaches both) is
 the daemon's to act on. Its warnings go to its standard error (the daemon's).
 
 The wire, every number native float64/int64 raw bytes (nothing pickled):
@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import logging
 import os
+import shutil
 import signal
 import sys
 
@@ -128,6 +129,7 @@ def serve(endpoint: str, max_rows: int, stdin_fd: int) -> int:
             ready = dict(poller.poll())
             if stdin_fd in ready and not os.read(stdin_fd, 4096):
                 log.warning("the daemon is gone: stopping")
+                shutil.rmtree(os.path.dirname(endpoint.removeprefix("ipc://")), ignore_errors=True)
                 return 0
             if sock not in ready:
                 continue
