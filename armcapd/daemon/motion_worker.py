@@ -35,7 +35,7 @@ import zmq
 
 from armcapd import flags, pose
 from armcapd.estimate.motions import Motions
-from armcapd.stream import messages
+from armcapd.stream import arrays, messages
 
 log = logging.getLogger("armcapd.motions")
 
@@ -91,7 +91,7 @@ class Corrector:
         seq, t, live = mv.extra[:, 0], mv.extra[:, 1], mv.extra[:, 2:].reshape(-1, 4, 3)
         shift = mv.p - live[:, 0]
         pos = {key: live[1:, i] + shift[1:] for i, key in enumerate(messages.MOTION_VECTORS)}
-        body = messages.pack_motion(int(seq[1]), int(seq[-1]), t[1:], pos)
+        body = arrays.pack_motion(int(seq[1]), int(seq[-1]), t[1:], pos)
         return [MOTION, ints(self.gen, int(seq[-1])), body, floats(shift[-1], mv.v[-1])]
 
 
