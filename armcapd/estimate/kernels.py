@@ -59,6 +59,11 @@ turn (ring, still test, orientation, the still's count, tare, re-tare and positi
 They are written out in the loop rather than as ``inline='always'`` functions: measured with
 ``scripts/bench_kernel.py --compare``, every stage split out (in place on the state, scalars
 returned) cost 5-20 % of the throughput, all of them ~35 %.
+
+``integrate`` is compiled without numba's reference counting (``_nrt=False``): every array an
+inlined helper receives is otherwise an atomic incref/decref pair per call wherever the helper
+branches, ~30 % of the strapdown kernel's time (perf). So it allocates nothing (its scratch is
+the state's ``TMP`` block), returns nothing, and its arrays are the caller's and views of them.
 """
 
 from __future__ import annotations
@@ -136,6 +141,8 @@ STATE = Layout("S_", (
     ("ZUPT", 1, "0/1", "1: the velocity was held at zero at the previous sample"),
     ("ATT1", _att.S_SIZE, "SI", "sensor 1's aided attitude state (attitude.py's S_* within)"),
     ("ATT2", _att.S_SIZE, "SI", "sensor 2's"),
+    ("TMP", 33, "SI", "scratch of the current sample (a 3x3 rotation, 3-vectors; meaningless "
+                      "between samples): integrate allocates nothing"),
 ))
 RING_STRIDE = 15
 S_RING = STATE.size
@@ -356,23 +363,23 @@ def _tare_quiet(state, nwin, gthr2, athr):
 
 
 @njit(cache=True, nogil=True, inline='always')
-def _write_pose(row, E1, E2, L1, L2, e1, state, l1, l2, d1, arm, invalid):
+def _write_pose(out, k, E1, E2, L1, L2, e1, state, l1, l2, d1, arm, invalid):
     """Orientations (nan if ``invalid``), frame matrices and, with ``arm``, the link vectors,
-    positions and elbow angle of one pose row (else nan)."""
+    positions and elbow angle of pose row k of out (else nan)."""
     if invalid:
         for c in range(4):
-            row[C_Q1 + c] = np.nan
-            row[C_Q2 + c] = np.nan
+            out[k, C_Q1 + c] = np.nan
+            out[k, C_Q2 + c] = np.nan
     else:
-        row[C_Q1], row[C_Q1 + 1], row[C_Q1 + 2], row[C_Q1 + 3] = quaternion(E1)
-        row[C_Q2], row[C_Q2 + 1], row[C_Q2 + 2], row[C_Q2 + 3] = quaternion(E2)
+        out[k, C_Q1], out[k, C_Q1 + 1], out[k, C_Q1 + 2], out[k, C_Q1 + 3] = quaternion(E1)
+        out[k, C_Q2], out[k, C_Q2 + 1], out[k, C_Q2 + 2], out[k, C_Q2 + 3] = quaternion(E2)
     for i in range(3):
         for j in range(3):
-            row[C_E1 + 3 * i + j] = E1[i, j]
-            row[C_E2 + 3 * i + j] = E2[i, j]
+            out[k, C_E1 + 3 * i + j] = E1[i, j]
+            out[k, C_E2 + 3 * i + j] = E2[i, j]
     if not arm:
         for c in C_ARM:
-            row[c] = np.nan
+            out[k, c] = np.nan
         return
     u0, u1, u2 = mat_vec(E1, L1[0], L1[1], L1[2])
     f0, f1, f2 = mat_vec(E2, L2[0], L2[1], L2[2])
@@ -380,28 +387,29 @@ def _write_pose(row, E1, E2, L1, L2, e1, state, l1, l2, d1, arm, invalid):
     c0, c1, c2 = cross(u0, u1, u2, f0, f1, f2)
     ang = math.degrees(math.atan2(math.sqrt(dot(c0, c1, c2, c0, c1, c2)),
                                   dot(u0, u1, u2, f0, f1, f2)))
-    row[C_ELBOW] = ang if dot(c0, c1, c2, x0, x1, x2) >= 0.0 else -ang
+    out[k, C_ELBOW] = ang if dot(c0, c1, c2, x0, x1, x2) >= 0.0 else -ang
     if l1 != l1:   # links unknown (nan lengths): L1, L2 are only the elbow's reference
         u0 = u1 = u2 = f0 = f1 = f2 = np.nan
-    row[C_UPPER], row[C_UPPER + 1], row[C_UPPER + 2] = u0, u1, u2
-    row[C_FORE], row[C_FORE + 1], row[C_FORE + 2] = f0, f1, f2
+    out[k, C_UPPER], out[k, C_UPPER + 1], out[k, C_UPPER + 2] = u0, u1, u2
+    out[k, C_FORE], out[k, C_FORE + 1], out[k, C_FORE + 2] = f0, f1, f2
     for j in range(3):
-        uj = row[C_UPPER + j]
+        uj = out[k, C_UPPER + j]
         p = state[S_POS + j]
-        row[C_SENSOR1 + j] = p
+        out[k, C_SENSOR1 + j] = p
         sh = p - d1 * uj
-        row[C_SHOULDER + j] = sh
-        row[C_ELBOW_POS + j] = sh + l1 * uj
-        row[C_WRIST + j] = sh + l1 * uj + l2 * row[C_FORE + j]
+        out[k, C_SHOULDER + j] = sh
+        out[k, C_ELBOW_POS + j] = sh + l1 * uj
+        out[k, C_WRIST + j] = sh + l1 * uj + l2 * out[k, C_FORE + j]
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def integrate(t, dseq, gyro, acc, part_flags, params, state, out):
     """Run the estimator over one block, in place on ``state``, writing ``out``.
 
     t (n,) s; dseq (n,) int64 samples since the previous one (1; k after k-1 missing); gyro (n, 2, 3)
     rad/s and acc (n, 2, 3) m/s^2 in each sensor's frame; part_flags (n, 2) uint16 (armcapd.flags);
-    params, state as documented above; out (n, pose.WIDTH) float64 pose rows (nan before the tare).
+    params, state as documented above; out (n, pose.WIDTH) float64 pose rows (nan before the tare),
+    written in place (nothing is returned: see the module's note on reference counting).
     A sample with a non-finite value is skipped like a missing one (INVALID; its period joins the
     next step) and restarts the still detection.
     """
@@ -430,15 +438,17 @@ def integrate(t, dseq, gyro, acc, part_flags, params, state, out):
     F2 = state[S_E2:S_E2 + 9]
     E1 = F1.reshape((3, 3))
     E2 = F2.reshape((3, 3))
-    wv = np.empty(3)
-    fv = np.empty(3)
-    M = np.empty((3, 3))
-    wa = np.empty(3)
-    wb = np.empty(3)
-    wc = np.empty(3)
+    M = state[S_TMP:S_TMP + 9].reshape((3, 3))
+    wv = state[S_TMP + 9:S_TMP + 12]
+    fv = state[S_TMP + 12:S_TMP + 15]
+    wa = state[S_TMP + 15:S_TMP + 18]
+    wb = state[S_TMP + 18:S_TMP + 21]
+    wc = state[S_TMP + 21:S_TMP + 24]
+    fm = state[S_TMP + 24:S_TMP + 27]
+    f1 = state[S_TMP + 27:S_TMP + 30]
+    f2 = state[S_TMP + 30:S_TMP + 33]
     was_zupt = False
     zupt = False
-    fm = np.empty(3)
     for k in range(n):
         fl = np.int64(part_flags[k, 0]) | np.int64(part_flags[k, 1])
         if fl & SATURATION_INVALID:
@@ -557,7 +567,10 @@ def integrate(t, dseq, gyro, acc, part_flags, params, state, out):
                         wc[j] = gyro[k, s, j] - bj
                     r0, r1, r2 = rotvec(wa, wb, wc, h, ih, ihp, iden, quadratic)
                     expmap(r0, r1, r2, M)
-                    mul_right(E1 if s == 0 else E2, M)
+                    if s == 0:
+                        mul_right(E1, M)
+                    else:
+                        mul_right(E2, M)
                 if int(state[S_NSAMP]) % ORTHO_EVERY == 0:
                     orthonormalize(E1, M)
                     orthonormalize(E2, M)
@@ -629,8 +642,6 @@ def integrate(t, dseq, gyro, acc, part_flags, params, state, out):
                 nt = state[S_TAREN]
                 for o in range(6):
                     state[S_BIAS + o] = state[S_TSUM + o] / nt
-                f1 = np.empty(3)
-                f2 = np.empty(3)
                 for j in range(3):
                     f1[j] = state[S_TSUM + 6 + j] / nt
                     f2[j] = state[S_TSUM + 9 + j] / nt
@@ -657,13 +668,12 @@ def integrate(t, dseq, gyro, acc, part_flags, params, state, out):
             fl |= NO_TARE
         elif tare == TARE_RUNNING:
             fl |= IN_TARE
-        row = out[k]
-        row[C_T] = t[k]
+        out[k, C_T] = t[k]
         if tare != TARE_DONE:
             for c in range(WIDTH):
-                row[c] = np.nan
-            row[C_T] = t[k]
-            row[C_FLAGS] = fl
+                out[k, c] = np.nan
+            out[k, C_T] = t[k]
+            out[k, C_FLAGS] = fl
             continue
         # re-tare and position
         if finite:
@@ -707,9 +717,8 @@ def integrate(t, dseq, gyro, acc, part_flags, params, state, out):
             state[S_ACC] = ax
             state[S_ACC + 1] = ay
             state[S_ACC + 2] = az
-        _write_pose(row, E1, E2, L1, L2, e1, state, l1, l2, d1, arm, fl & INVALID)
-        row[C_FLAGS] = fl
-    return out
+        _write_pose(out, k, E1, E2, L1, L2, e1, state, l1, l2, d1, arm, fl & INVALID)
+        out[k, C_FLAGS] = fl
 
 
 def warm():
