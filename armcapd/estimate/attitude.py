@@ -37,6 +37,10 @@ Per sample, in this order (:func:`orientations` is the batch driver):
 
 ``attitude = "strapdown"`` (``aided`` 0) runs stage 2 alone with the tare's bias: today's pure
 integration. Measured cost: scripts/bench_attitude.py (ns/sample, aided and strapdown).
+
+The stages the estimator kernel calls are compiled without numba's reference counting
+(``_nrt=False``; they allocate nothing and return no array): an array argument is otherwise an
+atomic incref/decref pair per call.
 """
 
 from __future__ import annotations
@@ -178,7 +182,7 @@ def new_state(bias=(0.0, 0.0, 0.0), worth_s=0.0) -> np.ndarray:
     return s
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def reset(state, b0, b1, b2, worth_s):
     """``state`` (S_SIZE, e.g. a block of the estimator kernel's state) made fresh in place:
     the tare's bias (b0, b1, b2) rad/s, worth ``worth_s`` seconds of rest."""
@@ -190,7 +194,7 @@ def reset(state, b0, b1, b2, worth_s):
         state[S_P + 4 * j] = (0.5 * math.pi / 180.0) ** 2   # a tare's bias: ~0.5 deg/s unknown
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def turn_world(state, R):
     """The world-stored tilt filter turned with the frame: v <- R v for its output and its two
     state vectors (R (3, 3), the rotation applied to E from the left, e.g. a re-tare's)."""
@@ -200,7 +204,7 @@ def turn_world(state, R):
             state[o + i] = R[i, 0] * x + R[i, 1] * y + R[i, 2] * z
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def rest_step(state, params, w, f, dt):
     """Rest detection and the bias at rest for one sample: w (3) raw rates rad/s, f (3) m/s^2,
     dt s since the previous sample. Updates the state; returns True at rest."""
@@ -244,7 +248,7 @@ def rest_step(state, params, w, f, dt):
     return rest
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def gate_step(state, params, w, f, dt):
     """The hold for one sample (w rad/s bias-corrected, f m/s^2, dt s): True while the tilt
     stage is held: fast now, or within ``fast_hold_s`` after, or within ``fresh_s`` after a
@@ -260,7 +264,7 @@ def gate_step(state, params, w, f, dt):
     return state[S_FRESH] > 0.0 and state[S_REST] == 0.0
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def _butter_coeffs(state, tau, dt):
     """The 2nd-order Butterworth low-pass' coefficients (b0, a1, a2) for time constant tau s at
     step dt s (cut-off sqrt(2)/(2 pi tau), bilinear transform), into the state with that step."""
@@ -273,7 +277,7 @@ def _butter_coeffs(state, tau, dt):
     state[S_LPDT] = dt
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def hold_step(E, state, f, dt):
     """A held sample: the filter stands still; what the world specific force E f (f (3) m/s^2,
     sensor frame) differs from its output is integrated over dt s, for the next fed sample."""
@@ -282,7 +286,7 @@ def hold_step(E, state, f, dt):
         state[S_DV + j] += (x - state[S_LPY + j]) * dt
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def tilt_step(E, state, params, f, dt):
     """The gravity-aided tilt correction for one sample: f (3) m/s^2 in the sensor frame, dt s.
     Feeds E f to the low-pass (world-stored; the first sample after a hold also carries the
@@ -355,7 +359,7 @@ def tilt_step(E, state, params, f, dt):
     return ang
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def motion_bias_step(E, state, params, c0, c1, dt):
     """The bias in motion from the tilt correction's rate c = (c0, c1) rad/s (world, horizontal;
     applied to E over dt s): in steady state c = LP(E (b_est - b))_xy, LP the tilt filter, so
