@@ -261,13 +261,17 @@ SCHEMA: dict[str, Any] = {
         "tare_s": Num(default=0.5, positive=True, doc="the tare averages this long, s"),
         "retare": Bool(default=True, doc="re-tare tilt and zero velocity in stills after motion"),
     },
-    "estimator": {   # the models behind the pose; each key's default is today's behaviour
+    "estimator": {   # the models behind the pose
         "attitude": Str(default="strapdown", choices=("aided", "strapdown"),
                         doc="aided: gravity-aided tilt and gyro bias in motion (rest, gates); "
                             "strapdown: gyro integration from the tare, tilt corrected in stills"),
         "shoulder": Str(default="free", choices=("free", "fixed"),
                         doc="free: the upper-arm sensor's position double-integrated; fixed: the "
                             "shoulder held at the world origin, positions from the orientations"),
+        "hinge": Str(default="hold", choices=("hold", "off"),
+                     doc="hold: the forearm's orientation kept on the elbow's hinge, elbow_deg "
+                         "the angle about it (no drift); off: each sensor on its own, elbow_deg "
+                         "between the links"),
     },
     "guided": {
         "hang_s": Num(default=3.0, positive=True, doc="calibrate --live: the hanging still lasts this, s"),

@@ -1,12 +1,12 @@
 """The free-motion hinge calibration and the hinge-held elbow angle on real two-IMU recordings.
 
 Every CSV in ../shared/data/hinge/ (50 Hz, two IMUs across a joint, optical orientation of both,
-IMU frame -> lab), read as ``armcapd calibrate --free-motion`` reads it: an ``[input] format =
-"imu-csv"`` config mapping its columns (:func:`imu_csv_config`), :mod:`armcapd.dumps.imu_csv`,
-then :func:`armcapd.estimate.free_motion.calibrate_si` over the whole trial (gyro biases from
-its stills, no optics); the elbow angle from :func:`armcapd.estimate.hinge.run_batch` (both
-sensors integrated with the estimator's step plus the hinge stage: the kernel does not carry the
-hinge yet, so not through ``armcapd process``). The optics are used only to score:
+IMU frame -> lab) through the commands a lab runs, with an ``[input] format = "imu-csv"`` config
+mapping its columns (:func:`imu_csv_config`): ``armcapd calibrate FILE -c CFG --free-motion -o
+CAL.json`` over the whole trial (gyro biases from its stills, no optics), then ``armcapd process
+FILE -c CFG --calibration CAL.json -o POSE.csv`` (the estimator with its default ``[estimator]
+hinge = "hold"``); the elbow angle is POSE.csv's ``elbow_deg``. The optics are used only to
+score:
 
 - axis: the principal axis of the rotation vectors of R12(0)^T R12(t), R12 = R1^T R2 (in IMU
   2's frame; in IMU 1's, R12(0) times it); error = angle to e1 / e2 up to sign;
@@ -16,26 +16,27 @@ hinge yet, so not through ``armcapd process``). The optics are used only to scor
   for 1-3 samples while both gyros say otherwise): a reference sample next to a step whose
   optical rate disagrees with the gyros' relative rate by more than ``GLITCH_DPS`` is left out
   (counted in ``ref out``; ``all``: the RMS with them);
-- rows: % of rows with a finite angle;
+- rows: % of POSE.csv's rows from the tare on (its first row with a number) with a finite
+  angle; POSE.csv has one row per input sample (checked);
 - ``long xK``: the trial played forward, backward (time reversed: gyro negated, specific force
   as is: still a possible motion, continuous at the joins), forward, ... K times (a session K
-  minutes long), with each gyro's bias drifting linearly by ``DRIFT_DPS`` per axis over it; the
-  RMS over the first and the last minute.
+  minutes long), with each gyro's bias (CAL.json's, taken out before the copies are made)
+  drifting linearly by ``DRIFT_DPS`` per axis over it, written as a CSV and processed with the
+  same CAL.json; the RMS over the first and the last minute.
 
 The 2-DOF file must be refused as not a hinge; the line prints the refusal.
 
 Simulated (``--sim``, the rig at 1 kHz, synthesized in memory): the free-motion axes on the
 ``paper``, ``arbitrary``, ``fast`` and ``rough`` scenarios against the truth (up to one common
 sign; required within 1 deg); and on ``long`` (10 min of continuous arbitrary motion) the elbow
-angle of the batch driver against the truth, RMS over the first and the last minute of the
-continuous motion, no offset removed, with the free-motion and with the protocol's calibration
-(each with its own fusion tables; the protocol's from the session's protocol part, before the
-continuous motion; the free motion's from the whole session; joint centre from the rig's geometry, ``r1 = (l1 - d1) L1``,
-``r2 = -d2 L2``; gyro biases from the hanging still), beside the same driver with the hinge hold
-off (``k_theta = k_rel = 0``: the gyros' relative rate integrated), and the free-motion axes and
-E12 with the protocol's fusion tables (``fm+pr tables``: what the accelerometers' gains, which
-free motion does not fit, are worth). Required: last <= 1.5x first and both <= 1 deg with the
-hold on.
+angle of the estimator (:class:`armcapd.estimate.estimator.Estimator`, what ``process`` runs,
+over the fused session from its start) against the truth, RMS over the first and the last
+minute of the continuous motion, no offset removed, with the free-motion and with the
+protocol's calibration (each with its own fusion tables; the protocol's from the session's
+protocol part, before the continuous motion; the free motion's from the whole session), beside
+the same with ``[estimator] hinge = "off"``, and the free-motion axes and E12 with the
+protocol's fusion tables (``fm+pr tables``: what the accelerometers' gains, which free motion
+does not fit, are worth). Required: last <= 1.5x first and both <= 1 deg with the hold on.
 
 Run: ``.venv/bin/python scripts/bench_hinge.py [--data DIR] [--long K] [--sim] [--seed N]``.
 """
@@ -43,7 +44,9 @@ Run: ``.venv/bin/python scripts/bench_hinge.py [--data DIR] [--long K] [--sim] [
 from __future__ import annotations
 
 import argparse
+import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -54,7 +57,8 @@ from bench_real_data import load, quat_to_matrix  # noqa: E402
 from armcapd import config as C  # noqa: E402
 from armcapd.dumps import imu_csv  # noqa: E402
 from armcapd.estimate import free_motion as fm  # noqa: E402
-from armcapd.estimate import hinge as hg  # noqa: E402
+from armcapd.estimate.calibration import Calibration  # noqa: E402
+from armcapd.pose import ELBOW  # noqa: E402
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "hinge"
 SKIPPED = 77   # the exit status of a benchmark whose data are absent (`make bench` goes on)
@@ -124,48 +128,81 @@ def palindrome(x, k, negate=False):
     return np.concatenate(parts)
 
 
-def trial(path, long_k):
-    import tempfile
+def sh(*args):
+    """``armcapd ARGS``: (exit status, stderr)."""
+    r = subprocess.run([sys.executable, "-m", "armcapd", *map(str, args)], capture_output=True,
+                       text=True)
+    return r.returncode, r.stderr
 
+
+def write_csv(path, t, gyro, acc):
+    """A hinge-data CSV (the columns :func:`imu_csv_config` maps) of t (n,) s, gyro, acc
+    (n, 2, 3) SI."""
+    cols = [t] + [x[:, i, j] for i in (0, 1) for x in (acc, gyro) for j in range(3)]
+    names = ["t"] + [f"{k}{i}_{a}" for i in (1, 2) for k in ("acc", "gyr") for a in "xyz"]
+    np.savetxt(path, np.column_stack(cols), delimiter=",", header=",".join(names), comments="",
+               fmt="%.9g")
+
+
+def elbow_of(data, cfg, cal, pose):
+    """``armcapd process`` of ``data``: POSE.csv's elbow_deg (n,) and t (n,)."""
+    rc, err = sh("process", data, "-c", cfg, "--calibration", cal, "-o", pose)
+    if rc:
+        raise SystemExit(f"process {data}: {err.strip()}")
+    rows = np.genfromtxt(pose, delimiter=",", names=True, comments="#")
+    return rows["elbow_deg"], rows["t"]
+
+
+def after_tare(elbow):
+    """% of the rows from the first with a number on that have one."""
+    ok = np.isfinite(elbow)
+    return 100.0 * float(ok[np.argmax(ok):].mean()) if ok.any() else 0.0
+
+
+def trial(path, long_k):
     tr = load(path)
     _, _, R12 = columns(tr)
     rate = tr.rate
     with tempfile.TemporaryDirectory() as tmp:
-        cfg = C.load(imu_csv_config(Path(tmp) / "hinge.toml", rate))
-    d = imu_csv.read(path, cfg)
-    gyro, acc = d.gyro, d.acc
-    try:
-        fit = fm.calibrate_si(cfg, gyro, acc, d.seq, what=path.name)
-    except fm.FreeMotionError as e:
-        return {"name": tr.name, "refused": f"{type(e).__name__}: {e}"}
-    g = gyro - np.asarray(fit.quality["gyro_bias_rad_s"])
-    j1, j2, th_ref = optical_axis(R12)
-    sign = 1.0 if fit.e2 @ j2 >= 0 else -1.0
-    p = hg.params_for(fit.e1, fit.e2, fit.E12, fit.L1, fit.L2, fit.r1, fit.r2)
-    elbow, _, _ = hg.run_batch(np.ascontiguousarray(g), np.ascontiguousarray(acc), rate, p,
-                               max(1, int(0.5 * rate)))
-    ref = sign * th_ref
-    valid = ~glitches(ref, g, fit.e1, fit.e2, rate)
-    err = angle_errors(elbow, ref, valid)
-    row = {"name": tr.name, "e1": axis_err(fit.e1, j1), "e2": axis_err(fit.e2, j2),
-           "resid": fit.quality["hinge_residual_deg"], "unc": max(fit.quality["axis_uncertainty_deg"]),
-           "rms": float(np.sqrt(np.mean(err[valid] ** 2))),
-           "rms_all": float(np.sqrt(np.mean(err[np.isfinite(err)] ** 2))), "rows": 100 * float(np.isfinite(elbow).mean()),
-           "ref_out": int((~valid).sum()), "n": len(elbow), "fit": fit}
-    if long_k > 1:
-        gl = palindrome(g, long_k, negate=True)
-        n = len(gl)
-        drift = np.radians(DRIFT_DPS) * (np.arange(n) / n)[:, None, None] * np.array([1.0, -1.0, 1.0])
-        gl = gl + drift * np.array([1.0, -1.0])[None, :, None]
-        al = palindrome(acc, long_k)
-        el, _, _ = hg.run_batch(np.ascontiguousarray(gl), np.ascontiguousarray(al), rate, p,
-                                max(1, int(0.5 * rate)))
-        rl, vl = palindrome(ref, long_k), palindrome(valid, long_k)
-        e = angle_errors(el, rl, vl)
-        m = int(60 * rate)
-        row["long_first"] = float(np.sqrt(np.mean(e[:m][vl[:m]] ** 2)))
-        row["long_last"] = float(np.sqrt(np.mean(e[-m:][vl[-m:]] ** 2)))
-        row["long_s"] = n / rate
+        tmp = Path(tmp)
+        cfg = imu_csv_config(tmp / "hinge.toml", rate)
+        cal_path = tmp / "CAL.json"
+        rc, err = sh("calibrate", path, "-c", cfg, "--free-motion", "-o", cal_path)
+        if rc:
+            return {"name": tr.name, "refused": err.strip(), "status": rc}
+        cal = Calibration.load(cal_path)
+        d = imu_csv.read(path, C.load(cfg))
+        elbow, t = elbow_of(path, cfg, cal_path, tmp / "POSE.csv")
+        if len(elbow) != len(d.gyro):
+            raise SystemExit(f"{path.name}: POSE.csv has {len(elbow)} rows for {len(d.gyro)} samples")
+        bias = np.asarray(cal.quality["gyro_bias_rad_s"])
+        g = d.gyro - bias
+        j1, j2, th_ref = optical_axis(R12)
+        sign = 1.0 if cal.e2 @ j2 >= 0 else -1.0
+        ref = sign * th_ref
+        glitch = glitches(ref, g, cal.e1, cal.e2, rate)
+        valid = ~glitch & np.isfinite(elbow)
+        err = angle_errors(elbow, ref, valid)
+        row = {"name": tr.name, "e1": axis_err(cal.e1, j1), "e2": axis_err(cal.e2, j2),
+               "resid": cal.quality["hinge_residual_deg"],
+               "unc": max(cal.quality["axis_uncertainty_deg"]),
+               "rms": float(np.sqrt(np.mean(err[valid] ** 2))),
+               "rms_all": float(np.sqrt(np.nanmean(err ** 2))), "rows": after_tare(elbow),
+               "ref_out": int(glitch.sum()), "n": len(elbow), "cal": cal}
+        if long_k > 1:
+            gl = palindrome(g, long_k, negate=True)
+            n = len(gl)
+            drift = (np.radians(DRIFT_DPS) * (np.arange(n) / n)[:, None, None]
+                     * np.array([1.0, -1.0, 1.0]) * np.array([1.0, -1.0])[:, None])
+            write_csv(tmp / "long.csv", np.arange(n) / rate, gl + bias + drift,
+                      palindrome(d.acc, long_k))
+            el, _ = elbow_of(tmp / "long.csv", cfg, cal_path, tmp / "POSE_long.csv")
+            rl, vl = palindrome(ref, long_k), palindrome(valid, long_k) & np.isfinite(el)
+            e = angle_errors(el, rl, vl)
+            m = int(60 * rate)
+            row["long_first"] = float(np.sqrt(np.mean(e[:m][vl[:m]] ** 2)))
+            row["long_last"] = float(np.sqrt(np.mean(e[-m:][vl[-m:]] ** 2)))
+            row["long_s"] = n / rate
     return row
 
 
@@ -178,22 +215,23 @@ def axis_vs_truth(e1, e2, truth):
     return tuple(float(np.degrees(np.arccos(np.clip(s * e @ t, -1, 1)))) for e, t in ((e1, t1), (e2, t2)))
 
 
-def sim_elbow(session, e1, e2, E12, L1, L2, matching=None, corrections=None, hold=True):
-    """The batch driver's elbow (n,) deg on a synthetic session with this calibration."""
+def sim_elbow(session, e1, e2, E12, L1, L2, matching=None, corrections=None, hold=True,
+              quality=None):
+    """The estimator's elbow (n,) deg on a synthetic session with this calibration (``quality``:
+    its CAL.json quality, where a free-motion fit keeps the joint centre), ``[estimator]
+    hinge`` "hold" or "off"."""
+    from armcapd.estimate.calibration import Calibration as Cal
+    from armcapd.estimate.estimator import Estimator
     from armcapd.fusion import Fusion
 
-    cfg = session.config
-    rate = cfg.rate_hz
+    cfg = session.config.with_section("estimator", {"hinge": "hold" if hold else "off"})
     fu = Fusion(cfg, matching, corrections).convert(session.counts)
-    a, b = (int(round(x * rate)) for x in session.info["windows"]["static_hanging"])
-    bias = fu.gyro[a:b].mean(axis=0)
-    up, fo = cfg.sensors["upper_arm"], cfg.sensors["forearm"]
-    r1 = None if L1 is None else (up.link_length_m - up.sensor_distance_m) * np.asarray(L1)
-    r2 = None if L2 is None else -fo.sensor_distance_m * np.asarray(L2)
-    gains = {} if hold else {"k_theta": 0.0, "k_rel": 0.0}
-    p = hg.params_for(e1, e2, E12, L1, L2, r1, r2, **gains)
-    elbow, _, _ = hg.run_batch(np.ascontiguousarray(fu.gyro - bias), fu.acc, rate, p, b - a)
-    return elbow
+    cal = Cal(E12, e1, e2, L1, L2, quality or {})   # the fusion tables are Fusion's
+    n = len(fu.gyro)
+    est = Estimator(cfg, cal)
+    rows = est.update(np.arange(n) / cfg.rate_hz, np.ones(n, np.int64), fu.gyro, fu.acc,
+                      fu.flags)
+    return rows[:, ELBOW]
 
 
 def sim_tables(seed):
@@ -211,7 +249,7 @@ def sim_tables(seed):
         f, m = fm.calibrate_counts(s.config, s.counts, what=name)
         a1, a2 = axis_vs_truth(f.e1, f.e2, tr)
         l1 = "   null" if f.L1 is None else f"{np.degrees(np.arccos(np.clip(f.L1 @ tr['L1'], -1, 1))):7.2f}"
-        el_f = sim_elbow(s, f.e1, f.e2, f.E12, f.L1, f.L2, m)
+        el_f = sim_elbow(s, f.e1, f.e2, f.E12, f.L1, f.L2, m, quality=f.quality)
         pr = protocol.calibrate(s.config, s.counts)
         el_p = sim_elbow(s, pr.e1, pr.e2, pr.E12, pr.L1, pr.L2, pr.matching, pr.corrections)
         rms = [float(np.sqrt(np.mean((e - s.truth["elbow_deg"]) ** 2))) for e in (el_f, el_p)]
@@ -228,12 +266,13 @@ def sim_tables(seed):
     print(f"{'calibration':12s} {'hold':>5s} {'first':>7s} {'last':>7s} {'ratio':>6s}")
     f, m = fm.calibrate_counts(s.config, s.counts, what="long")
     pr = protocol.calibrate(s.config, s.counts[:int(fa * rate)])   # the protocol part of it
-    cals = {"free-motion": (f.e1, f.e2, f.E12, f.L1, f.L2, m, None),
-            "protocol": (pr.e1, pr.e2, pr.E12, pr.L1, pr.L2, pr.matching, pr.corrections),
-            "fm+pr tables": (f.e1, f.e2, f.E12, f.L1, f.L2, pr.matching, pr.corrections)}
+    cals = {"free-motion": (f.e1, f.e2, f.E12, f.L1, f.L2, m, None, f.quality),
+            "protocol": (pr.e1, pr.e2, pr.E12, pr.L1, pr.L2, pr.matching, pr.corrections, None),
+            "fm+pr tables": (f.e1, f.e2, f.E12, f.L1, f.L2, pr.matching, pr.corrections,
+                             f.quality)}
     for label, c in cals.items():
         for hold in (True, False):
-            err = sim_elbow(s, *c, hold=hold) - s.truth["elbow_deg"]
+            err = sim_elbow(s, *c[:7], hold=hold, quality=c[7]) - s.truth["elbow_deg"]
             r1, r2 = (float(np.sqrt(np.mean(err[x] ** 2))) for x in (first, last))
             print(f"{label:12s} {'on' if hold else 'off':>5s} {r1:7.2f} {r2:7.2f} {r2 / r1:6.2f}")
             if hold and label != "fm+pr tables":
@@ -274,7 +313,7 @@ def main(argv=None):
         one_dof = "_1D_" in f.name
         if "refused" in r:
             print(f"{r['name']:12s} refused: {r['refused']}")
-            ok &= (not one_dof) and r["refused"].startswith("NotAHinge") and "not a hinge" in r["refused"]
+            ok &= (not one_dof) and r["status"] == 2 and "not a hinge" in r["refused"]
             continue
         lf = f"{r.get('long_first', float('nan')):8.2f} {r.get('long_last', float('nan')):9.2f}"
         print(f"{r['name']:12s} {r['e1']:7.2f} {r['e2']:7.2f} {r['resid']:6.2f} {r['unc']:5.2f} "

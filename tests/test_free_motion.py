@@ -57,8 +57,9 @@ def test_axis_from_the_whole_session_within_1_deg(scenario):
 
 
 def test_long_session_elbow_does_not_drift():
-    """10 min of continuous motion: the batch driver's elbow against the truth over the first and
-    the last minute, free-motion and protocol calibrations; and the hold beats plain gyros."""
+    """10 min of continuous motion: the estimator's elbow (what process runs) against the truth
+    over the first and the last minute, free-motion and protocol calibrations; and the hold
+    (``[estimator] hinge = "hold"``) beats each sensor on its own (``"off"``)."""
     s = synthesize("long", seed=0)
     assert s.duration >= 600
     rate = s.config.rate_hz
@@ -75,8 +76,8 @@ def test_long_session_elbow_does_not_drift():
     f, m = fm.calibrate_counts(s.config, s.counts, what="long")
     assert max(common_sign_errors(f.e1, f.e2, s.info["calibration"])) <= 1.0
     pr = protocol.calibrate(s.config, s.counts[:int(fa * rate)])   # the protocol, before the motion
-    cals = {"free-motion": (f.e1, f.e2, f.E12, f.L1, f.L2, m, None),
-            "protocol": (pr.e1, pr.e2, pr.E12, pr.L1, pr.L2, pr.matching, pr.corrections)}
+    cals = {"free-motion": (f.e1, f.e2, f.E12, f.L1, f.L2, m, None, f.quality),
+            "protocol": (pr.e1, pr.e2, pr.E12, pr.L1, pr.L2, pr.matching, pr.corrections, None)}
     # the straight arm (E12) from the joint centre against the truth's, about the hinge
     R = np.asarray(s.info["calibration"]["E12"]).T @ f.E12
     v = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]) / 2
@@ -84,10 +85,10 @@ def test_long_session_elbow_does_not_drift():
     # the free-motion axes and E12 with the protocol's fusion tables (its accelerometer gains):
     # the accelerometers' angle the hinge stage holds to needs them
     cals["free-motion, protocol's tables"] = (f.e1, f.e2, f.E12, f.L1, f.L2, pr.matching,
-                                              pr.corrections)
+                                              pr.corrections, f.quality)
     for label, c in cals.items():
-        err = bench_hinge.sim_elbow(s, *c) - s.truth["elbow_deg"]
-        assert np.all(np.isfinite(err))
+        err = bench_hinge.sim_elbow(s, *c[:7], quality=c[7]) - s.truth["elbow_deg"]
+        assert np.all(np.isfinite(err[first.start:]))
         r1, r2 = (np.sqrt(np.mean(err[x] ** 2)) for x in (first, last))
         assert r2 <= 1.5 * r1, (label, r1, r2)            # no drift over 10 min
         if label != "free-motion":
@@ -97,7 +98,7 @@ def test_long_session_elbow_does_not_drift():
             # gains: free motion does not fit them) the hinge stage's accelerometer angle is
             # ~1.5 deg off, a constant; the true calibration with these tables does no better
             assert r1 <= 2.5 and r2 <= 2.5, (label, r1, r2)
-        off = bench_hinge.sim_elbow(s, *c, hold=False) - s.truth["elbow_deg"]
+        off = bench_hinge.sim_elbow(s, *c[:7], hold=False, quality=c[7]) - s.truth["elbow_deg"]
         assert np.sqrt(np.mean(off[last] ** 2)) > 5 * r2   # the hold is what keeps it
 
 
@@ -223,17 +224,28 @@ def test_stage_snaps_the_forearm_onto_the_hinge():
     e2 = np.array([0.0, 0.6, 0.8])
     E12 = hg._smallest_rotation(e2, e1)
     p = hg.make_params(e1, e2, E12, k_rel=50.0)
-    s = hg.new_state()
+    s = np.zeros(hg.HS_SIZE)
     E1 = np.eye(3).ravel().copy()
     th = 0.7
     off = rot([1.0, 0, 0], np.radians(10))    # about x, across e2
     E2 = (E12 @ rot(e2, th) @ off).ravel().copy()
     zero3, zero6 = np.zeros(3), np.zeros(6)
     for _ in range(200):   # no motion and no specific force: the angle measurement weighs 0
-        hg.hinge_step(E1, E2, zero3, zero3, zero6, zero6, 0.01, p, s)
+        hg.hinge_step(E1, E2, zero3, zero3, zero6, zero6, 0.01, p, s, 1.0)
     R12 = E1.reshape(3, 3).T @ E2.reshape(3, 3)
     assert np.allclose(R12 @ e2, e1, atol=2e-3)
     assert abs(s[hg.HS_THETA] - th) < np.radians(0.1)
+
+
+@pytest.mark.parametrize("deg", [-85.0, -10.0, 0.0, 150.0, 179.0, 181.0, 265.0])
+def test_held_elbow_does_not_wrap_over_a_real_elbows_range(deg):
+    """elbow_deg = theta - zero, in [-90, 270): a real elbow (about -10..160 deg) never wraps,
+    whatever turns theta carries."""
+    p = hg.make_params([0, 1.0, 0], [0, 1.0, 0], np.eye(3), zero=0.4)
+    s = np.zeros(hg.HS_SIZE)
+    for turns in (-1, 0, 2):
+        s[hg.HS_THETA] = 0.4 + np.radians(deg) + 2 * np.pi * turns
+        assert abs(hg.elbow_deg(p, s) - deg) < 1e-9
 
 
 # --- the real hinge recordings ---------------------------------------------------------------------
@@ -256,7 +268,8 @@ def test_real_hinge_axis_and_angle_against_the_optics(name):
 @needs_data
 def test_real_2dof_joint_refused_as_not_a_hinge():
     r = bench_hinge.trial(HINGE / "data_2D_01.csv", long_k=1)
-    assert r.get("refused", "").startswith("NotAHinge")
+    assert r.get("status") == 2, r
+    assert len(r["refused"].splitlines()) == 1
     assert "not a hinge" in r["refused"] and "deg" in r["refused"]
 
 

@@ -17,6 +17,7 @@ from armcapd import flags as F
 from armcapd.errors import ArmcapError
 from armcapd.pose import FLAGS, T, WIDTH
 
+from . import hinge
 from . import kernels as K
 from .calibration import Calibration
 
@@ -33,7 +34,9 @@ class Estimator:
     (and no calibration) only each sensor's orientation is estimated, from the tare on, the
     world's x axis the sensor's own x axis made horizontal at the tare (the arm's columns
     nan). A calibration with L1, L2 null (free motion, joint centre not determined):
-    elbow_deg from :meth:`Calibration.elbow_reference`, the link and joint columns nan."""
+    elbow_deg from :meth:`Calibration.elbow_reference`, the link and joint columns nan.
+    ``[estimator] hinge = "hold"``: the forearm's orientation held on the hinge
+    (:mod:`armcapd.estimate.hinge`), elbow_deg the angle about it."""
 
     def __init__(self, config, calibration: Calibration | None, orientation_only: bool = False):
         if orientation_only and calibration is not None:
@@ -57,8 +60,24 @@ class Estimator:
         lengths = (up.link_length_m, fore.link_length_m, up.sensor_distance_m)
         if not cal.links_known:   # the elbow about its reference; links and joints nan
             lengths = (np.nan,) * 3
+        hinge = self._hinge(cal) if c.section("estimator")["hinge"] == "hold" else None
         return K.make_params(c.rate_hz, cal.e1, cal.e2, *cal.elbow_reference(), *lengths, *still,
-                             attitude=attitude, fixed_shoulder=self.fixed_shoulder)
+                             attitude=attitude, fixed_shoulder=self.fixed_shoulder, hinge=hinge)
+
+    def _hinge(self, cal: Calibration) -> np.ndarray:
+        """The hinge hold's params: the joint centre seen from each sensor (m) from the
+        calibration's fit (``quality.joint_centre``, free motion) when it has one, else from the
+        rig's geometry with the links known (``r1 = (l1 - d1) L1``, ``r2 = -d2 L2``: the sensors
+        on their links' lines), else none (each sensor's own specific force)."""
+        jc = cal.quality.get("joint_centre") if isinstance(cal.quality, dict) else None
+        r1 = r2 = None
+        if isinstance(jc, dict) and jc.get("determined") and "r1_m" in jc and "r2_m" in jc:
+            r1, r2 = np.asarray(jc["r1_m"], float), np.asarray(jc["r2_m"], float)
+        elif cal.links_known:
+            up, fore = self.config.sensors["upper_arm"], self.config.sensors["forearm"]
+            r1 = (up.link_length_m - up.sensor_distance_m) * cal.L1
+            r2 = -fore.sensor_distance_m * cal.L2
+        return hinge.params_for(cal.e1, cal.e2, cal.E12, cal.L1, cal.L2, r1, r2)
 
     @property
     def fixed_shoulder(self) -> bool:

@@ -1,4 +1,5 @@
-"""The elbow held by the hinge: a per-sample stage after each sensor's orientation step.
+"""The elbow held by the hinge: a stage of the estimator's kernel after both sensors' orientation
+step (:func:`hold`, called from :func:`armcapd.estimate.kernels.integrate`).
 
 The forearm's orientation relative to the upper arm is, for a hinge, ``R12 = E12 Rot(e2, theta)``
 (``R12 = E1^T E2`` maps sensor-2 vectors into sensor 1's frame, ``E12`` the relative orientation
@@ -13,15 +14,17 @@ the forearm about e2, flexion with the calibration's signs) and, each sample:
    ``k_theta`` (1/s) times a weight: the smaller of the two off-axis parts over g (capped at 1:
    none when the hinge is vertical) times ``exp(-d^2 / 2 sigma^2)``, d (m/s^2) the disagreement
    of the two sides in off-axis magnitude and axial part (a bad joint-centre force is ignored);
-   from the start, until the measurements weigh 1 / k_theta seconds, their running mean instead;
+   from the tare on, until the measurements weigh 1 / k_theta seconds, their running mean instead;
 3. moves the forearm's frame toward the hinge, ``E2 <- E2 exp(min(1, k_rel h) log(E2^T E1 E12
    Rot(e2, theta)))`` (Weygers and Kok 2020: the relative orientation kept on the constraint),
    so the forearm follows the upper arm's heading wherever that drifts.
 
-Nothing drifts about the hinge while the hinge is not vertical for longer than ~1/k_theta.
-The stage is pure: :func:`hinge_step` works on the kernel's row-major frames and on its own
-params / state arrays (``HP_*``, ``HS_*``); :func:`run_batch` is a test driver integrating both
-sensors with the estimator's own step (:mod:`armcapd.estimate.kernels`) plus the stage.
+Nothing drifts about the hinge while the hinge is not vertical for longer than ~1/k_theta. The
+elbow angle is ``theta - zero`` (deg) in [ELBOW_MIN_DEG, ELBOW_MIN_DEG + 360): a real elbow's
+range (about -10..160 deg from the straight arm) never wraps. The stage starts again at every
+tare (theta from the tared frames). Params and state are flat float64 blocks of the kernel's
+(``HP_*``, ``HS_*`` offsets from the tables :data:`PARAMS`, :data:`STATE`); nothing is allocated
+per sample.
 """
 
 from __future__ import annotations
@@ -33,50 +36,60 @@ from numba import njit
 
 from armcapd.units import G
 
-from .kernels import _tare_frame
-from .rotation import ORTHO_EVERY
-from .rotation import orthonormalize_flat as _orthonormalize
-from .rotation import rotate_flat as _rotate_body
-from .rotation import rotvec as _rotvec
+from .layout import Layout
+from .rotation import expmap, mul_right
 
-# --- params layout (float64) -------------------------------------------------------------------
-HP_E1 = 0        # hinge axis in sensor 1's frame (3), unit
-HP_E2 = 3        # ... in sensor 2's (3), unit
-HP_X1 = 6        # x1 = E12 x2 (3): sensor 1's basis off the axis
-HP_Y1 = 9        # y1 = e1 x x1 (3)
-HP_X2 = 12       # x2 (3): a unit vector orthogonal to e2
-HP_Y2 = 15       # y2 = e2 x x2 (3)
-HP_R1 = 18       # sensor 1 -> joint centre, m (3), in its frame (0: unknown)
-HP_R2 = 21       # sensor 2 -> joint centre, m (3)
-HP_ZERO = 24     # theta at the straight arm, rad (the elbow angle is theta - zero)
-HP_KTH = 25      # k_theta, 1/s
-HP_KREL = 26     # k_rel, 1/s
-HP_SIGMA = 27    # sigma, m/s^2
-HP_SIZE = 28
+#: params (float64): one row per block, (name, size, unit, meaning)
+PARAMS = Layout("HP_", (
+    ("ON", 1, "0/1", "1: the hold runs (0: the elbow from the link vectors, E2 untouched)"),
+    ("E1", 3, "unit", "hinge axis in sensor 1's frame"),
+    ("E2", 3, "unit", "hinge axis in sensor 2's frame"),
+    ("X1", 3, "unit", "x1 = E12 x2: sensor 1's basis off the axis"),
+    ("Y1", 3, "unit", "y1 = e1 x x1"),
+    ("X2", 3, "unit", "x2: a unit vector orthogonal to e2"),
+    ("Y2", 3, "unit", "y2 = e2 x x2"),
+    ("R1", 3, "m", "sensor 1 -> joint centre, its frame (0: unknown, its own force)"),
+    ("R2", 3, "m", "sensor 2 -> joint centre, its frame"),
+    ("ZERO", 1, "rad", "theta at the elbow's zero (the elbow angle is theta - zero)"),
+    ("KTH", 1, "1/s", "k_theta: theta toward the joint centre's angle"),
+    ("KREL", 1, "1/s", "k_rel: the forearm's frame toward the hinge"),
+    ("SIGMA", 1, "m/s^2", "the two sides' disagreement tolerated"),
+))
 
-# --- state layout (float64) --------------------------------------------------------------------
-HS_THETA = 0     # theta, rad (unwrapped)
-HS_INIT = 1      # the measurements' weight (times s) taken in so far, up to 1 / k_theta
-HS_N = 2         # samples kept in the history (0, 1, 2)
-HS_W1 = 3        # rates of the previous sample, both sensors (6), rad/s
-HS_W2 = 9        # rates of the sample before that (6)
-HS_F1 = 15       # specific forces of the previous sample (6), m/s^2
-HS_DTH = 21      # the previous step's predicted increment of theta, rad
-HS_H = 22        # the previous step's length, s
-HS_WEIGHT = 23   # the last correction's weight (0..1), for diagnostics
-HS_SIZE = 24
+#: state (float64)
+STATE = Layout("HS_", (
+    ("THETA", 1, "rad", "theta (unwrapped)"),
+    ("INIT", 1, "s", "the measurements' weight taken in since the tare, up to 1 / k_theta"),
+    ("N", 1, "count", "samples kept in the history (0, 1, 2)"),
+    ("TARES", 1, "count", "the kernel's tare count theta was started at"),
+    ("W1", 6, "rad/s", "bias-corrected rates of the previous sample, both sensors"),
+    ("W2", 6, "rad/s", "... of the sample before that"),
+    ("F1", 6, "m/s^2", "specific forces of the previous sample"),
+    ("H", 1, "s", "the previous step's length"),
+    ("WEIGHT", 1, "0..1", "the last correction's weight, for diagnostics"),
+    ("WNOW", 6, "rad/s", "this sample's bias-corrected rates (the call's copy)"),
+    ("FNOW", 6, "m/s^2", "this sample's specific forces"),
+    ("M", 9, "1", "scratch (3x3, row-major)"),
+))
+globals().update(PARAMS.constants())
+globals().update(STATE.constants())
+__doc__ += ("\nparams (offset, size, name, unit, meaning):\n\n" + PARAMS.table()
+            + "\n\nstate:\n\n" + STATE.table() + "\n")
 
 #: default gains: theta's time constant toward the joint-centre angle 2 s; the forearm's frame
 #: toward the hinge 1 s; the two sides' disagreement tolerated ~1 m/s^2.
 K_THETA = 0.5
 K_REL = 1.0
 SIGMA = 1.0
+#: the elbow angle's range starts here (deg)
+ELBOW_MIN_DEG = -90.0
 
 
 def make_params(e1, e2, E12, r1=None, r2=None, zero=0.0, k_theta=K_THETA, k_rel=K_REL,
                 sigma=SIGMA) -> np.ndarray:
-    """The params array: e1, e2 unit (each sensor's frame), E12 (3, 3, w1 = E12 w2 at theta 0),
-    r1, r2 m (None: 0, the sensors' own specific force), zero rad, gains 1/s, sigma m/s^2."""
+    """The params array (hold on): e1, e2 unit (each sensor's frame), E12 (3, 3, w1 = E12 w2 at
+    theta 0), r1, r2 m (None: 0, the sensors' own specific force), zero rad, gains 1/s, sigma
+    m/s^2."""
     e1 = np.asarray(e1, float) / np.linalg.norm(e1)
     e2 = np.asarray(e2, float) / np.linalg.norm(e2)
     E12 = np.asarray(E12, float)
@@ -92,8 +105,14 @@ def make_params(e1, e2, E12, r1=None, r2=None, zero=0.0, k_theta=K_THETA, k_rel=
     for off, v in ((HP_E1, e1), (HP_E2, e2), (HP_X1, x1), (HP_Y1, y1), (HP_X2, x2), (HP_Y2, y2),
                    (HP_R1, r1), (HP_R2, r2)):
         p[off:off + 3] = 0.0 if v is None else v
+    p[HP_ON] = 1.0
     p[HP_ZERO], p[HP_KTH], p[HP_KREL], p[HP_SIGMA] = zero, k_theta, k_rel, sigma
     return p
+
+
+def off_params() -> np.ndarray:
+    """The params of no hold."""
+    return np.zeros(HP_SIZE)
 
 
 def straight_zero(e1, e2, E12, L1, L2) -> float:
@@ -129,10 +148,6 @@ def _smallest_rotation(a, b):
     return np.eye(3) + K + K @ K / (1 + c)
 
 
-def new_state() -> np.ndarray:
-    return np.zeros(HS_SIZE)
-
-
 @njit(cache=True, nogil=True, inline='always')
 def _wrap(a):
     """a (rad) into [-pi, pi)."""
@@ -144,33 +159,34 @@ def _dot(a, i, b, j):
     return a[i] * b[j] + a[i + 1] * b[j + 1] + a[i + 2] * b[j + 2]
 
 
-@njit(cache=True, nogil=True)
-def _centre_force(w, dw, f, p, off, out):
-    """out = f + dw x r + w x (w x r), r = p[off:off+3] (sensor frame)."""
+@njit(cache=True, nogil=True, inline='always')
+def _centre_force(w, wp, wpp, f, o, ih2, p, off):
+    """f + dw x r + w x (w x r) (sensor frame) for the sensor at o (0, 3) of the 6-vectors w,
+    f; dw = (wp - wpp) ih2; r = p[off:off+3]."""
     r0, r1, r2 = p[off], p[off + 1], p[off + 2]
-    c0, c1, c2 = w[1] * r2 - w[2] * r1, w[2] * r0 - w[0] * r2, w[0] * r1 - w[1] * r0
-    out[0] = f[0] + dw[1] * r2 - dw[2] * r1 + w[1] * c2 - w[2] * c1
-    out[1] = f[1] + dw[2] * r0 - dw[0] * r2 + w[2] * c0 - w[0] * c2
-    out[2] = f[2] + dw[0] * r1 - dw[1] * r0 + w[0] * c1 - w[1] * c0
+    w0, w1, w2 = w[o], w[o + 1], w[o + 2]
+    d0, d1, d2 = ((wp[o] - wpp[o]) * ih2, (wp[o + 1] - wpp[o + 1]) * ih2,
+                  (wp[o + 2] - wpp[o + 2]) * ih2)
+    c0, c1, c2 = w1 * r2 - w2 * r1, w2 * r0 - w0 * r2, w0 * r1 - w1 * r0
+    return (f[o] + d1 * r2 - d2 * r1 + w1 * c2 - w2 * c1,
+            f[o + 1] + d2 * r0 - d0 * r2 + w2 * c0 - w0 * c2,
+            f[o + 2] + d0 * r1 - d1 * r0 + w0 * c1 - w1 * c0)
 
 
 @njit(cache=True, nogil=True)
-def _measure(w, wp, wpp, f, h, p):
+def _measure(w, wp, wpp, f, h2, p):
     """The hinge angle (rad) the joint centre's force shows at the sample of rates w, force f
-    (both sensors, (6,)), dw from the neighbours wp (after) and wpp (before) over h s; and its
+    (both sensors, (6,)), dw from the neighbours wp (after) and wpp (before) over h2 s; and its
     weight (0..1)."""
-    g1 = np.empty(3)
-    g2 = np.empty(3)
-    dw = np.empty(3)
-    for j in range(3):
-        dw[j] = (wp[j] - wpp[j]) / h
-    _centre_force(w[0:3], dw, f[0:3], p, HP_R1, g1)
-    for j in range(3):
-        dw[j] = (wp[3 + j] - wpp[3 + j]) / h
-    _centre_force(w[3:6], dw, f[3:6], p, HP_R2, g2)
-    ax1, ax2 = _dot(g1, 0, p, HP_E1), _dot(g2, 0, p, HP_E2)
-    u1, v1 = _dot(g1, 0, p, HP_X1), _dot(g1, 0, p, HP_Y1)
-    u2, v2 = _dot(g2, 0, p, HP_X2), _dot(g2, 0, p, HP_Y2)
+    ih2 = 1.0 / h2
+    a0, a1, a2 = _centre_force(w, wp, wpp, f, 0, ih2, p, HP_R1)
+    b0, b1, b2 = _centre_force(w, wp, wpp, f, 3, ih2, p, HP_R2)
+    ax1 = a0 * p[HP_E1] + a1 * p[HP_E1 + 1] + a2 * p[HP_E1 + 2]
+    ax2 = b0 * p[HP_E2] + b1 * p[HP_E2 + 1] + b2 * p[HP_E2 + 2]
+    u1 = a0 * p[HP_X1] + a1 * p[HP_X1 + 1] + a2 * p[HP_X1 + 2]
+    v1 = a0 * p[HP_Y1] + a1 * p[HP_Y1 + 1] + a2 * p[HP_Y1 + 2]
+    u2 = b0 * p[HP_X2] + b1 * p[HP_X2 + 1] + b2 * p[HP_X2 + 2]
+    v2 = b0 * p[HP_Y2] + b1 * p[HP_Y2 + 1] + b2 * p[HP_Y2 + 2]
     n1, n2 = math.sqrt(u1 * u1 + v1 * v1), math.sqrt(u2 * u2 + v2 * v2)
     s = p[HP_SIGMA]
     d2 = (n1 - n2) ** 2 + (ax1 - ax2) ** 2
@@ -178,63 +194,78 @@ def _measure(w, wp, wpp, f, h, p):
     return math.atan2(v1, u1) - math.atan2(v2, u2), wgt
 
 
+@njit(cache=True, nogil=True, inline='always')
+def _b(p, c, s, m, j):
+    """B[m, j], B = Rz(theta) [x2 y2 e2]^T (rows c x2 - s y2, s x2 + c y2, e2), c, s its
+    cos, sin."""
+    if m == 0:
+        return c * p[HP_X2 + j] - s * p[HP_Y2 + j]
+    if m == 1:
+        return s * p[HP_X2 + j] + c * p[HP_Y2 + j]
+    return p[HP_E2 + j]
+
+
+@njit(cache=True, nogil=True, inline='always')
+def _q(M, p, c, s, i, j):
+    """Q[i, j] = (A B)[i, j], A in M (row-major)."""
+    return (M[3 * i] * _b(p, c, s, 0, j) + M[3 * i + 1] * _b(p, c, s, 1, j)
+            + M[3 * i + 2] * _b(p, c, s, 2, j))
+
+
 @njit(cache=True, nogil=True)
-def _target(E1, p, theta, T):
-    """T (row-major 9) = E1 E12 Rot(e2, theta) = E1 [x1 y1 e1] Rz(theta) [x2 y2 e2]^T."""
+def _pull(E1, E2, p, theta, k, M):
+    """E2 <- E2 exp(k log(E2^T T)), T = E1 E12 Rot(e2, theta) = E1 [x1 y1 e1] Rz(theta)
+    [x2 y2 e2]^T (E1, E2 row-major 9, sensor -> world; k 0..1; M 9 floats of scratch)."""
+    # Q = E2^T T = A B, A = E2^T E1 [x1 y1 e1] (into M), B = Rz(theta) [x2 y2 e2]^T
+    for i in range(3):
+        for m in range(3):
+            off = HP_X1 if m == 0 else (HP_Y1 if m == 1 else HP_E1)
+            a = 0.0
+            for r in range(3):
+                a += E2[3 * r + i] * (E1[3 * r] * p[off] + E1[3 * r + 1] * p[off + 1]
+                                      + E1[3 * r + 2] * p[off + 2])
+            M[3 * i + m] = a
     c, s = math.cos(theta), math.sin(theta)
-    M = np.empty(9)
-    for i in range(3):
-        a = c * p[HP_X2 + i] - s * p[HP_Y2 + i]       # column i of Rz(theta) [x2 y2 e2]^T
-        b = s * p[HP_X2 + i] + c * p[HP_Y2 + i]
-        e = p[HP_E2 + i]
-        for r in range(3):   # M[r, i] = x1[r] a + y1[r] b + e1[r] e
-            M[3 * r + i] = p[HP_X1 + r] * a + p[HP_Y1 + r] * b + p[HP_E1 + r] * e
-    for r in range(3):
-        for i in range(3):
-            T[3 * r + i] = E1[3 * r] * M[i] + E1[3 * r + 1] * M[3 + i] + E1[3 * r + 2] * M[6 + i]
-
-
-@njit(cache=True, nogil=True)
-def _log_rel(E2, T):
-    """Rotation vector (body frame of E2, rad) of E2^T T."""
-    Q = np.empty(9)
-    for i in range(3):
-        for j in range(3):
-            Q[3 * i + j] = E2[i] * T[j] + E2[3 + i] * T[3 + j] + E2[6 + i] * T[6 + j]
-    v0, v1, v2 = Q[7] - Q[5], Q[2] - Q[6], Q[3] - Q[1]
+    v0 = _q(M, p, c, s, 2, 1) - _q(M, p, c, s, 1, 2)
+    v1 = _q(M, p, c, s, 0, 2) - _q(M, p, c, s, 2, 0)
+    v2 = _q(M, p, c, s, 1, 0) - _q(M, p, c, s, 0, 1)
+    cs = 0.5 * (_q(M, p, c, s, 0, 0) + _q(M, p, c, s, 1, 1) + _q(M, p, c, s, 2, 2) - 1.0)
     sn = 0.5 * math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
-    cs = 0.5 * (Q[0] + Q[4] + Q[8] - 1.0)
-    ang = math.atan2(sn, cs)
-    if sn < 1e-12:
-        return 0.5 * v0, 0.5 * v1, 0.5 * v2
-    k = ang / (2.0 * sn)
-    return k * v0, k * v1, k * v2
+    g = 0.5 * k if sn < 1e-12 else k * math.atan2(sn, cs) / (2.0 * sn)
+    R = M.reshape((3, 3))
+    expmap(g * v0, g * v1, g * v2, R)
+    mul_right(E2.reshape((3, 3)), R)
 
 
 @njit(cache=True, nogil=True)
 def _relative_theta(E1, E2, p):
-    """theta of the current relative orientation (its part about the hinge), rad."""
-    # R12 = E1^T E2; theta = angle of R12 x2 in (x1, y1)
-    q = np.empty(3)
-    x0, x1, x2 = p[HP_X2], p[HP_X2 + 1], p[HP_X2 + 2]
-    # world vector E2 x2, then into sensor 1: E1^T (E2 x2)
-    wv = np.empty(3)
-    for r in range(3):
-        wv[r] = E2[3 * r] * x0 + E2[3 * r + 1] * x1 + E2[3 * r + 2] * x2
+    """theta of the current relative orientation (its part about the hinge), rad: the angle of
+    R12 x2 = E1^T E2 x2 in (x1, y1)."""
+    w0 = E2[0] * p[HP_X2] + E2[1] * p[HP_X2 + 1] + E2[2] * p[HP_X2 + 2]
+    w1 = E2[3] * p[HP_X2] + E2[4] * p[HP_X2 + 1] + E2[5] * p[HP_X2 + 2]
+    w2 = E2[6] * p[HP_X2] + E2[7] * p[HP_X2 + 1] + E2[8] * p[HP_X2 + 2]
+    u = v = 0.0
     for i in range(3):
-        q[i] = E1[i] * wv[0] + E1[3 + i] * wv[1] + E1[6 + i] * wv[2]
-    return math.atan2(_dot(q, 0, p, HP_Y1), _dot(q, 0, p, HP_X1))
+        qi = E1[i] * w0 + E1[3 + i] * w1 + E1[6 + i] * w2
+        u += qi * p[HP_X1 + i]
+        v += qi * p[HP_Y1 + i]
+    return math.atan2(v, u)
 
 
 @njit(cache=True, nogil=True)
-def hinge_step(E1, E2, r1, r2, w, f, h, p, s):
+def hinge_step(E1, E2, r1, r2, w, f, h, p, s, tares):
     """One sample of the hinge stage, in place on E2 (row-major 9, sensor 2 -> world) and the
-    state s; returns the elbow angle, deg (theta - zero).
+    state s; starts again (theta from E1, E2) when ``tares`` (the kernel's tare count) is not
+    the one it started at.
 
     E1, E2: both frames after this sample's orientation step; r1, r2 (3,): that step's body
-    rotation vectors, rad; w (6,) rad/s and f (6,) m/s^2: this sample's rates and specific
-    forces, both sensors (biases removed), sensor frames; h: the step's length, s; p: params
-    (``make_params``); s: state (``new_state``)."""
+    rotation vectors, rad (0: no step); w (6,) rad/s and f (6,) m/s^2: this sample's rates and
+    specific forces, both sensors (biases removed), sensor frames; h: the step's length, s; p:
+    params (``make_params``); s: state (``STATE``)."""
+    if s[HS_TARES] != tares:
+        s[HS_TARES] = tares
+        s[HS_N] = 0.0
+        s[HS_INIT] = 0.0
     dth = _dot(r2, 0, p, HP_E2) - _dot(r1, 0, p, HP_E1)
     if s[HS_N] == 0.0:
         s[HS_THETA] = _relative_theta(E1, E2, p)
@@ -244,8 +275,7 @@ def hinge_step(E1, E2, r1, r2, w, f, h, p, s):
         # the previous sample's angle from the joint centre (central difference of the rates)
         th_m, wgt = _measure(s[HS_W1:HS_W1 + 6], w, s[HS_W2:HS_W2 + 6], s[HS_F1:HS_F1 + 6],
                              h + s[HS_H], p)
-        prev = s[HS_THETA] - dth
-        err = _wrap(th_m - prev)
+        err = _wrap(th_m - (s[HS_THETA] - dth))
         s[HS_WEIGHT] = wgt
         # a fast start: the running mean of the measurements until they weigh 1 / k_theta
         # seconds, then the constant gain (one noisy sample never sets theta)
@@ -256,77 +286,34 @@ def hinge_step(E1, E2, r1, r2, w, f, h, p, s):
         else:
             gain = p[HP_KTH] * h * wgt
         s[HS_THETA] += min(1.0, gain) * err
-    # the forearm's frame toward the hinge
-    T = np.empty(9)
-    _target(E1, p, s[HS_THETA], T)
-    a0, a1, a2 = _log_rel(E2, T)
-    k = min(1.0, p[HP_KREL] * h)
-    _rotate_body(E2, k * a0, k * a1, k * a2)
+    _pull(E1, E2, p, s[HS_THETA], min(1.0, p[HP_KREL] * h), s[HS_M:HS_M + 9])
     for j in range(6):
         s[HS_W2 + j] = s[HS_W1 + j]
         s[HS_W1 + j] = w[j]
         s[HS_F1 + j] = f[j]
-    s[HS_DTH] = dth
     s[HS_H] = h
     s[HS_N] = min(s[HS_N] + 1.0, 2.0)
-    return math.degrees(s[HS_THETA] - p[HP_ZERO])
 
 
-@njit(cache=True, nogil=True)
-def run_batch(gyro, acc, rate, p, n_tare):
-    """Test driver: both sensors' frames and the elbow angle over a whole recording.
+@njit(cache=True, nogil=True, inline='always')
+def hold(E1, E2, rv, gyro, acc, bias, h, p, s, tares):
+    """The kernel's call: :func:`hinge_step` on this sample, a no-op with the hold off. rv (6,)
+    both sensors' rotation vectors of this sample's orientation step (rad; consumed: zeroed
+    here); gyro, acc (2, 3): this sample's raw rates rad/s and specific forces m/s^2; bias
+    (6,): the gyro biases, rad/s."""
+    if p[HP_ON] == 0.0:
+        return
+    for j in range(6):
+        s[HS_WNOW + j] = gyro[j // 3, j % 3] - bias[j]
+        s[HS_FNOW + j] = acc[j // 3, j % 3]
+    hinge_step(E1, E2, rv[0:3], rv[3:6], s[HS_WNOW:HS_WNOW + 6], s[HS_FNOW:HS_FNOW + 6], h, p,
+               s, tares)
+    for j in range(6):
+        rv[j] = 0.0
 
-    gyro, acc (n, 2, 3) rad/s and m/s^2, sensor frames, biases removed, uniform at ``rate`` Hz;
-    the frames start from the mean specific force over the first ``n_tare`` samples (tilt; the
-    heading of each the horizontal part of its x axis) and are integrated with the estimator's
-    step; the hinge stage runs on every sample. Returns elbow (n,) deg, E1, E2 (n, 3, 3)."""
-    n = gyro.shape[0]
-    elbow = np.empty(n)
-    F1 = np.empty((n, 3, 3))
-    F2 = np.empty((n, 3, 3))
-    E1 = np.empty(9)
-    E2 = np.empty(9)
-    fm = np.zeros(6)
-    for k in range(min(n_tare, n)):
-        for j in range(6):
-            fm[j] += acc[k, j // 3, j % 3] / min(n_tare, n)
-    e = np.zeros(3)
-    _tare_frame(E1.reshape((3, 3)), fm[0:3], e, True)
-    _tare_frame(E2.reshape((3, 3)), fm[3:6], e, True)
-    s = np.zeros(HS_SIZE)
-    h = 1.0 / rate
-    ih = rate
-    iden = 0.5 * rate
-    wa = np.empty(3)
-    wb = np.empty(3)
-    wc = np.empty(3)
-    w = np.empty(6)
-    f = np.empty(6)
-    r1 = np.zeros(3)
-    r2 = np.zeros(3)
-    for k in range(n):
-        for j in range(6):
-            w[j] = gyro[k, j // 3, j % 3]
-            f[j] = acc[k, j // 3, j % 3]
-        if k >= 1:
-            for sn in range(2):
-                for j in range(3):
-                    wa[j] = gyro[k - 2, sn, j] if k >= 2 else 0.0
-                    wb[j] = gyro[k - 1, sn, j]
-                    wc[j] = gyro[k, sn, j]
-                a0, a1, a2 = _rotvec(wa, wb, wc, h, ih, ih, iden, k >= 2)
-                if sn == 0:
-                    r1[0], r1[1], r1[2] = a0, a1, a2
-                    _rotate_body(E1, a0, a1, a2)
-                else:
-                    r2[0], r2[1], r2[2] = a0, a1, a2
-                    _rotate_body(E2, a0, a1, a2)
-            if k % ORTHO_EVERY == 0:
-                _orthonormalize(E1)
-                _orthonormalize(E2)
-        elbow[k] = hinge_step(E1, E2, r1, r2, w, f, h, p, s)
-        for i in range(3):
-            for j in range(3):
-                F1[k, i, j] = E1[3 * i + j]
-                F2[k, i, j] = E2[3 * i + j]
-    return elbow, F1, F2
+
+@njit(cache=True, nogil=True, inline='always')
+def elbow_deg(p, s):
+    """The held elbow angle, deg: theta - zero in [ELBOW_MIN_DEG, ELBOW_MIN_DEG + 360)."""
+    a = math.degrees(s[HS_THETA] - p[HP_ZERO]) - ELBOW_MIN_DEG
+    return a - 360.0 * math.floor(a / 360.0) + ELBOW_MIN_DEG

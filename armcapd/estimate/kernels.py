@@ -40,6 +40,10 @@ rows up to its last sample are nan. A still that reaches ``n_min`` samples after
 each sensor's tilt (heading kept) from its mean specific force over the still's last ``n_tare``
 samples (the whole still when it is shorter than ``n_tare + window``), flag RETARE.
 
+Hinge hold (the params' HINGE block on, ``[estimator] hinge = "hold"``): after the position,
+:func:`armcapd.estimate.hinge.hold` turns the forearm's frame toward the hinge and the elbow
+angle is the held angle about it (else the signed angle between the links).
+
 Flags (armcapd.flags), per row: both sensors' part bits ORed; INVALID where a high-range part
 saturated or a value was not finite; GAP after missing samples; STILL; RETARE; NO_TARE before a
 tare is under way, IN_TARE during it (both with nan values); HEADING_FALLBACK on every row of a
@@ -71,6 +75,7 @@ from numba import njit
 from armcapd import flags as _flags
 from armcapd import pose as _pose
 from armcapd.estimate import attitude as _att
+from armcapd.estimate import hinge as _hg
 from armcapd.estimate.layout import Layout
 from armcapd.estimate.rotation import (ORTHO_EVERY, cross, dot, expmap, level, mat_vec,
                                        mul_right, orthonormalize, quaternion, rotvec)
@@ -99,6 +104,7 @@ PARAMS = Layout("P_", (
                        "only, ARM_FIXED_SHOULDER: the arm with the shoulder at the world origin"),
     ("AIDED", 1, "0/1", "1: attitude aided (attitude.py's stages per sensor), 0: strapdown"),
     ("ATT", _att.P_SIZE, "SI", "the aided attitude's params (attitude.make_params)"),
+    ("HINGE", _hg.HP_SIZE, "SI", "the hinge hold's params (hinge.make_params; hinge.HP_ON 0: off)"),
 ))
 
 #: state (float64): one row per block; the ring (RING_STRIDE values per sample, ``window``
@@ -136,6 +142,7 @@ STATE = Layout("S_", (
     ("ZUPT", 1, "0/1", "1: the velocity was held at zero at the previous sample"),
     ("ATT1", _att.S_SIZE, "SI", "sensor 1's aided attitude state (attitude.py's S_* within)"),
     ("ATT2", _att.S_SIZE, "SI", "sensor 2's"),
+    ("HINGE", _hg.HS_SIZE, "SI", "the hinge hold's state (hinge.py's HS_* within)"),
 ))
 RING_STRIDE = 15
 S_RING = STATE.size
@@ -179,14 +186,16 @@ C_ARM = tuple(c for c in range(_pose.ELBOW, _pose.FLAGS))
 
 
 def make_params(rate, e1, e2, L1, L2, l1, l2, d1, gyro_dps, acc_g, window_s, min_s, tare_s,
-                retare, arm=True, attitude="strapdown", fixed_shoulder=False) -> np.ndarray:
+                retare, arm=True, attitude="strapdown", fixed_shoulder=False,
+                hinge=None) -> np.ndarray:
     """The params array: rate Hz; e1, e2, L1, L2 unit vectors in their sensors' frames; l1, l2, d1
     m; still thresholds deg/s and g, durations s (rounded to samples; the tare and the re-tare
     still last at least the window); retare bool; ``arm`` False: orientations only (see
     :func:`orientation_params`); ``attitude`` "aided" (attitude.py's stages on each sensor, its
     default settings) or "strapdown" (integration from the tare, tilt re-tared in stills); ``fixed_shoulder``:
     the shoulder held at the world origin, the upper-arm sensor at ``d1`` along the upper arm's
-    link from it (no double integration)."""
+    link from it (no double integration); ``hinge``: the hinge hold's params
+    (:func:`armcapd.estimate.hinge.params_for`; None: no hold, the elbow from the links)."""
     if attitude not in ("aided", "strapdown"):
         raise ValueError(f"attitude must be 'aided' or 'strapdown', got {attitude!r}")
     p = np.zeros(P_SIZE)
@@ -206,6 +215,7 @@ def make_params(rate, e1, e2, L1, L2, l1, l2, d1, gyro_dps, acc_g, window_s, min
     p[P_ARM] = (ARM_FIXED_SHOULDER if fixed_shoulder else 1.0) if arm else 0.0
     p[P_AIDED] = 1.0 if attitude == "aided" else 0.0
     p[P_ATT:P_ATT + _att.P_SIZE] = _att.make_params(aided=attitude == "aided")
+    p[P_HINGE:P_HINGE + _hg.HP_SIZE] = _hg.off_params() if hinge is None else hinge
     return p
 
 
@@ -426,6 +436,10 @@ def integrate(t, dseq, gyro, acc, part_flags, params, state, out):
     ap = params[P_ATT:P_ATT + _att.P_SIZE]
     A1 = state[S_ATT1:S_ATT1 + _att.S_SIZE]
     A2 = state[S_ATT2:S_ATT2 + _att.S_SIZE]
+    hgp = params[P_HINGE:P_HINGE + _hg.HP_SIZE]
+    hgs = state[S_HINGE:S_HINGE + _hg.HS_SIZE]
+    held = hgp[_hg.HP_ON] != 0.0
+    rv = np.zeros(6)
     F1 = state[S_E1:S_E1 + 9]
     F2 = state[S_E2:S_E2 + 9]
     E1 = F1.reshape((3, 3))
@@ -556,6 +570,7 @@ def integrate(t, dseq, gyro, acc, part_flags, params, state, out):
                         wb[j] = state[S_W1 + 3 * s + j] - bj
                         wc[j] = gyro[k, s, j] - bj
                     r0, r1, r2 = rotvec(wa, wb, wc, h, ih, ihp, iden, quadratic)
+                    rv[3 * s], rv[3 * s + 1], rv[3 * s + 2] = r0, r1, r2
                     expmap(r0, r1, r2, M)
                     mul_right(E1 if s == 0 else E2, M)
                 if int(state[S_NSAMP]) % ORTHO_EVERY == 0:
@@ -707,7 +722,11 @@ def integrate(t, dseq, gyro, acc, part_flags, params, state, out):
             state[S_ACC] = ax
             state[S_ACC + 1] = ay
             state[S_ACC + 2] = az
+            _hg.hold(F1, F2, rv, gyro[k], acc[k], state[S_BIAS:S_BIAS + 6], h, hgp, hgs,
+                     state[S_NTARES])
         _write_pose(row, E1, E2, L1, L2, e1, state, l1, l2, d1, arm, fl & INVALID)
+        if held:
+            row[C_ELBOW] = _hg.elbow_deg(hgp, hgs)
         row[C_FLAGS] = fl
     return out
 
