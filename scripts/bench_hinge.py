@@ -252,7 +252,8 @@ def sim_tables(seed):
         el_f = sim_elbow(s, f.e1, f.e2, f.E12, f.L1, f.L2, m, quality=f.quality)
         pr = protocol.calibrate(s.config, s.counts)
         el_p = sim_elbow(s, pr.e1, pr.e2, pr.E12, pr.L1, pr.L2, pr.matching, pr.corrections)
-        rms = [float(np.sqrt(np.mean((e - s.truth["elbow_deg"]) ** 2))) for e in (el_f, el_p)]
+        rms = [float(np.sqrt(np.nanmean((e - s.truth["elbow_deg"]) ** 2)))   # from the tare on
+               for e in (el_f, el_p)]
         print(f"{name:10s} {a1:7.2f} {a2:7.2f} {max(f.quality['axis_uncertainty_deg']):5.2f} {l1} "
               f"{rms[0]:9.2f} {rms[1]:9.2f}")
         ok &= max(a1, a2) <= 1.0
