@@ -14,7 +14,10 @@ the forearm about e2, flexion with the calibration's signs) and, each sample:
    ``k_theta`` (1/s) times a weight: the smaller of the two off-axis parts over g (capped at 1:
    none when the hinge is vertical) times ``exp(-d^2 / 2 sigma^2)``, d (m/s^2) the disagreement
    of the two sides in off-axis magnitude and axial part (a bad joint-centre force is ignored);
-   from the tare on, until the measurements weigh 1 / k_theta seconds, their running mean instead;
+   until the measurements weigh 1 / k_theta seconds, their running mean with theta's at the tare
+   instead, that one weighing 1 / k_theta seconds times the tare's gravity off the axis (as
+   above: a tare with the hinge horizontal sets theta as well as any measurement; with the
+   hinge vertical it says nothing about it);
 3. moves the forearm's frame toward the hinge, ``E2 <- E2 exp(min(1, k_rel h) log(E2^T E1 E12
    Rot(e2, theta)))`` (Weygers and Kok 2020: the relative orientation kept on the constraint),
    so the forearm follows the upper arm's heading wherever that drifts.
@@ -59,7 +62,7 @@ PARAMS = Layout("HP_", (
 #: state (float64)
 STATE = Layout("HS_", (
     ("THETA", 1, "rad", "theta (unwrapped)"),
-    ("INIT", 1, "s", "the measurements' weight taken in since the tare, up to 1 / k_theta"),
+    ("INIT", 1, "s", "the weight of theta's information since the tare, up to 1 / k_theta"),
     ("N", 1, "count", "samples kept in the history (0, 1, 2)"),
     ("TARES", 1, "count", "the kernel's tare count theta was started at"),
     ("W1", 6, "rad/s", "bias-corrected rates of the previous sample, both sensors"),
@@ -194,6 +197,16 @@ def _measure(w, wp, wpp, f, h2, p):
     return math.atan2(v1, u1) - math.atan2(v2, u2), wgt
 
 
+@njit(cache=True, nogil=True)
+def _off_axis_weight(f, p):
+    """min(1, the smaller of the two specific forces' parts off the axis / g), f (6,) m/s^2."""
+    u1 = f[0] * p[HP_X1] + f[1] * p[HP_X1 + 1] + f[2] * p[HP_X1 + 2]
+    v1 = f[0] * p[HP_Y1] + f[1] * p[HP_Y1 + 1] + f[2] * p[HP_Y1 + 2]
+    u2 = f[3] * p[HP_X2] + f[4] * p[HP_X2 + 1] + f[5] * p[HP_X2 + 2]
+    v2 = f[3] * p[HP_Y2] + f[4] * p[HP_Y2 + 1] + f[5] * p[HP_Y2 + 2]
+    return min(1.0, math.sqrt(min(u1 * u1 + v1 * v1, u2 * u2 + v2 * v2)) / G)
+
+
 @njit(cache=True, nogil=True, inline='always')
 def _b(p, c, s, m, j):
     """B[m, j], B = Rz(theta) [x2 y2 e2]^T (rows c x2 - s y2, s x2 + c y2, e2), c, s its
@@ -262,10 +275,11 @@ def hinge_step(E1, E2, r1, r2, w, f, h, p, s, tares):
     rotation vectors, rad (0: no step); w (6,) rad/s and f (6,) m/s^2: this sample's rates and
     specific forces, both sensors (biases removed), sensor frames; h: the step's length, s; p:
     params (``make_params``); s: state (``STATE``)."""
-    if s[HS_TARES] != tares:
+    full = 1.0 / max(p[HP_KTH], 1e-12)
+    if s[HS_TARES] != tares:   # the tare's theta weighs as much as its gravity shows of it
         s[HS_TARES] = tares
         s[HS_N] = 0.0
-        s[HS_INIT] = 0.0
+        s[HS_INIT] = full * _off_axis_weight(f, p)
     dth = _dot(r2, 0, p, HP_E2) - _dot(r1, 0, p, HP_E1)
     if s[HS_N] == 0.0:
         s[HS_THETA] = _relative_theta(E1, E2, p)
@@ -279,7 +293,6 @@ def hinge_step(E1, E2, r1, r2, w, f, h, p, s, tares):
         s[HS_WEIGHT] = wgt
         # a fast start: the running mean of the measurements until they weigh 1 / k_theta
         # seconds, then the constant gain (one noisy sample never sets theta)
-        full = 1.0 / max(p[HP_KTH], 1e-12)
         if p[HP_KTH] > 0.0 and s[HS_INIT] < full and wgt > 0.0:
             s[HS_INIT] = min(s[HS_INIT] + wgt * h, full)
             gain = wgt * h / s[HS_INIT]
