@@ -68,7 +68,9 @@ class Estimator:
         """The hinge hold's params: the joint centre seen from each sensor (m) from the
         calibration's fit (``quality.joint_centre``, free motion) when it has one, else from the
         rig's geometry with the links known (``r1 = (l1 - d1) L1``, ``r2 = -d2 L2``: the sensors
-        on their links' lines), else none (each sensor's own specific force)."""
+        on their links' lines); without either, None: no hold (the gyros' angle about the
+        calibrated axis alone drifts with the axis' error times the segments' common rotation:
+        1.2 deg RMS on the arbitrary scenario against 0.27 with each sensor on its own)."""
         jc = cal.quality.get("joint_centre") if isinstance(cal.quality, dict) else None
         r1 = r2 = None
         if isinstance(jc, dict) and jc.get("determined") and "r1_m" in jc and "r2_m" in jc:
@@ -77,6 +79,8 @@ class Estimator:
             up, fore = self.config.sensors["upper_arm"], self.config.sensors["forearm"]
             r1 = (up.link_length_m - up.sensor_distance_m) * cal.L1
             r2 = -fore.sensor_distance_m * cal.L2
+        if r1 is None:
+            return None
         return hinge.params_for(cal.e1, cal.e2, cal.E12, cal.L1, cal.L2, r1, r2)
 
     @property
