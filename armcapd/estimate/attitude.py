@@ -6,6 +6,10 @@ in SI (rad/s, m/s^2 specific force, +1 g up at rest, s). Every setting is in sec
 units (``make_params``), never samples, so any rate works (BROAD 285.7 Hz, 50 Hz, the rig 1 kHz)
 and a step may be of any length (gaps). No fastmath: the stages check for NaN.
 
+At the tare, and at each re-tare of the kernel (a still after motion; its mean specific force
+gives the tilt exactly), :func:`anchor` sets the tilt filter to steady state on gravity and
+starts the fresh hold (stage 3): the motion after a still is integrated from that exact tilt.
+
 Per sample, in this order (:func:`orientations` is the batch driver):
 
 1. :func:`rest_step` - rest detection and the bias at rest. The rates and specific force are
@@ -17,8 +21,8 @@ Per sample, in this order (:func:`orientations` is the batch driver):
    estimate is worth: it grows by dt at rest up to ``bias_tau_s`` and decays in motion with
    ``bias_forget_s`` (the bias drifts). Cost: ~15 flops.
 2. the strapdown step (rotation's ``rotvec``/``rotate_flat``, the rates less the bias): always.
-3. :func:`gate_step` - the hold: for ``fresh_s`` after a rest ends (a motion that short, a
-   throw, is better integrated from the rest than corrected), and in fast motion, ``|w| >
+3. :func:`gate_step` - the hold: for ``fresh_s`` after a rest ends or an anchor (a motion that
+   short, a throw, is better integrated from the rest than corrected), and in fast motion, ``|w| >
    fast_dps`` or ``||f| - g| > fast_acc``, until ``fast_hold_s`` after it: no correction, the
    filter stands still and what the held samples' world specific force adds is handed to the
    first fed sample after (so a velocity change over the hold still cancels). Cost: ~15 flops.
@@ -81,7 +85,7 @@ S_RA = 7           # rest low-pass of the specific force (3), m/s^2
 S_REST_T = 10      # seconds within the rest thresholds
 S_REST = 11        # 1: at rest
 S_HOLD = 12        # seconds the tilt stage stays held
-S_LPN = 13         # 0: the tilt low-pass not started yet
+S_LPN = 13         # 1: the tilt low-pass anchored (coefficients set), 2: motion_bias_step's too
 S_LPY = 14         # its output (3), world, m/s^2
 S_LPZ1 = 17        # its two state vectors (3 + 3), world (transposed direct form II)
 S_LPZ2 = 20
@@ -170,34 +174,46 @@ def make_params(aided=True, rest_tau_s=0.5, rest_gyro_dps=3.0, rest_acc=0.7, res
     return p
 
 
-def new_state(bias=(0.0, 0.0, 0.0), worth_s=0.0) -> np.ndarray:
-    """A fresh state: the tare's bias (3, rad/s), worth ``worth_s`` seconds of rest."""
+def new_state(params, dt, bias=(0.0, 0.0, 0.0), worth_s=0.0) -> np.ndarray:
+    """A fresh state after a tare (params from :func:`make_params`, dt s the nominal step): the
+    tare's bias (3, rad/s), worth ``worth_s`` seconds of rest, anchored (the tare's tilt)."""
     s = np.zeros(S_SIZE)
     b = np.asarray(bias, dtype=np.float64)
-    reset(s, b[0], b[1], b[2], worth_s)
+    reset(s, params, dt, b[0], b[1], b[2], worth_s)
     return s
 
 
 @njit(cache=True, nogil=True)
-def reset(state, b0, b1, b2, worth_s):
-    """``state`` (S_SIZE, e.g. a block of the estimator kernel's state) made fresh in place:
-    the tare's bias (b0, b1, b2) rad/s, worth ``worth_s`` seconds of rest."""
+def reset(state, params, dt, b0, b1, b2, worth_s):
+    """``state`` (S_SIZE, e.g. a block of the estimator kernel's state) made fresh in place at a
+    tare: the tare's bias (b0, b1, b2) rad/s, worth ``worth_s`` seconds of rest; then
+    :func:`anchor` (the tare's tilt is exact) at the nominal step dt s."""
     for j in range(S_SIZE):
         state[j] = 0.0
     state[S_BIAS], state[S_BIAS + 1], state[S_BIAS + 2] = b0, b1, b2
     state[S_WORTH] = worth_s
     for j in range(3):
         state[S_P + 4 * j] = (0.5 * math.pi / 180.0) ** 2   # a tare's bias: ~0.5 deg/s unknown
+    anchor(state, params, dt)
 
 
 @njit(cache=True, nogil=True)
-def turn_world(state, R):
-    """The world-stored tilt filter turned with the frame: v <- R v for its output and its two
-    state vectors (R (3, 3), the rotation applied to E from the left, e.g. a re-tare's)."""
-    for o in (S_LPY, S_LPZ1, S_LPZ2):
-        x, y, z = state[o], state[o + 1], state[o + 2]
-        for i in range(3):
-            state[o + i] = R[i, 0] * x + R[i, 1] * y + R[i, 2] * z
+def anchor(state, params, dt):
+    """The frame's tilt was just set exactly from a still's mean specific force (the tare, a
+    re-tare; dt s the nominal step): the tilt filter is set to steady state on gravity, (0, 0,
+    g) in the world, nothing carried over a hold, and the fresh hold starts (``fresh_s``: the
+    motion after a still is integrated from that exact tilt, not corrected)."""
+    if state[S_LPN] == 0.0:
+        _butter_coeffs(state, params[P_TAU_ACC], dt)
+        state[S_LPN] = 1.0
+    b0, a2 = state[S_LPC], state[S_LPC + 2]
+    for j in range(3):
+        y = G if j == 2 else 0.0
+        state[S_LPY + j] = y
+        state[S_LPZ1 + j] = (1.0 - b0) * y
+        state[S_LPZ2 + j] = (b0 - a2) * y
+        state[S_DV + j] = 0.0
+    state[S_FRESH] = params[P_FRESH]
 
 
 @njit(cache=True, nogil=True)
@@ -296,34 +312,25 @@ def tilt_step(E, state, params, f, dt):
     x1 = E[3] * f[0] + E[4] * f[1] + E[5] * f[2] + state[S_DV + 1] * idt
     x2 = E[6] * f[0] + E[7] * f[1] + E[8] * f[2] + state[S_DV + 2] * idt
     state[S_DV] = state[S_DV + 1] = state[S_DV + 2] = 0.0
-    if state[S_LPN] == 0.0:  # start in steady state on this sample, at this step
-        _butter_coeffs(state, params[P_TAU_ACC], dt)
-        b0, a2 = state[S_LPC], state[S_LPC + 2]
+    # fixed coefficients (changing them would kick the filter): a step of m nominal steps
+    # (a gap) is m updates with this input held
+    b0, a1, a2 = state[S_LPC], state[S_LPC + 1], state[S_LPC + 2]
+    m = max(1, int(round(dt / state[S_LPDT])))
+    for _ in range(m):
         for j, x in enumerate((x0, x1, x2)):
-            state[S_LPY + j] = x
-            state[S_LPZ1 + j] = (1.0 - b0) * x
-            state[S_LPZ2 + j] = (b0 - a2) * x
-        state[S_LPN] = 1.0
-    else:
-        # fixed coefficients (changing them would kick the filter): a step of m nominal steps
-        # (a gap) is m updates with this input held
-        b0, a1, a2 = state[S_LPC], state[S_LPC + 1], state[S_LPC + 2]
-        m = max(1, int(round(dt / state[S_LPDT])))
-        for _ in range(m):
-            for j, x in enumerate((x0, x1, x2)):
-                y = b0 * x + state[S_LPZ1 + j]
-                state[S_LPZ1 + j] = 2.0 * b0 * x - a1 * y + state[S_LPZ2 + j]
-                state[S_LPZ2 + j] = b0 * x - a2 * y
-                state[S_LPY + j] = y
-        if state[S_REST] != 0.0:  # at rest f is gravity alone: pull toward the rest's mean
-            k = dt / (params[P_REST_TAU] + dt)
-            for j in range(3):
-                m = E[3 * j] * state[S_RA] + E[3 * j + 1] * state[S_RA + 1] \
-                    + E[3 * j + 2] * state[S_RA + 2]
-                y = state[S_LPY + j] + k * (m - state[S_LPY + j])
-                state[S_LPY + j] = y
-                state[S_LPZ1 + j] = (1.0 - b0) * y
-                state[S_LPZ2 + j] = (b0 - a2) * y
+            y = b0 * x + state[S_LPZ1 + j]
+            state[S_LPZ1 + j] = 2.0 * b0 * x - a1 * y + state[S_LPZ2 + j]
+            state[S_LPZ2 + j] = b0 * x - a2 * y
+            state[S_LPY + j] = y
+    if state[S_REST] != 0.0:  # at rest f is gravity alone: pull toward the rest's mean
+        k = dt / (params[P_REST_TAU] + dt)
+        for j in range(3):
+            m = E[3 * j] * state[S_RA] + E[3 * j + 1] * state[S_RA + 1] \
+                + E[3 * j + 2] * state[S_RA + 2]
+            y = state[S_LPY + j] + k * (m - state[S_LPY + j])
+            state[S_LPY + j] = y
+            state[S_LPZ1 + j] = (1.0 - b0) * y
+            state[S_LPZ2 + j] = (b0 - a2) * y
     u0, u1, u2 = state[S_LPY], state[S_LPY + 1], state[S_LPY + 2]
     nu = math.sqrt(u0 * u0 + u1 * u1 + u2 * u2)
     if not nu > 0.0:
@@ -448,7 +455,7 @@ def step(E, state, params, w, f, h):
     state[S_CORR] = 0.0
     state[S_HELD] = 0.0
     if aided and h > 0.0:
-        if gate_step(state, params, wc, f, h) and state[S_LPN] != 0.0:
+        if gate_step(state, params, wc, f, h):
             hold_step(E, state, f, h)
             state[S_HELD] = 1.0
         else:
@@ -537,13 +544,15 @@ def orientations(t_or_rate, gyro, acc, params, tare_s=0.5, trace=False):
     first = t <= t[0] + tare_s
     ok = first & np.all(np.isfinite(gyro) & np.isfinite(acc), axis=1)
     E = np.ascontiguousarray(tare_frame(acc[ok].mean(axis=0)).ravel())
-    state = new_state(gyro[ok].mean(axis=0), min(tare_s, params[P_BIAS_TAU]))
+    params = np.asarray(params, dtype=np.float64)
+    dt = float(np.median(np.diff(t))) if n > 1 else 1.0
+    state = new_state(params, dt, gyro[ok].mean(axis=0), min(tare_s, params[P_BIAS_TAU]))
     q = np.empty((n, 4))
     corr = np.empty(n)
     rest = np.empty(n, dtype=np.bool_)
     held = np.empty(n, dtype=np.bool_)
     bias = np.empty((n, 3))
-    run(E, state, np.asarray(params, dtype=np.float64), t, gyro, acc, q, corr, rest, held, bias)
+    run(E, state, params, t, gyro, acc, q, corr, rest, held, bias)
     return (q, {"correction": corr, "rest": rest, "held": held, "bias": bias}) if trace else q
 
 

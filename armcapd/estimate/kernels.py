@@ -640,8 +640,8 @@ def integrate(t, dseq, gyro, acc, part_flags, params, state, out):
                 _tare_frame(E2, f2, e2, fallback or not arm)
                 state[S_PERSIST] = HEADING_FALLBACK if fallback else 0.0
                 worth = min(nt / rate, ap[_att.P_BIAS_TAU])
-                _att.reset(A1, state[S_BIAS], state[S_BIAS + 1], state[S_BIAS + 2], worth)
-                _att.reset(A2, state[S_BIAS + 3], state[S_BIAS + 4], state[S_BIAS + 5], worth)
+                _att.reset(A1, ap, 1.0 / rate, state[S_BIAS], state[S_BIAS + 1], state[S_BIAS + 2], worth)
+                _att.reset(A2, ap, 1.0 / rate, state[S_BIAS + 3], state[S_BIAS + 4], state[S_BIAS + 5], worth)
                 tare = TARE_DONE
                 tared_now = True
                 state[S_NTARES] += 1.0
@@ -673,12 +673,12 @@ def integrate(t, dseq, gyro, acc, part_flags, params, state, out):
                     fm[j] = state[S_SSUM + j] / sn
                 level(E1, fm, M)
                 if aided:
-                    _att.turn_world(A1, M)
+                    _att.anchor(A1, ap, 1.0 / rate)
                 for j in range(3):
                     fm[j] = state[S_SSUM + 3 + j] / sn
                 level(E2, fm, M)
                 if aided:
-                    _att.turn_world(A2, M)
+                    _att.anchor(A2, ap, 1.0 / rate)
                 state[S_MOVED] = 0.0
                 state[S_NRETARE] += 1.0
                 fl |= RETARE
