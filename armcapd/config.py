@@ -261,10 +261,12 @@ SCHEMA: dict[str, Any] = {
         "tare_s": Num(default=0.5, positive=True, doc="the tare averages this long, s"),
         "retare": Bool(default=True, doc="re-tare tilt and zero velocity in stills after motion"),
     },
-    "estimator": {   # the models behind the pose; each key's default is today's behaviour
-        "attitude": Str(default="strapdown", choices=("aided", "strapdown"),
-                        doc="aided: gravity-aided tilt and gyro bias in motion (rest, gates); "
-                            "strapdown: gyro integration from the tare, tilt corrected in stills"),
+    "estimator": {   # the models behind the pose
+        "attitude": Str(default="aided", choices=("aided", "strapdown"),
+                        doc="aided: strapdown plus gyro bias at rest and a gravity-aided tilt "
+                            "correction, held from a still into the motion after it and in fast "
+                            "motion; strapdown: gyro integration from the tare, tilt re-tared in "
+                            "stills"),
         "shoulder": Str(default="free", choices=("free", "fixed"),
                         doc="free: the upper-arm sensor's position double-integrated; fixed: the "
                             "shoulder held at the world origin, positions from the orientations"),

@@ -3,6 +3,7 @@ look-ahead, rows from the tare's first sample, the POSE.csv contract end to end.
 
 from __future__ import annotations
 
+import copy
 import os
 import re
 import subprocess
@@ -99,19 +100,29 @@ def errors(s, rows):
     }
 
 
+def with_attitude(config, attitude):
+    """A copy of ``config`` with ``[estimator] attitude`` set."""
+    cfg = copy.deepcopy(config)
+    cfg.raw["estimator"] = {**cfg.section("estimator"), "attitude": attitude}
+    return cfg
+
+
+@pytest.mark.parametrize("attitude", ["aided", "strapdown"])
 @pytest.mark.parametrize("name", ["paper", "rough"])
-def test_orientation_and_positions_match_the_truth_on_every_trial(name, request):
-    """Each throw's trial (the still before it to the still after it): the required limits."""
+def test_orientation_and_positions_match_the_truth_on_every_trial(name, attitude, request):
+    """Each throw's trial (the still before it to the still after it): the required limits
+    (scripts/bench_accuracy.py's), with either attitude (aided the default)."""
     s, cal = request.getfixturevalue(name)
+    config = with_attitude(s.config, attitude)
     for start, end in throws(s):
-        res = offline.process(_Dump(s), s.config, cal, start, end)
+        res = offline.process(_Dump(s), config, cal, start, end)
         e = errors(s, res.rows)
         assert abs(e["yaw_deg"]) <= 3.0
         assert e["elbow"] <= 0.5 and e["upper"] <= 0.75 and e["fore"] <= 0.75, e
         assert e["pos_cm"] <= 6.0, e
         # with the final displacement known (in the estimator's world), the end lands on it
         final = e["Rz"].T @ e["final"]
-        res2 = offline.process(_Dump(s), s.config, cal, start, end, final)
+        res2 = offline.process(_Dump(s), config, cal, start, end, final)
         e2 = errors(s, res2.rows)
         assert np.allclose(res2.rows[-1, P.SENSOR1], final, atol=1e-9)
         assert e2["pos_cm"] <= 1.5, e2

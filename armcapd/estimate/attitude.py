@@ -8,7 +8,8 @@ and a step may be of any length (gaps). No fastmath: the stages check for NaN.
 
 At the tare, and at each re-tare of the kernel (a still after motion; its mean specific force
 gives the tilt exactly), :func:`anchor` sets the tilt filter to steady state on gravity and
-starts the fresh hold (stage 3): the motion after a still is integrated from that exact tilt.
+starts the fresh hold (stage 3), counted from the still's end (the first sample beyond
+rest_step's thresholds): the motion after a still is integrated from that exact tilt.
 
 Per sample, in this order (:func:`orientations` is the batch driver):
 
@@ -105,7 +106,8 @@ S_WC = 73          # scratch: the current sample's bias-corrected rates (3)
 S_TMP = 76         # scratch for motion_bias_step (20)
 S_HELD = 96        # 1: the last sample was held (fast motion, or fresh from a rest)
 S_FRESH = 97       # seconds the tilt stage stays held after the last rest
-S_SIZE = 98
+S_CALM = 98        # 1: calm (rest_step's thresholds) since the last anchor
+S_SIZE = 99
 
 
 def make_params(aided=True, rest_tau_s=0.5, rest_gyro_dps=3.0, rest_acc=0.7, rest_bias_dps=0.5,
@@ -202,7 +204,8 @@ def anchor(state, params, dt):
     """The frame's tilt was just set exactly from a still's mean specific force (the tare, a
     re-tare; dt s the nominal step): the tilt filter is set to steady state on gravity, (0, 0,
     g) in the world, nothing carried over a hold, and the fresh hold starts (``fresh_s``: the
-    motion after a still is integrated from that exact tilt, not corrected)."""
+    motion after a still is integrated from that exact tilt, not corrected; it counts down
+    from the first sample beyond rest_step's thresholds, the still's end)."""
     if state[S_LPN] == 0.0:
         _butter_coeffs(state, params[P_TAU_ACC], dt)
         state[S_LPN] = 1.0
@@ -214,6 +217,7 @@ def anchor(state, params, dt):
         state[S_LPZ2 + j] = (b0 - a2) * y
         state[S_DV + j] = 0.0
     state[S_FRESH] = params[P_FRESH]
+    state[S_CALM] = 1.0
 
 
 @njit(cache=True, nogil=True)
@@ -238,9 +242,10 @@ def rest_step(state, params, w, f, dt):
         state[S_REST_T] += dt
     else:
         state[S_REST_T] = 0.0
+        state[S_CALM] = 0.0
     rest = state[S_REST_T] >= params[P_REST_T]
     state[S_REST] = 1.0 if rest else 0.0
-    if rest:
+    if rest or state[S_CALM] != 0.0:
         state[S_FRESH] = params[P_FRESH]
     elif state[S_FRESH] > 0.0:
         state[S_FRESH] -= dt
