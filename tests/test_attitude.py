@@ -259,3 +259,33 @@ def test_broad_aided_no_worse_than_vqf(broad):
     for name, r in broad.items():
         assert r["aided"] < r["vqf"] + 0.1, (name, r)
         assert r["aided"] < r["strapdown"], (name, r)
+
+
+def test_broad_through_process_with_the_default_attitude(broad, tmp_path):
+    """``armcapd process`` on every BROAD trial with the config's default ``[estimator]``
+    (docs/imu-csv.md's physical-units config, no calibration, q1: the estimator kernel, tared
+    at its first still): the same drift bound against the optical reference, no worse than VQF
+    6D on the mean and the median, every trial within 0.1 deg of VQF's."""
+    import re
+    import subprocess
+    toml = re.search(r"```toml\n(.*?)```", (ROOT / "docs" / "imu-csv.md").read_text(), re.S)
+    assert "[estimator]" not in toml.group(1)
+    cfg = tmp_path / "broad.toml"
+    cfg.write_text(toml.group(1))
+    err = {}
+    for path in sorted((DATA / "broad").glob("*.csv")):
+        b = B.broad_trial(path, 0)
+        out = tmp_path / "pose.csv"
+        r = subprocess.run([sys.executable, "-m", "armcapd", "process", str(path), "-c", str(cfg),
+                            "-o", str(out), "--force"], capture_output=True, text=True)
+        assert r.returncode == 0, r.stderr
+        names = out.read_text().splitlines()[0].split(",")
+        rows = np.loadtxt(out, delimiter=",", skiprows=1, ndmin=2)
+        q = np.full((len(b.gyro), 4), np.nan)      # aligned on the last row, as the bench does
+        q[len(q) - len(rows):] = rows[:, [names.index(c) for c in ("q1_w", "q1_x", "q1_y", "q1_z")]]
+        err[b.name] = B.summary_error(b, q)[0]
+    for stat in (np.mean, np.median):
+        assert stat(list(err.values())) <= stat([r["vqf"] for r in broad.values()]), err
+    for name, e in err.items():
+        assert e < broad[name]["vqf"] + 0.1, (name, e, broad[name])
+        assert e < broad[name]["strapdown"], (name, e, broad[name])
