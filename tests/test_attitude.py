@@ -261,8 +261,8 @@ def test_broad_aided_no_worse_than_vqf(broad):
         assert r["aided"] < r["strapdown"], (name, r)
 
 
-def test_broad_through_process_with_the_default_attitude(broad, tmp_path):
-    """``armcapd process`` on every BROAD trial with the config's default ``[estimator]``
+def test_broad_through_process_aided(broad, tmp_path):
+    """``armcapd process`` on every BROAD trial with ``[estimator] attitude = "aided"``
     (docs/imu-csv.md's physical-units config, no calibration, q1: the estimator kernel, tared
     at its first still): the same drift bound against the optical reference, no worse than VQF
     6D on the mean and the median, every trial within 0.1 deg of VQF's."""
@@ -271,7 +271,7 @@ def test_broad_through_process_with_the_default_attitude(broad, tmp_path):
     toml = re.search(r"```toml\n(.*?)```", (ROOT / "docs" / "imu-csv.md").read_text(), re.S)
     assert "[estimator]" not in toml.group(1)
     cfg = tmp_path / "broad.toml"
-    cfg.write_text(toml.group(1))
+    cfg.write_text(toml.group(1) + '\n[estimator]\nattitude = "aided"\n')
     err = {}
     for path in sorted((DATA / "broad").glob("*.csv")):
         b = B.broad_trial(path, 0)

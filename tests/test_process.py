@@ -111,7 +111,7 @@ def with_attitude(config, attitude):
 @pytest.mark.parametrize("name", ["paper", "rough"])
 def test_orientation_and_positions_match_the_truth_on_every_trial(name, attitude, request):
     """Each throw's trial (the still before it to the still after it): the required limits
-    (scripts/bench_accuracy.py's), with either attitude (aided the default)."""
+    (scripts/bench_accuracy.py's), with either attitude."""
     s, cal = request.getfixturevalue(name)
     config = with_attitude(s.config, attitude)
     for start, end in throws(s):
