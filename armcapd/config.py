@@ -262,8 +262,10 @@ SCHEMA: dict[str, Any] = {
     },
     "estimator": {   # the models behind the pose
         "attitude": Str(default="strapdown", choices=("aided", "strapdown"),
-                        doc="aided: gravity-aided tilt and gyro bias in motion (rest, gates); "
-                            "strapdown: gyro integration from the tare, tilt and gyro biases re-tared in stills"),
+                        doc="aided: strapdown plus gyro bias at rest and a gravity-aided tilt "
+                            "correction, held from a still into the motion after it and in fast "
+                            "motion; strapdown: gyro integration from the tare, tilt and gyro "
+                            "biases re-tared in stills"),
         "shoulder": Str(default="free", choices=("free", "fixed"),
                         doc="free: the upper-arm sensor's position double-integrated; fixed: the "
                             "shoulder held at the world origin, positions from the orientations"),
