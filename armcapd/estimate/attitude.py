@@ -40,8 +40,8 @@ Per sample, in this order (:func:`orientations` is the batch driver):
    (world) with the rest detector's time constant and set to steady state there, so a still
    levels the tilt within ~1 s as the kernel's re-tare does. Cost: ~30 flops.
 
-``attitude = "strapdown"`` (``aided`` 0) runs stage 2 alone with the tare's bias: today's pure
-integration. Measured cost: scripts/bench_attitude.py (ns/sample, aided and strapdown).
+``attitude = "strapdown"`` (``aided`` 0) runs stage 2 alone: pure integration with the gyro
+biases of the tare and of the kernel's re-tares. Measured cost: scripts/bench_attitude.py (ns/sample, aided and strapdown).
 
 The stages the estimator kernel calls are compiled without numba's reference counting
 (``_nrt=False``; they allocate nothing and return no array): an array argument is otherwise an
@@ -63,7 +63,7 @@ from .rotation import rotate_flat as _rotate_body
 from .rotation import rotvec as _rotvec
 
 # --- params layout (make_params) -------------------------------------------------------------
-P_AIDED = 0        # 1: stages 1, 3, 4 on; 0: strapdown (the tare's bias, pure integration)
+P_AIDED = 0        # 1: stages 1, 3, 4 on; 0: strapdown (pure integration, biases from the (re-)tares)
 P_REST_TAU = 1     # rest detector's low-pass time constant, s
 P_REST_W = 2       # rest: |w - mean w| below this, rad/s
 P_REST_A = 3       # rest: |f - mean f| below this, m/s^2
