@@ -111,24 +111,24 @@ def spans(info):
 
 def compare(rows, truth):
     """The metrics of pose rows against the truth (upper-arm sensor displacement from the tare)."""
-    from armcapd import pose as P
+    from armcapd import pose
 
     t_truth = truth["t"]
-    idx = np.clip(np.searchsorted(t_truth, rows[:, P.T] - 1e-9), 0, len(t_truth) - 1)
-    ok = np.isfinite(rows[:, P.ELBOW])
+    idx = np.clip(np.searchsorted(t_truth, rows[:, pose.T] - 1e-9), 0, len(t_truth) - 1)
+    ok = np.isfinite(rows[:, pose.ELBOW])
     idx, r = idx[ok], rows[ok]
     i0 = idx[0]                       # the tare (process writes rows from the trial's start)
-    up, fo = r[:, P.UPPER], r[:, P.FORE]
+    up, fo = r[:, pose.UPPER], r[:, pose.FORE]
     yaw = yaw_fit(np.vstack([up, fo]), np.vstack([truth["upper"][idx], truth["fore"][idx]]))
     Rz = rot_z(yaw)
     out = {"yaw_deg": yaw,
            "upper_rms_deg": float(np.sqrt(np.mean(angle_deg(up @ Rz.T, truth["upper"][idx]) ** 2))),
            "fore_rms_deg": float(np.sqrt(np.mean(angle_deg(fo @ Rz.T, truth["fore"][idx]) ** 2)))}
-    el = r[:, P.ELBOW]
+    el = r[:, pose.ELBOW]
     out["elbow_rms_deg"] = float(np.sqrt(np.mean((el - truth["elbow_deg"][idx]) ** 2)))
     out["elbow_R"] = pearson(el, truth["elbow_deg"][idx])
     ref = truth["sensor1"][idx] - truth["sensor1"][i0]
-    est = r[:, P.SENSOR1] @ Rz.T
+    est = r[:, pose.SENSOR1] @ Rz.T
     out["pos_rms_cm"] = float(100 * np.sqrt(np.mean(np.sum((est - ref) ** 2, axis=1))))
     for k, ax in enumerate("xyz"):
         out[f"R_{ax}"] = pearson(est[:, k], ref[:, k]) if np.ptp(ref[:, k]) > 1e-3 else float("nan")

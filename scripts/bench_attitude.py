@@ -15,7 +15,7 @@ import time
 
 import numpy as np
 
-from armcapd.estimate import attitude as A
+from armcapd.estimate import attitude
 from armcapd.estimate.rotation import integrate_frames
 from armcapd.units import G
 
@@ -39,11 +39,11 @@ def time_run(params, t, gyro, acc, repeats=5):
     best = np.inf
     for _ in range(repeats):
         E = np.eye(3).ravel().copy()
-        state = A.new_state()
+        state = attitude.new_state()
         q, c = np.empty((n, 4)), np.empty(n)
         r, h, b = np.empty(n, dtype=np.bool_), np.empty(n, dtype=np.bool_), np.empty((n, 3))
         t0 = time.perf_counter()
-        A.run(E, state, params, t, gyro, acc, q, c, r, h, b)
+        attitude.run(E, state, params, t, gyro, acc, q, c, r, h, b)
         best = min(best, time.perf_counter() - t0)
     return best / n * 1e9
 
@@ -53,11 +53,11 @@ def main(argv=None):
     ap.add_argument("--seconds", type=float, default=600.0)
     ap.add_argument("--rate", type=float, default=1000.0)
     args = ap.parse_args(argv)
-    A.warm()
+    attitude.warm()
     t, gyro, acc = motion(args.seconds, args.rate)
-    aided = time_run(A.make_params(), t, gyro, acc)
-    nomb = time_run(A.make_params(motion_bias=False), t, gyro, acc)
-    strap = time_run(A.make_params(aided=False), t, gyro, acc)
+    aided = time_run(attitude.make_params(), t, gyro, acc)
+    nomb = time_run(attitude.make_params(motion_bias=False), t, gyro, acc)
+    strap = time_run(attitude.make_params(aided=False), t, gyro, acc)
     base = np.inf
     for _ in range(5):
         t0 = time.perf_counter()

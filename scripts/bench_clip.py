@@ -77,8 +77,8 @@ def calibrate(s):
 def measure(s, cal, work):
     from armcapd import config as _config
     from armcapd import dumps
-    from armcapd import flags as F
-    from armcapd import reconstruct as R
+    from armcapd import flags
+    from armcapd import reconstruct
     from armcapd.daemon import make_fusion
     from armcapd import offline
     from armcapd.sim.session import write_session
@@ -92,13 +92,13 @@ def measure(s, cal, work):
     dt = 1.0 / s.rate_hz
     out = {"clip_ms": 0.0, "peak_dps": 0.0, "after_on": 0.0, "after_off": 0.0, "unrecon": 0}
     for i in range(2):
-        sat = (held.flags[:, i] & F.GYRO_HIGH_SAT) != 0
+        sat = (held.flags[:, i] & flags.GYRO_HIGH_SAT) != 0
         idx = np.flatnonzero(sat)
-        out["unrecon"] += int(((got.flags[:, i] & F.GYRO_HIGH_SAT) != 0).sum())
+        out["unrecon"] += int(((got.flags[:, i] & flags.GYRO_HIGH_SAT) != 0).sum())
         for r in (np.split(idx, np.flatnonzero(np.diff(idx) > 1) + 1) if len(idx) else []):
             out["clip_ms"] = max(out["clip_ms"], 1000.0 * len(r) * dt)
             out["peak_dps"] = max(out["peak_dps"], float(np.degrees(np.abs(true[r, i]).max())))
-            span = slice(r[0] - 5, r[-1] + R.POST + 1)
+            span = slice(r[0] - 5, r[-1] + reconstruct.POST + 1)
             Rt = rotation(true[span, i], dt)
             out["after_on"] = max(out["after_on"], angle(rotation(got.gyro[span, i], dt), Rt))
             out["after_off"] = max(out["after_off"], angle(rotation(held.gyro[span, i], dt), Rt))

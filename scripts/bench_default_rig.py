@@ -24,8 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
-from armcapd import config as C
-from armcapd import flags as F
+from armcapd import config
+from armcapd import flags
 from armcapd import sim
 from armcapd.stream.client import Subscriber
 
@@ -55,7 +55,7 @@ def main(argv=None):
     ap.add_argument("--minutes", type=float, default=10.0)
     ap.add_argument("--speed", type=float, default=1.0, help="the rig's pace (x real time)")
     args = ap.parse_args(argv)
-    cfg = C.load_default()
+    cfg = config.load_default()
     session = sim.synthesize(cfg.raw["driver"]["options"]["scenario"],
                              cfg.raw["driver"]["options"].get("seed", 0))
     rate = cfg.rate_hz
@@ -67,7 +67,7 @@ def main(argv=None):
                "driver": {**cfg.raw["driver"], "options": {**cfg.raw["driver"]["options"],
                                                            "speed": args.speed}}}
         path = Path(tmp) / "default.toml"
-        path.write_text(C.dumps(raw))
+        path.write_text(config.dumps(raw))
         sub = Subscriber(pub, topics=("pose",), rcvhwm=1_000_000)
         proc = subprocess.Popen([sys.executable, "-m", "armcapd", "run", "-c", str(path)],
                                 stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
@@ -90,12 +90,12 @@ def main(argv=None):
             proc.wait(timeout=60)
             sub.close()
     seq, pos, fl = seq[:k], pos[:k], fl[:k]
-    tared = (fl & (F.NO_TARE | F.IN_TARE)) == 0
+    tared = (fl & (flags.NO_TARE | flags.IN_TARE)) == 0
     per, cont, yaw = truths(session, seq)
     n = len(session.t)
     print(f"{k} poses ({k / rate / 60:.2f} min of stream, {time.monotonic() - t0:.0f} s wall), "
           f"lost {sub.lost}; the session: {n / rate:.1f} s, ends turned {yaw:.2f} deg")
-    settled = tared & ((fl & F.PROVISIONAL) == 0)
+    settled = tared & ((fl & flags.PROVISIONAL) == 0)
     print(f"rows not PROVISIONAL (corrected, or stills after a correction): "
           f"{settled.sum() / max(tared.sum(), 1):.0%} of the tared ones")
     for name, ref in (("per session", per), ("continuing", cont)):

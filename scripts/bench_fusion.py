@@ -16,7 +16,7 @@ import timeit
 
 import numpy as np
 
-from armcapd import config as C
+from armcapd import config
 from armcapd.fusion import WORKERS, Corrections, Fusion, Matching
 from armcapd.fusion_kernels import BIT_HI, BIT_LO, RNG_HI, RNG_LO
 
@@ -31,7 +31,7 @@ def make_counts(cfg, n, seed=0):
     cmax = (1 << cfg.adc["bits"]) - 1
     t = np.arange(n) / cfg.rate_hz
     counts = np.empty((n, 24), dtype=np.uint16)
-    for s in C.SENSORS:
+    for s in config.SENSORS:
         for p in PARTS:
             part = cfg.sensors[s].parts[p]
             r_lo = cfg.sensors[s].parts[p.split("_")[0] + "_low"].range
@@ -86,7 +86,7 @@ def main():
     ap.add_argument("--hours", type=float, default=1.0)
     ap.add_argument("--repeat", type=int, default=3)
     args = ap.parse_args()
-    cfg = C.load_default()
+    cfg = config.load_default()
     n = int(args.hours * 3600 * cfg.rate_hz)
     counts = make_counts(cfg, n)
     rng = np.random.default_rng(1)

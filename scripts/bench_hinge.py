@@ -54,7 +54,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_real_data import load, quat_to_matrix  # noqa: E402
 
-from armcapd import config as C  # noqa: E402
+from armcapd import config  # noqa: E402
 from armcapd.dumps import imu_csv  # noqa: E402
 from armcapd.estimate import free_motion as fm  # noqa: E402
 from armcapd.estimate.calibration import Calibration  # noqa: E402
@@ -74,8 +74,8 @@ def imu_csv_config(path, rate_hz=50.0):
                 "acc_unit": "m/s^2", "gyro_unit": "rad/s"}
     raw = {"input": {"format": "imu-csv", "rate_hz": rate_hz, "time": "t",
                      "upper_arm": sensor(1), "forearm": sensor(2)},
-           "sensors": {k: {"link_length_m": 0.3, "sensor_distance_m": 0.15} for k in C.SENSORS}}
-    Path(path).write_text(C.dumps(raw))
+           "sensors": {k: {"link_length_m": 0.3, "sensor_distance_m": 0.15} for k in config.SENSORS}}
+    Path(path).write_text(config.dumps(raw))
     return path
 
 
@@ -171,7 +171,7 @@ def trial(path, long_k):
         if rc:
             return {"name": tr.name, "refused": err.strip(), "status": rc}
         cal = Calibration.load(cal_path)
-        d = imu_csv.read(path, C.load(cfg))
+        d = imu_csv.read(path, config.load(cfg))
         elbow, t = elbow_of(path, cfg, cal_path, tmp / "POSE.csv")
         if len(elbow) != len(d.gyro):
             raise SystemExit(f"{path.name}: POSE.csv has {len(elbow)} rows for {len(d.gyro)} samples")

@@ -35,7 +35,7 @@ import time
 
 import numpy as np
 
-from armcapd.estimate import kernels as K
+from armcapd.estimate import kernels
 from armcapd.estimate.calibration import Calibration
 from armcapd.estimate.estimator import Estimator
 from armcapd.pose import WIDTH
@@ -84,7 +84,7 @@ def numpy_loop(t, gyro, acc, E0):
     v = np.zeros(3)
     p = np.zeros(3)
     a_prev = np.zeros(3)
-    g = np.array([0.0, 0.0, K.G])
+    g = np.array([0.0, 0.0, kernels.G])
     out = np.empty((len(t), WIDTH))
     I3 = np.eye(3)
     for k in range(1, len(t)):
@@ -127,13 +127,13 @@ def main(argv=None):
     print(f"data: the 'paper' session tiled to {n} samples ({n / s.rate_hz:.0f} s at "
           f"{s.rate_hz:g} Hz), 2 sensors")
 
-    K.warm()
+    kernels.warm()
     out = np.empty((n, WIDTH))
 
-    kparams = kernel_params(K, s.config, cal, attitude="aided")
+    kparams = kernel_params(kernels, s.config, cal, attitude="aided")
 
     def kernel():
-        K.integrate(t, dseq, gyro, acc, pf, kparams, K.new_state(kparams), out)
+        kernels.integrate(t, dseq, gyro, acc, pf, kparams, kernels.new_state(kparams), out)
 
     from armcapd.fusion import Fusion
     fusion = Fusion(s.config)
@@ -141,13 +141,13 @@ def main(argv=None):
 
     def fused():
         f = fusion.convert(counts)
-        K.integrate(t, dseq, f.gyro, f.acc, f.flags, kparams, K.new_state(kparams), out)
+        kernels.integrate(t, dseq, f.gyro, f.acc, f.flags, kparams, kernels.new_state(kparams), out)
 
-    sparams = kernel_params(K, s.config, cal, attitude="strapdown")
+    sparams = kernel_params(kernels, s.config, cal, attitude="strapdown")
     out_s = np.empty((n, WIDTH))
 
     def strapdown():
-        K.integrate(t, dseq, gyro, acc, pf, sparams, K.new_state(sparams), out_s)
+        kernels.integrate(t, dseq, gyro, acc, pf, sparams, kernels.new_state(sparams), out_s)
 
     fns = {"kernel": kernel, "strapdown": strapdown, "fusion": lambda: fusion.convert(counts),
            "fused": fused}
@@ -195,7 +195,7 @@ def main(argv=None):
         import imufusion
         mi = 20000
         gd = np.degrees(gyro[:mi])
-        ag = acc[:mi] / K.G
+        ag = acc[:mi] / kernels.G
 
         def imu_run():
             for i in range(2):
@@ -227,11 +227,11 @@ def main(argv=None):
         for _ in range(calls):
             e.update(ts, ds_, gs, as_, ps_)
         per = (time.perf_counter() - t0) / calls
-        st = K.new_state(e.params)
+        st = kernels.new_state(e.params)
         o = np.empty((b, WIDTH))
         t0 = time.perf_counter()
         for _ in range(calls):
-            K.integrate(ts, ds_, gs, as_, ps_, e.params, st, o)
+            kernels.integrate(ts, ds_, gs, as_, ps_, e.params, st, o)
         raw = (time.perf_counter() - t0) / calls
         print(f"{b:2d}-sample blocks: Estimator.update {per * 1e6:7.2f} us/call, kernels.integrate "
               f"alone {raw * 1e6:7.2f} us/call ({b * 1e3 / s.rate_hz:g} ms of data per call)")

@@ -46,7 +46,7 @@ import numpy as np
 import psutil
 import zmq
 
-from armcapd import config as C
+from armcapd import config
 from armcapd.drivers.sim import DEFAULT_BLOCK
 from armcapd.flags import STILL
 
@@ -186,7 +186,7 @@ def start_daemon(ctx, tmp: Path, env: dict, realtime: int = 0, block: int | None
     ``[daemon] realtime_priority``, ``block`` the sim driver's block (None: its default),
     ``shoulder`` its ``[estimator] shoulder`` ("fixed": no motions):
     (process, SUB socket, seconds from the spawn to the first pose)."""
-    raw = C.load_default().raw
+    raw = config.load_default().raw
     pub_ep, ctl_ep = f"tcp://127.0.0.1:{free_port()}", f"tcp://127.0.0.1:{free_port()}"
     opts = {**raw["driver"]["options"], **({"block": block} if block else {})}
     raw = {**raw, "stream": {**raw["stream"], "pub": pub_ep, "ctl": ctl_ep},
@@ -194,7 +194,7 @@ def start_daemon(ctx, tmp: Path, env: dict, realtime: int = 0, block: int | None
            "driver": {**raw["driver"], "options": opts},
            "estimator": {**raw.get("estimator", {}), "shoulder": shoulder}}
     cfg = tmp / "bench.toml"
-    cfg.write_text(C.dumps(raw))
+    cfg.write_text(config.dumps(raw))
     sub = subscriber(ctx, pub_ep)
     t_spawn = time.monotonic()
     log = tmp / "daemon.log"

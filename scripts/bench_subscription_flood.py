@@ -20,7 +20,7 @@ from pathlib import Path
 
 import zmq
 
-from armcapd import config as C
+from armcapd import config
 from armcapd.stream import control
 from armcapd.stream.client import Subscriber
 
@@ -53,9 +53,9 @@ def main():
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as d:
         pub, ctl = f"ipc://{d}/pub", f"ipc://{d}/ctl"
-        raw = C.load_default().raw
+        raw = config.load_default().raw
         cfg = Path(d) / "rig.toml"
-        cfg.write_text(C.dumps({**raw, "stream": {**raw["stream"], "pub": pub, "ctl": ctl}}))
+        cfg.write_text(config.dumps({**raw, "stream": {**raw["stream"], "pub": pub, "ctl": ctl}}))
         proc = subprocess.Popen([sys.executable, "-m", "armcapd", "run", "-c", str(cfg)],
                                 stderr=subprocess.DEVNULL)
         ctx = zmq.Context()

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from armcapd.estimate import attitude as A
+from armcapd.estimate import attitude
 from armcapd.estimate.calibration import Calibration
 from armcapd.fusion import Corrections, Fusion, Matching
 from armcapd.sim import synthesize, write_session
@@ -76,9 +76,9 @@ def check(scenario, seed, params=None):
     for i, name in enumerate(("upper_arm", "forearm")):
         R = s.truth["E1" if i == 0 else "E2"]
         out[name] = {}
-        for method, p in (("aided", params if params is not None else A.make_params()),
-                          ("strapdown", A.make_params(aided=False))):
-            q, tr = A.orientations(s.rate_hz, gyro[:, i], acc[:, i], p, trace=True)
+        for method, p in (("aided", params if params is not None else attitude.make_params()),
+                          ("strapdown", attitude.make_params(aided=False))):
+            q, tr = attitude.orientations(s.rate_hz, gyro[:, i], acc[:, i], p, trace=True)
             E = quat_to_matrix(q)
             H = heading_fit(E, R)
             tot, inc = errors_deg(E, R, H)

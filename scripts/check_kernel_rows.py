@@ -19,7 +19,7 @@ import sys
 
 import numpy as np
 
-from armcapd.estimate import kernels as K
+from armcapd.estimate import kernels
 from armcapd.estimate.calibration import Calibration
 from armcapd.fusion import Fusion
 from armcapd.pose import WIDTH
@@ -53,19 +53,19 @@ def params_of(s, attitude, mode):
     st = s.config.section("still")
     still = (st["gyro_dps"], st["acc_g"], st["window_s"], st["min_s"], st["tare_s"], st["retare"])
     if mode == "orientation":
-        return K.orientation_params(s.config.rate_hz, *still, attitude=attitude)
+        return kernels.orientation_params(s.config.rate_hz, *still, attitude=attitude)
     up, fore = s.config.sensors["upper_arm"], s.config.sensors["forearm"]
-    return K.make_params(s.config.rate_hz, cal.e1, cal.e2, cal.L1, cal.L2, up.link_length_m,
+    return kernels.make_params(s.config.rate_hz, cal.e1, cal.e2, cal.L1, cal.L2, up.link_length_m,
                          fore.link_length_m, up.sensor_distance_m, *still, attitude=attitude,
                          fixed_shoulder=mode == "fixed")
 
 
 def run(t, dseq, gyro, acc, fl, params, blocks):
-    state = K.new_state(params)
+    state = kernels.new_state(params)
     out = np.empty((len(t), WIDTH))
     a = 0
     for b in blocks:
-        K.integrate(t[a:b], dseq[a:b], gyro[a:b], acc[a:b], fl[a:b], params, state, out[a:b])
+        kernels.integrate(t[a:b], dseq[a:b], gyro[a:b], acc[a:b], fl[a:b], params, state, out[a:b])
         a = b
     return out, state
 
@@ -105,8 +105,8 @@ def main(argv=None):
     for key, out, state in cases():
         for what, a in (("rows", out), ("state", state)):
             b = ref[f"{key}:{what}"]
-            if what == "state" and "TMP" in K.STATE.offsets and len(a) > len(b):
-                o = K.STATE.offsets["TMP"]   # scratch: no meaning between calls
+            if what == "state" and "TMP" in kernels.STATE.offsets and len(a) > len(b):
+                o = kernels.STATE.offsets["TMP"]   # scratch: no meaning between calls
                 a = np.concatenate([a[:o], a[o + len(a) - len(b):]])
             if a.shape != b.shape:
                 print(f"{key} {what}: shape {a.shape} != {b.shape}")

@@ -22,7 +22,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 from cdp import Browser  # noqa: E402
 
-from armcapd import config as C  # noqa: E402
+from armcapd import config  # noqa: E402
 from armcapd.stream import control  # noqa: E402
 
 
@@ -42,10 +42,10 @@ def main():
         subprocess.run([sys.executable, "-m", "armcapd", "simulate", out, "--scenario", "paper"], check=True)
         subprocess.run([sys.executable, "-m", "armcapd", "calibrate", out / "dump.armcap", "-c",
                         out / "config.toml", "-o", out / "cal.json"], check=True, stdout=subprocess.DEVNULL)
-        raw = C.load(out / "config.toml").raw
+        raw = config.load(out / "config.toml").raw
         pub, ctl = f"ipc://{tmp}/pub", f"ipc://{tmp}/ctl"
         raw["stream"] = {**raw["stream"], "pub": pub, "ctl": ctl}
-        (tmp / "rig.toml").write_text(C.dumps(raw))
+        (tmp / "rig.toml").write_text(config.dumps(raw))
         view = armcapd("view", "--endpoint", pub, "--port", 0, stdout=subprocess.PIPE)
         url = None
         while url is None:

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from armcapd.estimate import attitude as A
+from armcapd.estimate import attitude
 from armcapd.estimate.rotation import integrate_frames
 from armcapd.units import G
 
@@ -93,8 +93,8 @@ def test_aided_bounds_the_drift_that_strapdown_accumulates():
     strapdown's."""
     t, R, w, f = euler_motion(200.0)
     g = sensor(w)
-    qa = A.orientations(200.0, g, f, A.make_params())
-    qs = A.orientations(200.0, g, f, A.make_params(aided=False))
+    qa = attitude.orientations(200.0, g, f, attitude.make_params())
+    qs = attitude.orientations(200.0, g, f, attitude.make_params(aided=False))
     ea, es = inclination_rms_deg(qa, R), inclination_rms_deg(qs, R)
     assert ea < 0.6
     assert ea < es / 3
@@ -106,7 +106,7 @@ def test_any_rate_gives_the_same_error():
     errs = []
     for rate in (50.0, 1000.0):
         t, R, w, f = euler_motion(rate)
-        q = A.orientations(rate, sensor(w), f, A.make_params())
+        q = attitude.orientations(rate, sensor(w), f, attitude.make_params())
         errs.append(inclination_rms_deg(q, R))
     assert max(errs) < 0.6
     assert abs(errs[0] - errs[1]) < 0.1
@@ -118,8 +118,8 @@ def test_times_with_a_gap_match_the_rate():
     t, R, w, f = euler_motion(200.0)
     keep = np.ones(len(t), bool)
     keep[3000:3005] = False
-    q_full = A.orientations(200.0, sensor(w), f, A.make_params())
-    q_gap = A.orientations(t[keep], sensor(w)[keep], f[keep], A.make_params())
+    q_full = attitude.orientations(200.0, sensor(w), f, attitude.make_params())
+    q_gap = attitude.orientations(t[keep], sensor(w)[keep], f[keep], attitude.make_params())
     d = angle_deg(q_gap, B.quat_to_matrix(q_full[keep]))
     assert d.max() < 0.05
 
@@ -131,8 +131,8 @@ def test_nan_sample_is_skipped():
     g = sensor(w)
     g2 = g.copy()
     g2[2500, 1] = np.nan
-    q = A.orientations(t, g2, f, A.make_params())
-    q0 = A.orientations(t, g, f, A.make_params())
+    q = attitude.orientations(t, g2, f, attitude.make_params())
+    q0 = attitude.orientations(t, g, f, attitude.make_params())
     assert np.isnan(q[2500]).all()
     assert np.isfinite(np.delete(q, 2500, axis=0)).all()
     assert angle_deg(np.delete(q, 2500, axis=0),
@@ -145,7 +145,7 @@ def test_bias_tracked_at_rest():
     t, R, w, f = euler_motion(200.0, rest=(3.0, 40.0, 48.0))
     g = sensor(w)
     g[t > 1.0] += np.radians([0.2, 0.0, -0.1])
-    _, tr = A.orientations(200.0, g, f, A.make_params(motion_bias=False), trace=True)
+    _, tr = attitude.orientations(200.0, g, f, attitude.make_params(motion_bias=False), trace=True)
     true = np.radians([0.3 + 0.2, -0.2, 0.25 - 0.1]) * 1.0
     k = np.searchsorted(t, 47.9)
     assert tr["rest"][k]
@@ -158,10 +158,10 @@ def test_strapdown_is_pure_integration_from_the_tare():
     the tare's frame with the tare's bias."""
     t, R, w, f = euler_motion(200.0)
     g = sensor(w)
-    q, tr = A.orientations(200.0, g, f, A.make_params(aided=False), trace=True)
+    q, tr = attitude.orientations(200.0, g, f, attitude.make_params(aided=False), trace=True)
     assert not tr["correction"].any()
     first = t <= 0.5
-    E = integrate_frames(A.tare_frame(f[first].mean(axis=0)),
+    E = integrate_frames(attitude.tare_frame(f[first].mean(axis=0)),
                          np.ascontiguousarray(g - g[first].mean(axis=0)), 1.0 / 200.0)
     assert angle_deg(q, E).max() < 1e-4  # arccos resolves ~1e-6 deg
 
@@ -187,10 +187,10 @@ def test_no_correction_during_fast_motion():
     the rates from the burst's start (to 1e-4 deg)."""
     rate = 1000.0
     t, R, w, f, burst = burst_motion(rate)
-    p = A.make_params()
-    q, tr = A.orientations(rate, sensor(w, gain=0.0, bias_dps=(0, 0, 0)), f, p, trace=True)
+    p = attitude.make_params()
+    q, tr = attitude.orientations(rate, sensor(w, gain=0.0, bias_dps=(0, 0, 0)), f, p, trace=True)
     k0, k1 = np.flatnonzero(burst)[[0, -1]]
-    k2 = k1 + int(p[A.P_FAST_HOLD] * rate)
+    k2 = k1 + int(p[attitude.P_FAST_HOLD] * rate)
     assert np.abs(tr["correction"][(t > 8.0) & (t < 11.0)]).sum() > 0
     assert not tr["correction"][k0:k2].any()
     assert tr["held"][k0:k2].all()
@@ -243,8 +243,8 @@ def broad():
     rows = {}
     for path in sorted((DATA / "broad").glob("*.csv")):
         b = B.broad_trial(path, 0)
-        qs = {"aided": A.orientations(1.0 / b.dt, b.gyro, b.acc, A.make_params()),
-              "strapdown": A.orientations(1.0 / b.dt, b.gyro, b.acc, A.make_params(aided=False)),
+        qs = {"aided": attitude.orientations(1.0 / b.dt, b.gyro, b.acc, attitude.make_params()),
+              "strapdown": attitude.orientations(1.0 / b.dt, b.gyro, b.acc, attitude.make_params(aided=False)),
               "vqf": vqf.VQF(b.dt).updateBatch(b.gyro, b.acc)["quat6D"]}
         rows[b.name] = {k: B.summary_error(b, q)[0] for k, q in qs.items()}
     return rows

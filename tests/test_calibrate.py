@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from armcapd.estimate import fit
-from armcapd.estimate import windows as W
+from armcapd.estimate import windows
 from armcapd.fusion import Fusion
 from armcapd.sim import synthesize, write_session
 from armcapd.units import DEG
@@ -62,10 +62,10 @@ def test_finds_the_protocol_windows(session):
     s, _ = session
     fu = Fusion(s.config).convert(s.counts)
     st = s.config.section("still")
-    found = W.find(fu.gyro, fu.acc, s.rate_hz, st["gyro_dps"], st["acc_g"], st["window_s"], st["min_s"])
+    found = windows.find(fu.gyro, fu.acc, s.rate_hz, st["gyro_dps"], st["acc_g"], st["window_s"], st["min_s"])
     truth = s.info["windows"]
     for kind in ("static_hanging", "locked_elbow", "elbow_flexion"):
-        w = W.first(found, kind)
+        w = windows.first(found, kind)
         assert w is not None, kind
         t0, t1 = w.seconds(s.rate_hz)
         a, b = truth[kind]

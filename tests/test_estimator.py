@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from armcapd import config as C
-from armcapd import flags as F
-from armcapd import pose as P
+from armcapd import flags
+from armcapd import pose
 from armcapd.errors import ArmcapError
 from armcapd.estimate.calibration import Calibration, CalFileError, load
 from armcapd.estimate.estimator import Estimator, EstimatorInputError
@@ -64,23 +64,23 @@ def test_truth_rates_and_forces_reproduce_the_truth(scenario, paper):
     n = len(s.t)
     cuts = np.unique(np.concatenate([[0, n], rng.integers(0, n, 300)]))
     rows = feed(est, s.t, tr["gyro"], tr["acc"], blocks=list(cuts))
-    ok = ~np.isnan(rows[:, P.ELBOW])
+    ok = ~np.isnan(rows[:, pose.ELBOW])
     k0 = np.argmax(ok)
     assert ok[k0:].all() and s.t[k0] < 1.0
     summ = est.summary()
     assert summ["tare"] == "tared" and summ["tares"] == 1 and not summ["heading_fallback"]
     assert summ["samples"] == n and summ["retares"] >= 4
-    e1 = angle_deg(rows[ok][:, P.E1].reshape(-1, 3, 3), tr["E1"][ok]).max()
-    e2 = angle_deg(rows[ok][:, P.E2].reshape(-1, 3, 3), tr["E2"][ok]).max()
-    el = np.abs(rows[ok, P.ELBOW] - tr["elbow_deg"][ok]).max()
+    e1 = angle_deg(rows[ok][:, pose.E1].reshape(-1, 3, 3), tr["E1"][ok]).max()
+    e2 = angle_deg(rows[ok][:, pose.E2].reshape(-1, 3, 3), tr["E2"][ok]).max()
+    el = np.abs(rows[ok, pose.ELBOW] - tr["elbow_deg"][ok]).max()
     pos = {k: np.abs(rows[ok][:, sl] - tr[k][ok]).max()
-           for k, sl in (("sensor1", P.SENSOR1), ("shoulder", P.SHOULDER),
-                         ("elbow", P.ELBOW_POS), ("wrist", P.WRIST))}
+           for k, sl in (("sensor1", pose.SENSOR1), ("shoulder", pose.SHOULDER),
+                         ("elbow", pose.ELBOW_POS), ("wrist", pose.WRIST))}
     print(f"{scenario}: max E1 {e1:.2e} deg, E2 {e2:.2e} deg, elbow {el:.2e} deg, positions "
           + ", ".join(f"{k} {v * 1e3:.2f} mm" for k, v in pos.items()))
     assert e1 < 1e-3 and e2 < 1e-3 and el < 1e-3
-    assert np.abs(rows[ok][:, P.UPPER] - tr["upper"][ok]).max() < 1e-5
-    assert np.abs(rows[ok][:, P.FORE] - tr["fore"][ok]).max() < 1e-5
+    assert np.abs(rows[ok][:, pose.UPPER] - tr["upper"][ok]).max() < 1e-5
+    assert np.abs(rows[ok][:, pose.FORE] - tr["fore"][ok]).max() < 1e-5
     assert max(pos.values()) < 0.01
 
 
@@ -93,8 +93,8 @@ def test_tare_request_reset_position_and_reconnect(paper):
     i_tare = int(0.3 * s.rate_hz)
     a = feed(est, s.t[:i_tare], tr["gyro"][:i_tare], tr["acc"][:i_tare])
     assert est.summary()["tare"] == "in_tare"
-    assert (a[:, P.FLAGS].astype(int) & (F.NO_TARE | F.IN_TARE)).all()
-    assert np.isnan(a[:, P.ELBOW]).all()
+    assert (a[:, pose.FLAGS].astype(int) & (flags.NO_TARE | flags.IN_TARE)).all()
+    assert np.isnan(a[:, pose.ELBOW]).all()
     # through the locked-elbow rotation to the still after it
     w = s.info["windows"]
     i1 = int((w["locked_elbow"][1] + 0.5) * s.rate_hz)
@@ -104,30 +104,30 @@ def test_tare_request_reset_position_and_reconnect(paper):
     est.reset_position()
     i2 = i1 + 200
     c = feed(est, s.t[i1:i2], tr["gyro"][i1:i2], tr["acc"][i1:i2])
-    assert np.abs(c[:, P.SENSOR1]).max() < 1e-9
-    assert np.abs(b[-1, P.SENSOR1]).max() > 0.001 or np.abs(tr["sensor1"][i1]).max() < 0.001
+    assert np.abs(c[:, pose.SENSOR1]).max() < 1e-9
+    assert np.abs(b[-1, pose.SENSOR1]).max() > 0.001 or np.abs(tr["sensor1"][i1]).max() < 0.001
     # a tare on request: nan until a new one is done, then the same frames as the truth
     est.request_tare()
     assert est.summary()["tare"] == "none"
     i3 = i2 + 600
     d = feed(est, s.t[i2:i3], tr["gyro"][i2:i3], tr["acc"][i2:i3])
-    fd = d[:, P.FLAGS].astype(int)
-    assert (fd[:400] & F.IN_TARE).all() and np.isnan(d[:400, P.ELBOW]).all()
+    fd = d[:, pose.FLAGS].astype(int)
+    assert (fd[:400] & flags.IN_TARE).all() and np.isnan(d[:400, pose.ELBOW]).all()
     assert est.summary()["tares"] == 2 and est.summary()["tare"] == "tared"
-    assert np.isfinite(d[-1, :P.FLAGS]).all()
-    assert np.abs(d[-1, P.SENSOR1]).max() < 1e-9
+    assert np.isfinite(d[-1, :pose.FLAGS]).all()
+    assert np.abs(d[-1, pose.SENSOR1]).max() < 1e-9
     # the still is the same physical pose: the frames agree with the first tare's
-    assert angle_deg(d[-1, P.E1].reshape(3, 3), c[-1, P.E1].reshape(3, 3)) < 1e-4
+    assert angle_deg(d[-1, pose.E1].reshape(3, 3), c[-1, pose.E1].reshape(3, 3)) < 1e-4
     # reconnect: RECONNECTED and NO_TARE until a new tare is done
     est.notify_reconnect()
     i4 = int(w["stills"][2][1] * s.rate_hz)     # the end of the still after the flexion
     e = feed(est, s.t[i3:i4], tr["gyro"][i3:i4], tr["acc"][i3:i4])
-    fe = e[:, P.FLAGS].astype(int)
-    done = np.flatnonzero(~np.isnan(e[:, P.ELBOW]))
+    fe = e[:, pose.FLAGS].astype(int)
+    done = np.flatnonzero(~np.isnan(e[:, pose.ELBOW]))
     # the arm is still at the reconnect: the new tare takes that still, tare_s from the reconnect
     assert done[0] == round(s.config.section("still")["tare_s"] * s.rate_hz) - 1
-    assert (fe[:done[0]] & F.RECONNECTED).all() and (fe[:99] & F.NO_TARE).all()
-    assert not (fe[done[0]:] & F.RECONNECTED).any()
+    assert (fe[:done[0]] & flags.RECONNECTED).all() and (fe[:99] & flags.NO_TARE).all()
+    assert not (fe[done[0]:] & flags.RECONNECTED).any()
     assert est.summary()["tares"] == 3
 
 
@@ -140,12 +140,12 @@ def test_load_calibration_needs_a_new_tare_and_uses_the_new_axes(paper):
     m = int(1.0 * s.rate_hz)
     r1 = feed(est, s.t[:m], tr["gyro"][:m], tr["acc"][:m])
     # the flipped axis turns the world by 180 deg about z
-    assert angle_deg(r1[-1, P.E1].reshape(3, 3), tr["E1"][m - 1]) == pytest.approx(180, abs=1e-3)
+    assert angle_deg(r1[-1, pose.E1].reshape(3, 3), tr["E1"][m - 1]) == pytest.approx(180, abs=1e-3)
     est.load_calibration(cal)
     assert est.calibration is cal and est.summary()["tare"] == "none"
     r2 = feed(est, s.t[m:2 * m], tr["gyro"][m:2 * m], tr["acc"][m:2 * m])
-    assert np.isnan(r2[0, P.ELBOW])
-    assert angle_deg(r2[-1, P.E1].reshape(3, 3), tr["E1"][2 * m - 1]) < 1e-4
+    assert np.isnan(r2[0, pose.ELBOW])
+    assert angle_deg(r2[-1, pose.E1].reshape(3, 3), tr["E1"][2 * m - 1]) < 1e-4
 
 
 def test_bad_input_is_refused_with_a_clear_error(paper):
@@ -161,7 +161,7 @@ def test_bad_input_is_refused_with_a_clear_error(paper):
     with pytest.raises(EstimatorInputError, match="part_flags"):
         est.update(t, ones, g, g, np.zeros((4, 2)))
     assert issubclass(EstimatorInputError, ArmcapError)
-    assert est.update(t[:0], ones[:0], g[:0], g[:0], pf[:0]).shape == (0, P.WIDTH)
+    assert est.update(t[:0], ones[:0], g[:0], g[:0], pf[:0]).shape == (0, pose.WIDTH)
 
 
 def test_still_config_is_honoured(paper):
@@ -173,13 +173,13 @@ def test_still_config_is_honoured(paper):
     tr = paper.truth
     a = feed(on, paper.t, tr["gyro"], tr["acc"])
     b = feed(off, paper.t, tr["gyro"], tr["acc"])
-    fa, fb = a[:, P.FLAGS].astype(int), b[:, P.FLAGS].astype(int)
-    assert (fa & F.RETARE).sum() >= 4 and not (fb & F.RETARE).any()
+    fa, fb = a[:, pose.FLAGS].astype(int), b[:, pose.FLAGS].astype(int)
+    assert (fa & flags.RETARE).sum() >= 4 and not (fb & flags.RETARE).any()
     assert off.summary()["retares"] == 0
     # one re-tare in each still of the protocol after the first, 1 s after the arm came to rest
     # (a little before the phase's nominal start, as the motion fades out)
     starts = [a for a, _ in paper.info["windows"]["stills"][1:]]
-    times = paper.t[np.flatnonzero(fa & F.RETARE)]
+    times = paper.t[np.flatnonzero(fa & flags.RETARE)]
     assert len(times) == len(starts)
     for tk, t0 in zip(times, starts):
         assert 0.6 < tk - t0 <= 1.0
@@ -249,5 +249,5 @@ def test_heading_fallback_is_reported_and_warned(caplog):
     with caplog.at_level("WARNING", logger="armcapd.estimate"):
         rows = feed(est, t, *arm.signals(t))
     assert est.summary()["heading_fallback"] and est.summary()["tare"] == "tared"
-    assert (rows[-1, P.FLAGS].astype(int) & F.HEADING_FALLBACK)
+    assert (rows[-1, pose.FLAGS].astype(int) & flags.HEADING_FALLBACK)
     assert any("within 10 deg of vertical" in r.getMessage() for r in caplog.records)

@@ -14,7 +14,7 @@ import pytest
 from matplotlib.image import imread
 
 from armcapd import flags as F
-from armcapd import pose as P
+from armcapd import pose
 from armcapd.errors import DataError
 from armcapd.evaluate import align, evaluation, metrics, nexus_csv, posefile, report, resample, takes
 from armcapd.evaluate.take import Take
@@ -50,13 +50,13 @@ def arm(T=8.0, l1=0.6, l2=0.6, d1=0.3):
 
 
 def write_pose(path, t, est, flags=None):
-    rows = np.zeros((len(t), len(P.CSV_COLUMNS)))
+    rows = np.zeros((len(t), len(pose.CSV_COLUMNS)))
     rows[:, 0], rows[:, 1] = t, est["elbow_deg"]
     for k, v in enumerate(posefile.VECTORS):
         rows[:, 2 + 3 * k:5 + 3 * k] = est[v]
-    rows[:, P.CSV_COLUMNS.index("flags")] = 0 if flags is None else flags
+    rows[:, pose.CSV_COLUMNS.index("flags")] = 0 if flags is None else flags
     with open(path, "w") as f:
-        P.write_csv(f, rows)
+        pose.write_csv(f, rows)
 
 
 def turned(truth, yaw_deg, shift=(0.0, 0.0, 0.0)):
@@ -323,7 +323,7 @@ def test_errors_are_clear(tmp_path, capsys):
     assert "knee" in capsys.readouterr().err
     assert main(base + ["--vicon-start", "100"]) == 2
     assert "does not overlap" in capsys.readouterr().err
-    (tmp_path / "short.csv").write_text(",".join(c for c in P.CSV_COLUMNS if c != "flags") + "\n")
+    (tmp_path / "short.csv").write_text(",".join(c for c in pose.CSV_COLUMNS if c != "flags") + "\n")
     assert main(["evaluate", str(tmp_path / "short.csv")] + base[2:]) == 2
     err = capsys.readouterr().err
     assert "short.csv" in err and "flags" in err

@@ -12,9 +12,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from armcapd import config as C
+from armcapd import config
 from armcapd import dumps
-from armcapd import flags as F
+from armcapd import flags
 from armcapd import pose as P
 from armcapd.estimate import fit as protocol
 from armcapd.estimate import free_motion as fm
@@ -317,10 +317,10 @@ def test_cli_free_motion_csv_with_one_axis_is_too_little_excitation(tmp_path):
         return {"acc": [f"a{i}{a}" for a in "xyz"], "gyro": [f"g{i}{a}" for a in "xyz"],
                 "acc_unit": "m/s^2", "gyro_unit": "rad/s"}
     cfg = tmp_path / "c.toml"
-    cfg.write_text(C.dumps({"input": {"format": "imu-csv", "rate_hz": rate, "time": "t",
+    cfg.write_text(config.dumps({"input": {"format": "imu-csv", "rate_hz": rate, "time": "t",
                                       "upper_arm": sensor(1), "forearm": sensor(2)},
                             "sensors": {k: {"link_length_m": 0.3, "sensor_distance_m": 0.15}
-                                        for k in C.SENSORS}}))
+                                        for k in config.SENSORS}}))
     cal = tmp_path / "CAL.json"
     r = cli("calibrate", str(path), "-c", str(cfg), "--free-motion", "-o", str(cal))
     lines = r.stderr.strip().splitlines()
@@ -370,7 +370,7 @@ def test_process_takes_null_links_elbow_about_the_documented_zero(arbitrary, wit
     r = cli("process", str(out / "dump.armcap"), "--calibration", str(cal), "-o", str(pose))
     assert r.returncode == 0, r.stderr
     rows = np.loadtxt(pose, delimiter=",", skiprows=1)
-    tared = (rows[:, P.FLAGS].astype(int) & (F.NO_TARE | F.IN_TARE)) == 0
+    tared = (rows[:, P.FLAGS].astype(int) & (flags.NO_TARE | flags.IN_TARE)) == 0
     assert tared.mean() > 0.9
     k = np.searchsorted(s.t, rows[tared, P.T] - 1e-9)
     el = rows[tared, P.ELBOW]

@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from armcapd import config as C
-from armcapd import flags as F
+from armcapd import flags
 from armcapd import sim
 from armcapd.errors import ConfigError, DataError
 from armcapd.estimate import matching
@@ -143,9 +143,9 @@ def test_blend_band_weights_and_no_step_at_the_switch():
     # the low bit exactly where the high part contributes
     used = np.abs(truth) > a_lo + 0.2
     inside = np.abs(truth) < a_lo - 0.2
-    assert np.all(out.flags[used] & F.GYRO_LOW_SAT)
+    assert np.all(out.flags[used] & flags.GYRO_LOW_SAT)
     assert not np.any(out.flags[inside])
-    assert not np.any(out.flags & (F.ACC_LOW_SAT | F.ACC_HIGH_SAT | F.GYRO_HIGH_SAT))
+    assert not np.any(out.flags & (flags.ACC_LOW_SAT | flags.ACC_HIGH_SAT | flags.GYRO_HIGH_SAT))
 
 
 @pytest.mark.parametrize("sat", [0.95, 0.9])
@@ -168,11 +168,11 @@ def test_saturated_low_part_hands_over_to_high_part_and_high_saturation_flags(sa
     assert np.abs(out.acc[valid_a, 1, 1] / G - acc[valid_a, 1, 1]).max() <= 0.5 * lsb(cfg, "acc_high", 1)[1] * 1.001
     f1 = out.flags[:, 1]
     sel = np.abs(tg - 225) > 0.5
-    assert np.array_equal(((f1 & F.GYRO_LOW_SAT) > 0)[sel], (tg > 225)[sel])
+    assert np.array_equal(((f1 & flags.GYRO_LOW_SAT) > 0)[sel], (tg > 225)[sel])
     sel = np.abs(tg - sat * 4000) > 1
-    assert np.array_equal(((f1 & F.GYRO_HIGH_SAT) > 0)[sel], (tg >= sat * 4000)[sel])
+    assert np.array_equal(((f1 & flags.GYRO_HIGH_SAT) > 0)[sel], (tg >= sat * 4000)[sel])
     sel = np.abs(ta - sat * 120) > 0.05
-    assert np.array_equal(((f1 & F.ACC_HIGH_SAT) > 0)[sel], (ta >= sat * 120)[sel])
+    assert np.array_equal(((f1 & flags.ACC_HIGH_SAT) > 0)[sel], (ta >= sat * 120)[sel])
     assert not out.flags[:, 0].any()                  # the upper arm is untouched
 
 
@@ -184,7 +184,7 @@ def test_low_channel_on_an_adc_rail_inside_its_range_uses_the_high_part():
     acc[:, 0, 0] = [-2.0, -3.2, -4.0]                 # inside 0.75 * 5 g, but past the rail
     out = Fusion(cfg).convert(encode(cfg, {"acc_low": acc, "acc_high": acc}))
     assert np.abs(out.acc[1:, 0, 0] / G - acc[1:, 0, 0]).max() < 0.5 * lsb(cfg, "acc_high")[0] * 1.001
-    assert np.array_equal(out.flags[:, 0] & F.ACC_LOW_SAT, [0, F.ACC_LOW_SAT, F.ACC_LOW_SAT])
+    assert np.array_equal(out.flags[:, 0] & flags.ACC_LOW_SAT, [0, flags.ACC_LOW_SAT, flags.ACC_LOW_SAT])
 
 
 # --- matching ---------------------------------------------------------------------------
@@ -372,7 +372,7 @@ def quantum(s, part):
 @pytest.mark.parametrize("kind", ["gyro", "acc"])
 def test_sim_fused_is_the_low_part_reading_within_its_noise_before_and_after_matching(sessions, scenario, kind):
     s, m = session(sessions, scenario)
-    bit = F.GYRO_LOW_SAT if kind == "gyro" else F.ACC_LOW_SAT
+    bit = flags.GYRO_LOW_SAT if kind == "gyro" else flags.ACC_LOW_SAT
     for fu in (Fusion(s.config), Fusion(s.config, matching=m)):
         out = fu.convert(s.counts)
         for i in range(2):
@@ -387,7 +387,7 @@ def test_sim_fused_is_the_low_part_reading_within_its_noise_before_and_after_mat
 @pytest.mark.parametrize("kind", ["gyro", "acc"])
 def test_sim_fast_matching_brings_the_high_parts_onto_the_low_parts(sessions, kind):
     s, m = session(sessions, "fast")
-    bit = F.GYRO_LOW_SAT if kind == "gyro" else F.ACC_LOW_SAT
+    bit = flags.GYRO_LOW_SAT if kind == "gyro" else flags.ACC_LOW_SAT
     before, after = Fusion(s.config).convert(s.counts), Fusion(s.config, matching=m).convert(s.counts)
     for i, sname in enumerate(C.SENSORS):
         q = m.quality[sname][kind]
@@ -426,7 +426,7 @@ def test_sim_flags_where_the_truth_leaves_the_low_and_high_ranges(sessions):
     s, m = session(sessions, "fast", config=make_config(narrow), key="fast-narrow")
     out = Fusion(s.config, matching=m).convert(s.counts)
     fu = Fusion(s.config)
-    for kind, b_lo, b_hi in (("gyro", F.GYRO_LOW_SAT, F.GYRO_HIGH_SAT), ("acc", F.ACC_LOW_SAT, F.ACC_HIGH_SAT)):
+    for kind, b_lo, b_hi in (("gyro", flags.GYRO_LOW_SAT, flags.GYRO_HIGH_SAT), ("acc", flags.ACC_LOW_SAT, flags.ACC_HIGH_SAT)):
         for i, sname in enumerate(C.SENSORS):
             fl = out.flags[:, i]
             r_lo = s.config.sensors[sname].parts[f"{kind}_low"].range

@@ -11,7 +11,7 @@ import sys
 import numpy as np
 import pytest
 
-from armcapd import config as C
+from armcapd import config
 from armcapd import dumps as dump
 from armcapd import flags
 from armcapd.estimate import fit
@@ -24,12 +24,12 @@ SPEED = 4.0
 
 
 def rig_config(tmp_path, **guided):
-    raw = C.load_default().raw
+    raw = config.load_default().raw
     raw = {**raw, "stream": {**raw["stream"], "pub": f"ipc://{tmp_path}/pub", "ctl": f"ipc://{tmp_path}/ctl"},
            "driver": {"name": "sim", "options": {"scenario": "paper", "seed": 0, "speed": SPEED}},
            "guided": {**raw.get("guided", {}), **guided}}
     path = tmp_path / "rig.toml"
-    path.write_text(C.dumps(raw))
+    path.write_text(config.dumps(raw))
     return path, raw["stream"]["pub"], raw["stream"]["ctl"]
 
 

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import zmq
 
-from armcapd import config as C
+from armcapd import config
 from armcapd import dumps as dump
 from armcapd.estimate.calibration import Calibration
 from armcapd.stream import control
@@ -31,7 +31,7 @@ def rig(tmp_path_factory):
     """(config path, dump path, CAL.json path, pub endpoint, ctl endpoint) of 3 s of the
     still arm; control on TCP (a raw connection can reach it)."""
     d = tmp_path_factory.mktemp("rig")
-    cfg = C.load_default()
+    cfg = config.load_default()
     path = d / "still.armcap"
     dump.write(path, dump.make_header(cfg, "sim", t0=5.0), 100, still_counts(cfg, int(3 * RATE)))
     cal = Calibration(E12=np.eye(3), e1=[0, 1, 0], e2=[0, 1, 0], L1=[0, 0, -1], L2=[0, 0, -1])
@@ -50,7 +50,7 @@ def start_daemon(tmp_path, rig, *extra, preexec_fn=None):
     raw, path, cal = rig
     pub, ctl = f"ipc://{tmp_path}/pub", f"tcp://127.0.0.1:{free_port()}"
     cfg = tmp_path / "rig.toml"
-    cfg.write_text(C.dumps({**raw, "stream": {**raw["stream"], "pub": pub, "ctl": ctl}}))
+    cfg.write_text(config.dumps({**raw, "stream": {**raw["stream"], "pub": pub, "ctl": ctl}}))
     proc = subprocess.Popen([PY, "-m", "armcapd", "run", "-c", str(cfg), "--calibration", str(cal),
                              "--replay", str(path), "--loop", *extra], cwd=tmp_path,
                             env={**os.environ, "PYTHONUNBUFFERED": "1"}, stdout=subprocess.PIPE,

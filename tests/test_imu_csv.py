@@ -15,9 +15,9 @@ import numpy as np
 import pytest
 import zmq
 
-from armcapd import config as C
-from armcapd import flags as F
-from armcapd import pose as P
+from armcapd import config
+from armcapd import flags
+from armcapd import pose
 from armcapd.errors import ArmcapError
 from armcapd.estimate.calibration import Calibration
 from armcapd.units import DEG, G
@@ -53,7 +53,7 @@ def sensor_map(acc, gyro, acc_unit="m/s^2", gyro_unit="rad/s"):
     return {"acc": acc, "gyro": gyro, "acc_unit": acc_unit, "gyro_unit": gyro_unit}
 
 
-GEOMETRY = {s: {"link_length_m": 0.3, "sensor_distance_m": 0.15} for s in C.SENSORS}
+GEOMETRY = {s: {"link_length_m": 0.3, "sensor_distance_m": 0.15} for s in config.SENSORS}
 
 
 def still_config(tmp_path, time_col="t", **more):
@@ -63,7 +63,7 @@ def still_config(tmp_path, time_col="t", **more):
                      "forearm": sensor_map(["bx", "by", "bz"], ["hx", "hy", "hz"], "g", "deg/s")},
            "sensors": GEOMETRY, **more}
     path = tmp_path / "still.toml"
-    path.write_text(C.dumps(raw))
+    path.write_text(config.dumps(raw))
     return path
 
 
@@ -93,7 +93,7 @@ def still_cal(tmp_path_factory):
 
 def read_pose(path):
     lines = Path(path).read_text().splitlines()
-    assert lines[0] == P.CSV_HEADER
+    assert lines[0] == pose.CSV_HEADER
     return np.array([line.split(",") for line in lines[1:]], dtype=float)
 
 
@@ -104,14 +104,14 @@ def test_config_check_takes_the_form_and_show_round_trips(tmp_path):
     path.write_text(doc_config())
     r = cli("config", "check", path)
     assert r.returncode == 0 and "imu-csv" in r.stdout and "285.714 Hz" in r.stdout, r.stderr
-    cfg = C.load(path)
+    cfg = config.load(path)
     assert cfg.physical and cfg.rate_hz == 285.714286
     assert cfg.sensors["forearm"].link_length_m == 0.30 and cfg.sensors["forearm"].parts == {}
     assert "adc" not in cfg.raw
     shown = cli("config", "show", path)
-    assert shown.returncode == 0 and C.loads(shown.stdout).raw == cfg.raw
+    assert shown.returncode == 0 and config.loads(shown.stdout).raw == cfg.raw
     # a counts config is what it was: no [input] appears in it (nor in the dumps it writes)
-    assert "input" not in C.load_default().raw and not C.load_default().physical
+    assert "input" not in config.load_default().raw and not config.load_default().physical
 
 
 @pytest.mark.parametrize("edit, words", [
@@ -143,10 +143,10 @@ def test_config_problems_are_named_with_their_key(tmp_path, edit, words):
 
 def test_input_keys_other_than_format_are_refused_for_counts(tmp_path):
     path = tmp_path / "counts.toml"
-    path.write_text(C.default_path().read_text() + '\n[input]\nformat = "counts"\nrate_hz = 50\n')
+    path.write_text(config.default_path().read_text() + '\n[input]\nformat = "counts"\nrate_hz = 50\n')
     r = cli("config", "check", path)
     assert r.returncode == 2 and "input.rate_hz: only with input.format" in r.stderr, r.stderr
-    path.write_text(C.default_path().read_text() + '\n[input]\nformat = "counts"\n')
+    path.write_text(config.default_path().read_text() + '\n[input]\nformat = "counts"\n')
     assert cli("config", "check", path).returncode == 0
 
 
@@ -235,15 +235,15 @@ def test_process_still_arm_missing_value_is_invalid_and_a_time_step_is_a_gap(tmp
     k0 = len(t) - len(rows)              # process writes from the tare's first sample on
     assert 0 <= k0 < 0.3 * RATE
     np.testing.assert_allclose(rows[:, 0], t[k0:], atol=1e-6)     # the file's own t
-    fl = rows[:, P.CSV_COLUMNS.index("flags")].astype(np.int64)
+    fl = rows[:, pose.CSV_COLUMNS.index("flags")].astype(np.int64)
     k = np.arange(k0, len(t))
-    assert np.all((fl[k == 250] & F.INVALID) != 0)
-    assert not np.any(fl[k != 250] & F.INVALID)
-    assert np.all((fl[k == 300] & F.GAP) != 0) and not np.any(fl[k != 300] & F.GAP)
-    tared = (fl & (F.NO_TARE | F.IN_TARE)) == 0
+    assert np.all((fl[k == 250] & flags.INVALID) != 0)
+    assert not np.any(fl[k != 250] & flags.INVALID)
+    assert np.all((fl[k == 300] & flags.GAP) != 0) and not np.any(fl[k != 300] & flags.GAP)
+    tared = (fl & (flags.NO_TARE | flags.IN_TARE)) == 0
     ok = tared & (k != 250)
     assert ok.sum() > 300
-    c = P.COL
+    c = pose.COL
     # the analytic truth: both links straight down, elbow 0 (the forearm's g and deg/s converted)
     near = lambda names, want, tol: np.abs(rows[ok][:, [c[n] for n in names]] - want).max() < tol
     assert near(["upper_x", "upper_y", "upper_z"], [0, 0, -1], 1e-6)
@@ -263,7 +263,7 @@ def test_without_a_time_column_rows_are_consecutive(tmp_path, still_cal):
     assert r.returncode == 0, r.stderr
     rows = read_pose(out)
     np.testing.assert_allclose(rows[:, 0], np.arange(300 - len(rows), 300) / RATE, atol=1e-6)
-    assert not np.any(rows[:, P.CSV_COLUMNS.index("flags")].astype(np.int64) & (F.GAP | F.INVALID))
+    assert not np.any(rows[:, pose.CSV_COLUMNS.index("flags")].astype(np.int64) & (flags.GAP | flags.INVALID))
 
 
 # --- run --replay ---------------------------------------------------------------------------
@@ -305,10 +305,10 @@ def test_run_replay_publishes_every_sample_si_through(tmp_path, still_cal):
     seq = np.array([m["seq"] for m in poses])
     assert np.all(np.diff(seq) == np.where(np.arange(1, len(t)) == 300, 4, 1))
     fl = np.array([m["flags"] for m in poses])
-    assert (fl[250] & F.INVALID) and not np.any(np.delete(fl, 250) & F.INVALID)
-    assert (fl[300] & F.GAP) and not np.any(np.delete(fl, 300) & F.GAP)
+    assert (fl[250] & flags.INVALID) and not np.any(np.delete(fl, 250) & flags.INVALID)
+    assert (fl[300] & flags.GAP) and not np.any(np.delete(fl, 300) & flags.GAP)
     for m in poses[100::50]:
-        if m["flags"] & F.INVALID:
+        if m["flags"] & flags.INVALID:
             continue
         np.testing.assert_allclose(m["upper"], [0, 0, -1], atol=1e-6)
         np.testing.assert_allclose(m["fore"], [0, 0, -1], atol=1e-6)
@@ -361,9 +361,9 @@ def truth_csv(tmp_path_factory):
                      "forearm": sensor_map(["fx", "fy", "fz"], ["vx", "vy", "vz"], "g", "deg/s")},
            "sensors": {k: {"link_length_m": s.config.sensors[k].link_length_m,
                            "sensor_distance_m": s.config.sensors[k].sensor_distance_m}
-                       for k in C.SENSORS}}
+                       for k in config.SENSORS}}
     cfg = d / "truth.toml"
-    cfg.write_text(C.dumps(raw))
+    cfg.write_text(config.dumps(raw))
     return s, path, cfg
 
 
@@ -389,17 +389,17 @@ def test_simulator_truth_calibrates_and_processes_to_the_truth(tmp_path, truth_c
     rows = read_pose(out)
     k = np.searchsorted(s.t, rows[:, 0] - 1e-9)
     np.testing.assert_allclose(rows[:, 0], s.t[k], atol=1e-9)
-    ok = np.isfinite(rows[:, P.ELBOW])
+    ok = np.isfinite(rows[:, pose.ELBOW])
     assert ok.mean() > 0.95
     k, r_ = k[ok], rows[ok]
-    yaw = yaw_fit(np.vstack([r_[:, P.UPPER], r_[:, P.FORE]]),
+    yaw = yaw_fit(np.vstack([r_[:, pose.UPPER], r_[:, pose.FORE]]),
                   np.vstack([s.truth["upper"][k], s.truth["fore"][k]]))
     c, sn = np.cos(yaw), np.sin(yaw)
     Rz = np.array([[c, -sn, 0], [sn, c, 0], [0, 0, 1.0]])
-    for name, sl in (("upper", P.UPPER), ("fore", P.FORE)):
+    for name, sl in (("upper", pose.UPPER), ("fore", pose.FORE)):
         err = angle(r_[:, sl] @ Rz.T, s.truth[name][k])
         assert np.sqrt(np.mean(err ** 2)) < 0.5, name
-    assert np.sqrt(np.mean((r_[:, P.ELBOW] - s.truth["elbow_deg"][k]) ** 2)) < 0.5
+    assert np.sqrt(np.mean((r_[:, pose.ELBOW] - s.truth["elbow_deg"][k]) ** 2)) < 0.5
 
 
 # --- BROAD: a real IMU at 285.714 Hz ---------------------------------------------------------
@@ -431,7 +431,7 @@ def test_broad_through_process_against_the_optical_reference(tmp_path):
     qw, qx, qy, qz = (col(n)[k0:] for n in ("q_w", "q_x", "q_y", "q_z"))
     ref_z = 2 * (qx * qz - qw * qy)          # the reference's x axis, its vertical component
     ref_z = np.roll(ref_z, -1)               # the reference leads the IMU by about one sample
-    est_z = rows[:, P.COL["upper_z"]]
+    est_z = rows[:, pose.COL["upper_z"]]
     moving = col("movement")[k0:] == 1
     ok = moving & np.isfinite(ref_z) & np.isfinite(est_z)
     assert ok.sum() > 0.9 * moving.sum() > 0

@@ -5,9 +5,9 @@ heading fallback, stills and re-tares, position, the elbow angle, flags."""
 import numpy as np
 import pytest
 
-from armcapd import flags as F
-from armcapd import pose as P
-from armcapd.estimate import kernels as K
+from armcapd import flags
+from armcapd import pose
+from armcapd.estimate import kernels
 
 import analytic_arm as A
 
@@ -15,7 +15,7 @@ RATE = 1000.0
 
 
 def params_for(arm, retare=True, gyro_dps=6.0, acc_g=0.05, window_s=0.1, min_s=1.0, tare_s=0.5):
-    return K.make_params(arm.rate, arm.e1, arm.e2, arm.L1, arm.L2, arm.l1, arm.l2, arm.d1,
+    return kernels.make_params(arm.rate, arm.e1, arm.e2, arm.L1, arm.L2, arm.l1, arm.l2, arm.d1,
                          gyro_dps, acc_g, window_s, min_s, tare_s, retare)
 
 
@@ -23,20 +23,20 @@ def run(params, t, gyro, acc, dseq=None, pflags=None, state=None, blocks=None):
     n = len(t)
     dseq = np.ones(n, np.int64) if dseq is None else dseq
     pflags = np.zeros((n, 2), np.uint16) if pflags is None else pflags
-    state = K.new_state(params) if state is None else state
-    out = np.empty((n, P.WIDTH))
+    state = kernels.new_state(params) if state is None else state
+    out = np.empty((n, pose.WIDTH))
     edges = [0, n] if blocks is None else blocks
     for a, b in zip(edges[:-1], edges[1:]):
-        K.integrate(t[a:b], dseq[a:b], gyro[a:b], acc[a:b], pflags[a:b], params, state, out[a:b])
+        kernels.integrate(t[a:b], dseq[a:b], gyro[a:b], acc[a:b], pflags[a:b], params, state, out[a:b])
     return out, state
 
 
 def E_of(rows, which):
-    return rows[:, P.E1 if which == 1 else P.E2].reshape(-1, 3, 3)
+    return rows[:, pose.E1 if which == 1 else pose.E2].reshape(-1, 3, 3)
 
 
 def fl(rows):
-    return rows[:, P.FLAGS].astype(np.int64)
+    return rows[:, pose.FLAGS].astype(np.int64)
 
 
 # --- the orientation scheme ------------------------------------------------------------------
@@ -58,12 +58,12 @@ def _trapezoid_coning(E0, w, h):
 
 def _kernel_orientation(E10, E20, gyro, t, dseq=None):
     """Run the kernel from a given orientation (the state set as a finished tare)."""
-    params = K.make_params(RATE, (0, -1, 0), (0, -1, 0), (0, 0, -1), (0, 0, -1), 0.6, 0.6, 0.3,
+    params = kernels.make_params(RATE, (0, -1, 0), (0, -1, 0), (0, 0, -1), (0, 0, -1), 0.6, 0.6, 0.3,
                            6.0, 0.05, 0.1, 1.0, 0.5, False)
-    state = K.new_state(params)
-    state[K.S_TARE] = K.TARE_DONE
-    state[K.S_E1:K.S_E1 + 9] = E10.ravel()
-    state[K.S_E2:K.S_E2 + 9] = E20.ravel()
+    state = kernels.new_state(params)
+    state[kernels.S_TARE] = kernels.TARE_DONE
+    state[kernels.S_E1:kernels.S_E1 + 9] = E10.ravel()
+    state[kernels.S_E2:kernels.S_E2 + 9] = E20.ravel()
     acc = np.zeros_like(gyro)
     acc[:, :, 2] = A.G
     rows, _ = run(params, t, gyro, acc, dseq=dseq, state=state)
@@ -133,8 +133,8 @@ def test_a_gap_is_integrated_over_its_real_duration():
         assert A.angle_deg(E_of(gap, s)[-1], E_of(full, s)[-1]) < 1e-9
         assert A.angle_deg(E_of(one, s)[-1], E_of(full, s)[-1]) > 1.0
     after = np.flatnonzero(dseq > 1)
-    assert (fl(gap)[after] & F.GAP).all()
-    assert not (np.delete(fl(gap), after) & F.GAP).any()
+    assert (fl(gap)[after] & flags.GAP).all()
+    assert not (np.delete(fl(gap), after) & flags.GAP).any()
 
 
 # --- an arm: tare, world frame, elbow ----------------------------------------------------------
@@ -162,27 +162,27 @@ def test_tare_world_frame_contract_and_elbow_sign():
     f = fl(rows)
     nwin, ntare = 100, 500
     # before the still is detected: NO_TARE; then IN_TARE until the tare's last sample
-    assert (f[:nwin - 1] & F.NO_TARE).all() and not (f[:nwin - 1] & F.IN_TARE).any()
-    assert (f[nwin - 1:ntare - 1] & F.IN_TARE).all()
-    assert np.isnan(rows[:ntare - 1, 1:P.FLAGS]).all() and np.isnan(rows[:ntare - 1, P.E1]).all()
-    assert not (f[ntare - 1:] & (F.NO_TARE | F.IN_TARE)).any()
+    assert (f[:nwin - 1] & flags.NO_TARE).all() and not (f[:nwin - 1] & flags.IN_TARE).any()
+    assert (f[nwin - 1:ntare - 1] & flags.IN_TARE).all()
+    assert np.isnan(rows[:ntare - 1, 1:pose.FLAGS]).all() and np.isnan(rows[:ntare - 1, pose.E1]).all()
+    assert not (f[ntare - 1:] & (flags.NO_TARE | flags.IN_TARE)).any()
     assert np.isfinite(rows[ntare - 1:]).all()
-    assert rows[ntare - 1, P.T] == t[ntare - 1]
+    assert rows[ntare - 1, pose.T] == t[ntare - 1]
     # the world is the arm's (contract) frame: frames, vectors, positions match the truth
     Ru, Rf, E1, E2 = arm.frames(t)
     k = slice(ntare - 1, None)
     assert A.angle_deg(E_of(rows, 1)[k], E1[k]).max() < 1e-6
     assert A.angle_deg(E_of(rows, 2)[k], E2[k]).max() < 1e-3
     s1, _, el, wr = arm.positions(t)
-    assert np.abs(rows[k, P.WRIST] - (wr[k] - s1[ntare - 1])).max() < 1e-4
-    assert np.abs(rows[k, P.ELBOW_POS] - (el[k] - s1[ntare - 1])).max() < 1e-6
-    assert np.abs(rows[k, P.SHOULDER] - (0 - s1[ntare - 1])).max() < 1e-6
+    assert np.abs(rows[k, pose.WRIST] - (wr[k] - s1[ntare - 1])).max() < 1e-4
+    assert np.abs(rows[k, pose.ELBOW_POS] - (el[k] - s1[ntare - 1])).max() < 1e-6
+    assert np.abs(rows[k, pose.SHOULDER] - (0 - s1[ntare - 1])).max() < 1e-6
     # flexing from the tare pose moves the hand toward +x
     i = np.searchsorted(t, 1.3)
-    dw = rows[i, P.WRIST] - rows[ntare - 1, P.WRIST]
+    dw = rows[i, pose.WRIST] - rows[ntare - 1, pose.WRIST]
     assert dw[0] > 0.05 and abs(dw[1]) < 1e-4
     # elbow: positive in flexion, negative in hyperextension, the truth's angle
-    el_deg = rows[k, P.ELBOW]
+    el_deg = rows[k, pose.ELBOW]
     assert np.abs(el_deg - arm.elbow_deg(t)[k]).max() < 1e-3
     assert el_deg.max() == pytest.approx(90, abs=0.01) and el_deg.min() == pytest.approx(-10, abs=0.01)
 
@@ -195,11 +195,11 @@ def test_tilted_elbow_axis_keeps_the_contract():
     t = np.arange(1500) / RATE
     gyro, acc = arm.signals(t)
     rows, _ = run(params_for(arm), t, gyro, acc)
-    assert not (fl(rows)[-1] & F.HEADING_FALLBACK)
+    assert not (fl(rows)[-1] & flags.HEADING_FALLBACK)
     _, _, E1, E2 = arm.frames(t)
     assert A.angle_deg(E_of(rows, 1)[-1], E1[-1]) < 1e-6
     i = np.searchsorted(t, 1.02)
-    dw = rows[i, P.WRIST] - rows[499, P.WRIST]
+    dw = rows[i, pose.WRIST] - rows[499, pose.WRIST]
     assert dw[0] > 0 and abs(dw[1]) < 1e-3 * dw[0]
 
 
@@ -215,7 +215,7 @@ def test_heading_fallback_when_the_elbow_axis_is_vertical():
     gyro, acc = arm.signals(t)
     rows, _ = run(params_for(arm), t, gyro, acc)
     f = fl(rows)
-    assert (f[499:] & F.HEADING_FALLBACK).all() and not (f[:499] & F.HEADING_FALLBACK).any()
+    assert (f[499:] & flags.HEADING_FALLBACK).all() and not (f[:499] & flags.HEADING_FALLBACK).any()
     _, _, E1, E2 = arm.frames(t)
     for s, E in ((1, E1), (2, E2)):
         Ee = E_of(rows, s)[-1]
@@ -224,7 +224,7 @@ def test_heading_fallback_when_the_elbow_axis_is_vertical():
     # a near-vertical axis beyond 10 deg does not fall back
     arm.axis = A.rot([1, 0, 0], np.radians(12)) @ np.array([0.0, 1, 0])
     rows, _ = run(params_for(arm), t, *arm.signals(t))
-    assert not (fl(rows) & F.HEADING_FALLBACK).any()
+    assert not (fl(rows) & flags.HEADING_FALLBACK).any()
 
 
 # --- stills, re-tares, position ----------------------------------------------------------------
@@ -286,12 +286,12 @@ def test_still_flags_retare_levels_tilt_keeps_heading_and_holds_velocity():
     params = params_for(arm)
     rows, state = run(params, t, bad, acc)
     f = fl(rows)
-    tared = ~np.isnan(rows[:, P.ELBOW])
+    tared = ~np.isnan(rows[:, pose.ELBOW])
     still = expected_still(bad, acc, E_of(rows, 1), tared, 100, np.radians(6.0), 0.05 * A.G)
-    assert np.array_equal((f & F.STILL) != 0, still)
+    assert np.array_equal((f & flags.STILL) != 0, still)
     start = np.flatnonzero(~still[:-1] & still[1:])[-1] + 1 - 99   # the last still's beginning
     assert 1.8 < t[start] < 2.05
-    retare = np.flatnonzero(f & F.RETARE)
+    retare = np.flatnonzero(f & flags.RETARE)
     assert list(retare) == [start + 1000 - 1]
     _, _, E1, E2 = arm.frames(t)
     k = retare[0]
@@ -305,19 +305,19 @@ def test_still_flags_retare_levels_tilt_keeps_heading_and_holds_velocity():
         assert abs(R[0, 1] - R[1, 0]) < 1e-12
     # velocity: held at zero once the still has lasted two windows if it is below V_ZUPT then,
     # else from n_min on. The scale error leaves more than V_ZUPT here; the exact rates do not.
-    s1 = rows[:, P.SENSOR1]
+    s1 = rows[:, pose.SENSOR1]
     assert np.abs(np.diff(s1[k:], axis=0)).max() == 0.0
     assert np.abs(s1[k] - s1[start + 200]).max() > 1e-3
     good, _ = run(params, t, gyro, acc)
-    g_still = (fl(good) & F.STILL) != 0
+    g_still = (fl(good) & flags.STILL) != 0
     g_start = np.flatnonzero(~g_still[:-1] & g_still[1:])[-1] + 1 - 99
-    s1 = good[:, P.SENSOR1]
+    s1 = good[:, pose.SENSOR1]
     assert np.abs(np.diff(s1[g_start + 199:], axis=0)).max() == 0.0
     assert np.abs(s1[g_start + 150] - s1[g_start + 199]).max() > 0.0
     # retare off: no re-tare, and the tilt error stays
     rows_off, _ = run(params_for(arm, retare=False), t, bad, acc)
-    assert not (fl(rows_off) & F.RETARE).any()
-    assert np.array_equal(fl(rows_off) & F.STILL, f & F.STILL)
+    assert not (fl(rows_off) & flags.RETARE).any()
+    assert np.array_equal(fl(rows_off) & flags.STILL, f & flags.STILL)
 
 
 def test_position_double_integration_on_an_analytic_swing():
@@ -336,14 +336,14 @@ def test_position_double_integration_on_an_analytic_swing():
     assert moved > 0.1
     for gyro_dps, tol in ((0.02, 1e-4), (6.0, 1e-3)):
         rows, _ = run(params_for(arm, gyro_dps=gyro_dps), t, gyro, acc)
-        err = np.abs(rows[k, P.SENSOR1] - (s1[k] - o)).max()
+        err = np.abs(rows[k, pose.SENSOR1] - (s1[k] - o)).max()
         print(f"gyro threshold {gyro_dps} deg/s: sensor 1 moved {moved:.3f} m, max position "
               f"error {err * 1e6:.1f} um")
         assert err < tol
-        assert np.abs(rows[k, P.SHOULDER] + o).max() < tol
-        assert np.abs(rows[k, P.ELBOW_POS] - (el[k] - o)).max() < tol
-        assert np.abs(rows[k, P.WRIST] - (wr[k] - o)).max() < tol
-        assert np.abs(rows[k, P.ELBOW] - 30.0).max() < 1e-3
+        assert np.abs(rows[k, pose.SHOULDER] + o).max() < tol
+        assert np.abs(rows[k, pose.ELBOW_POS] - (el[k] - o)).max() < tol
+        assert np.abs(rows[k, pose.WRIST] - (wr[k] - o)).max() < tol
+        assert np.abs(rows[k, pose.ELBOW] - 30.0).max() < 1e-3
 
 
 # --- block independence, flags ------------------------------------------------------------------
@@ -360,14 +360,14 @@ def test_output_does_not_depend_on_how_the_stream_is_cut():
     idx = np.flatnonzero(keep)
     dseq = np.diff(np.concatenate([[-1], idx])).astype(np.int64)
     pf = np.zeros((len(idx), 2), np.uint16)
-    pf[1700:1710, 1] = F.GYRO_LOW_SAT
+    pf[1700:1710, 1] = flags.GYRO_LOW_SAT
     g = gyro[idx]
     g[2000, 0, 1] = np.nan                    # a skipped sample
     args = (t[idx], g, acc[idx])
     params = params_for(arm, min_s=0.6)
     whole, sw = run(params, *args, dseq=dseq, pflags=pf)
-    assert (fl(whole) & F.RETARE).any() and (fl(whole) & F.GAP).any()
-    assert fl(whole)[2000] & F.INVALID
+    assert (fl(whole) & flags.RETARE).any() and (fl(whole) & flags.GAP).any()
+    assert fl(whole)[2000] & flags.INVALID
     ones, s1 = run(params, *args, dseq=dseq, pflags=pf, blocks=list(range(len(idx) + 1)))
     cuts = np.unique(np.concatenate([[0, len(idx)], rng.integers(0, len(idx), 60)]))
     rand, sr = run(params, *args, dseq=dseq, pflags=pf, blocks=list(cuts))
@@ -388,7 +388,7 @@ def test_causal_a_later_sample_never_changes_an_earlier_row():
     gyro2[1500:] += 1.0
     b, _ = run(params, t, gyro2, acc)
     np.testing.assert_array_equal(a[:1500], b[:1500])
-    assert not np.allclose(a[1500:, P.E1], b[1500:, P.E1])
+    assert not np.allclose(a[1500:, pose.E1], b[1500:, pose.E1])
 
 
 def test_part_flags_saturation_and_non_finite_samples():
@@ -397,23 +397,23 @@ def test_part_flags_saturation_and_non_finite_samples():
     t = np.arange(2200) / RATE
     gyro, acc = arm.signals(t)
     pf = np.zeros((len(t), 2), np.uint16)
-    pf[1200, 1] = F.GYRO_LOW_SAT
-    pf[1300, 0] = F.ACC_HIGH_SAT
-    pf[1400, 1] = F.GYRO_HIGH_SAT | F.ACC_LOW_SAT
+    pf[1200, 1] = flags.GYRO_LOW_SAT
+    pf[1300, 0] = flags.ACC_HIGH_SAT
+    pf[1400, 1] = flags.GYRO_HIGH_SAT | flags.ACC_LOW_SAT
     gyro_nan = gyro.copy()
     gyro_nan[1600, 1, 2] = np.nan
     rows, _ = run(params_for(arm), t, gyro_nan, acc, pflags=pf)
     f = fl(rows)
-    assert f[1200] & F.GYRO_LOW_SAT and not f[1200] & F.INVALID
-    assert f[1300] & F.ACC_HIGH_SAT and f[1300] & F.INVALID
-    assert f[1400] & (F.GYRO_HIGH_SAT | F.ACC_LOW_SAT) == F.GYRO_HIGH_SAT | F.ACC_LOW_SAT
-    assert f[1400] & F.INVALID
-    assert f[1600] & F.INVALID
+    assert f[1200] & flags.GYRO_LOW_SAT and not f[1200] & flags.INVALID
+    assert f[1300] & flags.ACC_HIGH_SAT and f[1300] & flags.INVALID
+    assert f[1400] & (flags.GYRO_HIGH_SAT | flags.ACC_LOW_SAT) == flags.GYRO_HIGH_SAT | flags.ACC_LOW_SAT
+    assert f[1400] & flags.INVALID
+    assert f[1600] & flags.INVALID
     bad = {1300, 1400, 1600}
-    assert not any(f[k] & F.INVALID for k in range(len(t)) if k not in bad)
+    assert not any(f[k] & flags.INVALID for k in range(len(t)) if k not in bad)
     # the non-finite sample is skipped and its period joins the next step: the pose stays finite
     # and close to the truth
-    assert np.isfinite(rows[499:, :P.FLAGS]).all()
+    assert np.isfinite(rows[499:, :pose.FLAGS]).all()
     _, _, E1, E2 = arm.frames(t)
     assert A.angle_deg(E_of(rows, 2)[-1], E2[-1]) < 0.05
 
@@ -434,16 +434,16 @@ def test_tare_waits_for_a_still_that_is_quiet_throughout(motion):
         a = 2.5 * np.where(np.arange(n) < n_move, np.sin(np.pi * t / t[n_move]) ** 2, 0.0)
         f = np.stack([a, np.zeros(n), np.full(n, A.G)], axis=1)
     acc[:] = f[:, None, :]
-    params = K.make_params(RATE, (0, -1, 0), (0, -1, 0), (0, 0, -1), (0, 0, -1), 0.6, 0.6, 0.3,
+    params = kernels.make_params(RATE, (0, -1, 0), (0, -1, 0), (0, 0, -1), (0, 0, -1), 0.6, 0.6, 0.3,
                            6.0, 0.05, 0.1, 1.0, 0.5, True)
     rows, _ = run(params, t, gyro, acc)
     f_rows = fl(rows)
     # the still test alone passes the motion: rates steady, ||f| - g| below its 0.05 g
     assert np.abs(np.linalg.norm(f[:n_move], axis=1) - A.G).max() < 0.05 * A.G
     # the tare that completed began within the motion's last window at the earliest
-    first_pose = np.flatnonzero(~np.isnan(rows[:, P.ELBOW]))[0]
-    assert f_rows[first_pose - 1] & F.IN_TARE
-    begun = np.flatnonzero((f_rows[:first_pose] & F.IN_TARE) == 0)[-1] + 1
+    first_pose = np.flatnonzero(~np.isnan(rows[:, pose.ELBOW]))[0]
+    assert f_rows[first_pose - 1] & flags.IN_TARE
+    begun = np.flatnonzero((f_rows[:first_pose] & flags.IN_TARE) == 0)[-1] + 1
     assert begun >= n_move - 100, begun
     # its tilt is the still's: world z along the still's specific force (after the push the
     # still's first window may hold the push's last, slowest part, below the threshold)
@@ -469,15 +469,15 @@ def test_aided_tracks_a_bias_change_at_rest_and_strapdown_keeps_the_tare():
     acc[:, :, 2] = 9.80665
     heading = {}
     for mode in ("aided", "strapdown"):
-        p = K.make_params(RATE, (0, 1, 0), (0, 1, 0), (1, 0, 0), (1, 0, 0), 0.3, 0.3, 0.15,
+        p = kernels.make_params(RATE, (0, 1, 0), (0, 1, 0), (1, 0, 0), (1, 0, 0), 0.3, 0.3, 0.15,
                           6.0, 0.05, 0.1, 1.0, 0.5, True, attitude=mode)
         rows, st = run(p, t, gyro, acc)
-        bias = st[K.S_BIAS:K.S_BIAS + 6].reshape(2, 3)
+        bias = st[kernels.S_BIAS:kernels.S_BIAS + 6].reshape(2, 3)
         if mode == "aided":
             assert np.degrees(np.abs(bias - (b0 + step)).max()) < 0.05, np.degrees(bias)
         else:
             assert np.degrees(np.abs(bias - b0).max()) < 1e-9
-        tared = np.flatnonzero(~np.isnan(rows[:, P.ELBOW]))
+        tared = np.flatnonzero(~np.isnan(rows[:, pose.ELBOW]))
         E = E_of(rows[[tared[0], -1]], 1)
         yaw = np.degrees(np.arctan2(E[:, 1, 0], E[:, 0, 0]))
         heading[mode] = abs(yaw[1] - yaw[0])

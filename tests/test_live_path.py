@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 import zmq
 
-from armcapd import config as C
+from armcapd import config
 from armcapd import live_kernel, sim
 from armcapd import pose
 from armcapd.daemon import make_fusion, open_daemon, true_calibration
@@ -171,8 +171,8 @@ def test_the_warm_child_fills_the_cache(tmp_path):
 def test_warm_covers_the_converters_count_dtype():
     """live_kernel.warm(config) for a 24-bit converter compiles live_block for its uint32
     counts: the first block then needs no compile, and its poses are the checked path's."""
-    raw = C.load_default().raw
-    cfg = C.from_dict({**raw, "adc": {**raw["adc"], "bits": 24}})
+    raw = config.load_default().raw
+    cfg = config.from_dict({**raw, "adc": {**raw["adc"], "bits": 24}})
     assert live_kernel.warm(cfg) == np.uint32
     compiled = len(live_block.signatures)
     rig = sim.synthesize("paper", 0)
@@ -191,13 +191,13 @@ def test_warm_covers_the_converters_count_dtype():
 
 
 def _config(tmp_path, **daemon):
-    raw = C.load_default().raw
+    raw = config.load_default().raw
     raw = {**raw, "stream": {**raw["stream"], "pub": f"ipc://{tmp_path}/pub",
                              "ctl": f"ipc://{tmp_path}/ctl"},
            "driver": {"name": "sim", "options": {"scenario": "paper", "block": 3}},
            "daemon": {**raw["daemon"], **daemon}}
     path = tmp_path / "rig.toml"
-    path.write_text(C.dumps(raw))
+    path.write_text(config.dumps(raw))
     return path
 
 
@@ -318,6 +318,6 @@ def test_realtime_priority_on_the_acquisition_and_zeromq_threads(tmp_path, caplo
 
 
 def test_realtime_priority_out_of_range_is_a_config_error(tmp_path):
-    raw = C.load_default().raw
-    with pytest.raises(C.ConfigError, match="daemon.realtime_priority"):
-        C.from_dict({**raw, "daemon": {"realtime_priority": 100}}, "rig.toml")
+    raw = config.load_default().raw
+    with pytest.raises(config.ConfigError, match="daemon.realtime_priority"):
+        config.from_dict({**raw, "daemon": {"realtime_priority": 100}}, "rig.toml")

@@ -20,7 +20,7 @@ import pytest
 os.environ["LSLAPICFG"] = str(Path(__file__).with_name("lsl_api.cfg"))   # before liblsl's first use
 pylsl = pytest.importorskip("pylsl", reason="the optional extra lsl (pylsl) is not installed")
 
-from armcapd import config as C   # noqa: E402
+from armcapd import config   # noqa: E402
 from armcapd import dumps   # noqa: E402
 from armcapd import pose   # noqa: E402
 from armcapd.stream import control   # noqa: E402
@@ -31,11 +31,11 @@ CHANNELS = [c for c in pose.CSV_COLUMNS if c != "t"]
 
 
 def rig_config(tmp_path, name="armcapd", **lsl):
-    raw = C.load_default().raw
+    raw = config.load_default().raw
     raw = {**raw, "stream": {**raw["stream"], "pub": f"ipc://{tmp_path}/pub", "ctl": f"ipc://{tmp_path}/ctl"},
            "lsl": {**raw["lsl"], "name": name, **lsl}}
     path = tmp_path / "rig.toml"
-    path.write_text(C.dumps(raw))
+    path.write_text(config.dumps(raw))
     return path
 
 
@@ -191,16 +191,16 @@ def test_source_id_is_the_rigs(tmp_path):
         finally:
             d.close()
 
-    cfg = C.load(rig_config(tmp_path))
+    cfg = config.load(rig_config(tmp_path))
     ids = []
     for _ in range(2):
         s = sink(cfg)
         ids.append(s.source_id)
         s.close()
-    other = C.load_default().raw
+    other = config.load_default().raw
     other["sensors"]["forearm"]["acc_low"]["channels"] = [31, 30, 29]
-    other = C.from_dict(other)
-    named = C.load(rig_config(tmp_path, name="rig-b", source_id="lab-3-arm"))
+    other = config.from_dict(other)
+    named = config.load(rig_config(tmp_path, name="rig-b", source_id="lab-3-arm"))
     s = sink(named)
     try:
         assert resolve("source_id", "lab-3-arm", 10).name() == "rig-b"
@@ -230,9 +230,9 @@ def test_lsl_without_pylsl_says_how_to_install(tmp_path):
 
 def test_lsl_config_is_checked(tmp_path):
     path = tmp_path / "bad.toml"
-    raw = C.load_default().raw
+    raw = config.load_default().raw
     raw["lsl"] = {"enabled": "yes", "colour": 1}
-    path.write_text(C.dumps(raw))
+    path.write_text(config.dumps(raw))
     p = subprocess.run([PY, "-m", "armcapd", "config", "check", str(path)], capture_output=True,
                        text=True, timeout=60)
     assert p.returncode == 2

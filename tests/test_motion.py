@@ -15,9 +15,9 @@ import numpy as np
 import pytest
 import zmq
 
-from armcapd import config as C
-from armcapd import flags as F
-from armcapd import pose as P
+from armcapd import config
+from armcapd import flags
+from armcapd import pose
 from armcapd.estimate.calibration import Calibration
 from armcapd.stream import messages
 from armcapd.stream.client import Subscriber
@@ -40,11 +40,11 @@ def simulate(out, scenario):
 
 
 def with_config(out, pub, ctl, shoulder="free"):
-    raw = C.load(out / "config.toml").raw
+    raw = config.load(out / "config.toml").raw
     raw = {**raw, "stream": {**raw.get("stream", {}), "pub": pub, "ctl": ctl, "hwm": 1_000_000},
            "estimator": {**raw.get("estimator", {}), "shoulder": shoulder}}
     path = out / f"rig-{shoulder}.toml"
-    path.write_text(C.dumps(raw))
+    path.write_text(config.dumps(raw))
     return path
 
 
@@ -114,8 +114,8 @@ def test_motions_are_process_and_live_positions_follow_them(tmp_path, paper):
 
     # the messages: the contract's keys, numbers, motion after motion, each process's rows
     assert len(motions) == 5, [(m["seq0"], m["seq1"]) for m in motions]
-    fl = rows[:, P.FLAGS].astype(int)
-    tared = int(np.argmax((fl & (F.NO_TARE | F.IN_TARE)) == 0))
+    fl = rows[:, pose.FLAGS].astype(int)
+    tared = int(np.argmax((fl & (flags.NO_TARE | flags.IN_TARE)) == 0))
     assert motions[0]["seq0"] > tared
     for a, b in zip(motions, motions[1:]):
         assert b["seq0"] == a["seq1"] + 1
@@ -124,8 +124,8 @@ def test_motions_are_process_and_live_positions_follow_them(tmp_path, paper):
         k = np.arange(m["seq0"], m["seq1"] + 1)
         assert len(k) > 100 and len(m["t"]) == len(k)
         np.testing.assert_array_equal(m["t"], [p["t"] for p in poses[m["seq0"]:m["seq1"] + 1]])
-        for key, sl in (("sensor1", P.SENSOR1), ("shoulder", P.SHOULDER), ("elbow", P.ELBOW_POS),
-                        ("wrist", P.WRIST)):
+        for key, sl in (("sensor1", pose.SENSOR1), ("shoulder", pose.SHOULDER), ("elbow", pose.ELBOW_POS),
+                        ("wrist", pose.WRIST)):
             x = np.array(m[key], dtype=float)
             assert x.shape == (len(k), 3) and np.isfinite(x).all()
             assert np.abs(x - rows[k, sl]).max() <= 1e-3, key
@@ -144,12 +144,12 @@ def test_motions_are_process_and_live_positions_follow_them(tmp_path, paper):
     # live: provisional while moving, within 1 cm of process's in the still after each motion
     live = np.array([p["sensor1"] for p in poses])
     pf = np.array([p["flags"] for p in poses])
-    still, prov = (pf & F.STILL) != 0, (pf & F.PROVISIONAL) != 0
-    moving = ((pf & (F.STILL | F.NO_TARE | F.IN_TARE)) == 0)
+    still, prov = (pf & flags.STILL) != 0, (pf & flags.PROVISIONAL) != 0
+    moving = ((pf & (flags.STILL | flags.NO_TARE | flags.IN_TARE)) == 0)
     assert prov[moving & (np.arange(n) > motions[0]["seq0"] + 50)].all()
     assert not prov[:motions[0]["seq0"] - 1000].any()
     settled = np.flatnonzero(still & ~prov & (np.arange(n) > motions[0]["seq1"]))
-    err = np.linalg.norm(live[settled] - rows[settled, P.SENSOR1], axis=1)
+    err = np.linalg.norm(live[settled] - rows[settled, pose.SENSOR1], axis=1)
     assert err.max() <= 0.01, err.max()
     # a correction comes ~1 s into its still (the re-tare) plus its computing, which a loaded
     # machine can stretch past a 2 s still's end: most stills have it in time, the last (4 s) all
@@ -159,12 +159,12 @@ def test_motions_are_process_and_live_positions_follow_them(tmp_path, paper):
     # tail: the first three motions' rows, POSE.csv's columns, nan where motion has none
     lines = tail_out.splitlines()
     assert tail.returncode == 0, tail_err
-    assert lines[0] == P.CSV_HEADER
+    assert lines[0] == pose.CSV_HEADER
     assert len(lines) - 1 == sum(m["seq1"] - m["seq0"] + 1 for m in motions[:3])
     cells = np.genfromtxt(lines[1:], delimiter=",")
     m0 = motions[0]
-    np.testing.assert_allclose(cells[:len(m0["t"]), P.SENSOR1], m0["sensor1"], atol=1e-6)
-    assert np.isnan(cells[:, P.FLAGS]).all() and np.isnan(cells[:, P.ELBOW]).all()
+    np.testing.assert_allclose(cells[:len(m0["t"]), pose.SENSOR1], m0["sensor1"], atol=1e-6)
+    assert np.isnan(cells[:, pose.FLAGS]).all() and np.isnan(cells[:, pose.ELBOW]).all()
 
 
 def test_fixed_shoulder_seated_live_and_offline(tmp_path):
@@ -201,17 +201,17 @@ def test_fixed_shoulder_seated_live_and_offline(tmp_path):
     poses = [m for topic, m in got if topic == "pose"]
     assert len(poses) == len(truth["t"]) and not [m for topic, m in got if topic == "motion"]
     rows = reference(out, cfg_path)
-    fl = rows[:, P.FLAGS].astype(int)
-    k = np.flatnonzero((fl & (F.NO_TARE | F.IN_TARE)) == 0)
-    assert not (fl & F.PROVISIONAL).any()
+    fl = rows[:, pose.FLAGS].astype(int)
+    k = np.flatnonzero((fl & (flags.NO_TARE | flags.IN_TARE)) == 0)
+    assert not (fl & flags.PROVISIONAL).any()
     sh = truth["shoulder"][0]
-    for key, sl in (("sensor1", P.SENSOR1), ("elbow", P.ELBOW_POS), ("wrist", P.WRIST)):
+    for key, sl in (("sensor1", pose.SENSOR1), ("elbow", pose.ELBOW_POS), ("wrist", pose.WRIST)):
         ref = truth[key][k] - sh
         live = np.array([poses[i][key] for i in k])
         for what, x in (("live", live), ("offline", rows[k, sl])):
             rms = np.sqrt(np.mean(np.sum((x - ref) ** 2, axis=1)))
             assert rms <= 0.01, (key, what, rms)
-        np.testing.assert_allclose(rows[k, P.SHOULDER], 0.0, atol=1e-12)
+        np.testing.assert_allclose(rows[k, pose.SHOULDER], 0.0, atol=1e-12)
         assert np.ptp(ref, axis=0).max() > 0.3          # the arm does move
 
 
@@ -224,11 +224,11 @@ def test_default_rig_stays_with_its_truth(tmp_path):
     from armcapd import sim
     from armcapd.daemon import open_daemon
 
-    cfg = C.load_default()
+    cfg = config.load_default()
     raw = {**cfg.raw, "stream": {**cfg.raw["stream"], "pub": "tcp://127.0.0.1:*",
                                  "ctl": "tcp://127.0.0.1:*", "hwm": 1_000_000}}
     path = tmp_path / "default.toml"
-    path.write_text(C.dumps(raw))
+    path.write_text(config.dumps(raw))
     s = sim.synthesize("paper", 0)
     ctx = zmq.Context()
     d = open_daemon(config_path=path, context=ctx)
@@ -255,9 +255,9 @@ def test_default_rig_stays_with_its_truth(tmp_path):
     poses = [m for _, m in got]
     assert [m["seq"] for m in poses[:n]] == list(range(n))
     fl = np.array([m["flags"] for m in poses[:n]])
-    k = np.flatnonzero((fl & (F.NO_TARE | F.IN_TARE)) == 0)
+    k = np.flatnonzero((fl & (flags.NO_TARE | flags.IN_TARE)) == 0)
     assert k[0] < 1000 and np.all(np.diff(k) == 1)
-    k = k[(fl[k] & F.PROVISIONAL) == 0]
+    k = k[(fl[k] & flags.PROVISIONAL) == 0]
     assert len(k) > 5_000
     live = np.array([poses[i]["sensor1"] for i in k])
     err = np.linalg.norm(live - s.truth["sensor1"][k], axis=1)
@@ -289,11 +289,11 @@ def test_default_rig_repeats_stay_with_their_truth(tmp_path):
     from armcapd import sim
     from armcapd.daemon import open_daemon
 
-    cfg = C.load_default()
+    cfg = config.load_default()
     raw = {**cfg.raw, "stream": {**cfg.raw["stream"], "pub": "tcp://127.0.0.1:*",
                                  "ctl": "tcp://127.0.0.1:*", "hwm": 1_000_000}}
     path = tmp_path / "default.toml"
-    path.write_text(C.dumps(raw))
+    path.write_text(config.dumps(raw))
     s = sim.synthesize("paper", 0)
     total = 90_000
     ctx = zmq.Context()
@@ -320,9 +320,9 @@ def test_default_rig_repeats_stay_with_their_truth(tmp_path):
     seq = np.array([m["seq"] for m in poses])
     assert len(poses) == total and (seq == np.arange(total)).all()
     fl = np.array([m["flags"] for m in poses])
-    tared = (fl & (F.NO_TARE | F.IN_TARE)) == 0
+    tared = (fl & (flags.NO_TARE | flags.IN_TARE)) == 0
     assert np.flatnonzero(tared)[0] < 1000 and tared[np.flatnonzero(tared)[0]:].all()
-    settled = np.flatnonzero(tared & ((fl & F.PROVISIONAL) == 0))
+    settled = np.flatnonzero(tared & ((fl & flags.PROVISIONAL) == 0))
     assert (settled > len(s.t)).sum() > 5_000          # the second session's too
     live = np.array([poses[i]["sensor1"] for i in settled])
     err = np.linalg.norm(live - continued_truth(s, settled), axis=1)

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import zmq
 
-from armcapd import config as C
+from armcapd import config
 from armcapd.stream import control, messages
 from armcapd.stream.client import Subscriber
 
@@ -33,11 +33,11 @@ def alive(pid: int) -> bool:
 
 
 def start(tmp_path):
-    raw = C.load_default().raw
+    raw = config.load_default().raw
     pub, ctl = f"ipc://{tmp_path}/pub", f"ipc://{tmp_path}/ctl"
     raw = {**raw, "stream": {**raw["stream"], "pub": pub, "ctl": ctl, "hwm": 1_000_000}}
     cfg = tmp_path / "rig.toml"
-    cfg.write_text(C.dumps(raw))
+    cfg.write_text(config.dumps(raw))
     log = open(tmp_path / "daemon.log", "w")
     proc = subprocess.Popen([PY, "-m", "armcapd", "run", "-c", str(cfg)], stderr=log,
                             stdout=subprocess.DEVNULL, env={**os.environ, "PYTHONUNBUFFERED": "1"},

@@ -10,7 +10,7 @@ import sys
 
 import numpy as np
 
-from armcapd import config as C
+from armcapd import config
 from armcapd import dumps as dump
 from armcapd import flags
 from armcapd import pose
@@ -47,12 +47,12 @@ def test_replay_through_the_daemon_gives_the_poses_of_process(tmp_path):
     done(armcapd(["process", str(dump_path), "--calibration", str(cal_path), "-o", str(pose_csv)],
                  tmp_path), WAIT_S)
 
-    raw = C.load(sim_dir / "config.toml").raw
+    raw = config.load(sim_dir / "config.toml").raw
     pub, ctl = f"ipc://{tmp_path}/pub", f"ipc://{tmp_path}/ctl"
     # queues that hold the whole replay: a tail slower than --speed max loses nothing
     raw = {**raw, "stream": {**raw["stream"], "pub": pub, "ctl": ctl, "hwm": 100000}}
     cfg = tmp_path / "replay.toml"
-    cfg.write_text(C.dumps(raw))
+    cfg.write_text(config.dumps(raw))
     n = len(dump.read(dump_path).t)
     tail = armcapd(["tail", "--format", "csv", "--count", str(n), "--endpoint", pub], tmp_path)
     # the replay starts once tail has the meta (so every pose after it): no sleeps

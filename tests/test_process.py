@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 
 from armcapd import dumps as _dump
-from armcapd import flags as F
+from armcapd import flags
 from armcapd import offline
-from armcapd import pose as P
+from armcapd import pose
 from armcapd.errors import ArmcapError
 from armcapd.estimate import fit
 from armcapd.estimate.calibration import Calibration
@@ -80,19 +80,19 @@ def rough():
 
 def errors(s, rows):
     """Orientation and position errors of rows against the truth (one yaw fitted)."""
-    k = np.searchsorted(s.t, rows[:, P.T] - 1e-9)
-    ok = np.isfinite(rows[:, P.ELBOW])
+    k = np.searchsorted(s.t, rows[:, pose.T] - 1e-9)
+    ok = np.isfinite(rows[:, pose.ELBOW])
     k, r = k[ok], rows[ok]
-    yaw = yaw_fit(np.vstack([r[:, P.UPPER], r[:, P.FORE]]),
+    yaw = yaw_fit(np.vstack([r[:, pose.UPPER], r[:, pose.FORE]]),
                   np.vstack([s.truth["upper"][k], s.truth["fore"][k]]))
     Rz = rot_z(yaw)
     ref = s.truth["sensor1"][k] - s.truth["sensor1"][k[0]]     # from the tare (a still)
-    pos = r[:, P.SENSOR1] @ Rz.T
+    pos = r[:, pose.SENSOR1] @ Rz.T
     return {
         "yaw_deg": np.degrees(yaw),
-        "upper": np.sqrt(np.mean(angle(r[:, P.UPPER] @ Rz.T, s.truth["upper"][k]) ** 2)),
-        "fore": np.sqrt(np.mean(angle(r[:, P.FORE] @ Rz.T, s.truth["fore"][k]) ** 2)),
-        "elbow": np.sqrt(np.mean((r[:, P.ELBOW] - s.truth["elbow_deg"][k]) ** 2)),
+        "upper": np.sqrt(np.mean(angle(r[:, pose.UPPER] @ Rz.T, s.truth["upper"][k]) ** 2)),
+        "fore": np.sqrt(np.mean(angle(r[:, pose.FORE] @ Rz.T, s.truth["fore"][k]) ** 2)),
+        "elbow": np.sqrt(np.mean((r[:, pose.ELBOW] - s.truth["elbow_deg"][k]) ** 2)),
         "pos_cm": 100 * np.sqrt(np.mean(np.sum((pos - ref) ** 2, axis=1))),
         "R": [np.corrcoef(pos[:, i], ref[:, i])[0, 1] for i in range(3)],
         "ptp": np.ptp(ref, axis=0),
@@ -124,12 +124,12 @@ def test_orientation_and_positions_match_the_truth_on_every_trial(name, attitude
         final = e["Rz"].T @ e["final"]
         res2 = offline.process(_Dump(s), config, cal, start, end, final)
         e2 = errors(s, res2.rows)
-        assert np.allclose(res2.rows[-1, P.SENSOR1], final, atol=1e-9)
+        assert np.allclose(res2.rows[-1, pose.SENSOR1], final, atol=1e-9)
         assert e2["pos_cm"] <= 1.5, e2
         moving = [r for r, m in zip(e2["R"], e2["ptp"]) if m >= 0.10]
         assert len(moving) >= 2 and min(moving) >= 0.995, e2
         # orientation is the causal estimator's, untouched by the look-ahead
-        assert np.array_equal(res.rows[:, P.UPPER], res2.rows[:, P.UPPER], equal_nan=True)
+        assert np.array_equal(res.rows[:, pose.UPPER], res2.rows[:, pose.UPPER], equal_nan=True)
 
 
 def test_a_whole_session_of_throws(paper):
@@ -150,9 +150,9 @@ def test_one_row_per_sample_from_the_start(paper):
     start, end = trial(s)
     res = offline.process(_Dump(s), s.config, cal, start, end)
     i0, i1 = np.searchsorted(s.t, [start - 1e-9, end + 1e-9])
-    np.testing.assert_array_equal(res.rows[:, P.T], s.t[i0:i1])   # every sample, in order
+    np.testing.assert_array_equal(res.rows[:, pose.T], s.t[i0:i1])   # every sample, in order
     k0 = res.info["tare_row"]
-    assert abs(res.rows[k0, P.T] - start) <= 1.5 / s.rate_hz
+    assert abs(res.rows[k0, pose.T] - start) <= 1.5 / s.rate_hz
     # starting mid-throw: the tare is the first still that begins after it, not the momentary
     # pause of the rotation at the top of the wind-up (1.2 s in) while the shoulder moves on
     for into in (1.0, 1.6):
@@ -160,17 +160,17 @@ def test_one_row_per_sample_from_the_start(paper):
         res = offline.process(_Dump(s), s.config, cal, t_mid, end)
         next_still = min(a for a, b in s.info["windows"]["stills"] if a > t_mid)
         k0 = res.info["tare_row"]
-        assert abs(res.rows[0, P.T] - t_mid) <= 1.5 / s.rate_hz, into
-        assert next_still - 0.2 <= res.rows[k0, P.T] <= next_still + 0.3, into
+        assert abs(res.rows[0, pose.T] - t_mid) <= 1.5 / s.rate_hz, into
+        assert next_still - 0.2 <= res.rows[k0, pose.T] <= next_still + 0.3, into
         # before the tare: nan and flagged; then one tare, the one that completed, and poses
         # from its end on
-        fl = res.rows[:, P.FLAGS].astype(int)
-        assert np.all(fl[:k0] & (F.NO_TARE | F.IN_TARE)) and np.isnan(res.rows[:k0, P.ELBOW:P.FLAGS]).all()
+        fl = res.rows[:, pose.FLAGS].astype(int)
+        assert np.all(fl[:k0] & (flags.NO_TARE | flags.IN_TARE)) and np.isnan(res.rows[:k0, pose.ELBOW:pose.FLAGS]).all()
         fl = fl[k0:]
-        in_tare = np.flatnonzero(fl & F.IN_TARE)
+        in_tare = np.flatnonzero(fl & flags.IN_TARE)
         assert len(in_tare) and np.all(np.diff(in_tare) == 1), into
-        assert not np.any(fl[in_tare[-1] + 1:] & (F.NO_TARE | F.IN_TARE)), into
-    assert res.info["tare_start_s"] == res.rows[res.info["tare_row"], P.T]
+        assert not np.any(fl[in_tare[-1] + 1:] & (flags.NO_TARE | flags.IN_TARE)), into
+    assert res.info["tare_start_s"] == res.rows[res.info["tare_row"], pose.T]
 
 
 def test_positions_are_exact_on_true_inputs(paper):
@@ -241,17 +241,17 @@ def test_cli_end_to_end(tmp_path):
             "--start", start, "--end", end, "--final-position", 0.1, 0.0, 0.0, "-o", d / "pose.csv")
     assert r.returncode == 0, r.stderr
     lines = (d / "pose.csv").read_text().splitlines()
-    assert lines[0].split(",") == P.CSV_COLUMNS
+    assert lines[0].split(",") == pose.CSV_COLUMNS
     n = len(_dump.read(d / "dump.armcap").t)
     assert 0 < len(lines) - 1 <= n
-    fi = P.CSV_COLUMNS.index("flags")
+    fi = pose.CSV_COLUMNS.index("flags")
     for line in lines[1:]:
         cells = line.split(",")
-        assert len(cells) == len(P.CSV_COLUMNS)
+        assert len(cells) == len(pose.CSV_COLUMNS)
         assert re.fullmatch(r"\d+", cells[fi]), line
         assert all(CELL.match(c) for i, c in enumerate(cells) if i != fi), line
     last = np.array(lines[-1].split(","), dtype=float)
-    assert np.allclose(last[[P.COL["sensor1_x"], P.COL["sensor1_y"], P.COL["sensor1_z"]]],
+    assert np.allclose(last[[pose.COL["sensor1_x"], pose.COL["sensor1_y"], pose.COL["sensor1_z"]]],
                        [0.1, 0.0, 0.0], atol=1e-6)
     r = run("process", d / "dump.armcap", "-c", d / "config.toml", "--calibration", d / "nope.json",
             "-o", d / "x.csv")
@@ -283,10 +283,10 @@ def test_orientations_with_a_calibration_match_the_truth(paper):
     start, end = trial(s)
     rows = offline.process(_Dump(s), s.config, cal, start, end).rows
     i0 = np.searchsorted(s.t, start - 1e-9)
-    ok = np.isfinite(rows[:, P.ELBOW])
-    assert np.array_equal(ok, np.isfinite(rows[:, P.Q1.start])) and ok.sum() > 0.9 * len(ok)
+    ok = np.isfinite(rows[:, pose.ELBOW])
+    assert np.array_equal(ok, np.isfinite(rows[:, pose.Q1.start])) and ok.sum() > 0.9 * len(ok)
     k = np.flatnonzero(ok) + i0
-    for q, E_true in ((rows[ok, P.Q1], s.truth["E1"][k]), (rows[ok, P.Q2], s.truth["E2"][k])):
+    for q, E_true in ((rows[ok, pose.Q1], s.truth["E1"][k]), (rows[ok, pose.Q2], s.truth["E2"][k])):
         assert np.allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-12) and (q[:, 0] >= 0).all()
         rms, tilt = _q_error_deg(q, E_true)
         assert rms <= 0.75 and tilt <= 0.5, (rms, tilt)
@@ -301,12 +301,12 @@ def test_orientation_only_without_a_calibration_against_the_truth():
     res = offline.process(_Dump(s), s.config, None, start, end)
     i0, i1 = np.searchsorted(s.t, [start - 1e-9, end + 1e-9])
     rows = res.rows
-    np.testing.assert_array_equal(rows[:, P.T], s.t[i0:i1])
-    k0 = np.flatnonzero(np.isfinite(rows[:, P.Q1.start]))[0]
-    assert np.isfinite(rows[k0:, P.Q1]).all() and np.isfinite(rows[k0:, P.Q2]).all()
-    assert np.isnan(rows[:k0, P.Q1]).all() and np.isnan(rows[:, P.ELBOW:P.FLAGS]).all()
-    for q, E_true in ((rows[k0:, P.Q1], s.truth["E1"][i0 + k0:i1]),
-                      (rows[k0:, P.Q2], s.truth["E2"][i0 + k0:i1])):
+    np.testing.assert_array_equal(rows[:, pose.T], s.t[i0:i1])
+    k0 = np.flatnonzero(np.isfinite(rows[:, pose.Q1.start]))[0]
+    assert np.isfinite(rows[k0:, pose.Q1]).all() and np.isfinite(rows[k0:, pose.Q2]).all()
+    assert np.isnan(rows[:k0, pose.Q1]).all() and np.isnan(rows[:, pose.ELBOW:pose.FLAGS]).all()
+    for q, E_true in ((rows[k0:, pose.Q1], s.truth["E1"][i0 + k0:i1]),
+                      (rows[k0:, pose.Q2], s.truth["E2"][i0 + k0:i1])):
         assert np.allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-12) and (q[:, 0] >= 0).all()
         R = _matrix(q)
         H = R[0] @ E_true[0].T                       # the heading between the two worlds
@@ -315,9 +315,9 @@ def test_orientation_only_without_a_calibration_against_the_truth():
         assert H[2, 2] > np.cos(np.radians(3.0)), H
         err = np.degrees(np.arccos(np.clip((np.einsum("kij,kij->k", R, H @ E_true) - 1) / 2, -1, 1)))
         assert np.sqrt(np.mean(err ** 2)) < 3.0, np.sqrt(np.mean(err ** 2))   # uncalibrated
-    x1 = _matrix(rows[k0:k0 + 1, P.Q1])[0][:, 0]      # sensor 1's x axis in the world at the tare
+    x1 = _matrix(rows[k0:k0 + 1, pose.Q1])[0][:, 0]      # sensor 1's x axis in the world at the tare
     assert abs(x1[1]) < 1e-9 and x1[0] > 0
     with open(os.devnull, "w") as f:                  # every POSE.csv cell a number or nan
-        P.write_csv(f, rows)
+        pose.write_csv(f, rows)
     for r in rows[[0, k0, -1]]:
-        assert all(CELL.match(c) or c.isdigit() for c in P.format_csv_row(r).split(","))
+        assert all(CELL.match(c) or c.isdigit() for c in pose.format_csv_row(r).split(","))

@@ -21,7 +21,7 @@ if not DATA.is_dir():
     pytest.skip("../shared/data is absent", allow_module_level=True)
 
 from armcapd import pose  # noqa: E402
-from armcapd.estimate import kernels as K  # noqa: E402
+from armcapd.estimate import kernels  # noqa: E402
 from armcapd.estimate.rotation import integrate_frames  # noqa: E402
 
 _spec = importlib.util.spec_from_file_location(
@@ -61,14 +61,14 @@ def test_integrate_frames_is_the_estimator_kernels_step(rotation):
     n = 20000
     w = np.ascontiguousarray(b.gyro[:n] - b.gyro[b.rest].mean(axis=0))
     E0 = B.tilt_frame(b.acc[b.rest].mean(axis=0))
-    params = K.make_params(1.0 / b.dt, (0, -1, 0), (0, -1, 0), (0, 0, -1), (0, 0, -1), 0.6, 0.6,
+    params = kernels.make_params(1.0 / b.dt, (0, -1, 0), (0, -1, 0), (0, 0, -1), (0, 0, -1), 0.6, 0.6,
                            0.3, 6.0, 0.05, 0.1, 1.0, 0.5, False)
-    state = K.new_state(params)
-    state[K.S_TARE] = K.TARE_DONE
-    state[K.S_E1:K.S_E1 + 9] = E0.ravel()
-    state[K.S_E2:K.S_E2 + 9] = E0.ravel()
+    state = kernels.new_state(params)
+    state[kernels.S_TARE] = kernels.TARE_DONE
+    state[kernels.S_E1:kernels.S_E1 + 9] = E0.ravel()
+    state[kernels.S_E2:kernels.S_E2 + 9] = E0.ravel()
     out = np.empty((n, pose.WIDTH))
-    K.integrate(np.arange(n) * b.dt, np.ones(n, np.int64), np.stack([w, w], axis=1),
+    kernels.integrate(np.arange(n) * b.dt, np.ones(n, np.int64), np.stack([w, w], axis=1),
                 np.ascontiguousarray(np.stack([b.acc[:n]] * 2, axis=1)), np.zeros((n, 2), np.uint16),
                 params, state, out)
     E = integrate_frames(E0, w, b.dt)

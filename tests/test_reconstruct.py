@@ -12,13 +12,13 @@ import numpy as np
 import pytest
 
 from armcapd import config as _config
-from armcapd import flags as F
-from armcapd import reconstruct as R
+from armcapd import flags
+from armcapd import reconstruct
 from armcapd.daemon import make_fusion
 from armcapd.drivers.base import Block, Clock
 from armcapd import offline
 from armcapd.estimate import fit
-from armcapd import pose as P
+from armcapd import pose
 from armcapd.estimate.calibration import Calibration
 from armcapd.estimate.estimator import Estimator
 from armcapd.pipeline import Pipeline
@@ -75,15 +75,15 @@ def test_the_rotation_through_each_clip_is_the_truths(pitch):
     dt = 1.0 / s.rate_hz
     runs = 0
     for i in range(2):
-        for r in _runs(held.flags[:, i] & F.GYRO_HIGH_SAT):
-            span = slice(r[0] - 5, r[-1] + R.POST + 1)
+        for r in _runs(held.flags[:, i] & flags.GYRO_HIGH_SAT):
+            span = slice(r[0] - 5, r[-1] + reconstruct.POST + 1)
             Rt = _rotation(true[span, i], dt)
             short = _angle(_rotation(held.gyro[span, i], dt), Rt)
             err = _angle(_rotation(got.gyro[span, i], dt), Rt)
             assert short > 5.0 and err < 1.0, (i, r[0], err, short)
             runs += 1
     assert runs == 6                                   # three throws, both sensors
-    same = ((got.flags & F.RECONSTRUCTED) == 0).all(axis=1)
+    same = ((got.flags & flags.RECONSTRUCTED) == 0).all(axis=1)
     np.testing.assert_array_equal(got.gyro[same], held.gyro[same])
     np.testing.assert_array_equal(got.acc, held.acc)   # no accelerometer clipped here
 
@@ -96,12 +96,12 @@ def test_the_flag_is_on_exactly_the_clipped_samples_and_each_catch_up(pitch):
     held = make_fusion(s.config, cal).convert(s.counts)
     got = make_fusion(s.config, cal).step(s.counts)
     for i in range(2):
-        sat = (held.flags[:, i] & F.GYRO_HIGH_SAT) != 0
+        sat = (held.flags[:, i] & flags.GYRO_HIGH_SAT) != 0
         expect = sat.copy()
         for r in _runs(sat):
-            expect[r[-1] + R.POST] = True
-        np.testing.assert_array_equal((got.flags[:, i] & F.RECONSTRUCTED) != 0, expect)
-        assert not (got.flags[:, i] & F.SATURATION_INVALID).any()
+            expect[r[-1] + reconstruct.POST] = True
+        np.testing.assert_array_equal((got.flags[:, i] & flags.RECONSTRUCTED) != 0, expect)
+        assert not (got.flags[:, i] & flags.SATURATION_INVALID).any()
         assert sat.sum() > 40
     off = make_fusion(_off(s.config), cal).step(s.counts)
     np.testing.assert_array_equal(off.flags, held.flags)
@@ -136,17 +136,17 @@ def test_the_pose_through_the_clip(pitch, tmp_path):
         end = min(y for x, y in w["stills"] if x >= b - 1e-9)
         for cfg, good in ((s.config, True), (_off(s.config), False)):
             rows = offline.process(dump, cfg, cal, start, end).rows
-            ok = np.isfinite(rows[:, P.ELBOW])
-            idx = np.round(rows[ok, P.T] * s.rate_hz).astype(int)
-            up = _yaw_rms(rows[ok][:, P.UPPER], s.truth["upper"][idx], rows[ok][:, P.FORE],
+            ok = np.isfinite(rows[:, pose.ELBOW])
+            idx = np.round(rows[ok, pose.T] * s.rate_hz).astype(int)
+            up = _yaw_rms(rows[ok][:, pose.UPPER], s.truth["upper"][idx], rows[ok][:, pose.FORE],
                           s.truth["fore"][idx])
-            fo = _yaw_rms(rows[ok][:, P.FORE], s.truth["fore"][idx], rows[ok][:, P.UPPER],
+            fo = _yaw_rms(rows[ok][:, pose.FORE], s.truth["fore"][idx], rows[ok][:, pose.UPPER],
                           s.truth["upper"][idx])
-            elbow = float(np.sqrt(np.mean((rows[ok, P.ELBOW] - s.truth["elbow_deg"][idx]) ** 2)))
+            elbow = float(np.sqrt(np.mean((rows[ok, pose.ELBOW] - s.truth["elbow_deg"][idx]) ** 2)))
             if good:
                 assert elbow <= 1.0 and up <= 1.5 and fo <= 1.5, (a, elbow, up, fo)
-                assert not (rows[:, P.FLAGS].astype(np.int64) & F.INVALID).any()
-                assert (rows[:, P.FLAGS].astype(np.int64) & F.RECONSTRUCTED).any()
+                assert not (rows[:, pose.FLAGS].astype(np.int64) & flags.INVALID).any()
+                assert (rows[:, pose.FLAGS].astype(np.int64) & flags.RECONSTRUCTED).any()
             else:
                 assert up > 3.0 and fo > 3.0, (a, up, fo)
 
@@ -179,4 +179,4 @@ def test_live_and_offline_give_the_same_poses_through_the_clips(pitch):
         i += n
     np.testing.assert_array_equal(np.concatenate(rows_live), np.concatenate(rows_off))
     np.testing.assert_array_equal(np.concatenate(gyro), whole.gyro)
-    assert (whole.flags & F.RECONSTRUCTED).any()
+    assert (whole.flags & flags.RECONSTRUCTED).any()

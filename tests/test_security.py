@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import zmq
 
-from armcapd import config as C
+from armcapd import config
 from armcapd import endpoints
 from armcapd import dumps as dump
 from armcapd import flags
@@ -49,7 +49,7 @@ def keys(tmp_path_factory):
 
 
 def stream(pub="tcp://127.0.0.1:*", ctl="tcp://127.0.0.1:*", **kw):
-    return {**C.load_default().section("stream"), "pub": pub, "ctl": ctl, **kw}
+    return {**config.load_default().section("stream"), "pub": pub, "ctl": ctl, **kw}
 
 
 def free_port():
@@ -149,11 +149,11 @@ def test_server_curve_names_endpoint_and_missing_file(tmp_path, keys):
 
 
 def test_config_keys_validated():
-    raw = C.load_default().raw
-    with pytest.raises(C.ConfigError, match=r"stream.curve: expected one of auto, always"):
-        C.from_dict({**raw, "stream": {**raw["stream"], "curve": "never"}})
-    with pytest.raises(C.ConfigError, match=r"stream.require_client_keys: expected true or false"):
-        C.from_dict({**raw, "stream": {**raw["stream"], "require_client_keys": "yes"}})
+    raw = config.load_default().raw
+    with pytest.raises(config.ConfigError, match=r"stream.curve: expected one of auto, always"):
+        config.from_dict({**raw, "stream": {**raw["stream"], "curve": "never"}})
+    with pytest.raises(config.ConfigError, match=r"stream.require_client_keys: expected true or false"):
+        config.from_dict({**raw, "stream": {**raw["stream"], "require_client_keys": "yes"}})
 
 
 def test_curve_stream_and_control_right_wrong_and_no_keys(ctx, keys):
@@ -252,7 +252,7 @@ def test_auto_curve_only_on_the_non_loopback_socket(ctx, keys):
 def rig(tmp_path_factory):
     """(config raw dict, dump, CAL.json) of 3 s of the still, straight, hanging arm."""
     d = tmp_path_factory.mktemp("rig")
-    cfg = C.load_default()
+    cfg = config.load_default()
     path = d / "still.armcap"
     dump.write(path, dump.make_header(cfg, "sim", t0=0.0), 0, still_counts(cfg, 3000))
     cal = Calibration(E12=np.eye(3), e1=[0, 1, 0], e2=[0, 1, 0], L1=[0, 0, -1], L2=[0, 0, -1])
@@ -262,7 +262,7 @@ def rig(tmp_path_factory):
 
 def write_config(tmp_path, raw, **stream_keys):
     path = tmp_path / "rig.toml"
-    path.write_text(C.dumps({**raw, "stream": {**raw["stream"], **stream_keys}}))
+    path.write_text(config.dumps({**raw, "stream": {**raw["stream"], **stream_keys}}))
     return path
 
 

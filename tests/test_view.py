@@ -16,7 +16,7 @@ import urllib.request
 import numpy as np
 import pytest
 
-from armcapd import config as C
+from armcapd import config
 from armcapd import dumps, flags, sim
 from armcapd.estimate.calibration import Calibration
 from armcapd.stream.client import Subscriber
@@ -53,7 +53,7 @@ def daemon(tmp_path, flexion):
     raw, path, cal = flexion
     raw = {**raw, "stream": {**raw["stream"], "pub": f"ipc://{tmp_path}/pub", "ctl": f"ipc://{tmp_path}/ctl"}}
     cfg = tmp_path / "rig.toml"
-    cfg.write_text(C.dumps(raw))
+    cfg.write_text(config.dumps(raw))
     return start(["run", "-c", str(cfg), "--calibration", str(cal), "--replay", str(path), "--loop"],
                  tmp_path)
 

@@ -35,7 +35,7 @@ from armcapd import flags, pose
 from armcapd.estimate import kernels
 from armcapd.stream import messages
 
-from . import motion_worker as W
+from . import motion_worker
 
 log = logging.getLogger("armcapd.daemon")
 
@@ -128,7 +128,7 @@ class MotionWorker:
 
     def _restart(self, kind) -> bool:
         self._gen += 1
-        ok = self._send(kind, W.ints(self._gen))
+        ok = self._send(kind, motion_worker.ints(self._gen))
         self._resync = not ok
         return ok
 
@@ -142,17 +142,17 @@ class MotionWorker:
         untared = np.flatnonzero(fl & (flags.NO_TARE | flags.IN_TARE))
         k = 0
         if len(untared):
-            self._restart(W.TARE)
+            self._restart(motion_worker.TARE)
             k = int(untared[-1]) + 1
             if k == len(rows):
                 return
         moving = np.flatnonzero((fl[k:] & flags.STILL) == 0)
         if len(moving):
             self._last_moving = poses.seq0 + k + int(moving[-1])
-        if self._resync and not self._restart(W.REBASE):
+        if self._resync and not self._restart(motion_worker.REBASE):
             self.dropped += 1
             return
-        if not self._send(W.ROWS, W.ints(poses.seq0 + k, len(rows) - k), rows[k:],
+        if not self._send(motion_worker.ROWS, motion_worker.ints(poses.seq0 + k, len(rows) - k), rows[k:],
                           np.ascontiguousarray(poses.acc[k:, 0]),
                           np.ascontiguousarray(poses.gyro[k:, 0])):
             self.dropped += 1
@@ -177,13 +177,13 @@ class MotionWorker:
 
     def _answer(self, frames, pub):
         kind = frames[0]
-        if kind == W.READY:
+        if kind == motion_worker.READY:
             self.state = "running"
             log.info("motion worker ready (pid %d, %.1f s)", self._proc.pid,
                      time.monotonic() - self._t_spawn)
-        elif kind == W.BYE:
+        elif kind == motion_worker.BYE:
             self._bye = True
-        elif kind == W.MOTION:
+        elif kind == motion_worker.MOTION:
             gen, seq1 = (int(x) for x in np.frombuffer(frames[1], np.int64))
             end = np.frombuffer(frames[3], np.float64)
             pub.send(messages.MOTION, frames[2])
@@ -199,7 +199,7 @@ class MotionWorker:
     def rebase(self):
         """The live position was reset (``reset-position``): the motions start afresh, from
         the live position at their first still."""
-        self._restart(W.REBASE)
+        self._restart(motion_worker.REBASE)
 
     def summary(self) -> dict:
         """For ``status``: the worker's state and pid, its restarts, motions published, blocks
@@ -211,7 +211,7 @@ class MotionWorker:
     def close(self, pub, timeout_s: float = 30.0):
         """Correct what is queued (up to ``timeout_s``), publish it, stop the worker."""
         try:
-            if self._send(W.STOP):
+            if self._send(motion_worker.STOP):
                 deadline = time.monotonic() + timeout_s
                 while not self._bye and self._proc.poll() is None and time.monotonic() < deadline:
                     if self._sock.poll(100):

@@ -13,12 +13,12 @@ import logging
 
 import numpy as np
 
-from armcapd import flags as F
+from armcapd import flags
 from armcapd.errors import ArmcapError
 from armcapd.pose import FLAGS, T, WIDTH
 
 from . import hinge
-from . import kernels as K
+from . import kernels
 from .calibration import Calibration
 
 log = logging.getLogger("armcapd.estimate")
@@ -46,7 +46,7 @@ class Estimator:
         self.params = self.state = None
         if calibration is not None or orientation_only:
             self.params = self._params(calibration)
-            self.state = K.new_state(self.params)
+            self.state = kernels.new_state(self.params)
 
     def _params(self, cal: Calibration | None) -> np.ndarray:
         c = self.config
@@ -55,13 +55,13 @@ class Estimator:
                  st["retare"])
         attitude = c.section("estimator")["attitude"]
         if cal is None:
-            return K.orientation_params(c.rate_hz, *still, attitude=attitude)
+            return kernels.orientation_params(c.rate_hz, *still, attitude=attitude)
         up, fore = c.sensors["upper_arm"], c.sensors["forearm"]
         lengths = (up.link_length_m, fore.link_length_m, up.sensor_distance_m)
         if not cal.links_known:   # the elbow about its reference; links and joints nan
             lengths = (np.nan,) * 3
         hinge = self._hinge(cal) if c.section("estimator")["hinge"] == "hold" else None
-        return K.make_params(c.rate_hz, cal.e1, cal.e2, *cal.elbow_reference(), *lengths, *still,
+        return kernels.make_params(c.rate_hz, cal.e1, cal.e2, *cal.elbow_reference(), *lengths, *still,
                              attitude=attitude, fixed_shoulder=self.fixed_shoulder, hinge=hinge)
 
     def _hinge(self, cal: Calibration) -> np.ndarray:
@@ -123,14 +123,14 @@ class Estimator:
         if self.state is None:
             out[:] = _uncalibrated(t, dseq, part_flags)
             return out
-        K.integrate(t, dseq, gyro, acc, part_flags, self.params, self.state, out)
+        kernels.integrate(t, dseq, gyro, acc, part_flags, self.params, self.state, out)
         return out
 
     @property
     def tares(self) -> int:
-        """Tares completed so far (0 uncalibrated); a caller that runs ``K.integrate`` on
+        """Tares completed so far (0 uncalibrated); a caller that runs ``kernels.integrate`` on
         :attr:`params` and :attr:`state` itself calls :meth:`log_tare` when this rose."""
-        return 0 if self.state is None else K.tares(self.state)
+        return 0 if self.state is None else kernels.tares(self.state)
 
     def log_tare(self):
         """Log the tare just completed (and the heading rule it used)."""
@@ -143,23 +143,23 @@ class Estimator:
     def request_tare(self):
         """Start a new tare at the next still (the pose is nan until it is done)."""
         if self.state is not None:
-            K.request_tare(self.state)
+            kernels.request_tare(self.state)
 
     def reset_position(self):
         """Make the upper-arm sensor's current position the origin, velocity zero."""
         if self.state is not None:
-            K.reset_position(self.state)
+            kernels.reset_position(self.state)
 
     def load_calibration(self, cal: Calibration):
         """Use ``cal`` from now on; its elbow axis defines the heading, so a new tare follows."""
         self._cal = cal
         self.params = self._params(cal)
-        self.state = K.load_calibration(self.state, self.params)
+        self.state = kernels.load_calibration(self.state, self.params)
 
     def notify_reconnect(self):
         """The device was reopened: drop the history and the tare (RECONNECTED until re-tared)."""
         if self.state is not None:
-            K.reconnect(self.state)
+            kernels.reconnect(self.state)
 
     def summary(self) -> dict:
         """JSON-able: tare state ("none" | "in_tare" | "tared"), samples, stills, retares,
@@ -167,7 +167,7 @@ class Estimator:
         if self.state is None:
             return {"tare": "none", "tares": 0, "samples": 0, "stills": 0, "retares": 0,
                     "heading_fallback": False, "calibrated": False}
-        return {"calibrated": self._cal is not None, **K.summary(self.state)}
+        return {"calibrated": self._cal is not None, **kernels.summary(self.state)}
 
 
 def _uncalibrated(t, dseq, part_flags) -> np.ndarray:
@@ -175,8 +175,8 @@ def _uncalibrated(t, dseq, part_flags) -> np.ndarray:
     parts' bits of both sensors, INVALID on a saturated high-range part, GAP after a gap."""
     out = np.full((len(t), WIDTH), np.nan)
     out[:, T] = t
-    fl = (part_flags[:, 0] | part_flags[:, 1]).astype(np.int64) | F.NO_TARE
-    fl[(fl & F.SATURATION_INVALID) != 0] |= F.INVALID
-    fl[dseq > 1] |= F.GAP
+    fl = (part_flags[:, 0] | part_flags[:, 1]).astype(np.int64) | flags.NO_TARE
+    fl[(fl & flags.SATURATION_INVALID) != 0] |= flags.INVALID
+    fl[dseq > 1] |= flags.GAP
     out[:, FLAGS] = fl
     return out
