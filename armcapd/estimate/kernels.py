@@ -466,7 +466,7 @@ def integrate(t, dseq, gyro, acc, part_flags, params, state, out):
     fm = state[S_TMP + 24:S_TMP + 27]
     f1 = state[S_TMP + 27:S_TMP + 30]
     f2 = state[S_TMP + 30:S_TMP + 33]
-    rv = state[S_TMP + 33:S_TMP + 39]   # both sensors' rotation vectors of this step, rad
+    rv = state[S_TMP + 33:S_TMP + 39]   # both sensors' rotation vectors of this step, rad (hinge.hold zeroes them)
     was_zupt = False
     zupt = False
     for k in range(n):
@@ -574,8 +574,6 @@ def integrate(t, dseq, gyro, acc, part_flags, params, state, out):
                     _att.rest_step(a, ap, wv, fv, h)
                     for j in range(3):
                         state[S_BIAS + 3 * s + j] = a[_att.S_BIAS + j]
-            for j in range(6):
-                rv[j] = 0.0
             if tare == TARE_DONE and state[S_NHIST] >= 1:
                 quadratic = state[S_NHIST] >= 2
                 ih = 1.0 / h
