@@ -2,9 +2,10 @@
 
 Each statement runs ``--runs`` times (default 5) in a fresh ``python -c``; printed: the median
 wall time and the median CPU time (user + sys of the child: less disturbed by a busy machine),
-for the bare interpreter, the client's own dependencies (numpy, pyzmq, msgpack: the baseline),
-and the client; then the client's cost over the baseline, and which heavy modules the client
-brings in (numba, zmq.auth: none expected). Target: the client's median wall time <= 0.2 s on
+for the bare interpreter, the client's own dependencies (pyzmq, msgpack: the baseline), numpy
+(which a client loads only for ``as_array``), and the client; then the client's cost over the
+baseline, and which heavy modules the client brings in (numba, numpy, zmq.auth, the config:
+none expected). Target: the client's median wall time <= 0.2 s on
 a quiet machine. A first run of each statement writes the bytecode (``__pycache__``, as an
 installed package has it) even where PYTHONDONTWRITEBYTECODE is set: without it every run
 would compile armcapd's sources again. Run: ``.venv/bin/python scripts/bench_import.py [--runs N]`` (the environment,
@@ -20,10 +21,11 @@ import time
 
 STATEMENTS = [
     ("interpreter", "pass"),
+    ("zmq, msgpack", "import zmq, msgpack"),
     ("numpy, zmq, msgpack", "import numpy, zmq, msgpack"),
     ("armcapd.client", "import armcapd.client"),
 ]
-HEAVY = ("numba", "zmq.auth", "armcapd.estimate", "armcapd.fusion")
+HEAVY = ("numba", "numpy", "zmq.auth", "armcapd.config", "armcapd.estimate", "armcapd.fusion")
 
 
 def timed(stmt: str, env=None) -> tuple[float, float]:
@@ -48,7 +50,7 @@ def main():
         wall, cpu = (statistics.median(r[i] for r in runs) for i in (0, 1))
         medians[name] = (wall, cpu)
         print(f"{name:24s} {wall:10.3f} s {cpu:9.3f} s")
-    (cw, cc), (bw, bc) = medians["armcapd.client"], medians["numpy, zmq, msgpack"]
+    (cw, cc), (bw, bc) = medians["armcapd.client"], medians["zmq, msgpack"]
     print(f"client over its dependencies: +{cw - bw:.3f} s wall ({cw / bw:.2f}x), "
           f"+{cc - bc:.3f} s cpu ({cc / bc:.2f}x)")
     probe = f"import sys, armcapd.client; print(' '.join(m for m in {HEAVY!r} if m in sys.modules))"
