@@ -1,19 +1,12 @@
-"""The live block step: a driver block's raw counts to its packed pose messages in three
-compiled calls (:class:`armcapd.pipeline.Pipeline` chooses it, or the checked step, per block).
+"""The compiled block step: a driver block's raw counts to its packed pose messages in one
+call (:class:`armcapd.pipeline.Pipeline` chooses it, or the checked step, per block).
 
 It runs, in order and on the same arrays, what :meth:`armcapd.fusion.Fusion.step`,
 :meth:`armcapd.estimate.estimator.Estimator.update_into` and
-:meth:`armcapd.stream.packing.PoseBuffer.fill` run, so the live poses are the offline ones
-(``armcapd process``) by construction. Python runs once per block, never per sample: a block
-finds the core cold (it idled since the previous one, ~5 ms), and each Python step then costs
-several times its warm cost, which is the stream's latency.
-
-The estimator's kernel (:func:`~armcapd.estimate.kernels.integrate`) and the pose packer
-(:func:`~armcapd.stream.packing.fill_poses`) are called as they are, already compiled for
-``process`` and the packer, between and after the one compiled front part (the clock, fusion,
-reconstruction: :func:`live_front`): numba links a callee into its caller and optimises it
-again, so one kernel calling them all compiled the estimator a second time (~30 s of CPU on an
-empty cache, for no run-time gain).
+:meth:`armcapd.stream.packing.PoseBuffer.fill` run one call each, so the live poses are the
+offline ones (``armcapd process``) by construction. One call instead of a dozen Python steps
+matters because a block finds the core cold (it idled since the previous one, ~5 ms): each
+Python step then costs several times its warm cost, and that time is the stream's latency.
 """
 
 from __future__ import annotations
@@ -38,30 +31,6 @@ SATURATED = flags.ACC_LOW_SAT | flags.ACC_HIGH_SAT | flags.GYRO_LOW_SAT | flags.
 
 
 @njit(cache=True, nogil=True)
-def live_front(counts, fz, clock, seq0, dseq0, t, dseq, acc, gyro, pflags):
-    """A block's samples' times, dseq, fused acc, gyro and part flags (before the
-    reconstruction), in place; the arguments are :func:`live_block`'s (``t`` .. ``pflags`` its
-    work's first five)."""
-    t0, origin, rate, linear = clock
-    if linear > 0.0:
-        for k in range(counts.shape[0]):
-            t[k] = t0 + (seq0 + k - origin) / rate
-    dseq[0] = dseq0
-    fuse(counts, fz[0], fz[1], fz[2], fz[3], fz[4], fz[5], acc, gyro, pflags)
-
-
-@njit(cache=True, nogil=True)
-def live_back(packer, rows, t, seq0, t_mono_ns, buf, pflags):
-    """The block's packed pose maps into ``buf``; returns (samples with a part saturated, the
-    last pose's flags). The arguments are :func:`live_block`'s."""
-    fill_poses(packer[0], packer[1], packer[2], packer[3], rows, t, seq0, t_mono_ns, buf)
-    saturated = 0
-    for k in range(pflags.shape[0]):
-        if (pflags[k, 0] | pflags[k, 1]) & SATURATED:
-            saturated += 1
-    return saturated, int(rows[rows.shape[0] - 1, pose.FLAGS])
-
-
 def live_block(counts, fz, clock, seq0, dseq0, t_mono_ns, params, state, work, packer):
     """One block of n samples, in place; returns (samples with a part saturated, the last
     pose's flags).
@@ -77,19 +46,21 @@ def live_block(counts, fz, clock, seq0, dseq0, t_mono_ns, params, state, work, p
     (:class:`armcapd.drivers.base.Clock`), its types fixed: (float, int, float, float).
     """
     t, dseq, acc, gyro, pflags, rows, buf = work
-    live_front(counts, fz, clock, seq0, dseq0, t, dseq, acc, gyro, pflags)
+    n = counts.shape[0]
+    t0, origin, rate, linear = clock
+    if linear > 0.0:
+        for k in range(n):
+            t[k] = t0 + (seq0 + k - origin) / rate
+    dseq[0] = dseq0
+    fuse(counts, fz[0], fz[1], fz[2], fz[3], fz[4], fz[5], acc, gyro, pflags)
     reconstruct(counts, fz[0], fz[1], fz[4], fz[5], acc, gyro, pflags, fz[6], fz[7])
     integrate(t, dseq, gyro, acc, pflags, params, state, rows)
-    return live_back(packer, rows, t, seq0, t_mono_ns, buf, pflags)
-
-
-#: the compiled kernels live_block calls
-KERNELS = (live_front, reconstruct, integrate, live_back)
-
-
-def signatures() -> list:
-    """The signatures compiled so far of each of :data:`KERNELS`."""
-    return [list(k.signatures) for k in KERNELS]
+    fill_poses(packer[0], packer[1], packer[2], packer[3], rows, t, seq0, t_mono_ns, buf)
+    saturated = 0
+    for k in range(n):
+        if (pflags[k, 0] | pflags[k, 1]) & SATURATED:
+            saturated += 1
+    return saturated, int(rows[n - 1, pose.FLAGS])
 
 
 def warm(config=None, parts_in_child: bool = False):
@@ -100,8 +71,8 @@ def warm(config=None, parts_in_child: bool = False):
     ``parts_in_child``: meanwhile a child process (:func:`warm_parts`) compiles the pose packer,
     the fusion kernel and the reconstruction into the cache, which this process then loads
     instead of compiling them after the estimator's kernel: on an empty cache the
-    reconstruction's ~25 s of CPU (the estimator's ~40 s) come off the critical path where a
-    second core is free. Nothing waits for the child.
+    reconstruction's own ~25 s of CPU (of live_block's ~33 s; the estimator's kernel ~40 s)
+    come off the critical path where a second core is free. Nothing waits for the child.
     """
     child = None
     if parts_in_child:

@@ -3,8 +3,7 @@
 :meth:`Pipeline.step` takes a driver :class:`~armcapd.drivers.base.Block` (its seq the
 published one, its time from the block's own clock or times) and returns its :class:`Poses`.
 Two implementations of the same step live here and nowhere else: the compiled one
-(:func:`armcapd.live_kernel.live_block`: one Python call for the whole block, its kernels
-compiled, where the estimator is
+(:func:`armcapd.live_kernel.live_block`: one call for the whole block, where the estimator is
 calibrated and the counts are the fusion's dtype, C-contiguous, with every channel) and the
 checked one (fusion with its checks on the counts, the estimator also uncalibrated, the
 packing: one call each). They give the same poses, byte for byte; ``armcapd process`` runs the

@@ -57,9 +57,8 @@ def test_pose_buffer_packs_the_rows_it_is_given():
         assert [bytes(b) for b in bodies] == packing.pack_poses(seq0, t, 123_456_789_012, rows)
 
 
-def test_live_block_is_fusion_estimator_and_packing_in_one_step():
-    """The daemon's block step (one Python call per block, its kernels compiled) against the
-    three steps it stands for, on the fast
+def test_live_block_is_fusion_estimator_and_packing_in_one_call():
+    """The daemon's one-call kernel against the three steps it stands for, on the fast
     scenario (low-range parts past their range): blocks of 1..7 samples, 4 samples missing
     between two blocks, times from the linear clock and given ones in turn; the packed maps
     byte for byte, the saturated samples as numpy counts them from the fusion's flags, the
@@ -154,7 +153,8 @@ def test_pipeline_step_compiled_and_checked_give_the_same_poses(caplog):
 
 def test_the_warm_child_fills_the_cache(tmp_path):
     """warm(parts_in_child=True)'s child's code, run on an empty numba cache, leaves the pose
-    packer, the fusion kernel and the reconstruction in it: a later process loads them instead of compiling them.
+    packer, the fusion kernel and the reconstruction in it: a later process loads them instead
+    of compiling them.
     (Run here at normal priority: the child itself runs at nice 19, which on a machine whose
     cores are both busy gets almost no CPU, by design; nothing waits for it.)"""
     assert live_kernel.WARM_PARTS_CHILD[-1].endswith(live_kernel.WARM_PARTS_CODE)
@@ -176,7 +176,7 @@ def test_warm_covers_the_converters_count_dtype():
     raw = C.load_default().raw
     cfg = C.from_dict({**raw, "adc": {**raw["adc"], "bits": 24}})
     assert live_kernel.warm(cfg) == np.uint32
-    compiled = live_kernel.signatures()
+    compiled = len(live_block.signatures)
     rig = sim.synthesize("paper", 0)
     cal = true_calibration_of(rig)
     fusion, est = make_fusion(cfg, cal), Estimator(cfg, cal)
@@ -185,7 +185,7 @@ def test_warm_covers_the_converters_count_dtype():
     w = Poses(n)
     live_block(counts, fusion.kernel_args, (0.0, 0, cfg.rate_hz, 1.0), 0, 1, 9, est.params,
                est.state, w.arrays, packing.POSE_PACKER)
-    assert live_kernel.signatures() == compiled
+    assert len(live_block.signatures) == compiled
     f = fusion.convert(counts)
     t = np.arange(n) / cfg.rate_hz
     expect = Estimator(cfg, cal).update(t, np.ones(n, np.int64), f.gyro, f.acc, f.flags)
@@ -239,12 +239,12 @@ def test_synthetic_stream_is_the_estimator_over_the_same_samples(tmp_path):
     ctx = zmq.Context()
     d = open_daemon(config_path=_config(tmp_path), context=ctx)
     d.driver._rate = int(d.driver.rate_hz)      # as a config's `rate_hz = 1000` would give it
-    compiled = live_kernel.signatures()
+    compiled = set(live_block.signatures)
     sub = Subscriber(d.pub.last_endpoint, topics=("pose",), context=ctx)
     try:
         _joined(d, sub)
         _run_for(d, 1.2)
-        assert live_kernel.signatures() == compiled   # warm before the first block: no compile
+        assert set(live_block.signatures) == compiled   # warm before the first block: no compile
         poses = [m for _, m in sub.messages("pose", timeout=0.5)]
         cfg, drv = d.config, d.driver
     finally:
