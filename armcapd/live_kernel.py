@@ -68,10 +68,11 @@ def warm(config=None, parts_in_child: bool = False):
     argument types the daemon passes for ``config`` (default: the shipped one; what matters is
     its converter's count dtype), and run it once on a tiny block; returns that count dtype.
 
-    ``parts_in_child``: meanwhile a child process (:func:`warm_parts`) compiles the pose packer
-    and the fusion kernel into the cache, which this process then loads instead of compiling
-    them after the estimator's kernel: on a cold cache about 2 s of the ~8 s come off the
-    critical path where a second core is free. Nothing waits for the child.
+    ``parts_in_child``: meanwhile a child process (:func:`warm_parts`) compiles the pose packer,
+    the fusion kernel and the reconstruction into the cache, which this process then loads
+    instead of compiling them after the estimator's kernel: on an empty cache the
+    reconstruction's own ~25 s of CPU (of live_block's ~33 s; the estimator's kernel ~40 s)
+    come off the critical path where a second core is free. Nothing waits for the child.
     """
     child = None
     if parts_in_child:
@@ -103,10 +104,14 @@ WARM_PARTS_CHILD = [sys.executable, "-c", "import os; os.nice(19); " + WARM_PART
 
 
 def warm_parts(config=None):
-    """Compile (or load) the pose packer and the fusion kernel for ``config`` (default: the
-    shipped one); returns (the config, its Fusion)."""
+    """Compile (or load) the pose packer, the fusion kernel and the reconstruction for
+    ``config`` (default: the shipped one); returns (the config, its Fusion)."""
     pack_poses(0, np.zeros(1), 0, np.zeros((1, pose.WIDTH)))
     cfg = config or load_default()
     fusion = Fusion(cfg)
-    fusion.convert(np.full((1, cfg.n_channels), fusion.cmax // 2, fusion.count_dtype))
+    counts = np.full((1, cfg.n_channels), fusion.cmax // 2, fusion.count_dtype)
+    fusion.convert(counts)
+    fz = fusion.kernel_args   # this Fusion's own reconstruction state, thrown away with it
+    reconstruct(counts, fz[0], fz[1], fz[4], fz[5], np.zeros((1, 2, 3)), np.zeros((1, 2, 3)),
+                np.zeros((1, 2), np.uint16), fz[6], fz[7])
     return cfg, fusion

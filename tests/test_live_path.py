@@ -153,7 +153,8 @@ def test_pipeline_step_compiled_and_checked_give_the_same_poses(caplog):
 
 def test_the_warm_child_fills_the_cache(tmp_path):
     """warm(parts_in_child=True)'s child's code, run on an empty numba cache, leaves the pose
-    packer and the fusion kernel in it: a later process loads both instead of compiling them.
+    packer, the fusion kernel and the reconstruction in it: a later process loads them instead
+    of compiling them.
     (Run here at normal priority: the child itself runs at nice 19, which on a machine whose
     cores are both busy gets almost no CPU, by design; nothing waits for it.)"""
     assert live_kernel.WARM_PARTS_CHILD[-1].endswith(live_kernel.WARM_PARTS_CODE)
@@ -161,11 +162,12 @@ def test_the_warm_child_fills_the_cache(tmp_path):
     subprocess.run([sys.executable, "-c", live_kernel.WARM_PARTS_CODE], env=env, check=True,
                    timeout=1800)
     probe = ("from armcapd import live_kernel as L; L.warm_parts(); "
-             "print(sum(L.fill_poses.stats.cache_hits.values()), sum(L.fuse.stats.cache_hits.values()), "
-             "sum(L.fill_poses.stats.cache_misses.values()) + sum(L.fuse.stats.cache_misses.values()))")
+             "ks = (L.fill_poses, L.fuse, L.reconstruct); "
+             "print(*(sum(k.stats.cache_hits.values()) for k in ks), "
+             "sum(sum(k.stats.cache_misses.values()) for k in ks))")
     out = subprocess.run([sys.executable, "-c", probe], env=env, check=True, timeout=300,
                          capture_output=True, text=True).stdout.split()
-    assert out == ["1", "1", "0"]
+    assert out == ["1", "1", "1", "0"]
 
 
 def test_warm_covers_the_converters_count_dtype():
