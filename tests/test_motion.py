@@ -215,13 +215,9 @@ def test_fixed_shoulder_seated_live_and_offline(tmp_path):
         assert np.ptp(ref, axis=0).max() > 0.3          # the arm does move
 
 
-def test_default_rig_stays_with_its_truth(tmp_path):
-    """``armcapd run``'s default: the synthetic rig with its whole true calibration (the parts'
-    corrections included, in meta); a pose for every sample from the start; over the session
-    (real time) sensor1 within 0.3 m of the rig's true position once each motion is
-    corrected (not PROVISIONAL: during a motion the causal integral drifts, up to ~2 m over the
-    10 s shoulder rotation). (The 10 minutes: scripts/bench_default_rig.py.)"""
-    from armcapd import sim
+def default_rig(tmp_path, n, timeout, **driver_options):
+    """``armcapd run``'s default config (loopback ports of its own) in this process until a
+    subscriber has poses up to seq n - 1: (meta, the pose maps)."""
     from armcapd.daemon import open_daemon
 
     cfg = config.load_default()
@@ -229,21 +225,18 @@ def test_default_rig_stays_with_its_truth(tmp_path):
                                  "ctl": "tcp://127.0.0.1:*", "hwm": 1_000_000}}
     path = tmp_path / "default.toml"
     path.write_text(config.dumps(raw))
-    s = sim.synthesize("paper", 0)
     ctx = zmq.Context()
-    d = open_daemon(config_path=path, context=ctx)
+    d = open_daemon(config_path=path, context=ctx, driver_options=driver_options or None)
     sub = Subscriber(d.pub.last_endpoint, topics=("pose",), context=ctx, rcvhwm=1_000_000)
-    n = len(s.t)
     got = []
     try:
         deadline = time.monotonic() + WAIT_S
         while sub.meta is None and time.monotonic() < deadline:
             d.pub.poll()
             sub.recv(timeout=0.01)
-        assert set(sub.meta["calibration"]) >= {"matching", "corrections"}
 
         def read():
-            got.extend(collect(sub, lambda g: g and g[-1][1]["seq"] >= n - 1, WAIT_S * 3))
+            got.extend(collect(sub, lambda g: g and g[-1][1]["seq"] >= n - 1, timeout))
             d.stopping = True
         reader = threading.Thread(target=read)
         reader.start()
@@ -252,7 +245,20 @@ def test_default_rig_stays_with_its_truth(tmp_path):
     finally:
         sub.close()
         ctx.destroy(linger=0)
-    poses = [m for _, m in got]
+    return sub.meta, [m for _, m in got]
+
+
+def test_default_rig_stays_with_its_truth(tmp_path):
+    """``armcapd run``'s default: the synthetic rig with its whole true calibration (the parts'
+    corrections included, in meta); a pose for every sample from the start; over the session
+    (real time) sensor1 within 0.3 m of the rig's true position once each motion is
+    corrected (not PROVISIONAL: during a motion the causal integral drifts, up to ~2 m over the
+    10 s shoulder rotation). (The 10 minutes: scripts/bench_default_rig.py.)"""
+    from armcapd import sim
+    s = sim.synthesize("paper", 0)
+    n = len(s.t)
+    meta, poses = default_rig(tmp_path, n, WAIT_S * 3)
+    assert set(meta["calibration"]) >= {"matching", "corrections"}
     assert [m["seq"] for m in poses[:n]] == list(range(n))
     fl = np.array([m["flags"] for m in poses[:n]])
     k = np.flatnonzero((fl & (flags.NO_TARE | flags.IN_TARE)) == 0)
@@ -287,36 +293,10 @@ def test_default_rig_repeats_stay_with_their_truth(tmp_path):
     the rows not PROVISIONAL within 0.2 m of the truth continued across the repeat (seed 0:
     0.13 m; before: the first motion of the repeat corrected 0.29 m off, 0.59 m by 90 s)."""
     from armcapd import sim
-    from armcapd.daemon import open_daemon
-
-    cfg = config.load_default()
-    raw = {**cfg.raw, "stream": {**cfg.raw["stream"], "pub": "tcp://127.0.0.1:*",
-                                 "ctl": "tcp://127.0.0.1:*", "hwm": 1_000_000}}
-    path = tmp_path / "default.toml"
-    path.write_text(config.dumps(raw))
     s = sim.synthesize("paper", 0)
     total = 90_000
-    ctx = zmq.Context()
-    d = open_daemon(config_path=path, context=ctx, driver_options={"speed": 2.0})
-    sub = Subscriber(d.pub.last_endpoint, topics=("pose",), context=ctx, rcvhwm=1_000_000)
-    got = []
-    try:
-        deadline = time.monotonic() + WAIT_S
-        while sub.meta is None and time.monotonic() < deadline:
-            d.pub.poll()
-            sub.recv(timeout=0.01)
-
-        def read():
-            got.extend(collect(sub, lambda g: g and g[-1][1]["seq"] >= total - 1, WAIT_S * 4))
-            d.stopping = True
-        reader = threading.Thread(target=read)
-        reader.start()
-        assert d.run() == 0
-        reader.join()
-    finally:
-        sub.close()
-        ctx.destroy(linger=0)
-    poses = [m for _, m in got][:total]
+    _, poses = default_rig(tmp_path, total, WAIT_S * 4, speed=2.0)
+    poses = poses[:total]
     seq = np.array([m["seq"] for m in poses])
     assert len(poses) == total and (seq == np.arange(total)).all()
     fl = np.array([m["flags"] for m in poses])
