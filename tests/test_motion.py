@@ -67,6 +67,14 @@ def collect(sub, until, timeout):
     return got
 
 
+def wait_meta(d, sub):
+    """Serve the in-process daemon ``d``'s publisher until ``sub`` has the meta (or WAIT_S)."""
+    deadline = time.monotonic() + WAIT_S
+    while sub.meta is None and time.monotonic() < deadline:
+        d.pub.poll()
+        sub.recv(timeout=0.01)
+
+
 @pytest.fixture(scope="module")
 def paper(tmp_path_factory):
     out = tmp_path_factory.mktemp("paper")
@@ -185,10 +193,7 @@ def test_fixed_shoulder_seated_live_and_offline(tmp_path):
                      rcvhwm=1_000_000)
     got = []
     try:
-        deadline = time.monotonic() + WAIT_S
-        while sub.meta is None and time.monotonic() < deadline:
-            d.pub.poll()
-            sub.recv(timeout=0.01)
+        wait_meta(d, sub)
         reader = threading.Thread(target=lambda: got.extend(collect(
             sub, lambda g: g and g[-1][0] == "pose" and g[-1][1]["seq"] == len(truth["t"]) - 1,
             WAIT_S * 5)))
@@ -230,10 +235,7 @@ def default_rig(tmp_path, n, timeout, **driver_options):
     sub = Subscriber(d.pub.last_endpoint, topics=("pose",), context=ctx, rcvhwm=1_000_000)
     got = []
     try:
-        deadline = time.monotonic() + WAIT_S
-        while sub.meta is None and time.monotonic() < deadline:
-            d.pub.poll()
-            sub.recv(timeout=0.01)
+        wait_meta(d, sub)
 
         def read():
             got.extend(collect(sub, lambda g: g and g[-1][1]["seq"] >= n - 1, timeout))
