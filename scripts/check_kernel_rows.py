@@ -5,8 +5,9 @@ session's counts: flags, saturations and all), with non-finite samples and gaps 
 strapdown and aided, calibrated (free and fixed shoulder) and orientation-only params, over
 the whole array and cut into random blocks; ``--save FILE`` writes the rows and final states
 (run it on the tree before the change), ``--against FILE`` compares with them: bit-identical
-(nan where nan), else the largest difference per case (the state's scratch block ``TMP``
-left out when the saved state has none).
+(nan where nan), except the quaternion columns q1, q2 within ``Q_TOL`` (see there), else the
+largest difference per case (the state's scratch block ``TMP`` left out: no meaning between
+calls).
 
 Run: ``.venv/bin/python scripts/check_kernel_rows.py --save /tmp/rows_main.npz`` on the old tree,
 ``.venv/bin/python scripts/check_kernel_rows.py --against /tmp/rows_main.npz`` on the new one.
@@ -22,10 +23,28 @@ import numpy as np
 from armcapd.estimate import kernels
 from armcapd.estimate.calibration import Calibration
 from armcapd.fusion import Fusion
+from armcapd import pose
 from armcapd.pose import WIDTH
 from armcapd.sim import synthesize
 
 SCENARIOS = ("paper", "arbitrary", "fast", "rough", "seated", "pitch")
+
+
+#: the pose rows' quaternion columns and how far they may move (unit quaternions: absolute is
+#: relative): the kernel normalises them with one square root and one division since this
+#: round (was two and seven), which moves their last bits (measured <= 3.4e-16); nothing else
+#: reads them, so every other column and the state stay bit-identical
+Q = np.r_[pose.Q1, pose.Q2]
+Q_TOL = 1e-14
+
+
+def _q_only(a, b):
+    """Rows a, b identical (nan where nan) but for the q columns, which are within Q_TOL."""
+    rest = np.ones(a.shape[1], bool)
+    rest[Q] = False
+    return (np.array_equal(a[:, rest], b[:, rest], equal_nan=True)
+            and np.array_equal(np.isnan(a[:, Q]), np.isnan(b[:, Q]))
+            and np.nanmax(np.abs(a[:, Q] - b[:, Q]), initial=0.0) <= Q_TOL)
 
 
 def inputs(name):
@@ -101,24 +120,36 @@ def main(argv=None):
         np.savez_compressed(args.save, **rows)
         return 0
     ref = np.load(args.against)
-    bad = 0
+    bad = q_moved = 0
     for key, out, state in cases():
         for what, a in (("rows", out), ("state", state)):
             b = ref[f"{key}:{what}"]
-            if what == "state" and "TMP" in kernels.STATE.offsets and len(a) > len(b):
+            if what == "state" and "TMP" in kernels.STATE.offsets:
                 o = kernels.STATE.offsets["TMP"]   # scratch: no meaning between calls
-                a = np.concatenate([a[:o], a[o + len(a) - len(b):]])
+                m = {r[0]: r[1] for r in kernels.STATE.rows}["TMP"]
+                if len(b) == len(a):               # saved with its scratch
+                    b = np.concatenate([b[:o], b[o + m:]])
+                a = np.concatenate([a[:o], a[o + m:]])
             if a.shape != b.shape:
                 print(f"{key} {what}: shape {a.shape} != {b.shape}")
                 bad += 1
             elif np.array_equal(a, b, equal_nan=True):
                 print(f"{key} {what}: identical")
+            elif what == "rows" and _q_only(a, b):
+                d = np.nanmax(np.abs(a[:, Q] - b[:, Q]))
+                print(f"{key} {what}: identical but q1, q2 (max |diff| {d:.1e} <= {Q_TOL:g})")
+                q_moved += 1
             else:
                 same_nan = np.array_equal(np.isnan(a), np.isnan(b))
                 d = np.nanmax(np.abs(a - b))
                 print(f"{key} {what}: max |diff| {d:.3e}, nan where nan: {same_nan}")
                 bad += 1
-    print("all identical" if not bad else f"{bad} differ")
+    if bad:
+        print(f"{bad} differ")
+    elif q_moved:
+        print(f"all identical but q1, q2 on {q_moved} cases, within {Q_TOL:g}")
+    else:
+        print("all identical")
     return 1 if bad else 0
 
 

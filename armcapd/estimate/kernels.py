@@ -60,11 +60,21 @@ as the module's ``P_*`` and ``S_*`` offsets; frame matrices are stored row-major
 enums are whole numbers stored as floats. Every change of the state between blocks (a tare
 request, a position reset, a reconnect, a new calibration) is a function of this module.
 
-The kernel, :func:`integrate`, is one loop over the samples whose sections are its stages in
-turn (ring, still test, orientation, the still's count, tare, re-tare and position, pose row).
-They are written out in the loop rather than as ``inline='always'`` functions: measured with
-``scripts/bench_kernel.py --compare``, every stage split out (in place on the state, scalars
-returned) cost 5-20 % of the throughput, all of them ~35 %.
+The kernel, :func:`integrate`, is one loop over the samples calling its stages in turn:
+:func:`_sample_flags`, :func:`_finite` (else :func:`_skip`), :func:`_ring`, :func:`_still`,
+:func:`_orientation` (:func:`_frame_step` per sensor; aided, :func:`_aided_rest` before and
+:func:`_aided_tilt` after), :func:`_still_count`, :func:`_tare` (its end :func:`_tare_done`),
+:func:`_retare`, :func:`_position`, :func:`_write_pose`. The stages every sample runs are
+``inline='always'``: numba splices their IR into the loop, so they cost no call, and with
+``_nrt=False`` no reference counting either (what made an earlier split of the stages cost
+~35 %). Those that run on few samples (:func:`_skip`, :func:`_tare_done`, :func:`_retare`,
+:func:`_ring_resum`) are compiled on their own and called. A step of the nominal length
+``1/rate`` reuses the integrator's reciprocals and Magnus weights computed once per block,
+and the 3x3 products take the rotation as nine scalars (``rotation.expmap9``,
+``mul_right9``), which the frames' stores cannot alias; the rows are bit-identical to the
+loop written out (``scripts/check_kernel_rows.py``) but for the quaternion columns, which
+``rotation.quaternion`` now normalises with one square root and one division (their last
+bits, <= 3.4e-16).
 
 ``integrate`` is compiled without numba's reference counting (``_nrt=False``): every array an
 inlined helper receives is otherwise an atomic incref/decref pair per call wherever the helper
@@ -84,8 +94,9 @@ from armcapd import pose as _pose
 from armcapd.estimate import attitude as _att
 from armcapd.estimate import hinge as _hg
 from armcapd.estimate.layout import Layout
-from armcapd.estimate.rotation import (ORTHO_EVERY, cross, dot, expmap, level, mat_vec,
-                                       mul_right, orthonormalize, quaternion, rotvec)
+from armcapd.estimate.rotation import (ORTHO_EVERY, cross, dot, expmap9, level, magnus,
+                                       magnus_terms, mat_vec, mul_right9, orthonormalize,
+                                       quaternion)
 from armcapd.still import gravity_level, rate_calm
 from armcapd.units import G
 
@@ -378,6 +389,377 @@ def _tare_quiet(state, nwin, gthr2, athr):
     return True
 
 
+# --- stages of integrate, in the order the loop runs them -----------------------------------------
+# Hot stages are ``inline='always'`` (numba inlines their IR: no call, no cost); the stages that
+# run on few samples (a skipped sample, the tare's end, a re-tare, the ring's re-sum) are called
+# (compiled once each, which keeps integrate's own compile short).
+
+@njit(cache=True, nogil=True, inline='always')
+def _sample_flags(part_flags, dseq, k):
+    """Sample k's flags from its parts (INVALID where a high-range part saturated) and GAP."""
+    fl = np.int64(part_flags[k, 0]) | np.int64(part_flags[k, 1])
+    if fl & SATURATION_INVALID:
+        fl |= INVALID
+    if dseq[k] > 1:
+        fl |= GAP
+    return fl
+
+
+@njit(cache=True, nogil=True, inline='always')
+def _finite(gyro, acc, k):
+    """Every rate and specific force of sample k finite (no early exit: no branches)."""
+    ok = True
+    for s in range(2):
+        for j in range(3):
+            ok &= math.isfinite(gyro[k, s, j]) & math.isfinite(acc[k, s, j])
+    return ok
+
+
+@njit(cache=True, nogil=True, _nrt=False)
+def _skip(state, ds):
+    """A sample with a non-finite value (ds sample periods since the last one): its period
+    joins the next step; the still detection restarts (ring, counts); motion is assumed."""
+    state[S_PEND] += ds
+    state[S_CALM] = 0.0
+    state[S_RN] = 0.0
+    state[S_RI] = 0.0
+    for o in range(RING_STRIDE):
+        state[S_RSUM + o] = 0.0
+    for o in range(3):
+        state[S_HSUM + o] = 0.0
+    state[S_STILLN] = 0.0
+    state[S_ZUPT] = 0.0
+    state[S_MOVED] = 1.0
+
+
+@njit(cache=True, nogil=True, inline='always')
+def _ring_put(state, base, o, x, full):
+    """Ring slot base + o <- x, its sum updated (the old value out first when the ring is full)."""
+    r = state[S_RSUM + o]
+    if full:
+        r -= state[base + o]
+    state[base + o] = x
+    state[S_RSUM + o] = r + x
+
+
+@njit(cache=True, nogil=True, inline='always')
+def _ring(state, gyro, acc, k, E1, tared, nwin, half):
+    """Sample k into the ring of the last nwin samples and its sums (RSUM; HSUM: the world
+    accelerations' newest half)."""
+    ri = int(state[S_RI])
+    base = S_RING + RING_STRIDE * ri
+    rn = state[S_RN]
+    full = rn >= nwin
+    for s in range(2):
+        for j in range(3):
+            _ring_put(state, base, 3 * s + j, gyro[k, s, j], full)
+    for s in range(2):
+        for j in range(3):
+            _ring_put(state, base, 6 + 3 * s + j, acc[k, s, j], full)
+    if tared:
+        a0, a1, a2 = mat_vec(E1, acc[k, 0, 0], acc[k, 0, 1], acc[k, 0, 2])
+        a2 -= G
+    else:
+        a0 = a1 = a2 = 0.0
+    _ring_put(state, base, 12, a0, full)
+    _ring_put(state, base, 13, a1, full)
+    _ring_put(state, base, 14, a2, full)
+    if half >= 1:
+        d = ri - half   # (ri - half) mod nwin: ri < nwin, half <= nwin / 2
+        if d < 0:
+            d += nwin
+        drop = S_RING + RING_STRIDE * d + 12
+        for j, x in enumerate((a0, a1, a2)):
+            hs = state[S_HSUM + j] + x
+            if rn >= half:
+                hs -= state[drop + j]
+            state[S_HSUM + j] = hs
+    ri += 1
+    if ri == nwin:
+        ri = 0
+    state[S_RI] = ri
+    if not full:
+        rn += 1.0
+        state[S_RN] = rn
+    if ri == 0 and rn >= nwin:
+        _ring_resum(state, nwin, ri)
+
+
+@njit(cache=True, nogil=True, inline='always')
+def _still(state, gyro, k, tared, nwin, half, gthr2, athr):
+    """The trailing still test at sample k (see the module's doc); counts CALM."""
+    calm = True
+    for s in range(2):
+        o = 3 * s
+        if tared:
+            b0, b1, b2 = state[S_BIAS + o], state[S_BIAS + o + 1], state[S_BIAS + o + 2]
+        else:   # before the tare: the window's mean rate
+            irn = 1.0 / state[S_RN]
+            b0, b1, b2 = (state[S_RSUM + o] * irn, state[S_RSUM + o + 1] * irn,
+                          state[S_RSUM + o + 2] * irn)
+        if not rate_calm(gyro[k, s, 0] - b0, gyro[k, s, 1] - b1, gyro[k, s, 2] - b2, gthr2):
+            calm = False
+    cn = state[S_CALM] + 1.0 if calm else 0.0
+    state[S_CALM] = cn
+    if not (cn >= nwin and state[S_RN] >= nwin):
+        return False
+    for s in range(2):
+        o = S_RSUM + 6 + 3 * s
+        if not gravity_level(state[o], state[o + 1], state[o + 2], nwin, G, athr):
+            return False
+    if tared and half >= 1:
+        q = 0.0
+        for j in range(3):
+            hs = state[S_HSUM + j]
+            v = hs / half - (state[S_RSUM + 12 + j] - hs) / (nwin - half)
+            q += v * v
+        if q >= athr * athr:
+            return False
+    return True
+
+
+@njit(cache=True, nogil=True, inline='always')
+def _frame_step(E, state, gyro, k, s, h, terms, ih, ihp, iden, quadratic, rv):
+    """Sensor s's frame E rotated by this step (its bias-corrected rates at the last three
+    samples); the step's rotation vector into rv[3 s:3 s + 3]."""
+    o = 3 * s
+    b0, b1, b2 = state[S_BIAS + o], state[S_BIAS + o + 1], state[S_BIAS + o + 2]
+    r0, r1, r2 = magnus(state[S_W2 + o] - b0, state[S_W2 + o + 1] - b1, state[S_W2 + o + 2] - b2,
+                        state[S_W1 + o] - b0, state[S_W1 + o + 1] - b1, state[S_W1 + o + 2] - b2,
+                        gyro[k, s, 0] - b0, gyro[k, s, 1] - b1, gyro[k, s, 2] - b2,
+                        h, terms, ih, ihp, iden, quadratic)
+    rv[o], rv[o + 1], rv[o + 2] = r0, r1, r2
+    R00, R01, R02, R10, R11, R12, R20, R21, R22 = expmap9(r0, r1, r2)
+    mul_right9(E, R00, R01, R02, R10, R11, R12, R20, R21, R22)
+
+
+@njit(cache=True, nogil=True, inline='always')
+def _aided_rest(state, gyro, acc, k, h, A, ap, s, wv, fv):
+    """Aided, before the step: sensor s's rest and bias (attitude.rest_step); the bias the
+    integration's."""
+    for j in range(3):
+        wv[j] = gyro[k, s, j]
+        fv[j] = acc[k, s, j]
+    _att.rest_step(A, ap, wv, fv, h)
+    for j in range(3):
+        state[S_BIAS + 3 * s + j] = A[_att.S_BIAS + j]
+
+
+@njit(cache=True, nogil=True, inline='always')
+def _aided_tilt(state, gyro, acc, k, h, F, A, ap, s, wv, fv):
+    """Aided, after the step: sensor s's hold, else the gravity-aided tilt (and the bias in
+    motion), attitude.py's gate, hold and tilt stages."""
+    for j in range(3):
+        wv[j] = gyro[k, s, j] - state[S_BIAS + 3 * s + j]
+        fv[j] = acc[k, s, j]
+    A[_att.S_CORR] = 0.0
+    A[_att.S_HELD] = 0.0
+    if _att.gate_step(A, ap, wv, fv, h) and A[_att.S_LPN] != 0.0:
+        _att.hold_step(F, A, fv, h)
+        A[_att.S_HELD] = 1.0
+    else:
+        A[_att.S_CORR] = _att.tilt_step(F, A, ap, fv, h)
+
+
+@njit(cache=True, nogil=True, inline='always')
+def _orientation(state, gyro, acc, k, h, tared, aided, E1, E2, F1, F2, A1, A2, ap, M, rv, wv,
+                 fv, h1, terms1, ih1, iden1):
+    """Both frames through sample k's step of h s (once tared, from the second sample); then
+    the rates' history (M (3, 3) scratch). h1, terms1, ih1, iden1: the nominal step 1/rate and its
+    magnus_terms, 1/h1, 1/(2 h1) (a step of that length reuses them)."""
+    if tared and state[S_NHIST] >= 1:
+        if aided:
+            _aided_rest(state, gyro, acc, k, h, A1, ap, 0, wv, fv)
+            _aided_rest(state, gyro, acc, k, h, A2, ap, 1, wv, fv)
+        quadratic = state[S_NHIST] >= 2
+        hp = state[S_HP]
+        if h == h1 and (hp == h1 or not quadratic):
+            terms, ih = terms1, ih1
+            ihp = ih1 if quadratic else 0.0
+            iden = iden1 if quadratic else 0.0
+        else:
+            terms, ih = magnus_terms(h), 1.0 / h
+            ihp = 1.0 / hp if quadratic else 0.0
+            iden = 1.0 / (h + hp) if quadratic else 0.0
+        _frame_step(E1, state, gyro, k, 0, h, terms, ih, ihp, iden, quadratic, rv)
+        _frame_step(E2, state, gyro, k, 1, h, terms, ih, ihp, iden, quadratic, rv)
+        if int(state[S_NSAMP]) % ORTHO_EVERY == 0:
+            orthonormalize(E1, M)
+            orthonormalize(E2, M)
+        if aided:
+            _aided_tilt(state, gyro, acc, k, h, F1, A1, ap, 0, wv, fv)
+            _aided_tilt(state, gyro, acc, k, h, F2, A2, ap, 1, wv, fv)
+    for s in range(2):
+        for j in range(3):
+            o = 3 * s + j
+            state[S_W2 + o] = state[S_W1 + o]
+            state[S_W1 + o] = gyro[k, s, j]
+    state[S_HP] = h
+    if state[S_NHIST] < 2:
+        state[S_NHIST] += 1.0
+
+
+@njit(cache=True, nogil=True, inline='always')
+def _still_count(state, gyro, acc, k, still, nwin, nmin, ntare, nzupt):
+    """The current still's length (STILLN, from its beginning nwin - 1 samples back), its
+    re-tare sums (SSUM) and the velocity hold; returns (was_zupt, zupt): the hold at the
+    previous sample and now."""
+    was_zupt = state[S_ZUPT] != 0.0
+    if still:
+        if state[S_STILLN] == 0.0:
+            state[S_STILLN] = nwin
+            state[S_NSTILL] += 1.0
+            state[S_SCOUNT] = nwin
+            for o in range(6):
+                state[S_SSUM + o] = state[S_RSUM + 6 + o]
+                state[S_SSUM + 6 + o] = state[S_RSUM + o]
+        else:
+            state[S_STILLN] += 1.0
+            if state[S_STILLN] == nmin - ntare + 1:  # the re-tare's part begins
+                state[S_SCOUNT] = 0.0
+                for o in range(12):
+                    state[S_SSUM + o] = 0.0
+            state[S_SCOUNT] += 1.0
+            for s in range(2):
+                for j in range(3):
+                    state[S_SSUM + 3 * s + j] += acc[k, s, j]
+                    state[S_SSUM + 6 + 3 * s + j] += gyro[k, s, j]
+    else:
+        state[S_STILLN] = 0.0
+        state[S_MOVED] = 1.0
+    sn = state[S_STILLN]
+    if sn >= nzupt and not was_zupt and sn < nmin:
+        q = 0.0
+        for j in range(3):
+            q += state[S_VEL + j] * state[S_VEL + j]
+        zupt = q < V_ZUPT * V_ZUPT
+    else:
+        zupt = sn >= nzupt
+    state[S_ZUPT] = 1.0 if zupt else 0.0
+    return was_zupt, zupt
+
+
+@njit(cache=True, nogil=True, inline='always')
+def _tare(state, gyro, acc, k, still, tare, nwin, gthr2, athr):
+    """The tare's stage at sample k: begun by a still, its sums grown while it stays quiet, else
+    dropped; returns the tare's state (TARE_RUNNING until :func:`_tare_done`)."""
+    if tare == TARE_NONE and still:
+        state[S_TAREN] = nwin
+        for o in range(12):
+            state[S_TSUM + o] = state[S_RSUM + o]
+        return TARE_RUNNING
+    if tare == TARE_RUNNING:
+        if still and _tare_quiet(state, nwin, gthr2, athr):
+            state[S_TAREN] += 1.0
+            for s in range(2):
+                for j in range(3):
+                    state[S_TSUM + 3 * s + j] += gyro[k, s, j]
+                    state[S_TSUM + 6 + 3 * s + j] += acc[k, s, j]
+        else:
+            return TARE_NONE
+    return tare
+
+
+@njit(cache=True, nogil=True, _nrt=False)
+def _tare_done(state, params, E1, E2, f1, f2, ap, A1, A2):
+    """The tare's end: the gyro biases and each frame from its sums (heading from the elbow
+    axis, or the paper's fallback), the aided attitude reset; f1, f2 (3,) scratch."""
+    rate = params[P_RATE]
+    e1 = params[P_E1:P_E1 + 3]
+    e2 = params[P_E2:P_E2 + 3]
+    arm = params[P_ARM] != 0.0
+    nt = state[S_TAREN]
+    for o in range(6):
+        state[S_BIAS + o] = state[S_TSUM + o] / nt
+    for j in range(3):
+        f1[j] = state[S_TSUM + 6 + j] / nt
+        f2[j] = state[S_TSUM + 9 + j] / nt
+    fallback = arm and (_horizontal_sin(f1, e1) < FALLBACK_SIN
+                        or _horizontal_sin(f2, e2) < FALLBACK_SIN)
+    _tare_frame(E1, f1, e1, fallback or not arm)
+    _tare_frame(E2, f2, e2, fallback or not arm)
+    state[S_PERSIST] = HEADING_FALLBACK if fallback else 0.0
+    worth = min(nt / rate, ap[_att.P_BIAS_TAU])
+    _att.reset(A1, ap, 1.0 / rate, state[S_BIAS], state[S_BIAS + 1], state[S_BIAS + 2], worth)
+    _att.reset(A2, ap, 1.0 / rate, state[S_BIAS + 3], state[S_BIAS + 4], state[S_BIAS + 5], worth)
+    state[S_NTARES] += 1.0
+    state[S_MOVED] = 0.0
+
+
+@njit(cache=True, nogil=True, _nrt=False)
+def _retare(state, params, E1, E2, M, fm, A1, A2):
+    """A re-tare (a still of n_min after motion): each frame's tilt from the still's mean
+    specific force (heading kept); aided, the attitude anchored; strapdown, the gyro biases
+    from the same samples' mean rates (within ZARU_MAX). M (3, 3), fm (3,) scratch."""
+    aided = params[P_AIDED] != 0.0
+    ap = params[P_ATT:P_ATT + _att.P_SIZE]
+    rate = params[P_RATE]
+    sn = state[S_SCOUNT]
+    for j in range(3):
+        fm[j] = state[S_SSUM + j] / sn
+    level(E1, fm, M)
+    if aided:
+        _att.anchor(A1, ap, 1.0 / rate)
+    for j in range(3):
+        fm[j] = state[S_SSUM + 3 + j] / sn
+    level(E2, fm, M)
+    if aided:
+        _att.anchor(A2, ap, 1.0 / rate)
+    else:   # the gyro biases too, from the same samples (the rates are zero at rest)
+        for s in range(2):
+            q = 0.0
+            for j in range(3):
+                d = state[S_SSUM + 6 + 3 * s + j] / sn - state[S_BIAS + 3 * s + j]
+                q += d * d
+            if q < ZARU_MAX * ZARU_MAX:
+                for j in range(3):
+                    state[S_BIAS + 3 * s + j] = state[S_SSUM + 6 + 3 * s + j] / sn
+    state[S_MOVED] = 0.0
+    state[S_NRETARE] += 1.0
+
+
+@njit(cache=True, nogil=True, inline='always')
+def _position(state, acc, k, E1, h, fixed, tared_now, was_zupt, zupt, nwin, L1, d1):
+    """The upper-arm sensor's position: fixed shoulder, from E1; else the trapezoid rule on its
+    world acceleration (the velocity held at zero in a zupt, restarted from the window's
+    acceleration when one ends; zero at the tare)."""
+    ax, ay, az = mat_vec(E1, acc[k, 0, 0], acc[k, 0, 1], acc[k, 0, 2])
+    az -= G
+    if fixed:
+        u0, u1, u2 = mat_vec(E1, L1[0], L1[1], L1[2])
+        state[S_POS], state[S_POS + 1], state[S_POS + 2] = d1 * u0, d1 * u1, d1 * u2
+    elif tared_now:
+        for j in range(3):
+            state[S_POS + j] = 0.0
+            state[S_VEL + j] = 0.0
+    else:
+        hh = 0.5 * h
+        if was_zupt and not zupt:
+            # leaving a still: the motion may have begun within the window
+            rb = S_RING + RING_STRIDE * ((int(state[S_RI]) + nwin - 1) % nwin) + 12
+            for j in range(3):
+                state[S_VEL + j] = h * (state[S_RSUM + 12 + j] - state[rb + j])
+        for j, a in enumerate((ax, ay, az)):
+            v0 = state[S_VEL + j]
+            v1 = 0.0 if zupt else v0 + hh * (state[S_ACC + j] + a)
+            state[S_POS + j] += hh * (v0 + v1)
+            state[S_VEL + j] = v1
+    state[S_ACC] = ax
+    state[S_ACC + 1] = ay
+    state[S_ACC + 2] = az
+
+
+@njit(cache=True, nogil=True, inline='always')
+def _joints(out, k, j, p, u, f, l1, l2, d1):
+    """Component j of pose row k's positions: the sensor p, shoulder, elbow, wrist (u, f the
+    links' unit vectors' component j)."""
+    out[k, C_SENSOR1 + j] = p
+    sh = p - d1 * u
+    out[k, C_SHOULDER + j] = sh
+    out[k, C_ELBOW_POS + j] = sh + l1 * u
+    out[k, C_WRIST + j] = sh + l1 * u + l2 * f
+
+
 @njit(cache=True, nogil=True, inline='always')
 def _write_pose(out, k, E1, E2, L1, L2, e1, state, l1, l2, d1, arm, invalid):
     """Orientations (nan if ``invalid``), frame matrices and, with ``arm``, the link vectors,
@@ -408,14 +790,9 @@ def _write_pose(out, k, E1, E2, L1, L2, e1, state, l1, l2, d1, arm, invalid):
         u0 = u1 = u2 = f0 = f1 = f2 = np.nan
     out[k, C_UPPER], out[k, C_UPPER + 1], out[k, C_UPPER + 2] = u0, u1, u2
     out[k, C_FORE], out[k, C_FORE + 1], out[k, C_FORE + 2] = f0, f1, f2
-    for j in range(3):
-        uj = out[k, C_UPPER + j]
-        p = state[S_POS + j]
-        out[k, C_SENSOR1 + j] = p
-        sh = p - d1 * uj
-        out[k, C_SHOULDER + j] = sh
-        out[k, C_ELBOW_POS + j] = sh + l1 * uj
-        out[k, C_WRIST + j] = sh + l1 * uj + l2 * out[k, C_FORE + j]
+    _joints(out, k, 0, state[S_POS], u0, f0, l1, l2, d1)
+    _joints(out, k, 1, state[S_POS + 1], u1, f1, l1, l2, d1)
+    _joints(out, k, 2, state[S_POS + 2], u2, f2, l1, l2, d1)
 
 
 @njit(cache=True, nogil=True, _nrt=False)
@@ -441,7 +818,6 @@ def integrate(t, dseq, gyro, acc, part_flags, params, state, out):
     retare_on = params[P_RETARE] != 0.0
     l1, l2, d1 = params[P_LEN1], params[P_LEN2], params[P_D1]
     e1 = params[P_E1:P_E1 + 3]
-    e2 = params[P_E2:P_E2 + 3]
     L1 = params[P_L1:P_L1 + 3]
     L2 = params[P_L2:P_L2 + 3]
     arm = params[P_ARM] != 0.0
@@ -460,295 +836,65 @@ def integrate(t, dseq, gyro, acc, part_flags, params, state, out):
     M = state[S_TMP:S_TMP + 9].reshape((3, 3))
     wv = state[S_TMP + 9:S_TMP + 12]
     fv = state[S_TMP + 12:S_TMP + 15]
-    wa = state[S_TMP + 15:S_TMP + 18]
-    wb = state[S_TMP + 18:S_TMP + 21]
-    wc = state[S_TMP + 21:S_TMP + 24]
     fm = state[S_TMP + 24:S_TMP + 27]
     f1 = state[S_TMP + 27:S_TMP + 30]
     f2 = state[S_TMP + 30:S_TMP + 33]
     rv = state[S_TMP + 33:S_TMP + 39]   # both sensors' rotation vectors of this step, rad (hinge.hold zeroes them)
-    was_zupt = False
-    zupt = False
+    h1 = 1.0 / rate          # the nominal step and what the integrator derives from it
+    terms1 = magnus_terms(h1)
+    ih1 = 1.0 / h1
+    iden1 = 1.0 / (h1 + h1)
     for k in range(n):
-        fl = np.int64(part_flags[k, 0]) | np.int64(part_flags[k, 1])
-        if fl & SATURATION_INVALID:
-            fl |= INVALID
+        fl = _sample_flags(part_flags, dseq, k)
         ds = dseq[k]
-        if ds > 1:
-            fl |= GAP
         state[S_NSAMP] += 1.0
-        finite = True
-        for s in range(2):
-            for j in range(3):
-                if not (math.isfinite(gyro[k, s, j]) and math.isfinite(acc[k, s, j])):
-                    finite = False
+        finite = _finite(gyro, acc, k)
         tare = int(state[S_TARE])
         still = False
         tared_now = False
-        h = (ds + state[S_PEND]) / rate
+        was_zupt = zupt = False
+        pend = ds + state[S_PEND]
+        h = h1 if pend == 1.0 else pend / rate
         if not finite:
             fl |= INVALID
-            state[S_PEND] += ds
-            state[S_CALM] = 0.0
-            state[S_RN] = 0.0
-            state[S_RI] = 0.0
-            for o in range(RING_STRIDE):
-                state[S_RSUM + o] = 0.0
-            for o in range(3):
-                state[S_HSUM + o] = 0.0
-            state[S_STILLN] = 0.0
-            state[S_ZUPT] = 0.0
-            state[S_MOVED] = 1.0
+            _skip(state, ds)
             if tare == TARE_RUNNING:
                 tare = TARE_NONE
         else:
             state[S_PEND] = 0.0
-            # ring of the last nwin samples and its sums
-            ri = int(state[S_RI])
-            base = S_RING + RING_STRIDE * ri
-            full = state[S_RN] >= nwin
-            if full:
-                for o in range(RING_STRIDE):
-                    state[S_RSUM + o] -= state[base + o]
-            for s in range(2):
-                for j in range(3):
-                    o = 3 * s + j
-                    state[base + o] = gyro[k, s, j]
-                    state[base + 6 + o] = acc[k, s, j]
-            if tare == TARE_DONE:
-                a0, a1, a2 = mat_vec(E1, acc[k, 0, 0], acc[k, 0, 1], acc[k, 0, 2])
-                state[base + 12], state[base + 13], state[base + 14] = a0, a1, a2 - G
-            else:
-                state[base + 12] = state[base + 13] = state[base + 14] = 0.0
-            for o in range(RING_STRIDE):
-                state[S_RSUM + o] += state[base + o]
-            if half >= 1:
-                drop = S_RING + RING_STRIDE * ((ri - half) % nwin) + 12
-                for j in range(3):
-                    state[S_HSUM + j] += state[base + 12 + j]
-                    if state[S_RN] >= half:
-                        state[S_HSUM + j] -= state[drop + j]
-            ri += 1
-            if ri == nwin:
-                ri = 0
-            state[S_RI] = ri
-            if not full:
-                state[S_RN] += 1.0
-            if ri == 0 and state[S_RN] >= nwin:
-                _ring_resum(state, nwin, ri)
-            # still test: rates against the tare's biases, before it against the window's mean
-            calm = True
-            irn = 1.0 / state[S_RN]
-            for s in range(2):
-                o = 3 * s
-                if tare == TARE_DONE:
-                    b0, b1, b2 = state[S_BIAS + o], state[S_BIAS + o + 1], state[S_BIAS + o + 2]
-                else:
-                    b0, b1, b2 = (state[S_RSUM + o] * irn, state[S_RSUM + o + 1] * irn,
-                                  state[S_RSUM + o + 2] * irn)
-                if not rate_calm(gyro[k, s, 0] - b0, gyro[k, s, 1] - b1, gyro[k, s, 2] - b2,
-                                 gthr2):
-                    calm = False
-            state[S_CALM] = state[S_CALM] + 1.0 if calm else 0.0
-            if state[S_CALM] >= nwin and state[S_RN] >= nwin:
-                still = True
-                for s in range(2):
-                    o = S_RSUM + 6 + 3 * s
-                    if not gravity_level(state[o], state[o + 1], state[o + 2], nwin, G, athr):
-                        still = False
-                if tare == TARE_DONE and half >= 1:
-                    q = 0.0
-                    for j in range(3):
-                        hs = state[S_HSUM + j]
-                        v = hs / half - (state[S_RSUM + 12 + j] - hs) / (nwin - half)
-                        q += v * v
-                    if q >= athr * athr:
-                        still = False
-            # orientation; aided: each sensor's rest and bias first (the bias the integration's)
-            if aided and tare == TARE_DONE and state[S_NHIST] >= 1:
-                for s in range(2):
-                    for j in range(3):
-                        wv[j] = gyro[k, s, j]
-                        fv[j] = acc[k, s, j]
-                    a = A1 if s == 0 else A2
-                    _att.rest_step(a, ap, wv, fv, h)
-                    for j in range(3):
-                        state[S_BIAS + 3 * s + j] = a[_att.S_BIAS + j]
-            if tare == TARE_DONE and state[S_NHIST] >= 1:
-                quadratic = state[S_NHIST] >= 2
-                ih = 1.0 / h
-                ihp = 1.0 / state[S_HP] if quadratic else 0.0
-                iden = 1.0 / (h + state[S_HP]) if quadratic else 0.0
-                for s in range(2):
-                    for j in range(3):
-                        bj = state[S_BIAS + 3 * s + j]
-                        wa[j] = state[S_W2 + 3 * s + j] - bj
-                        wb[j] = state[S_W1 + 3 * s + j] - bj
-                        wc[j] = gyro[k, s, j] - bj
-                    r0, r1, r2 = rotvec(wa, wb, wc, h, ih, ihp, iden, quadratic)
-                    rv[3 * s], rv[3 * s + 1], rv[3 * s + 2] = r0, r1, r2
-                    expmap(r0, r1, r2, M)
-                    if s == 0:
-                        mul_right(E1, M)
-                    else:
-                        mul_right(E2, M)
-                if int(state[S_NSAMP]) % ORTHO_EVERY == 0:
-                    orthonormalize(E1, M)
-                    orthonormalize(E2, M)
-                if aided:   # the hold, else the gravity-aided tilt (and the bias in motion)
-                    for s in range(2):
-                        a = A1 if s == 0 else A2
-                        F = F1 if s == 0 else F2
-                        for j in range(3):
-                            wv[j] = gyro[k, s, j] - state[S_BIAS + 3 * s + j]
-                            fv[j] = acc[k, s, j]
-                        a[_att.S_CORR] = 0.0
-                        a[_att.S_HELD] = 0.0
-                        if _att.gate_step(a, ap, wv, fv, h) and a[_att.S_LPN] != 0.0:
-                            _att.hold_step(F, a, fv, h)
-                            a[_att.S_HELD] = 1.0
-                        else:
-                            a[_att.S_CORR] = _att.tilt_step(F, a, ap, fv, h)
-            for o in range(6):
-                state[S_W2 + o] = state[S_W1 + o]
-                state[S_W1 + o] = gyro[k, o // 3, o % 3]
-            state[S_HP] = h
-            if state[S_NHIST] < 2:
-                state[S_NHIST] += 1.0
-            # the current still
-            was_zupt = state[S_ZUPT] != 0.0
-            if still:
-                if state[S_STILLN] == 0.0:
-                    state[S_STILLN] = nwin
-                    state[S_NSTILL] += 1.0
-                    state[S_SCOUNT] = nwin
-                    for o in range(6):
-                        state[S_SSUM + o] = state[S_RSUM + 6 + o]
-                        state[S_SSUM + 6 + o] = state[S_RSUM + o]
-                else:
-                    state[S_STILLN] += 1.0
-                    if state[S_STILLN] == nmin - ntare + 1:  # the re-tare's part begins
-                        state[S_SCOUNT] = 0.0
-                        for o in range(12):
-                            state[S_SSUM + o] = 0.0
-                    state[S_SCOUNT] += 1.0
-                    for o in range(6):
-                        state[S_SSUM + o] += acc[k, o // 3, o % 3]
-                        state[S_SSUM + 6 + o] += gyro[k, o // 3, o % 3]
-            else:
-                state[S_STILLN] = 0.0
-                state[S_MOVED] = 1.0
-            sn = state[S_STILLN]
-            if sn >= nzupt and not was_zupt and sn < nmin:
-                q = 0.0
-                for j in range(3):
-                    q += state[S_VEL + j] * state[S_VEL + j]
-                zupt = q < V_ZUPT * V_ZUPT
-            else:
-                zupt = sn >= nzupt
-            state[S_ZUPT] = 1.0 if zupt else 0.0
-            # tare
-            if tare == TARE_NONE and still:
-                tare = TARE_RUNNING
-                state[S_TAREN] = nwin
-                for o in range(12):
-                    state[S_TSUM + o] = state[S_RSUM + o]
-            elif tare == TARE_RUNNING:
-                if still and _tare_quiet(state, nwin, gthr2, athr):
-                    state[S_TAREN] += 1.0
-                    for o in range(6):
-                        state[S_TSUM + o] += gyro[k, o // 3, o % 3]
-                        state[S_TSUM + 6 + o] += acc[k, o // 3, o % 3]
-                else:
-                    tare = TARE_NONE
+            tared = tare == TARE_DONE
+            _ring(state, gyro, acc, k, E1, tared, nwin, half)
+            still = _still(state, gyro, k, tared, nwin, half, gthr2, athr)
+            _orientation(state, gyro, acc, k, h, tared, aided, E1, E2, F1, F2, A1, A2, ap, M, rv,
+                         wv, fv, h1, terms1, ih1, iden1)
+            was_zupt, zupt = _still_count(state, gyro, acc, k, still, nwin, nmin, ntare, nzupt)
+            tare = _tare(state, gyro, acc, k, still, tare, nwin, gthr2, athr)
             if tare == TARE_RUNNING and state[S_TAREN] >= ntare:
-                nt = state[S_TAREN]
-                for o in range(6):
-                    state[S_BIAS + o] = state[S_TSUM + o] / nt
-                for j in range(3):
-                    f1[j] = state[S_TSUM + 6 + j] / nt
-                    f2[j] = state[S_TSUM + 9 + j] / nt
-                fallback = arm and (_horizontal_sin(f1, e1) < FALLBACK_SIN
-                                    or _horizontal_sin(f2, e2) < FALLBACK_SIN)
-                _tare_frame(E1, f1, e1, fallback or not arm)
-                _tare_frame(E2, f2, e2, fallback or not arm)
-                state[S_PERSIST] = HEADING_FALLBACK if fallback else 0.0
-                worth = min(nt / rate, ap[_att.P_BIAS_TAU])
-                _att.reset(A1, ap, 1.0 / rate, state[S_BIAS], state[S_BIAS + 1], state[S_BIAS + 2], worth)
-                _att.reset(A2, ap, 1.0 / rate, state[S_BIAS + 3], state[S_BIAS + 4], state[S_BIAS + 5], worth)
+                _tare_done(state, params, E1, E2, f1, f2, ap, A1, A2)
                 tare = TARE_DONE
                 tared_now = True
-                state[S_NTARES] += 1.0
-                state[S_MOVED] = 0.0
         state[S_TARE] = tare
         if tare == TARE_DONE and not still and not fixed:   # revised once the motion is corrected
             state[S_PERSIST] = float(int(state[S_PERSIST]) | PROVISIONAL)
-        persist = int(state[S_PERSIST])
-        fl |= persist
+        fl |= int(state[S_PERSIST])
         if still:
             fl |= STILL
         if tare == TARE_NONE:
             fl |= NO_TARE
         elif tare == TARE_RUNNING:
             fl |= IN_TARE
-        out[k, C_T] = t[k]
         if tare != TARE_DONE:
             for c in range(WIDTH):
                 out[k, c] = np.nan
             out[k, C_T] = t[k]
             out[k, C_FLAGS] = fl
             continue
-        # re-tare and position
+        out[k, C_T] = t[k]
         if finite:
             if still and retare_on and state[S_MOVED] != 0.0 and state[S_STILLN] >= nmin:
-                sn = state[S_SCOUNT]
-                for j in range(3):
-                    fm[j] = state[S_SSUM + j] / sn
-                level(E1, fm, M)
-                if aided:
-                    _att.anchor(A1, ap, 1.0 / rate)
-                for j in range(3):
-                    fm[j] = state[S_SSUM + 3 + j] / sn
-                level(E2, fm, M)
-                if aided:
-                    _att.anchor(A2, ap, 1.0 / rate)
-                else:   # the gyro biases too, from the same samples (the rates are zero at rest)
-                    for s in range(2):
-                        q = 0.0
-                        for j in range(3):
-                            d = state[S_SSUM + 6 + 3 * s + j] / sn - state[S_BIAS + 3 * s + j]
-                            q += d * d
-                        if q < ZARU_MAX * ZARU_MAX:
-                            for j in range(3):
-                                state[S_BIAS + 3 * s + j] = state[S_SSUM + 6 + 3 * s + j] / sn
-                state[S_MOVED] = 0.0
-                state[S_NRETARE] += 1.0
+                _retare(state, params, E1, E2, M, fm, A1, A2)
                 fl |= RETARE
-            ax, ay, az = mat_vec(E1, acc[k, 0, 0], acc[k, 0, 1], acc[k, 0, 2])
-            az -= G
-            if fixed:
-                u0, u1, u2 = mat_vec(E1, L1[0], L1[1], L1[2])
-                state[S_POS], state[S_POS + 1], state[S_POS + 2] = d1 * u0, d1 * u1, d1 * u2
-            elif tared_now:
-                for j in range(3):
-                    state[S_POS + j] = 0.0
-                    state[S_VEL + j] = 0.0
-            else:
-                hh = 0.5 * h
-                fm[0], fm[1], fm[2] = ax, ay, az
-                if was_zupt and not zupt:
-                    # leaving a still: the motion may have begun within the window
-                    rb = S_RING + RING_STRIDE * ((int(state[S_RI]) + nwin - 1) % nwin) + 12
-                    for j in range(3):
-                        state[S_VEL + j] = h * (state[S_RSUM + 12 + j] - state[rb + j])
-                for j in range(3):
-                    v0 = state[S_VEL + j]
-                    v1 = 0.0 if zupt else v0 + hh * (state[S_ACC + j] + fm[j])
-                    state[S_POS + j] += hh * (v0 + v1)
-                    state[S_VEL + j] = v1
-            state[S_ACC] = ax
-            state[S_ACC + 1] = ay
-            state[S_ACC + 2] = az
+            _position(state, acc, k, E1, h, fixed, tared_now, was_zupt, zupt, nwin, L1, d1)
             _hg.hold(F1, F2, rv, gyro[k], acc[k], state[S_BIAS:S_BIAS + 6], h, hgp, hgs,
                      state[S_NTARES])
         _write_pose(out, k, E1, E2, L1, L2, e1, state, l1, l2, d1, arm, fl & INVALID)

@@ -46,12 +46,20 @@ def cross(a0, a1, a2, b0, b1, b2):
 
 
 @njit(cache=True, nogil=True, inline='always')
-def mul_right(E, R):
-    """E <- E @ R, in place (R another (3, 3) array)."""
+def mul_right9(E, R00, R01, R02, R10, R11, R12, R20, R21, R22):
+    """E <- E @ R, in place, R given by its nine entries (row-major): scalars stay in registers
+    where E's stores could otherwise alias an array R."""
     for i in range(3):
         x, y, z = E[i, 0], E[i, 1], E[i, 2]
-        for j in range(3):
-            E[i, j] = x * R[0, j] + y * R[1, j] + z * R[2, j]
+        E[i, 0] = x * R00 + y * R10 + z * R20
+        E[i, 1] = x * R01 + y * R11 + z * R21
+        E[i, 2] = x * R02 + y * R12 + z * R22
+
+
+@njit(cache=True, nogil=True, inline='always')
+def mul_right(E, R):
+    """E <- E @ R, in place (R another (3, 3) array)."""
+    mul_right9(E, R[0, 0], R[0, 1], R[0, 2], R[1, 0], R[1, 1], R[1, 2], R[2, 0], R[2, 1], R[2, 2])
 
 
 @njit(cache=True, nogil=True, inline='always')
@@ -64,29 +72,32 @@ def mul_left(R, E):
 
 
 @njit(cache=True, nogil=True, inline='always')
-def rotvec(wa, wb, wc, h, ih, ihp, iden, quadratic):
-    """Rotation vector (rad, body frame) of the step from t_b to t_c = t_b + h, from the rates
-    wa at t_b - hp, wb at t_b and wc at t_c (rad/s, 3 each): the second-order Magnus expansion
-    of the quadratic through the three (``quadratic``) or of the line through the last two.
-    ih = 1/h, ihp = 1/hp, iden = 1/(h + hp)."""
-    a0, a1, a2 = wb[0], wb[1], wb[2]
-    f0 = (wc[0] - a0) * ih
-    f1 = (wc[1] - a1) * ih
-    f2 = (wc[2] - a2) * ih
+def magnus_terms(h):
+    """The step length's powers the Magnus expansion weighs (h s): (i2, i3, k3, k4, k5), see
+    :func:`magnus` (the kernel computes them once per distinct step length)."""
+    h2 = h * h
+    return h2 * 0.5, h2 * h / 3.0, h2 * h / 12.0, h2 * h2 / 12.0, h2 * h2 * h / 60.0
+
+
+@njit(cache=True, nogil=True, inline='always')
+def magnus(wa0, wa1, wa2, a0, a1, a2, wc0, wc1, wc2, h, terms, ih, ihp, iden, quadratic):
+    """:func:`rotvec` on the rates' components (wa at t_b - hp, a = wb at t_b, wc at t_c), with
+    ``terms`` = magnus_terms(h)."""
+    i2, i3, k3, k4, k5 = terms
+    f0 = (wc0 - a0) * ih
+    f1 = (wc1 - a1) * ih
+    f2 = (wc2 - a2) * ih
     if quadratic:
-        c0 = (f0 - (a0 - wa[0]) * ihp) * iden
-        c1 = (f1 - (a1 - wa[1]) * ihp) * iden
-        c2 = (f2 - (a2 - wa[2]) * ihp) * iden
+        c0 = (f0 - (a0 - wa0) * ihp) * iden
+        c1 = (f1 - (a1 - wa1) * ihp) * iden
+        c2 = (f2 - (a2 - wa2) * ihp) * iden
     else:
         c0 = c1 = c2 = 0.0
     b0, b1, b2 = f0 - c0 * h, f1 - c1 * h, f2 - c2 * h
     # w(tau) = a + b tau + c tau^2 on [0, h]
-    h2 = h * h
-    i1, i2, i3 = h, h2 * 0.5, h2 * h / 3.0
-    k3, k4, k5 = h2 * h / 12.0, h2 * h2 / 12.0, h2 * h2 * h / 60.0
-    r0 = a0 * i1 + b0 * i2 + c0 * i3
-    r1 = a1 * i1 + b1 * i2 + c1 * i3
-    r2 = a2 * i1 + b2 * i2 + c2 * i3
+    r0 = a0 * h + b0 * i2 + c0 * i3
+    r1 = a1 * h + b1 * i2 + c1 * i3
+    r2 = a2 * h + b2 * i2 + c2 * i3
     # 1/2 int alpha x w = (a x b) h^3/12 + (a x c) h^4/12 + (b x c) h^5/60
     r0 += (a1 * b2 - a2 * b1) * k3 + (a1 * c2 - a2 * c1) * k4 + (b1 * c2 - b2 * c1) * k5
     r1 += (a2 * b0 - a0 * b2) * k3 + (a2 * c0 - a0 * c2) * k4 + (b2 * c0 - b0 * c2) * k5
@@ -95,28 +106,39 @@ def rotvec(wa, wb, wc, h, ih, ihp, iden, quadratic):
 
 
 @njit(cache=True, nogil=True, inline='always')
-def expmap(r0, r1, r2, R):
-    """R <- exp([r]x) (Rodrigues), r a rotation vector, rad."""
+def rotvec(wa, wb, wc, h, ih, ihp, iden, quadratic):
+    """Rotation vector (rad, body frame) of the step from t_b to t_c = t_b + h, from the rates
+    wa at t_b - hp, wb at t_b and wc at t_c (rad/s, 3 each): the second-order Magnus expansion
+    of the quadratic through the three (``quadratic``) or of the line through the last two.
+    ih = 1/h, ihp = 1/hp, iden = 1/(h + hp)."""
+    return magnus(wa[0], wa[1], wa[2], wb[0], wb[1], wb[2], wc[0], wc[1], wc[2], h,
+                  magnus_terms(h), ih, ihp, iden, quadratic)
+
+
+@njit(cache=True, nogil=True, inline='always')
+def expmap9(r0, r1, r2):
+    """exp([r]x) (Rodrigues), r a rotation vector, rad: its nine entries, row-major."""
     th2 = r0 * r0 + r1 * r1 + r2 * r2
     if th2 < 0.0625:  # |r| < 0.25 rad: the series, truncation below 1e-17
         s = 1.0 + th2 * (-1.0 / 6.0 + th2 * (1.0 / 120.0 + th2 * (-1.0 / 5040.0 + th2 * (
-            1.0 / 362880.0 - th2 / 39916800.0))))
+            1.0 / 362880.0 - th2 * (1.0 / 39916800.0)))))
         c = 0.5 + th2 * (-1.0 / 24.0 + th2 * (1.0 / 720.0 + th2 * (-1.0 / 40320.0 + th2 * (
-            1.0 / 3628800.0 - th2 / 479001600.0))))
+            1.0 / 3628800.0 - th2 * (1.0 / 479001600.0)))))
     else:
         th = math.sqrt(th2)
         s = math.sin(th) / th
         c = (1.0 - math.cos(th)) / th2
     # R = I + s K + c K^2, K = [r]x
-    R[0, 0] = 1.0 - c * (r1 * r1 + r2 * r2)
-    R[1, 1] = 1.0 - c * (r0 * r0 + r2 * r2)
-    R[2, 2] = 1.0 - c * (r0 * r0 + r1 * r1)
-    R[0, 1] = c * r0 * r1 - s * r2
-    R[1, 0] = c * r0 * r1 + s * r2
-    R[0, 2] = c * r0 * r2 + s * r1
-    R[2, 0] = c * r0 * r2 - s * r1
-    R[1, 2] = c * r1 * r2 - s * r0
-    R[2, 1] = c * r1 * r2 + s * r0
+    return (1.0 - c * (r1 * r1 + r2 * r2), c * r0 * r1 - s * r2, c * r0 * r2 + s * r1,
+            c * r0 * r1 + s * r2, 1.0 - c * (r0 * r0 + r2 * r2), c * r1 * r2 - s * r0,
+            c * r0 * r2 - s * r1, c * r1 * r2 + s * r0, 1.0 - c * (r0 * r0 + r1 * r1))
+
+
+@njit(cache=True, nogil=True, inline='always')
+def expmap(r0, r1, r2, R):
+    """R <- exp([r]x) (Rodrigues), r a rotation vector, rad."""
+    (R[0, 0], R[0, 1], R[0, 2], R[1, 0], R[1, 1], R[1, 2],
+     R[2, 0], R[2, 1], R[2, 2]) = expmap9(r0, r1, r2)
 
 
 @njit(cache=True, nogil=True, inline='always')
@@ -151,24 +173,21 @@ def level(E, f, R):
 @njit(cache=True, nogil=True, inline='always')
 def quaternion(E):
     """The unit quaternion (w, x, y, z) of the rotation E (Hamilton: ``v_world = q v q*``),
-    w >= 0 (Shepperd's method: from the largest of the four)."""
+    w >= 0 (Shepperd's method: from the largest of the four, e.g. ``4 w^2 = 1 + tr E``; the
+    four taken unnormalised, times 4 w, so one square root and one division normalise them)."""
     tr = E[0, 0] + E[1, 1] + E[2, 2]
     if tr > 0.0:
-        s = 2.0 * math.sqrt(tr + 1.0)
-        w, x, y, z = 0.25 * s, (E[2, 1] - E[1, 2]) / s, (E[0, 2] - E[2, 0]) / s, (E[1, 0] - E[0, 1]) / s
+        w, x, y, z = 1.0 + tr, E[2, 1] - E[1, 2], E[0, 2] - E[2, 0], E[1, 0] - E[0, 1]
     elif E[0, 0] > E[1, 1] and E[0, 0] > E[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + E[0, 0] - E[1, 1] - E[2, 2])
-        w, x, y, z = (E[2, 1] - E[1, 2]) / s, 0.25 * s, (E[0, 1] + E[1, 0]) / s, (E[0, 2] + E[2, 0]) / s
+        w, x, y, z = E[2, 1] - E[1, 2], 1.0 + E[0, 0] - E[1, 1] - E[2, 2], E[0, 1] + E[1, 0], E[0, 2] + E[2, 0]
     elif E[1, 1] > E[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + E[1, 1] - E[0, 0] - E[2, 2])
-        w, x, y, z = (E[0, 2] - E[2, 0]) / s, (E[0, 1] + E[1, 0]) / s, 0.25 * s, (E[1, 2] + E[2, 1]) / s
+        w, x, y, z = E[0, 2] - E[2, 0], E[0, 1] + E[1, 0], 1.0 + E[1, 1] - E[0, 0] - E[2, 2], E[1, 2] + E[2, 1]
     else:
-        s = 2.0 * math.sqrt(1.0 + E[2, 2] - E[0, 0] - E[1, 1])
-        w, x, y, z = (E[1, 0] - E[0, 1]) / s, (E[0, 2] + E[2, 0]) / s, (E[1, 2] + E[2, 1]) / s, 0.25 * s
-    n = math.sqrt(w * w + x * x + y * y + z * z)
+        w, x, y, z = E[1, 0] - E[0, 1], E[0, 2] + E[2, 0], E[1, 2] + E[2, 1], 1.0 + E[2, 2] - E[0, 0] - E[1, 1]
+    n = 1.0 / math.sqrt(w * w + x * x + y * y + z * z)
     if w < 0.0:
         n = -n
-    return w / n, x / n, y / n, z / n
+    return w * n, x * n, y * n, z * n
 
 
 @njit(cache=True, nogil=True)
