@@ -15,12 +15,14 @@ its exact rates and specific forces in SI. Measured, best of ``--repeat``:
   kernels.warm()"``, wall time.
 
 With ``--compare FILE`` (another version of ``armcapd/estimate/kernels.py``, e.g. ``git show
-cbe2a03:armcapd/estimate/kernels.py > /tmp/kernels_base.py``; it imports this tree's helpers) that
-kernel runs interleaved with this one on the same data, and their ratio is printed.
+cbe2a03:armcapd/estimate/kernels.py | sed 's/armcapd.estimate import pose/armcapd import pose/'
+> /tmp/kernels_base.py``; it imports this tree's helpers) that kernel runs interleaved with this
+one on the same data, and their ratio is printed.
 
 Run: ``.venv/bin/python scripts/bench_kernel.py [--seconds S] [--repeat R] [--compare FILE]``. The
 kernel, fusion and vqf runs are interleaved and their medians reported (with the load average: the
-machine may be shared).
+machine may be shared), in rows per second of wall time and per second of this process' CPU time
+(on a loaded machine the wall time includes the waits for a core).
 """
 
 from __future__ import annotations
@@ -42,15 +44,22 @@ from armcapd.pose import WIDTH
 from armcapd.sim import synthesize
 
 
-def interleaved(fns, repeat):
+def interleaved(fns, repeat, cpu=None):
     """{name: wall times (s), in turn order} of each callable, run in turns ``repeat`` times (on
-    a shared machine every contender sees the same load)."""
+    a shared machine every contender sees the same load); ``cpu``: a dict to get the same of
+    this process' CPU times (what a run costs, without the time it waited for a core)."""
     times = {name: [] for name in fns}
+    for name in fns:
+        if cpu is not None:
+            cpu[name] = []
     for _ in range(repeat):
         for name, fn in fns.items():
+            c0 = time.process_time()
             t0 = time.perf_counter()
             fn()
             times[name].append(time.perf_counter() - t0)
+            if cpu is not None:
+                cpu[name].append(time.process_time() - c0)
     return times
 
 
@@ -173,8 +182,10 @@ def main(argv=None):
         fns["vqf"] = vqf_run
     except ImportError:
         print("vqf not installed: skipped")
-    times = interleaved(fns, args.repeat)
+    cpu = {}
+    times = interleaved(fns, args.repeat, cpu)
     med = {k: n / float(np.median(v)) for k, v in times.items()}      # rows/s, median run
+    med_cpu = {k: n / float(np.median(v)) for k, v in cpu.items()}    # rows per CPU second
     best = {k: n / min(v) for k, v in times.items()}
     labels = {"kernel": "armcapd kernel, attitude = aided, whole array",
               "strapdown": "armcapd kernel, attitude = strapdown",
@@ -182,14 +193,14 @@ def main(argv=None):
               "fused": "Fusion.convert + kernel, whole array",
               "vqf": "vqf VQF.updateBatch (full 6D filter, C++), both sensors",
               "compare": f"the --compare kernel ({args.compare})"}
-    rows = [(labels[k], med[k], best[k]) for k in times]
+    rows = [(labels[k], med[k], best[k], med_cpu[k]) for k in times]
     k_rate, fu_rate, vqf_rate = med["kernel"], med["fused"], med.get("vqf")
 
     m = 5000
     E0 = np.eye(3)
     dt = best_of(lambda: numpy_loop(t[:m], gyro[:m], acc[:m], E0), 1)
     np_rate = m / dt
-    rows.append(("plain numpy per-sample loop (same update)", np_rate, np_rate))
+    rows.append(("plain numpy per-sample loop (same update)", np_rate, np_rate, math.nan))
 
     try:
         import imufusion
@@ -205,16 +216,17 @@ def main(argv=None):
                     ahrs.update_no_magnetometer(gd[k, i], ag[k, i])
 
         dt = best_of(imu_run, 1)
-        rows.append(("imufusion Ahrs (C, a Python call per sample), both sensors", mi / dt, mi / dt))
+        rows.append(("imufusion Ahrs (C, a Python call per sample), both sensors", mi / dt, mi / dt,
+                     math.nan))
     except ImportError:
         print("imufusion not installed: skipped")
 
     print(f"\nload average {os.getloadavg()[0]:.2f} (1 min) on {os.cpu_count()} cores; "
           f"{args.repeat} interleaved runs. A row is one sample of each of the two sensors: "
           f"rows/s is samples/s per sensor (both sensors done), twice it the sensor-samples/s.")
-    print(f"{'':62s} {'rows/s median':>14s} {'rows/s best':>12s}")
-    for name, r, b in rows:
-        print(f"{name:62s} {r:14.3e} {b:12.3e}")
+    print(f"{'':62s} {'rows/s median':>14s} {'rows/s best':>12s} {'rows/CPU-s median':>18s}")
+    for name, r, b, c in rows:
+        print(f"{name:62s} {r:14.3e} {b:12.3e} {c:18.3e}")
 
     # per-call overhead, the daemon's way (Estimator.update on fresh small blocks)
     print()
@@ -260,7 +272,9 @@ def main(argv=None):
         print(f"  kernel / --compare kernel: {k_rate / med['compare']:8.3f}x (per turn: median "
               f"{np.median(r):.3f}, min {r.min():.3f}, max {r.max():.3f})")
     if vqf_rate:
-        print(f"  kernel / vqf updateBatch: {k_rate / vqf_rate:8.1f}x")
+        print(f"  kernel / vqf updateBatch: {k_rate / vqf_rate:8.1f}x (strapdown "
+              f"{med['strapdown'] / vqf_rate:.1f}x; per CPU second {med_cpu['kernel'] / med_cpu['vqf']:.1f}x, "
+              f"strapdown {med_cpu['strapdown'] / med_cpu['vqf']:.1f}x)")
         print(f"  fusion + kernel / vqf updateBatch: {fu_rate / vqf_rate:8.1f}x (required >= 2)")
     print(f"  kernel {k_rate / 1e6:.2f} M, fusion + kernel {fu_rate / 1e6:.2f} M samples/s per "
           f"sensor (both sensors; {2 * k_rate / 1e6:.2f} M and {2 * fu_rate / 1e6:.2f} M "
