@@ -9,7 +9,22 @@ and a step may be of any length (gaps). No fastmath: the stages check for NaN.
 At the tare, and at each re-tare of the kernel (a still after motion; its mean specific force
 gives the tilt exactly), :func:`anchor` sets the tilt filter to steady state on gravity and
 starts the fresh hold (stage 3), counted from the still's end (the first sample beyond
-rest_step's thresholds): the motion after a still is integrated from that exact tilt.
+rest_step's thresholds). From an anchor the frame is pure integration: through the rest of the
+still (no tilt correction at rest while calm since the anchor) and into the motion after it for
+``fresh_s`` (4 s) after the still's end, or ``fresh_integrated_s`` (30 s) where the kernel
+double-integrates the upper-arm sensor's position (``integrated``: a calibrated arm with a free
+shoulder). Why: each motion's position is corrected at the next still
+(:mod:`armcapd.estimate.motions`) by a model of the sensor's errors acting on pure integration
+from the still's anchor (a tilt growing with the gyro's bias and gain errors, accelerometer bias
+and gain, a tilt at the anchor); a tilt correction inside the motion, or a frame change after
+the anchor, is outside that model and is double-integrated (0.002 m/s^2 of world acceleration is
+10 cm after 10 s): the simulated paper session's 10 s shoulder rotation ended 17 cm off with the
+corrections acting from 4 s (the filter's leak of the arm's swing, 0.1-0.45 deg of tilt) and the
+rest's tilt pull and bias taking in the motion's first samples, 3 cm with neither (strapdown's
+figure). 30 s: the gyro's tilt error from what a rest leaves of the bias (``bias_rest_dps``,
+0.01 deg/s) reaches the filter's own (its leak, ~0.3 deg: ``tau_acc_s``) only then; orientation
+alone (no position, e.g. BROAD through ``process`` without a calibration) keeps 4 s (15 s there:
+mean 0.84 deg against 0.79, 30 s 1.03).
 
 Per sample, in this order (:func:`orientations` is the batch driver):
 
@@ -20,9 +35,14 @@ Per sample, in this order (:func:`orientations` is the batch driver):
    within ``rest_bias_dps`` of the bias estimate (a slow steady turn is not a bias). **At rest**
    the bias moves toward the raw rate with gain ``dt / (W + dt)``, ``W`` the seconds of rest the
    estimate is worth: it grows by dt at rest up to ``bias_tau_s`` and decays in motion with
-   ``bias_forget_s`` (the bias drifts). Cost: ~15 flops.
+   ``bias_forget_s`` (the bias drifts). A rest's end is seen late (a smooth start stays within
+   the thresholds for a few tenths of a second), so **when a rest ends** the bias falls back to
+   its snapshot of ``rest_tau_s`` .. 2 ``rest_tau_s`` before (snapshots every ``rest_tau_s`` at
+   rest): the motion's first samples never enter it (on the paper session they moved it by
+   0.03 deg/s). Cost: ~20 flops.
 2. the strapdown step (rotation's ``rotvec``/``rotate_flat``, the rates less the bias): always.
-3. :func:`gate_step` - the hold: for ``fresh_s`` after a rest ends or an anchor (a motion that
+3. :func:`gate_step` - the hold: at rest while calm since an anchor (the anchor's tilt is
+   exact), for ``fresh_s`` (``fresh_integrated_s``) after a rest ends or an anchor (a motion that
    short, a throw, is better integrated from the rest than corrected), and in fast motion, ``|w| >
    fast_dps`` or ``||f| - g| > fast_acc``, until ``fast_hold_s`` after it: no correction, the
    filter stands still and what the held samples' world specific force adds is handed to the
@@ -36,9 +56,10 @@ Per sample, in this order (:func:`orientations` is the batch driver):
    not correct: a throw stays pure integration from before it. Cost: ~110 flops. **In motion**
    (not at rest, not held) :func:`motion_bias_step` then updates the bias from the correction's
    rate (a Kalman step on the bias' world-horizontal part; ``motion_bias``). Cost: ~150 flops.
-   **At rest** the specific force is gravity alone: the filter is pulled toward the rest's mean
-   (world) with the rest detector's time constant and set to steady state there, so a still
-   levels the tilt within ~1 s as the kernel's re-tare does. Cost: ~30 flops.
+   **At rest** (a rest not anchored: the batch driver's, a still the kernel does not re-tare)
+   the specific force is gravity alone: the filter is pulled toward the rest's mean (world) with
+   the rest detector's time constant and set to steady state there, so a still levels the tilt
+   within ~1 s as the kernel's re-tare does. Cost: ~30 flops.
 
 ``attitude = "strapdown"`` (``aided`` 0) runs stage 2 alone: pure integration with the gyro
 biases of the tare and of the kernel's re-tares. Measured cost: scripts/bench_attitude.py (ns/sample, aided and strapdown).
@@ -111,14 +132,17 @@ S_TMP = 76         # scratch for motion_bias_step (20)
 S_HELD = 96        # 1: the last sample was held (fast motion, or fresh from a rest)
 S_FRESH = 97       # seconds the tilt stage stays held after the last rest
 S_CALM = 98        # 1: calm (rest_step's thresholds) since the last anchor
-S_SIZE = 99
+S_BSNAP = 99       # the bias at the current rest's last snapshot (3), rad/s
+S_BSNAP2 = 102     # ... at the snapshot before it (3): what a rest's end falls back to
+S_SNAPT = 105      # seconds since the last snapshot
+S_SIZE = 106
 
 
 def make_params(aided=True, rest_tau_s=0.5, rest_gyro_dps=3.0, rest_acc=0.7, rest_bias_dps=0.5,
                 rest_min_s=1.5, bias_tau_s=10.0, bias_forget_s=60.0, fast_dps=1000.0,
                 fast_acc_g=10.0, fast_hold_s=0.5, tau_acc_s=3.0, motion_bias=True,
                 bias_rw_dps=0.01, bias_rest_dps=0.01, corr_noise_dps=0.3,
-                fresh_s=4.0) -> np.ndarray:
+                fresh_s=4.0, integrated=False, fresh_integrated_s=30.0) -> np.ndarray:
     """The params array. Units: s, deg/s, m/s^2 (rest_acc), g (fast_acc_g). Why each default:
 
     - rest_gyro_dps 3, rest_acc 0.7 m/s^2: 5x the per-sample noise (rms per axis) of the noisiest
@@ -145,6 +169,10 @@ def make_params(aided=True, rest_tau_s=0.5, rest_gyro_dps=3.0, rest_acc=0.7, res
       yet); a throw from the wind-up to the end of the follow-through lasts 2-3.5 s, so it is
       pure integration from the rest before it.
     - fast_hold_s 0.5: a throw's follow-through decays over ~1 s; the hold covers its tail.
+    - integrated, fresh_integrated_s 30: the hold after a still where the kernel double-integrates
+      the position (the module's doc: its correction models pure integration from the anchor);
+      the gyro's tilt error from a rest's bias uncertainty (bias_rest_dps: 0.01 deg/s x 30 s)
+      reaches the filter's leak (~0.3 deg, tau_acc_s below) only then.
     - tau_acc_s 3: the tilt lag error is bias error x tau (0.01 deg/s -> 0.03 deg), the gain
       error x rate x tau (0.1 % x 300 deg/s x 3 s ~ 1 deg worst case, mostly averaged by the
       turning), while linear acceleration leaks as ~displacement x (sqrt(2)/tau)^2: 0.3 m ->
@@ -166,7 +194,7 @@ def make_params(aided=True, rest_tau_s=0.5, rest_gyro_dps=3.0, rest_acc=0.7, res
     p[P_FAST_W] = math.radians(fast_dps)
     p[P_FAST_A] = fast_acc_g * G
     p[P_FAST_HOLD] = fast_hold_s
-    p[P_FRESH] = fresh_s
+    p[P_FRESH] = fresh_integrated_s if integrated else fresh_s
     p[P_TAU_ACC] = tau_acc_s
     p[P_MOTION_BIAS] = 1.0 if motion_bias else 0.0
     p[P_BIAS_RW] = math.radians(bias_rw_dps) ** 2
@@ -248,12 +276,26 @@ def rest_step(state, params, w, f, dt):
         state[S_REST_T] = 0.0
         state[S_CALM] = 0.0
     rest = state[S_REST_T] >= params[P_REST_T]
+    was = state[S_REST] != 0.0
     state[S_REST] = 1.0 if rest else 0.0
+    if rest and not was:   # a rest begins: its snapshots
+        for j in range(3):
+            state[S_BSNAP + j] = state[S_BSNAP2 + j] = state[S_BIAS + j]
+        state[S_SNAPT] = 0.0
+    elif was and not rest:  # its end is seen late: its last rest_tau_s..2 rest_tau_s are dropped
+        for j in range(3):
+            state[S_BIAS + j] = state[S_BSNAP2 + j]
     if rest or state[S_CALM] != 0.0:
         state[S_FRESH] = params[P_FRESH]
     elif state[S_FRESH] > 0.0:
         state[S_FRESH] -= dt
     if rest:
+        state[S_SNAPT] += dt
+        if state[S_SNAPT] >= params[P_REST_TAU]:
+            for j in range(3):
+                state[S_BSNAP2 + j] = state[S_BSNAP + j]
+                state[S_BSNAP + j] = state[S_BIAS + j]
+            state[S_SNAPT] = 0.0
         worth = min(state[S_WORTH] + dt, params[P_BIAS_TAU])
         state[S_WORTH] = worth
         g = dt / worth
@@ -282,7 +324,7 @@ def gate_step(state, params, w, f, dt):
     if state[S_HOLD] > 0.0:
         state[S_HOLD] -= dt
         return True
-    return state[S_FRESH] > 0.0 and state[S_REST] == 0.0
+    return state[S_FRESH] > 0.0 and (state[S_REST] == 0.0 or state[S_CALM] != 0.0)
 
 
 @njit(cache=True, nogil=True, _nrt=False)

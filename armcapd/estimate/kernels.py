@@ -227,7 +227,8 @@ def make_params(rate, e1, e2, L1, L2, l1, l2, d1, gyro_dps, acc_g, window_s, min
     p[P_NZUPT] = 2 * nwin
     p[P_ARM] = (ARM_FIXED_SHOULDER if fixed_shoulder else 1.0) if arm else 0.0
     p[P_AIDED] = 1.0 if attitude == "aided" else 0.0
-    p[P_ATT:P_ATT + _att.P_SIZE] = _att.make_params(aided=attitude == "aided")
+    p[P_ATT:P_ATT + _att.P_SIZE] = _att.make_params(aided=attitude == "aided",
+                                                    integrated=arm and not fixed_shoulder)
     p[P_HINGE:P_HINGE + _hg.HP_SIZE] = _hg.off_params() if hinge is None else hinge
     return p
 
