@@ -153,6 +153,36 @@ def test_bias_tracked_at_rest():
     assert np.degrees(np.abs(tr["bias"][100] - true)).max() > 0.09
 
 
+def test_a_rests_end_leaves_the_motions_first_samples_out_of_the_bias():
+    """Still (sensor level) until 12 s, then a turn about the vertical whose rate ramps up at
+    3 deg/s^2: its first few tenths of a second stay within the rest thresholds, so the rest's
+    end is seen late; the bias, exact from the tare, stays within 0.003 deg/s of the truth
+    after the rest (those samples would pull it by ~0.03 deg/s)."""
+    rate = 200.0
+    t = np.arange(int(20.0 * rate)) / rate
+    w = np.zeros((len(t), 3))
+    w[:, 2] = np.radians(np.clip(3.0 * (t - 12.0), 0.0, 90.0))
+    f = np.tile([0.0, 0.0, G], (len(t), 1))
+    true = np.radians([0.3, -0.2, 0.25])
+    _, tr = attitude.orientations(rate, w + true, f, attitude.make_params(motion_bias=False),
+                                  trace=True)
+    end = int(np.flatnonzero(tr["rest"])[-1])
+    assert t[end] >= 12.2                      # the rest's end is seen late
+    after = np.degrees(np.abs(tr["bias"][end + 1:] - true)).max()
+    assert after < 0.003, after
+
+
+def test_integrated_holds_the_tilt_for_30_s_after_a_still():
+    """``integrated`` (positions double-integrated): no tilt correction from the tare's still
+    to 30 s after its end; without it the corrections act after 4 s."""
+    t, R, w, f = euler_motion(200.0)
+    for integrated, hold in ((True, 30.0), (False, 4.0)):
+        p = attitude.make_params(integrated=integrated)
+        _, tr = attitude.orientations(200.0, sensor(w), f, p, trace=True)
+        assert not tr["correction"][t < 3.0 + hold - 0.1].any()
+        assert np.abs(tr["correction"][(t > 3.0 + hold + 0.1) & (t < 40.0)]).sum() > 0
+
+
 def test_strapdown_is_pure_integration_from_the_tare():
     """attitude = strapdown: no correction ever; the frames are kernels.integrate_frames' from
     the tare's frame with the tare's bias."""
