@@ -7,8 +7,8 @@ units (``make_params``), never samples, so any rate works (BROAD 285.7 Hz, 50 Hz
 and a step may be of any length (gaps). No fastmath: the stages check for NaN.
 
 At the tare, and at each re-tare of the kernel (a still after motion; its mean specific force
-gives the tilt exactly), :func:`anchor` sets the tilt filter to steady state on gravity and
-starts the fresh hold (stage 3), counted from the still's end (the first sample beyond
+gives the tilt exactly, its mean rates the gyro bias, as in strapdown), :func:`anchor` takes
+that bias, sets the tilt filter to steady state on gravity and starts the fresh hold (stage 3), counted from the still's end (the first sample beyond
 rest_step's thresholds). From an anchor the frame is pure integration: through the rest of the
 still (no tilt correction at rest while calm since the anchor) and into the motion after it for
 ``fresh_s`` (4 s) after the still's end, or ``fresh_integrated_s`` (30 s) where the kernel
@@ -21,7 +21,9 @@ the anchor, is outside that model and is double-integrated (0.002 m/s^2 of world
 10 cm after 10 s): the simulated paper session's 10 s shoulder rotation ended 17 cm off with the
 corrections acting from 4 s (the filter's leak of the arm's swing, 0.1-0.45 deg of tilt) and the
 rest's tilt pull and bias taking in the motion's first samples, 3 cm with neither (strapdown's
-figure). 30 s: the gyro's tilt error from what a rest leaves of the bias (``bias_rest_dps``,
+figure). The rig's 2 s stills leave the rest stage ~0.5 s of rest, all of it dropped at the
+rest's end: the re-tare's biases keep up with the parts' drift there (the default rig's
+repeated sessions: 0.48 m off without them, limit 0.2 m). 30 s: the gyro's tilt error from what a rest leaves of the bias (``bias_rest_dps``,
 0.01 deg/s) reaches the filter's own (its leak, ~0.3 deg: ``tau_acc_s``) only then; orientation
 alone (no position, e.g. BROAD through ``process`` without a calibration) keeps 4 s (15 s there:
 mean 0.84 deg against 0.79, 30 s 1.03).
@@ -228,16 +230,21 @@ def reset(state, params, dt, b0, b1, b2, worth_s):
     state[S_WORTH] = worth_s
     for j in range(3):
         state[S_P + 4 * j] = (0.5 * math.pi / 180.0) ** 2   # a tare's bias: ~0.5 deg/s unknown
-    anchor(state, params, dt)
+    anchor(state, params, dt, b0, b1, b2)
 
 
 @njit(cache=True, nogil=True, _nrt=False)
-def anchor(state, params, dt):
-    """The frame's tilt was just set exactly from a still's mean specific force (the tare, a
-    re-tare; dt s the nominal step): the tilt filter is set to steady state on gravity, (0, 0,
-    g) in the world, nothing carried over a hold, and the fresh hold starts (``fresh_s``: the
-    motion after a still is integrated from that exact tilt, not corrected; it counts down
-    from the first sample beyond rest_step's thresholds, the still's end)."""
+def anchor(state, params, dt, b0, b1, b2):
+    """The frame's tilt was just set exactly from a still's mean specific force and the gyro
+    bias (b0, b1, b2) rad/s from its mean rates (the tare, a re-tare; dt s the nominal step):
+    the bias (and a rest's fallback, rest_step) is that one, the tilt filter is set to steady
+    state on gravity, (0, 0, g) in the world, nothing carried over a hold, and the fresh hold
+    starts (``fresh_s``: the motion after a still is integrated from that exact tilt, not
+    corrected; it counts down from the first sample beyond rest_step's thresholds, the still's
+    end)."""
+    state[S_BIAS], state[S_BIAS + 1], state[S_BIAS + 2] = b0, b1, b2
+    for o in (S_BSNAP, S_BSNAP2):
+        state[o], state[o + 1], state[o + 2] = b0, b1, b2
     if state[S_LPN] == 0.0:
         _butter_coeffs(state, params[P_TAU_ACC], dt)
         state[S_LPN] = 1.0

@@ -706,22 +706,22 @@ def integrate(t, dseq, gyro, acc, part_flags, params, state, out):
                 for j in range(3):
                     fm[j] = state[S_SSUM + j] / sn
                 level(E1, fm, M)
-                if aided:
-                    _att.anchor(A1, ap, 1.0 / rate)
                 for j in range(3):
                     fm[j] = state[S_SSUM + 3 + j] / sn
                 level(E2, fm, M)
-                if aided:
-                    _att.anchor(A2, ap, 1.0 / rate)
-                else:   # the gyro biases too, from the same samples (the rates are zero at rest)
-                    for s in range(2):
-                        q = 0.0
+                # the gyro biases too, from the same samples (the rates are zero at rest)
+                for s in range(2):
+                    q = 0.0
+                    for j in range(3):
+                        d = state[S_SSUM + 6 + 3 * s + j] / sn - state[S_BIAS + 3 * s + j]
+                        q += d * d
+                    if q < ZARU_MAX * ZARU_MAX:
                         for j in range(3):
-                            d = state[S_SSUM + 6 + 3 * s + j] / sn - state[S_BIAS + 3 * s + j]
-                            q += d * d
-                        if q < ZARU_MAX * ZARU_MAX:
-                            for j in range(3):
-                                state[S_BIAS + 3 * s + j] = state[S_SSUM + 6 + 3 * s + j] / sn
+                            state[S_BIAS + 3 * s + j] = state[S_SSUM + 6 + 3 * s + j] / sn
+                if aided:   # anchored on the re-tare's tilt and biases
+                    _att.anchor(A1, ap, 1.0 / rate, state[S_BIAS], state[S_BIAS + 1], state[S_BIAS + 2])
+                    _att.anchor(A2, ap, 1.0 / rate, state[S_BIAS + 3], state[S_BIAS + 4],
+                                state[S_BIAS + 5])
                 state[S_MOVED] = 0.0
                 state[S_NRETARE] += 1.0
                 fl |= RETARE
