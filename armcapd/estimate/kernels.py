@@ -38,9 +38,10 @@ detected. The tare is the first still met while waiting for one (at the start, a
 the rates (gyro bias) and specific forces (tilt) over the still's first ``n_tare`` samples, and the
 rows up to its last sample are nan. A still that reaches ``n_min`` samples after motion re-tares
 each sensor's tilt (heading kept) from its mean specific force over the still's last ``n_tare``
-samples (the whole still when it is shorter than ``n_tare + window``), flag RETARE; strapdown,
-it also takes each sensor's gyro biases from its mean raw rates over the same samples (within
-``ZARU_MAX`` of the biases it had: the parts' biases drift, the tare's would not hold for long).
+samples (the whole still when it is shorter than ``n_tare + window``), flag RETARE; it also
+takes each sensor's gyro biases from its mean raw rates over the same samples (within
+``ZARU_MAX`` of the biases it had: the parts' biases drift, the tare's would not hold for long),
+and, aided, anchors the attitude on them.
 
 Hinge hold (the params' HINGE block on, ``[estimator] hinge = "hold"``): after the position,
 :func:`armcapd.estimate.hinge.hold` turns the forearm's frame toward the hinge and the elbow
@@ -175,7 +176,7 @@ __doc__ += ("\nparams (offset, size, name, unit, meaning):\n\n" + PARAMS.table()
 TARE_NONE, TARE_RUNNING, TARE_DONE = 0, 1, 2
 ARM_FIXED_SHOULDER = 2.0   # P_ARM: positions from the orientations, no integration
 V_ZUPT = 0.1     # m/s: a still younger than n_min holds the velocity at zero only from below this
-#: rad/s: a re-tare (strapdown) takes a sensor's gyro biases from the still's mean raw rates when
+#: rad/s: a re-tare takes a sensor's gyro biases from the still's mean raw rates when
 #: they are within this of the biases it has (a slow turn passing for a still is not a bias)
 ZARU_MAX = math.radians(0.5)
 FALLBACK_SIN = math.sin(math.radians(10.0))  # elbow axis within 10 deg of vertical
@@ -238,7 +239,8 @@ def make_params(rate, e1, e2, L1, L2, l1, l2, d1, gyro_dps, acc_g, window_s, min
     p[P_NZUPT] = 2 * nwin
     p[P_ARM] = (ARM_FIXED_SHOULDER if fixed_shoulder else 1.0) if arm else 0.0
     p[P_AIDED] = 1.0 if attitude == "aided" else 0.0
-    p[P_ATT:P_ATT + _att.P_SIZE] = _att.make_params(aided=attitude == "aided")
+    p[P_ATT:P_ATT + _att.P_SIZE] = _att.make_params(aided=attitude == "aided",
+                                                    integrated=arm and not fixed_shoulder)
     p[P_HINGE:P_HINGE + _hg.HP_SIZE] = _hg.off_params() if hinge is None else hinge
     return p
 
@@ -689,8 +691,8 @@ def _tare_done(state, params, E1, E2, f1, f2, ap, A1, A2):
 @njit(cache=True, nogil=True, _nrt=False)
 def _retare(state, params, E1, E2, M, fm, A1, A2):
     """A re-tare (a still of n_min after motion): each frame's tilt from the still's mean
-    specific force (heading kept); aided, the attitude anchored; strapdown, the gyro biases
-    from the same samples' mean rates (within ZARU_MAX). M (3, 3), fm (3,) scratch."""
+    specific force (heading kept) and the gyro biases from the same samples' mean rates (within
+    ZARU_MAX); aided, the attitude anchored on them. M (3, 3), fm (3,) scratch."""
     aided = params[P_AIDED] != 0.0
     ap = params[P_ATT:P_ATT + _att.P_SIZE]
     rate = params[P_RATE]
@@ -698,22 +700,21 @@ def _retare(state, params, E1, E2, M, fm, A1, A2):
     for j in range(3):
         fm[j] = state[S_SSUM + j] / sn
     level(E1, fm, M)
-    if aided:
-        _att.anchor(A1, ap, 1.0 / rate)
     for j in range(3):
         fm[j] = state[S_SSUM + 3 + j] / sn
     level(E2, fm, M)
-    if aided:
-        _att.anchor(A2, ap, 1.0 / rate)
-    else:   # the gyro biases too, from the same samples (the rates are zero at rest)
-        for s in range(2):
-            q = 0.0
+    # the gyro biases too, from the same samples (the rates are zero at rest)
+    for s in range(2):
+        q = 0.0
+        for j in range(3):
+            d = state[S_SSUM + 6 + 3 * s + j] / sn - state[S_BIAS + 3 * s + j]
+            q += d * d
+        if q < ZARU_MAX * ZARU_MAX:
             for j in range(3):
-                d = state[S_SSUM + 6 + 3 * s + j] / sn - state[S_BIAS + 3 * s + j]
-                q += d * d
-            if q < ZARU_MAX * ZARU_MAX:
-                for j in range(3):
-                    state[S_BIAS + 3 * s + j] = state[S_SSUM + 6 + 3 * s + j] / sn
+                state[S_BIAS + 3 * s + j] = state[S_SSUM + 6 + 3 * s + j] / sn
+    if aided:   # anchored on the re-tare's tilt and biases
+        _att.anchor(A1, ap, 1.0 / rate, state[S_BIAS], state[S_BIAS + 1], state[S_BIAS + 2])
+        _att.anchor(A2, ap, 1.0 / rate, state[S_BIAS + 3], state[S_BIAS + 4], state[S_BIAS + 5])
     state[S_MOVED] = 0.0
     state[S_NRETARE] += 1.0
 
