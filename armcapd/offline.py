@@ -52,7 +52,7 @@ class Processed:
 
 
 def positions(t, E1, f1, w1, still, retare, final_displacement=None, min_still_s=MIN_STILL_S,
-              edge_s=EDGE_S):
+              edge_s=EDGE_S, arm=None):
     """Look-ahead positions (n, 3) of the upper-arm sensor, and a report.
 
     t (n,) s; E1 (n, 3, 3) sensor-to-world frame matrices (nan where undefined); f1 (n, 3)
@@ -61,7 +61,10 @@ def positions(t, E1, f1, w1, still, retare, final_displacement=None, min_still_s
     mid-motion) count as motion; the acceleration error a still shows is taken ``edge_s`` away
     from its ends. The first still is the tare's; rows where E1 is nan, or f1 or w1 (a missing
     value: an imu-csv file's empty cell), get nan.
-    ``final_displacement`` (3,) m: the sensor's measured displacement at the end.
+    ``final_displacement`` (3,) m: the sensor's measured displacement at the end. ``arm`` (n, 3)
+    m: the shoulder to the sensor in the world (the pose rows' sensor1 - shoulder): without a
+    final displacement, a motion through which the shoulder stays put is the arm turning about
+    it (:mod:`armcapd.estimate.motions`).
 
     Without it, motion by motion (:class:`armcapd.estimate.motions.Motions`, the daemon's
     ``motion`` topic). With it, the error models of all motions are fitted together with the
@@ -72,7 +75,7 @@ def positions(t, E1, f1, w1, still, retare, final_displacement=None, min_still_s
     """
     n = len(t)
     tracker = Motions(min_still_s, edge_s)
-    moves = tracker.feed(t, E1, f1, w1, still, retare) + tracker.finish()
+    moves = tracker.feed(t, E1, f1, w1, still, retare, arm=arm) + tracker.finish()
     if tracker.bias is None:
         raise ArmcapError("no still in the trial to anchor the positions on")
     ok = inputs_ok(E1, f1, w1)
@@ -84,7 +87,8 @@ def positions(t, E1, f1, w1, still, retare, final_displacement=None, min_still_s
     tail, c = tracker.tail()
     if tail is not None:
         p[c:] = tail
-    info = {"stretches": [{k: mv.info[k] for k in ("start_s", "stop_s", "velocity_drift_ms")}
+    info = {"stretches": [{k: mv.info[k] for k in ("start_s", "stop_s", "velocity_drift_ms",
+                                                    "shoulder_held")}
                           for mv in moves],
             "error_model": [mv.info["error_model"] for mv in moves]}
     if not moves:
@@ -143,7 +147,8 @@ def _with_final(t, E1, f1, w, ok, moves, tracker, final_displacement):
         p = p0[None, :] + motions.trapezoid(v, np.diff(t[sl]))
         p0 = p[-1].copy()
         out.append(motions.Motion(mv.i0, mv.i1, p, v, {**mv.info, "velocity_drift_ms": drift.tolist(),
-                                                  "error_model": motions.report(xi)}, mv.geometry))
+                                                  "error_model": motions.report(xi),
+                                                  "shoulder_held": False}, mv.geometry))
     if tail is not None:   # the tail goes on from the new end
         tracker.p_end = p0
     return out
@@ -207,7 +212,8 @@ def process(dump, config, cal, start=None, end=None, final_position=None) -> Pro
         tr, fl = rows[k0:], fl[k0:]
         E1 = tr[:, pose.E1].reshape(-1, 3, 3)
         p, info = positions(tr[:, pose.T], E1, acc1[k0:], gyro1[k0:],
-                            (fl & flags.STILL) != 0, (fl & flags.RETARE) != 0, final_position)
+                            (fl & flags.STILL) != 0, (fl & flags.RETARE) != 0, final_position,
+                            arm=tr[:, pose.SENSOR1] - tr[:, pose.SHOULDER])
         shift = p - tr[:, pose.SENSOR1]
         for sl in (pose.SENSOR1, pose.SHOULDER, pose.ELBOW_POS, pose.WRIST):
             tr[:, sl] += shift

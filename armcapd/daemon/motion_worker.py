@@ -74,7 +74,8 @@ class Corrector:
             seq = seq0 + np.arange(len(rows), dtype=np.float64)
             extra = np.column_stack([seq, rows[:, pose.T]] + [rows[:, sl] for sl in _EXTRA])
             for mv in self.tracker.feed(rows[:, pose.T], rows[:, pose.E1].reshape(-1, 3, 3), f1, w1,
-                                        (fl & flags.STILL) != 0, (fl & flags.RETARE) != 0, extra):
+                                        (fl & flags.STILL) != 0, (fl & flags.RETARE) != 0, extra,
+                                        rows[:, pose.SENSOR1] - rows[:, pose.SHOULDER]):
                 if self.offset is None:   # rebased: from the live position at the first anchor
                     self.offset = mv.extra[0, 2:5] - mv.p[0]
                 mv.p = mv.p + self.offset

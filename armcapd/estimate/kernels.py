@@ -24,6 +24,14 @@ lasted two windows, if the velocity is below V_ZUPT then, else once it has laste
 pause of the arm while the body carries it looks still for a moment), and when such a still ends it restarts from the integral of the acceleration over
 the window (the motion may have begun there, below the thresholds).
 
+The shoulder held (the links known, ``P_SHACC`` > 0): from each still on, while the shoulder's
+acceleration as the data show it (the sensor's world acceleration less the turning of the arm
+``d1 E1 L1`` about a fixed shoulder, low-passed with ``P_SHTAU``) stays below ``P_SHACC``, the
+sensor's position is the arm turning about the shoulder where the still left it, and nothing
+is integrated; once it exceeds that, the motion is integrated from there on (the velocity the
+arm's turning plus what the shoulder gathered meanwhile) until the next still. The same test
+as the motion correction's (:mod:`armcapd.estimate.motions`), causal.
+
 Stills (:mod:`armcapd.still`'s trailing test, plus the world-acceleration test once tared): a
 sample is still when, over the trailing ``window`` samples, every bias-corrected rate of
 both sensors is below the gyro threshold (before the tare, whose biases are not known yet: every
@@ -84,6 +92,7 @@ from armcapd import pose as _pose
 from armcapd.estimate import attitude as _att
 from armcapd.estimate import hinge as _hg
 from armcapd.estimate.layout import Layout
+from armcapd.estimate.motions import SHOULDER_ACC, SHOULDER_S
 from armcapd.estimate.rotation import (ORTHO_EVERY, cross, dot, expmap, level, mat_vec,
                                        mul_right, orthonormalize, quaternion, rotvec)
 from armcapd.still import gravity_level, rate_calm
@@ -112,6 +121,8 @@ PARAMS = Layout("P_", (
     ("AIDED", 1, "0/1", "1: attitude aided (attitude.py's stages per sensor), 0: strapdown"),
     ("ATT", _att.P_SIZE, "SI", "the aided attitude's params (attitude.make_params)"),
     ("HINGE", _hg.HP_SIZE, "SI", "the hinge hold's params (hinge.make_params; hinge.HP_ON 0: off)"),
+    ("SHACC", 1, "m/s^2", "the shoulder is held while its acceleration stays below this (0: off)"),
+    ("SHTAU", 1, "s", "the low-pass of the shoulder's acceleration"),
 ))
 
 #: state (float64): one row per block; the ring (RING_STRIDE values per sample, ``window``
@@ -151,6 +162,13 @@ STATE = Layout("S_", (
     ("ATT1", _att.S_SIZE, "SI", "sensor 1's aided attitude state (attitude.py's S_* within)"),
     ("ATT2", _att.S_SIZE, "SI", "sensor 2's"),
     ("HINGE", _hg.HS_SIZE, "SI", "the hinge hold's state (hinge.py's HS_* within)"),
+    ("SHREF", 3, "m", "the held shoulder's position"),
+    ("VSH", 3, "m/s", "the shoulder's acceleration less the arm's turning, leaky-integrated "
+                      "(P_SHTAU): the shoulder's velocity gathered lately"),
+    ("VSH2", 3, "m/s", "the same over SHOULDER_HANDOFF_S: the velocity the integration starts "
+                       "from when the shoulder moves"),
+    ("ARMV", 3, "m/s", "the arm's turning velocity at the previous sample, d/dt (d1 E1 L1)"),
+    ("SHELD", 1, "0/1", "1: the shoulder held since the last still"),
     ("TMP", 39, "SI", "scratch of the current sample (a 3x3 rotation, 3-vectors; meaningless "
                       "between samples): integrate allocates nothing"),
 ))
@@ -168,6 +186,9 @@ V_ZUPT = 0.1     # m/s: a still younger than n_min holds the velocity at zero on
 #: they are within this of the biases it has (a slow turn passing for a still is not a bias)
 ZARU_MAX = math.radians(0.5)
 FALLBACK_SIN = math.sin(math.radians(10.0))  # elbow axis within 10 deg of vertical
+#: s: the shoulder's velocity when it starts to move is its acceleration (less the arm's
+#: turning) leaky-integrated over this (a tilt error's 0.1 m/s^2 adds at most 0.05 m/s)
+SHOULDER_HANDOFF_S = 0.5
 
 # flag bits and pose columns as compile-time constants
 NO_TARE = _flags.NO_TARE
@@ -229,6 +250,9 @@ def make_params(rate, e1, e2, L1, L2, l1, l2, d1, gyro_dps, acc_g, window_s, min
     p[P_AIDED] = 1.0 if attitude == "aided" else 0.0
     p[P_ATT:P_ATT + _att.P_SIZE] = _att.make_params(aided=attitude == "aided")
     p[P_HINGE:P_HINGE + _hg.HP_SIZE] = _hg.off_params() if hinge is None else hinge
+    held = arm and not fixed_shoulder and math.isfinite(l1) and d1 > 0.0
+    p[P_SHACC] = SHOULDER_ACC if held else 0.0
+    p[P_SHTAU] = 0.5 * SHOULDER_S   # a first-order low-pass as late as a box of SHOULDER_S
     return p
 
 
@@ -261,6 +285,7 @@ def request_tare(state):
 
 def reset_position(state):
     """Make the upper-arm sensor's current position the origin, velocity zero."""
+    state[S_SHREF:S_SHREF + 3] -= state[S_POS:S_POS + 3]
     state[S_POS:S_POS + 3] = 0.0
     state[S_VEL:S_VEL + 3] = 0.0
 
@@ -269,6 +294,7 @@ def set_motion_end(state, p, v, settled):
     """Go on from the upper-arm sensor's position ``p`` (3,) m and velocity ``v`` (3,) m/s
     (a corrected motion's end carried to now); ``settled``: the arm is still, its position is
     no longer provisional (PROVISIONAL off until it moves again)."""
+    state[S_SHREF:S_SHREF + 3] += np.asarray(p) - state[S_POS:S_POS + 3]
     state[S_POS:S_POS + 3] = p
     state[S_VEL:S_VEL + 3] = v
     if settled:
@@ -453,6 +479,10 @@ def integrate(t, dseq, gyro, acc, part_flags, params, state, out):
     hgp = params[P_HINGE:P_HINGE + _hg.HP_SIZE]
     hgs = state[S_HINGE:S_HINGE + _hg.HS_SIZE]
     held = hgp[_hg.HP_ON] != 0.0
+    shacc = params[P_SHACC]
+    shdecay = math.exp(-1.0 / (rate * params[P_SHTAU])) if shacc > 0.0 else 0.0
+    shdecay2 = math.exp(-1.0 / (rate * SHOULDER_HANDOFF_S))
+    r0_, r1_, r2_ = d1 * L1[0], d1 * L1[1], d1 * L1[2]   # the arm in sensor 1's frame, m
     F1 = state[S_E1:S_E1 + 9]
     F2 = state[S_E2:S_E2 + 9]
     E1 = F1.reshape((3, 3))
@@ -733,19 +763,60 @@ def integrate(t, dseq, gyro, acc, part_flags, params, state, out):
                 for j in range(3):
                     state[S_POS + j] = 0.0
                     state[S_VEL + j] = 0.0
+                    state[S_VSH + j] = 0.0
+                    state[S_VSH2 + j] = 0.0
+                    state[S_ARMV + j] = 0.0
+                state[S_SHELD] = 0.0
             else:
                 hh = 0.5 * h
                 fm[0], fm[1], fm[2] = ax, ay, az
-                if was_zupt and not zupt:
-                    # leaving a still: the motion may have begun within the window
-                    rb = S_RING + RING_STRIDE * ((int(state[S_RI]) + nwin - 1) % nwin) + 12
+                shoulder = False   # this sample's position is the arm turning about the shoulder
+                if shacc > 0.0:
+                    # the arm's turning velocity d1 E1 (w x L1), and what the shoulder gathers
+                    c0, c1, c2 = cross(gyro[k, 0, 0] - state[S_BIAS], gyro[k, 0, 1] - state[S_BIAS + 1],
+                                       gyro[k, 0, 2] - state[S_BIAS + 2], r0_, r1_, r2_)
+                    wa[0], wa[1], wa[2] = mat_vec(E1, c0, c1, c2)
+                    q = 0.0
                     for j in range(3):
-                        state[S_VEL + j] = h * (state[S_RSUM + 12 + j] - state[rb + j])
-                for j in range(3):
-                    v0 = state[S_VEL + j]
-                    v1 = 0.0 if zupt else v0 + hh * (state[S_ACC + j] + fm[j])
-                    state[S_POS + j] += hh * (v0 + v1)
-                    state[S_VEL + j] = v1
+                        da = h * fm[j] - (wa[j] - state[S_ARMV + j])
+                        vs = shdecay * state[S_VSH + j] + da
+                        state[S_VSH + j] = vs
+                        state[S_VSH2 + j] = shdecay2 * state[S_VSH2 + j] + da
+                        state[S_ARMV + j] = wa[j]
+                        q += vs * vs
+                    moving = q >= (shacc * params[P_SHTAU]) ** 2
+                    if zupt:
+                        state[S_SHELD] = 1.0
+                    elif state[S_SHELD] != 0.0:
+                        if moving:   # from here on integrated, from where the shoulder has got to
+                            state[S_SHELD] = 0.0
+                            for j in range(3):
+                                state[S_VEL + j] = wa[j] + state[S_VSH2 + j]
+                        else:
+                            shoulder = True
+                if shoulder:
+                    a0, a1, a2 = mat_vec(E1, r0_, r1_, r2_)
+                    state[S_POS] = state[S_SHREF] + a0
+                    state[S_POS + 1] = state[S_SHREF + 1] + a1
+                    state[S_POS + 2] = state[S_SHREF + 2] + a2
+                    for j in range(3):
+                        state[S_VEL + j] = wa[j]
+                else:
+                    if was_zupt and not zupt:
+                        # leaving a still: the motion may have begun within the window
+                        rb = S_RING + RING_STRIDE * ((int(state[S_RI]) + nwin - 1) % nwin) + 12
+                        for j in range(3):
+                            state[S_VEL + j] = h * (state[S_RSUM + 12 + j] - state[rb + j])
+                    for j in range(3):
+                        v0 = state[S_VEL + j]
+                        v1 = 0.0 if zupt else v0 + hh * (state[S_ACC + j] + fm[j])
+                        state[S_POS + j] += hh * (v0 + v1)
+                        state[S_VEL + j] = v1
+                if shacc > 0.0 and zupt:   # the shoulder where the arm rests
+                    a0, a1, a2 = mat_vec(E1, r0_, r1_, r2_)
+                    state[S_SHREF] = state[S_POS] - a0
+                    state[S_SHREF + 1] = state[S_POS + 1] - a1
+                    state[S_SHREF + 2] = state[S_POS + 2] - a2
             state[S_ACC] = ax
             state[S_ACC + 1] = ay
             state[S_ACC + 2] = az

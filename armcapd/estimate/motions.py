@@ -9,6 +9,17 @@ anchor is known its rows are corrected (:func:`correct`, the method of
 :mod:`armcapd.offline` on that span alone) from the position the previous motion
 ended at; nothing before the first still (the tare's) is a motion.
 
+The shoulder held: where the rows give the arm (the vector from the shoulder to the upper-arm
+sensor in the world, m), a motion through which the shoulder stays put is not integrated at
+all: the sensor's world acceleration (corrected as above), less what the arm's turning about a
+fixed shoulder explains (the second derivative of that vector), both averaged over
+``SHOULDER_S``, stays below ``SHOULDER_ACC`` on every sample of the motion (a shoulder rotation,
+an elbow flexion), so the sensor's positions are the arm's turning about the shoulder where the
+motion began, as in ``[estimator] shoulder = "fixed"``, and nothing is left to drift. Elsewhere
+(a throw's lunge: ~2 m/s^2; or the arm unknown) the motion is integrated. What calibration
+leaves of a tilt error (0.5 deg: 0.09 m/s^2) and the sensor's noise over 0.1 s stay well below
+the threshold; a shoulder moving faster than it is integrated.
+
 :class:`Motions` takes the rows in order, a block at a time or all at once, and returns each
 motion when it closes: ``armcapd process`` feeds it the whole trial, the daemon its blocks
 (off the publishing path), so both get the same positions for the same samples.
@@ -27,6 +38,9 @@ from armcapd.units import G
 #: stills shorter than this (s) count as motion; a still's acceleration is read this far (s)
 #: from its ends
 MIN_STILL_S, EDGE_S = 0.5, 0.25
+#: the shoulder is held through a motion whose acceleration, averaged over SHOULDER_S (s),
+#: stays below SHOULDER_ACC (m/s^2) once the arm's turning is taken out (see the module's doc)
+SHOULDER_ACC, SHOULDER_S = 0.3, 0.1
 
 
 @dataclass
@@ -67,7 +81,7 @@ def inputs_ok(E1, f1, w1):
 class Motions:
     """The stills and motions of one tare's rows, fed in order (see the module's doc)."""
 
-    COLS = ("t", "E1", "f1", "w1", "ok", "extra")
+    COLS = ("t", "E1", "f1", "w1", "ok", "extra", "arm")
 
     def __init__(self, min_still_s: float = MIN_STILL_S, edge_s: float = EDGE_S):
         self.min_still_s, self.edge_s = min_still_s, edge_s
@@ -80,16 +94,20 @@ class Motions:
         self._base = 0               # rows before this are dropped
 
     # -- the rows -----------------------------------------------------------------------------
-    def feed(self, t, E1, f1, w1, still, retare, extra=None) -> list[Motion]:
+    def feed(self, t, E1, f1, w1, still, retare, extra=None, arm=None) -> list[Motion]:
         """Rows in order: t (n,) s, E1 (n, 3, 3) sensor 1 to world, f1 (n, 3) specific force
         (m/s^2) and w1 (n, 3) rate (rad/s) in sensor 1's frame, still, retare (n,) bool (the
         estimator's flags), ``extra`` (n, k) anything to be handed back with the motion's rows
-        (:attr:`Motion.extra`); returns the motions closed by them."""
+        (:attr:`Motion.extra`), ``arm`` (n, 3) the shoulder to the upper-arm sensor in the
+        world, m (pose rows' sensor1 - shoulder; None or nan: unknown, every motion
+        integrated); returns the motions closed by them."""
         ok = inputs_ok(E1, f1, w1)
         k0 = self.n
         if extra is None:
             extra = np.empty((len(t), 0))
-        self._chunks.append((k0, (np.asarray(t, float), E1, f1, w1, ok, extra)))
+        if arm is None:
+            arm = np.full((len(t), 3), np.nan)
+        self._chunks.append((k0, (np.asarray(t, float), E1, f1, w1, ok, extra, arm)))
         self.n += len(t)
         s = (np.asarray(still, bool) & ok).tolist()
         r = np.asarray(retare, bool).tolist()
@@ -128,7 +146,7 @@ class Motions:
         if st.anchor is None:
             out = self._anchored(st, st.retare if st.retare is not None else (st.a + st.b) // 2)
         if self.bias is None:           # the first still: the rates' bias, the edge in samples
-            t, _, _, w1, ok, _ = self._rows(st.a, st.b - 1)
+            t, _, _, w1, ok, _, _ = self._rows(st.a, st.b - 1)
             self.bias = w1[ok].mean(axis=0)
             self.m = int(np.searchsorted(t, t[0] + self.edge_s))
             self._drop(st.anchor)
@@ -142,13 +160,13 @@ class Motions:
         prev = longs[-2]
         c, d, b, a2 = prev.anchor, k, prev.b, st.a
         m = self.m
-        t, E1, f1, w1, ok, extra = self._rows(c, d)
+        t, E1, f1, w1, ok, extra, arm = self._rows(c, d)
         loc = lambda i: i - c
         views = ((0, loc(max(b - m, c + 1))), (loc(min(a2 + m, d - 1)), loc(d)))
         u = min(max(c, b - m), d)
         e = max(min(a2 + m, d), u + 1)
         p, v, info = correct(t, E1, f1, w1 - self.bias, ok, views, (loc(u), loc(e)), self.p_end,
-                             (loc(b), loc(a2)))
+                             (loc(b), loc(a2)), arm)
         self.p_end = p[-1].copy()
         self._drop(d)
         self.stills = [st]
@@ -185,7 +203,7 @@ class Motions:
             return None, self.n
         st = last[-1]
         c = st.anchor
-        t, E1, f1, _, ok, _ = self._rows(c, self.n - 1)
+        t, E1, f1, _, ok, _, _ = self._rows(c, self.n - 1)
         p = np.repeat(self.p_end[None, :], len(t), axis=0)
         if st.b is not None and st.b < self.n:    # the trial ends moving
             u = min(max(c, st.b - self.m), self.n - 1) - c
@@ -284,11 +302,28 @@ def closed_velocity(t, acc, u, e):
     return v, drift
 
 
-def correct(t, E1, f1, w, ok, views, motion, p0, stretch):
+def shoulder_acc(t, acc, arm):
+    """The largest acceleration (m/s^2) of the shoulder over a span, from the upper-arm
+    sensor's world acceleration ``acc`` (n, 3) m/s^2 and the arm (n, 3) m, both averaged over
+    SHOULDER_S (the span's ends, half of that, left out); inf where the arm is unknown or the
+    span too short."""
+    w = max(1, int(round(SHOULDER_S / np.median(np.diff(t))))) if len(t) > 1 else 1
+    if len(t) < 3 * w or not np.all(np.isfinite(arm)):
+        return np.inf
+    box = np.ones(w) / w
+    mean = lambda x: np.stack([np.convolve(x[:, j], box, mode="valid") for j in range(3)], 1)
+    tm = np.convolve(t, box, mode="valid")
+    turning = np.gradient(np.gradient(mean(arm), tm, axis=0), tm, axis=0)
+    return float(np.linalg.norm(mean(acc) - turning, axis=1).max())
+
+
+def correct(t, E1, f1, w, ok, views, motion, p0, stretch, arm=None):
     """One span's positions (n, 3), velocities and report: rows from the previous still's
     anchor to the next's; w the rates less the tare still's mean; ``views`` the two stills'
     (start, stop) rows, ``motion`` (u, e) where the velocity is integrated, ``stretch`` (the
-    previous still's end, the next's start), all local; p0 the position at the first row."""
+    previous still's end, the next's start), all local; p0 the position at the first row;
+    ``arm`` (n, 3) m, the shoulder to the sensor in the world: the shoulder held where it
+    stays put (see the module's doc)."""
     E1 = np.where(ok[:, None, None], E1, 0.0)
     f1 = np.where(ok[:, None], f1, 0.0)
     w = np.where(ok[:, None], w, 0.0)
@@ -298,8 +333,15 @@ def correct(t, E1, f1, w, ok, views, motion, p0, stretch):
     x = fit_errors(B, sigma, still_obs(B, acc, views, motion, t))
     acc = acc - np.einsum("k,kij->ij", x, B)
     v, drift = closed_velocity(t, acc, *motion)
-    p = p0[None, :] + trapezoid(v, np.diff(t))
+    # the last row is the next still's anchor, its frame re-tared: a step, not a motion
+    sh = np.inf if arm is None or not ok.all() else shoulder_acc(t[:-1], acc[:-1], arm[:-1])
+    if sh < SHOULDER_ACC:   # the arm turning about a shoulder that stays where it was
+        p = p0[None, :] + (arm - arm[0])
+        v = np.gradient(arm, t, axis=0)
+    else:
+        p = p0[None, :] + trapezoid(v, np.diff(t))
     m0, m1 = stretch
     info = {"start_s": float(t[m0]), "stop_s": float(t[m1]), "velocity_drift_ms": drift.tolist(),
-            "error_model": report(x)}
+            "error_model": report(x), "shoulder_held": bool(sh < SHOULDER_ACC),
+            "shoulder_acc_ms2": float(sh) if np.isfinite(sh) else None}
     return p, v, info
