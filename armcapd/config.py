@@ -251,6 +251,9 @@ SCHEMA: dict[str, Any] = {
         "reconstruct": Bool(default=True, doc="reconstruct a fused axis while its high-range "
                             "part is saturated (flag RECONSTRUCTED), from the rate's smoothness "
                             "across the clip; false: those samples stay INVALID"),
+        "track_s": Num(default=1.0, minimum=0.0, doc="each high part's offset follows its low "
+                       "partner over this time constant while the low part reads below a "
+                       "quarter of its range, s (0: off)"),
     },
     "still": {
         "gyro_dps": Num(default=6.0, positive=True, doc="|w| below this is still, deg/s"),

@@ -4,7 +4,12 @@ Counts -> volts (``adc.volts`` over ``0 .. 2^bits - 1``) -> the part's unit, ``(
 v_per_unit`` (g or deg/s) -> SI (m/s^2, rad/s). A sensor's frame is its low-range gyroscope's
 axes. Each high-range part is brought onto its low-range partner's axes by a :class:`Matching`
 (low ~= M @ high + b); per axis the low part is used up to ``(margin - blend) * range``, the
-matched high part from ``margin * range`` on, linearly blended in between. :class:`Corrections`
+matched high part from ``margin * range`` on, linearly blended in between. In a stream
+(:meth:`Fusion.step`: ``run``, ``process``) each high part's offset follows its low partner
+(``[fusion] track_s``) while the low part reads below ``TRACK_QUIET`` of its range: a
+high-range part drifts (its offset tens of times its low partner's), the matching is of the
+calibration's day; without a matching nothing is tracked (the parts' gain and axis errors, not
+their offsets, then tell them apart). :class:`Corrections`
 from calibration (biases, gains, the accelerometer onto the gyroscope's axes) are applied last.
 Flags per sample and sensor: ``*_LOW_SAT`` where the high part contributes to an axis (a low
 axis past the band's start, or on an ADC rail), ``*_HIGH_SAT`` where it does while one of its
@@ -24,9 +29,9 @@ import numpy as np
 from . import flags
 from .config import SENSORS
 from .errors import ConfigError, DataError
-from .fusion_kernels import (BIT_HI, BIT_LO, CH_HI, CH_LO, MAT_G, MAT_M, N_INT, N_PAR, OF_HI,
-                             OF_LO, RNG_HI, RNG_LO, SC_HI, SC_LO, VEC_B, VEC_BIAS, convert_parts,
-                             fuse)
+from .fusion_kernels import (BIT_HI, BIT_LO, CH_HI, CH_LO, MAT_G, MAT_M, N_INT, N_PAR, N_TRACK,
+                             OF_HI, OF_LO, RNG_HI, RNG_LO, SC_HI, SC_LO, TR_GAIN, TR_QUIET, VEC_B,
+                             VEC_BIAS, convert_parts, fuse)
 from . import reconstruct as _rec
 from .units import DEG, G
 
@@ -34,6 +39,9 @@ QUANTITIES = ("acc", "gyro")           # what each sensor measures, a low- and a
 SI = {"acc": G, "gyro": DEG}                   # SI per g, per deg/s
 SI_UNIT = {"acc": "m/s^2", "gyro": "rad/s"}
 BITS = {"acc": (flags.ACC_LOW_SAT, flags.ACC_HIGH_SAT), "gyro": (flags.GYRO_LOW_SAT, flags.GYRO_HIGH_SAT)}
+#: the high parts' offsets are tracked on samples whose low axes all read below this fraction
+#: of the low part's range (slow enough that the parts' different bandwidths do not show)
+TRACK_QUIET = 0.25
 
 @dataclass(frozen=True)
 class Fused:
@@ -202,9 +210,16 @@ class Fusion:
         self.rpar = _rec.make_params(self.corrections.gain @ self.matching.M,
                                      _rec.MAX_GAP if fu["reconstruct"] else 0, config.rate_hz)
         self.rstate = _rec.new_state()
-        #: fuse()'s arguments between the counts and the outputs, then reconstruct()'s last two
+        #: the high parts' drift, tracked over the blocks :meth:`step` fuses
+        self.track = np.zeros((2, 2, N_TRACK))
+        if fu["track_s"] > 0.0 and matching is not None and fu["match"]:
+            self.track[:, :, TR_GAIN] = 1.0 / (fu["track_s"] * config.rate_hz)
+        self.track[:, :, TR_QUIET] = TRACK_QUIET
+        self._untracked = np.zeros((2, 2, N_TRACK))
+        #: fuse()'s arguments between the counts and the outputs but the tracking's, then
+        #: reconstruct()'s last two, then the tracking's (the stream's)
         self.kernel_args = (self.ints, self.par, self.lo_frac, self.hi_frac, self.sat_frac, self.cmax,
-                            self.rpar, self.rstate)
+                            self.rpar, self.rstate, self.track)
 
     def _pack(self):
         ints = np.zeros((2, 2, N_INT), dtype=np.int64)
@@ -240,8 +255,9 @@ class Fusion:
         return counts
 
     def convert(self, counts) -> Fused:
-        """Fuse counts (n, ch) into a :class:`Fused` (new arrays); a long recording is split
-        over a few threads (the kernel releases the GIL)."""
+        """Fuse counts (n, ch) into a :class:`Fused` (new arrays), with the matching as it is
+        (nothing tracked: what the calibration fits see); a long recording is split over a
+        few threads (the kernel releases the GIL)."""
         counts = self._check(counts)
         n = len(counts)
         out = Fused(np.empty((n, 2, 3)), np.empty((n, 2, 3)), np.empty((n, 2), dtype=np.uint16))
@@ -256,10 +272,13 @@ class Fusion:
         return out
 
     def step(self, counts) -> Fused:
-        """:meth:`convert`, then the reconstruction of clipped samples (:mod:`armcapd.reconstruct`),
-        in stream order: the pipeline's fusion stage, for consecutive blocks of one stream."""
+        """:meth:`convert` with the high parts' drift tracked, then the reconstruction of
+        clipped samples (:mod:`armcapd.reconstruct`), in stream order: the pipeline's fusion
+        stage, for consecutive blocks of one stream."""
         counts = self._check(counts)
-        f = self.convert(counts)
+        n = len(counts)
+        f = Fused(np.empty((n, 2, 3)), np.empty((n, 2, 3)), np.empty((n, 2), dtype=np.uint16))
+        fuse(counts, *self.kernel_args[:6], self.track, f.acc, f.gyro, f.flags)
         _rec.reconstruct(counts, *self.kernel_args[:2], self.sat_frac, self.cmax, f.acc, f.gyro,
                          f.flags, self.rpar, self.rstate)
         return f
@@ -267,7 +286,7 @@ class Fusion:
     def convert_into(self, counts, acc, gyro, flags):
         """Fuse counts (n, ch) of ``count_dtype``, C-contiguous, into preallocated acc, gyro (>= n, 2, 3)
         float64 and flags (>= n, 2) uint16, without checks or allocation (the live path)."""
-        fuse(counts, *self.kernel_args[:6], acc, gyro, flags)
+        fuse(counts, *self.kernel_args[:6], self._untracked, acc, gyro, flags)
 
     def parts(self, counts) -> dict:
         """Each part's physical values, SI, in its own axes (no matching, blending or

@@ -36,7 +36,7 @@ def live_block(counts, fz, clock, seq0, dseq0, t_mono_ns, params, state, work, p
     pose's flags).
 
     counts (n, ch) raw ADC counts (the fusion's count dtype); fz the fusion's (ints, par, lo_frac, hi_frac, sat_frac,
-    cmax, rpar, rstate: its kernel_args, the reconstruction's state updated); clock (t0 s, seq_origin, rate Hz, linear): when linear (> 0), t[k] = t0 + (seq0 + k -
+    cmax, rpar, rstate, track: its kernel_args, the reconstruction's and the tracking's state updated); clock (t0 s, seq_origin, rate Hz, linear): when linear (> 0), t[k] = t0 + (seq0 + k -
     seq_origin) / rate, else work's t holds the samples' times already; seq0 the first sample's
     published seq, dseq0 the samples since the previous one (>= 1); t_mono_ns its arrival (host
     CLOCK_MONOTONIC, ns); params, state the estimator's; work, each of n rows: t (s), dseq
@@ -52,7 +52,7 @@ def live_block(counts, fz, clock, seq0, dseq0, t_mono_ns, params, state, work, p
         for k in range(n):
             t[k] = t0 + (seq0 + k - origin) / rate
     dseq[0] = dseq0
-    fuse(counts, fz[0], fz[1], fz[2], fz[3], fz[4], fz[5], acc, gyro, pflags)
+    fuse(counts, fz[0], fz[1], fz[2], fz[3], fz[4], fz[5], fz[8], acc, gyro, pflags)
     reconstruct(counts, fz[0], fz[1], fz[4], fz[5], acc, gyro, pflags, fz[6], fz[7])
     integrate(t, dseq, gyro, acc, pflags, params, state, rows)
     fill_poses(packer[0], packer[1], packer[2], packer[3], rows, t, seq0, t_mono_ns, buf)

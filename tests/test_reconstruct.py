@@ -67,9 +67,10 @@ def _angle(A, B):
 def test_the_rotation_through_each_clip_is_the_truths(pitch):
     """Per clip and sensor, the rotation integrated from the rates from before the clip to its
     catch-up sample is within 1 deg of the truth's, where the clipped rates' is more than 5 deg
-    off; every other sample is fusion's, unchanged."""
+    off; every other sample is fusion's, unchanged (the same stream fused without the
+    reconstruction)."""
     s, cal = pitch
-    held = make_fusion(s.config, cal).convert(s.counts)
+    held = make_fusion(_off(s.config), cal).step(s.counts)
     got = make_fusion(s.config, cal).step(s.counts)
     true = s.truth["gyro"]
     dt = 1.0 / s.rate_hz
@@ -105,7 +106,8 @@ def test_the_flag_is_on_exactly_the_clipped_samples_and_each_catch_up(pitch):
         assert sat.sum() > 40
     off = make_fusion(_off(s.config), cal).step(s.counts)
     np.testing.assert_array_equal(off.flags, held.flags)
-    np.testing.assert_array_equal(off.gyro, held.gyro)
+    low = (held.flags & flags.GYRO_LOW_SAT) == 0   # the high parts' tracked drift moves the rest
+    np.testing.assert_array_equal(off.gyro[low], held.gyro[low])
 
 
 def _yaw_rms(est, ref, other_est, other_ref):
