@@ -12,6 +12,7 @@ from armcapd import config as C
 from armcapd import flags
 from armcapd import pose
 from armcapd.errors import ArmcapError
+from armcapd.estimate import kernels
 from armcapd.estimate.calibration import Calibration, CalFileError, load
 from armcapd.estimate.estimator import Estimator, EstimatorInputError
 from armcapd.fusion import Corrections
@@ -53,13 +54,14 @@ def strapdown(config):
 @pytest.mark.parametrize("scenario", ["paper", "fast"])
 def test_truth_rates_and_forces_reproduce_the_truth(scenario, paper):
     """Fed the simulator's exact rates and specific forces, with its true calibration, in
-    random blocks, ``attitude = "strapdown"`` (the integration alone; the aided tilt filter
-    leaks the body's acceleration by design): orientation, elbow angle and positions follow the
-    truth."""
+    random blocks, ``attitude = "strapdown"`` and the shoulder hold off (the integration alone;
+    the aided tilt filter leaks the body's acceleration by design, the hold a shoulder's first
+    motion until it shows): orientation, elbow angle and positions follow the truth."""
     from armcapd.sim import synthesize
     s = paper if scenario == "paper" else synthesize(scenario, 0)
     tr = s.truth
     est = Estimator(strapdown(s.config), session_calibration(s))
+    est.params[kernels.P_SHACC] = 0.0
     rng = np.random.default_rng(0)
     n = len(s.t)
     cuts = np.unique(np.concatenate([[0, n], rng.integers(0, n, 300)]))

@@ -284,6 +284,7 @@ def test_still_flags_retare_levels_tilt_keeps_heading_and_holds_velocity():
     bad[:, 0] *= 1.02                                   # 2 % scale error on the upper arm
     bad[:, 1] *= 0.98
     params = params_for(arm)
+    params[kernels.P_SHACC] = 0.0   # the integration's own zero-velocity rule (no shoulder hold)
     rows, state = run(params, t, bad, acc)
     f = fl(rows)
     tared = ~np.isnan(rows[:, pose.ELBOW])

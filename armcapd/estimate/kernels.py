@@ -27,10 +27,13 @@ the window (the motion may have begun there, below the thresholds).
 The shoulder held (the links known, ``P_SHACC`` > 0): from each still on, while the shoulder's
 acceleration as the data show it (the sensor's world acceleration less the turning of the arm
 ``d1 E1 L1`` about a fixed shoulder, low-passed with ``P_SHTAU``) stays below ``P_SHACC``, the
-sensor's position is the arm turning about the shoulder where the still left it, and nothing
-is integrated; once it exceeds that, the motion is integrated from there on (the velocity the
-arm's turning plus what the shoulder gathered meanwhile) until the next still. The same test
-as the motion correction's (:mod:`armcapd.estimate.motions`), causal.
+sensor's position is the arm turning about the shoulder where the still left it (the double
+integral goes on beside it, and is set there when the still comes); once it exceeds that, the
+position is the double integral until the next still: within ``SHOULDER_TRUST_S`` of the
+still the integral since the still (which has the shoulder's first motion), later the held
+position with the arm's turning velocity plus what the shoulder gathered over the last
+``SHOULDER_HANDOFF_S``. The same test as the motion correction's
+(:mod:`armcapd.estimate.motions`), causal.
 
 Stills (:mod:`armcapd.still`'s trailing test, plus the world-acceleration test once tared): a
 sample is still when, over the trailing ``window`` samples, every bias-corrected rate of
@@ -169,6 +172,10 @@ STATE = Layout("S_", (
                        "from when the shoulder moves"),
     ("ARMV", 3, "m/s", "the arm's turning velocity at the previous sample, d/dt (d1 E1 L1)"),
     ("SHELD", 1, "0/1", "1: the shoulder held since the last still"),
+    ("SHT", 1, "s", "time since the last still (the velocity held at zero)"),
+    ("PINT", 3, "m", "the double integral of the sensor's acceleration (POS where the shoulder "
+                     "is not held)"),
+    ("VINT", 3, "m/s", "its velocity"),
     ("TMP", 39, "SI", "scratch of the current sample (a 3x3 rotation, 3-vectors; meaningless "
                       "between samples): integrate allocates nothing"),
 ))
@@ -189,6 +196,9 @@ FALLBACK_SIN = math.sin(math.radians(10.0))  # elbow axis within 10 deg of verti
 #: s: the shoulder's velocity when it starts to move is its acceleration (less the arm's
 #: turning) leaky-integrated over this (a tilt error's 0.1 m/s^2 adds at most 0.05 m/s)
 SHOULDER_HANDOFF_S = 0.5
+#: s: a shoulder that starts to move within this of the still goes on from the double integral
+#: since the still (which has its first motion); later, from the held position and that velocity
+SHOULDER_TRUST_S = 1.5
 
 # flag bits and pose columns as compile-time constants
 NO_TARE = _flags.NO_TARE
@@ -285,18 +295,24 @@ def request_tare(state):
 
 def reset_position(state):
     """Make the upper-arm sensor's current position the origin, velocity zero."""
-    state[S_SHREF:S_SHREF + 3] -= state[S_POS:S_POS + 3]
+    for o in (S_SHREF, S_PINT):
+        state[o:o + 3] -= state[S_POS:S_POS + 3]
     state[S_POS:S_POS + 3] = 0.0
     state[S_VEL:S_VEL + 3] = 0.0
+    state[S_VINT:S_VINT + 3] = 0.0
 
 
 def set_motion_end(state, p, v, settled):
     """Go on from the upper-arm sensor's position ``p`` (3,) m and velocity ``v`` (3,) m/s
     (a corrected motion's end carried to now); ``settled``: the arm is still, its position is
     no longer provisional (PROVISIONAL off until it moves again)."""
-    state[S_SHREF:S_SHREF + 3] += np.asarray(p) - state[S_POS:S_POS + 3]
+    d = np.asarray(p) - state[S_POS:S_POS + 3]
+    for o in (S_SHREF, S_PINT):
+        state[o:o + 3] += d
     state[S_POS:S_POS + 3] = p
     state[S_VEL:S_VEL + 3] = v
+    if settled:
+        state[S_VINT:S_VINT + 3] = v
     if settled:
         state[S_PERSIST] = float(int(state[S_PERSIST]) & ~PROVISIONAL)
 
@@ -763,19 +779,23 @@ def integrate(t, dseq, gyro, acc, part_flags, params, state, out):
                 for j in range(3):
                     state[S_POS + j] = 0.0
                     state[S_VEL + j] = 0.0
+                    state[S_PINT + j] = 0.0
+                    state[S_VINT + j] = 0.0
                     state[S_VSH + j] = 0.0
                     state[S_VSH2 + j] = 0.0
                     state[S_ARMV + j] = 0.0
                 state[S_SHELD] = 0.0
+                state[S_SHT] = 0.0
             else:
                 hh = 0.5 * h
                 fm[0], fm[1], fm[2] = ax, ay, az
-                shoulder = False   # this sample's position is the arm turning about the shoulder
+                held_now = False   # this sample's position is the arm turning about the shoulder
                 if shacc > 0.0:
                     # the arm's turning velocity d1 E1 (w x L1), and what the shoulder gathers
                     c0, c1, c2 = cross(gyro[k, 0, 0] - state[S_BIAS], gyro[k, 0, 1] - state[S_BIAS + 1],
                                        gyro[k, 0, 2] - state[S_BIAS + 2], r0_, r1_, r2_)
                     wa[0], wa[1], wa[2] = mat_vec(E1, c0, c1, c2)
+                    wb[0], wb[1], wb[2] = mat_vec(E1, r0_, r1_, r2_)   # the arm, m
                     q = 0.0
                     for j in range(3):
                         da = h * fm[j] - (wa[j] - state[S_ARMV + j])
@@ -785,38 +805,42 @@ def integrate(t, dseq, gyro, acc, part_flags, params, state, out):
                         state[S_ARMV + j] = wa[j]
                         q += vs * vs
                     moving = q >= (shacc * params[P_SHTAU]) ** 2
-                    if zupt:
-                        state[S_SHELD] = 1.0
-                    elif state[S_SHELD] != 0.0:
-                        if moving:   # from here on integrated, from where the shoulder has got to
+                    state[S_SHT] = 0.0 if zupt else state[S_SHT] + h
+                    if state[S_SHELD] != 0.0 and not zupt:
+                        if moving:   # integrated from here on
                             state[S_SHELD] = 0.0
-                            for j in range(3):
-                                state[S_VEL + j] = wa[j] + state[S_VSH2 + j]
+                            if state[S_SHT] > SHOULDER_TRUST_S:   # from where the shoulder got to
+                                for j in range(3):
+                                    state[S_PINT + j] = state[S_SHREF + j] + wb[j]
+                                    state[S_VINT + j] = wa[j] + state[S_VSH2 + j]
                         else:
-                            shoulder = True
-                if shoulder:
-                    a0, a1, a2 = mat_vec(E1, r0_, r1_, r2_)
-                    state[S_POS] = state[S_SHREF] + a0
-                    state[S_POS + 1] = state[S_SHREF + 1] + a1
-                    state[S_POS + 2] = state[S_SHREF + 2] + a2
+                            held_now = True
+                # the double integral (in the background while the shoulder is held)
+                if was_zupt and not zupt:
+                    # leaving a still: the motion may have begun within the window
+                    rb = S_RING + RING_STRIDE * ((int(state[S_RI]) + nwin - 1) % nwin) + 12
                     for j in range(3):
+                        state[S_VINT + j] = h * (state[S_RSUM + 12 + j] - state[rb + j])
+                for j in range(3):
+                    v0 = state[S_VINT + j]
+                    v1 = 0.0 if zupt else v0 + hh * (state[S_ACC + j] + fm[j])
+                    state[S_PINT + j] += hh * (v0 + v1)
+                    state[S_VINT + j] = v1
+                if shacc > 0.0 and zupt and not was_zupt and state[S_SHELD] != 0.0:
+                    # the held motion ends held
+                    for j in range(3):
+                        state[S_PINT + j] = state[S_SHREF + j] + wb[j]
+                for j in range(3):
+                    if held_now:
+                        state[S_POS + j] = state[S_SHREF + j] + wb[j]
                         state[S_VEL + j] = wa[j]
-                else:
-                    if was_zupt and not zupt:
-                        # leaving a still: the motion may have begun within the window
-                        rb = S_RING + RING_STRIDE * ((int(state[S_RI]) + nwin - 1) % nwin) + 12
-                        for j in range(3):
-                            state[S_VEL + j] = h * (state[S_RSUM + 12 + j] - state[rb + j])
-                    for j in range(3):
-                        v0 = state[S_VEL + j]
-                        v1 = 0.0 if zupt else v0 + hh * (state[S_ACC + j] + fm[j])
-                        state[S_POS + j] += hh * (v0 + v1)
-                        state[S_VEL + j] = v1
+                    else:
+                        state[S_POS + j] = state[S_PINT + j]
+                        state[S_VEL + j] = state[S_VINT + j]
                 if shacc > 0.0 and zupt:   # the shoulder where the arm rests
-                    a0, a1, a2 = mat_vec(E1, r0_, r1_, r2_)
-                    state[S_SHREF] = state[S_POS] - a0
-                    state[S_SHREF + 1] = state[S_POS + 1] - a1
-                    state[S_SHREF + 2] = state[S_POS + 2] - a2
+                    state[S_SHELD] = 1.0
+                    for j in range(3):
+                        state[S_SHREF + j] = state[S_POS + j] - wb[j]
             state[S_ACC] = ax
             state[S_ACC + 1] = ay
             state[S_ACC + 2] = az
