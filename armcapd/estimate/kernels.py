@@ -24,6 +24,17 @@ lasted two windows, if the velocity is below V_ZUPT then, else once it has laste
 pause of the arm while the body carries it looks still for a moment), and when such a still ends it restarts from the integral of the acceleration over
 the window (the motion may have begun there, below the thresholds).
 
+The shoulder held (the links known, ``P_SHACC`` > 0): from each still on, while the shoulder's
+acceleration as the data show it (the sensor's world acceleration less the turning of the arm
+``d1 E1 L1`` about a fixed shoulder, low-passed with ``P_SHTAU``) stays below ``P_SHACC``, the
+sensor's position is the arm turning about the shoulder where the still left it (the double
+integral goes on beside it, and is set there when the still comes); once it exceeds that, the
+position is the double integral until the next still: within ``SHOULDER_TRUST_S`` of the
+still the integral since the still (which has the shoulder's first motion), later the held
+position with the arm's turning velocity plus what the shoulder gathered over the last
+``SHOULDER_HANDOFF_S``. The same test as the motion correction's
+(:mod:`armcapd.estimate.motions`), causal.
+
 Stills (:mod:`armcapd.still`'s trailing test, plus the world-acceleration test once tared): a
 sample is still when, over the trailing ``window`` samples, every bias-corrected rate of
 both sensors is below the gyro threshold (before the tare, whose biases are not known yet: every
@@ -95,6 +106,7 @@ from armcapd import pose as _pose
 from armcapd.estimate import attitude as _att
 from armcapd.estimate import hinge as _hg
 from armcapd.estimate.layout import Layout
+from armcapd.estimate.motions import SHOULDER_ACC, SHOULDER_S
 from armcapd.estimate.rotation import (ORTHO_EVERY, cross, dot, expmap9, level, magnus,
                                        magnus_terms, mat_vec, mul_right9, orthonormalize,
                                        quaternion)
@@ -124,6 +136,9 @@ PARAMS = Layout("P_", (
     ("AIDED", 1, "0/1", "1: attitude aided (attitude.py's stages per sensor), 0: strapdown"),
     ("ATT", _att.P_SIZE, "SI", "the aided attitude's params (attitude.make_params)"),
     ("HINGE", _hg.HP_SIZE, "SI", "the hinge hold's params (hinge.make_params; hinge.HP_ON 0: off)"),
+    ("SHACC", 1, "m/s^2", "the shoulder is held while its acceleration stays below this (0: off)"),
+    ("SHTAU", 1, "s", "the low-pass of the shoulder's acceleration"),
+    ("SHDECAY", 2, "1", "per sample, exp(-1 / (rate SHTAU)) and the same of SHOULDER_HANDOFF_S"),
 ))
 
 #: state (float64): one row per block; the ring (RING_STRIDE values per sample, ``window``
@@ -163,6 +178,17 @@ STATE = Layout("S_", (
     ("ATT1", _att.S_SIZE, "SI", "sensor 1's aided attitude state (attitude.py's S_* within)"),
     ("ATT2", _att.S_SIZE, "SI", "sensor 2's"),
     ("HINGE", _hg.HS_SIZE, "SI", "the hinge hold's state (hinge.py's HS_* within)"),
+    ("SHREF", 3, "m", "the held shoulder's position"),
+    ("VSH", 3, "m/s", "the shoulder's acceleration less the arm's turning, leaky-integrated "
+                      "(P_SHTAU): the shoulder's velocity gathered lately"),
+    ("VSH2", 3, "m/s", "the same over SHOULDER_HANDOFF_S: the velocity the integration starts "
+                       "from when the shoulder moves"),
+    ("ARMV", 3, "m/s", "the arm's turning velocity at the previous sample, d/dt (d1 E1 L1)"),
+    ("SHELD", 1, "0/1", "1: the shoulder held since the last still"),
+    ("SHT", 1, "s", "time since the last still (the velocity held at zero)"),
+    ("PINT", 3, "m", "the double integral of the sensor's acceleration (POS where the shoulder "
+                     "is not held)"),
+    ("VINT", 3, "m/s", "its velocity"),
     ("TMP", 39, "SI", "scratch of the current sample (a 3x3 rotation, 3-vectors; meaningless "
                       "between samples): integrate allocates nothing"),
 ))
@@ -180,6 +206,12 @@ V_ZUPT = 0.1     # m/s: a still younger than n_min holds the velocity at zero on
 #: they are within this of the biases it has (a slow turn passing for a still is not a bias)
 ZARU_MAX = math.radians(0.5)
 FALLBACK_SIN = math.sin(math.radians(10.0))  # elbow axis within 10 deg of vertical
+#: s: the shoulder's velocity when it starts to move is its acceleration (less the arm's
+#: turning) leaky-integrated over this (a tilt error's 0.1 m/s^2 adds at most 0.05 m/s)
+SHOULDER_HANDOFF_S = 0.5
+#: s: a shoulder that starts to move within this of the still goes on from the double integral
+#: since the still (which has its first motion); later, from the held position and that velocity
+SHOULDER_TRUST_S = 1.5
 
 # flag bits and pose columns as compile-time constants
 NO_TARE = _flags.NO_TARE
@@ -242,6 +274,11 @@ def make_params(rate, e1, e2, L1, L2, l1, l2, d1, gyro_dps, acc_g, window_s, min
     p[P_ATT:P_ATT + _att.P_SIZE] = _att.make_params(aided=attitude == "aided",
                                                     integrated=arm and not fixed_shoulder)
     p[P_HINGE:P_HINGE + _hg.HP_SIZE] = _hg.off_params() if hinge is None else hinge
+    held = arm and not fixed_shoulder and math.isfinite(l1) and d1 > 0.0
+    p[P_SHACC] = SHOULDER_ACC if held else 0.0
+    p[P_SHTAU] = 0.5 * SHOULDER_S   # a first-order low-pass as late as a box of SHOULDER_S
+    p[P_SHDECAY] = math.exp(-1.0 / (rate * p[P_SHTAU]))
+    p[P_SHDECAY + 1] = math.exp(-1.0 / (rate * SHOULDER_HANDOFF_S))
     return p
 
 
@@ -274,16 +311,24 @@ def request_tare(state):
 
 def reset_position(state):
     """Make the upper-arm sensor's current position the origin, velocity zero."""
+    for o in (S_SHREF, S_PINT):
+        state[o:o + 3] -= state[S_POS:S_POS + 3]
     state[S_POS:S_POS + 3] = 0.0
     state[S_VEL:S_VEL + 3] = 0.0
+    state[S_VINT:S_VINT + 3] = 0.0
 
 
 def set_motion_end(state, p, v, settled):
     """Go on from the upper-arm sensor's position ``p`` (3,) m and velocity ``v`` (3,) m/s
     (a corrected motion's end carried to now); ``settled``: the arm is still, its position is
     no longer provisional (PROVISIONAL off until it moves again)."""
+    d = np.asarray(p) - state[S_POS:S_POS + 3]
+    for o in (S_SHREF, S_PINT):
+        state[o:o + 3] += d
     state[S_POS:S_POS + 3] = p
     state[S_VEL:S_VEL + 3] = v
+    if settled:
+        state[S_VINT:S_VINT + 3] = v
     if settled:
         state[S_PERSIST] = float(int(state[S_PERSIST]) & ~PROVISIONAL)
 
@@ -720,10 +765,12 @@ def _retare(state, params, E1, E2, M, fm, A1, A2):
 
 
 @njit(cache=True, nogil=True, inline='always')
-def _position(state, acc, k, E1, h, fixed, tared_now, was_zupt, zupt, nwin, L1, d1):
+def _position(state, gyro, acc, k, E1, h, fixed, tared_now, was_zupt, zupt, nwin, L1, d1,
+              params):
     """The upper-arm sensor's position: fixed shoulder, from E1; else the trapezoid rule on its
     world acceleration (the velocity held at zero in a zupt, restarted from the window's
-    acceleration when one ends; zero at the tare)."""
+    acceleration when one ends; zero at the tare), or, while the shoulder is held, the arm
+    turning about it (the module's doc)."""
     ax, ay, az = mat_vec(E1, acc[k, 0, 0], acc[k, 0, 1], acc[k, 0, 2])
     az -= G
     if fixed:
@@ -733,18 +780,70 @@ def _position(state, acc, k, E1, h, fixed, tared_now, was_zupt, zupt, nwin, L1, 
         for j in range(3):
             state[S_POS + j] = 0.0
             state[S_VEL + j] = 0.0
+            state[S_PINT + j] = 0.0
+            state[S_VINT + j] = 0.0
+            state[S_VSH + j] = 0.0
+            state[S_VSH2 + j] = 0.0
+            state[S_ARMV + j] = 0.0
+        state[S_SHELD] = 0.0
+        state[S_SHT] = 0.0
     else:
         hh = 0.5 * h
+        shacc = params[P_SHACC]
+        held_now = False   # this sample's position is the arm turning about the shoulder
+        va0 = va1 = va2 = r0 = r1 = r2 = 0.0
+        if shacc > 0.0:
+            # the arm (m) and its turning velocity d1 E1 (w x L1), and what the shoulder gathers
+            l0, l1_, l2 = d1 * L1[0], d1 * L1[1], d1 * L1[2]
+            c0, c1, c2 = cross(gyro[k, 0, 0] - state[S_BIAS], gyro[k, 0, 1] - state[S_BIAS + 1],
+                               gyro[k, 0, 2] - state[S_BIAS + 2], l0, l1_, l2)
+            va0, va1, va2 = mat_vec(E1, c0, c1, c2)
+            r0, r1, r2 = mat_vec(E1, l0, l1_, l2)
+            dec, dec2 = params[P_SHDECAY], params[P_SHDECAY + 1]
+            q = 0.0
+            for j, (a, va) in enumerate(((ax, va0), (ay, va1), (az, va2))):
+                da = h * a - (va - state[S_ARMV + j])
+                vs = dec * state[S_VSH + j] + da
+                state[S_VSH + j] = vs
+                state[S_VSH2 + j] = dec2 * state[S_VSH2 + j] + da
+                state[S_ARMV + j] = va
+                q += vs * vs
+            moving = q >= (shacc * params[P_SHTAU]) ** 2
+            state[S_SHT] = 0.0 if zupt else state[S_SHT] + h
+            if state[S_SHELD] != 0.0 and not zupt:
+                if moving:   # integrated from here on
+                    state[S_SHELD] = 0.0
+                    if state[S_SHT] > SHOULDER_TRUST_S:   # from where the shoulder got to
+                        for j, (r, va) in enumerate(((r0, va0), (r1, va1), (r2, va2))):
+                            state[S_PINT + j] = state[S_SHREF + j] + r
+                            state[S_VINT + j] = va + state[S_VSH2 + j]
+                else:
+                    held_now = True
+        # the double integral (in the background while the shoulder is held)
         if was_zupt and not zupt:
             # leaving a still: the motion may have begun within the window
             rb = S_RING + RING_STRIDE * ((int(state[S_RI]) + nwin - 1) % nwin) + 12
             for j in range(3):
-                state[S_VEL + j] = h * (state[S_RSUM + 12 + j] - state[rb + j])
+                state[S_VINT + j] = h * (state[S_RSUM + 12 + j] - state[rb + j])
         for j, a in enumerate((ax, ay, az)):
-            v0 = state[S_VEL + j]
+            v0 = state[S_VINT + j]
             v1 = 0.0 if zupt else v0 + hh * (state[S_ACC + j] + a)
-            state[S_POS + j] += hh * (v0 + v1)
-            state[S_VEL + j] = v1
+            state[S_PINT + j] += hh * (v0 + v1)
+            state[S_VINT + j] = v1
+        if shacc > 0.0 and zupt and not was_zupt and state[S_SHELD] != 0.0:
+            for j, r in enumerate((r0, r1, r2)):   # the held motion ends held
+                state[S_PINT + j] = state[S_SHREF + j] + r
+        for j, (r, va) in enumerate(((r0, va0), (r1, va1), (r2, va2))):
+            if held_now:
+                state[S_POS + j] = state[S_SHREF + j] + r
+                state[S_VEL + j] = va
+            else:
+                state[S_POS + j] = state[S_PINT + j]
+                state[S_VEL + j] = state[S_VINT + j]
+        if shacc > 0.0 and zupt:   # the shoulder where the arm rests
+            state[S_SHELD] = 1.0
+            for j, r in enumerate((r0, r1, r2)):
+                state[S_SHREF + j] = state[S_POS + j] - r
     state[S_ACC] = ax
     state[S_ACC + 1] = ay
     state[S_ACC + 2] = az
@@ -895,7 +994,8 @@ def integrate(t, dseq, gyro, acc, part_flags, params, state, out):
             if still and retare_on and state[S_MOVED] != 0.0 and state[S_STILLN] >= nmin:
                 _retare(state, params, E1, E2, M, fm, A1, A2)
                 fl |= RETARE
-            _position(state, acc, k, E1, h, fixed, tared_now, was_zupt, zupt, nwin, L1, d1)
+            _position(state, gyro, acc, k, E1, h, fixed, tared_now, was_zupt, zupt, nwin, L1, d1,
+                      params)
             _hg.hold(F1, F2, rv, gyro[k], acc[k], state[S_BIAS:S_BIAS + 6], h, hgp, hgs,
                      state[S_NTARES])
         _write_pose(out, k, E1, E2, L1, L2, e1, state, l1, l2, d1, arm, fl & INVALID)
