@@ -169,15 +169,16 @@ def baseline(ctx, seconds):
     return figures(lat[200:])   # the first 0.2 s: connection set-up
 
 
-def cpu_s(proc) -> float:
-    """User+system CPU seconds of ``proc`` and its running children (the motion worker)."""
-    total = 0.0
-    for p in [proc, *proc.children(recursive=True)]:
+def cpu_s(proc) -> np.ndarray:
+    """User+system CPU seconds of ``proc`` and of its running children (the motion worker):
+    [daemon, worker]."""
+    out = np.zeros(2)
+    for i, p in enumerate([proc, *proc.children(recursive=True)]):
         try:
-            total += sum(p.cpu_times()[:2])
+            out[min(i, 1)] += sum(p.cpu_times()[:2])
         except psutil.NoSuchProcess:
             pass
-    return total
+    return out
 
 
 def start_daemon(ctx, tmp: Path, env: dict, realtime: int = 0, block: int | None = None,
@@ -200,7 +201,7 @@ def start_daemon(ctx, tmp: Path, env: dict, realtime: int = 0, block: int | None
     log = tmp / "daemon.log"
     daemon = subprocess.Popen([sys.executable, "-m", "armcapd", "run", "-c", str(cfg)],
                               stderr=open(log, "a"), env={**os.environ, **env})
-    while time.monotonic() - t_spawn < 120:
+    while time.monotonic() - t_spawn < 300:   # a loaded machine's imports and warm-up
         if sub.poll(100) and sub.recv_multipart()[0] == b"pose":
             return daemon, sub, time.monotonic() - t_spawn
         if daemon.poll() is not None:
@@ -271,7 +272,11 @@ def main():
         print(f"  median p99.9 {r['p999']:.3f} ms (required <= {REQ_P999_MS} ms; "
               f"{r['p999'] / base['p99.9']:.1f}x zmq alone)")
         print(f"  max          {r['max']:.3f} ms")
-        print(f"  daemon CPU   {r['cpu']:.1f} % of one core (required <= {REQ_CPU} %)")
+        print(f"  daemon CPU   {r['cpu']:.1f} % of one core (required <= {REQ_CPU} %): the daemon "
+              f"{r['cpu_split'][0]:.1f} %, its motion worker {r['cpu_split'][1]:.1f} %")
+        print(f"  per block    daemon {r['per_block'][0]:.0f} us, worker {r['per_block'][1]:.0f} us "
+              f"of CPU per block of {r['block']} samples (load average {r['load'][0]:.2f}"
+              f"..{r['load'][1]:.2f} over the run)")
         print(f"  lost         {r['lost']} samples, seq going back {r['back']} times (required: 0)")
         print(f"  daemon exit  {r['rc']} (SIGINT)")
         if r["worker"]:   # the daemon's status: its motion worker process
@@ -283,7 +288,9 @@ def main():
     on, off = runs["free"], runs["fixed"]
     late = np.array(on["late"])
     print(f"\nwith / without motions: median p99 {on['p99'] / off['p99']:.2f}x, median p99.9 "
-          f"{on['p999'] / off['p999']:.2f}x, CPU {on['cpu'] / max(off['cpu'], 1e-9):.2f}x")
+          f"{on['p999'] / off['p999']:.2f}x, CPU {on['cpu'] / max(off['cpu'], 1e-9):.2f}x; CPU per "
+          f"block {on['per_block'].sum():.0f} us vs {off['per_block'].sum():.0f} us (daemon "
+          f"{on['per_block'][0]:.0f} vs {off['per_block'][0]:.0f} us)")
     if len(late):   # the still's first STILL pose received -> its motion message received
         print(f"motion messages: {len(late)}, each after its still began by: median "
               f"{np.median(late):.3f} s, max {late.max():.3f} s (" +
@@ -307,7 +314,7 @@ def measure(ctx, tmp, args, shoulder):
     total = args.minutes * 60.0
     late, worker = [], {}
     try:
-        cpu0, wall0 = cpu_s(proc), time.monotonic()
+        cpu0, wall0, loads = cpu_s(proc), time.monotonic(), []
         rows, all_seqs = [], []
         for w in range(args.windows):
             c0, t0 = cpu_s(proc), time.monotonic()
@@ -316,30 +323,36 @@ def measure(ctx, tmp, args, shoulder):
                                                               rt.add(st.get("realtime_priority")),
                                                               worker.update(st.get("motions") or {})),
                                 late)
-            cpu = 100.0 * (cpu_s(proc) - c0) / (time.monotonic() - t0)
+            used, dt = cpu_s(proc) - c0, time.monotonic() - t0
             f = figures(lat)
-            f["cpu"] = cpu
+            f["cpu"] = 100.0 * used.sum() / dt
+            loads.append(os.getloadavg()[0])
             rows.append(f)
             all_seqs.append(seqs)
             show(f"window {w + 1}", f)
             inside = (f"mean {np.mean([x['mean'] for x in lags]):.3f} ms, max "
                       f"{max(x['max'] for x in lags):.3f} ms" if lags else "n/a")
-            print(f"  {'':<12} daemon CPU {cpu:.1f} % of one core; in the daemon (block arrival "
+            per = 1e6 * used / max(len(seqs) / block, 1)
+            print(f"  {'':<12} CPU {f['cpu']:.1f} % of one core (daemon {100 * used[0] / dt:.1f}, "
+                  f"worker {100 * used[1] / dt:.1f}), per block of {block}: daemon {per[0]:.0f} us, "
+                  f"worker {per[1]:.0f} us; load {loads[-1]:.2f}; in the daemon (block arrival "
                   f"-> poses sent): {inside}; SCHED_FIFO in force: {sorted(rt, key=str)}", flush=True)
         rest = total / 2 - (time.monotonic() - wall0)
         if rest > 0:
             print(f"loss run: {rest:.0f} s more", flush=True)
             _, seqs = collect(sub, rest, None, late)
             all_seqs.append(seqs)
-        cpu_all = 100.0 * (cpu_s(proc) - cpu0) / (time.monotonic() - wall0)
-        wall = time.monotonic() - wall0
+        used, wall = cpu_s(proc) - cpu0, time.monotonic() - wall0
+        loads.append(os.getloadavg()[0])
     finally:
         rc = stop_daemon(daemon, sub)
     seqs = np.concatenate(all_seqs)
     d = np.diff(seqs)
     return {"p99": float(np.median([r["p99"] for r in rows])),
             "p999": float(np.median([r["p99.9"] for r in rows])),
-            "max": max(r["max"] for r in rows), "cpu": cpu_all, "wall": wall, "n": len(seqs),
+            "max": max(r["max"] for r in rows), "cpu": 100.0 * used.sum() / wall,
+            "cpu_split": 100.0 * used / wall, "per_block": 1e6 * used / max(len(seqs) / block, 1),
+            "block": block, "load": (min(loads), max(loads)), "wall": wall, "n": len(seqs),
             "seq0": int(seqs[0]), "seq1": int(seqs[-1]), "lost": int(np.sum(d[d > 1] - 1)),
             "back": int(np.sum(d < 1)), "rc": rc, "late": late, "worker": worker}
 

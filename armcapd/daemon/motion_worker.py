@@ -43,6 +43,9 @@ TARE, REBASE, ROWS, STOP, READY, MOTION, BYE = (b"tare", b"rebase", b"rows", b"s
                                                 b"motion", b"bye")
 #: the worker's niceness: below the daemon's publishing path when the cores are contended
 NICE = 5
+#: the worker's environment over the daemon's: its BLAS single-threaded (OpenBLAS's thread
+#: would spin on the second core after each call, taking it from the publishing path)
+ONE_THREAD = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 _EXTRA = (pose.SENSOR1, pose.SHOULDER, pose.ELBOW_POS, pose.WRIST)
 
 

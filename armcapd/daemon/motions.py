@@ -1,9 +1,11 @@
 """The ``motion`` topic: each motion corrected in a process of its own, and the live position
 carried on from the correction.
 
-:class:`MotionWorker` is a per-block sink: on the loop thread it only hands the block's tared
-rows, as raw float64 buffers, to a ZeroMQ PAIR socket (never blocking: ZeroMQ's I/O thread
-carries them) to the worker process (:mod:`.motion_worker`), which runs
+:class:`MotionWorker` is a per-block sink: on the loop thread, after the block's poses are
+sent, it only copies the block's tared rows into a batch held for the worker and, once the batch
+holds :data:`BATCH_S` of samples, hands it as raw float64 buffers to a ZeroMQ PAIR socket
+(never blocking: ZeroMQ's I/O thread carries them) to the worker process
+(:mod:`.motion_worker`), which runs
 :class:`armcapd.estimate.motions.Motions`, the correction ``armcapd process`` makes, and
 answers each closed motion with the ``motion`` map's bytes. Between blocks
 (:meth:`MotionWorker.poll`, on the loop thread) they are published and the estimator's
@@ -22,6 +24,7 @@ still. The daemon's end stops it (and a worker whose daemon is gone stops by its
 from __future__ import annotations
 
 import logging
+import os
 import shutil
 import subprocess
 import sys
@@ -45,7 +48,12 @@ MAX_MOTION_S = 120.0
 #: RESTART_S, doubled at each death within LIVED_S of its start, up to RESTART_MAX_S
 CHECK_S, RESTART_S, RESTART_MAX_S, LIVED_S = 0.5, 1.0, 60.0, 60.0
 #: blocks held for a worker that is behind (or starting) before they are dropped
-HWM = 200_000
+HWM = 20_000
+#: the rows handed to the worker in batches of this long (s): one message (and one wake-up of
+#: the worker) per batch, not per block; a motion's message is that much later at most
+BATCH_S = 0.05
+_UNTARED = flags.NO_TARE | flags.IN_TARE
+_EVENTS, _POLLIN = int(zmq.EVENTS), int(zmq.POLLIN)   # plain ints: no enum arithmetic per block
 STOP_S = 5.0   # a worker told to stop (or whose input closed) gets this long before it is killed
 
 
@@ -56,6 +64,7 @@ class MotionWorker:
     def __init__(self, pipeline, rate_hz: float, context=None):
         self.pipeline = pipeline
         self.max_rows = int(MAX_MOTION_S * rate_hz)
+        self._batch = _Batch(max(1, int(BATCH_S * rate_hz)))
         self.ctx = context or zmq.Context.instance()
         self._dir = tempfile.mkdtemp(prefix="armcapd-motions-")
         self._gen = 0                 # bumped at each new tare or rebase: older results are stale
@@ -80,7 +89,8 @@ class MotionWorker:
         sock.connect(endpoint)   # the connecting side queues until the worker has bound
         self._sock = sock
         self._proc = subprocess.Popen([sys.executable, "-m", "armcapd.daemon.motion_worker",
-                                       endpoint, str(self.max_rows)], stdin=subprocess.PIPE)
+                                       endpoint, str(self.max_rows)], stdin=subprocess.PIPE,
+                                      env={**os.environ, **motion_worker.ONE_THREAD})
         self._t_spawn = time.monotonic()
         self._bye = False
         self.state = "starting"
@@ -127,6 +137,7 @@ class MotionWorker:
             return False
 
     def _restart(self, kind) -> bool:
+        self._batch.clear()   # rows of the motions dropped by the restart
         self._gen += 1
         ok = self._send(kind, motion_worker.ints(self._gen))
         self._resync = not ok
@@ -138,25 +149,41 @@ class MotionWorker:
         if est.state is None or est.params[kernels.P_ARM] != 1.0:   # uncalibrated, or a fixed shoulder
             return
         rows = poses.rows
+        n = len(rows)
         fl = rows[:, pose.FLAGS].astype(np.int64)
-        untared = np.flatnonzero(fl & (flags.NO_TARE | flags.IN_TARE))
         k = 0
-        if len(untared):
+        if (fl & _UNTARED).any():
             self._restart(motion_worker.TARE)
-            k = int(untared[-1]) + 1
-            if k == len(rows):
+            k = int(np.flatnonzero(fl & _UNTARED)[-1]) + 1
+            if k == n:
                 return
-        moving = np.flatnonzero((fl[k:] & flags.STILL) == 0)
-        if len(moving):
-            self._last_moving = poses.seq0 + k + int(moving[-1])
+        still = fl[k:] & flags.STILL
+        if not still[-1]:
+            self._last_moving = poses.seq0 + n - 1
+        elif not still.all():
+            self._last_moving = poses.seq0 + k + int(np.flatnonzero(still == 0)[-1])
         if self._resync and not self._restart(motion_worker.REBASE):
             self.dropped += 1
             return
-        if not self._send(motion_worker.ROWS, motion_worker.ints(poses.seq0 + k, len(rows) - k), rows[k:],
-                          np.ascontiguousarray(poses.acc[k:, 0]),
-                          np.ascontiguousarray(poses.gyro[k:, 0])):
-            self.dropped += 1
+        b = self._batch
+        if not b.follows(poses.seq0 + k, n - k):
+            self._flush()
+        b.add(poses.seq0 + k, rows, poses.acc, poses.gyro, k)
+        if b.full:
+            self._flush()
+
+    def _flush(self):
+        """Hand the batch to the worker (its blocks are dropped if the worker cannot take them)."""
+        b = self._batch
+        if not b.n:
+            return
+        n = b.n
+        sent = self._send(motion_worker.ROWS, motion_worker.ints(b.seq0, n), b.rows[:n],
+                          b.f1[:n], b.w1[:n])
+        if not sent:
+            self.dropped += b.blocks
             self._resync = True
+        b.clear()
 
     def poll(self, pub):
         """Publish the motions corrected meanwhile and carry the live position on from them;
@@ -168,12 +195,9 @@ class MotionWorker:
         self._drain(pub)
 
     def _drain(self, pub):
-        while self._sock is not None:
-            try:
-                frames = self._sock.recv_multipart(zmq.NOBLOCK)
-            except zmq.Again:
-                return
-            self._answer(frames, pub)
+        # (a look at the socket's events first: an empty receive's zmq.Again costs ~10 us)
+        while self._sock is not None and self._sock.getsockopt(_EVENTS) & _POLLIN:
+            self._answer(self._sock.recv_multipart(zmq.NOBLOCK), pub)
 
     def _answer(self, frames, pub):
         kind = frames[0]
@@ -211,6 +235,7 @@ class MotionWorker:
     def close(self, pub, timeout_s: float = 30.0):
         """Correct what is queued (up to ``timeout_s``), publish it, stop the worker."""
         try:
+            self._flush()
             if self._send(motion_worker.STOP):
                 deadline = time.monotonic() + timeout_s
                 while not self._bye and self._proc.poll() is None and time.monotonic() < deadline:
@@ -222,3 +247,44 @@ class MotionWorker:
         finally:
             self._end_worker()
             shutil.rmtree(self._dir, ignore_errors=True)
+
+
+class _Batch:
+    """Tared rows held for the worker, allocated once: ``rows`` (n, pose.WIDTH), sensor 1's
+    specific force ``f1`` and rate ``w1`` (n, 3; m/s^2, rad/s), seqs ``seq0`` on, of
+    ``blocks`` blocks."""
+
+    def __init__(self, size: int):
+        self._alloc(size)
+        self.n = self.seq0 = self.blocks = 0
+
+    def _alloc(self, size: int):
+        self.size = size
+        self.rows = np.empty((size, pose.WIDTH))
+        self.f1 = np.empty((size, 3))
+        self.w1 = np.empty((size, 3))
+
+    @property
+    def full(self) -> bool:
+        return self.n >= self.size
+
+    def clear(self):
+        self.n = self.blocks = 0
+
+    def follows(self, seq0: int, m: int) -> bool:
+        """Whether ``m`` rows from ``seq0`` on continue the batch and fit in it."""
+        return self.n == 0 or (seq0 == self.seq0 + self.n and self.n + m <= self.size)
+
+    def add(self, seq0: int, rows, acc, gyro, k: int):
+        """Append rows ``k:`` of a block from seq ``seq0`` on (acc, gyro (n, 2, 3)), which
+        :meth:`follows` the batch (a block alone over its size: arrays of the block's size)."""
+        n0, m = self.n, len(rows) - k
+        if n0 == 0:
+            self.seq0 = seq0
+            if m > self.size:
+                self._alloc(m)
+        self.rows[n0:n0 + m] = rows[k:]
+        self.f1[n0:n0 + m] = acc[k:, 0]
+        self.w1[n0:n0 + m] = gyro[k:, 0]
+        self.n = n0 + m
+        self.blocks += 1

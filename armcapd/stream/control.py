@@ -124,8 +124,8 @@ class ControlServer:
 
     def poll(self):
         """Answer every request waiting now; never blocks."""
-        sock = self.sock
-        while sock.getsockopt(zmq.EVENTS) & zmq.POLLIN:
+        sock, events, pollin = self.sock, int(zmq.EVENTS), int(zmq.POLLIN)   # ints: no enum ops
+        while sock.getsockopt(events) & pollin:
             frames = sock.recv_multipart(zmq.NOBLOCK)
             try:                    # REQ's envelope: identity, empty delimiter, the request
                 split = frames.index(b"", 1)

@@ -45,6 +45,9 @@ SUB_HWM = 100
 #: refused subscriptions one connection may send; past them it is disconnected (a client
 #: subscribes to a few topics: this many that name none is a flood)
 REFUSED_PER_PEER = 100
+#: the per-block calls' flags as plain ints (pyzmq's enums cost a Python call at each ``|``/``&``)
+_NOBLOCK, _MORE = int(zmq.NOBLOCK), int(zmq.NOBLOCK | zmq.SNDMORE)
+_EVENTS, _POLLIN = int(zmq.EVENTS), int(zmq.POLLIN)
 
 
 class StreamError(ArmcapError):
@@ -125,7 +128,7 @@ class Publisher:
 
     def send_many(self, topic: bytes, bodies):
         """Messages of one topic, in order."""
-        send, more, last = self.sock.send, zmq.NOBLOCK | zmq.SNDMORE, zmq.NOBLOCK
+        send, more, last = self.sock.send, _MORE, _NOBLOCK
         for body in bodies:
             send(topic, more)
             send(body, last)
@@ -144,12 +147,11 @@ class Publisher:
 
     def poll(self):
         """Serve subscription messages and monitor events that are waiting; never blocks."""
-        sock, events, pollin = self.sock, zmq.EVENTS, zmq.POLLIN
-        for _ in range(POLL_MAX):
-            try:
-                frame = sock.recv(zmq.NOBLOCK, copy=False)
-            except zmq.Again:
+        sock, events, pollin = self.sock, _EVENTS, _POLLIN
+        for _ in range(POLL_MAX):   # (the events looked at first: an empty receive's zmq.Again costs ~10 us)
+            if not sock.getsockopt(events) & pollin:
                 break
+            frame = sock.recv(zmq.NOBLOCK, copy=False)
             msg = frame.bytes
             kind, prefix = msg[:1], msg[1:]
             if kind not in (b"\x00", b"\x01"):
