@@ -314,6 +314,13 @@ def measure(ctx, tmp, args, shoulder):
     total = args.minutes * 60.0
     late, worker = [], {}
     try:
+        t_warm = time.monotonic()   # the worker's start-up and warm-up are not in the figures
+        while shoulder == "free" and worker.get("worker") != "running" \
+                and time.monotonic() - t_warm < 300:
+            collect(sub, 1.0, lambda st: worker.update(st.get("motions") or {}))
+        if shoulder == "free":
+            print(f"  motion worker {worker.get('worker')} {time.monotonic() - t_warm:.1f} s later",
+                  flush=True)
         cpu0, wall0, loads = cpu_s(proc), time.monotonic(), []
         rows, all_seqs = [], []
         for w in range(args.windows):

@@ -2,8 +2,8 @@
 carried on from the correction.
 
 :class:`MotionWorker` is a per-block sink: on the loop thread, after the block's poses are
-sent, it only copies the block's tared rows into a batch held for the worker and, once the batch
-holds :data:`BATCH_S` of samples, hands it as raw float64 buffers to a ZeroMQ PAIR socket
+sent, it only copies the block's rows into a batch held for the worker and, once the batch
+holds :data:`BATCH_S` of samples, hands its tared rows as raw float64 buffers to a ZeroMQ PAIR socket
 (never blocking: ZeroMQ's I/O thread carries them) to the worker process
 (:mod:`.motion_worker`), which runs
 :class:`armcapd.estimate.motions.Motions`, the correction ``armcapd process`` makes, and
@@ -13,7 +13,7 @@ position is moved by what the correction changed at the motion's end
 (:func:`armcapd.estimate.kernels.set_motion_end`): the live stream goes on from the corrected
 end position and velocity, and its PROVISIONAL bit is cleared while the arm is still in the
 still that anchored it. A new tare (or reconnect) starts the motions afresh; with
-``[estimator] shoulder = "fixed"`` (nothing integrated) there are no motions.
+``[estimator] shoulder = "fixed"`` (nothing integrated) there are no motions and no worker.
 
 A worker that exits (killed, crashed) is restarted (after 1 s, doubling up to 60 s while it
 keeps dying young); meanwhile the blocks are not corrected (``dropped_blocks``) and the pose
@@ -66,16 +66,21 @@ class MotionWorker:
         self.max_rows = int(MAX_MOTION_S * rate_hz)
         self._batch = _Batch(max(1, int(BATCH_S * rate_hz)))
         self.ctx = context or zmq.Context.instance()
-        self._dir = tempfile.mkdtemp(prefix="armcapd-motions-")
         self._gen = 0                 # bumped at each new tare or rebase: older results are stale
         self._last_moving = -1        # seq of the last tared row not still
         self.published = 0
         self.restarts = 0
         self.dropped = 0              # blocks not corrected: the worker down, or far behind
-        self.state = "down"           # "starting" (spawned), "running" (warm), "down"
+        #: "starting" (spawned), "running" (warm), "down", "off" (a fixed shoulder: no motions,
+        #: no worker)
+        self.state = "down"
         self._resync = False          # rows were lost: the worker must start afresh
         self._spawns, self._delay, self._restart_at, self._next_check = 0, RESTART_S, 0.0, 0.0
-        self._proc = self._sock = None
+        self._proc = self._sock = self._dir = None
+        if pipeline.estimator.fixed_shoulder:
+            self.state = "off"
+            return
+        self._dir = tempfile.mkdtemp(prefix="armcapd-motions-")
         self._spawn()
 
     # -- the worker process --------------------------------------------------------------------
@@ -137,7 +142,8 @@ class MotionWorker:
             return False
 
     def _restart(self, kind) -> bool:
-        self._batch.clear()   # rows of the motions dropped by the restart
+        """Tell the worker to start afresh (``kind`` TARE or REBASE); False if it cannot take it
+        (then it starts afresh at the next rows handed over)."""
         self._gen += 1
         ok = self._send(kind, motion_worker.ints(self._gen))
         self._resync = not ok
@@ -145,49 +151,54 @@ class MotionWorker:
 
     # -- the loop thread ------------------------------------------------------------------------
     def __call__(self, block, poses):
+        """Copy the block's rows into the batch (handed over once full); nothing else per block."""
         est = self.pipeline.estimator
         if est.state is None or est.params[kernels.P_ARM] != 1.0:   # uncalibrated, or a fixed shoulder
             return
-        rows = poses.rows
-        n = len(rows)
-        fl = rows[:, pose.FLAGS].astype(np.int64)
-        k = 0
-        if (fl & _UNTARED).any():
-            self._restart(motion_worker.TARE)
-            k = int(np.flatnonzero(fl & _UNTARED)[-1]) + 1
-            if k == n:
-                return
-        still = fl[k:] & flags.STILL
-        if not still[-1]:
-            self._last_moving = poses.seq0 + n - 1
-        elif not still.all():
-            self._last_moving = poses.seq0 + k + int(np.flatnonzero(still == 0)[-1])
-        if self._resync and not self._restart(motion_worker.REBASE):
-            self.dropped += 1
-            return
-        b = self._batch
-        if not b.follows(poses.seq0 + k, n - k):
+        b, n = self._batch, len(poses)
+        if not b.follows(poses.seq0, n):
             self._flush()
-        b.add(poses.seq0 + k, rows, poses.acc, poses.gyro, k)
+        b.add(poses.seq0, poses.rows, poses.acc, poses.gyro)
         if b.full:
             self._flush()
 
     def _flush(self):
-        """Hand the batch to the worker (its blocks are dropped if the worker cannot take them)."""
+        """Hand the batch's tared rows to the worker: those before a new tare, the tare, those
+        after it (rows the worker cannot take are not corrected: ``dropped``)."""
         b = self._batch
-        if not b.n:
-            return
         n = b.n
-        sent = self._send(motion_worker.ROWS, motion_worker.ints(b.seq0, n), b.rows[:n],
-                          b.f1[:n], b.w1[:n])
-        if not sent:
+        if not n:
+            return
+        fl = b.rows[:n, pose.FLAGS].astype(np.int64)
+        still = fl & flags.STILL
+        if not still[-1]:
+            self._last_moving = b.seq0 + n - 1
+        elif not still.all():
+            self._last_moving = b.seq0 + int(np.flatnonzero(still == 0)[-1])
+        untared = np.flatnonzero(fl & _UNTARED)
+        if len(untared):
+            self._hand(b, 0, int(untared[0]))
+            self._restart(motion_worker.TARE)
+            self._hand(b, int(untared[-1]) + 1, n)
+        else:
+            self._hand(b, 0, n)
+        b.clear()
+
+    def _hand(self, b, i, j):
+        """Rows ``i:j`` of batch ``b`` to the worker."""
+        if i >= j:
+            return
+        if self._resync and not self._restart(motion_worker.REBASE) or not self._send(
+                motion_worker.ROWS, motion_worker.ints(b.seq0 + i, j - i), b.rows[i:j], b.f1[i:j],
+                b.w1[i:j]):
             self.dropped += b.blocks
             self._resync = True
-        b.clear()
 
     def poll(self, pub):
         """Publish the motions corrected meanwhile and carry the live position on from them;
         restart a worker that died."""
+        if self._dir is None:   # off
+            return
         now = time.monotonic()
         if now >= self._next_check:
             self._next_check = now + CHECK_S
@@ -212,6 +223,7 @@ class MotionWorker:
             end = np.frombuffer(frames[3], np.float64)
             pub.send(messages.MOTION, frames[2])
             self.published += 1
+            self._flush()   # the rows held: a new tare in them, the arm moving again since the anchor
             state = self.pipeline.estimator.state
             if gen != self._gen or state is None:
                 return
@@ -223,6 +235,7 @@ class MotionWorker:
     def rebase(self):
         """The live position was reset (``reset-position``): the motions start afresh, from
         the live position at their first still."""
+        self._flush()
         self._restart(motion_worker.REBASE)
 
     def summary(self) -> dict:
@@ -234,6 +247,8 @@ class MotionWorker:
 
     def close(self, pub, timeout_s: float = 30.0):
         """Correct what is queued (up to ``timeout_s``), publish it, stop the worker."""
+        if self._dir is None:   # off
+            return
         try:
             self._flush()
             if self._send(motion_worker.STOP):
@@ -250,7 +265,7 @@ class MotionWorker:
 
 
 class _Batch:
-    """Tared rows held for the worker, allocated once: ``rows`` (n, pose.WIDTH), sensor 1's
+    """A block's rows held for the worker, allocated once: ``rows`` (n, pose.WIDTH), sensor 1's
     specific force ``f1`` and rate ``w1`` (n, 3; m/s^2, rad/s), seqs ``seq0`` on, of
     ``blocks`` blocks."""
 
@@ -275,16 +290,16 @@ class _Batch:
         """Whether ``m`` rows from ``seq0`` on continue the batch and fit in it."""
         return self.n == 0 or (seq0 == self.seq0 + self.n and self.n + m <= self.size)
 
-    def add(self, seq0: int, rows, acc, gyro, k: int):
-        """Append rows ``k:`` of a block from seq ``seq0`` on (acc, gyro (n, 2, 3)), which
+    def add(self, seq0: int, rows, acc, gyro):
+        """Append a block's rows from seq ``seq0`` on (acc, gyro (n, 2, 3)), which
         :meth:`follows` the batch (a block alone over its size: arrays of the block's size)."""
-        n0, m = self.n, len(rows) - k
+        n0, m = self.n, len(rows)
         if n0 == 0:
             self.seq0 = seq0
             if m > self.size:
                 self._alloc(m)
-        self.rows[n0:n0 + m] = rows[k:]
-        self.f1[n0:n0 + m] = acc[k:, 0]
-        self.w1[n0:n0 + m] = gyro[k:, 0]
+        self.rows[n0:n0 + m] = rows
+        self.f1[n0:n0 + m] = acc[:, 0]
+        self.w1[n0:n0 + m] = gyro[:, 0]
         self.n = n0 + m
         self.blocks += 1
