@@ -169,15 +169,24 @@ def baseline(ctx, seconds):
     return figures(lat[200:])   # the first 0.2 s: connection set-up
 
 
-def cpu_s(proc) -> np.ndarray:
-    """User+system CPU seconds of ``proc`` and of its running children (the motion worker):
-    [daemon, worker]."""
-    out = np.zeros(2)
-    for i, p in enumerate([proc, *proc.children(recursive=True)]):
+def cpu_s(proc) -> dict:
+    """User+system CPU seconds of ``proc`` (role 0) and of each of its running children (role 1:
+    the motion worker, and the kernels' warm-up child while it lives): {pid: (role, s)}."""
+    out = {}
+    for p in [proc, *proc.children(recursive=True)]:
         try:
-            out[min(i, 1)] += sum(p.cpu_times()[:2])
+            out[p.pid] = (int(p.pid != proc.pid), sum(p.cpu_times()[:2]))
         except psutil.NoSuchProcess:
             pass
+    return out
+
+
+def cpu_used(before: dict, after: dict) -> np.ndarray:
+    """CPU seconds between two :func:`cpu_s` snapshots, [daemon, children]: each process's
+    own difference (one that ended between them counts up to its last snapshot)."""
+    out = np.zeros(2)
+    for pid, (role, s) in after.items():
+        out[role] += s - before.get(pid, (role, 0.0))[1]
     return out
 
 
@@ -293,8 +302,8 @@ def main():
           f"{on['per_block'][0]:.0f} vs {off['per_block'][0]:.0f} us)")
     if len(late):   # the still's first STILL pose received -> its motion message received
         print(f"motion messages: {len(late)}, each after its still began by: median "
-              f"{np.median(late):.3f} s, max {late.max():.3f} s (" +
-              ", ".join(f"{x:.2f}" for x in late[:12]) + ")")
+              f"{np.median(late):.3f} s, max {late.max():.3f} s (each, in order: " +
+              ", ".join(f"{x:.3f}" for x in late) + " s)")
     else:
         print("motion messages: none received")
         ok = False
@@ -330,7 +339,7 @@ def measure(ctx, tmp, args, shoulder):
                                                               rt.add(st.get("realtime_priority")),
                                                               worker.update(st.get("motions") or {})),
                                 late)
-            used, dt = cpu_s(proc) - c0, time.monotonic() - t0
+            used, dt = cpu_used(c0, cpu_s(proc)), time.monotonic() - t0
             f = figures(lat)
             f["cpu"] = 100.0 * used.sum() / dt
             loads.append(os.getloadavg()[0])
@@ -349,7 +358,7 @@ def measure(ctx, tmp, args, shoulder):
             print(f"loss run: {rest:.0f} s more", flush=True)
             _, seqs = collect(sub, rest, None, late)
             all_seqs.append(seqs)
-        used, wall = cpu_s(proc) - cpu0, time.monotonic() - wall0
+        used, wall = cpu_used(cpu0, cpu_s(proc)), time.monotonic() - wall0
         loads.append(os.getloadavg()[0])
     finally:
         rc = stop_daemon(daemon, sub)

@@ -15,7 +15,8 @@ The wire, every number native float64/int64 raw bytes (nothing pickled):
 - daemon -> worker: ``[TARE, gen]`` (a new tare: the motions start afresh from the origin),
   ``[REBASE, gen]`` (start afresh from the live position at the first anchor: after a
   ``reset-position``, a restart or rows lost), ``[ROWS, (seq0, n), rows (n, pose.WIDTH),
-  f1 (n, 3), w1 (n, 3)]`` (tared pose rows, sensor 1's specific force m/s^2 and rate rad/s),
+  f1 (n, 3), w1 (n, 3)]`` (consecutive tared pose rows, a batch of :data:`.motions.BATCH_S`,
+  sensor 1's specific force m/s^2 and rate rad/s),
   ``[STOP]``;
 - worker -> daemon: ``[READY]`` (warm), ``[MOTION, (gen, seq1), body, (delta, v_end)]`` (the
   ``motion`` map's bytes; the anchor's seq; the position change there and the end velocity,
