@@ -5,7 +5,8 @@ topic, so the correction never holds the publishing process's interpreter.
 :class:`.motions.MotionWorker`; a motion of more than MAX_ROWS samples is not corrected):
 binds a ZeroMQ PAIR socket at ``ENDPOINT`` (``ipc://``, a private folder) and feeds the rows it
 gets to :class:`armcapd.estimate.motions.Motions`; each closed motion goes back as the
-``motion`` map's bytes ready to publish. It runs at ordinary scheduling, niced by :data:`NICE`,
+``motion`` map's bytes ready to publish. It runs SCHED_BATCH (its wake-ups never preempt the
+daemon's threads; a fair share of the CPU all the same), niced by :data:`NICE`, BLAS single-threaded,
 and ends when told (:data:`STOP`, after answering what came before) or when its standard input
 closes (the daemon gone, even killed: then it removes the daemon's folder of endpoints); SIGINT (Ctrl-C in the daemon's terminal reaches both) is
 the daemon's to act on. Its warnings go to its standard error (the daemon's).
@@ -158,10 +159,13 @@ def serve(endpoint: str, max_rows: int, stdin_fd: int) -> int:
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     logging.basicConfig(level=logging.INFO, format="%(asctime)s armcapd motion worker: %(message)s")
-    try:   # started from a SCHED_FIFO thread (a restart), it does not keep that
-        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    try:   # (started from a SCHED_FIFO thread, a restart, it does not keep that)
+        os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
     except OSError:
-        pass
+        try:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        except OSError:
+            pass
     os.nice(NICE)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     return serve(argv[0], int(argv[1]), sys.stdin.fileno())
