@@ -265,7 +265,7 @@ class MotionWorker:
 
 
 class _Batch:
-    """A block's rows held for the worker, allocated once: ``rows`` (n, pose.WIDTH), sensor 1's
+    """Consecutive blocks' rows held for the worker, allocated once: ``rows`` (n, pose.WIDTH), sensor 1's
     specific force ``f1`` and rate ``w1`` (n, 3; m/s^2, rad/s), seqs ``seq0`` on, of
     ``blocks`` blocks."""
 
