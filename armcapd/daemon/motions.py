@@ -3,8 +3,8 @@ carried on from the correction.
 
 :class:`MotionWorker` is a per-block sink: on the loop thread, after the block's poses are
 sent, it only copies the block's rows into a batch held for the worker and, once the batch
-holds :data:`BATCH_S` of samples, hands its tared rows as raw float64 buffers to a ZeroMQ PAIR socket
-(never blocking: ZeroMQ's I/O thread carries them) to the worker process
+holds :data:`BATCH_S` of samples, hands its tared rows as raw float64 buffers to a ZeroMQ
+PAIR socket (never blocking: ZeroMQ's I/O thread carries them) to the worker process
 (:mod:`.motion_worker`), which runs
 :class:`armcapd.estimate.motions.Motions`, the correction ``armcapd process`` makes, and
 answers each closed motion with the ``motion`` map's bytes. Between blocks
@@ -265,9 +265,9 @@ class MotionWorker:
 
 
 class _Batch:
-    """Consecutive blocks' rows held for the worker, allocated once: ``rows`` (n, pose.WIDTH), sensor 1's
-    specific force ``f1`` and rate ``w1`` (n, 3; m/s^2, rad/s), seqs ``seq0`` on, of
-    ``blocks`` blocks."""
+    """Consecutive blocks' rows held for the worker, allocated once: ``rows`` (n, pose.WIDTH),
+    sensor 1's specific force ``f1`` and rate ``w1`` (n, 3; m/s^2, rad/s), seqs ``seq0`` on,
+    of ``blocks`` blocks."""
 
     def __init__(self, size: int):
         self._alloc(size)

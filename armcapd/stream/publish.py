@@ -148,7 +148,7 @@ class Publisher:
     def poll(self):
         """Serve subscription messages and monitor events that are waiting; never blocks."""
         sock, events, pollin = self.sock, _EVENTS, _POLLIN
-        for _ in range(POLL_MAX):   # (the events looked at first: an empty receive's zmq.Again costs ~10 us)
+        for _ in range(POLL_MAX):   # (the events first: an empty receive's zmq.Again costs ~10 us)
             if not sock.getsockopt(events) & pollin:
                 break
             frame = sock.recv(zmq.NOBLOCK, copy=False)
