@@ -5,7 +5,8 @@ topic, so the correction never holds the publishing process's interpreter.
 :class:`.motions.MotionWorker`; a motion of more than MAX_ROWS samples is not corrected):
 binds a ZeroMQ PAIR socket at ``ENDPOINT`` (``ipc://``, a private folder) and feeds the rows it
 gets to :class:`armcapd.estimate.motions.Motions`; each closed motion goes back as the
-``motion`` map's bytes ready to publish. It runs at ordinary scheduling, niced by :data:`NICE`,
+``motion`` map's bytes ready to publish. It runs SCHED_BATCH (its wake-ups never preempt the
+daemon's threads; a fair share of the CPU all the same), niced by :data:`NICE`, BLAS single-threaded,
 and ends when told (:data:`STOP`, after answering what came before) or when its standard input
 closes (the daemon gone, even killed: then it removes the daemon's folder of endpoints); SIGINT (Ctrl-C in the daemon's terminal reaches both) is
 the daemon's to act on. Its warnings go to its standard error (the daemon's).
@@ -15,7 +16,8 @@ The wire, every number native float64/int64 raw bytes (nothing pickled):
 - daemon -> worker: ``[TARE, gen]`` (a new tare: the motions start afresh from the origin),
   ``[REBASE, gen]`` (start afresh from the live position at the first anchor: after a
   ``reset-position``, a restart or rows lost), ``[ROWS, (seq0, n), rows (n, pose.WIDTH),
-  f1 (n, 3), w1 (n, 3)]`` (tared pose rows, sensor 1's specific force m/s^2 and rate rad/s),
+  f1 (n, 3), w1 (n, 3)]`` (consecutive tared pose rows, a batch of :data:`.motions.BATCH_S`,
+  sensor 1's specific force m/s^2 and rate rad/s),
   ``[STOP]``;
 - worker -> daemon: ``[READY]`` (warm), ``[MOTION, (gen, seq1), body, (delta, v_end)]`` (the
   ``motion`` map's bytes; the anchor's seq; the position change there and the end velocity,
@@ -43,6 +45,9 @@ TARE, REBASE, ROWS, STOP, READY, MOTION, BYE = (b"tare", b"rebase", b"rows", b"s
                                                 b"motion", b"bye")
 #: the worker's niceness: below the daemon's publishing path when the cores are contended
 NICE = 5
+#: the worker's environment over the daemon's: its BLAS single-threaded (OpenBLAS's thread
+#: would spin on the second core after each call, taking it from the publishing path)
+ONE_THREAD = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 _EXTRA = (pose.SENSOR1, pose.SHOULDER, pose.ELBOW_POS, pose.WRIST)
 
 
@@ -155,10 +160,13 @@ def serve(endpoint: str, max_rows: int, stdin_fd: int) -> int:
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     logging.basicConfig(level=logging.INFO, format="%(asctime)s armcapd motion worker: %(message)s")
-    try:   # started from a SCHED_FIFO thread (a restart), it does not keep that
-        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    try:   # (started from a SCHED_FIFO thread, a restart, it does not keep that)
+        os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
     except OSError:
-        pass
+        try:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        except OSError:
+            pass
     os.nice(NICE)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     return serve(argv[0], int(argv[1]), sys.stdin.fileno())

@@ -1,9 +1,11 @@
 """The ``motion`` topic: each motion corrected in a process of its own, and the live position
 carried on from the correction.
 
-:class:`MotionWorker` is a per-block sink: on the loop thread it only hands the block's tared
-rows, as raw float64 buffers, to a ZeroMQ PAIR socket (never blocking: ZeroMQ's I/O thread
-carries them) to the worker process (:mod:`.motion_worker`), which runs
+:class:`MotionWorker` is a per-block sink: on the loop thread, after the block's poses are
+sent, it only copies the block's rows into a batch held for the worker and, once the batch
+holds :data:`BATCH_S` of samples, hands its tared rows as raw float64 buffers to a ZeroMQ
+PAIR socket (never blocking: ZeroMQ's I/O thread carries them) to the worker process
+(:mod:`.motion_worker`), which runs
 :class:`armcapd.estimate.motions.Motions`, the correction ``armcapd process`` makes, and
 answers each closed motion with the ``motion`` map's bytes. Between blocks
 (:meth:`MotionWorker.poll`, on the loop thread) they are published and the estimator's
@@ -11,7 +13,7 @@ position is moved by what the correction changed at the motion's end
 (:func:`armcapd.estimate.kernels.set_motion_end`): the live stream goes on from the corrected
 end position and velocity, and its PROVISIONAL bit is cleared while the arm is still in the
 still that anchored it. A new tare (or reconnect) starts the motions afresh; with
-``[estimator] shoulder = "fixed"`` (nothing integrated) there are no motions.
+``[estimator] shoulder = "fixed"`` (nothing integrated) there are no motions and no worker.
 
 A worker that exits (killed, crashed) is restarted (after 1 s, doubling up to 60 s while it
 keeps dying young); meanwhile the blocks are not corrected (``dropped_blocks``) and the pose
@@ -22,6 +24,7 @@ still. The daemon's end stops it (and a worker whose daemon is gone stops by its
 from __future__ import annotations
 
 import logging
+import os
 import shutil
 import subprocess
 import sys
@@ -45,7 +48,12 @@ MAX_MOTION_S = 120.0
 #: RESTART_S, doubled at each death within LIVED_S of its start, up to RESTART_MAX_S
 CHECK_S, RESTART_S, RESTART_MAX_S, LIVED_S = 0.5, 1.0, 60.0, 60.0
 #: blocks held for a worker that is behind (or starting) before they are dropped
-HWM = 200_000
+HWM = 20_000
+#: the rows handed to the worker in batches of this long (s): one message (and one wake-up of
+#: the worker) per batch, not per block; a motion's message is that much later at most
+BATCH_S = 0.05
+_UNTARED = flags.NO_TARE | flags.IN_TARE
+_EVENTS, _POLLIN = int(zmq.EVENTS), int(zmq.POLLIN)   # plain ints: no enum arithmetic per block
 STOP_S = 5.0   # a worker told to stop (or whose input closed) gets this long before it is killed
 
 
@@ -56,17 +64,23 @@ class MotionWorker:
     def __init__(self, pipeline, rate_hz: float, context=None):
         self.pipeline = pipeline
         self.max_rows = int(MAX_MOTION_S * rate_hz)
+        self._batch = _Batch(max(1, int(BATCH_S * rate_hz)))
         self.ctx = context or zmq.Context.instance()
-        self._dir = tempfile.mkdtemp(prefix="armcapd-motions-")
         self._gen = 0                 # bumped at each new tare or rebase: older results are stale
         self._last_moving = -1        # seq of the last tared row not still
         self.published = 0
         self.restarts = 0
         self.dropped = 0              # blocks not corrected: the worker down, or far behind
-        self.state = "down"           # "starting" (spawned), "running" (warm), "down"
+        #: "starting" (spawned), "running" (warm), "down", "off" (a fixed shoulder: no motions,
+        #: no worker)
+        self.state = "down"
         self._resync = False          # rows were lost: the worker must start afresh
         self._spawns, self._delay, self._restart_at, self._next_check = 0, RESTART_S, 0.0, 0.0
-        self._proc = self._sock = None
+        self._proc = self._sock = self._dir = None
+        if pipeline.estimator.fixed_shoulder:
+            self.state = "off"
+            return
+        self._dir = tempfile.mkdtemp(prefix="armcapd-motions-")
         self._spawn()
 
     # -- the worker process --------------------------------------------------------------------
@@ -80,7 +94,8 @@ class MotionWorker:
         sock.connect(endpoint)   # the connecting side queues until the worker has bound
         self._sock = sock
         self._proc = subprocess.Popen([sys.executable, "-m", "armcapd.daemon.motion_worker",
-                                       endpoint, str(self.max_rows)], stdin=subprocess.PIPE)
+                                       endpoint, str(self.max_rows)], stdin=subprocess.PIPE,
+                                      env={**os.environ, **motion_worker.ONE_THREAD})
         self._t_spawn = time.monotonic()
         self._bye = False
         self.state = "starting"
@@ -127,6 +142,8 @@ class MotionWorker:
             return False
 
     def _restart(self, kind) -> bool:
+        """Tell the worker to start afresh (``kind`` TARE or REBASE); False if it cannot take it
+        (then it starts afresh at the next rows handed over)."""
         self._gen += 1
         ok = self._send(kind, motion_worker.ints(self._gen))
         self._resync = not ok
@@ -134,33 +151,54 @@ class MotionWorker:
 
     # -- the loop thread ------------------------------------------------------------------------
     def __call__(self, block, poses):
+        """Copy the block's rows into the batch (handed over once full); nothing else per block."""
         est = self.pipeline.estimator
         if est.state is None or est.params[kernels.P_ARM] != 1.0:   # uncalibrated, or a fixed shoulder
             return
-        rows = poses.rows
-        fl = rows[:, pose.FLAGS].astype(np.int64)
-        untared = np.flatnonzero(fl & (flags.NO_TARE | flags.IN_TARE))
-        k = 0
-        if len(untared):
-            self._restart(motion_worker.TARE)
-            k = int(untared[-1]) + 1
-            if k == len(rows):
-                return
-        moving = np.flatnonzero((fl[k:] & flags.STILL) == 0)
-        if len(moving):
-            self._last_moving = poses.seq0 + k + int(moving[-1])
-        if self._resync and not self._restart(motion_worker.REBASE):
-            self.dropped += 1
+        b, n = self._batch, len(poses)
+        if not b.follows(poses.seq0, n):
+            self._flush()
+        b.add(poses.seq0, poses.rows, poses.acc, poses.gyro)
+        if b.full:
+            self._flush()
+
+    def _flush(self):
+        """Hand the batch's tared rows to the worker: those before a new tare, the tare, those
+        after it (rows the worker cannot take are not corrected: ``dropped``)."""
+        b = self._batch
+        n = b.n
+        if not n:
             return
-        if not self._send(motion_worker.ROWS, motion_worker.ints(poses.seq0 + k, len(rows) - k), rows[k:],
-                          np.ascontiguousarray(poses.acc[k:, 0]),
-                          np.ascontiguousarray(poses.gyro[k:, 0])):
-            self.dropped += 1
+        fl = b.rows[:n, pose.FLAGS].astype(np.int64)
+        still = fl & flags.STILL
+        if not still[-1]:
+            self._last_moving = b.seq0 + n - 1
+        elif not still.all():
+            self._last_moving = b.seq0 + int(np.flatnonzero(still == 0)[-1])
+        untared = np.flatnonzero(fl & _UNTARED)
+        if len(untared):
+            self._hand(b, 0, int(untared[0]))
+            self._restart(motion_worker.TARE)
+            self._hand(b, int(untared[-1]) + 1, n)
+        else:
+            self._hand(b, 0, n)
+        b.clear()
+
+    def _hand(self, b, i, j):
+        """Rows ``i:j`` of batch ``b`` to the worker."""
+        if i >= j:
+            return
+        if self._resync and not self._restart(motion_worker.REBASE) or not self._send(
+                motion_worker.ROWS, motion_worker.ints(b.seq0 + i, j - i), b.rows[i:j], b.f1[i:j],
+                b.w1[i:j]):
+            self.dropped += b.blocks
             self._resync = True
 
     def poll(self, pub):
         """Publish the motions corrected meanwhile and carry the live position on from them;
         restart a worker that died."""
+        if self._dir is None:   # off
+            return
         now = time.monotonic()
         if now >= self._next_check:
             self._next_check = now + CHECK_S
@@ -168,12 +206,9 @@ class MotionWorker:
         self._drain(pub)
 
     def _drain(self, pub):
-        while self._sock is not None:
-            try:
-                frames = self._sock.recv_multipart(zmq.NOBLOCK)
-            except zmq.Again:
-                return
-            self._answer(frames, pub)
+        # (a look at the socket's events first: an empty receive's zmq.Again costs ~10 us)
+        while self._sock is not None and self._sock.getsockopt(_EVENTS) & _POLLIN:
+            self._answer(self._sock.recv_multipart(zmq.NOBLOCK), pub)
 
     def _answer(self, frames, pub):
         kind = frames[0]
@@ -188,6 +223,7 @@ class MotionWorker:
             end = np.frombuffer(frames[3], np.float64)
             pub.send(messages.MOTION, frames[2])
             self.published += 1
+            self._flush()   # the rows held: a new tare in them, the arm moving again since the anchor
             state = self.pipeline.estimator.state
             if gen != self._gen or state is None:
                 return
@@ -199,6 +235,7 @@ class MotionWorker:
     def rebase(self):
         """The live position was reset (``reset-position``): the motions start afresh, from
         the live position at their first still."""
+        self._flush()
         self._restart(motion_worker.REBASE)
 
     def summary(self) -> dict:
@@ -210,7 +247,10 @@ class MotionWorker:
 
     def close(self, pub, timeout_s: float = 30.0):
         """Correct what is queued (up to ``timeout_s``), publish it, stop the worker."""
+        if self._dir is None:   # off
+            return
         try:
+            self._flush()
             if self._send(motion_worker.STOP):
                 deadline = time.monotonic() + timeout_s
                 while not self._bye and self._proc.poll() is None and time.monotonic() < deadline:
@@ -222,3 +262,44 @@ class MotionWorker:
         finally:
             self._end_worker()
             shutil.rmtree(self._dir, ignore_errors=True)
+
+
+class _Batch:
+    """Consecutive blocks' rows held for the worker, allocated once: ``rows`` (n, pose.WIDTH),
+    sensor 1's specific force ``f1`` and rate ``w1`` (n, 3; m/s^2, rad/s), seqs ``seq0`` on,
+    of ``blocks`` blocks."""
+
+    def __init__(self, size: int):
+        self._alloc(size)
+        self.n = self.seq0 = self.blocks = 0
+
+    def _alloc(self, size: int):
+        self.size = size
+        self.rows = np.empty((size, pose.WIDTH))
+        self.f1 = np.empty((size, 3))
+        self.w1 = np.empty((size, 3))
+
+    @property
+    def full(self) -> bool:
+        return self.n >= self.size
+
+    def clear(self):
+        self.n = self.blocks = 0
+
+    def follows(self, seq0: int, m: int) -> bool:
+        """Whether ``m`` rows from ``seq0`` on continue the batch and fit in it."""
+        return self.n == 0 or (seq0 == self.seq0 + self.n and self.n + m <= self.size)
+
+    def add(self, seq0: int, rows, acc, gyro):
+        """Append a block's rows from seq ``seq0`` on (acc, gyro (n, 2, 3)), which
+        :meth:`follows` the batch (a block alone over its size: arrays of the block's size)."""
+        n0, m = self.n, len(rows)
+        if n0 == 0:
+            self.seq0 = seq0
+            if m > self.size:
+                self._alloc(m)
+        self.rows[n0:n0 + m] = rows
+        self.f1[n0:n0 + m] = acc[:, 0]
+        self.w1[n0:n0 + m] = gyro[:, 0]
+        self.n = n0 + m
+        self.blocks += 1
