@@ -246,10 +246,10 @@ def sim_tables(seed):
     for name in ("paper", "arbitrary", "fast", "rough"):
         s = synthesize(name, seed)
         tr = s.info["calibration"]
-        f, m = fm.calibrate_counts(s.config, s.counts, what=name)
+        f, m, c = fm.calibrate_counts(s.config, s.counts, what=name)
         a1, a2 = axis_vs_truth(f.e1, f.e2, tr)
         l1 = "   null" if f.L1 is None else f"{np.degrees(np.arccos(np.clip(f.L1 @ tr['L1'], -1, 1))):7.2f}"
-        el_f = sim_elbow(s, f.e1, f.e2, f.E12, f.L1, f.L2, m, quality=f.quality)
+        el_f = sim_elbow(s, f.e1, f.e2, f.E12, f.L1, f.L2, m, c, quality=f.quality)
         pr = protocol.calibrate(s.config, s.counts)
         el_p = sim_elbow(s, pr.e1, pr.e2, pr.E12, pr.L1, pr.L2, pr.matching, pr.corrections)
         rms = [float(np.sqrt(np.nanmean((e - s.truth["elbow_deg"]) ** 2)))   # from the tare on
@@ -265,9 +265,9 @@ def sim_tables(seed):
     print(f"\nlong ({s.duration / 60:.1f} min, {fb - fa:.0f} s of continuous motion): elbow RMS "
           f"(deg, no offset removed) over the first and the last minute of it")
     print(f"{'calibration':12s} {'hold':>5s} {'first':>7s} {'last':>7s} {'ratio':>6s}")
-    f, m = fm.calibrate_counts(s.config, s.counts, what="long")
+    f, m, c = fm.calibrate_counts(s.config, s.counts, what="long")
     pr = protocol.calibrate(s.config, s.counts[:int(fa * rate)])   # the protocol part of it
-    cals = {"free-motion": (f.e1, f.e2, f.E12, f.L1, f.L2, m, None, f.quality),
+    cals = {"free-motion": (f.e1, f.e2, f.E12, f.L1, f.L2, m, c, f.quality),
             "protocol": (pr.e1, pr.e2, pr.E12, pr.L1, pr.L2, pr.matching, pr.corrections, None),
             "fm+pr tables": (f.e1, f.e2, f.E12, f.L1, f.L2, pr.matching, pr.corrections,
                              f.quality)}

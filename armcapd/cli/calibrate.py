@@ -143,13 +143,13 @@ def run_free_motion(args):
                           f"({t[0]:g}:{t[-1]:g} s)")
     what = f"{args.dump} {t[a]:.2f}:{t[b - 1]:.2f} s"
     if cfg.physical:
-        fit, matching = free_motion.calibrate_si(cfg, d.gyro, d.acc, d.seq, a, b, what), None
+        fit, tables = free_motion.calibrate_si(cfg, d.gyro, d.acc, d.seq, a, b, what), (None, None)
     else:
-        fit, matching = free_motion.calibrate_counts(cfg, d.counts, a, b, what)
-    write_free_motion(fit, matching, args.output, what)
+        fit, *tables = free_motion.calibrate_counts(cfg, d.counts, a, b, what)
+    write_free_motion(fit, *tables, args.output, what)
 
 
-def write_free_motion(fit, matching, output, what):
+def write_free_motion(fit, matching, corrections, output, what):
     """Print the fit's summary and write CAL.json (null where not determined)."""
     from armcapd.estimate import free_motion
 
@@ -164,8 +164,15 @@ def write_free_motion(fit, matching, output, what):
         print("  joint centre not determined: E12, L1, L2 null")
     else:
         print(f"  joint centre r1 {_v(fit.r1)}, r2 {_v(fit.r2)} m; L1 {_v(fit.L1)}, L2 {_v(fit.L2)}")
-    Path(output).write_text(json.dumps(free_motion.cal_dict(fit, matching), indent=2) + "\n",
-                            encoding="utf-8")
+    for name, qs in (q.get("sensor_errors") or {}).items():
+        if qs["gain_fitted"]:
+            print(f"  {name.replace('_', ' ')}: accelerometer axes {qs['acc_axes_rotation_deg']:.2f} deg "
+                  f"off the gyro's (+-{qs['acc_rotation_se_deg']:.2f}), gyro scale "
+                  f"{', '.join(f'{x:.3f}' for x in qs['gyro_scale'])}")
+        else:
+            print(f"  {name.replace('_', ' ')}: gains not fitted ({qs['reason']})")
+    Path(output).write_text(json.dumps(free_motion.cal_dict(fit, matching, corrections), indent=2)
+                            + "\n", encoding="utf-8")
     print(f"wrote {output}")
 
 

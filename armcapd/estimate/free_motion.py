@@ -41,11 +41,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from armcapd.errors import ArmcapError
-from armcapd.fusion import Fusion
+from armcapd.fusion import Corrections, Fusion
 from armcapd.units import DEG
 
 from . import matching as _matching
-from . import windows
+from . import sensor_gains, windows
 
 #: samples turning slower than this (deg/s, either sensor) are left out of the fits.
 MIN_RATE_DPS = 10.0
@@ -473,6 +473,41 @@ def _acc_angles(f1, f2, G1, G2, r1, r2, e1, e2, E12):
     return np.arctan2(g1 @ y1, g1 @ x1) - np.arctan2(g2 @ y2, g2 @ x2)
 
 
+def elbow_velocity(w1, w2, f1, f2, rate_hz, fit, lever1):
+    """The elbow's velocity (n, 3) m/s in sensor 2's frame, ``R21 (w1 x (lever1 + r1))``: the
+    upper arm turning about the shoulder (lever1: shoulder -> sensor 1, r1 sensor 1 -> joint
+    centre, sensor 1's frame), R21 = (E12 Rot(e2, theta))^T with theta the hinge angle from the
+    rates (w_i (n, 3) rad/s), its offset every ``WINDOW_S`` from the joint centre's specific
+    force (f_i (n, 3) m/s^2; weighted by its part off the axis). None without a joint centre."""
+    if fit.E12 is None:
+        return None
+    e1, e2, E12 = fit.e1, fit.e2, fit.E12
+    theta = hinge_angles(w1, w2, e1, e2, rate_hz)
+    step = max(int(rate_hz // FIT_RATE_HZ), 1)
+    width = max(int(round(SMOOTH_S * rate_hz)), 1)
+    idx = np.arange(width, len(w1) - width, step)
+    ws = [_moving_mean(w, width) for w in (w1, w2)]
+    fs = [_moving_mean(f, width) for f in (f1, f2)]
+    Gs = [_gamma(w[idx], np.gradient(w, 1.0 / rate_hz, axis=0)[idx]) for w in ws]
+    g1 = fs[0][idx] + np.einsum("nij,j->ni", Gs[0], fit.r1)
+    g2 = fs[1][idx] + np.einsum("nij,j->ni", Gs[1], fit.r2)
+    a0 = _acc_angles(fs[0][idx], fs[1][idx], *Gs, fit.r1, fit.r2, e1, e2, E12)
+    wgt = np.minimum(np.linalg.norm(np.cross(g1, e1), axis=1), np.linalg.norm(np.cross(g2, e2), axis=1))
+    z = wgt * np.exp(1j * (a0 - theta[idx]))
+    block = (idx / rate_hz // sensor_gains.WINDOW_S).astype(np.int64)
+    nb = int(block.max()) + 1
+    off = np.angle(np.bincount(block, z.real, nb) + 1j * np.bincount(block, z.imag, nb))
+    centres = (np.arange(nb) + 0.5) * sensor_gains.WINDOW_S
+    t = np.arange(len(w1)) / rate_hz
+    off = np.unwrap(off)
+    th = theta + np.interp(t, centres, off)
+    # R21 v = Rot(e2, -theta) E12^T v
+    v1 = np.cross(w1, lever1 + fit.r1) @ E12             # E12^T (w1 x l), rows
+    c, s_ = np.cos(th)[:, None], np.sin(th)[:, None]
+    along = (v1 @ e2)[:, None] * e2
+    return v1 * c - np.cross(e2, v1) * s_ + along * (1 - c)
+
+
 # --- from a dump of the rig -------------------------------------------------------------------
 
 def _stills(config, gyro, acc):
@@ -500,18 +535,52 @@ def calibrate_counts(config, counts, start=None, stop=None, what="the dump"):
     """The free-motion calibration from a dump's counts (n, ch) over samples [start, stop):
     fused as the protocol's calibration fuses them (high-to-low matching fitted with the
     stills, :class:`armcapd.fusion.Matching`), gyro biases the mean over the stills (else the
-    sensors' rest levels). Returns (HingeFit, Matching)."""
+    sensors' rest levels), each sensor's accelerometer gain and bias and gyro gain from the
+    motion (:mod:`.sensor_gains`; identity where the motion does not determine them), then the
+    hinge fit on the corrected samples. No fit learns from a sample where a part saturated or
+    clipped. Returns (HingeFit, Matching, Corrections)."""
+    from .fit import untrusted
+
+    rate = config.rate_hz
     fu0 = Fusion(config).convert(counts)
     runs, still = _stills(config, fu0.gyro, fu0.acc)
-    matching = _matching.fit(config, counts, still_mask=still if runs else None)
+    bad = untrusted(fu0.flags, rate)
+    matching = _matching.fit(config, counts, still_mask=still if runs else None, exclude=bad)
     fu = Fusion(config, matching).convert(counts)
     bias = _gyro_bias(config, fu.gyro, fu.acc, runs, still)
     sl = slice(start, stop)
     g = fu.gyro[sl] - bias
-    fit = calibrate(g[:, 0], fu.acc[sl, 0], g[:, 1], fu.acc[sl, 1], config.rate_hz, what)
+    speed = sensor_gains.speed_bound(windows.moving_mean(g, max(int(0.1 * rate), 1)))
+    spans = sensor_gains.spans(np.linalg.norm(g, axis=2).sum(axis=1), ~bad[sl], rate)
+    fa = fu.acc[sl]
+    gn = np.where(bad[sl][:, None, None], np.nan, g)
+    first = calibrate(gn[:, 0], fa[:, 0], gn[:, 1], fa[:, 1], rate, what)
+    A1, b1, S1, q1 = sensor_gains.fit_sensor(g[:, 0], fa[:, 0], rate, spans, speed[:, 0])
+    pivot_v = None
+    if q1["gain_fitted"]:
+        pivot_v = elbow_velocity(g[:, 0] @ S1.T, g[:, 1], fa[:, 0] @ A1.T - A1 @ b1, fa[:, 1], rate,
+                                 first, np.asarray(q1["lever_m"]))
+    A2, b2, S2, q2 = sensor_gains.fit_sensor(g[:, 1], fa[:, 1], rate, spans,
+                                             speed[:, 0 if pivot_v is not None else 1], pivot_v)
+    q2["elbow_velocity"] = "from the upper arm and the hinge" if pivot_v is not None else "unknown"
+    for A, q, f in ((A1, q1, fa[:, 0]), (A2, q2, fa[:, 1])):
+        k = None if q["gain_fitted"] else sensor_gains.still_scale(f, still[sl] & ~bad[sl])
+        if k is not None:
+            A *= k
+            q["acc_scale_from_stills"] = k
+    gain = np.array([[A1, S1], [A2, S2]])
+    cbias = np.array([[b1, np.zeros(3)], [b2, np.zeros(3)]])
+    qs = {"upper_arm": q1, "forearm": q2}
+    cbias[:, 1] = bias
+    corrections = Corrections(gain, cbias)
+    fc = Fusion(config, matching, corrections).convert(counts)
+    gc, ac = np.where(bad[:, None, None], np.nan, fc.gyro)[sl], fc.acc[sl]
+    fit = calibrate(gc[:, 0], ac[:, 0], gc[:, 1], ac[:, 1], rate, what)
     fit.quality["gyro_bias_rad_s"] = np.asarray(bias).tolist()
     fit.quality["stills"] = len(runs)
-    return fit, matching
+    fit.quality["sensor_errors"] = qs
+    fit.quality["untrusted_samples"] = int(bad[sl].sum())
+    return fit, matching, corrections
 
 
 def calibrate_si(config, gyro, acc, seq, start=None, stop=None, what="the file"):
@@ -547,12 +616,15 @@ def calibrate_si(config, gyro, acc, seq, start=None, stop=None, what="the file")
     return fit
 
 
-def cal_dict(fit: HingeFit, matching=None) -> dict:
-    """CAL.json's content for a free-motion fit (E12, L1, L2 null where not determined)."""
+def cal_dict(fit: HingeFit, matching=None, corrections=None) -> dict:
+    """CAL.json's content for a free-motion fit (E12, L1, L2 null where not determined; the
+    fusion tables of a dump's fit, none for samples in SI)."""
     def v(x):
         return None if x is None else np.asarray(x).tolist()
     d = {"E12": v(fit.E12), "e1": v(fit.e1), "e2": v(fit.e2), "L1": v(fit.L1), "L2": v(fit.L2),
          "quality": fit.quality}
     if matching is not None:
         d["matching"] = matching.to_dict()
+    if corrections is not None:
+        d["corrections"] = corrections.to_dict()
     return d
