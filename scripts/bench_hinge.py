@@ -35,8 +35,10 @@ minute of the continuous motion, no offset removed, with the free-motion and wit
 protocol's calibration (each with its own fusion tables; the protocol's from the session's
 protocol part, before the continuous motion; the free motion's from the whole session), beside
 the same with ``[estimator] hinge = "off"``, and the free-motion axes and E12 with the
-protocol's fusion tables (``fm+pr tables``: what the accelerometers' gains, which free motion
-does not fit, are worth). Required: last <= 1.5x first and both <= 1 deg with the hold on.
+protocol's fusion tables (``fm+pr tables``: the free motion's own sensor gains against the
+protocol's). The free motion's gains (accelerometer axes onto the gyro's, gyro gain) are
+printed against the simulated parts' truth, or "not fitted" where the motion did not determine
+them. Required: last <= 1.5x first and both <= 1 deg with the hold on.
 
 Run: ``.venv/bin/python scripts/bench_hinge.py [--data DIR] [--long K] [--sim] [--seed N]``.
 """
@@ -234,6 +236,25 @@ def sim_elbow(session, e1, e2, E12, L1, L2, matching=None, corrections=None, hol
     return rows[:, ELBOW]
 
 
+def gains_vs_truth(s, c, quality):
+    """Per sensor: 'acc axes err / gyro gain err' against the simulated parts' truth (deg, max
+    entry), or 'not fitted'."""
+    from armcapd.fusion import Corrections
+    from armcapd.sim.sensors import true_tables
+
+    t = Corrections.from_dict(true_tables(s.parts)[1])
+    out = []
+    for si, name in enumerate(("upper_arm", "forearm")):
+        q = quality["sensor_errors"][name]
+        if not q["gain_fitted"]:
+            out.append("not fitted")
+            continue
+        u, _, vt = np.linalg.svd(c.gain[si, 0] @ np.linalg.inv(t.gain[si, 0]))
+        rot = np.degrees(np.arccos(np.clip((np.trace(u @ vt) - 1) / 2, -1, 1)))
+        out.append(f"{rot:.2f} deg/{np.abs(c.gain[si, 1] - t.gain[si, 1]).max():.4f}")
+    return " | ".join(out)
+
+
 def sim_tables(seed):
     from armcapd.estimate import fit as protocol
     from armcapd.sim.session import synthesize
@@ -242,7 +263,7 @@ def sim_tables(seed):
     print(f"\nsimulated rig (seed {seed}): free-motion axis over the whole session vs the truth "
           f"(one common sign)")
     print(f"{'scenario':10s} {'e1 deg':>7s} {'e2 deg':>7s} {'unc':>5s} {'L1 deg':>7s} {'elbow fm':>9s} "
-          f"{'elbow pr':>9s}")
+          f"{'elbow pr':>9s}  gains (upper arm | forearm: acc axes vs truth / gyro gain max error)")
     for name in ("paper", "arbitrary", "fast", "rough"):
         s = synthesize(name, seed)
         tr = s.info["calibration"]
@@ -255,7 +276,7 @@ def sim_tables(seed):
         rms = [float(np.sqrt(np.nanmean((e - s.truth["elbow_deg"]) ** 2)))   # from the tare on
                for e in (el_f, el_p)]
         print(f"{name:10s} {a1:7.2f} {a2:7.2f} {max(f.quality['axis_uncertainty_deg']):5.2f} {l1} "
-              f"{rms[0]:9.2f} {rms[1]:9.2f}")
+              f"{rms[0]:9.2f} {rms[1]:9.2f}  {gains_vs_truth(s, c, f.quality)}")
         ok &= max(a1, a2) <= 1.0
     s = synthesize("long", seed)
     rate = s.config.rate_hz
@@ -283,7 +304,8 @@ def sim_tables(seed):
           f"deg off the truth; fm+pr tables: the free-motion axes and E12 with the protocol's "
           f"fusion tables (accelerometer gains)")
     a1, a2 = axis_vs_truth(f.e1, f.e2, s.info["calibration"])
-    print(f"long's free-motion axis: {a1:.2f}, {a2:.2f} deg off the truth")
+    print(f"long's free-motion axis: {a1:.2f}, {a2:.2f} deg off the truth; its gains "
+          f"(acc axes vs truth / gyro gain max error): {gains_vs_truth(s, c, f.quality)}")
     print(f"required (axes within 1 deg; long: last <= 1.5x first, both <= 1 deg): "
           f"{'met' if ok else 'NOT met'}")
     return ok

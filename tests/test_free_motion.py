@@ -19,6 +19,7 @@ from armcapd import pose as P
 from armcapd.estimate import fit as protocol
 from armcapd.estimate import free_motion as fm
 from armcapd.estimate import hinge as hg
+from armcapd.estimate import sensor_gains as sg
 from armcapd.estimate.calibration import Calibration
 from armcapd.sim import synthesize, write_session
 
@@ -38,13 +39,43 @@ def angle(a, b):
     return np.degrees(np.arccos(np.clip(np.dot(a, b), -1, 1)))
 
 
+def true_gains(s):
+    """The simulated parts' true corrections: gain (2, 2, 3, 3) and bias (2, 2, 3) (sensor, acc/gyro)."""
+    from armcapd.fusion import Corrections
+    from armcapd.sim.sensors import true_tables
+
+    t = Corrections.from_dict(true_tables(s.parts)[1])
+    return t.gain, t.bias
+
+
+def rotation_deg(R):
+    u, _, vt = np.linalg.svd(R)
+    return np.degrees(np.arccos(np.clip((np.trace(u @ vt) - 1) / 2, -1, 1)))
+
+
+@pytest.fixture(scope="module")
+def long_session():
+    return synthesize("long", seed=0)
+
+
 # --- the simulated rig ---------------------------------------------------------------------------
 
 @pytest.mark.parametrize("scenario", ["paper", "arbitrary", "fast", "rough"])
 def test_axis_from_the_whole_session_within_1_deg(scenario):
     s = synthesize(scenario, seed=0)   # rough, seed 1: 1.02 deg (the gyro scales' prior)
-    f, _ = fm.calibrate_counts(s.config, s.counts, what=scenario)
+    f, _, c = fm.calibrate_counts(s.config, s.counts, what=scenario)
     truth = s.info["calibration"]
+    # too short a session for the sensors' gains: unfitted, said, the corrections identity
+    # but for the stills' |f| = g scale; the gyro biases the stills' (the truth's within
+    # 0.3 deg/s: the still test needs them, else the estimator never tares on rough)
+    tg, tb = true_gains(s)
+    for si, name in enumerate(("upper_arm", "forearm")):
+        q = f.quality["sensor_errors"][name]
+        assert not q["gain_fitted"] and "too little rotation" in q["reason"]
+        A = c.gain[si, 0]
+        assert np.allclose(A, A[0, 0] * np.eye(3)) and abs(A[0, 0] - 1) < 0.1   # rough: 4 % + 40 mg
+        assert np.allclose(c.gain[si, 1], np.eye(3)) and not q["gyro_gain_fitted"]
+        assert np.degrees(np.abs(c.bias[si, 1] - tb[si, 1]).max()) <= 0.3
     errs = common_sign_errors(f.e1, f.e2, truth)
     assert max(errs) <= 1.0, errs
     assert abs(np.linalg.norm(f.e1) - 1) < 1e-9 and abs(np.linalg.norm(f.e2) - 1) < 1e-9
@@ -56,11 +87,33 @@ def test_axis_from_the_whole_session_within_1_deg(scenario):
         assert f.E12 is not None and np.allclose(f.E12 @ f.e2, f.e1, atol=1e-9)
 
 
-def test_long_session_elbow_does_not_drift():
+def test_gains_from_two_minutes_of_free_motion_against_the_truth(long_session):
+    """Two minutes of the long session's continuous motion (no still in them): each sensor's
+    accelerometer axes onto the gyro's within 0.15 deg of the truth (the parts are ~1 deg
+    off), its gain and the gyro's gain within 0.3 % (the parts are 1-2 % off)."""
+    s = long_session
+    rate = s.config.rate_hz
+    (fa, _), = s.info["windows"]["free"]
+    a, b = int((fa + 5) * rate), int((fa + 125) * rate)
+    f, _, c = fm.calibrate_counts(s.config, s.counts, a, b, what="two minutes")
+    tg, _ = true_gains(s)
+    for si, name in enumerate(("upper_arm", "forearm")):
+        q = f.quality["sensor_errors"][name]
+        assert q["gain_fitted"] and q["gyro_gain_fitted"], q
+        assert rotation_deg(c.gain[si, 0] @ np.linalg.inv(tg[si, 0])) <= 0.15
+        assert rotation_deg(tg[si, 0]) >= 0.5                     # the truth is off identity
+        assert np.abs(c.gain[si, 0] - tg[si, 0]).max() <= 3e-3
+        assert np.abs(c.gain[si, 1] - tg[si, 1]).max() <= 3e-3
+        assert np.abs(np.eye(3) - tg[si, 1]).max() >= 0.01
+        assert q["acc_rotation_se_deg"] <= np.degrees(sg.MAX_ROTATION_SE)
+    assert max(common_sign_errors(f.e1, f.e2, s.info["calibration"])) <= 1.0
+
+
+def test_long_session_elbow_does_not_drift(long_session):
     """10 min of continuous motion: the estimator's elbow (what process runs) against the truth
     over the first and the last minute, free-motion and protocol calibrations; and the hold
     (``[estimator] hinge = "hold"``) beats each sensor on its own (``"off"``)."""
-    s = synthesize("long", seed=0)
+    s = long_session
     assert s.duration >= 600
     rate = s.config.rate_hz
     (fa, fb), = s.info["windows"]["free"]
@@ -73,10 +126,10 @@ def test_long_session_elbow_does_not_drift():
     assert s.truth["elbow_deg"][k].min() >= 0 and s.truth["elbow_deg"][k].max() <= 125
     first = slice(int(fa * rate), int((fa + 60) * rate))
     last = slice(int((fb - 60) * rate), int(fb * rate))
-    f, m = fm.calibrate_counts(s.config, s.counts, what="long")
+    f, m, c = fm.calibrate_counts(s.config, s.counts, what="long")
     assert max(common_sign_errors(f.e1, f.e2, s.info["calibration"])) <= 1.0
     pr = protocol.calibrate(s.config, s.counts[:int(fa * rate)])   # the protocol, before the motion
-    cals = {"free-motion": (f.e1, f.e2, f.E12, f.L1, f.L2, m, None, f.quality),
+    cals = {"free-motion": (f.e1, f.e2, f.E12, f.L1, f.L2, m, c, f.quality),
             "protocol": (pr.e1, pr.e2, pr.E12, pr.L1, pr.L2, pr.matching, pr.corrections, None)}
     # the straight arm (E12) from the joint centre against the truth's, about the hinge
     R = np.asarray(s.info["calibration"]["E12"]).T @ f.E12
@@ -156,6 +209,16 @@ def test_cli_free_motion_writes_a_loadable_calibration(paper):
     assert max(common_sign_errors(np.array(d["e1"]), np.array(d["e2"]), s.info["calibration"])) <= 1.0
     assert d["quality"]["method"] == "free_motion" and len(d["quality"]["axis_uncertainty_deg"]) == 2
     assert "excitation_dps" in d["quality"]
+    # the fusion tables as the protocol's CAL.json holds them: matching, and corrections with
+    # the stills' gyro biases (the truth's within 0.3 deg/s); the gains too little determined
+    # by 40 s of protocol and throws: not fitted, said
+    assert set(d) >= {"matching", "corrections"}
+    _, tb = true_gains(s)
+    for si, name in enumerate(("upper_arm", "forearm")):
+        assert set(d["corrections"][name]) == {"acc_gain", "acc_bias", "gyro_gain", "gyro_bias"}
+        assert np.degrees(np.abs(np.array(d["corrections"][name]["gyro_bias"]) - tb[si, 1]).max()) <= 0.3
+        assert d["quality"]["sensor_errors"][name]["gain_fitted"] is False
+    assert "gains not fitted" in r.stdout
     if d["L1"] is not None:
         Calibration.load(cal)   # a complete CAL.json, usable by process
 
@@ -284,7 +347,7 @@ def test_cli_free_motion_on_a_physical_units_csv_whatever_its_name(tmp_path):
     r = cli("calibrate", str(src), "-c", str(cfg), "--free-motion", "-o", str(cal))
     assert r.returncode == 0, r.stderr
     d = json.loads(cal.read_text())
-    assert "matching" not in d and d["quality"]["method"] == "free_motion"
+    assert "matching" not in d and "corrections" not in d and d["quality"]["method"] == "free_motion"
     _, _, R12 = bench_hinge.columns(bench_hinge.load(HINGE / "data_1D_02.csv"))
     j1, j2, _ = bench_hinge.optical_axis(R12)
     e1, e2 = np.array(d["e1"]), np.array(d["e2"])

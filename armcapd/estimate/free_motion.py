@@ -30,6 +30,12 @@ rate ``rate_hz`` (biases removed as well as known). Outputs in the same frames.
    E12 is known), and no link directions or joint positions
    (:meth:`armcapd.estimate.calibration.Calibration.elbow_reference`).
 
+From a dump (:func:`calibrate_counts`) the sensors' corrections come first: the matching, the
+stills' gyro biases, and each sensor's accelerometer gain and bias and gyro gain from the motion
+(:mod:`.sensor_gains`: the upper arm about the shoulder, then the forearm about the elbow whose
+velocity a first hinge fit gives, :func:`elbow_velocity`); the hinge fit runs again on the
+corrected samples. Samples in SI (:func:`calibrate_si`) have no parts to correct.
+
 Refusals (:class:`FreeMotionError`): :class:`NotAHinge` with the residual figure that decided
 it; :class:`TooLittleExcitation` naming the axes that did not turn (never worded as the first).
 """

@@ -6,20 +6,24 @@ Inputs per sensor: fused gyro (n, 3) rad/s (biases removed as well as known) and
 :class:`armcapd.fusion.Corrections` applies: ``f = acc_gain @ (f_m - acc_bias)``,
 ``w = gyro_gain @ w_m`` (the gain symmetric: its rotation is the frame's definition).
 
-The model (no stills, no pivot needed): over a time span the world-frame specific force
-integrates to the velocity change less gravity's, ``sum_t R(t) f(t) dt = dv + g tau u``, R the
-attitude from the corrected gyro relative to the span's window start, u the window's up. The
-session is cut into windows of ``WINDOW_S`` (each with its own up u and gyro bias change: the
-bias drifts), each into spans of about ``SPAN_S`` whose bounds sit where the segments turn
-slowest; a span's residual is its dv, weighted by the sensor's speed it can have at its bounds
-(``ARM_M`` times both segments' rates, plus ``SPEED_FLOOR``). A rotation or gain error of the
-accelerometer relative to the gyro shows as gravity turning otherwise than the gyro says (first
-order once the sensor turns within a window); ``|u| = 1`` pins the scale. Gauss-Newton, the gyro
-re-integrated each iteration.
+The model (no stills needed): over a time span the world-frame specific force integrates to
+the velocity change plus gravity's, ``sum_t R(t) f(t) dt = dv + g tau u``, R the attitude from
+the corrected gyro relative to the span's window start, u the window's up. The session is cut
+into windows of ``WINDOW_S`` (each with its own up u and gyro bias change: the bias drifts),
+each into spans of about ``SPAN_S`` whose bounds sit where the segments turn slowest. dv is the
+velocity change of the point the segment turns about (the shoulder; the elbow, whose velocity
+the caller gives when known) plus the sensor's own about it, ``R [w]x rho`` with the lever rho
+fitted alongside; what is left is the span's residual, weighted by the pivot's speed bound
+(``speed`` plus ``SPEED_FLOOR``) and Huber-weighted against spans where the pivot moved much.
+An accelerometer turned or scaled against its gyro shows as gravity turning otherwise than the
+gyro says (first order once the sensor turns within a window); ``|u| = 1`` pins the scale.
+Gauss-Newton, the gyro re-integrated each iteration.
 
 Priors of real parts' magnitudes hold what the motion leaves free. When the accelerometer's
 rotation onto the gyro's axes has a standard error beyond ``MAX_ROTATION_SE`` (too little
-rotation, or too few windows) nothing is fitted: identity, bias zero, and the quality says why.
+rotation, or too few windows) the accelerometer is not fitted (identity, bias zero), and when the
+gyro gain's entries are known to worse than ``MAX_GYRO_GAIN_SE`` neither is it; the quality
+says why.
 """
 
 from __future__ import annotations
@@ -35,8 +39,9 @@ from .windows import moving_mean
 WINDOW_S = 10.0
 #: span length (s), nominal; each bound moved to the slowest sample within a quarter span.
 SPAN_S = 2.0
-#: the sensor's speed at a span's bound is taken as at most this lever (m) times the sum of both
-#: segments' rates, plus SPEED_FLOOR (m/s): the weight of the span's dv.
+#: the elbow's speed, where its velocity is not known, is taken as at most this lever (m) times
+#: the upper arm's rate; every pivot's speed bound has SPEED_FLOOR (m/s) added: the weight of a
+#: span's dv is 1 / (SPEED_FLOOR + the bounds at its ends).
 ARM_M = 0.35
 SPEED_FLOOR = 0.05
 #: at least this many windows; the accelerometer's rotation onto the gyro's axes with a standard
