@@ -292,9 +292,9 @@ def sim_tables(seed):
             "protocol": (pr.e1, pr.e2, pr.E12, pr.L1, pr.L2, pr.matching, pr.corrections, None),
             "fm+pr tables": (f.e1, f.e2, f.E12, f.L1, f.L2, pr.matching, pr.corrections,
                              f.quality)}
-    for label, c in cals.items():
+    for label, cal in cals.items():
         for hold in (True, False):
-            err = sim_elbow(s, *c[:7], hold=hold, quality=c[7]) - s.truth["elbow_deg"]
+            err = sim_elbow(s, *cal[:7], hold=hold, quality=cal[7]) - s.truth["elbow_deg"]
             r1, r2 = (float(np.sqrt(np.mean(err[x] ** 2))) for x in (first, last))
             print(f"{label:12s} {'on' if hold else 'off':>5s} {r1:7.2f} {r2:7.2f} {r2 / r1:6.2f}")
             if hold and label != "fm+pr tables":
@@ -302,7 +302,7 @@ def sim_tables(seed):
     R = np.asarray(s.info["calibration"]["E12"]).T @ f.E12
     print(f"long's free-motion straight arm (E12): {np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))):.2f} "
           f"deg off the truth; fm+pr tables: the free-motion axes and E12 with the protocol's "
-          f"fusion tables (accelerometer gains)")
+          f"fusion tables")
     a1, a2 = axis_vs_truth(f.e1, f.e2, s.info["calibration"])
     print(f"long's free-motion axis: {a1:.2f}, {a2:.2f} deg off the truth; its gains "
           f"(acc axes vs truth / gyro gain max error): {gains_vs_truth(s, c, f.quality)}")

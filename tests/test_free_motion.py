@@ -135,8 +135,7 @@ def test_long_session_elbow_does_not_drift(long_session):
     R = np.asarray(s.info["calibration"]["E12"]).T @ f.E12
     v = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]) / 2
     assert abs(np.degrees(np.arctan2(np.linalg.norm(v), (np.trace(R) - 1) / 2))) <= 1.0
-    # the free-motion axes and E12 with the protocol's fusion tables (its accelerometer gains):
-    # the accelerometers' angle the hinge stage holds to needs them
+    # the free-motion axes and E12 with the protocol's fusion tables
     cals["free-motion, protocol's tables"] = (f.e1, f.e2, f.E12, f.L1, f.L2, pr.matching,
                                               pr.corrections, f.quality)
     for label, c in cals.items():
@@ -144,13 +143,7 @@ def test_long_session_elbow_does_not_drift(long_session):
         assert np.all(np.isfinite(err[first.start:]))
         r1, r2 = (np.sqrt(np.mean(err[x] ** 2)) for x in (first, last))
         assert r2 <= 1.5 * r1, (label, r1, r2)            # no drift over 10 min
-        if label != "free-motion":
-            assert r1 <= 1.0 and r2 <= 1.0, (label, r1, r2)
-        else:
-            # KNOWN SHORTFALL (the issue asks <= 1 deg): with its own tables (no accelerometer
-            # gains: free motion does not fit them) the hinge stage's accelerometer angle is
-            # ~1.5 deg off, a constant; the true calibration with these tables does no better
-            assert r1 <= 2.5 and r2 <= 2.5, (label, r1, r2)
+        assert r1 <= 1.0 and r2 <= 1.0, (label, r1, r2)   # free motion: with its own gains
         off = bench_hinge.sim_elbow(s, *c[:7], hold=False, quality=c[7]) - s.truth["elbow_deg"]
         assert np.sqrt(np.mean(off[last] ** 2)) > 5 * r2   # the hold is what keeps it
 

@@ -79,6 +79,11 @@ FIT_RATE_HZ = 100.0
 #: the rates' derivative for the joint centre: central difference after a moving mean this
 #: long (s); the specific forces get the same moving mean.
 SMOOTH_S = 0.02
+#: the joint centre's rates, their derivative and the specific forces: a moving mean this long
+#: (s). The derivative's noise is in the regressors (errors in variables): at 0.02 s on the
+#: simulated rig's gyros it tilts the levers by ~5 mm off the segments' plane, the straight arm
+#: by ~1.8 deg; at 0.05 s by ~1-2 mm.
+SMOOTH_CENTRE_S = 0.05
 
 
 class FreeMotionError(ArmcapError):
@@ -374,8 +379,6 @@ def calibrate(gyro1, acc1, gyro2, acc2, rate_hz, what="the free motion") -> Hing
     width = max(int(round(SMOOTH_S * rate_hz)), 1)
     ok = np.all(np.isfinite(np.concatenate([gyro1, acc1, gyro2, acc2], axis=1)), axis=1)
     w1s, w2s = _moving_mean(np.where(ok[:, None], gyro1, 0), width), _moving_mean(np.where(ok[:, None], gyro2, 0), width)
-    f1s, f2s = _moving_mean(np.where(ok[:, None], acc1, 0), width), _moving_mean(np.where(ok[:, None], acc2, 0), width)
-    dw1, dw2 = np.gradient(w1s, 1.0 / rate_hz, axis=0), np.gradient(w2s, 1.0 / rate_hz, axis=0)
     okw = ok.copy()
     okw[1:] &= ok[:-1]
     okw[:-1] &= ok[1:]
@@ -413,7 +416,11 @@ def calibrate(gyro1, acc1, gyro2, acc2, rate_hz, what="the free motion") -> Hing
             f"their principal directions)")
 
     # joint centre, then the sign of e2 from the centre's force along the axis
-    G1, G2 = _gamma(w1, dw1[idx]), _gamma(w2, dw2[idx])
+    wc = max(int(round(SMOOTH_CENTRE_S * rate_hz)), 1)
+    w1c, w2c = (_moving_mean(np.where(ok[:, None], x, 0), wc) for x in (gyro1, gyro2))
+    f1s, f2s = (_moving_mean(np.where(ok[:, None], x, 0), wc) for x in (acc1, acc2))
+    G1 = _gamma(w1c[idx], np.gradient(w1c, 1.0 / rate_hz, axis=0)[idx])
+    G2 = _gamma(w2c[idx], np.gradient(w2c, 1.0 / rate_hz, axis=0)[idx])
     f1, f2 = f1s[idx], f2s[idx]
     r1, r2, g1, g2, qc = fit_centre(f1, f2, G1, G2, e1, e2)
     corr = float(np.sum((g1 @ e1) * (g2 @ e2)))
