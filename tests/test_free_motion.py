@@ -87,15 +87,16 @@ def test_axis_from_the_whole_session_within_1_deg(scenario):
         assert f.E12 is not None and np.allclose(f.E12 @ f.e2, f.e1, atol=1e-9)
 
 
-def test_gains_from_two_minutes_of_free_motion_against_the_truth(long_session):
-    """Two minutes of the long session's continuous motion (no still in them): each sensor's
+def test_gains_from_free_motion_alone_against_the_truth(long_session):
+    """Six and a half minutes of the long session's continuous motion (no still in them; two
+    minutes leave the axis 3.2 deg uncertain: refused): each sensor's
     accelerometer axes onto the gyro's within 0.15 deg of the truth (the parts are ~1 deg
     off), its gain and the gyro's gain within 0.3 % (the parts are 1-2 % off)."""
     s = long_session
     rate = s.config.rate_hz
     (fa, _), = s.info["windows"]["free"]
-    a, b = int((fa + 5) * rate), int((fa + 125) * rate)
-    f, _, c = fm.calibrate_counts(s.config, s.counts, a, b, what="two minutes")
+    a, b = int((fa + 5) * rate), int((fa + 395) * rate)
+    f, _, c = fm.calibrate_counts(s.config, s.counts, a, b, what="free motion alone")
     tg, _ = true_gains(s)
     for si, name in enumerate(("upper_arm", "forearm")):
         q = f.quality["sensor_errors"][name]

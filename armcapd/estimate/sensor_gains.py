@@ -33,7 +33,6 @@ import numpy as np
 from armcapd.units import DEG, G
 
 from .rotation import integrate_frames
-from .windows import moving_mean
 
 #: window length (s): one up vector and one gyro bias change per window.
 WINDOW_S = 10.0
@@ -276,8 +275,8 @@ def still_scale(f_m, still):
 
 
 def speed_bound(gyro):
-    """(n, 2) m/s: the bound on the speed of the point each segment turns about: the shoulder
-    (SPEED_FLOOR) and the elbow (plus ARM_M times the upper arm's rate); gyro (n, 2, 3) rad/s,
-    smoothed."""
+    """(n, 2) m/s: the bound on the speed of the point each segment turns about, beyond
+    SPEED_FLOOR (the weights add it): the shoulder 0, the elbow (where its velocity is not known)
+    ARM_M times the upper arm's rate; gyro (n, 2, 3) rad/s, smoothed."""
     w1 = np.linalg.norm(gyro[:, 0], axis=1)
     return np.stack([np.zeros_like(w1), ARM_M * w1], axis=1)
