@@ -35,8 +35,10 @@ minute of the continuous motion, no offset removed, with the free-motion and wit
 protocol's calibration (each with its own fusion tables; the protocol's from the session's
 protocol part, before the continuous motion; the free motion's from the whole session), beside
 the same with ``[estimator] hinge = "off"``, and the free-motion axes and E12 with the
-protocol's fusion tables (``fm+pr tables``: what the accelerometers' gains, which free motion
-does not fit, are worth). Required: last <= 1.5x first and both <= 1 deg with the hold on.
+protocol's fusion tables (``fm+pr tables``: the free motion's own sensor gains against the
+protocol's). The free motion's gains (accelerometer axes onto the gyro's, gyro gain) are
+printed against the simulated parts' truth, or "not fitted" where the motion did not determine
+them. Required: last <= 1.5x first and both <= 1 deg with the hold on.
 
 Run: ``.venv/bin/python scripts/bench_hinge.py [--data DIR] [--long K] [--sim] [--seed N]``.
 """
@@ -234,6 +236,25 @@ def sim_elbow(session, e1, e2, E12, L1, L2, matching=None, corrections=None, hol
     return rows[:, ELBOW]
 
 
+def gains_vs_truth(s, c, quality):
+    """Per sensor: 'acc axes err / gyro gain err' against the simulated parts' truth (deg, max
+    entry), or 'not fitted'."""
+    from armcapd.fusion import Corrections
+    from armcapd.sim.sensors import true_tables
+
+    t = Corrections.from_dict(true_tables(s.parts)[1])
+    out = []
+    for si, name in enumerate(("upper_arm", "forearm")):
+        q = quality["sensor_errors"][name]
+        if not q["gain_fitted"]:
+            out.append("not fitted")
+            continue
+        u, _, vt = np.linalg.svd(c.gain[si, 0] @ np.linalg.inv(t.gain[si, 0]))
+        rot = np.degrees(np.arccos(np.clip((np.trace(u @ vt) - 1) / 2, -1, 1)))
+        out.append(f"{rot:.2f} deg/{np.abs(c.gain[si, 1] - t.gain[si, 1]).max():.4f}")
+    return " | ".join(out)
+
+
 def sim_tables(seed):
     from armcapd.estimate import fit as protocol
     from armcapd.sim.session import synthesize
@@ -242,20 +263,20 @@ def sim_tables(seed):
     print(f"\nsimulated rig (seed {seed}): free-motion axis over the whole session vs the truth "
           f"(one common sign)")
     print(f"{'scenario':10s} {'e1 deg':>7s} {'e2 deg':>7s} {'unc':>5s} {'L1 deg':>7s} {'elbow fm':>9s} "
-          f"{'elbow pr':>9s}")
+          f"{'elbow pr':>9s}  gains (upper arm | forearm: acc axes vs truth / gyro gain max error)")
     for name in ("paper", "arbitrary", "fast", "rough"):
         s = synthesize(name, seed)
         tr = s.info["calibration"]
-        f, m = fm.calibrate_counts(s.config, s.counts, what=name)
+        f, m, c = fm.calibrate_counts(s.config, s.counts, what=name)
         a1, a2 = axis_vs_truth(f.e1, f.e2, tr)
         l1 = "   null" if f.L1 is None else f"{np.degrees(np.arccos(np.clip(f.L1 @ tr['L1'], -1, 1))):7.2f}"
-        el_f = sim_elbow(s, f.e1, f.e2, f.E12, f.L1, f.L2, m, quality=f.quality)
+        el_f = sim_elbow(s, f.e1, f.e2, f.E12, f.L1, f.L2, m, c, quality=f.quality)
         pr = protocol.calibrate(s.config, s.counts)
         el_p = sim_elbow(s, pr.e1, pr.e2, pr.E12, pr.L1, pr.L2, pr.matching, pr.corrections)
         rms = [float(np.sqrt(np.nanmean((e - s.truth["elbow_deg"]) ** 2)))   # from the tare on
                for e in (el_f, el_p)]
         print(f"{name:10s} {a1:7.2f} {a2:7.2f} {max(f.quality['axis_uncertainty_deg']):5.2f} {l1} "
-              f"{rms[0]:9.2f} {rms[1]:9.2f}")
+              f"{rms[0]:9.2f} {rms[1]:9.2f}  {gains_vs_truth(s, c, f.quality)}")
         ok &= max(a1, a2) <= 1.0
     s = synthesize("long", seed)
     rate = s.config.rate_hz
@@ -265,15 +286,15 @@ def sim_tables(seed):
     print(f"\nlong ({s.duration / 60:.1f} min, {fb - fa:.0f} s of continuous motion): elbow RMS "
           f"(deg, no offset removed) over the first and the last minute of it")
     print(f"{'calibration':12s} {'hold':>5s} {'first':>7s} {'last':>7s} {'ratio':>6s}")
-    f, m = fm.calibrate_counts(s.config, s.counts, what="long")
+    f, m, c = fm.calibrate_counts(s.config, s.counts, what="long")
     pr = protocol.calibrate(s.config, s.counts[:int(fa * rate)])   # the protocol part of it
-    cals = {"free-motion": (f.e1, f.e2, f.E12, f.L1, f.L2, m, None, f.quality),
+    cals = {"free-motion": (f.e1, f.e2, f.E12, f.L1, f.L2, m, c, f.quality),
             "protocol": (pr.e1, pr.e2, pr.E12, pr.L1, pr.L2, pr.matching, pr.corrections, None),
             "fm+pr tables": (f.e1, f.e2, f.E12, f.L1, f.L2, pr.matching, pr.corrections,
                              f.quality)}
-    for label, c in cals.items():
+    for label, cal in cals.items():
         for hold in (True, False):
-            err = sim_elbow(s, *c[:7], hold=hold, quality=c[7]) - s.truth["elbow_deg"]
+            err = sim_elbow(s, *cal[:7], hold=hold, quality=cal[7]) - s.truth["elbow_deg"]
             r1, r2 = (float(np.sqrt(np.mean(err[x] ** 2))) for x in (first, last))
             print(f"{label:12s} {'on' if hold else 'off':>5s} {r1:7.2f} {r2:7.2f} {r2 / r1:6.2f}")
             if hold and label != "fm+pr tables":
@@ -281,9 +302,10 @@ def sim_tables(seed):
     R = np.asarray(s.info["calibration"]["E12"]).T @ f.E12
     print(f"long's free-motion straight arm (E12): {np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))):.2f} "
           f"deg off the truth; fm+pr tables: the free-motion axes and E12 with the protocol's "
-          f"fusion tables (accelerometer gains)")
+          f"fusion tables")
     a1, a2 = axis_vs_truth(f.e1, f.e2, s.info["calibration"])
-    print(f"long's free-motion axis: {a1:.2f}, {a2:.2f} deg off the truth")
+    print(f"long's free-motion axis: {a1:.2f}, {a2:.2f} deg off the truth; its gains "
+          f"(acc axes vs truth / gyro gain max error): {gains_vs_truth(s, c, f.quality)}")
     print(f"required (axes within 1 deg; long: last <= 1.5x first, both <= 1 deg): "
           f"{'met' if ok else 'NOT met'}")
     return ok
