@@ -1,7 +1,9 @@
 """Guided calibration (``armcapd calibrate --live``) against a real, uncalibrated daemon
 subprocess on the synthetic rig, which performs the protocol by itself (4x real time): the
 saved CAL.json against the rig's true calibration at issue 3's limits, loaded into the daemon;
-a step too weak for the config asked again, then refused with the daemon left as it was."""
+a step too weak for the config asked again, then refused with the daemon left as it was. The
+steps' windows, in process on the rig's session, against where its true rates cross the still
+threshold."""
 
 import json
 import os
@@ -15,6 +17,9 @@ from armcapd import config
 from armcapd import dumps as dump
 from armcapd import flags
 from armcapd.estimate import fit
+from armcapd.estimate.guided import Guide
+from armcapd.estimate.windows import runs
+from armcapd.fusion import Fusion
 from armcapd.sim import synthesize
 from armcapd.stream import control
 from armcapd.stream.client import Subscriber
@@ -105,6 +110,67 @@ def test_guided_calibration_matches_the_rigs_truth_and_is_loaded(tmp_path, daemo
     a, b = cal["quality"]["windows_s"]["locked_elbow"]
     assert rec.t[0] <= a < b <= rec.t[-1]
     shutdown(ctl, proc)
+
+
+class Feed:
+    """The rig's session as the daemon's uncalibrated ``imu`` maps, ``block`` samples each."""
+
+    def __init__(self, session, block=20):
+        self.s, self.block, self.k = session, block, 0
+        self.fu = Fusion(session.config).convert(session.counts)
+
+    def imu(self):
+        k, b = self.k, self.block
+        self.k += b
+        return {"seq": k, "n": b, "t": self.s.t[k:k + b], "gyro": self.fu.gyro[k:k + b],
+                "acc": self.fu.acc[k:k + b]}
+
+    def drain(self):
+        pass
+
+
+class Quiet:
+    yes = True
+
+    def line(self, text):
+        pass
+
+    def ready(self):
+        pass
+
+    def progress(self, frac, text):
+        pass
+
+
+def test_step_windows_start_and_end_where_the_true_rates_cross_the_still_threshold():
+    """Each still step's window begins where the still began, a motion's ends there: the
+    samples where the rig's true rates (either sensor) reach the still threshold are the
+    flexion's window to within 10 ms, and each still step begins within 10 ms of the end of
+    the rotation or flexion before it (the still is detected a window, 100 ms, later)."""
+    rig = synthesize("paper", 0)
+    guide = Guide(rig.config, Feed(rig), Quiet())
+    guide.run_steps()
+    rate = rig.rate_hz
+    gthr = np.radians(rig.config.section("still")["gyro_dps"])
+    moving = (np.linalg.norm(rig.truth["gyro"], axis=2) >= gthr).any(axis=1)
+    spans = runs(moving)
+    phases = {k: (a * rate, b * rate) for k, a, b in rig.info["phases"][:4]}
+
+    def within(kind):     # the first and past the last truly moving sample of a phase
+        a, b = phases[kind]
+        inside = [(c, d) for c, d in spans if a <= c < b]
+        return inside[0][0], inside[-1][1]
+
+    tol = 0.010 * rate
+    rot, flex = within("locked_elbow"), within("elbow_flexion")
+    a, b = guide.windows["elbow_flexion"]
+    assert abs(a - flex[0]) <= tol and abs(b - flex[1]) <= tol, ((a, b), flex)
+    hang, after_rot, after_flex = guide.stills
+    assert hang[0] == 0 and guide.windows["static_hanging"] == hang
+    assert abs(after_rot[0] - rot[1]) <= tol, (after_rot, rot)
+    assert after_flex[0] == b
+    c, d = guide.windows["locked_elbow"]
+    assert rot[0] < c < d < rot[1]
 
 
 def test_a_weak_step_is_asked_again_then_refused(tmp_path, daemon):

@@ -9,6 +9,12 @@ asked again. The fit (:func:`fit.calibrate`) then runs on the session's recordin
 windows the steps found (:func:`fit_recording`). The daemon's side (its stream and control, the
 recording, CAL.json loaded into it) and the console are :mod:`armcapd.cli.guided`'s.
 
+Stills are :func:`armcapd.still.trailing`'s (the estimator kernel's test, with the config's
+``[still]`` thresholds) as the samples come; like the kernel, a still is taken to begin
+``window - 1`` samples before it is detected (every sample of its first full window was calm), so
+each step's window is placed from where its still began, not where it was detected: a still
+step's window is the still's calm samples, a motion's ends where the still after it began.
+
 Step lengths come from the config's ``[guided]`` table, still thresholds from ``[still]``.
 """
 
@@ -19,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from armcapd import dumps as _dump
+from armcapd import still as _still
 from armcapd.errors import ArmcapError
 from armcapd.units import DEG, G
 
@@ -60,7 +67,9 @@ STEPS = (
 
 class Samples:
     """The ``imu`` samples of one attempt: ``seq`` (n,), ``t`` (n,) s, ``gyro``, ``acc`` (n, 2, 3)
-    rad/s, m/s^2, and ``still`` (n,): the trailing still test of the config's ``[still]``."""
+    rad/s, m/s^2, and ``still`` (n,): both sensors still by :func:`armcapd.still.trailing` over
+    the config's ``[still]`` window about the rest levels. A sample with no full window before
+    it in the buffer is not still, nor known to move: ``whole`` is the first sample that has one."""
 
     def __init__(self, cfg):
         st = cfg.section("still")
@@ -69,6 +78,7 @@ class Samples:
         self.gthr, self.athr = np.radians(st["gyro_dps"]), st["acc_g"] * G
         self.bias, self.g_ref = np.zeros((2, 3)), np.full(2, G)
         self.n = 0
+        self.whole = self.nwin - 1
         self._a = {"seq": np.empty(1024, np.int64), "t": np.empty(1024), "gyro": np.empty((1024, 2, 3)),
                    "acc": np.empty((1024, 2, 3)), "still": np.empty(1024, bool)}
 
@@ -100,12 +110,18 @@ class Samples:
         a["still"][sl] = self._still(self.n - k)
         return k
 
+    def began(self, k) -> int:
+        """Where the still detected at sample k began: ``nwin - 1`` samples before (not before
+        the buffer's first sample)."""
+        return max(int(k) - (self.nwin - 1), 0)
+
     def keep_from(self, k):
         """Drop the samples before k."""
         k = min(max(k, 0), self.n)
         for x in self._a.values():
             x[:self.n - k] = x[k:self.n]
         self.n -= k
+        self.whole = max(self.whole - k, 0)
 
     def copy_from(self, other, k):
         """This buffer holds ``other``'s samples from k on (rest levels kept)."""
@@ -118,18 +134,15 @@ class Samples:
         """What a still sensor reads (gyro (2, 3) rad/s, |f| (2,) m/s^2); re-tests every sample."""
         self.bias, self.g_ref = np.asarray(bias, float), np.asarray(g_ref, float)
         self._a["still"][:self.n] = self._still(0)
+        self.whole = self.nwin - 1
 
     def _still(self, k0):
-        """The still test for samples k0.. : over the trailing window, the mean |w - bias| and
-        the mean ||f| - g_ref| of both sensors within the thresholds."""
+        """The still test for samples k0.. (each over its trailing window, from the samples
+        before k0 in the buffer)."""
         a = max(k0 - self.nwin + 1, 0)
-        wn = np.linalg.norm(self.gyro[a:] - self.bias, axis=2)
-        an = np.abs(np.linalg.norm(self.acc[a:], axis=2) - self.g_ref)
-        c = np.cumsum(np.concatenate([np.zeros((1, 4)), np.concatenate([wn, an], axis=1)]), axis=0)
-        idx = np.arange(k0 - a, len(wn))
-        lo = np.maximum(idx + 1 - self.nwin, 0)
-        mean = (c[idx + 1] - c[lo]) / (idx + 1 - lo)[:, None]
-        return np.all(mean[:, :2] < self.gthr, axis=1) & np.all(mean[:, 2:] < self.athr, axis=1)
+        st = _still.trailing(self.gyro[a:], self.acc[a:], self.nwin, self.gthr, self.athr,
+                             self.bias, self.g_ref)
+        return st[k0 - a:].all(axis=1)
 
 
 class Guide:
@@ -189,7 +202,7 @@ class Guide:
         """Wait for a still, then hold it ``hang_s`` / ``still_s``; (ok, text, buffer)."""
         need = self.g["hang_s"] if step.key == "hang" else self.g["still_s"]
         rest_at = None
-        start = None      # the first sample of the still under way
+        det = None        # where the still under way was detected (it began at buf.began(det))
         while True:
             self._samples(buf)
             if self.rest is None and (rest_at is None or buf.t[-1] >= rest_at):
@@ -197,23 +210,23 @@ class Guide:
                 rest_at = buf.t[-1] + REST_EVERY_S
                 buf.keep_from(len(buf) - int(REST_KEEP_S * self.rate))
                 buf.set_rest(*rest_levels(buf.gyro, buf.acc, self.rate))
-                start = None
+                det = None
             st = buf.still
             moving = np.flatnonzero(~st)
-            broke = start is not None and len(moving) and moving[-1] >= start
-            if broke:
-                held = buf.t[moving[-1]] - buf.t[start]
+            if det is not None and len(moving) and moving[-1] >= det:
+                held = buf.t[moving[-1]] - buf.t[buf.began(det)]
                 return False, f"not still long enough: {held:.1f} of {need:g} s; hold the arm still", buf
             if st[-1]:
-                if start is None:
-                    start = int(moving[-1]) + 1 if len(moving) else 0
-                if buf.t[-1] - buf.t[start] >= need:
-                    end = start + int(np.searchsorted(buf.t[start:], buf.t[start] + need)) + 1
-                    return self._still_done(step, buf, start, min(end, len(buf)))
+                if det is None:
+                    det = int(moving[-1]) + 1 if len(moving) else 0
+                a = buf.began(det)
+                if buf.t[-1] - buf.t[a] >= need:
+                    end = a + int(np.searchsorted(buf.t[a:], buf.t[a] + need)) + 1
+                    return self._still_done(step, buf, a, min(end, len(buf)))
             elif self.rest is not None:
                 buf.keep_from(len(buf) - buf.nwin)
-            held = 0.0 if start is None else buf.t[-1] - buf.t[start]
-            self.ui.progress(held / need, f"{held:.1f} / {need:g} s still" if start is not None
+            held = 0.0 if det is None else buf.t[-1] - buf.t[buf.began(det)]
+            self.ui.progress(held / need, f"{held:.1f} / {need:g} s still" if det is not None
                              else "waiting for the arm to be still")
 
     def _still_done(self, step, buf, a, b):
@@ -237,32 +250,33 @@ class Guide:
 
     def _motion_step(self, step, buf):
         """From the still: wait for the motion, then for the still that ends it (``[still]
-        min_s``); check it; (ok, text, buffer starting at that still)."""
+        min_s`` from where it began); check the samples between them; (ok, text, buffer
+        starting where that still began)."""
         need = self.g["rotation_s"] if step.key == "rotation" else self.g["flexion_s"]
         a = None      # the motion's first sample
-        s = None      # the first sample of the still that may end it
+        e = None      # where the still that may end it began (the motion's end)
         while True:
             k0 = len(buf)
             self._samples(buf)
             for k in range(k0, len(buf)):
                 if a is None:
-                    if not buf.still[k]:
+                    if k >= buf.whole and not buf.still[k]:
                         a = k
                     continue
                 if buf.still[k]:
-                    s = k if s is None else s
-                    if buf.t[k] - buf.t[s] >= self.min_still:
-                        ok, text = self._check(step, buf, a, s, need)
+                    e = max(buf.began(k), a + 1) if e is None else e
+                    if buf.t[k] - buf.t[e] >= self.min_still:
+                        ok, text = self._check(step, buf, a, e, need)
                         nxt = self._buffer()
-                        nxt.copy_from(buf, s)
+                        nxt.copy_from(buf, e)
                         return ok, text, nxt
                 else:
-                    s = None
+                    e = None
             if a is None:
                 buf.keep_from(len(buf) - buf.nwin)
                 self.ui.progress(0.0, "waiting for the motion to start")
             else:
-                moved = buf.t[-1 if s is None else s] - buf.t[a]
+                moved = buf.t[-1 if e is None else e] - buf.t[a]
                 self.ui.progress(moved / need, f"{moved:.1f} s moving (at least {need:g} s), then "
                                  f"hold still")
 
@@ -309,11 +323,10 @@ class Guide:
 def fit_recording(cfg, path, windows, stills):
     """:func:`fit.calibrate` over the recording ``path`` from the hanging still to the end of
     the last still step, with the steps' windows (kind -> (seq_start, seq_stop)); returns
-    (fit.Result, t0 of the part fitted). The steps' still test is trailing, the fit's centred:
-    the windows move back by half the still window to match."""
+    (fit.Result, t0 of the part fitted). The windows are where the steps' stills began and
+    ended (see the module's doc), taken as they are."""
     d = _dump.read(path, config=cfg)
-    lag = max(int(round(cfg.section("still")["window_s"] * cfg.rate_hz)), 1) // 2
-    seq = np.asarray(d.seq) + lag
+    seq = np.asarray(d.seq)
     c0 = int(np.searchsorted(seq, windows["static_hanging"][0]))
     c1 = int(np.searchsorted(seq, stills[-1][1]))
     edge = int(fit.STILL_EDGE_S * cfg.rate_hz)
