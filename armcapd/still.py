@@ -1,5 +1,6 @@
-"""The still statistic: one test, trailing (causal: the estimator kernel) or centred (offline:
-the protocol's windows, the high/low matching fit, the free-motion calibration's stills).
+"""The still statistic: one test, trailing (causal: the estimator kernel, the guided
+calibration's steps) or centred (offline: the protocol's windows, the high/low matching fit, the
+free-motion calibration's stills).
 
 A sensor is still at a sample over a window of ``nwin`` samples when every rate in the window is
 within ``gthr`` of what it reads at rest, ``|w - b| < gthr`` (rad/s), and the mean specific force
@@ -9,7 +10,9 @@ tare (before it, the window's own mean rate), or
 :func:`armcapd.estimate.windows.rest_levels` on uncalibrated data.
 
 - trailing: the window ends at the sample, ``k - nwin + 1 .. k``; the first ``nwin - 1``
-  samples have no full window and are not still;
+  samples have no full window and are not still. A trailing still run ``[a, b)`` is a still
+  that began at ``a - nwin + 1`` (every sample of its first window was calm): causal users
+  place a still (and the end of the motion before it) there, not where it was detected;
 - centred: the window ``k - nwin // 2 .. k + nwin - nwin // 2 - 1``, which is the trailing
   window of sample ``k + centre_shift(nwin)``: a trailing still run ``[a, b)`` is the centred
   run ``[a - centre_shift(nwin), b - centre_shift(nwin))``. Samples whose window reaches past

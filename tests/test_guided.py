@@ -28,10 +28,10 @@ PY = sys.executable
 SPEED = 4.0
 
 
-def rig_config(tmp_path, **guided):
+def rig_config(tmp_path, speed=SPEED, **guided):
     raw = config.load_default().raw
     raw = {**raw, "stream": {**raw["stream"], "pub": f"ipc://{tmp_path}/pub", "ctl": f"ipc://{tmp_path}/ctl"},
-           "driver": {"name": "sim", "options": {"scenario": "paper", "seed": 0, "speed": SPEED}},
+           "driver": {"name": "sim", "options": {"scenario": "paper", "seed": 0, "speed": speed}},
            "guided": {**raw.get("guided", {}), **guided}}
     path = tmp_path / "rig.toml"
     path.write_text(config.dumps(raw))
@@ -219,12 +219,15 @@ def test_live_refuses_a_dump_and_windows(tmp_path):
 
 def test_on_a_terminal_prompts_wait_for_enter_and_bars_show(tmp_path, daemon):
     """On a real pty and without --yes: each motion (and the first step) waits for Enter;
-    progress bars are drawn in place; the calibration completes and is loaded."""
+    progress bars are drawn in place; the calibration completes and is loaded. The rig does
+    not wait for Enter and what came before it is dropped: at real time (not 4x) a step still
+    has its motion ahead of it when the flow and the answer lag on a busy machine (at 4x, a
+    lag of 0.1-0.2 s lost the start of the hanging still or of the flexion)."""
     import pty
     import select
     import time
 
-    cfg, pub, ctl = rig_config(tmp_path)
+    cfg, pub, ctl = rig_config(tmp_path, speed=1.0)
     out = tmp_path / "cal.json"
     master, slave = pty.openpty()
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}

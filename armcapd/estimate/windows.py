@@ -23,8 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from armcapd.still import centred
-
-G0 = 9.80665  # m/s^2
+from armcapd.units import G
 
 KINDS = ("static_hanging", "locked_elbow", "elbow_flexion", "throw", "still")
 LOCK_DPS = 10.0    # |w1| and |w2| within this (deg/s): the elbow is locked
@@ -61,12 +60,12 @@ def moving_mean(x: np.ndarray, width: int) -> np.ndarray:
 
 
 def still_mask(gyro, acc, rate_hz, gyro_dps=6.0, acc_g=0.05, window_s=0.1, gyro_bias=None,
-               g_ref=G0):
+               g_ref=G):
     """True where both sensors are still by :func:`armcapd.still.centred` over ``window_s``
     (gyro (n, 2, 3) rad/s, acc m/s^2; thresholds deg/s and g; ``gyro_bias`` (2, 3) and
     ``g_ref`` (scalar or (2,)) what a still sensor reads)."""
     nwin = max(int(round(window_s * rate_hz)), 1)
-    return centred(gyro, acc, nwin, np.radians(gyro_dps), acc_g * G0, gyro_bias, g_ref).all(axis=1)
+    return centred(gyro, acc, nwin, np.radians(gyro_dps), acc_g * G, gyro_bias, g_ref).all(axis=1)
 
 
 def rest_levels(gyro, acc, rate_hz, window_s=0.1):
@@ -84,7 +83,7 @@ def rest_levels(gyro, acc, rate_hz, window_s=0.1):
     calm = np.all(sg <= 2 * np.percentile(sg, 10, axis=0), axis=1) & np.all(
         sa <= 2 * np.percentile(sa, 10, axis=0), axis=1)
     if calm.sum() < w:
-        return np.zeros((2, 3)), np.full(2, G0)
+        return np.zeros((2, 3)), np.full(2, G)
     return np.median(gyro[calm], axis=0), np.median(an[calm], axis=0)
 
 
