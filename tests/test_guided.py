@@ -220,9 +220,10 @@ def test_live_refuses_a_dump_and_windows(tmp_path):
 def test_on_a_terminal_prompts_wait_for_enter_and_bars_show(tmp_path, daemon):
     """On a real pty and without --yes: each motion (and the first step) waits for Enter;
     progress bars are drawn in place; the calibration completes and is loaded. The rig does
-    not wait for Enter and what came before it is dropped: at real time (not 4x) a step still
-    has its motion ahead of it when the flow and the answer lag on a busy machine (at 4x, a
-    lag of 0.1-0.2 s lost the start of the hanging still or of the flexion)."""
+    not wait for Enter and what came before it is dropped, so a flow lagging the stream loses
+    the start of the next motion: the rig runs at real time here (at 4x, a busy machine's lag
+    of ~1.5 s lost the flexion's start, 0.7 s of it left; and before the still test was warmed
+    ahead of the stream, its first call, ~1 s, lost all but 1.7 s of the rotation)."""
     import pty
     import select
     import time

@@ -14,7 +14,7 @@ import time
 
 from armcapd import config as _config
 from armcapd.estimate.calibration import Calibration
-from armcapd.estimate.guided import Guide, GuidedError, fit_recording
+from armcapd.estimate.guided import Guide, GuidedError, fit_recording, warm
 from armcapd.stream import control
 from armcapd.stream.client import Subscriber
 
@@ -107,6 +107,7 @@ def run(pub, ctl, output, record=None, config=None, attempts=3, yes=False, timeo
     if record is None:
         record = f"{os.path.splitext(output)[0]}-session-{time.strftime('%Y%m%dT%H%M%S')}.armcap"
     record = os.path.abspath(record)
+    warm()       # before subscribing: a rig waiting for a subscriber starts then
     link = DaemonLink(pub, ctl, config, timeout, context)
     guide = Guide(link.cfg, link, ui, attempts)
     try:

@@ -65,6 +65,12 @@ STEPS = (
 )
 
 
+def warm():
+    """Compile (or load from numba's cache) the steps' still test: its first call takes ~1 s,
+    which the steps would lose from a stream that does not wait for them."""
+    _still.trailing(np.zeros((1, 2, 3)), np.zeros((1, 2, 3)), 1, 1.0, 1.0, np.zeros((2, 3)), np.full(2, G))
+
+
 class Samples:
     """The ``imu`` samples of one attempt: ``seq`` (n,), ``t`` (n,) s, ``gyro``, ``acc`` (n, 2, 3)
     rad/s, m/s^2, and ``still`` (n,): both sensors still by :func:`armcapd.still.trailing` over
