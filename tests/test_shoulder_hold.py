@@ -18,10 +18,10 @@ from armcapd.sim.session import played_again
 
 
 class _Dump:
-    def __init__(self, s, counts=None):
-        self.counts = s.counts if counts is None else counts
-        self.t = np.arange(len(self.counts)) / s.rate_hz
-        self.seq = np.arange(len(self.counts))
+    """What offline.process reads of a dump, straight from a synthetic session."""
+
+    def __init__(self, s):
+        self.counts, self.t, self.seq = s.counts, s.t, np.arange(len(s.t))
 
 
 def true_cal(s):
