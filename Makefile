@@ -1,6 +1,7 @@
 # The two commands of a fresh machine: `make run` (set up, start on the synthetic rig) and
 # `make test` (set up, run the whole suite). Everything installs into .venv from pyproject.toml;
 # the tests also need Debian's chromium (the live view's end-to-end test), installed when missing.
+# Setup ends with `armcapd warm`: numba's cache filled, so the first `armcapd run` starts at once.
 PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
@@ -9,6 +10,7 @@ $(BIN)/armcapd: pyproject.toml
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install -q -U pip setuptools wheel
 	$(BIN)/pip install -q -e '.[test,lsl]'
+	$(BIN)/armcapd warm
 	touch $@
 
 setup: $(BIN)/armcapd

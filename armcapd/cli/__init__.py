@@ -35,6 +35,7 @@ COMMANDS = [
     "armcapd.cli.view",
     "armcapd.cli.ctl",
     "armcapd.cli.keys",
+    "armcapd.cli.warm",
 ]
 
 
