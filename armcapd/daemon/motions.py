@@ -52,6 +52,9 @@ HWM = 20_000
 #: the rows handed to the worker in batches of this long (s): one message (and one wake-up of
 #: the worker) per batch, not per block; a motion's message is that much later at most
 BATCH_S = 0.05
+#: the worker's answers are looked for this often (s), not at every block: a look costs a
+#: system call, and an answer comes a few times a minute
+DRAIN_S = 0.02
 _UNTARED = flags.NO_TARE | flags.IN_TARE
 _EVENTS, _POLLIN = int(zmq.EVENTS), int(zmq.POLLIN)   # plain ints: no enum arithmetic per block
 STOP_S = 5.0   # a worker told to stop (or whose input closed) gets this long before it is killed
@@ -76,6 +79,7 @@ class MotionWorker:
         self.state = "down"
         self._resync = False          # rows were lost: the worker must start afresh
         self._spawns, self._delay, self._restart_at, self._next_check = 0, RESTART_S, 0.0, 0.0
+        self._next_drain = 0.0
         self._proc = self._sock = self._dir = None
         if pipeline.estimator.fixed_shoulder:
             self.state = "off"
@@ -152,6 +156,8 @@ class MotionWorker:
     # -- the loop thread ------------------------------------------------------------------------
     def __call__(self, block, poses):
         """Copy the block's rows into the batch (handed over once full); nothing else per block."""
+        if self._dir is None:   # off
+            return
         est = self.pipeline.estimator
         if est.state is None or est.params[kernels.P_ARM] != 1.0:   # uncalibrated, or a fixed shoulder
             return
@@ -203,15 +209,19 @@ class MotionWorker:
         if now >= self._next_check:
             self._next_check = now + CHECK_S
             self._check(now)
-        self._drain(pub)
+        if now >= self._next_drain:
+            self._next_drain = now + DRAIN_S
+            self._drain(pub)
 
     def _drain(self, pub):
         # (a look at the socket's events first: an empty receive's zmq.Again costs ~10 us)
         while self._sock is not None and self._sock.getsockopt(_EVENTS) & _POLLIN:
-            self._answer(self._sock.recv_multipart(zmq.NOBLOCK), pub)
+            self._answer(self._sock.recv_multipart(zmq.NOBLOCK, copy=False), pub)
 
     def _answer(self, frames, pub):
-        kind = frames[0]
+        """One answer of the worker, its frames as received (zmq.Frame: a motion's body, up to
+        MBs, goes on to the publisher as the same buffer, never copied on this thread)."""
+        kind = frames[0].bytes
         if kind == motion_worker.READY:
             self.state = "running"
             log.info("motion worker ready (pid %d, %.1f s)", self._proc.pid,

@@ -27,6 +27,8 @@ from .security import client_keys
 
 log = logging.getLogger("armcapd.control")
 
+_EVENTS, _POLLIN = int(zmq.EVENTS), int(zmq.POLLIN)   # plain ints: no enum arithmetic per poll
+
 #: the largest request the daemon reads, bytes (a larger one is refused before unpacking)
 MAX_REQUEST_BYTES = 64 * 1024
 #: a connection sending a larger message is dropped by ZeroMQ before it is held, bytes
@@ -124,8 +126,8 @@ class ControlServer:
 
     def poll(self):
         """Answer every request waiting now; never blocks."""
-        sock, events, pollin = self.sock, int(zmq.EVENTS), int(zmq.POLLIN)   # ints: no enum ops
-        while sock.getsockopt(events) & pollin:
+        sock = self.sock
+        while sock.getsockopt(_EVENTS) & _POLLIN:
             frames = sock.recv_multipart(zmq.NOBLOCK)
             try:                    # REQ's envelope: identity, empty delimiter, the request
                 split = frames.index(b"", 1)
