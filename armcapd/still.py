@@ -36,14 +36,14 @@ def centre_shift(nwin: int) -> int:
     return (int(nwin) - 1) // 2
 
 
-@njit(cache=True, nogil=True, inline='always')
+@njit(cache=True, nogil=True, _nrt=False)
 def rate_calm(w0, w1, w2, gthr2):
     """One sensor's rate deviation (w0, w1, w2) rad/s from its rest level below the threshold
     (gthr2 its square)."""
     return w0 * w0 + w1 * w1 + w2 * w2 < gthr2
 
 
-@njit(cache=True, nogil=True, inline='always')
+@njit(cache=True, nogil=True, _nrt=False)
 def gravity_level(s0, s1, s2, nwin, g_ref, athr):
     """The mean specific force (the sums s0, s1, s2 over nwin samples, m/s^2) within athr of
     g_ref in magnitude."""

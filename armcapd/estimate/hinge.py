@@ -151,18 +151,18 @@ def _smallest_rotation(a, b):
     return np.eye(3) + K + K @ K / (1 + c)
 
 
-@njit(cache=True, nogil=True, inline='always')
+@njit(cache=True, nogil=True, _nrt=False)
 def _wrap(a):
     """a (rad) into [-pi, pi)."""
     return a - 2.0 * math.pi * math.floor((a + math.pi) / (2.0 * math.pi))
 
 
-@njit(cache=True, nogil=True, inline='always')
+@njit(cache=True, nogil=True, _nrt=False)
 def _dot(a, i, b, j):
     return a[i] * b[j] + a[i + 1] * b[j + 1] + a[i + 2] * b[j + 2]
 
 
-@njit(cache=True, nogil=True, inline='always')
+@njit(cache=True, nogil=True, _nrt=False)
 def _centre_force(w, wp, wpp, f, o, ih2, p, off):
     """f + dw x r + w x (w x r) (sensor frame) for the sensor at o (0, 3) of the 6-vectors w,
     f; dw = (wp - wpp) ih2; r = p[off:off+3]."""
@@ -207,7 +207,7 @@ def _off_axis_weight(f, p):
     return min(1.0, math.sqrt(min(u1 * u1 + v1 * v1, u2 * u2 + v2 * v2)) / G)
 
 
-@njit(cache=True, nogil=True, inline='always')
+@njit(cache=True, nogil=True, _nrt=False)
 def _b(p, c, s, m, j):
     """B[m, j], B = Rz(theta) [x2 y2 e2]^T (rows c x2 - s y2, s x2 + c y2, e2), c, s its
     cos, sin."""
@@ -218,11 +218,13 @@ def _b(p, c, s, m, j):
     return p[HP_E2 + j]
 
 
-@njit(cache=True, nogil=True, inline='always')
+@njit(cache=True, nogil=True, _nrt=False)
 def _q(M, p, c, s, i, j):
     """Q[i, j] = (A B)[i, j], A in M (row-major)."""
-    return (M[3 * i] * _b(p, c, s, 0, j) + M[3 * i + 1] * _b(p, c, s, 1, j)
-            + M[3 * i + 2] * _b(p, c, s, 2, j))
+    q = 0.0
+    for m in range(3):
+        q += M[3 * i + m] * _b(p, c, s, m, j)
+    return q
 
 
 @njit(cache=True, nogil=True)
@@ -239,10 +241,27 @@ def _pull(E1, E2, p, theta, k, M):
                                       + E1[3 * r + 2] * p[off + 2])
             M[3 * i + m] = a
     c, s = math.cos(theta), math.sin(theta)
-    v0 = _q(M, p, c, s, 2, 1) - _q(M, p, c, s, 1, 2)
-    v1 = _q(M, p, c, s, 0, 2) - _q(M, p, c, s, 2, 0)
-    v2 = _q(M, p, c, s, 1, 0) - _q(M, p, c, s, 0, 1)
-    cs = 0.5 * (_q(M, p, c, s, 0, 0) + _q(M, p, c, s, 1, 1) + _q(M, p, c, s, 2, 2) - 1.0)
+    # v = (Q21 - Q12, Q02 - Q20, Q10 - Q01), tr = Q00 + Q11 + Q22 (the same sums in the same
+    # order: 0 - a + b is b - a exactly)
+    v0 = v1 = v2 = tr = 0.0
+    for i in range(3):
+        for j in range(3):
+            q = _q(M, p, c, s, i, j)
+            if i == j:
+                tr += q
+            elif (i, j) == (2, 1):
+                v0 += q
+            elif (i, j) == (1, 2):
+                v0 -= q
+            elif (i, j) == (0, 2):
+                v1 += q
+            elif (i, j) == (2, 0):
+                v1 -= q
+            elif (i, j) == (1, 0):
+                v2 += q
+            else:
+                v2 -= q
+    cs = 0.5 * (tr - 1.0)
     sn = 0.5 * math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
     g = 0.5 * k if sn < 1e-12 else k * math.atan2(sn, cs) / (2.0 * sn)
     R = M.reshape((3, 3))

@@ -77,10 +77,17 @@ The kernel, :func:`integrate`, is one loop over the samples calling its stages i
 :func:`_orientation` (:func:`_frame_step` per sensor; aided, :func:`_aided_rest` before and
 :func:`_aided_tilt` after), :func:`_still_count`, :func:`_tare` (its end :func:`_tare_done`),
 :func:`_retare`, :func:`_position`, :func:`_write_pose`. The stages every sample runs are
-``inline='always'``: numba splices their IR into the loop, so they cost no call, and with
-``_nrt=False`` no reference counting either (what made an earlier split of the stages cost
-~35 %). Those that run on few samples (:func:`_skip`, :func:`_tare_done`, :func:`_retare`,
-:func:`_ring_resum`) are compiled on their own and called. A step of the nominal length
+``inline='always'`` (numba splices their IR into the loop: no call); each is spliced in once,
+the per-sensor ones inside a loop over both sensors (views of the state's E1/E2 and ATT1/ATT2
+blocks, which are adjacent), because numba's IR inlining copies the callee's IR per call site
+and re-types it with the caller, the larger part of the cold compile. The small helpers they
+call (:mod:`armcapd.estimate.rotation`'s 3x3 products, :mod:`armcapd.still`'s tests,
+:func:`_ring_put`, :func:`_joints`) and the stages that run on few samples (:func:`_skip`,
+:func:`_tare_done`, :func:`_retare`, :func:`_ring_resum`) are plain ``njit``, compiled once
+each and linked: LLVM inlines the small ones itself. All of them are ``_nrt=False`` or
+allocate nothing, so a call passes its arrays without reference counting (what made an earlier
+split of the stages cost ~35 %); the helpers are called with no literal arguments (a literal
+int is a separate compile of the callee). A step of the nominal length
 ``1/rate`` reuses the integrator's reciprocals and Magnus weights computed once per block,
 and the 3x3 products take the rotation as nine scalars (``rotation.expmap9``,
 ``mul_right9``), which the frames' stores cannot alias; the rows are bit-identical to the
@@ -193,6 +200,8 @@ STATE = Layout("S_", (
                       "between samples): integrate allocates nothing"),
 ))
 RING_STRIDE = 15
+assert STATE.offsets["E2"] == STATE.offsets["E1"] + 9   # integrate's views of both sensors'
+assert STATE.offsets["ATT2"] == STATE.offsets["ATT1"] + _att.S_SIZE   # frames and aided states
 S_RING = STATE.size
 globals().update(PARAMS.constants())
 globals().update(STATE.constants())
@@ -437,9 +446,9 @@ def _tare_quiet(state, nwin, gthr2, athr):
 
 
 # --- stages of integrate, in the order the loop runs them -----------------------------------------
-# Hot stages are ``inline='always'`` (numba inlines their IR: no call, no cost); the stages that
-# run on few samples (a skipped sample, the tare's end, a re-tare, the ring's re-sum) are called
-# (compiled once each, which keeps integrate's own compile short).
+# Hot stages are ``inline='always'``, each spliced in once (see the module's doc); the small
+# helpers and the stages that run on few samples (a skipped sample, the tare's end, a re-tare,
+# the ring's re-sum) are plain njit, called (compiled once each).
 
 @njit(cache=True, nogil=True, inline='always')
 def _sample_flags(part_flags, dseq, k):
@@ -479,7 +488,7 @@ def _skip(state, ds):
     state[S_MOVED] = 1.0
 
 
-@njit(cache=True, nogil=True, inline='always')
+@njit(cache=True, nogil=True, _nrt=False)
 def _ring_put(state, base, o, x, full):
     """Ring slot base + o <- x, its sum updated (the old value out first when the ring is full)."""
     r = state[S_RSUM + o]
@@ -508,9 +517,8 @@ def _ring(state, gyro, acc, k, E1, tared, nwin, half):
         a2 -= G
     else:
         a0 = a1 = a2 = 0.0
-    _ring_put(state, base, 12, a0, full)
-    _ring_put(state, base, 13, a1, full)
-    _ring_put(state, base, 14, a2, full)
+    for j, x in enumerate((a0, a1, a2)):
+        _ring_put(state, base, 12 + j, x, full)
     if half >= 1:
         d = ri - half   # (ri - half) mod nwin: ri < nwin, half <= nwin / 2
         if d < 0:
@@ -609,15 +617,17 @@ def _aided_tilt(state, gyro, acc, k, h, F, A, ap, s, wv, fv):
 
 
 @njit(cache=True, nogil=True, inline='always')
-def _orientation(state, gyro, acc, k, h, tared, aided, E1, E2, F1, F2, A1, A2, ap, M, rv, wv,
+def _orientation(state, gyro, acc, k, h, tared, aided, E12, F12, A12, ap, M, rv, wv,
                  fv, h1, terms1, ih1, iden1):
     """Both frames through sample k's step of h s (once tared, from the second sample); then
-    the rates' history (M (3, 3) scratch). h1, terms1, ih1, iden1: the nominal step 1/rate and its
-    magnus_terms, 1/h1, 1/(2 h1) (a step of that length reuses them)."""
+    the rates' history (M (3, 3) scratch). E12 (2, 3, 3) and F12 (2, 9) both frames, A12 (2, .)
+    both aided states (views of the state; a loop over the sensors compiles each stage once).
+    h1, terms1, ih1, iden1: the nominal step 1/rate and its magnus_terms, 1/h1, 1/(2 h1) (a step
+    of that length reuses them)."""
     if tared and state[S_NHIST] >= 1:
         if aided:
-            _aided_rest(state, gyro, acc, k, h, A1, ap, 0, wv, fv)
-            _aided_rest(state, gyro, acc, k, h, A2, ap, 1, wv, fv)
+            for s in range(2):
+                _aided_rest(state, gyro, acc, k, h, A12[s], ap, s, wv, fv)
         quadratic = state[S_NHIST] >= 2
         hp = state[S_HP]
         if h == h1 and (hp == h1 or not quadratic):
@@ -628,14 +638,14 @@ def _orientation(state, gyro, acc, k, h, tared, aided, E1, E2, F1, F2, A1, A2, a
             terms, ih = magnus_terms(h), 1.0 / h
             ihp = 1.0 / hp if quadratic else 0.0
             iden = 1.0 / (h + hp) if quadratic else 0.0
-        _frame_step(E1, state, gyro, k, 0, h, terms, ih, ihp, iden, quadratic, rv)
-        _frame_step(E2, state, gyro, k, 1, h, terms, ih, ihp, iden, quadratic, rv)
+        for s in range(2):
+            _frame_step(E12[s], state, gyro, k, s, h, terms, ih, ihp, iden, quadratic, rv)
         if int(state[S_NSAMP]) % ORTHO_EVERY == 0:
-            orthonormalize(E1, M)
-            orthonormalize(E2, M)
+            for s in range(2):
+                orthonormalize(E12[s], M)
         if aided:
-            _aided_tilt(state, gyro, acc, k, h, F1, A1, ap, 0, wv, fv)
-            _aided_tilt(state, gyro, acc, k, h, F2, A2, ap, 1, wv, fv)
+            for s in range(2):
+                _aided_tilt(state, gyro, acc, k, h, F12[s], A12[s], ap, s, wv, fv)
     for s in range(2):
         for j in range(3):
             o = 3 * s + j
@@ -849,7 +859,7 @@ def _position(state, gyro, acc, k, E1, h, fixed, tared_now, was_zupt, zupt, nwin
     state[S_ACC + 2] = az
 
 
-@njit(cache=True, nogil=True, inline='always')
+@njit(cache=True, nogil=True, _nrt=False)
 def _joints(out, k, j, p, u, f, l1, l2, d1):
     """Component j of pose row k's positions: the sensor p, shoulder, elbow, wrist (u, f the
     links' unit vectors' component j)."""
@@ -890,9 +900,8 @@ def _write_pose(out, k, E1, E2, L1, L2, e1, state, l1, l2, d1, arm, invalid):
         u0 = u1 = u2 = f0 = f1 = f2 = np.nan
     out[k, C_UPPER], out[k, C_UPPER + 1], out[k, C_UPPER + 2] = u0, u1, u2
     out[k, C_FORE], out[k, C_FORE + 1], out[k, C_FORE + 2] = f0, f1, f2
-    _joints(out, k, 0, state[S_POS], u0, f0, l1, l2, d1)
-    _joints(out, k, 1, state[S_POS + 1], u1, f1, l1, l2, d1)
-    _joints(out, k, 2, state[S_POS + 2], u2, f2, l1, l2, d1)
+    for j, (u, f) in enumerate(((u0, f0), (u1, f1), (u2, f2))):
+        _joints(out, k, j, state[S_POS + j], u, f, l1, l2, d1)
 
 
 @njit(cache=True, nogil=True, _nrt=False)
@@ -933,6 +942,9 @@ def integrate(t, dseq, gyro, acc, part_flags, params, state, out):
     F2 = state[S_E2:S_E2 + 9]
     E1 = F1.reshape((3, 3))
     E2 = F2.reshape((3, 3))
+    F12 = state[S_E1:S_E1 + 18].reshape((2, 9))   # both frames (E2 follows E1)
+    E12 = F12.reshape((2, 3, 3))
+    A12 = state[S_ATT1:S_ATT1 + 2 * _att.S_SIZE].reshape((2, _att.S_SIZE))   # ATT2 follows ATT1
     M = state[S_TMP:S_TMP + 9].reshape((3, 3))
     wv = state[S_TMP + 9:S_TMP + 12]
     fv = state[S_TMP + 12:S_TMP + 15]
@@ -965,7 +977,7 @@ def integrate(t, dseq, gyro, acc, part_flags, params, state, out):
             tared = tare == TARE_DONE
             _ring(state, gyro, acc, k, E1, tared, nwin, half)
             still = _still(state, gyro, k, tared, nwin, half, gthr2, athr)
-            _orientation(state, gyro, acc, k, h, tared, aided, E1, E2, F1, F2, A1, A2, ap, M, rv,
+            _orientation(state, gyro, acc, k, h, tared, aided, E12, F12, A12, ap, M, rv,
                          wv, fv, h1, terms1, ih1, iden1)
             was_zupt, zupt = _still_count(state, gyro, acc, k, still, nwin, nmin, ntare, nzupt)
             tare = _tare(state, gyro, acc, k, still, tare, nwin, gthr2, athr)

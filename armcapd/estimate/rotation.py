@@ -11,8 +11,12 @@ Magnus expansion to second order, ``theta = int w + 1/2 int alpha x w`` (alpha t
 integral of w), applied with the exact exponential map; the frames are re-orthonormalised every
 ORTHO_EVERY samples (a product of rotations drifts by ~1e-16 per step in rounding).
 
-The helpers are ``inline='always'``: they compile into their caller (numba's cache is keyed by
-the caller's file: a change here is seen after a change to the caller's file or a cleared cache).
+The small helpers are plain ``njit(_nrt=False)``, compiled once each; LLVM inlines them into
+their callers. :func:`magnus`, :func:`orthonormalize` and :func:`quaternion`, too large for
+LLVM's inliner and run on every sample of the estimator's kernel, are ``inline='always'``
+(numba splices their IR into the caller), as are the two that allocate (``*_flat``). numba's
+cache is keyed by each caller's file: a change here is seen by a cached caller only after a
+change to its file or a cleared cache.
 """
 
 from __future__ import annotations
@@ -25,7 +29,7 @@ from numba import njit
 ORTHO_EVERY = 8  # samples between re-orthonormalisations of the frames
 
 
-@njit(cache=True, nogil=True, inline='always')
+@njit(cache=True, nogil=True, _nrt=False)
 def mat_vec(M, x, y, z):
     """M @ (x, y, z), as a tuple."""
     return (M[0, 0] * x + M[0, 1] * y + M[0, 2] * z,
@@ -33,19 +37,19 @@ def mat_vec(M, x, y, z):
             M[2, 0] * x + M[2, 1] * y + M[2, 2] * z)
 
 
-@njit(cache=True, nogil=True, inline='always')
+@njit(cache=True, nogil=True, _nrt=False)
 def dot(a0, a1, a2, b0, b1, b2):
     """a . b of two 3-vectors given by their components."""
     return a0 * b0 + a1 * b1 + a2 * b2
 
 
-@njit(cache=True, nogil=True, inline='always')
+@njit(cache=True, nogil=True, _nrt=False)
 def cross(a0, a1, a2, b0, b1, b2):
     """a x b of two 3-vectors given by their components, as a tuple."""
     return a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
 
 
-@njit(cache=True, nogil=True, inline='always')
+@njit(cache=True, nogil=True, _nrt=False)
 def mul_right9(E, R00, R01, R02, R10, R11, R12, R20, R21, R22):
     """E <- E @ R, in place, R given by its nine entries (row-major): scalars stay in registers
     where E's stores could otherwise alias an array R."""
@@ -56,13 +60,13 @@ def mul_right9(E, R00, R01, R02, R10, R11, R12, R20, R21, R22):
         E[i, 2] = x * R02 + y * R12 + z * R22
 
 
-@njit(cache=True, nogil=True, inline='always')
+@njit(cache=True, nogil=True, _nrt=False)
 def mul_right(E, R):
     """E <- E @ R, in place (R another (3, 3) array)."""
     mul_right9(E, R[0, 0], R[0, 1], R[0, 2], R[1, 0], R[1, 1], R[1, 2], R[2, 0], R[2, 1], R[2, 2])
 
 
-@njit(cache=True, nogil=True, inline='always')
+@njit(cache=True, nogil=True, _nrt=False)
 def mul_left(R, E):
     """E <- R @ E, in place (R another (3, 3) array)."""
     for j in range(3):
@@ -71,7 +75,7 @@ def mul_left(R, E):
             E[i, j] = R[i, 0] * x + R[i, 1] * y + R[i, 2] * z
 
 
-@njit(cache=True, nogil=True, inline='always')
+@njit(cache=True, nogil=True, _nrt=False)
 def magnus_terms(h):
     """The step length's powers the Magnus expansion weighs (h s): (i2, i3, k3, k4, k5), see
     :func:`magnus` (the kernel computes them once per distinct step length)."""
@@ -105,7 +109,7 @@ def magnus(wa0, wa1, wa2, a0, a1, a2, wc0, wc1, wc2, h, terms, ih, ihp, iden, qu
     return r0, r1, r2
 
 
-@njit(cache=True, nogil=True, inline='always')
+@njit(cache=True, nogil=True, _nrt=False)
 def rotvec(wa, wb, wc, h, ih, ihp, iden, quadratic):
     """Rotation vector (rad, body frame) of the step from t_b to t_c = t_b + h, from the rates
     wa at t_b - hp, wb at t_b and wc at t_c (rad/s, 3 each): the second-order Magnus expansion
@@ -115,7 +119,7 @@ def rotvec(wa, wb, wc, h, ih, ihp, iden, quadratic):
                   magnus_terms(h), ih, ihp, iden, quadratic)
 
 
-@njit(cache=True, nogil=True, inline='always')
+@njit(cache=True, nogil=True, _nrt=False)
 def expmap9(r0, r1, r2):
     """exp([r]x) (Rodrigues), r a rotation vector, rad: its nine entries, row-major."""
     th2 = r0 * r0 + r1 * r1 + r2 * r2
@@ -134,7 +138,7 @@ def expmap9(r0, r1, r2):
             c * r0 * r2 - s * r1, c * r1 * r2 + s * r0, 1.0 - c * (r0 * r0 + r1 * r1))
 
 
-@njit(cache=True, nogil=True, inline='always')
+@njit(cache=True, nogil=True, _nrt=False)
 def expmap(r0, r1, r2, R):
     """R <- exp([r]x) (Rodrigues), r a rotation vector, rad."""
     (R[0, 0], R[0, 1], R[0, 2], R[1, 0], R[1, 1], R[1, 2],
@@ -152,7 +156,7 @@ def orthonormalize(E, N):
     mul_right(E, N)
 
 
-@njit(cache=True, nogil=True, inline='always')
+@njit(cache=True, nogil=True, _nrt=False)
 def level(E, f, R):
     """Tilt from f, heading kept: E <- R E, R the smallest rotation taking E f / |E f| onto +z
     (f (3,) a specific force in the sensor frame; R a (3, 3) scratch)."""
