@@ -247,6 +247,7 @@ C_E1 = _pose.E1.start
 C_E2 = _pose.E2.start
 C_Q1 = _pose.Q1.start
 C_Q2 = _pose.Q2.start
+assert C_Q2 == C_Q1 + 4 and C_E2 == C_E1 + 9   # _write_pose loops over both sensors
 #: the arm's columns: nan in orientation-only mode
 C_ARM = tuple(c for c in range(_pose.ELBOW, _pose.FLAGS))
 
@@ -871,20 +872,20 @@ def _joints(out, k, j, p, u, f, l1, l2, d1):
 
 
 @njit(cache=True, nogil=True, inline='always')
-def _write_pose(out, k, E1, E2, L1, L2, e1, state, l1, l2, d1, arm, invalid):
+def _write_pose(out, k, E1, E2, E12, L1, L2, e1, state, l1, l2, d1, arm, invalid):
     """Orientations (nan if ``invalid``), frame matrices and, with ``arm``, the link vectors,
-    positions and elbow angle of pose row k of out (else nan)."""
-    if invalid:
-        for c in range(4):
-            out[k, C_Q1 + c] = np.nan
-            out[k, C_Q2 + c] = np.nan
-    else:
-        out[k, C_Q1], out[k, C_Q1 + 1], out[k, C_Q1 + 2], out[k, C_Q1 + 3] = quaternion(E1)
-        out[k, C_Q2], out[k, C_Q2 + 1], out[k, C_Q2 + 2], out[k, C_Q2 + 3] = quaternion(E2)
-    for i in range(3):
-        for j in range(3):
-            out[k, C_E1 + 3 * i + j] = E1[i, j]
-            out[k, C_E2 + 3 * i + j] = E2[i, j]
+    positions and elbow angle of pose row k of out (else nan). E12 (2, 3, 3): E1, E2 (the
+    columns q1, q2 and E1, E2 are adjacent)."""
+    for s in range(2):
+        q = C_Q1 + 4 * s
+        if invalid:
+            for c in range(4):
+                out[k, q + c] = np.nan
+        else:
+            out[k, q], out[k, q + 1], out[k, q + 2], out[k, q + 3] = quaternion(E12[s])
+        for i in range(3):
+            for j in range(3):
+                out[k, C_E1 + 9 * s + 3 * i + j] = E12[s, i, j]
     if not arm:
         for c in C_ARM:
             out[k, c] = np.nan
@@ -1010,7 +1011,7 @@ def integrate(t, dseq, gyro, acc, part_flags, params, state, out):
                       params)
             _hg.hold(F1, F2, rv, gyro[k], acc[k], state[S_BIAS:S_BIAS + 6], h, hgp, hgs,
                      state[S_NTARES])
-        _write_pose(out, k, E1, E2, L1, L2, e1, state, l1, l2, d1, arm, fl & INVALID)
+        _write_pose(out, k, E1, E2, E12, L1, L2, e1, state, l1, l2, d1, arm, fl & INVALID)
         if held:
             out[k, C_ELBOW] = _hg.elbow_deg(hgp, hgs)
         out[k, C_FLAGS] = fl
