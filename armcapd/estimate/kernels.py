@@ -95,9 +95,9 @@ loop written out (``scripts/check_kernel_rows.py``) but for the quaternion colum
 ``rotation.quaternion`` now normalises with one square root and one division (their last
 bits, <= 3.4e-16).
 
-``integrate`` is compiled without numba's reference counting (``_nrt=False``): every array an
-inlined helper receives is otherwise an atomic incref/decref pair per call wherever the helper
-branches, ~30 % of the strapdown kernel's time (perf). So it allocates nothing (its scratch is
+``integrate`` is compiled without numba's reference counting (``_nrt=False``): every array a
+helper receives (inlined or called) is otherwise an atomic incref/decref pair per call wherever
+the helper branches, ~30 % of the strapdown kernel's time (perf). So it allocates nothing (its scratch is
 the state's ``TMP`` block), returns nothing, and its arrays are the caller's and views of them.
 """
 
