@@ -264,7 +264,7 @@ SCHEMA: dict[str, Any] = {
         "retare": Bool(default=True, doc="re-tare tilt and zero velocity in stills after motion"),
     },
     "estimator": {   # the models behind the pose
-        "attitude": Str(default="strapdown", choices=("aided", "strapdown"),
+        "attitude": Str(default="aided", choices=("aided", "strapdown"),
                         doc="aided: strapdown plus gyro bias at rest and a gravity-aided tilt "
                             "correction, held from a still into the motion after it and in fast "
                             "motion; strapdown: gyro integration from the tare, tilt and gyro "

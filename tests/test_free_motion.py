@@ -294,6 +294,30 @@ def test_stage_snaps_the_forearm_onto_the_hinge():
     assert abs(s[hg.HS_THETA] - th) < np.radians(0.1)
 
 
+@pytest.mark.parametrize("k_beta", [hg.K_BETA, 0.0])
+def test_stage_learns_the_gyros_relative_bias_about_the_hinge(k_beta):
+    """A still hinge at 0.7 rad, horizontal (gravity off the axis: the measurement weighs 1),
+    the forearm gyro's rate 0.1 deg/s off about the hinge: after 60 s (100 Hz) beta has that
+    bias and theta is within 0.01 deg of the truth; without beta (k_beta 0) theta stays
+    d / k_theta = 0.2 deg off."""
+    e = np.array([0.0, 1.0, 0.0])
+    p = hg.make_params(e, e, np.eye(3), k_beta=k_beta)
+    s = np.zeros(hg.HS_SIZE)
+    th, h, d = 0.7, 0.01, np.radians(0.1)
+    E1 = np.eye(3).ravel().copy()
+    E2 = rot(e, th).ravel().copy()
+    f1 = np.array([0.0, 0.0, 9.81])
+    f = np.concatenate([f1, rot(e, th).T @ f1])
+    zero3, zero6 = np.zeros(3), np.zeros(6)
+    for _ in range(6000):
+        hg.hinge_step(E1, E2, zero3, d * h * e, zero6, f, h, p, s, 1.0)
+    off = np.degrees(s[hg.HS_THETA] - th)
+    if k_beta > 0:
+        assert abs(s[hg.HS_BETA] - d) < 0.01 * d and abs(off) < 0.01, (s[hg.HS_BETA], off)
+    else:
+        assert s[hg.HS_BETA] == 0.0 and abs(off - np.degrees(d) / hg.K_THETA) < 0.01, off
+
+
 @pytest.mark.parametrize("deg", [-85.0, -10.0, 0.0, 150.0, 179.0, 181.0, 265.0])
 def test_held_elbow_does_not_wrap_over_a_real_elbows_range(deg):
     """elbow_deg = theta - zero, in [-90, 270): a real elbow (about -10..160 deg) never wraps,

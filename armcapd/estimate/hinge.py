@@ -6,8 +6,8 @@ The forearm's orientation relative to the upper arm is, for a hinge, ``R12 = E12
 at theta = 0). The stage keeps theta (rad, about the hinge, positive = a positive rotation of
 the forearm about e2, flexion with the calibration's signs) and, each sample:
 
-1. predicts it from the step's rotation vectors of both sensors, ``theta += r2 . e2 - r1 . e1``
-   (Seel et al. 2014: the gyros' part);
+1. predicts it from the step's rotation vectors of both sensors, ``theta += r2 . e2 - r1 . e1
+   - beta h`` (Seel et al. 2014: the gyros' part);
 2. corrects it toward the angle the joint centre's specific force shows from both sides
    (``g_i = f_i + [dw_i]x r_i + [w_i]x^2 r_i`` at the previous sample, dw its central difference;
    the angle between their parts off the axis, Seel 2014, Laidig et al. 2022), with gain
@@ -17,7 +17,11 @@ the forearm about e2, flexion with the calibration's signs) and, each sample:
    until the measurements weigh 1 / k_theta seconds, their running mean with theta's at the tare
    instead, that one weighing 1 / k_theta seconds times the tare's gravity off the axis (as
    above: a tare with the hinge horizontal sets theta as well as any measurement; with the
-   hinge vertical it says nothing about it);
+   hinge vertical it says nothing about it); once past that start the same weighted residual
+   also moves ``beta`` (rad/s, the gyros' relative bias about the hinge that the estimator's
+   biases miss) with gain ``k_beta`` (1/s^2), and step 1 uses the rates less it: a PI loop
+   (Mahony et al. 2008), so a gyro bias walking in long motion without stills (0.01
+   deg/s/sqrt(s) on the rig's parts) no longer leaves theta ``d / (k_theta wgt)`` off;
 3. moves the forearm's frame toward the hinge, ``E2 <- E2 exp(min(1, k_rel h) log(E2^T E1 E12
    Rot(e2, theta)))`` (Weygers and Kok 2020: the relative orientation kept on the constraint),
    so the forearm follows the upper arm's heading wherever that drifts.
@@ -57,6 +61,7 @@ PARAMS = Layout("HP_", (
     ("KTH", 1, "1/s", "k_theta: theta toward the joint centre's angle"),
     ("KREL", 1, "1/s", "k_rel: the forearm's frame toward the hinge"),
     ("SIGMA", 1, "m/s^2", "the two sides' disagreement tolerated"),
+    ("KB", 1, "1/s^2", "k_beta: the gyros' relative bias about the hinge toward the residual"),
 ))
 
 #: state (float64)
@@ -73,6 +78,7 @@ STATE = Layout("HS_", (
     ("WNOW", 6, "rad/s", "this sample's bias-corrected rates (the call's copy)"),
     ("FNOW", 6, "m/s^2", "this sample's specific forces"),
     ("M", 9, "1", "scratch (3x3, row-major)"),
+    ("BETA", 1, "rad/s", "the gyros' bias left about the hinge (b2 . e2 - b1 . e1 not removed)"),
 ))
 globals().update(PARAMS.constants())
 globals().update(STATE.constants())
@@ -80,19 +86,22 @@ __doc__ += ("\nparams (offset, size, name, unit, meaning):\n\n" + PARAMS.table()
             + "\n\nstate:\n\n" + STATE.table() + "\n")
 
 #: default gains: theta's time constant toward the joint-centre angle 2 s; the forearm's frame
-#: toward the hinge 1 s; the two sides' disagreement tolerated ~1 m/s^2.
+#: toward the hinge 1 s; the two sides' disagreement tolerated ~1 m/s^2; the relative bias'
+#: gain K_THETA^2 / 4: theta and beta critically damped at full weight (beta's time constant
+#: 2 / (k_theta wgt): 4 s at full weight, ~10 s at the long session's mean weight 0.4).
 K_THETA = 0.5
 K_REL = 1.0
 SIGMA = 1.0
+K_BETA = K_THETA ** 2 / 4.0
 #: the elbow angle's range starts here (deg)
 ELBOW_MIN_DEG = -90.0
 
 
 def make_params(e1, e2, E12, r1=None, r2=None, zero=0.0, k_theta=K_THETA, k_rel=K_REL,
-                sigma=SIGMA) -> np.ndarray:
+                sigma=SIGMA, k_beta=K_BETA) -> np.ndarray:
     """The params array (hold on): e1, e2 unit (each sensor's frame), E12 (3, 3, w1 = E12 w2 at
-    theta 0), r1, r2 m (None: 0, the sensors' own specific force), zero rad, gains 1/s, sigma
-    m/s^2."""
+    theta 0), r1, r2 m (None: 0, the sensors' own specific force), zero rad, gains 1/s (k_beta
+    1/s^2; 0: no bias about the hinge), sigma m/s^2."""
     e1 = np.asarray(e1, float) / np.linalg.norm(e1)
     e2 = np.asarray(e2, float) / np.linalg.norm(e2)
     E12 = np.asarray(E12, float)
@@ -110,6 +119,7 @@ def make_params(e1, e2, E12, r1=None, r2=None, zero=0.0, k_theta=K_THETA, k_rel=
         p[off:off + 3] = 0.0 if v is None else v
     p[HP_ON] = 1.0
     p[HP_ZERO], p[HP_KTH], p[HP_KREL], p[HP_SIGMA] = zero, k_theta, k_rel, sigma
+    p[HP_KB] = k_beta
     return p
 
 
@@ -280,7 +290,8 @@ def hinge_step(E1, E2, r1, r2, w, f, h, p, s, tares):
         s[HS_TARES] = tares
         s[HS_N] = 0.0
         s[HS_INIT] = full * _off_axis_weight(f, p)
-    dth = _dot(r2, 0, p, HP_E2) - _dot(r1, 0, p, HP_E1)
+        s[HS_BETA] = 0.0
+    dth = _dot(r2, 0, p, HP_E2) - _dot(r1, 0, p, HP_E1) - s[HS_BETA] * h
     if s[HS_N] == 0.0:
         s[HS_THETA] = _relative_theta(E1, E2, p)
     else:
@@ -298,6 +309,7 @@ def hinge_step(E1, E2, r1, r2, w, f, h, p, s, tares):
             gain = wgt * h / s[HS_INIT]
         else:
             gain = p[HP_KTH] * h * wgt
+            s[HS_BETA] -= p[HP_KB] * h * wgt * err   # the integral part, once theta has settled
         s[HS_THETA] += min(1.0, gain) * err
     _pull(E1, E2, p, s[HS_THETA], min(1.0, p[HP_KREL] * h), s[HS_M:HS_M + 9])
     for j in range(6):
