@@ -133,6 +133,7 @@ CASES = [
     ("ctl --timeout -1 status", "--timeout"),
     ("ctl --timeout nan status", "--timeout"),
     ("keys generate ok.armcap", "ok.armcap"),
+    ("warm -c absurd.toml", "link_length_m"),
 ]
 
 
