@@ -166,6 +166,78 @@ def test_wanted_follows_subscriptions_and_disconnects(ctx, pub):
     assert pump(pub, lambda: not any(pub.wanted(t) for t in messages.TOPICS))
 
 
+def test_flooders_are_dropped_one_after_another_and_nobody_else(ctx, pub):
+    """Each peer past REFUSED_PER_PEER refused subscriptions is shut down, a later one on the
+    fd an earlier one freed too; a subscriber on a connection of its own keeps its
+    subscription and its messages."""
+    from armcapd.stream.publish import REFUSED_PER_PEER
+
+    sub = ctx.socket(zmq.SUB)
+    sub.setsockopt(zmq.LINGER, 0)
+    sub.setsockopt(zmq.SUBSCRIBE, messages.POSE)
+    sub.connect(pub.last_endpoint)
+    try:
+        assert pump(pub, lambda: pub.wanted(messages.POSE))
+        for k in range(3):
+            flood = ctx.socket(zmq.XSUB)
+            flood.setsockopt(zmq.LINGER, 0)
+            flood.setsockopt(zmq.SNDHWM, 0)
+            flood.connect(pub.last_endpoint)
+            try:
+                for i in range(2 * REFUSED_PER_PEER):
+                    flood.send(b"\x01nothing-" + str(i).encode())
+                assert pump(pub, lambda: pub.dropped > k, timeout=30.0), (k, pub.dropped, pub.refused)
+            finally:
+                flood.close()
+        assert pub.refused >= 3 * (REFUSED_PER_PEER + 1)
+        assert pub.wanted(messages.POSE) and pub.held == 1
+        pub.send(messages.POSE, b"after")
+        assert sub.poll(10_000), "the subscriber lost its connection"
+        assert sub.recv_multipart() == [messages.POSE, b"after"]
+    finally:
+        sub.close()
+
+
+def test_a_peer_sending_faster_than_taken_in_is_dropped_while_the_loop_only_publishes(ctx, pub):
+    """The watcher thread drops a connection whose unread bytes pile up past QUEUED_MAX, with
+    the loop never polling (libzmq would otherwise take the whole flood into its record in the
+    loop's own calls); a subscriber beside it keeps its messages."""
+    import random
+
+    from armcapd.stream.publish import QUEUED_MAX
+
+    sub = ctx.socket(zmq.SUB)
+    sub.setsockopt(zmq.LINGER, 0)
+    sub.setsockopt(zmq.SUBSCRIBE, messages.POSE)
+    sub.connect(pub.last_endpoint)
+    assert pump(pub, lambda: pub.wanted(messages.POSE))
+    rnd = random.Random(5)
+    burst = [b"\x01" + rnd.randbytes(16) for _ in range(20 * QUEUED_MAX // 17)]
+    flood = ctx.socket(zmq.XSUB)
+    flood.setsockopt(zmq.LINGER, 0)
+    flood.setsockopt(zmq.SNDHWM, 0)
+    flood.connect(pub.last_endpoint)
+    try:
+        for m in burst:
+            flood.send(m)
+        deadline = time.monotonic() + 30.0
+        while pub.dropped == 0 and time.monotonic() < deadline:
+            pub.send(messages.POSE, b"busy")       # the loop publishing, never polling
+            time.sleep(0.001)
+        assert pub.dropped >= 1
+        assert pub.refused == 0                    # nothing of it was read by the loop
+        pub.send(messages.POSE, b"after")
+        got = []
+        while sub.poll(10_000):
+            got.append(sub.recv_multipart())
+            if got[-1][1] == b"after":
+                break
+        assert got and got[-1] == [messages.POSE, b"after"]
+    finally:
+        flood.close()
+        sub.close()
+
+
 def test_ipc_endpoint(ctx, tmp_path):
     p = Publisher(f"ipc://{tmp_path}/pose.sock", meta=META, context=ctx)
     try:

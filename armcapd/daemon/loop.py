@@ -183,7 +183,7 @@ class Daemon:
         too, and the synthetic rig's fast throws do pass ±5 g and ±300 deg/s; the pose's
         ``INVALID`` flag marks a high-range one), subscribers, ``subscriptions_held`` and
         ``subscriptions_refused``, ``subscribers_dropped`` (connections shut down for a flood of
-        refused subscriptions; :class:`armcapd.stream.publish.Publisher`), CPU (% of one core),
+        refused subscriptions or of bytes; :class:`armcapd.stream.publish.Publisher`), CPU (% of one core),
         ``publish_lag_ms`` (a block's arrival to its poses sent: mean and max over the last
         period), calibration, tare and estimator state, ``recording`` (its file or None),
         ``recording_error`` (why the last recording stopped early, or None), markers,

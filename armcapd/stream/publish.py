@@ -8,16 +8,21 @@ prefix of one (the empty one too); any other matches nothing we send and is refu
 (:attr:`Publisher.refused`); the matching of messages to subscribers works on those few
 prefixes only however many a subscriber sends. libzmq itself keeps a record of every
 subscription a peer sends until that peer goes (~1 kB each for random ones, taken in the
-socket's thread: 100,000 of them held 95 MB and stalled the loop for seconds), so a peer past
-REFUSED_PER_PEER refused subscriptions is disconnected (its connection shut down, found by the
-message's source fd; :attr:`Publisher.dropped` counts them) and the inbound queue per peer is
-short (SUB_HWM): what one connection can make the daemon hold is bounded. At most POLL_MAX
-subscription messages are read per :meth:`Publisher.poll`, so a flood is spread between blocks. The prefixes granted are
-tracked (XPUB passes their unsubscriptions once nobody holds them, a disconnect included), so
-a topic nobody wants need not be packed (:meth:`Publisher.wanted`). Send queues are bounded (SNDHWM):
-a subscriber that stops reading loses messages (it sees the gap in ``seq``); publishing never
-blocks. Connected subscribers are counted from the socket's monitor events. A non-loopback
-endpoint needs CURVE (``curve``, :mod:`armcapd.stream.security`).
+socket's thread: 100,000 of them held 95 MB and stalled the loop for seconds), and takes them in
+whenever the loop touches the socket, all of them in one call from a peer that sends faster
+than that. So a connection is dropped (shut down and its unread bytes discarded;
+:attr:`Publisher.dropped` counts them) past REFUSED_PER_PEER refused subscriptions, found by the
+message's source fd, or by a watcher thread (:meth:`Publisher._watch`, the GIL free while libzmq
+works) when it keeps over QUEUED_MAX bytes unread; the inbound queue per peer is short (SUB_HWM).
+Measured (100,000 random ones from one peer that reconnects and sends them again): the daemon
+grew 1-3 MB and answered control within 35 ms. A :meth:`Publisher.poll` spends at most
+POLL_BUDGET_S on subscription messages, so a flood is spread between blocks. The prefixes
+granted are tracked (XPUB passes their unsubscriptions once nobody holds them, a disconnect
+included), so a topic nobody wants need not be packed (:meth:`Publisher.wanted`). Send queues
+are bounded (SNDHWM): a subscriber that stops reading loses messages (it sees the gap in
+``seq``); publishing never blocks. Connected subscribers are counted from the socket's monitor
+events (read by the watcher). A non-loopback endpoint needs CURVE (``curve``,
+:mod:`armcapd.stream.security`).
 """
 
 from __future__ import annotations
@@ -25,8 +30,14 @@ from __future__ import annotations
 import logging
 import os
 import socket
+import termios
+import threading
+import time
+from array import array
+from fcntl import ioctl
 
 import zmq
+from zmq import zmq_poll
 from zmq.utils.monitor import parse_monitor_message
 
 from armcapd.errors import ArmcapError
@@ -38,10 +49,18 @@ log = logging.getLogger("armcapd.stream")
 
 #: the subscriptions granted: every prefix of every topic (b"" is everything)
 GRANTED = frozenset(t[:k] for t in messages.TOPICS for k in range(len(t) + 1))
-#: subscription messages read per poll at most
-POLL_MAX = 200
-#: subscription messages queued per peer before libzmq stops reading its connection
-SUB_HWM = 100
+#: time one poll may spend on subscription messages, s: a flood is read as fast as libzmq takes
+#: it in (10-20 us a message in the socket's thread, most of it libzmq's record of it), so its
+#: sender is dropped within a poll or two of its arrival
+POLL_BUDGET_S = 0.003
+#: subscription messages queued per peer before libzmq stops reading its connection (libzmq
+#: takes in what a peer sends as fast as the loop touches the socket: a short queue keeps a
+#: flood's intake between two polls short)
+SUB_HWM = 10
+#: bytes waiting unread on one connection, seen in two looks WATCH_S apart, that mark a peer
+#: sending faster than libzmq takes subscriptions in (a subscriber sends some tens of bytes)
+QUEUED_MAX = 1 << 13
+WATCH_S = 0.01
 #: refused subscriptions one connection may send; past them it is disconnected (a client
 #: subscribes to a few topics: this many that name none is a flood)
 REFUSED_PER_PEER = 100
@@ -99,16 +118,30 @@ class Publisher:
             self._monitor.close(linger=0)
             raise
         self.sock = sock
+        self._ready = [(sock, zmq.POLLIN)]
+        #: what getsockname() of a connection accepted on the endpoint gives: its ipc path or
+        #: its tcp port
+        where = self.last_endpoint.split("://", 1)[1]
+        if self.last_endpoint.startswith("ipc://"):
+            self._local = b"\0" + where[1:].encode() if where.startswith("@") else where
+        else:
+            self._local = int(where.rsplit(":", 1)[1]) if ":" in where else None
         self.subscribers = 0
         self.meta_served = 0     # subscriptions answered with the cached meta
         self.refused = 0         # subscriptions refused (not a topic's prefix)
-        self.dropped = 0         # connections shut down for sending too many of those
-        self._strikes: dict[int, int] = {}   # connection fd -> its refused subscriptions
+        self.dropped = 0         # connections shut down for flooding (refused ones, or too fast)
+        #: fd of each connection accepted now (the monitor's events) -> its refused subscriptions
+        self._conns: dict[int, int] = {}
+        self._shut: set[int] = set()   # fds dropped whose disconnection the monitor has not told
         #: granted prefix -> subscriptions minus unsubscriptions seen (in manual mode XPUB
         #: passes each peer's own, and a disconnect's once nobody holds the prefix any more)
         self._prefixes: dict[bytes, int] = {}
         self._wanted: dict[bytes, bool] = {}
         self._meta: bytes | None = None
+        self._drop_lock = threading.Lock()
+        self._stop = threading.Event()
+        self._watcher = threading.Thread(target=self._watch, name="armcapd-xpub-watch", daemon=True)
+        self._watcher.start()
         if meta is not None:
             self.set_meta(meta)
 
@@ -146,10 +179,13 @@ class Publisher:
         return w
 
     def poll(self):
-        """Serve subscription messages and monitor events that are waiting; never blocks."""
-        sock, events, pollin = self.sock, _EVENTS, _POLLIN
-        for _ in range(POLL_MAX):   # (the events first: an empty receive's zmq.Again costs ~10 us)
-            if not sock.getsockopt(events) & pollin:
+        """Serve the subscription messages waiting, for POLL_BUDGET_S at most; never blocks."""
+        sock, ready = self.sock, self._ready
+        clock, read = time.perf_counter, 0
+        deadline = clock() + POLL_BUDGET_S
+        while zmq_poll(ready, 0):   # (not recv: an empty one's zmq.Again costs ~10 us)
+            read += 1
+            if not read & 63 and clock() > deadline:
                 break
             frame = sock.recv(zmq.NOBLOCK, copy=False)
             msg = frame.bytes
@@ -174,37 +210,105 @@ class Publisher:
                 if n > 0:
                     self._prefixes[prefix] = n
                 self._wanted.clear()
-        while self._monitor.getsockopt(events) & pollin:
-            ev = parse_monitor_message(self._monitor.recv_multipart())
-            if ev["event"] == zmq.EVENT_ACCEPTED:
-                self.subscribers += 1
-                self._strikes.pop(ev["value"], None)      # a new connection on a reused fd
-            elif ev["event"] in (zmq.EVENT_DISCONNECTED, zmq.EVENT_CLOSED):
-                self.subscribers = max(0, self.subscribers - (ev["event"] == zmq.EVENT_DISCONNECTED))
-                self._strikes.pop(ev["value"], None)
+
+    def _events(self):
+        """The monitor's events waiting (the watcher thread's): connections accepted and gone."""
+        monitor = self._monitor
+        while monitor.getsockopt(_EVENTS) & _POLLIN:
+            ev = parse_monitor_message(monitor.recv_multipart())
+            fd = int(ev["value"])     # (pyzmq gives an Event: its hash is not the int's)
+            with self._drop_lock:
+                if ev["event"] == zmq.EVENT_ACCEPTED:
+                    self.subscribers += 1
+                    self._conns.setdefault(fd, 0)   # (the loop may have seen it first)
+                elif ev["event"] in (zmq.EVENT_DISCONNECTED, zmq.EVENT_CLOSED):
+                    self.subscribers = max(0, self.subscribers
+                                           - (ev["event"] == zmq.EVENT_DISCONNECTED))
+                    if fd in self._shut:   # (what the fd holds now is a later connection)
+                        self._shut.discard(fd)
+                    else:
+                        self._conns.pop(fd, None)
 
     def _strike(self, frame):
-        """Count a refused subscription against its connection; shut the connection down past
-        REFUSED_PER_PEER (libzmq then drops the peer and everything it held for it)."""
+        """Count a refused subscription against its connection; drop it past REFUSED_PER_PEER.
+        Only a connection of this socket's counts: a message of a connection gone carries an
+        fd that may be another socket's now."""
         fd = frame.get(zmq.SRCFD)
         if fd < 0:
-            return
-        n = self._strikes.get(fd, 0) + 1
-        if n <= REFUSED_PER_PEER:
-            self._strikes[fd] = n
-            return
-        self._strikes.pop(fd, None)
+            return               # inproc: no fd
+        with self._drop_lock:
+            n = self._conns.get(fd)
+            if n is None:        # gone, or accepted since the watcher last looked
+                if not self._ours(fd):
+                    return
+                n = self._conns[fd] = 0
+            if n < REFUSED_PER_PEER:
+                self._conns[fd] = n + 1
+                return
+        self._drop(fd, f"sent over {REFUSED_PER_PEER} subscriptions to no topic")
+
+    def _ours(self, fd: int) -> bool:
+        """Whether ``fd`` is now a connection accepted on this socket's endpoint."""
         try:
             with socket.socket(fileno=os.dup(fd)) as s:
-                s.shutdown(socket.SHUT_RDWR)
+                if s.family == socket.AF_UNIX:
+                    return s.getsockname() == self._local
+                return (s.family in (socket.AF_INET, socket.AF_INET6)
+                        and s.getsockname()[1] == self._local)
         except OSError:
-            return               # already gone
-        self.dropped += 1
-        log.warning("a subscriber sent over %d subscriptions to no topic: disconnected (%d so far)",
-                    REFUSED_PER_PEER, self.dropped)
+            return False
+
+    def _drop(self, fd: int, why: str):
+        """Shut the connection ``fd`` down and discard what its peer had sent that libzmq had
+        not read yet (libzmq reads on to the end of a closed connection's data; its engine errors
+        out on a stream cut short and drops the peer with everything it held for it)."""
+        with self._drop_lock:
+            if self._conns.pop(fd, None) is None:
+                return           # gone meanwhile, or dropped already
+            try:
+                with socket.socket(fileno=os.dup(fd)) as s:
+                    s.shutdown(socket.SHUT_RDWR)
+                    s.setblocking(False)
+                    while s.recv(1 << 16):
+                        pass
+            except BlockingIOError:
+                pass             # all read
+            except OSError:
+                return           # already gone
+            self._shut.add(fd)
+            self.dropped += 1
+        log.warning("a subscriber %s: disconnected (%d so far)", why, self.dropped)
+
+    def _watch(self):
+        """The watcher thread: the monitor's events as they come (the connections accepted now,
+        whatever the loop is doing), and every WATCH_S a look at each connection's bytes
+        waiting. A peer that keeps over QUEUED_MAX waiting sends faster than libzmq takes its
+        subscriptions in, and libzmq then takes them all in one call of the loop's (its record of
+        each; the loop held up, the GIL free): dropped from here, where the loop cannot."""
+        monitor, over, nbytes = self._monitor, set(), array("i", [0])
+        look = time.monotonic()
+        while not self._stop.is_set():
+            if monitor.poll(int(WATCH_S * 1000)):
+                self._events()
+            if time.monotonic() < look:
+                continue
+            look = time.monotonic() + WATCH_S
+            now = set()
+            for fd in tuple(self._conns):
+                try:
+                    ioctl(fd, termios.FIONREAD, nbytes)
+                except OSError:
+                    continue     # gone
+                if nbytes[0] > QUEUED_MAX:
+                    now.add(fd)
+            for fd in now & over:
+                self._drop(fd, f"kept over {QUEUED_MAX} bytes unread")
+            over = now
 
     def close(self, linger_ms: int = 0):
         """Close; messages still queued are sent for up to ``linger_ms`` (while the context lives)."""
+        self._stop.set()
+        self._watcher.join()
         self.sock.disable_monitor()
         self._monitor.close(linger=0)
         self.sock.close(linger=linger_ms)
