@@ -198,10 +198,11 @@ def test_flooders_are_dropped_one_after_another_and_nobody_else(ctx, pub):
         sub.close()
 
 
-def test_a_peer_sending_faster_than_taken_in_is_dropped_while_the_loop_only_publishes(ctx, pub):
-    """The watcher thread drops a connection whose unread bytes pile up past QUEUED_MAX, with
-    the loop never polling (libzmq would otherwise take the whole flood into its record in the
-    loop's own calls); a subscriber beside it keeps its messages."""
+def test_a_peer_that_keeps_bytes_unread_is_dropped_while_the_loop_is_busy(ctx, pub):
+    """The watcher thread drops a connection whose unread bytes stay past QUEUED_MAX while the
+    loop is busy elsewhere (it never touches the socket: nothing but the watcher can act; a
+    loop that publishes meanwhile would have libzmq take the whole flood into its record in
+    one call); a subscriber beside it keeps its messages."""
     import random
 
     from armcapd.stream.publish import QUEUED_MAX
@@ -222,8 +223,7 @@ def test_a_peer_sending_faster_than_taken_in_is_dropped_while_the_loop_only_publ
             flood.send(m)
         deadline = time.monotonic() + 30.0
         while pub.dropped == 0 and time.monotonic() < deadline:
-            pub.send(messages.POSE, b"busy")       # the loop publishing, never polling
-            time.sleep(0.001)
+            time.sleep(0.01)                       # the loop busy elsewhere
         assert pub.dropped >= 1
         assert pub.refused == 0                    # nothing of it was read by the loop
         pub.send(messages.POSE, b"after")

@@ -288,8 +288,11 @@ class Publisher:
         monitor, over, nbytes = self._monitor, set(), array("i", [0])
         look = time.monotonic()
         while not self._stop.is_set():
-            if monitor.poll(int(WATCH_S * 1000)):
-                self._events()
+            try:
+                if monitor.poll(int(WATCH_S * 1000)):
+                    self._events()
+            except zmq.ZMQError:
+                return           # the context was destroyed under it (a caller that never closed)
             if time.monotonic() < look:
                 continue
             look = time.monotonic() + WATCH_S
