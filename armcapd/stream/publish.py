@@ -13,9 +13,9 @@ whenever the loop touches the socket, all of them in one call from a peer that s
 than that. So a connection is dropped (shut down and its unread bytes discarded;
 :attr:`Publisher.dropped` counts them) past REFUSED_PER_PEER refused subscriptions, found by the
 message's source fd, or by a watcher thread (:meth:`Publisher._watch`, the GIL free while libzmq
-works) when it keeps over QUEUED_MAX bytes unread; the inbound queue per peer is short (SUB_HWM).
+works) when it has over QUEUED_MAX bytes unread; the inbound queue per peer is short (SUB_HWM).
 Measured (100,000 random ones from one peer that reconnects and sends them again): the daemon
-grew 1-3 MB and answered control within 35 ms. A :meth:`Publisher.poll` spends at most
+grew 1-5 MB and answered control within 35 ms. A :meth:`Publisher.poll` spends at most
 POLL_BUDGET_S on subscription messages, so a flood is spread between blocks. The prefixes
 granted are tracked (XPUB passes their unsubscriptions once nobody holds them, a disconnect
 included), so a topic nobody wants need not be packed (:meth:`Publisher.wanted`). Send queues
@@ -57,10 +57,11 @@ POLL_BUDGET_S = 0.003
 #: takes in what a peer sends as fast as the loop touches the socket: a short queue keeps a
 #: flood's intake between two polls short)
 SUB_HWM = 10
-#: bytes waiting unread on one connection, seen in two looks WATCH_S apart, that mark a peer
-#: sending faster than libzmq takes subscriptions in (a subscriber sends some tens of bytes)
+#: bytes waiting unread on one connection that mark a peer sending faster than libzmq takes
+#: subscriptions in (a subscriber sends some tens of bytes), looked at every WATCH_S (a look
+#: costs ~0.2 ms of CPU, mostly the thread's wake-up: 0.35 % of a core)
 QUEUED_MAX = 1 << 13
-WATCH_S = 0.01
+WATCH_S = 0.05
 #: refused subscriptions one connection may send; past them it is disconnected (a client
 #: subscribes to a few topics: this many that name none is a flood)
 REFUSED_PER_PEER = 100
@@ -282,31 +283,28 @@ class Publisher:
     def _watch(self):
         """The watcher thread: the monitor's events as they come (the connections accepted now,
         whatever the loop is doing), and every WATCH_S a look at each connection's bytes
-        waiting. A peer that keeps over QUEUED_MAX waiting sends faster than libzmq takes its
+        waiting. A peer with over QUEUED_MAX waiting sends faster than libzmq takes its
         subscriptions in, and libzmq then takes them all in one call of the loop's (its record of
         each; the loop held up, the GIL free): dropped from here, where the loop cannot."""
-        monitor, over, nbytes = self._monitor, set(), array("i", [0])
+        nbytes = array("i", [0])
+        ready, wait_ms = [(self._monitor, zmq.POLLIN)], int(WATCH_S * 1000)
         look = time.monotonic()
         while not self._stop.is_set():
             try:
-                if monitor.poll(int(WATCH_S * 1000)):
+                if zmq_poll(ready, wait_ms):
                     self._events()
             except zmq.ZMQError:
                 return           # the context was destroyed under it (a caller that never closed)
             if time.monotonic() < look:
                 continue
             look = time.monotonic() + WATCH_S
-            now = set()
             for fd in tuple(self._conns):
                 try:
                     ioctl(fd, termios.FIONREAD, nbytes)
                 except OSError:
                     continue     # gone
                 if nbytes[0] > QUEUED_MAX:
-                    now.add(fd)
-            for fd in now & over:
-                self._drop(fd, f"kept over {QUEUED_MAX} bytes unread")
-            over = now
+                    self._drop(fd, f"kept over {QUEUED_MAX} bytes unread")
 
     def close(self, linger_ms: int = 0):
         """Close; messages still queued are sent for up to ``linger_ms`` (while the context lives)."""
