@@ -1,6 +1,7 @@
 """The stream layer on real ZeroMQ sockets (loopback, random ports, linger 0, timed receives):
 the message schema, the meta last-value cache, bounded queues, drop counting, control."""
 
+import random
 import re
 import threading
 import time
@@ -15,7 +16,7 @@ from armcapd import pose
 from armcapd.errors import ArmcapError
 from armcapd.stream import arrays, control, messages, packing
 from armcapd.stream.client import Subscriber
-from armcapd.stream.publish import Publisher, StreamError
+from armcapd.stream.publish import QUEUED_MAX, REFUSED_PER_PEER, Publisher, StreamError
 
 ANY = "tcp://127.0.0.1:*"
 META = {"v": messages.SCHEMA_VERSION, "name": "armcapd", "type": "MoCap", "marker": "meta-1"}
@@ -170,8 +171,6 @@ def test_flooders_are_dropped_one_after_another_and_nobody_else(ctx, pub):
     """Each peer past REFUSED_PER_PEER refused subscriptions is shut down, a later one on the
     fd an earlier one freed too; a subscriber on a connection of its own keeps its
     subscription and its messages."""
-    from armcapd.stream.publish import REFUSED_PER_PEER
-
     sub = ctx.socket(zmq.SUB)
     sub.setsockopt(zmq.LINGER, 0)
     sub.setsockopt(zmq.SUBSCRIBE, messages.POSE)
@@ -203,10 +202,6 @@ def test_a_peer_that_keeps_bytes_unread_is_dropped_while_the_loop_is_busy(ctx, p
     loop is busy elsewhere (it never touches the socket: nothing but the watcher can act; a
     loop that publishes meanwhile would have libzmq take the whole flood into its record in
     one call); a subscriber beside it keeps its messages."""
-    import random
-
-    from armcapd.stream.publish import QUEUED_MAX
-
     sub = ctx.socket(zmq.SUB)
     sub.setsockopt(zmq.LINGER, 0)
     sub.setsockopt(zmq.SUBSCRIBE, messages.POSE)
