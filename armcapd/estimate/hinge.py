@@ -168,11 +168,6 @@ def _wrap(a):
 
 
 @njit(cache=True, nogil=True, _nrt=False)
-def _dot(a, i, b, j):
-    return a[i] * b[j] + a[i + 1] * b[j + 1] + a[i + 2] * b[j + 2]
-
-
-@njit(cache=True, nogil=True, _nrt=False)
 def _centre_force(w, wp, wpp, f, o, ih2, p, off):
     """f + dw x r + w x (w x r) (sensor frame) for the sensor at o (0, 3) of the 6-vectors w,
     f; dw = (wp - wpp) ih2; r = p[off:off+3]."""
@@ -310,7 +305,10 @@ def hinge_step(E1, E2, r1, r2, w, f, h, p, s, tares):
         s[HS_N] = 0.0
         s[HS_INIT] = full * _off_axis_weight(f, p)
         s[HS_BETA] = 0.0
-    dth = _dot(r2, 0, p, HP_E2) - _dot(r1, 0, p, HP_E1) - s[HS_BETA] * h
+    # the step's turn about the hinge, rad (r2 . e2 - r1 . e1; written out: a helper called with
+    # these literal offsets would be compiled once per offset)
+    dth = (r2[0] * p[HP_E2] + r2[1] * p[HP_E2 + 1] + r2[2] * p[HP_E2 + 2]
+           - (r1[0] * p[HP_E1] + r1[1] * p[HP_E1 + 1] + r1[2] * p[HP_E1 + 2]) - s[HS_BETA] * h)
     if s[HS_N] == 0.0:
         s[HS_THETA] = _relative_theta(E1, E2, p)
     else:
