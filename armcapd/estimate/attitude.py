@@ -137,7 +137,9 @@ S_CALM = 98        # 1: calm (rest_step's thresholds) since the last anchor
 S_BSNAP = 99       # the bias at the current rest's last snapshot (3), rad/s
 S_BSNAP2 = 102     # ... at the snapshot before it (3): what a rest's end falls back to
 S_SNAPT = 105      # seconds since the last snapshot
-S_SIZE = 106
+S_FDT = 106        # the step S_FDEC is for, s (0: none yet)
+S_FDEC = 107       # exp(-S_FDT / bias_forget_s): the bias' worth's decay per step in motion
+S_SIZE = 108
 
 
 def make_params(aided=True, rest_tau_s=0.5, rest_gyro_dps=3.0, rest_acc=0.7, rest_bias_dps=0.5,
@@ -259,7 +261,7 @@ def anchor(state, params, dt, b0, b1, b2):
     state[S_CALM] = 1.0
 
 
-@njit(cache=True, nogil=True, _nrt=False)
+@njit(cache=True, nogil=True, inline='always')
 def rest_step(state, params, w, f, dt):
     """Rest detection and the bias at rest for one sample: w (3) raw rates rad/s, f (3) m/s^2,
     dt s since the previous sample. Updates the state; returns True at rest."""
@@ -308,13 +310,14 @@ def rest_step(state, params, w, f, dt):
         g = dt / worth
         for j in range(3):
             state[S_BIAS + j] += g * (w[j] - state[S_BIAS + j])
-        p0 = params[P_BIAS_P0]
+        pr = min(params[P_BIAS_P0] * params[P_BIAS_TAU] / worth, (0.5 * math.pi / 180.0) ** 2)
         for j in range(9):
-            state[S_P + j] = 0.0
-            if j % 4 == 0:
-                state[S_P + j] = min(p0 * params[P_BIAS_TAU] / worth, (0.5 * math.pi / 180.0) ** 2)
+            state[S_P + j] = pr if j % 4 == 0 else 0.0
     else:
-        state[S_WORTH] *= math.exp(-dt / params[P_BIAS_FORGET])
+        if dt != state[S_FDT]:
+            state[S_FDT] = dt
+            state[S_FDEC] = math.exp(-dt / params[P_BIAS_FORGET])
+        state[S_WORTH] *= state[S_FDEC]
     return rest
 
 
@@ -324,8 +327,10 @@ def gate_step(state, params, w, f, dt):
     stage is held: fast now, or within ``fast_hold_s`` after, or within ``fresh_s`` after a
     rest (rest_step counts that down)."""
     w2 = w[0] * w[0] + w[1] * w[1] + w[2] * w[2]
-    fn = math.sqrt(f[0] * f[0] + f[1] * f[1] + f[2] * f[2])
-    if w2 > params[P_FAST_W] * params[P_FAST_W] or abs(fn - G) > params[P_FAST_A]:
+    f2 = f[0] * f[0] + f[1] * f[1] + f[2] * f[2]   # ||f| - g| > fast_a, without the root:
+    hi = G + params[P_FAST_A]
+    lo = G - params[P_FAST_A]
+    if w2 > params[P_FAST_W] * params[P_FAST_W] or f2 > hi * hi or (lo > 0.0 and f2 < lo * lo):
         state[S_HOLD] = params[P_FAST_HOLD]
         return True
     if state[S_HOLD] > 0.0:
@@ -347,7 +352,7 @@ def _butter_coeffs(state, tau, dt):
     state[S_LPDT] = dt
 
 
-@njit(cache=True, nogil=True, _nrt=False)
+@njit(cache=True, nogil=True, inline='always')
 def hold_step(E, state, f, dt):
     """A held sample: the filter stands still; what the world specific force E f (f (3) m/s^2,
     sensor frame) differs from its output is integrated over dt s, for the next fed sample."""

@@ -180,6 +180,7 @@ STATE = Layout("S_", (
     ("NTARES", 1, "count", "tares done"),
     ("SCOUNT", 1, "count", "samples in the SSUM sums"),
     ("RSUM", 15, "SI", "sums over the ring (RING_STRIDE)"),
+    ("RWRAPS", 1, "count", "the ring's wraps since its sums were last recomputed exactly"),
     ("HSUM", 3, "m/s^2", "sum of the ring's world accelerations over its newest half"),
     ("ZUPT", 1, "0/1", "1: the velocity was held at zero at the previous sample"),
     ("ATT1", _att.S_SIZE, "SI", "sensor 1's aided attitude state (attitude.py's S_* within)"),
@@ -200,6 +201,10 @@ STATE = Layout("S_", (
                       "between samples): integrate allocates nothing"),
 ))
 RING_STRIDE = 15
+#: the ring's running sums are recomputed exactly every this many wraps (their rounding drift is
+#: ~1 ulp of the sums per sample; the re-sum, a serial chain of RING_STRIDE x window adds, cost
+#: ~7 % of the kernel done at every wrap)
+RESUM_WRAPS = 64
 assert STATE.offsets["E2"] == STATE.offsets["E1"] + 9   # integrate's views of both sensors'
 assert STATE.offsets["ATT2"] == STATE.offsets["ATT1"] + _att.S_SIZE   # frames and aided states
 S_RING = STATE.size
@@ -348,6 +353,7 @@ def reconnect(state):
     for i in (S_NHIST, S_CALM, S_STILLN, S_ZUPT, S_RI, S_RN, S_PEND):
         state[i] = 0.0
     state[S_RSUM:S_RSUM + RING_STRIDE] = 0.0
+    state[S_RING:] = 0.0
     state[S_HSUM:S_HSUM + 3] = 0.0
     request_tare(state)
     state[S_PERSIST] = float(int(state[S_PERSIST]) | RECONNECTED)
@@ -482,6 +488,8 @@ def _skip(state, ds):
     state[S_RI] = 0.0
     for o in range(RING_STRIDE):
         state[S_RSUM + o] = 0.0
+    for o in range(S_RING, state.shape[0]):
+        state[o] = 0.0
     for o in range(3):
         state[S_HSUM + o] = 0.0
     state[S_STILLN] = 0.0
@@ -490,13 +498,11 @@ def _skip(state, ds):
 
 
 @njit(cache=True, nogil=True, _nrt=False)
-def _ring_put(state, base, o, x, full):
-    """Ring slot base + o <- x, its sum updated (the old value out first when the ring is full)."""
-    r = state[S_RSUM + o]
-    if full:
-        r -= state[base + o]
+def _ring_put(state, base, o, x):
+    """Ring slot base + o <- x, its sum updated (the old value out first: 0 until the ring is
+    full, its slots zeroed where the ring restarts)."""
+    state[S_RSUM + o] = (state[S_RSUM + o] - state[base + o]) + x
     state[base + o] = x
-    state[S_RSUM + o] = r + x
 
 
 @njit(cache=True, nogil=True, inline='always')
@@ -509,27 +515,24 @@ def _ring(state, gyro, acc, k, E1, tared, nwin, half):
     full = rn >= nwin
     for s in range(2):
         for j in range(3):
-            _ring_put(state, base, 3 * s + j, gyro[k, s, j], full)
+            _ring_put(state, base, 3 * s + j, gyro[k, s, j])
     for s in range(2):
         for j in range(3):
-            _ring_put(state, base, 6 + 3 * s + j, acc[k, s, j], full)
+            _ring_put(state, base, 6 + 3 * s + j, acc[k, s, j])
     if tared:
         a0, a1, a2 = mat_vec(E1, acc[k, 0, 0], acc[k, 0, 1], acc[k, 0, 2])
         a2 -= G
     else:
         a0 = a1 = a2 = 0.0
     for j, x in enumerate((a0, a1, a2)):
-        _ring_put(state, base, 12 + j, x, full)
+        _ring_put(state, base, 12 + j, x)
     if half >= 1:
         d = ri - half   # (ri - half) mod nwin: ri < nwin, half <= nwin / 2
         if d < 0:
             d += nwin
         drop = S_RING + RING_STRIDE * d + 12
-        for j, x in enumerate((a0, a1, a2)):
-            hs = state[S_HSUM + j] + x
-            if rn >= half:
-                hs -= state[drop + j]
-            state[S_HSUM + j] = hs
+        for j, x in enumerate((a0, a1, a2)):   # (the dropped slot is 0 until half are in)
+            state[S_HSUM + j] = (state[S_HSUM + j] + x) - state[drop + j]
     ri += 1
     if ri == nwin:
         ri = 0
@@ -538,7 +541,11 @@ def _ring(state, gyro, acc, k, E1, tared, nwin, half):
         rn += 1.0
         state[S_RN] = rn
     if ri == 0 and rn >= nwin:
-        _ring_resum(state, nwin, ri)
+        w = state[S_RWRAPS] + 1.0
+        if w >= RESUM_WRAPS:
+            _ring_resum(state, nwin, ri)
+            w = 0.0
+        state[S_RWRAPS] = w
 
 
 @njit(cache=True, nogil=True, inline='always')
