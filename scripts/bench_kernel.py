@@ -275,6 +275,10 @@ def main(argv=None):
         print(f"  kernel / vqf updateBatch: {k_rate / vqf_rate:8.1f}x (strapdown "
               f"{med['strapdown'] / vqf_rate:.1f}x; per CPU second {med_cpu['kernel'] / med_cpu['vqf']:.1f}x, "
               f"strapdown {med_cpu['strapdown'] / med_cpu['vqf']:.1f}x)")
+        for name in ("kernel", "strapdown"):   # each turn's pair saw the same load
+            r = np.array(times["vqf"]) / np.array(times[name])
+            print(f"    {name} / vqf per turn: median {np.median(r):.2f}x, min {r.min():.2f}x, "
+                  f"max {r.max():.2f}x")
         print(f"  fusion + kernel / vqf updateBatch: {fu_rate / vqf_rate:8.1f}x (required >= 2)")
     print(f"  kernel {k_rate / 1e6:.2f} M, fusion + kernel {fu_rate / 1e6:.2f} M samples/s per "
           f"sensor (both sensors; {2 * k_rate / 1e6:.2f} M and {2 * fu_rate / 1e6:.2f} M "

@@ -66,9 +66,11 @@ Per sample, in this order (:func:`orientations` is the batch driver):
 ``attitude = "strapdown"`` (``aided`` 0) runs stage 2 alone: pure integration with the gyro
 biases of the tare and of the kernel's re-tares. Measured cost: scripts/bench_attitude.py (ns/sample, aided and strapdown).
 
-The stages the estimator kernel calls are compiled without numba's reference counting
-(``_nrt=False``; they allocate nothing and return no array): an array argument is otherwise an
-atomic incref/decref pair per call.
+The stages every sample of the estimator kernel runs, :func:`rest_step` and :func:`hold_step`, are
+``inline='always'`` (numba splices them into the caller: no call with its arrays passed field by
+field); the others it calls are compiled without numba's reference counting (``_nrt=False``;
+they allocate nothing and return no array): an array argument is otherwise an atomic
+incref/decref pair per call.
 """
 
 from __future__ import annotations
