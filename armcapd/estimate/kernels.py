@@ -484,12 +484,13 @@ def _skip(state, ds):
     joins the next step; the still detection restarts (ring, counts); motion is assumed."""
     state[S_PEND] += ds
     state[S_CALM] = 0.0
+    if state[S_RN] != 0.0:   # else no sample went in since it was last zeroed (a run of skips)
+        for o in range(S_RING, state.shape[0]):
+            state[o] = 0.0
     state[S_RN] = 0.0
     state[S_RI] = 0.0
     for o in range(RING_STRIDE):
         state[S_RSUM + o] = 0.0
-    for o in range(S_RING, state.shape[0]):
-        state[o] = 0.0
     for o in range(3):
         state[S_HSUM + o] = 0.0
     state[S_STILLN] = 0.0
