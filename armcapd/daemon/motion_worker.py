@@ -19,9 +19,10 @@ The wire, every number native float64/int64 raw bytes (nothing pickled):
   f1 (n, 3), w1 (n, 3)]`` (consecutive tared pose rows, a batch of :data:`.motions.BATCH_S`,
   sensor 1's specific force m/s^2 and rate rad/s),
   ``[STOP]``;
-- worker -> daemon: ``[READY]`` (warm), ``[MOTION, (gen, seq1), body, (delta, v_end)]`` (the
-  ``motion`` map's bytes; the anchor's seq; the position change there and the end velocity,
-  m and m/s, world frame), ``[BYE]`` (stopped).
+- worker -> daemon: ``[READY]`` (warm), ``[MOTION, (gen, seq1), body, (delta, v_end,
+  acc_bias)]`` (the ``motion`` map's bytes; the anchor's seq; the position change there and
+  the end velocity, m and m/s, world frame; the upper-arm accelerometer's bias the correction
+  found, m/s^2, its frame), ``[BYE]`` (stopped).
 """
 
 from __future__ import annotations
@@ -98,7 +99,7 @@ class Corrector:
         shift = mv.p - live[:, 0]
         pos = {key: live[1:, i] + shift[1:] for i, key in enumerate(messages.MOTION_VECTORS)}
         body = arrays.pack_motion(int(seq[1]), int(seq[-1]), t[1:], pos)
-        return [MOTION, ints(self.gen, int(seq[-1])), body, floats(shift[-1], mv.v[-1])]
+        return [MOTION, ints(self.gen, int(seq[-1])), body, floats(shift[-1], mv.v[-1], mv.acc_bias)]
 
 
 def warm():

@@ -239,8 +239,8 @@ class MotionWorker:
                 return
             settled = self._last_moving < seq1
             kernels.set_motion_end(state, state[kernels.S_POS:kernels.S_POS + 3] + end[:3],
-                                   end[3:].copy() if settled else state[kernels.S_VEL:kernels.S_VEL + 3].copy(),
-                                   settled)
+                                   end[3:6].copy() if settled else state[kernels.S_VEL:kernels.S_VEL + 3].copy(),
+                                   settled, end[6:9].copy())
 
     def rebase(self):
         """The live position was reset (``reset-position``): the motions start afresh, from

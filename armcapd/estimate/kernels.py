@@ -19,9 +19,15 @@ of k-1 missing samples (``dseq = k``) is one step of k sample periods on the sam
 
 Position (``[estimator] shoulder = "fixed"``: the sensor at d1 along the upper arm from the
 shoulder, held at the world origin, nothing integrated; else): the upper-arm sensor's specific
-force rotated into the world plus ``(0, 0, -g)``, integrated twice by the trapezoid rule. The velocity is held at zero in a still once it has
-lasted two windows, if the velocity is below V_ZUPT then, else once it has lasted ``n_min`` (a
-pause of the arm while the body carries it looks still for a moment), and when such a still ends it restarts from the integral of the acceleration over
+force rotated into the world plus ``(0, 0, -g)``, integrated twice by the trapezoid rule; the
+accelerometer's bias a corrected motion found (``ABIAS``, from :func:`set_motion_end`) is
+taken out of the specific force, and the part of it the last re-tare's tilt took in
+(``ATILT``, the horizontal part of ``E1 ABIAS`` then) put back, so that only what the correction
+could not see drifts. The velocity is held at zero in a still once it has
+lasted two windows, if the velocity is below V_ZUPT then, else once it has lasted
+:data:`~armcapd.estimate.motions.MIN_STILL_S` (or ``n_min`` if shorter; a pause of the arm
+while the body carries it looks still for a moment, a still that long is one for the motions'
+correction too: what the live velocity still has then is the motion's drift), and when such a still ends it restarts from the integral of the acceleration over
 the window (the motion may have begun there, below the thresholds).
 
 The shoulder held (the links known, ``P_SHACC`` > 0): from each still on, while the shoulder's
@@ -113,7 +119,7 @@ from armcapd import pose as _pose
 from armcapd.estimate import attitude as _att
 from armcapd.estimate import hinge as _hg
 from armcapd.estimate.layout import Layout
-from armcapd.estimate.motions import SHOULDER_ACC, SHOULDER_S
+from armcapd.estimate.motions import MIN_STILL_S, SHOULDER_ACC, SHOULDER_S
 from armcapd.estimate.rotation import (ORTHO_EVERY, cross, dot, expmap9, level, magnus,
                                        magnus_terms, mat_vec, mul_right9, orthonormalize,
                                        quaternion)
@@ -138,6 +144,7 @@ PARAMS = Layout("P_", (
     ("NTARE", 1, "samples", "the tare averages this many samples"),
     ("RETARE", 1, "0/1", "1: re-tare in stills after motion"),
     ("NZUPT", 1, "samples", "the velocity is held at zero once a still has lasted this long"),
+    ("NHOLD", 1, "samples", "... whatever the velocity is, once it has lasted this long"),
     ("ARM", 1, "enum", "1: a calibration (the arm; heading from the elbow axis), 0: orientations "
                        "only, ARM_FIXED_SHOULDER: the arm with the shoulder at the world origin"),
     ("AIDED", 1, "0/1", "1: attitude aided (attitude.py's stages per sensor), 0: strapdown"),
@@ -197,6 +204,11 @@ STATE = Layout("S_", (
     ("PINT", 3, "m", "the double integral of the sensor's acceleration (POS where the shoulder "
                      "is not held)"),
     ("VINT", 3, "m/s", "its velocity"),
+    ("ABIAS", 3, "m/s^2", "the upper-arm accelerometer's bias (its frame) the last corrected "
+                          "motion found (set_motion_end; 0 from the tare): taken out of the "
+                          "position's acceleration"),
+    ("ATILT", 3, "m/s^2", "the horizontal part of E1 ABIAS at the last re-tare (its tilt took "
+                          "that in): put back into the position's acceleration"),
     ("TMP", 39, "SI", "scratch of the current sample (a 3x3 rotation, 3-vectors; meaningless "
                       "between samples): integrate allocates nothing"),
 ))
@@ -284,6 +296,7 @@ def make_params(rate, e1, e2, L1, L2, l1, l2, d1, gyro_dps, acc_g, window_s, min
     p[P_NTARE] = max(nwin, round(tare_s * rate))
     p[P_RETARE] = 1.0 if retare else 0.0
     p[P_NZUPT] = 2 * nwin
+    p[P_NHOLD] = min(p[P_NMIN], max(p[P_NZUPT], round(MIN_STILL_S * rate)))
     p[P_ARM] = (ARM_FIXED_SHOULDER if fixed_shoulder else 1.0) if arm else 0.0
     p[P_AIDED] = 1.0 if attitude == "aided" else 0.0
     p[P_ATT:P_ATT + _att.P_SIZE] = _att.make_params(aided=attitude == "aided",
@@ -333,10 +346,13 @@ def reset_position(state):
     state[S_VINT:S_VINT + 3] = 0.0
 
 
-def set_motion_end(state, p, v, settled):
+def set_motion_end(state, p, v, settled, acc_bias=None):
     """Go on from the upper-arm sensor's position ``p`` (3,) m and velocity ``v`` (3,) m/s
     (a corrected motion's end carried to now); ``settled``: the arm is still, its position is
-    no longer provisional (PROVISIONAL off until it moves again)."""
+    no longer provisional (PROVISIONAL off until it moves again), and ``acc_bias`` (3,) m/s^2,
+    the upper-arm accelerometer's bias (its frame) the correction found, if given, is taken out
+    of the live position's acceleration from now on (ABIAS; ATILT from the frame now, the
+    still's since its re-tare)."""
     d = np.asarray(p) - state[S_POS:S_POS + 3]
     for o in (S_SHREF, S_PINT):
         state[o:o + 3] += d
@@ -344,8 +360,10 @@ def set_motion_end(state, p, v, settled):
     state[S_VEL:S_VEL + 3] = v
     if settled:
         state[S_VINT:S_VINT + 3] = v
-    if settled:
         state[S_PERSIST] = float(int(state[S_PERSIST]) & ~PROVISIONAL)
+        if acc_bias is not None:
+            state[S_ABIAS:S_ABIAS + 3] = acc_bias
+            _absorbed_tilt(state, state[S_E1:S_E1 + 9].reshape(3, 3))
 
 
 def reconnect(state):
@@ -666,7 +684,7 @@ def _orientation(state, gyro, acc, k, h, tared, aided, E12, F12, A12, ap, M, rv,
 
 
 @njit(cache=True, nogil=True, inline='always')
-def _still_count(state, gyro, acc, k, still, nwin, nmin, ntare, nzupt):
+def _still_count(state, gyro, acc, k, still, nwin, nmin, ntare, nzupt, nhold):
     """The current still's length (STILLN, from its beginning nwin - 1 samples back), its
     re-tare sums (SSUM) and the velocity hold; returns (was_zupt, zupt): the hold at the
     previous sample and now."""
@@ -694,7 +712,7 @@ def _still_count(state, gyro, acc, k, still, nwin, nmin, ntare, nzupt):
         state[S_STILLN] = 0.0
         state[S_MOVED] = 1.0
     sn = state[S_STILLN]
-    if sn >= nzupt and not was_zupt and sn < nmin:
+    if sn >= nzupt and not was_zupt and sn < nhold:
         q = 0.0
         for j in range(3):
             q += state[S_VEL + j] * state[S_VEL + j]
@@ -750,6 +768,17 @@ def _tare_done(state, params, E1, E2, f1, f2, ap, A1, A2):
     _att.reset(A2, ap, 1.0 / rate, state[S_BIAS + 3], state[S_BIAS + 4], state[S_BIAS + 5], worth)
     state[S_NTARES] += 1.0
     state[S_MOVED] = 0.0
+    for j in range(3):
+        state[S_ABIAS + j] = 0.0
+        state[S_ATILT + j] = 0.0
+
+
+@njit(cache=True, nogil=True, _nrt=False)
+def _absorbed_tilt(state, E1):
+    """ATILT: what a tilt levelled on the mean specific force took in of the accelerometer's
+    bias ABIAS, the horizontal part of E1 ABIAS (m/s^2, world)."""
+    ax, ay, _ = mat_vec(E1, state[S_ABIAS], state[S_ABIAS + 1], state[S_ABIAS + 2])
+    state[S_ATILT], state[S_ATILT + 1], state[S_ATILT + 2] = ax, ay, 0.0
 
 
 @njit(cache=True, nogil=True, _nrt=False)
@@ -764,6 +793,7 @@ def _retare(state, params, E1, E2, M, fm, A1, A2):
     for j in range(3):
         fm[j] = state[S_SSUM + j] / sn
     level(E1, fm, M)
+    _absorbed_tilt(state, E1)
     for j in range(3):
         fm[j] = state[S_SSUM + 3 + j] / sn
     level(E2, fm, M)
@@ -790,7 +820,10 @@ def _position(state, gyro, acc, k, E1, h, fixed, tared_now, was_zupt, zupt, nwin
     world acceleration (the velocity held at zero in a zupt, restarted from the window's
     acceleration when one ends; zero at the tare), or, while the shoulder is held, the arm
     turning about it (the module's doc)."""
-    ax, ay, az = mat_vec(E1, acc[k, 0, 0], acc[k, 0, 1], acc[k, 0, 2])
+    ax, ay, az = mat_vec(E1, acc[k, 0, 0] - state[S_ABIAS], acc[k, 0, 1] - state[S_ABIAS + 1],
+                         acc[k, 0, 2] - state[S_ABIAS + 2])
+    ax += state[S_ATILT]
+    ay += state[S_ATILT + 1]
     az -= G
     if fixed:
         u0, u1, u2 = mat_vec(E1, L1[0], L1[1], L1[2])
@@ -932,6 +965,7 @@ def integrate(t, dseq, gyro, acc, part_flags, params, state, out):
     half = nwin // 2
     nmin = params[P_NMIN]
     nzupt = params[P_NZUPT]
+    nhold = params[P_NHOLD]
     ntare = params[P_NTARE]
     retare_on = params[P_RETARE] != 0.0
     l1, l2, d1 = params[P_LEN1], params[P_LEN2], params[P_D1]
@@ -988,7 +1022,7 @@ def integrate(t, dseq, gyro, acc, part_flags, params, state, out):
             still = _still(state, gyro, k, tared, nwin, half, gthr2, athr)
             _orientation(state, gyro, acc, k, h, tared, aided, E12, F12, A12, ap, M, rv,
                          wv, fv, h1, terms1, ih1, iden1)
-            was_zupt, zupt = _still_count(state, gyro, acc, k, still, nwin, nmin, ntare, nzupt)
+            was_zupt, zupt = _still_count(state, gyro, acc, k, still, nwin, nmin, ntare, nzupt, nhold)
             tare = _tare(state, gyro, acc, k, still, tare, nwin, gthr2, athr)
             if tare == TARE_RUNNING and state[S_TAREN] >= ntare:
                 _tare_done(state, params, E1, E2, f1, f2, ap, A1, A2)

@@ -9,6 +9,16 @@ anchor is known its rows are corrected (:func:`correct`, the method of
 :mod:`armcapd.offline` on that span alone) from the position the previous motion
 ended at; nothing before the first still (the tare's) is a motion.
 
+The accelerometer's bias carried: each motion's error model (:func:`basis`) is fitted with a
+prior; the gyro's bias and the tilt start from zero at every span (the kernel re-tares them at
+each still), the upper-arm accelerometer's bias (:data:`CARRIED`) from what the motion before
+found, as wide as :data:`PRIOR` (the bias walks; one span's misjudgement is not believed). A
+still alone cannot tell that bias from a tilt (the re-tare's tilt takes its horizontal part in);
+only a motion's turning shows it, a little per motion. On the default rig's repeats
+(``scripts/bench_default_rig.py``, 10 min, offline) it took the worst position error from
+0.33 to 0.25 m. Each motion hands it on (:attr:`Motion.acc_bias`): the daemon takes it out of
+the live position's acceleration (:func:`armcapd.estimate.kernels.set_motion_end`).
+
 The shoulder held: where the rows give the arm (the vector from the shoulder to the upper-arm
 sensor in the world, m), a motion through which the shoulder stays put is not integrated at
 all: the sensor's world acceleration (corrected as above), less what the arm's turning about a
@@ -59,6 +69,8 @@ class Motion:
     geometry: dict = field(default_factory=dict)
     #: the ``extra`` fed with rows i0 .. i1
     extra: np.ndarray | None = None
+    #: the upper-arm accelerometer's bias (3,) the error model found, its frame, m/s^2
+    acc_bias: np.ndarray | None = None
 
 
 @dataclass
@@ -90,6 +102,7 @@ class Motions:
         self.bias = None             # mean rate over the first still (rad/s)
         self.m = None                # samples in edge_s
         self.p_end = np.zeros(3)     # position at the last anchor, m
+        self.prior = None            # the next span's error-model prior mean (K,); None: 0
         self._chunks: list[tuple] = []   # (first row, arrays per COLS)
         self._base = 0               # rows before this are dropped
 
@@ -165,13 +178,14 @@ class Motions:
         views = ((0, loc(max(b - m, c + 1))), (loc(min(a2 + m, d - 1)), loc(d)))
         u = min(max(c, b - m), d)
         e = max(min(a2 + m, d), u + 1)
-        p, v, info = correct(t, E1, f1, w1 - self.bias, ok, views, (loc(u), loc(e)), self.p_end,
-                             (loc(b), loc(a2)), arm)
+        p, v, info, x = correct(t, E1, f1, w1 - self.bias, ok, views, (loc(u), loc(e)),
+                                self.p_end, (loc(b), loc(a2)), arm, self.prior)
+        self.prior = np.where(CARRIED_MASK, x, 0.0)
         self.p_end = p[-1].copy()
         self._drop(d)
         self.stills = [st]
         return [Motion(c, d, p, v, info, {"views": views, "motion": (loc(u), loc(e)),
-                                          "stretch": (b, a2)}, extra)]
+                                          "stretch": (b, a2)}, extra, x[_ACC_BIAS])]
 
     def _rows(self, i0, i1):
         """The held rows i0 .. i1 (inclusive), per COLS."""
@@ -237,6 +251,12 @@ NOISE = {"still_acc": 1e-3 * G, "velocity": 0.005, "position": 0.002}
 _SYM = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
 #: the error model's parameters per span: (name, count)
 PARAMS = (("gyro_gain", 6), ("gyro_bias", 3), ("acc_bias", 3), ("acc_gain", 9), ("tilt", 2))
+#: the error that persists from span to span, the accelerometer's bias (the kernel re-tares the
+#: gyro's bias and the tilt at every still): each span's prior is centred on the last span's
+#: estimate of it, as wide as PRIOR (the bias walks; a span that misjudged it is not believed)
+CARRIED = ("acc_bias",)
+CARRIED_MASK = np.concatenate([np.full(m, k in CARRIED) for k, m in PARAMS])
+_ACC_BIAS = np.concatenate([np.full(m, k == "acc_bias") for k, m in PARAMS])
 _SCALE = {"gyro_bias": np.degrees(1.0), "acc_bias": 1e3 / G, "tilt": np.degrees(1.0)}
 
 
@@ -265,11 +285,13 @@ def basis(t, E, f, w, fw):
     return np.stack(terms), np.array(sigma)
 
 
-def fit_errors(B, sigma, obs):
+def fit_errors(B, sigma, obs, mean=None):
     """The error parameters' posterior mean (K,) given linear observations ``obs``: a list of
-    (H (m, K), y (m,), noise sd): a ridge (Gaussian prior) least squares."""
+    (H (m, K), y (m,), noise sd): a ridge (Gaussian prior: ``mean``, default 0, and sd
+    ``sigma``) least squares."""
+    mean = np.zeros(len(sigma)) if mean is None else mean
     H = np.vstack([h / s for h, _, s in obs] + [np.diag(1.0 / sigma)])
-    y = np.concatenate([yy / s for _, yy, s in obs] + [np.zeros(len(sigma))])
+    y = np.concatenate([yy / s for _, yy, s in obs] + [mean / sigma])
     return np.linalg.lstsq(H, y, rcond=None)[0]
 
 
@@ -317,7 +339,7 @@ def shoulder_acc(t, acc, arm):
     return float(np.linalg.norm(mean(acc) - turning, axis=1).max())
 
 
-def correct(t, E1, f1, w, ok, views, motion, p0, stretch, arm=None):
+def correct(t, E1, f1, w, ok, views, motion, p0, stretch, arm=None, prior=None):
     """One span's positions (n, 3), velocities and report: rows from the previous still's
     anchor to the next's; w the rates less the tare still's mean; ``views`` the two stills'
     (start, stop) rows, ``motion`` (u, e) where the velocity is integrated, ``stretch`` (the
@@ -330,7 +352,7 @@ def correct(t, E1, f1, w, ok, views, motion, p0, stretch, arm=None):
     fw = np.einsum("kij,kj->ki", E1, f1)
     acc = world_acc(E1, f1, ok)
     B, sigma = basis(t, E1, f1, w, fw)
-    x = fit_errors(B, sigma, still_obs(B, acc, views, motion, t))
+    x = fit_errors(B, sigma, still_obs(B, acc, views, motion, t), prior)
     acc = acc - np.einsum("k,kij->ij", x, B)
     v, drift = closed_velocity(t, acc, *motion)
     # the last row is the next still's anchor, its frame re-tared: a step, not a motion
@@ -344,4 +366,4 @@ def correct(t, E1, f1, w, ok, views, motion, p0, stretch, arm=None):
     info = {"start_s": float(t[m0]), "stop_s": float(t[m1]), "velocity_drift_ms": drift.tolist(),
             "error_model": report(x), "shoulder_held": bool(sh < SHOULDER_ACC),
             "shoulder_acc_ms2": float(sh) if np.isfinite(sh) else None}
-    return p, v, info
+    return p, v, info, x
