@@ -137,7 +137,7 @@ def test_motions_are_process_and_live_positions_follow_them(tmp_path, paper):
             x = np.array(m[key], dtype=float)
             assert x.shape == (len(k), 3) and np.isfinite(x).all()
             assert np.abs(x - rows[k, sl]).max() <= 1e-3, key
-        # against the truth (seed 0: 2.9-7.0 cm; the causal integral drifts 15-40 cm a throw):
+        # against the truth (seed 0: 0.0-2.3 cm; the causal integral drifts 15-40 cm a throw):
         # the motion's displacement of the sensor, and its path
         s1 = np.array(m["sensor1"])
         tr = truth["sensor1"][k]
