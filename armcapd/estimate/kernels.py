@@ -23,11 +23,12 @@ force rotated into the world plus ``(0, 0, -g)``, integrated twice by the trapez
 accelerometer's bias a corrected motion found (``ABIAS``, from :func:`set_motion_end`) is
 taken out of the specific force, and the part of it the last re-tare's tilt took in
 (``ATILT``, the horizontal part of ``E1 ABIAS`` then) put back, so that only what the correction
-could not see drifts. The velocity is held at zero in a still once it has
-lasted two windows, if the velocity is below V_ZUPT then, else once it has lasted
-:data:`~armcapd.estimate.motions.MIN_STILL_S` (or ``n_min`` if shorter; a pause of the arm
-while the body carries it looks still for a moment, a still that long is one for the motions'
-correction too: what the live velocity still has then is the motion's drift), and when such a still ends it restarts from the integral of the acceleration over
+could not see drifts. The velocity is held at zero in a still once it has lasted two windows,
+if the velocity is below V_ZUPT then, else once it has lasted
+:data:`~armcapd.estimate.motions.MIN_STILL_S` (or ``n_min`` if shorter: a pause of the arm while
+the body carries it looks still for a moment, but a still that long is one for the motions'
+correction too, and what the live velocity still has then is the motion's drift); when such a
+still ends the velocity restarts from the integral of the acceleration over
 the window (the motion may have begun there, below the thresholds).
 
 The shoulder held (the links known, ``P_SHACC`` > 0): from each still on, while the shoulder's

@@ -345,7 +345,8 @@ def correct(t, E1, f1, w, ok, views, motion, p0, stretch, arm=None, prior=None):
     (start, stop) rows, ``motion`` (u, e) where the velocity is integrated, ``stretch`` (the
     previous still's end, the next's start), all local; p0 the position at the first row;
     ``arm`` (n, 3) m, the shoulder to the sensor in the world: the shoulder held where it
-    stays put (see the module's doc)."""
+    stays put (see the module's doc); ``prior`` (K,) the error model's prior mean (None: 0).
+    Also returns the fitted parameters (K,), PARAMS in order, SI."""
     E1 = np.where(ok[:, None, None], E1, 0.0)
     f1 = np.where(ok[:, None], f1, 0.0)
     w = np.where(ok[:, None], w, 0.0)
