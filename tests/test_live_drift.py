@@ -65,7 +65,7 @@ def test_a_still_holds_the_velocity_once_it_lasted_min_still_s(paper):
 
 
 def test_the_bias_a_correction_found_is_taken_out_of_the_next_motion(paper):
-    """True inputs but for a 5.4 mg bias on the upper-arm accelerometer: the re-tare's tilt
+    """True inputs but for a 5.5 mg bias on the upper-arm accelerometer: the re-tare's tilt
     takes it in, and through the next throw the live position drifts (~9 cm); given the bias
     (what set_motion_end gets from a corrected motion) in the still before, a fraction of that
     is left."""
