@@ -347,13 +347,13 @@ def reset_position(state):
     state[S_VINT:S_VINT + 3] = 0.0
 
 
-def set_motion_end(state, p, v, settled, acc_bias=None):
+def set_motion_end(state, p, v, settled, acc_bias):
     """Go on from the upper-arm sensor's position ``p`` (3,) m and velocity ``v`` (3,) m/s
     (a corrected motion's end carried to now); ``settled``: the arm is still, its position is
     no longer provisional (PROVISIONAL off until it moves again), and ``acc_bias`` (3,) m/s^2,
-    the upper-arm accelerometer's bias (its frame) the correction found, if given, is taken out
-    of the live position's acceleration from now on (ABIAS; ATILT from the frame now, the
-    still's since its re-tare)."""
+    the upper-arm accelerometer's bias (its frame) the correction found, is taken out of the
+    live position's acceleration from now on (ABIAS; ATILT from the frame now, the still's
+    since its re-tare; not settled: left for the next correction)."""
     d = np.asarray(p) - state[S_POS:S_POS + 3]
     for o in (S_SHREF, S_PINT):
         state[o:o + 3] += d
@@ -362,9 +362,8 @@ def set_motion_end(state, p, v, settled, acc_bias=None):
     if settled:
         state[S_VINT:S_VINT + 3] = v
         state[S_PERSIST] = float(int(state[S_PERSIST]) & ~PROVISIONAL)
-        if acc_bias is not None:
-            state[S_ABIAS:S_ABIAS + 3] = acc_bias
-            _absorbed_tilt(state, state[S_E1:S_E1 + 9].reshape(3, 3))
+        state[S_ABIAS:S_ABIAS + 3] = acc_bias
+        _absorbed_tilt(state, state[S_E1:S_E1 + 9].reshape(3, 3))
 
 
 def reconnect(state):

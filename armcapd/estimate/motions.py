@@ -255,8 +255,15 @@ PARAMS = (("gyro_gain", 6), ("gyro_bias", 3), ("acc_bias", 3), ("acc_gain", 9), 
 #: gyro's bias and the tilt at every still): each span's prior is centred on the last span's
 #: estimate of it, as wide as PRIOR (the bias walks; a span that misjudged it is not believed)
 CARRIED = ("acc_bias",)
-CARRIED_MASK = np.concatenate([np.full(m, k in CARRIED) for k, m in PARAMS])
-_ACC_BIAS = np.concatenate([np.full(m, k == "acc_bias") for k, m in PARAMS])
+
+
+def _mask(names):
+    """The parameters (K,) of the PARAMS named."""
+    return np.concatenate([np.full(m, k in names) for k, m in PARAMS])
+
+
+CARRIED_MASK = _mask(CARRIED)
+_ACC_BIAS = _mask(("acc_bias",))
 _SCALE = {"gyro_bias": np.degrees(1.0), "acc_bias": 1e3 / G, "tilt": np.degrees(1.0)}
 
 
