@@ -141,7 +141,9 @@ S_BSNAP2 = 102     # ... at the snapshot before it (3): what a rest's end falls 
 S_SNAPT = 105      # seconds since the last snapshot
 S_FDT = 106        # the step S_FDEC is for, s (0: none yet)
 S_FDEC = 107       # exp(-S_FDT / bias_forget_s): the bias' worth's decay per step in motion
-S_SIZE = 108
+S_KDT = 108       # the step S_KREST is for, s (0: none yet)
+S_KREST = 109     # the rest low-pass' gain dt / (rest_tau_s + dt) once the calm stretch is that long
+S_SIZE = 110
 
 
 def make_params(aided=True, rest_tau_s=0.5, rest_gyro_dps=3.0, rest_acc=0.7, rest_bias_dps=0.5,
@@ -264,29 +266,41 @@ def anchor(state, params, dt, b0, b1, b2):
 
 
 @njit(cache=True, nogil=True, inline='always')
-def rest_step(state, params, w, f, dt):
-    """Rest detection and the bias at rest for one sample: w (3) raw rates rad/s, f (3) m/s^2,
-    dt s since the previous sample. Updates the state; returns True at rest."""
-    k = dt / (min(state[S_REST_T], params[P_REST_TAU]) + dt)  # the calm stretch's mean
-    dw2 = 0.0
-    da2 = 0.0
-    db2 = 0.0
-    for j in range(3):
-        state[S_RW + j] += k * (w[j] - state[S_RW + j])
-        state[S_RA + j] += k * (f[j] - state[S_RA + j])
-        v = w[j] - state[S_RW + j]
-        dw2 += v * v
-        v = f[j] - state[S_RA + j]
-        da2 += v * v
-        v = state[S_RW + j] - state[S_BIAS + j]
-        db2 += v * v
+def rest_step(state, params, w0, w1, w2, f0, f1, f2, dt):
+    """Rest detection and the bias at rest for one sample: (w0, w1, w2) raw rates rad/s,
+    (f0, f1, f2) m/s^2, dt s since the previous sample. Updates the state; returns True at
+    rest."""
+    rt = state[S_REST_T]
+    tau = params[P_REST_TAU]
+    if rt == 0.0:     # motion: the mean restarts (dt / (0 + dt) is 1 exactly)
+        k = 1.0
+    elif rt >= tau and dt == state[S_KDT]:
+        k = state[S_KREST]
+    else:
+        k = dt / (min(rt, tau) + dt)  # the calm stretch's mean
+        if rt >= tau:
+            state[S_KDT] = dt
+            state[S_KREST] = k
+    rw0 = state[S_RW] + k * (w0 - state[S_RW])
+    rw1 = state[S_RW + 1] + k * (w1 - state[S_RW + 1])
+    rw2 = state[S_RW + 2] + k * (w2 - state[S_RW + 2])
+    ra0 = state[S_RA] + k * (f0 - state[S_RA])
+    ra1 = state[S_RA + 1] + k * (f1 - state[S_RA + 1])
+    ra2 = state[S_RA + 2] + k * (f2 - state[S_RA + 2])
+    state[S_RW], state[S_RW + 1], state[S_RW + 2] = rw0, rw1, rw2
+    state[S_RA], state[S_RA + 1], state[S_RA + 2] = ra0, ra1, ra2
+    b0, b1, b2 = state[S_BIAS], state[S_BIAS + 1], state[S_BIAS + 2]
+    dw2 = (w0 - rw0) * (w0 - rw0) + (w1 - rw1) * (w1 - rw1) + (w2 - rw2) * (w2 - rw2)
+    da2 = (f0 - ra0) * (f0 - ra0) + (f1 - ra1) * (f1 - ra1) + (f2 - ra2) * (f2 - ra2)
+    db2 = (rw0 - b0) * (rw0 - b0) + (rw1 - b1) * (rw1 - b1) + (rw2 - b2) * (rw2 - b2)
     pw, pa, pb = params[P_REST_W], params[P_REST_A], params[P_REST_DB]
     if dw2 < pw * pw and da2 < pa * pa and db2 < pb * pb:
-        state[S_REST_T] += dt
+        rt += dt
     else:
-        state[S_REST_T] = 0.0
+        rt = 0.0
         state[S_CALM] = 0.0
-    rest = state[S_REST_T] >= params[P_REST_T]
+    state[S_REST_T] = rt
+    rest = rt >= params[P_REST_T]
     was = state[S_REST] != 0.0
     state[S_REST] = 1.0 if rest else 0.0
     if rest and not was:   # a rest begins: its snapshots
@@ -302,7 +316,7 @@ def rest_step(state, params, w, f, dt):
         state[S_FRESH] -= dt
     if rest:
         state[S_SNAPT] += dt
-        if state[S_SNAPT] >= params[P_REST_TAU]:
+        if state[S_SNAPT] >= tau:
             for j in range(3):
                 state[S_BSNAP2 + j] = state[S_BSNAP + j]
                 state[S_BSNAP + j] = state[S_BIAS + j]
@@ -310,8 +324,9 @@ def rest_step(state, params, w, f, dt):
         worth = min(state[S_WORTH] + dt, params[P_BIAS_TAU])
         state[S_WORTH] = worth
         g = dt / worth
-        for j in range(3):
-            state[S_BIAS + j] += g * (w[j] - state[S_BIAS + j])
+        state[S_BIAS] += g * (w0 - state[S_BIAS])
+        state[S_BIAS + 1] += g * (w1 - state[S_BIAS + 1])
+        state[S_BIAS + 2] += g * (w2 - state[S_BIAS + 2])
         pr = min(params[P_BIAS_P0] * params[P_BIAS_TAU] / worth, (0.5 * math.pi / 180.0) ** 2)
         for j in range(9):
             state[S_P + j] = pr if j % 4 == 0 else 0.0
@@ -497,7 +512,7 @@ def step(E, state, params, w, f, h):
             return False
     aided = params[P_AIDED] != 0.0
     if aided and h > 0.0:
-        rest_step(state, params, w, f, h)
+        rest_step(state, params, w[0], w[1], w[2], f[0], f[1], f[2], h)
     wc = state[S_WC:S_WC + 3]
     for j in range(3):
         wc[j] = w[j] - state[S_BIAS + j]

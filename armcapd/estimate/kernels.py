@@ -616,13 +616,11 @@ def _frame_step(E, state, gyro, k, s, h, terms, ih, ihp, iden, quadratic, rv):
 
 
 @njit(cache=True, nogil=True, inline='always')
-def _aided_rest(state, gyro, acc, k, h, A, ap, s, wv, fv):
+def _aided_rest(state, gyro, acc, k, h, A, ap, s):
     """Aided, before the step: sensor s's rest and bias (attitude.rest_step); the bias the
     integration's."""
-    for j in range(3):
-        wv[j] = gyro[k, s, j]
-        fv[j] = acc[k, s, j]
-    _att.rest_step(A, ap, wv, fv, h)
+    _att.rest_step(A, ap, gyro[k, s, 0], gyro[k, s, 1], gyro[k, s, 2], acc[k, s, 0],
+                   acc[k, s, 1], acc[k, s, 2], h)
     for j in range(3):
         state[S_BIAS + 3 * s + j] = A[_att.S_BIAS + j]
 
@@ -654,7 +652,7 @@ def _orientation(state, gyro, acc, k, h, tared, aided, E12, F12, A12, ap, M, rv,
     if tared and state[S_NHIST] >= 1:
         if aided:
             for s in range(2):
-                _aided_rest(state, gyro, acc, k, h, A12[s], ap, s, wv, fv)
+                _aided_rest(state, gyro, acc, k, h, A12[s], ap, s)
         quadratic = state[S_NHIST] >= 2
         hp = state[S_HP]
         if h == h1 and (hp == h1 or not quadratic):
