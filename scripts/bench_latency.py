@@ -4,8 +4,14 @@ Runs ``armcapd run`` (the synthetic rig, real time) in its own process and subsc
 this one. Latency: host CLOCK_MONOTONIC at receipt minus the pose's ``t_mono_ns`` (its block's
 arrival from the driver), as p50/p99/p99.9/max per window. CPU: the daemon's user+system time
 over the run (with its motion worker process's), as a percentage of one core. Loss: samples missing from ``seq`` over the whole run.
-Baseline, measured first in the same run: a bare ZeroMQ publisher process sending one small
-message per millisecond to the same kind of subscriber.
+Baselines, measured first in the same run: a bare ZeroMQ publisher process sending one small
+message per millisecond to the same kind of subscriber; and the machine's own, a thread sleeping
+1 ms at a time, ordinary and SCHED_FIFO: how often it wakes over 2 ms late. On this project's
+VMs an ordinary one does so up to about once a second, 2-5 ms late, on an otherwise idle
+machine (perf's sched_switch trace shows the VM's own threads, its memory reclaim's
+``kdamond``/``idle-reclaim`` and its agent, holding a core for 2-125 ms), a SCHED_FIFO one
+never: each such wake-up caught by an ordinary subscriber delays a whole block of poses, which
+sets its p99.9 there, with motions or without; ``--subscriber-realtime`` takes it away.
 
 Required (issue 4): median over the windows of p99 <= 1 ms and of p99.9 <= 3 ms, CPU <= 10 %
 of one core, nothing lost.
@@ -169,6 +175,41 @@ def baseline(ctx, seconds):
     return figures(lat[200:])   # the first 0.2 s: connection set-up
 
 
+def oversleeps(seconds: float, late_ms: float = 2.0) -> dict:
+    """The machine's own baseline: a thread sleeping 1 ms at a time for ``seconds``; ``n``
+    sleeps, ``late`` those that woke over ``late_ms`` late, ``max_ms`` the latest. What an
+    ordinary thread waits behind (the kernel's own threads, a VM's reclaim, other tenants)
+    shows here as it does in a subscriber's tail."""
+    n = late = 0
+    worst = 0.0
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        t0 = time.monotonic()
+        time.sleep(0.001)
+        over = (time.monotonic() - t0) * 1e3 - 1.0
+        n += 1
+        late += over > late_ms
+        worst = max(worst, over)
+    return {"n": n, "late": late, "max_ms": worst}
+
+
+def machine_baseline(seconds: float, fifo: int) -> str:
+    """:func:`oversleeps` in a child process, ordinary and, where permitted, SCHED_FIFO ``fifo``
+    (0: ordinary only), as one line."""
+    parts = []
+    for prio in (0, fifo) if fifo else (0,):
+        out = subprocess.run([sys.executable, __file__, "--sleeper", str(seconds), str(prio)],
+                             capture_output=True, text=True, timeout=seconds + 60)
+        if out.returncode:
+            parts.append(f"SCHED_FIFO {prio}: not permitted")
+            continue
+        r = msgpack.unpackb(bytes.fromhex(out.stdout.strip()))
+        parts.append(f"{'SCHED_FIFO %d' % prio if prio else 'ordinary'} {r['late']} of {r['n']} "
+                     f"woke > 2 ms late ({r['late'] * 60 / seconds:.0f}/min), latest "
+                     f"{r['max_ms']:.2f} ms late")
+    return "; ".join(parts)
+
+
 def cpu_s(proc) -> dict:
     """User+system CPU seconds of ``proc`` (role 0) and of each of its running children (role 1:
     the motion worker, and the kernels' warm-up child while it lives): {pid: (role, s)}."""
@@ -241,9 +282,18 @@ def main():
     ap.add_argument("--skip-cold-start", action="store_true",
                     help="no cold start (an empty numba cache) first: a loaded machine's takes minutes")
     ap.add_argument("--bare-publisher", nargs=2, metavar=("ENDPOINT", "SECONDS"), help=argparse.SUPPRESS)
+    ap.add_argument("--sleeper", nargs=2, metavar=("SECONDS", "FIFO"), help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.bare_publisher:
         bare_publisher(args.bare_publisher[0], float(args.bare_publisher[1]))
+        return 0
+    if args.sleeper:
+        if int(args.sleeper[1]):
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(args.sleeper[1])))
+            except PermissionError:
+                return 1
+        print(msgpack.packb(oversleeps(float(args.sleeper[0]))).hex())
         return 0
 
     ctx = zmq.Context()
@@ -258,6 +308,8 @@ def main():
     print(f"baseline: bare ZeroMQ PUB -> SUB, tcp loopback, 1000 msg/s, {args.baseline:g} s", flush=True)
     base = baseline(ctx, args.baseline)
     show("zmq alone", base)
+    print(f"machine: a thread sleeping 1 ms at a time, {args.baseline / 2:g} s: "
+          f"{machine_baseline(args.baseline / 2, args.realtime_priority or 10)}", flush=True)
 
     tmp = Path(tempfile.mkdtemp(prefix="bench_latency_"))
     cold = tmp / "numba-cache"

@@ -1,7 +1,8 @@
 """scripts/bench_latency.py's measurement, for real over a ZeroMQ PUB/SUB pair on loopback: each
 pose's latency, and each ``motion`` message's lateness after the first STILL pose of the still
-that closed it; and the motions' batch (:class:`armcapd.daemon.motions._Batch`): a batch never
-spans a gap in seq and keeps every row it is handed."""
+that closed it; the machine's baseline (a sleeping thread's late wake-ups); and the motions'
+batch (:class:`armcapd.daemon.motions._Batch`): a batch never spans a gap in seq and keeps
+every row it is handed."""
 
 import importlib.util
 import sys
@@ -29,6 +30,22 @@ def bench():
     sys.modules[spec.name] = mod
     spec.loader.exec_module(mod)
     return mod
+
+
+def test_the_machine_baseline_counts_a_stall_of_the_sleeping_thread(bench):
+    """The sleeper in a thread while this one holds the GIL for 30 ms (pure Python: released
+    only at the switch interval, 5 ms): at least one of its wake-ups is counted late by over
+    the interval, and the latest is over it too."""
+    result = {}
+    t = threading.Thread(target=lambda: result.update(bench.oversleeps(0.6)))
+    t.start()
+    time.sleep(0.2)
+    end = time.perf_counter() + 0.03
+    while time.perf_counter() < end:
+        pass
+    t.join(timeout=60)
+    assert result["n"] > 10                       # it slept, in 1 ms steps (plus the waits)
+    assert result["late"] >= 1 and result["max_ms"] > 4.0
 
 
 def motion_body(seq0, seq1):
