@@ -38,6 +38,7 @@ the tail is the subscriber waiting for a core.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import signal
 import socket
@@ -57,6 +58,7 @@ from armcapd.drivers.sim import DEFAULT_BLOCK
 from armcapd.flags import STILL
 
 REQ_P99_MS, REQ_P999_MS, REQ_CPU = 1.0, 3.0, 10.0
+NOT_PERMITTED = 3   # the sleeper's exit status when SCHED_FIFO is refused
 
 
 def free_port() -> int:
@@ -200,10 +202,12 @@ def machine_baseline(seconds: float, fifo: int) -> str:
     for prio in (0, fifo) if fifo else (0,):
         out = subprocess.run([sys.executable, __file__, "--sleeper", str(seconds), str(prio)],
                              capture_output=True, text=True, timeout=seconds + 60)
-        if out.returncode:
+        if out.returncode == NOT_PERMITTED:
             parts.append(f"SCHED_FIFO {prio}: not permitted")
             continue
-        r = msgpack.unpackb(bytes.fromhex(out.stdout.strip()))
+        if out.returncode:
+            raise SystemExit(f"the machine baseline's sleeper failed: {out.stderr.strip()}")
+        r = json.loads(out.stdout)
         parts.append(f"{'SCHED_FIFO %d' % prio if prio else 'ordinary'} {r['late']} of {r['n']} "
                      f"woke > 2 ms late ({r['late'] * 60 / seconds:.0f}/min), latest "
                      f"{r['max_ms']:.2f} ms late")
@@ -292,8 +296,8 @@ def main():
             try:
                 os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(args.sleeper[1])))
             except PermissionError:
-                return 1
-        print(msgpack.packb(oversleeps(float(args.sleeper[0]))).hex())
+                return NOT_PERMITTED
+        print(json.dumps(oversleeps(float(args.sleeper[0]))))
         return 0
 
     ctx = zmq.Context()

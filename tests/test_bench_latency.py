@@ -36,10 +36,16 @@ def test_the_machine_baseline_counts_a_stall_of_the_sleeping_thread(bench):
     """The sleeper in a thread while this one holds the GIL for 30 ms (pure Python: released
     only at the switch interval, 5 ms): at least one of its wake-ups is counted late by over
     the interval, and the latest is over it too."""
-    result = {}
-    t = threading.Thread(target=lambda: result.update(bench.oversleeps(0.6)))
+    result, started = {}, threading.Event()
+
+    def sleeper():
+        started.set()
+        result.update(bench.oversleeps(0.6))
+
+    t = threading.Thread(target=sleeper)
     t.start()
-    time.sleep(0.2)
+    assert started.wait(60)
+    time.sleep(0.05)
     end = time.perf_counter() + 0.03
     while time.perf_counter() < end:
         pass
