@@ -92,7 +92,7 @@ def test_the_bias_a_correction_found_is_taken_out_of_the_next_motion(paper):
     assert drift["given"] < 0.3 * drift["unknown"], drift
 
 
-def test_process_carries_the_accelerometer_bias_from_motion_to_motion(paper):
+def test_process_carries_the_accelerometer_bias_from_motion_to_motion(paper, monkeypatch):
     """Two sessions of the rig (the second played again by the same parts) whose calibration
     missed 3 mg of the upper-arm accelerometer's bias: each motion's correction starts from
     the bias the one before found, so the positions stay nearer the truth than when every
@@ -122,11 +122,7 @@ def test_process_carries_the_accelerometer_bias_from_motion_to_motion(paper):
         return np.linalg.norm(rows[ok][:, pose.SENSOR1] - ref[ok], axis=1).max()
 
     carried = worst()
-    mask = motions.CARRIED_MASK.copy()
-    try:
-        motions.CARRIED_MASK[:] = False
-        afresh = worst()
-    finally:
-        motions.CARRIED_MASK[:] = mask
+    monkeypatch.setattr(motions, "CARRIED_MASK", np.zeros_like(motions.CARRIED_MASK))
+    afresh = worst()
     assert carried <= 0.065, carried
     assert carried < 0.8 * afresh, (carried, afresh)
